@@ -52,7 +52,11 @@ def lla_to_ecef_kernel(lat: float, lon: float, h: float) -> tuple[float, float, 
     s = math.sin(lat)
     c = math.cos(lat)
     r_e = A / math.sqrt(1.0 - E2 * s * s)
-    return ((r_e + h) * c * math.cos(lon), (r_e + h) * c * math.sin(lon), (r_e * (1.0 - E2) + h) * s)
+    return (
+        (r_e + h) * c * math.cos(lon),
+        (r_e + h) * c * math.sin(lon),
+        (r_e * (1.0 - E2) + h) * s,
+    )
 
 
 @njit(cache=True)
@@ -119,7 +123,7 @@ def gravitation_e_kernel(x: float, y: float, z: float) -> tuple[float, float, fl
 
 @njit(cache=True)
 def normal_gradient_kernel(lat: float, h: float) -> float:
-    """Vertical gradient of normal gravity dg_z/dz (z down), s^-2; about +3.086e-6 at the equator."""
+    """Vertical gradient of normal gravity dg_z/dz (z down), s^-2; +3.088e-6 at the equator."""
     dh = 1.0
     _, _, gp = gravity_n_kernel(lat, h + dh)
     _, _, gm = gravity_n_kernel(lat, h - dh)
@@ -188,7 +192,7 @@ def _fill_gravity(lat, h, out):
 
 
 def normal_gravity(lat: np.ndarray | float, h: np.ndarray | float) -> np.ndarray:
-    """Magnitude of normal gravity, m/s^2, at geodetic latitude ``lat`` (rad) and height ``h`` (m)."""
+    """Magnitude of normal gravity, m/s^2, at latitude ``lat`` (rad) and height ``h`` (m)."""
     return np.linalg.norm(gravity_n(lat, h), axis=-1)
 
 
@@ -290,6 +294,6 @@ def C_en(lat: np.ndarray | float, lon: np.ndarray | float) -> np.ndarray:
 
 
 def schuler_period() -> float:
-    """Schuler period 2*pi*sqrt(R/g) for a mean Earth radius and equatorial gravity, s (~84.4 min)."""
+    """Schuler period 2 pi sqrt(R/g), mean radius and equatorial gravity, s (~84.4 min)."""
     r = math.sqrt(A * B)
     return 2.0 * math.pi * math.sqrt(r / GAMMA_E)

@@ -289,9 +289,7 @@ def _build_section(src: str, name: str, cls: type, data: Any):
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ScenarioError(
-            f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}"
-        )
+        raise ScenarioError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")
     kwargs = {}
     for k, f in known.items():
         if k in data:
@@ -401,7 +399,9 @@ def parse_override(text: str, source: str = "--set") -> tuple[str, Any]:
     key = key.strip()
     parts = key.split(".")
     if len(parts) not in (1, 2) or not all(parts):
-        raise ScenarioError(f"{source} {text!r}: expected section.key=value (e.g. pf.particles=500)")
+        raise ScenarioError(
+            f"{source} {text!r}: expected section.key=value (e.g. pf.particles=500)"
+        )
     return key, parse_value(raw.strip(), f"{source} {text!r}")
 
 
@@ -412,7 +412,10 @@ def parse_value(raw: str, where: str) -> Any:
     try:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        if raw.replace("_", "").replace("-", "").replace("/", "").replace(".", "").isalnum() and not raw[0].isdigit():
+        if (
+            raw.replace("_", "").replace("-", "").replace("/", "").replace(".", "").isalnum()
+            and not raw[0].isdigit()
+        ):
             return raw
         raise ScenarioError(f"{where}: value {raw!r} is not a TOML value") from None
 

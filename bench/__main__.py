@@ -1,0 +1,42 @@
+"""Run every benchmark of the project and print one table: figure, median, target, pass/fail."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import platform
+import sys
+
+MODULES = ["bench_ins", "bench_maps", "bench_gradiometer", "bench_pf", "bench_smoother"]
+
+
+def machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def print_table(rows: list[dict]) -> None:
+    print(f"machine: {machine()}")
+    print("| figure | median | target | pass |")
+    print("|---|---|---|---|")
+    for r in rows:
+        tgt = "" if r.get("target") is None else f"{r['target']:g} {r['unit']}"
+        ok = {True: "pass", False: "FAIL", None: ""}[r.get("passed")]
+        print(f"| {r['name']} | {r['median']:.4g} {r['unit']} | {tgt} | {ok} |")
+
+
+def main(argv: list[str]) -> int:
+    quick = "--quick" in argv
+    rows: list[dict] = []
+    for name in MODULES:
+        try:
+            mod = importlib.import_module(f"bench.{name}")
+        except ImportError as exc:
+            print(f"skipping {name}: {exc}", file=sys.stderr)
+            continue
+        rows += mod.run(quick=quick) if "quick" in mod.run.__code__.co_varnames else mod.run()
+    print_table(rows)
+    return 0 if all(r.get("passed") is not False for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,157 @@
+"""The ``gravfg`` command: run, validate, map (see DESIGN.md "Stable interfaces")."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .montecarlo import RunDirError
+from .scenario import ESTIMATORS, ScenarioError, load, parse_override
+
+DEFAULT_SCENARIO = "liverpool_toulouse"
+
+
+class CliError(Exception):
+    """A command-line argument is invalid."""
+
+
+def _overrides(items: list[str] | None) -> dict:
+    out = {}
+    for item in items or []:
+        k, v = parse_override(item)
+        out[k] = v
+    return out
+
+
+def _estimators(text: str | None, default: list[str]) -> list[str]:
+    if text is None:
+        return list(default)
+    names = [e.strip() for e in text.split(",") if e.strip()]
+    bad = [e for e in names if e not in ESTIMATORS]
+    if not names or bad:
+        raise CliError(
+            f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+        )
+    return [e for e in ESTIMATORS if e in names]
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
+    from . import montecarlo, report, runner
+
+    ov = _overrides(args.set)
+    if args.seed is not None:
+        ov["seed"] = args.seed
+    s = load(args.scenario, ov)
+    est = _estimators(args.estimators, s.montecarlo.estimators)
+    missing = [e for e in est if e not in runner.available_estimators()]
+    if missing:
+        raise CliError(
+            f"--estimators: {missing} not available in this installation "
+            f"(available: {runner.available_estimators()})"
+        )
+    flights = args.flights if args.flights is not None else s.montecarlo.flights
+    if flights <= 0:
+        raise CliError(f"--flights {flights}: expected a positive integer")
+    out = Path(args.out or Path("runs") / s.name)
+    quiet = args.quiet
+
+    def log(msg: str) -> None:
+        if not quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    from .trajectory import generate
+
+    truth = generate(s.route, s.ins)
+    log(
+        f"{s.name}: route {truth.route_length_m / 1e3:.1f} km, flying "
+        f"{truth.length_m / 1e3:.1f} km "
+        f"in {truth.duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
+    )
+    t0 = time.perf_counter()
+    results = montecarlo.run(
+        s,
+        flights,
+        est,
+        out,
+        workers=args.workers,
+        overwrite=args.overwrite,
+        progress=None if not quiet else False,
+        log=log,
+    )
+    summary = montecarlo.summarise(results, s, est)
+    results.to_netcdf(out / "flights.nc")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    rep = report.write_report(out, results, summary, s, est)
+    log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
+    for e, entry in summary["estimators"].items():
+        r = entry["radial_error_m"]
+        log(f"  {e:12s} radial error mean {r['mean']:9.1f} m  final {r['final_mean']:9.1f} m")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    """Check a scenario file."""
+    s = load(args.scenario, _overrides(args.set))
+    print(f"{s.source}: OK ({s.name})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``gravfg`` command."""
+    p = argparse.ArgumentParser(prog="gravfg", description=__doc__)
+    p.add_argument("--version", action="version", version=f"gravfg {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run Monte Carlo flights and write a report")
+    r.add_argument(
+        "scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name"
+    )
+    r.add_argument("--flights", type=int, help="number of flights (default: the scenario's)")
+    r.add_argument("--seed", type=int, help="override the scenario's seed")
+    r.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a value")
+    r.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    r.add_argument("--workers", type=int, help="processes (default: all cores)")
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace another run's results in --out"
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    r.set_defaults(func=cmd_run)
+
+    v = sub.add_parser("validate", help="check a scenario file")
+    v.add_argument("scenario")
+    v.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    v.set_defaults(func=cmd_validate)
+
+    try:
+        from .maps.cli import register as register_map
+    except ImportError:
+        pass
+    else:
+        register_map(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ScenarioError, CliError, RunDirError) as exc:
+        print(f"gravfg: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "gravfg: interrupted; finished flights are kept (run again to resume)", file=sys.stderr
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Simulated sensor data for one flight: IMU, altimeter, gradiometer shots.
+
+Simulation reads the truth and the gravity database; it never reads an estimator. Each
+sensor has its own random stream spawned from ``(scenario.seed, flight_index)`` in a fixed
+order, so changing, say, the gradiometer's phase noise leaves that flight's IMU and altimeter
+draws unchanged (sweeps compare like with like).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .imu import ImuErrors
+from .scenario import Scenario
+from .trajectory import Truth
+
+STREAMS = ("imu", "altimeter", "gradiometer", "pf", "smoother")
+
+
+def flight_streams(seed: int, flight_index: int) -> dict[str, np.random.Generator]:
+    """Independent generators for each purpose of one flight (stable across versions)."""
+    ss = np.random.SeedSequence(entropy=seed, spawn_key=(flight_index,))
+    return {
+        name: np.random.default_rng(child)
+        for name, child in zip(STREAMS, ss.spawn(len(STREAMS)), strict=True)
+    }
+
+
+@dataclass(frozen=True)
+class SensorData:
+    """Everything an estimator may read about one flight (and nothing of the truth).
+
+    Attributes
+    ----------
+    dt : float
+        IMU interval, s.
+    f_ib_b, omega_ib_b : ndarray, shape (n, 3)
+        Measured specific force (m/s^2) and angular rate (rad/s), body frame; sample k is the
+        mean over [k dt, (k+1) dt).
+    t_alt : ndarray, shape (m_a,)
+        Altimeter reading times, s.
+    alt_h : ndarray, shape (m_a,)
+        Altimeter readings of ellipsoidal height, m.
+    x0 : ndarray, shape (15,)
+        Initial INS state (packed, see :mod:`gravfg.ins`): the paper's perfect alignment.
+    shots : object or None
+        :class:`gravfg.gradiometer.Shots` when a gradiometer was simulated.
+    """
+
+    dt: float
+    f_ib_b: np.ndarray
+    omega_ib_b: np.ndarray
+    t_alt: np.ndarray
+    alt_h: np.ndarray
+    x0: np.ndarray
+    shots: object | None = None
+
+    @property
+    def steps_per_alt(self) -> int:
+        """IMU samples between altimeter readings."""
+        return int(round((self.t_alt[1] - self.t_alt[0]) / self.dt)) if self.t_alt.size > 1 else 1
+
+
+def simulate(
+    scenario: Scenario,
+    truth: Truth,
+    flight_index: int,
+    *,
+    database=None,
+    gradiometer: bool = False,
+) -> SensorData:
+    """Simulate one flight's sensors.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    truth : Truth
+        From :func:`gravfg.trajectory.generate`.
+    flight_index : int
+        Which Monte Carlo flight (selects the random streams).
+    database : GravityDatabase, optional
+        Needed when ``gradiometer`` is true: the field the gradiometer measures.
+    gradiometer : bool
+        Simulate gradiometer shots.
+    """
+    rng = flight_streams(scenario.seed, flight_index)
+    errors = ImuErrors.draw(scenario.ins, rng["imu"])
+    f, w = errors.measure(truth.f_ib_b, truth.omega_ib_b, rng["imu"])
+    alt_cfg = scenario.altimeter
+    step = int(round(1.0 / (alt_cfg.rate_hz * truth.dt)))
+    n = truth.f_ib_b.shape[0]
+    t_alt = np.arange(step, n + 1, step) * truth.dt
+    # Truth height at reading times: the route is flown at constant height.
+    h_true = np.interp(t_alt, truth.t, truth.lla[:, 2])
+    alt_h = h_true + alt_cfg.noise_m * rng["altimeter"].standard_normal(t_alt.size)
+    shots = None
+    if gradiometer:
+        from . import gradiometer as grad
+
+        if database is None:
+            raise ValueError("simulate(gradiometer=True) needs a gravity database")
+        g = scenario.gradiometer
+        every = int(round(1.0 / g.rate_hz))
+        t_shot = truth.t[every::every]
+        lla = truth.lla[every::every]
+        dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
+        shots = grad.simulate_shots(t_shot, dgz, g, rng["gradiometer"])
+    return SensorData(
+        dt=truth.dt,
+        f_ib_b=f,
+        omega_ib_b=w,
+        t_alt=t_alt,
+        alt_h=alt_h,
+        x0=truth.initial_state,
+        shots=shots,
+    )

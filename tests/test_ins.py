@@ -1,0 +1,150 @@
+"""Strapdown INS: error-free reproduction, stationary tolerance table, Schuler oscillation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gravfg import earth, ins
+from gravfg.imu import ImuErrors
+
+LOOP = ins.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
+
+
+def stationary(lat, h, seconds, rate=100):
+    """State and ideal IMU of a vehicle at rest on the rotating Earth (level, facing north)."""
+    n = seconds * rate
+    g = earth.gravity_n(lat, h)
+    f_b = np.tile(-g, (n, 1))  # at rest: specific force balances gravity (centrifugal in g)
+    w_b = np.tile(earth.earth_rate_n(lat), (n, 1))
+    x0 = ins.pack(np.array([lat, 0.0, h]), np.zeros(3), np.eye(3))
+    return x0, f_b, w_b, 1.0 / rate
+
+
+def run(x0, f, w, dt, h, out_every=100):
+    x = x0.copy()
+    alt = np.full(f.shape[0] // int(round(1 / dt)), h)
+    return ins.propagate(x, f, w, dt, alt, int(round(1 / dt)), LOOP, out_every)
+
+
+# Per-state tolerances after one hour at rest with an ideal IMU (style of pyins' stationary
+# test): each bound is orders of magnitude below what Table 1's sensors produce.
+TOLERANCE = {
+    "north_m": 1e-6,
+    "east_m": 1e-6,
+    "height_m": 1e-6,
+    "v_north_mps": 1e-9,
+    "v_east_mps": 1e-9,
+    "v_down_mps": 1e-9,
+    "roll_rad": 1e-12,
+    "pitch_rad": 1e-12,
+    "yaw_rad": 1e-12,
+}
+
+
+def test_stationary_tolerance_table():
+    lat, h = math.radians(53.0), 100.0
+    x0, f, w, dt = stationary(lat, h, 3600)
+    out = run(x0, f, w, dt, h)
+    lla, v, C = ins.unpack(out)
+    ne = ins.horizontal_error_ne(lla, np.array([lat, 0.0, h]))
+    eul = ins.euler_from_C_nb(C)
+    err = {
+        "north_m": ne[:, 0],
+        "east_m": ne[:, 1],
+        "height_m": lla[:, 2] - h,
+        "v_north_mps": v[:, 0],
+        "v_east_mps": v[:, 1],
+        "v_down_mps": v[:, 2],
+        "yaw_rad": eul[:, 0],
+        "pitch_rad": eul[:, 1],
+        "roll_rad": eul[:, 2],
+    }
+    for k, tol in TOLERANCE.items():
+        assert np.max(np.abs(err[k])) < tol, (k, np.max(np.abs(err[k])))
+
+
+def test_error_free_imu_reproduces_whole_flight(paper_truth):
+    """The whole 11,372 s flight with ideal sensors: within 1 cm horizontally (asked: 5 m)."""
+    tr = paper_truth
+    x = tr.initial_state.copy()
+    out = ins.propagate(x, tr.f_ib_b, tr.omega_ib_b, tr.dt, tr.lla[1:, 2], 100, LOOP, 100)
+    lla, v, C = ins.unpack(out)
+    ne = ins.horizontal_error_ne(lla, tr.lla[1:])
+    assert np.max(np.hypot(ne[:, 0], ne[:, 1])) < 0.01
+    assert np.max(np.abs(v - tr.v_n[1:])) < 1e-6
+    assert np.max(np.abs(C - tr.C_nb[1:])) < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["accel_bias", "tilt"])
+def test_schuler_oscillation(kind):
+    """A north accelerometer bias b (or a roll error d, an east force error b = g sin d) gives
+    a position error b / w_s^2 (1 - cos w_s t) with w_s^2 = g / (R + h): period 84.4 min.
+
+    At the equator so the Foucault coupling vanishes; the roll error is about the north axis,
+    parallel to the Earth rate there, so it does not turn into a heading error (a pitch error
+    would, at the 24 h rate, and shift the fitted period by about 1 %). Period within 0.5 %,
+    amplitude within 2 %.
+    """
+    lat, h = 0.0, 0.0
+    x0, f, w, dt = stationary(lat, h, 2 * 5100, rate=20)
+    g = earth.normal_gravity(lat, h)
+    axis = 0
+    if kind == "accel_bias":
+        b = 30 * earth.MICRO_G
+        f = f + np.array([b, 0.0, 0.0])
+    else:
+        axis = 1
+        d = 20e-6  # rad of roll: the INS resolves part of the measured gravity as east
+        x0 = x0.copy()
+        c, s = math.cos(d), math.sin(d)
+        C = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        x0[6:] = C.ravel()
+        b = float((C @ f[0])[1])  # east force error as the tilted INS resolves it: g sin(d)
+    out = run(x0, f, w, dt, h, out_every=20)
+    lla, v, _ = ins.unpack(out)
+    dn = ins.horizontal_error_ne(lla, np.array([lat, 0.0, h]))[:, axis]
+    t = np.arange(1, dn.size + 1) * 1.0
+    r = earth.radii(lat)[axis]  # R_N for the north channel, R_E for the east channel
+    ws = math.sqrt(g / (r + h))
+    expected = b / ws**2 * (1 - np.cos(ws * t))
+    # period: least-squares fit of a (1 - cos w t) + c sin w t with w free
+    from scipy.optimize import curve_fit
+
+    def model(t, a, c, om):
+        return a * (1 - np.cos(om * t)) + c * np.sin(om * t)
+
+    (a, c, om), _ = curve_fit(model, t, dn, p0=(b / ws**2, 0.0, ws * 1.01))
+    period = 2 * math.pi / om
+    assert period == pytest.approx(2 * math.pi / ws, rel=5e-3)
+    assert period / 60 == pytest.approx(84.4, abs=0.6)
+    assert np.max(np.abs(dn)) == pytest.approx(np.max(np.abs(expected)), rel=0.02)
+    assert np.max(np.abs(dn - expected)) < 0.02 * np.max(np.abs(expected))
+
+
+def test_imu_error_draws_statistics(paper, rng):
+    """Drawn errors have Table 1's sigmas (chi-square bounds, 1000 draws: within 10 %)."""
+    draws = [ImuErrors.draw(paper.ins, rng) for _ in range(1000)]
+    ab = np.array([d.accel_bias for d in draws])
+    gb = np.array([d.gyro_bias for d in draws])
+    am = np.array([d.accel_M for d in draws])
+    assert ab.std() == pytest.approx(30 * earth.MICRO_G, rel=0.1)
+    assert gb.std() == pytest.approx(0.05e-6, rel=0.1)
+    assert am[:, 0, 0].std() == pytest.approx(10e-6, rel=0.1)  # scale factor 10 ppm
+    assert am[:, 0, 1].std() == pytest.approx(10e-6, rel=0.1)  # misalignment 10 urad
+    d = draws[0]
+    assert d.accel_noise_sd == pytest.approx(15 * earth.MICRO_G * 10)  # 150 ug per 100 Hz sample
+    assert d.gyro_noise_sd == pytest.approx(2e-6 * 10)
+
+
+def test_imu_noise_chunking_invariant(paper):
+    """Measuring a flight in blocks gives exactly the same samples as in one go."""
+    e = ImuErrors.draw(paper.ins, np.random.default_rng(1))
+    f = np.ones((1000, 3))
+    w = np.ones((1000, 3)) * 1e-5
+    a = e.measure(f, w, np.random.default_rng(7))
+    r = np.random.default_rng(7)
+    b1 = e.measure(f[:300], w[:300], r)
+    b2 = e.measure(f[300:], w[300:], r)
+    assert np.array_equal(a[0], np.vstack([b1[0], b2[0]]))
+    assert np.array_equal(a[1], np.vstack([b1[1], b2[1]]))
