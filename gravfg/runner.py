@@ -62,18 +62,20 @@ def run_ins(scenario: Scenario, data: SensorData, database=None, rng=None) -> Es
     return Estimate(t=t, lla=lla.copy(), dgz_dz=dgz)
 
 
+def run_ellipse_fit(scenario: Scenario, data: SensorData, database=None, rng=None) -> Estimate:
+    """The standard method: a conic fitted to a sliding window of shots gives dg_z/dz."""
+    from .gradiometer import fit_gradient
+
+    dgz = fit_gradient(data.shots, scenario.gradiometer, scenario.ellipse_fit.window)
+    return Estimate(t=np.asarray(data.shots.t, float), dgz_dz=dgz)
+
+
 def _registry() -> dict[str, Callable[..., Estimate]]:
-    reg: dict[str, Callable[..., Estimate]] = {"ins": run_ins}
+    reg: dict[str, Callable[..., Estimate]] = {"ins": run_ins, "ellipse_fit": run_ellipse_fit}
     try:
         from .pf import run_pf
 
         reg["pf"] = run_pf
-    except ImportError:
-        pass
-    try:
-        from .gradiometer import run_ellipse_fit
-
-        reg["ellipse_fit"] = run_ellipse_fit
     except ImportError:
         pass
     try:

@@ -173,6 +173,12 @@ class Pf:
     sigma_vel_mps: float = _f(0.05, kind="nonneg", doc="process noise, velocity, m/s per shot")
     sigma_att_deg: float = _f(0.005, kind="nonneg", doc="process noise, attitude, deg per shot")
     initial_sigma_pos_m: float = _f(25.0, kind="nonneg", doc="initial particle spread, m")
+    feedback: str = _f(
+        "position_velocity",
+        kind="choice",
+        choices=("position", "position_velocity", "all"),
+        doc="parts of the mean correction fed back into the INS",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
