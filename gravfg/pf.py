@@ -107,8 +107,11 @@ class CorrectionModel:
         self.bias = (g.bias_s0, g.bias_s1)
 
     def initial(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Initial corrections ``(n, 8)``: position spread ``initial_sigma_pos_m``, the rest
-        spread by one step of process noise (the paper starts perfectly aligned)."""
+        """Initial corrections, shape (n, 8).
+
+        Position spread ``initial_sigma_pos_m``; the rest spread by one step of process noise
+        (the paper starts perfectly aligned).
+        """
         sig = self.sig.copy()
         sig[POS] = self.scenario.pf.initial_sigma_pos_m
         return rng.standard_normal((n, N_STATE)) * sig

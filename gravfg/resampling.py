@@ -32,7 +32,7 @@ def stratified(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def multinomial(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """n independent draws from the weights."""
+    """Draw n independent ancestors from the weights."""
     return _sweep(w, np.sort(rng.random(w.size)))
 
 
