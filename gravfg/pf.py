@@ -220,6 +220,28 @@ class BootstrapPF:
         return (d * w[:, None]).T @ d
 
 
+@dataclass(frozen=True)
+class Cloud:
+    """The particle cloud at one epoch, as handed to the smoother.
+
+    Attributes
+    ----------
+    t : float
+        Epoch time, s.
+    lla : ndarray, shape (n, 3)
+        Candidate positions (INS solution plus each particle's correction), rad, rad, m.
+    weights : ndarray, shape (n,)
+        Normalised weights.
+    x_ins : ndarray, shape (15,)
+        The corrected INS state at ``t`` (packed, see :mod:`gravfg.ins`).
+    """
+
+    t: float
+    lla: np.ndarray
+    weights: np.ndarray
+    x_ins: np.ndarray
+
+
 def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Generator) -> Estimate:
     """Run the paper's PF-corrected INS over one flight.
 
@@ -228,6 +250,31 @@ def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Genera
     Estimate
         1 Hz corrected INS positions, the particle cloud's position covariance, the database
         gradient at the estimate, and diagnostics ``n_eff`` and ``resampled``.
+    """
+    return run_pf_with_clouds(scenario, data, database, rng)[0]
+
+
+def run_pf_with_clouds(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    every_s: float | None = None,
+) -> tuple[Estimate, list[Cloud]]:
+    """Run the PF and also return its cloud every ``every_s`` seconds of flight.
+
+    Parameters
+    ----------
+    scenario, data, database, rng
+        As for :func:`run_pf`; the same ``rng`` gives exactly the same filter.
+    every_s : float, optional
+        Cloud spacing, s (default: no clouds).
+
+    Returns
+    -------
+    estimate : Estimate
+    clouds : list of Cloud
+        At the shots whose time is a multiple of ``every_s``.
     """
     if data.shots is None:
         raise ValueError("run_pf: the sensor data hold no gradiometer shots")
@@ -258,6 +305,8 @@ def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Genera
     n_eff = np.empty(m + 1)
     n_eff[0] = cfg.particles
     resampled = np.zeros(m + 1)
+    clouds: list[Cloud] = []
+    every_k = None if not every_s else int(round(every_s / data.dt))
     block = 256  # shots per block of pre-drawn process noise
     k0 = 0
     for j in range(m):
@@ -279,14 +328,19 @@ def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Genera
         cov[j + 1] = pf.position_covariance()
         n_eff[j + 1] = st.n_eff
         resampled[j + 1] = st.resampled
+        if every_k and k1 % every_k == 0:
+            lat, lon = model.candidates(pf.p, x)
+            lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
+            clouds.append(Cloud(t=k1 * data.dt, lla=lla_c, weights=pf.weights, x_ins=x.copy()))
         k0 = k1
     lla = out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
-    return Estimate(
+    est = Estimate(
         t=t,
         lla=lla.copy(),
         cov_ne=cov,
         dgz_dz=dgz,
         extra={"n_eff": n_eff, "resampled": resampled},
     )
+    return est, clouds
