@@ -1,0 +1,74 @@
+"""The paper's PF: one update (500 particles) and one full flight.
+
+Targets (issue 4): one PF update (map lookups, ellipse distances, weights, resampling)
+<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from gravfg import pf, scenario, trajectory
+from gravfg.maps import default_database
+from gravfg.runner import run_flight
+from gravfg.sensors import simulate
+
+
+def _update_timings(repeats: int = 3000) -> np.ndarray:
+    s = scenario.load("liverpool_toulouse")
+    db = default_database()
+    tr = trajectory.generate(s.route, s.ins)
+    data = simulate(s, tr.__class__(**{**tr.__dict__}), 0, database=db, gradiometer=True)
+    model = pf.CorrectionModel(s, db)
+    rng = np.random.default_rng(0)
+    filt = pf.BootstrapPF(
+        model, s.pf.particles, rng, s.pf.resampling, 0.5, s.pf.gain, s.pf.feedback
+    )
+    x = data.x0.copy()
+    noise = rng.standard_normal((repeats, s.pf.particles, pf.N_STATE))
+    ts = np.empty(repeats)
+    for j in range(repeats):
+        shot = (float(data.shots.s0[j]), float(data.shots.s1[j]))
+        t0 = time.perf_counter()
+        filt.step(x, 1.0, shot, noise[j])
+        ts[j] = time.perf_counter() - t0
+    return ts[100:]
+
+
+def run(quick: bool = False) -> list[dict]:
+    ts = _update_timings(500 if quick else 3000)
+    rows = [
+        dict(
+            name="PF update, 500 particles (predict, map, ellipse, weights, resample, correct)",
+            median=float(np.median(ts)) * 1e6,
+            unit="us",
+            target=150.0,
+        )
+    ]
+    s = scenario.load("liverpool_toulouse")
+    db = default_database()
+    run_flight(s.with_overrides({"route.duration_s": 60.0}), 0, ["pf"], db)  # compile
+    walls = []
+    for i in range(1 if quick else 3):
+        t0 = time.perf_counter()
+        run_flight(s, i, ["ins", "ellipse_fit", "pf"], db)
+        walls.append(time.perf_counter() - t0)
+    rows.append(
+        dict(
+            name="one full flight: truth cached, IMU + INS + gradiometer + ellipse fit + PF",
+            median=float(np.median(walls)),
+            unit="s",
+            target=5.0,
+        )
+    )
+    for r in rows:
+        r["passed"] = r["median"] <= r["target"]
+    return rows
+
+
+if __name__ == "__main__":
+    from bench.__main__ import print_table
+
+    print_table(run())

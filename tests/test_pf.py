@@ -1,0 +1,217 @@
+"""The paper's bootstrap PF: resampling, reweighting, failed shots, re-centring, no truth."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gravfg import pf, resampling, runner, trajectory
+from gravfg.gradiometer import ellipse_distance, phase_scale, sigma_s
+from gravfg.maps.database import MapValues
+from gravfg.sensors import simulate
+
+
+class PlaneMap:
+    """Analytic map: dg_z/dz = g0 + a (north metres from lat0) + b (east metres from lon0)."""
+
+    def __init__(self, lat0, lon0, a=2e-12, b=-1e-12, g0=3.08e-6):
+        self.lat0, self.lon0, self.a, self.b, self.g0 = lat0, lon0, a, b, g0
+        self.layer_names = ["plane"]
+
+    def evaluate(self, lat, lon, h, gradient=True, strict=True):
+        lat, lon = np.asarray(lat, float), np.asarray(lon, float)
+        n = (lat - self.lat0) * 6.37e6
+        e = (lon - self.lon0) * 6.37e6 * math.cos(self.lat0)
+        dist = self.a * n + self.b * e
+        z = np.zeros_like(dist)
+        return MapValues(
+            self.g0 + dist,
+            dist,
+            z + self.a if gradient else None,
+            z + self.b if gradient else None,
+            z.astype(np.int64),
+        )
+
+
+@pytest.mark.parametrize("scheme", sorted(resampling.SCHEMES))
+def test_resampling_unbiased(scheme):
+    """Mean copies of each particle equal n w_i (4000 repeats: within 5 standard errors)."""
+    rng = np.random.default_rng(3)
+    w = rng.random(50) ** 3
+    w /= w.sum()
+    counts = np.zeros(50)
+    reps = 4000
+    for _ in range(reps):
+        counts += np.bincount(resampling.resample(w, rng, scheme), minlength=50)
+    mean = counts / reps
+    se = np.sqrt(50 * w * (1 - w) / reps) + 1e-3
+    assert np.all(np.abs(mean - 50 * w) < 5 * se)
+
+
+def test_resampling_bad_name():
+    with pytest.raises(ValueError, match="systematic"):
+        resampling.resample(np.ones(3) / 3, np.random.default_rng(), "best")
+
+
+def test_low_variance_schemes():
+    """Systematic resampling keeps floor(n w) or ceil(n w) copies; residual at least floor."""
+    rng = np.random.default_rng(5)
+    w = rng.random(200)
+    w /= w.sum()
+    c = np.bincount(resampling.resample(w, rng, "systematic"), minlength=200)
+    assert np.all(c >= np.floor(200 * w)) and np.all(c <= np.ceil(200 * w))
+    c = np.bincount(resampling.resample(w, rng, "residual"), minlength=200)
+    assert np.all(c >= np.floor(200 * w))
+
+
+def _filter(s, db, n=500, seed=0):
+    model = pf.CorrectionModel(s, db)
+    return model, pf.BootstrapPF(
+        model, n, np.random.default_rng(seed), "systematic", 0.5, s.pf.gain, s.pf.feedback
+    )
+
+
+def test_reweighting_is_the_papers_gaussian(paper, paper_truth):
+    """One update multiplies weights by exp(-d^2 / (2 sigma_S^2)) of the exact ellipse distance."""
+    x = paper_truth.initial_state.copy()
+    db = PlaneMap(x[0], x[1])
+    model, f = _filter(paper, db)
+    f.threshold = 0.0  # no resampling, to compare weights
+    zero = np.zeros((f.n, pf.N_STATE))
+    predicted = f.p.copy()
+    model.predict(predicted, x, 1.0, zero)
+    dphi0 = phase_scale(paper.gradiometer) * db.g0
+    s0, s1 = math.sin(1.0), math.sin(1.0 - dphi0) + 0.002  # near the ellipse at the INS position
+    before = f.weights
+    f.step(x.copy(), 1.0, (s0, s1), zero)
+    lat, lon = model.candidates(predicted, x)
+    dphi = phase_scale(paper.gradiometer) * db.evaluate(lat, lon, x[2]).dgz_dz
+    d = ellipse_distance(s0, s1, dphi).distance
+    expect = before * np.exp(-0.5 * (d / sigma_s(paper.gradiometer)) ** 2)
+    expect /= expect.sum()
+    assert np.allclose(f.weights, expect, rtol=1e-9, atol=1e-15)
+
+
+def test_failed_shot_leaves_weights(paper, paper_truth):
+    x = paper_truth.initial_state.copy()
+    _, f = _filter(paper, PlaneMap(x[0], x[1]))
+    f.threshold = 0.0
+    f.logw = np.log(np.random.default_rng(1).dirichlet(np.ones(f.n)))
+    w0 = f.weights
+    st = f.step(x, 1.0, None, np.zeros((f.n, pf.N_STATE)))
+    assert not st.updated
+    assert np.allclose(f.weights, w0)
+
+
+def test_correction_recentres_particles(paper, paper_truth):
+    """Applying alpha * mean to the INS and subtracting it from the particles leaves every
+    candidate position where it was (to 1 mm)."""
+    x = paper_truth.initial_state.copy()
+    model, f = _filter(paper, PlaneMap(x[0], x[1]))
+    f.p[:, 0] += 300.0  # a clear mean offset north
+    zero = np.zeros((f.n, pf.N_STATE))
+    model.predict(f.p, x, 1.0, zero)
+    lat0, lon0 = model.candidates(f.p, x)
+    f.model.predict = lambda *a: None  # predict already done
+    x1 = x.copy()
+    f.step(x1, 1.0, None, zero)
+    lat1, lon1 = model.candidates(f.p, x1)
+    assert np.max(np.abs(lat1 - lat0)) * 6.4e6 < 1e-3
+    assert np.max(np.abs(lon1 - lon0)) * 6.4e6 < 1e-3
+    # the INS moved north by alpha x 300 m
+    assert (x1[0] - x[0]) * 6.37e6 == pytest.approx(paper.pf.gain * 300.0, rel=0.01)
+
+
+def test_process_noise_spread(paper, paper_truth):
+    """Without measurements the position cloud spreads as sigma_pos sqrt(k) (2 % at 500
+    particles x 100 steps); velocity corrections add their integral."""
+    s = paper.with_overrides(
+        {"pf.sigma_vel_mps": 0.0, "pf.initial_sigma_pos_m": 0.0, "pf.gain": 1e-6}
+    )
+    x = paper_truth.initial_state.copy()
+    _, f = _filter(s, PlaneMap(x[0], x[1]), n=4000)
+    f.threshold = 0.0
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        f.step(x, 1.0, None, rng.standard_normal((f.n, pf.N_STATE)))
+    assert f.p[:, 0].std() == pytest.approx(25.0 * 10, rel=0.05)
+    assert f.p[:, 5:].std() == pytest.approx(math.radians(0.005) * 10, rel=0.05)
+
+
+def test_pf_never_reads_truth(paper, monkeypatch):
+    """The PF runs from SensorData and the map alone: with the truth generator disabled it
+    gives the same result."""
+    s = paper.with_overrides({"route.duration_s": 120.0})
+    from gravfg.maps import default_database
+
+    db = default_database()
+    tr = trajectory.generate(s.route, s.ins)
+    data = simulate(s, tr, 0, database=db, gradiometer=True)
+    ref = pf.run_pf(s, data, db, np.random.default_rng(9))
+
+    def boom(*a, **k):
+        raise RuntimeError("the PF read the truth")
+
+    monkeypatch.setattr(trajectory, "generate", boom)
+    again = pf.run_pf(s, data, db, np.random.default_rng(9))
+    assert np.array_equal(ref.lla, again.lla)
+
+
+def test_pf_error_matches_information_balance(paper):
+    """On a planar map with a 25 E/km gradient and ideal IMU, the cloud's spread along the
+    gradient settles where the 25 m/shot random walk balances the per-shot Fisher information
+    I = E_u[(dd/ddphi)^2] (k |grad g|)^2 / sigma_S^2: the Kalman steady state of a random walk,
+    sigma_ss = (sigma_pos^2 / I)^(1/4), about 110 m. The PF's reported spread must match it
+    within 30 % (the particle approximation of that posterior), and its error must be below
+    it (the true correction does not random-walk, so the filter is conservative)."""
+    ideal = {
+        f"ins.{k}": 0.0
+        for k in (
+            "accel_bias_ug",
+            "accel_nonorthogonality_urad",
+            "accel_scale_ppm",
+            "accel_noise_ug_rthz",
+            "gyro_bias_urad_s",
+            "gyro_nonorthogonality_urad",
+            "gyro_scale_ppm",
+            "gyro_noise_urad_s_rthz",
+        )
+    }
+    s = paper.with_overrides({"route.duration_s": 600.0, "pf.sigma_vel_mps": 0.0, **ideal})
+    tr = trajectory.generate(s.route, s.ins)
+    a, b = 2e-11, 1.5e-11  # s^-2 per metre north / east: |grad| = 25 E/km
+    db = PlaneMap(tr.lla[0, 0], tr.lla[0, 1], a=a, b=b)
+    data = simulate(s, tr, 0, database=db, gradiometer=True)
+    est = pf.run_pf(s, data, db, np.random.default_rng(4))
+    from gravfg.ins import horizontal_error_ne
+
+    ne = horizontal_error_ne(est.lla, tr.lla)
+    along = ne @ np.array([a, b]) / math.hypot(a, b)
+    k = phase_scale(s.gradiometer)
+    u = np.linspace(0, 2 * math.pi, 721)[:-1]
+    dphi = k * db.g0
+    der = ellipse_distance(np.sin(u), np.sin(u - dphi), dphi).d_signed_d_dphi
+    info = np.mean(der**2) * (k * math.hypot(a, b)) ** 2 / sigma_s(s.gradiometer) ** 2
+    sigma_ss = (s.pf.sigma_pos_m**2 / info) ** 0.25
+    g = np.array([a, b]) / math.hypot(a, b)
+    spread = np.sqrt(np.einsum("i,kij,j->k", g, est.cov_ne[-200:], g))
+    assert 0.7 * sigma_ss < np.mean(spread) < 1.3 * sigma_ss, (np.mean(spread), sigma_ss)
+    assert math.sqrt(np.mean(along[-200:] ** 2)) < sigma_ss
+
+
+def test_run_flight_pf_outputs(paper):
+    from gravfg.maps import default_database
+
+    s = paper.with_overrides({"route.duration_s": 120.0})
+    ds = runner.run_flight(s, 0, ["ins", "ellipse_fit", "pf"], default_database())
+    for k in (
+        "pf_radial_error_m",
+        "pf_nees",
+        "pf_dgz_error_E",
+        "ellipse_fit_dgz_error_E",
+        "pf_n_eff",
+    ):
+        assert k in ds
+    assert np.isfinite(ds["pf_radial_error_m"].values).all()
+    again = runner.run_flight(s, 0, ["pf"], default_database())
+    assert np.array_equal(ds["pf_radial_error_m"].values, again["pf_radial_error_m"].values)
