@@ -94,6 +94,43 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a grid of overrides as one resumable job and write the sweep report."""
+    from . import runner
+    from .sweep import parse_sweep, run_sweep
+
+    grid = parse_sweep(args.set or [])
+    s = load(args.scenario, _overrides(args.fix))
+    est = _estimators(args.estimators, s.montecarlo.estimators)
+    missing = [e for e in est if e not in runner.available_estimators()]
+    if missing:
+        raise CliError(f"--estimators: {missing} not available")
+    flights = args.flights if args.flights is not None else s.montecarlo.flights
+    out = Path(args.out or Path("runs") / f"{s.name}_sweep")
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    summary = run_sweep(
+        s,
+        grid,
+        flights,
+        est,
+        out,
+        workers=args.workers,
+        progress=None if not args.quiet else False,
+        log=log,
+    )
+    log(f"{out / 'sweep.json'}, {out / 'report.md'}")
+    for r in summary["points"]:
+        cells = ", ".join(
+            f"{e} {v['mean']:.0f}±{v['std']:.0f} m" for e, v in r["estimators"].items()
+        )
+        log(f"  {r['point']}: {cells}")
+    return 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     """Check a scenario file."""
     s = load(args.scenario, _overrides(args.set))
@@ -122,6 +159,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
     r.set_defaults(func=cmd_run)
+
+    w = sub.add_parser("sweep", help="run a grid of overrides (one resumable job)")
+    w.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
+    w.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=V1,V2,...",
+        help="a swept parameter (repeat for a grid)",
+    )
+    w.add_argument(
+        "--fix",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="a fixed override for every point",
+    )
+    w.add_argument("--flights", type=int)
+    w.add_argument("--estimators")
+    w.add_argument("--out")
+    w.add_argument("--workers", type=int)
+    w.add_argument("--quiet", action="store_true")
+    w.set_defaults(func=cmd_sweep)
 
     v = sub.add_parser("validate", help="check a scenario file")
     v.add_argument("scenario")

@@ -37,9 +37,30 @@ PAPER = {
 }
 
 
+def _shade_sea(ax, results: xr.Dataset) -> None:
+    """Shade the parts of the route over the sea (where the paper had only EGM2008)."""
+    if "truth_land" not in results:
+        return
+    land = results["truth_land"].values
+    land = land[0] if land.ndim == 2 else land
+    t_h = results["time"].values / 3600.0
+    sea = land == 0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], sea.astype(int), [0]])))
+    for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(
+            t_h[a],
+            t_h[min(b, t_h.size - 1)],
+            color="tab:cyan",
+            alpha=0.12,
+            lw=0,
+            label="over sea" if k == 0 else None,
+        )
+
+
 def radial_error_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path:
     """Mean radial error over flights vs time (the paper's Figure 3), one curve per estimator."""
     fig, ax = plt.subplots(figsize=(9, 4.5))
+    _shade_sea(ax, results)
     t_h = results["time"].values / 3600.0
     for e in estimators:
         key = f"{e}_radial_error_m"
@@ -60,6 +81,71 @@ def radial_error_figure(results: xr.Dataset, estimators: list[str], path: Path) 
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> list[Path]:
+    """Draw the paper's Figures 1 and 2 for flight 0.
+
+    Estimated dg_z/dz along the route against the database's value at the true position
+    (with an inset), and the estimation errors.
+    """
+    d = results.isel(flight=0)
+    if "truth_dgz_E" not in d:
+        return []
+    t_h = d["time"].values / 3600.0
+    truth = d["truth_dgz_E"].values
+    ests = [e for e in estimators if f"{e}_dgz_error_E" in d and e != "ins"]
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    ax.plot(t_h, truth, color="tab:blue", lw=1.0, label="database at the true position")
+    for e in ests:
+        ax.plot(
+            t_h,
+            truth + d[f"{e}_dgz_error_E"].values,
+            color=COLORS.get(e),
+            lw=0.7,
+            label=LABELS.get(e, e),
+        )
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("dg_z/dz (E)")
+    ax.set_title("Estimated vertical gravity gradient along the route (flight 0)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    i0 = int(0.45 * t_h.size)
+    sl = slice(i0, min(i0 + 600, t_h.size))
+    ins_ax = ax.inset_axes([0.58, 0.08, 0.4, 0.38])
+    ins_ax.plot(t_h[sl], truth[sl], color="tab:blue", lw=1.2)
+    for e in ests:
+        ins_ax.plot(
+            t_h[sl], truth[sl] + d[f"{e}_dgz_error_E"].values[sl], color=COLORS.get(e), lw=0.8
+        )
+    ins_ax.set_title("10 min section", fontsize=7)
+    ins_ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    p1 = out / "gradient_along_route.png"
+    fig.savefig(p1, dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    for e in ests:
+        err = d[f"{e}_dgz_error_E"].values
+        ok = np.isfinite(err)
+        ax.plot(
+            t_h,
+            err,
+            color=COLORS.get(e),
+            lw=0.6,
+            label=f"{LABELS.get(e, e)}: mean {err[ok].mean():.2f} E, std {err[ok].std():.2f} E",
+        )
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("gradient error (E)")
+    ax.set_title("Gradient estimation error (flight 0)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p2 = out / "gradient_error.png"
+    fig.savefig(p2, dpi=120)
+    plt.close(fig)
+    return [p1, p2]
 
 
 def _fmt(x: float) -> str:
@@ -110,6 +196,8 @@ def write_report(
             "",
         ]
     if summary.get("gradient_error_E"):
+        for p in gradient_figures(results, estimators, figs):
+            lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
         lines += [
             "## Gradient error (estimate minus truth of dg_z/dz)",
             "",

@@ -1,0 +1,174 @@
+"""Parameter sweeps as one resumable job (the paper's Figures 4 and 5).
+
+A sweep is the Cartesian product of ``--set section.key=v1,v2,...`` lists. Each point is an
+ordinary Monte Carlo run in ``DIR/points/<label>/`` (so it resumes like ``gravfg run``), with the
+same seed and flight indices at every point: the flights' truth, IMU and altimeter draws are
+shared across points (they come from their own random streams, see :mod:`gravfg.sensors`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import montecarlo  # noqa: E402
+from .report import COLORS, LABELS  # noqa: E402
+from .scenario import Scenario, ScenarioError, parse_value  # noqa: E402
+
+
+def parse_sweep(items: list[str]) -> dict[str, list]:
+    """Parse ``section.key=v1,v2,...`` (TOML values, comma separated) into ordered lists."""
+    grid: dict[str, list] = {}
+    for item in items:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r}: expected section.key=v1,v2,...")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if len(key.split(".")) != 2 or not all(key.split(".")):
+            raise ScenarioError(f"--set {item!r}: expected section.key=v1,v2,...")
+        parts = [p.strip() for p in raw.split(",")]
+        if not parts or any(p == "" for p in parts):
+            raise ScenarioError(f"--set {item!r}: empty value in the list")
+        grid[key] = [parse_value(p, f"--set {item!r}") for p in parts]
+    if not grid:
+        raise ScenarioError("gravfg sweep: give at least one --set section.key=v1,v2,...")
+    return grid
+
+
+def _label(point: dict) -> str:
+    return "__".join(f"{k}={v}" for k, v in point.items()).replace("/", "_")
+
+
+def run_sweep(
+    scenario: Scenario,
+    grid: dict[str, list],
+    flights: int,
+    estimators: list[str],
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    progress: bool | None = None,
+    log=None,
+) -> dict:
+    """Run every point of the sweep; returns and writes ``DIR/sweep.json``.
+
+    Each point's entry holds, per estimator, the route-averaged mean radial error of each
+    flight and their mean and standard deviation over flights (the paper's error bars).
+    """
+    out = Path(out)
+    keys = list(grid)
+    points = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
+    for p in points:  # validate every point before computing anything
+        scenario.with_overrides(p)
+    rows = []
+    for n, p in enumerate(points):
+        s = scenario.with_overrides(p)
+        if log:
+            log(f"sweep point {n + 1}/{len(points)}: {p}")
+        res = montecarlo.run(
+            s,
+            flights,
+            estimators,
+            out / "points" / _label(p),
+            workers=workers,
+            progress=progress,
+            log=log,
+        )
+        row = {"point": p, "estimators": {}}
+        for e in estimators:
+            key = f"{e}_radial_error_m"
+            if key not in res:
+                continue
+            per_flight = np.nanmean(res[key].values, axis=1)
+            row["estimators"][e] = {
+                "route_mean_m": per_flight.tolist(),
+                "mean": float(per_flight.mean()),
+                "std": float(per_flight.std()),
+            }
+        rows.append(row)
+    summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
+    (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_sweep_report(out, summary, estimators)
+    return summary
+
+
+def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> Path:
+    """Route-averaged radial error vs one swept parameter, error bars 1 sigma over flights."""
+    grid = summary["grid"]
+    others = [k for k in grid if k != key]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    combos = list(itertools.product(*(grid[k] for k in others))) or [()]
+    for combo in combos:
+        fixed = dict(zip(others, combo, strict=True))
+        for e in estimators:
+            xs, ms, ss = [], [], []
+            for row in summary["points"]:
+                if any(row["point"][k] != v for k, v in fixed.items()):
+                    continue
+                if e in row["estimators"]:
+                    xs.append(row["point"][key])
+                    ms.append(row["estimators"][e]["mean"])
+                    ss.append(row["estimators"][e]["std"])
+            if not xs:
+                continue
+            o = np.argsort(xs)
+            lab = LABELS.get(e, e) + ("" if not fixed else f" ({fixed})")
+            ax.errorbar(
+                np.array(xs)[o],
+                np.array(ms)[o] / 1e3,
+                np.array(ss)[o] / 1e3,
+                marker="o",
+                capsize=3,
+                color=COLORS.get(e),
+                label=lab,
+            )
+    xs_all = [v for v in grid[key] if isinstance(v, int | float)]
+    if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 50:
+        ax.set_xscale("log")
+    ax.set_xlabel(key)
+    ax.set_ylabel("route-averaged radial error (km)")
+    ax.set_title(f"{summary['flights']} flights per point, error bars 1 sigma over flights")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_sweep_report(out: Path, summary: dict, estimators: list[str]) -> Path:
+    """``DIR/report.md`` with one figure per swept key and a table of every point."""
+    figs = out / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    lines = [
+        f"# gravfg sweep: {summary['scenario']}",
+        "",
+        f"{summary['flights']} flights per point; grid {summary['grid']}",
+        "",
+    ]
+    for key in summary["grid"]:
+        p = sweep_figure(summary, key, estimators, figs / f"sweep_{key.replace('.', '_')}.png")
+        lines += [f"![{key}]({p.relative_to(out)})", ""]
+    est = [e for e in estimators if any(e in r["estimators"] for r in summary["points"])]
+    lines += [
+        "| point | " + " | ".join(f"{LABELS.get(e, e)} mean ± std (m)" for e in est) + " |",
+        "|---|" + "---|" * len(est),
+    ]
+    for r in summary["points"]:
+        cells = [
+            f"{r['estimators'][e]['mean']:.0f} ± {r['estimators'][e]['std']:.0f}"
+            if e in r["estimators"]
+            else ""
+            for e in est
+        ]
+        lines.append(f"| {r['point']} | " + " | ".join(cells) + " |")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
