@@ -1,0 +1,249 @@
+"""The gravity database: prioritised grid layers over a global (EGM2008) layer.
+
+A point is served by the first layer, in priority order, that covers it (and, for land layers,
+where the land mask says land); the last layer is the global one (the embedded EGM2008 grid by
+default). Total ``dgz_dz`` = WGS84 normal gradient + the serving layer's disturbance, both
+carried from the layer height to the point's height by a first-order Taylor step (the layer
+stores the disturbance's height derivative); a layer serves only within its height band
+(``height_range``, default +-300 m, where the Taylor step is good to ~0.02 E).
+
+Points that no layer serves raise :class:`OutsideCoverageError` naming the first such point,
+or, with ``strict=False``, come back as NaN with ``layer == -1``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MapError, OutsideCoverageError
+from .grid import GridLayer, layer_kernel, read_layer
+
+DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
+DEFAULT_NAME = "egm2008"
+
+
+def map_dir() -> Path:
+    """Where built layers live by default: ``$GRAVFG_MAP_DIR`` or ``~/.cache/gravfg/maps``."""
+    env = os.environ.get("GRAVFG_MAP_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "gravfg" / "maps"
+
+
+@dataclass(frozen=True)
+class MapValues:
+    """Result of :meth:`GravityDatabase.evaluate`; arrays have the broadcast input shape.
+
+    Attributes
+    ----------
+    dgz_dz : ndarray
+        Total vertical gradient of the downward gravity component (z down), s^-2.
+    disturbance : ndarray
+        Its part beyond the WGS84 normal field, s^-2.
+    d_north, d_east : ndarray or None
+        Derivatives of ``dgz_dz`` with respect to north and east displacement, s^-2 m^-1
+        (None when ``gradient=False``).
+    layer : ndarray of int64
+        Index into ``GravityDatabase.layer_names`` of the serving layer (-1: none, NaN values).
+    """
+
+    dgz_dz: np.ndarray
+    disturbance: np.ndarray
+    d_north: np.ndarray | None
+    d_east: np.ndarray | None
+    layer: np.ndarray
+
+
+class GravityDatabase:
+    """Prioritised layers, highest priority first, the global layer last.
+
+    Parameters
+    ----------
+    layers : list of GridLayer
+        Highest priority first.
+    """
+
+    def __init__(self, layers: list[GridLayer]):
+        if not layers:
+            raise MapError("GravityDatabase: argument 'layers' is empty: expected >= 1 layer")
+        self.layers = list(layers)
+        self._packed = [
+            (ly._geom, ly._fields, ly._normal, ly._rows, ly._land, ly.serve == "land")
+            for ly in self.layers
+        ]
+
+    @property
+    def layer_names(self) -> list[str]:
+        """Names of the layers, in priority order (indices used by ``MapValues.layer``)."""
+        return [ly.name for ly in self.layers]
+
+    def nbytes(self) -> int:
+        """Memory held by the layers' arrays, bytes."""
+        return sum(ly.nbytes() for ly in self.layers)
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_files(cls, layers: list[str | Path], database: str | Path = "default",
+                   base_dir: str | Path | None = None) -> GravityDatabase:  # fmt: skip
+        """Database from layer files (land layers, highest first) and a global grid.
+
+        ``database`` is ``"default"`` (the embedded EGM2008 grid) or a grid file. Relative
+        paths and bare names are resolved by :func:`resolve_layer_path`.
+        """
+        # a regional layer without an explicit 'serve' attribute serves land only
+        out = [
+            read_layer(resolve_layer_path(p, base_dir, "layers"), default_serve="land")
+            for p in layers
+        ]
+        if str(database) == "default":
+            out.append(_default_layer())
+        else:
+            out.append(
+                read_layer(resolve_layer_path(database, base_dir, "database"), serve="everywhere")
+            )
+        return cls(out)
+
+    @classmethod
+    def from_config(cls, map_cfg, base_dir: str | Path | None = None) -> GravityDatabase:
+        """Database from a :class:`gravfg.scenario.MapConfig` (``database``, ``layers``).
+
+        Parameters
+        ----------
+        map_cfg : MapConfig
+            ``database``: ``"default"`` or a grid file; ``layers``: high-resolution layer files
+            or bare names of built layers (looked up in ``base_dir``, then :func:`map_dir`).
+        base_dir : path, optional
+            Directory for relative paths (usually the scenario file's directory); default the
+            current directory.
+        """
+        if str(map_cfg.database) == "default" and not map_cfg.layers:
+            return default_database()
+        return cls.from_files(list(map_cfg.layers), map_cfg.database, base_dir)
+
+    # ---------------------------------------------------------------- queries
+    def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = True) -> MapValues:
+        """Vertical gravity gradient at points.
+
+        Parameters
+        ----------
+        lat, lon : array_like
+            Geodetic latitude and longitude, rad (any broadcastable shapes).
+        h : array_like
+            Ellipsoidal height, m.
+        gradient : bool
+            Also return the horizontal gradient (``d_north``, ``d_east``).
+        strict : bool
+            If True (default) a point no layer serves raises :class:`OutsideCoverageError`;
+            if False such points get NaN and ``layer == -1``.
+
+        Returns
+        -------
+        MapValues
+        """
+        lat_a = np.asarray(lat, dtype=np.float64)
+        lon_a = np.asarray(lon, dtype=np.float64)
+        h_a = np.asarray(h, dtype=np.float64)
+        if lat_a.shape == lon_a.shape == h_a.shape:
+            shape = lat_a.shape
+        else:
+            shape = np.broadcast_shapes(lat_a.shape, lon_a.shape, h_a.shape)
+            lat_a, lon_a, h_a = (np.broadcast_to(x, shape) for x in (lat_a, lon_a, h_a))
+        la = np.ascontiguousarray(lat_a).reshape(-1)
+        lo = np.ascontiguousarray(lon_a).reshape(-1)
+        hh = np.ascontiguousarray(h_a).reshape(-1)
+        n = la.size
+        out = np.full((4, n), np.nan)
+        which = np.full(n, -1, dtype=np.int64)
+        for i, (geom, fields, normal, rows, land, land_only) in enumerate(self._packed):
+            layer_kernel(la, lo, hh, geom, fields, normal, rows, land, land_only, i, gradient,
+                         out, which)  # fmt: skip
+        bad = which < 0
+        if bad.any():
+            if strict:
+                raise self._coverage_error(la, lo, hh, which)
+            which[bad] = -1
+        return MapValues(
+            dgz_dz=out[0].reshape(shape),
+            disturbance=out[1].reshape(shape),
+            d_north=out[2].reshape(shape) if gradient else None,
+            d_east=out[3].reshape(shape) if gradient else None,
+            layer=which.reshape(shape),
+        )
+
+    def covers(self, lat, lon) -> np.ndarray:
+        """True where at least one layer serves (lat, lon in rad); heights not considered."""
+        lat = np.asarray(lat, float)
+        lon = np.asarray(lon, float)
+        ok = np.zeros(np.broadcast_shapes(lat.shape, lon.shape), dtype=bool)
+        for ly in self.layers:
+            ok |= ly.serves(lat, lon)
+        return ok
+
+    def _coverage_error(self, la, lo, hh, which) -> OutsideCoverageError:
+        bad = which < 0
+        k = int(np.argmax(bad))
+        where = (
+            f"lat {math.degrees(la[k]):.6f} deg, lon {math.degrees(lo[k]):.6f} deg, h {hh[k]:.1f} m"
+        )
+        if not (np.isfinite(la[k]) and np.isfinite(lo[k]) and np.isfinite(hh[k])):
+            return OutsideCoverageError(
+                f"gravity database: non-finite coordinates at index {k} ({where}): expected "
+                f"finite lat/lon (rad) and height (m)"
+            )
+        if which[k] == -2:
+            where += " (inside a layer horizontally but outside its height band)"
+        spans = "; ".join(
+            f"{ly.name}: lat {ly.bounds_deg[0]:.3f}..{ly.bounds_deg[1]:.3f}, lon "
+            f"{ly.bounds_deg[2]:.3f}..{ly.bounds_deg[3]:.3f} deg, h "
+            f"{ly.height - ly.height_range:.0f}..{ly.height + ly.height_range:.0f} m"
+            f"{' (land only)' if ly.serve == 'land' else ''} [{ly.source}]"
+            for ly in self.layers
+        )
+        return OutsideCoverageError(
+            f"gravity database: {int(bad.sum())} point(s) outside every layer, first at "
+            f"{where}: expected points inside one of: {spans}"
+        )
+
+
+def resolve_layer_path(path: str | Path, base_dir: str | Path | None, key: str) -> Path:
+    """Resolve a layer path: as given, relative to ``base_dir``, or a built layer's bare name.
+
+    Bare names (``"srtm_provence"``) are looked up as ``<map_dir>/<name>.nc``.
+    """
+    p = Path(str(path)).expanduser()
+    candidates = [p] if p.is_absolute() else []
+    if not p.is_absolute():
+        if base_dir is not None:
+            candidates.append(Path(base_dir) / p)
+        candidates.append(Path.cwd() / p)
+        if p.parent == Path("."):
+            name = p.name if p.suffix == ".nc" else p.name + ".nc"
+            candidates.append(map_dir() / name)
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise MapError(
+        f"[map] key '{key}' = {str(path)!r}: no such grid file (looked in "
+        f"{[str(c) for c in candidates]}); build terrain layers with 'gravfg map terrain' and "
+        f"EGM2008 grids with 'gravfg map build'"
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def _default_layer() -> GridLayer:
+    if not DEFAULT_FILE.is_file():
+        raise MapError(
+            f"{DEFAULT_FILE}: the embedded EGM2008 grid is missing: expected it in the package "
+            f"(rebuild with 'gravfg map build')"
+        )
+    return read_layer(DEFAULT_FILE, name=DEFAULT_NAME, serve="everywhere")
+
+
+@functools.lru_cache(maxsize=1)
+def default_database() -> GravityDatabase:
+    """The embedded EGM2008 grid as a one-layer database (loaded once, then cached)."""
+    return GravityDatabase([_default_layer()])

@@ -1,0 +1,133 @@
+"""GravityDatabase: default grid, layer priority with the land mask, coverage errors, config."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gravfg.maps import (
+    GravityDatabase,
+    GridLayer,
+    MapError,
+    OutsideCoverageError,
+    default_database,
+    write_layer,
+)
+from gravfg.scenario import MapConfig
+
+LIVERPOOL = (math.radians(53.407579), math.radians(-2.967853))
+TOULOUSE = (math.radians(43.604652), math.radians(1.444209))
+
+
+def test_default_database_is_cached_and_serves_the_route():
+    db = default_database()
+    assert db is default_database()
+    assert db.layer_names == ["egm2008"]
+    lat = np.linspace(LIVERPOOL[0], TOULOUSE[0], 200)
+    lon = np.linspace(LIVERPOOL[1], TOULOUSE[1], 200)
+    assert db.covers(lat, lon).all()
+    v = db.evaluate(lat, lon, 3000.0)
+    # ~3080 E total, disturbances of tens of E at most (EGM2008 at 3000 m)
+    assert np.all((v.dgz_dz > 3.0e-6) & (v.dgz_dz < 3.2e-6))
+    assert np.max(np.abs(v.disturbance)) < 60e-9 and np.std(v.disturbance) > 1e-9
+    assert np.all(v.layer == 0)
+    assert db.nbytes() < 100e6  # memory target: default database loaded < 100 MB
+    attrs = db.layers[0].attrs
+    for key in ("command", "degree", "source", "gravfg_version", "date"):
+        assert key in attrs
+    assert int(attrs["degree"]) == 2190 and float(db.layers[0].height) == 3000.0
+
+
+def test_embedded_file_is_small():
+    from gravfg.maps.database import DEFAULT_FILE
+
+    assert DEFAULT_FILE.stat().st_size < 3e6
+
+
+def test_broadcasting_and_gradient_flag():
+    db = default_database()
+    lat = np.radians(np.array([[48.0], [49.0], [50.0]]))
+    lon = np.radians(np.array([[-1.0, 0.0, 1.0, 2.0]]))
+    v = db.evaluate(lat, lon, 3000.0, gradient=False)
+    assert v.dgz_dz.shape == (3, 4) and v.layer.shape == (3, 4)
+    assert v.d_north is None and v.d_east is None
+    s = db.evaluate(lat[1, 0], lon[0, 2], 3000.0)
+    assert s.dgz_dz.shape == () and s.dgz_dz == pytest.approx(v.dgz_dz[1, 2], abs=1e-18)
+
+
+def test_route_leaving_coverage_raises_with_the_point():
+    db = default_database()
+    lat = np.radians(np.array([50.0, 51.0, 58.0]))
+    lon = np.radians(np.array([0.0, 0.0, 0.0]))
+    with pytest.raises(OutsideCoverageError, match=r"first at lat 58\.000000 deg, lon 0\.000000"):
+        db.evaluate(lat, lon, 3000.0)
+    v = db.evaluate(lat, lon, 3000.0, strict=False)
+    assert np.isnan(v.dgz_dz[2]) and v.layer[2] == -1 and np.isfinite(v.dgz_dz[:2]).all()
+    assert list(db.covers(lat, lon)) == [True, True, False]
+    with pytest.raises(OutsideCoverageError, match="outside its height band"):
+        db.evaluate(lat[0], lon[0], 4500.0)
+    with pytest.raises(OutsideCoverageError, match="non-finite coordinates"):
+        db.evaluate(np.nan, lon[0], 3000.0)
+
+
+def _land_layer(value, region=(47.5, 49.0, -5.0, -1.0), step=1 / 60):
+    from gravfg.maps.landmask import land_mask_grid
+
+    la = np.arange(region[0], region[1] + 1e-9, step)
+    lo = np.arange(region[2], region[3] + 1e-9, step)
+    d = np.full((la.size, lo.size), value)
+    return GridLayer(name="hi", lat=np.radians(la), lon=np.radians(lo), height=3000.0,
+                     height_range=300.0, disturbance=d, disturbance_dh=np.zeros_like(d),
+                     serve="land", land=land_mask_grid(la, lo))  # fmt: skip
+
+
+def test_land_layer_serves_land_only():
+    # Brittany: a constant 100 E layer over land; the sea (Channel, Bay of Biscay) falls through
+    # to EGM2008. The node mask agrees with global_land_mask's own lookup.
+    pytest.importorskip("global_land_mask")
+    ly = _land_layer(100e-9)
+    db = GravityDatabase([ly, default_database().layers[0]])
+    assert db.layer_names == ["hi", "egm2008"]
+    rennes = (math.radians(48.11), math.radians(-1.68))
+    channel = (math.radians(48.9), math.radians(-3.0))
+    offshore = (math.radians(48.0), math.radians(-4.9))
+    pts = np.array([rennes, channel, offshore])
+    v = db.evaluate(pts[:, 0], pts[:, 1], 3000.0)
+    assert list(v.layer) == [0, 1, 1]
+    assert v.disturbance[0] == pytest.approx(100e-9)
+    assert abs(v.disturbance[1]) < 60e-9
+    # outside the land layer's rectangle, land is served by the global layer
+    paris = db.evaluate(math.radians(48.85), math.radians(2.35), 3000.0)
+    assert int(paris.layer) == 1
+
+
+def test_land_mask_matches_global_land_mask():
+    globe = pytest.importorskip("global_land_mask.globe")
+    from gravfg.maps.landmask import land_mask_grid
+
+    la = np.linspace(47.5, 49.0, 37)
+    lo = np.linspace(-5.0, -1.0, 53)
+    ours = land_mask_grid(la, lo).astype(bool)
+    yy, xx = np.meshgrid(la, lo, indexing="ij")
+    theirs = globe.is_land(yy, xx)
+    assert np.array_equal(ours, theirs) and 0.2 < ours.mean() < 0.9
+
+
+def test_from_config(tmp_path):
+    assert GravityDatabase.from_config(MapConfig()) is default_database()
+    pytest.importorskip("global_land_mask")
+    ly = _land_layer(50e-9)
+    write_layer(ly, tmp_path / "brittany.nc")
+    cfg = MapConfig(database="default", layers=["brittany.nc"])
+    db = GravityDatabase.from_config(cfg, base_dir=tmp_path)
+    assert db.layer_names == ["hi", "egm2008"]
+    v = db.evaluate(math.radians(48.11), math.radians(-1.68), 3000.0)
+    assert int(v.layer) == 0 and float(v.disturbance) == pytest.approx(50e-9, abs=1e-12)
+    with pytest.raises(MapError, match=r"\[map\] key 'layers' = 'missing_layer'"):
+        GravityDatabase.from_config(MapConfig(layers=["missing_layer"]), base_dir=tmp_path)
+    # a grid file as the global database
+    cfg = MapConfig(database=str(tmp_path / "brittany.nc"), layers=[])
+    db = GravityDatabase.from_config(cfg)
+    assert db.layer_names == ["hi"] and db.layers[0].serve == "everywhere"
