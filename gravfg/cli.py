@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -37,6 +38,14 @@ def _estimators(text: str | None, default: list[str]) -> list[str]:
             f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
         )
     return [e for e in ESTIMATORS if e in names]
+
+
+@functools.lru_cache(maxsize=4)
+def _land_along(route, ins_cfg):
+    from .report import land_along_route
+    from .trajectory import generate
+
+    return land_along_route(generate(route, ins_cfg).lla)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -86,7 +95,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = montecarlo.summarise(results, s, est)
     results.to_netcdf(out / "flights.nc")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    rep = report.write_report(out, results, summary, s, est)
+    land = _land_along(s.route, s.ins)
+    rep = report.write_report(out, results, summary, s, est, land)
     log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]

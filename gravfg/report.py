@@ -37,13 +37,35 @@ PAPER = {
 }
 
 
-def _shade_sea(ax, results: xr.Dataset) -> None:
+def land_along_route(lla: np.ndarray) -> np.ndarray | None:
+    """Land (1) or sea (0) at each point of a track (30 arc-second mask), None if unavailable.
+
+    Reads a window of the global mask once (about a second and 1 GB while it runs), so call it
+    once per report, not per flight.
+    """
+    try:
+        from .maps.landmask import land_mask_grid
+    except ImportError:
+        return None
+    lat = np.degrees(lla[:, 0])
+    lon = np.degrees(lla[:, 1])
+    step = 1.0 / 120.0
+    lat_ax = np.arange(lat.min() - step, lat.max() + 2 * step, step)
+    lon_ax = np.arange(lon.min() - step, lon.max() + 2 * step, step)
+    try:
+        grid = land_mask_grid(lat_ax, lon_ax)
+    except Exception:  # the mask package is optional for reports
+        return None
+    i = np.clip(np.rint((lat - lat_ax[0]) / step).astype(int), 0, lat_ax.size - 1)
+    j = np.clip(np.rint((lon - lon_ax[0]) / step).astype(int), 0, lon_ax.size - 1)
+    return grid[i, j]
+
+
+def _shade_sea(ax, t: np.ndarray, land: np.ndarray | None) -> None:
     """Shade the parts of the route over the sea (where the paper had only EGM2008)."""
-    if "truth_land" not in results:
+    if land is None:
         return
-    land = results["truth_land"].values
-    land = land[0] if land.ndim == 2 else land
-    t_h = results["time"].values / 3600.0
+    t_h = t / 3600.0
     sea = land == 0
     edges = np.flatnonzero(np.diff(np.concatenate([[0], sea.astype(int), [0]])))
     for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
@@ -57,10 +79,12 @@ def _shade_sea(ax, results: xr.Dataset) -> None:
         )
 
 
-def radial_error_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path:
+def radial_error_figure(
+    results: xr.Dataset, estimators: list[str], path: Path, land: np.ndarray | None = None
+) -> Path:
     """Mean radial error over flights vs time (the paper's Figure 3), one curve per estimator."""
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    _shade_sea(ax, results)
+    _shade_sea(ax, results["time"].values, land)
     t_h = results["time"].values / 3600.0
     for e in estimators:
         key = f"{e}_radial_error_m"
@@ -153,9 +177,17 @@ def _fmt(x: float) -> str:
 
 
 def write_report(
-    out: Path, results: xr.Dataset, summary: dict, scenario: Scenario, estimators: list[str]
+    out: Path,
+    results: xr.Dataset,
+    summary: dict,
+    scenario: Scenario,
+    estimators: list[str],
+    land: np.ndarray | None = None,
 ) -> Path:
-    """Write ``report.md`` and its figures into ``out``."""
+    """Write ``report.md`` and its figures into ``out``.
+
+    ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures.
+    """
     out = Path(out)
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
@@ -171,7 +203,7 @@ def write_report(
         "## Radial position error",
         "",
     ]
-    p = radial_error_figure(results, estimators, figs / "radial_error.png")
+    p = radial_error_figure(results, estimators, figs / "radial_error.png", land)
     lines += [f"![mean radial error vs time]({p.relative_to(out)})", ""]
     lines += [
         "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "

@@ -97,13 +97,6 @@ def available_estimators() -> list[str]:
 NEEDS_GRADIOMETER = {"ellipse_fit", "pf", "isam2", "batch"}
 
 
-def _is_land(lla: np.ndarray) -> np.ndarray:
-    """Land (True) or sea along a track, from the 30 arc-second GLOBE mask."""
-    from global_land_mask import globe
-
-    return globe.is_land(np.degrees(lla[:, 0]), np.degrees(lla[:, 1]))
-
-
 def run_flight(
     scenario: Scenario,
     flight_index: int,
@@ -151,7 +144,7 @@ def run_flight(
         ds["truth_dgz_E"] = ("time", true_dgz / 1e-9, {"units": "E"})
         ds["truth_layer"] = ("time", tv.layer.astype(np.int16))
         ds.attrs["layer_names"] = ",".join(database.layer_names)
-    ds["truth_land"] = ("time", _is_land(truth.lla).astype(np.int8))
+
     for name in estimators:
         t0 = time.perf_counter()
         est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]))
