@@ -147,6 +147,9 @@ class MapConfig:
 
     database: str = _f("default", kind="str", doc="'default' (embedded EGM2008 grid) or a path")
     layers: list = _f([], kind="list_str", doc="high-resolution layer files, highest first")
+    disturbance_scale: float = _f(
+        1.0, kind="pos", doc="multiplies every layer's disturbance (sensitivity studies)"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

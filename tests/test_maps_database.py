@@ -131,3 +131,25 @@ def test_from_config(tmp_path):
     cfg = MapConfig(database=str(tmp_path / "brittany.nc"), layers=[])
     db = GravityDatabase.from_config(cfg)
     assert db.layer_names == ["hi"] and db.layers[0].serve == "everywhere"
+
+
+def test_disturbance_scale_multiplies_disturbance_only():
+    """A scaled database keeps the normal field and multiplies the disturbance and its
+    horizontal gradient (to 1e-6 E; the normal gradient's horizontal derivative is negligible)."""
+    from types import SimpleNamespace
+
+    from gravfg.maps import GravityDatabase, default_database
+
+    db = default_database()
+    s = GravityDatabase.from_config(
+        SimpleNamespace(database="default", layers=[], disturbance_scale=3.0)
+    )
+    lat = np.radians([50.0, 47.3])
+    lon = np.radians([-1.0, 0.5])
+    a = db.evaluate(lat, lon, 3000.0)
+    b = s.evaluate(lat, lon, 3000.0)
+    assert np.allclose(b.disturbance, 3 * a.disturbance, atol=1e-15)
+    assert np.allclose(b.dgz_dz - b.disturbance, a.dgz_dz - a.disturbance, atol=1e-15)
+    assert np.allclose(b.d_north, 3 * a.d_north, atol=1e-18)
+    with pytest.raises(Exception, match="disturbance_scale"):
+        GravityDatabase(db.layers, -1.0)

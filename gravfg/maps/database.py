@@ -67,10 +67,19 @@ class GravityDatabase:
         Highest priority first.
     """
 
-    def __init__(self, layers: list[GridLayer]):
+    def __init__(self, layers: list[GridLayer], disturbance_scale: float = 1.0):
         if not layers:
             raise MapError("GravityDatabase: argument 'layers' is empty: expected >= 1 layer")
+        if not (np.isfinite(disturbance_scale) and disturbance_scale > 0):
+            raise MapError(
+                f"GravityDatabase: disturbance_scale = {disturbance_scale!r}: expected a "
+                "positive number"
+            )
         self.layers = list(layers)
+        #: Factor on every layer's disturbance (and on the horizontal gradient, whose normal-
+        #: field part, < 1e-15 s^-2/m, is below 1e-3 of the disturbance's): a knob for
+        #: sensitivity studies such as "a map as rich as the paper's".
+        self.disturbance_scale = float(disturbance_scale)
         self._packed = [
             (ly._geom, ly._fields, ly._normal, ly._rows, ly._land, ly.serve == "land")
             for ly in self.layers
@@ -120,9 +129,14 @@ class GravityDatabase:
             Directory for relative paths (usually the scenario file's directory); default the
             current directory.
         """
+        scale = float(getattr(map_cfg, "disturbance_scale", 1.0))
         if str(map_cfg.database) == "default" and not map_cfg.layers:
-            return default_database()
-        return cls.from_files(list(map_cfg.layers), map_cfg.database, base_dir)
+            db = default_database()
+            return db if scale == 1.0 else cls(db.layers, scale)
+        db = cls.from_files(list(map_cfg.layers), map_cfg.database, base_dir)
+        if scale != 1.0:
+            db = cls(db.layers, scale)
+        return db
 
     # ---------------------------------------------------------------- queries
     def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = True) -> MapValues:
@@ -166,6 +180,10 @@ class GravityDatabase:
             if strict:
                 raise self._coverage_error(la, lo, hh, which)
             which[bad] = -1
+        if self.disturbance_scale != 1.0:
+            k = self.disturbance_scale
+            out[0] += (k - 1.0) * out[1]
+            out[1:] *= k
         return MapValues(
             dgz_dz=out[0].reshape(shape),
             disturbance=out[1].reshape(shape),
