@@ -7,7 +7,14 @@ import os
 import platform
 import sys
 
-MODULES = ["bench_ins", "bench_maps", "bench_gradiometer", "bench_pf", "bench_smoother"]
+MODULES = [
+    "bench_ins",
+    "bench_maps",
+    "bench_gradiometer",
+    "bench_pf",
+    "bench_factors",
+    "bench_smoother",
+]
 
 
 def machine() -> str:

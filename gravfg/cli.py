@@ -96,7 +96,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     results.to_netcdf(out / "flights.nc")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     land = _land_along(s.route, s.ins)
-    rep = report.write_report(out, results, summary, s, est, land)
+    map_figs = []
+    if est != ["ins"]:
+        from .maps import GravityDatabase
+        from .maps.figures import figure2
+
+        db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
+        map_figs = figure2(s, db, out / "figures")
+    rep = report.write_report(out, results, summary, s, est, land, map_figs)
     log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]

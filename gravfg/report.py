@@ -172,6 +172,32 @@ def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> l
     return [p1, p2]
 
 
+def ellipse_fit_lag(results: xr.Dataset) -> dict | None:
+    """Regress the ellipse-fit error on the field's rate of change along the route.
+
+    A causal fit over a window of w shots lags the field by (w - 1)/2 shots, so its error is
+    about -(w - 1)/2 s times d(dg_z/dz)/dt: the paper's bias from the field varying within each
+    window. Returns the fitted slope (s), intercept (E) and the residual std (E).
+    """
+    if "ellipse_fit_dgz_error_E" not in results or "truth_dgz_E" not in results:
+        return None
+    truth = results["truth_dgz_E"].values
+    err = results["ellipse_fit_dgz_error_E"].values
+    rate = np.gradient(truth, axis=-1)
+    ok = np.isfinite(err) & np.isfinite(rate)
+    if ok.sum() < 10:
+        return None
+    A = np.column_stack([rate[ok], np.ones(ok.sum())])
+    (slope, icpt), *_ = np.linalg.lstsq(A, err[ok], rcond=None)
+    resid = err[ok] - A @ np.array([slope, icpt])
+    return {
+        "slope_s": float(slope),
+        "intercept_E": float(icpt),
+        "rate_std_E_per_s": float(rate[ok].std()),
+        "residual_std_E": float(resid.std()),
+    }
+
+
 def _fmt(x: float) -> str:
     return "n/a" if x is None or not np.isfinite(x) else f"{x:,.1f}"
 
@@ -183,10 +209,12 @@ def write_report(
     scenario: Scenario,
     estimators: list[str],
     land: np.ndarray | None = None,
+    map_figures: list[Path] | None = None,
 ) -> Path:
     """Write ``report.md`` and its figures into ``out``.
 
-    ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures.
+    ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures;
+    ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2).
     """
     out = Path(out)
     figs = out / "figures"
@@ -243,6 +271,21 @@ def write_report(
                 f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"
             )
         lines.append("")
+    lag = ellipse_fit_lag(results)
+    if lag is not None:
+        w = scenario.ellipse_fit.window
+        lines += [
+            "Ellipse-fit bias from the field varying within each window: regressing its error "
+            "on the rate of change of dg_z/dz along the route gives a slope of "
+            f"{lag['slope_s']:.2f} s "
+            f"(a causal window of {w} shots predicts -(w-1)/2 = {-(w - 1) / 2:.1f} s). The field "
+            f"changes by {lag['rate_std_E_per_s']:.3f} E/s (std), so the lag adds "
+            f"{abs(lag['slope_s']) * lag['rate_std_E_per_s']:.2f} E (std) to the shot-noise error "
+            f"of {lag['residual_std_E']:.2f} E.",
+            "",
+        ]
+    for p in map_figures or []:
+        lines += [f"![{Path(p).stem}]({Path(p).relative_to(out)})", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -1,0 +1,212 @@
+"""Geodesy helpers for the factors: ECEF to geodetic, local north/east/up bases, Pose3 chains.
+
+All functions take ECEF positions ``r_e`` of shape ``(..., 3)`` in metres (WGS84) and are
+vectorised over the leading axes. The scalar versions (``_scalar`` suffix) serve the
+``CustomFactor`` callbacks, where one point is evaluated at a time and numpy's per-call overhead
+would dominate.
+
+ECEF to geodetic uses Bowring's iteration on the parametric latitude (three iterations; agrees
+with pyproj to 1e-12 rad and 1e-6 m from the surface to geostationary height, poles included,
+in the tests), and the height ``h = p cos(lat) + z sin(lat) - a sqrt(1 - e^2
+sin^2 lat)``, which is well conditioned at every latitude.
+
+Derivatives (exact, from the geometry of geodetic coordinates)
+    ``dh / dr_e = u_e`` (the up unit normal of the ellipsoid through the point),
+    ``dlat / dr_e = n_e / (R_N + h)``, ``dlon / dr_e = e_e / ((R_E + h) cos lat)``.
+    So a function of (lat, lon) whose derivatives with respect to north and east metres are
+    ``d_north``, ``d_east`` has ECEF gradient ``d_north n_e + d_east e_e``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import earth
+
+_A = earth.A
+_B = earth.B
+_E2 = earth.E2
+_EP2 = _E2 / (1.0 - _E2)  # second eccentricity squared
+_ONE_F = 1.0 - earth.F
+
+
+def _check_r(name: str, r_e) -> np.ndarray:
+    r = np.asarray(r_e, dtype=np.float64)
+    if r.ndim < 1 or r.shape[-1] != 3:
+        raise ValueError(f"{name}: expected an array of shape (..., 3) (ECEF, m), got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError(f"{name}: expected finite ECEF coordinates (m), got non-finite values")
+    return r
+
+
+# ---------------------------------------------------------------------------------- scalar
+def geodetic_scalar(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Geodetic latitude (rad), longitude (rad) and ellipsoidal height (m) of one ECEF point."""
+    p = math.hypot(x, y)
+    lon = math.atan2(y, x)
+    beta = math.atan2(z, _ONE_F * p)
+    lat = 0.0
+    for _ in range(3):
+        sb = math.sin(beta)
+        cb = math.cos(beta)
+        lat = math.atan2(z + _EP2 * _B * sb * sb * sb, p - _E2 * _A * cb * cb * cb)
+        beta = math.atan2(_ONE_F * math.sin(lat), math.cos(lat))
+    sl = math.sin(lat)
+    h = p * math.cos(lat) + z * sl - _A * math.sqrt(1.0 - _E2 * sl * sl)
+    return lat, lon, h
+
+
+def local_basis_scalar(lat: float, lon: float) -> tuple[tuple, tuple, tuple]:
+    """North, east and up unit vectors (ECEF components) at geodetic (lat, lon), rad."""
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return (-sl * co, -sl * so, cl), (-so, co, 0.0), (cl * co, cl * so, sl)
+
+
+# ---------------------------------------------------------------------------------- vectorised
+def geodetic(r_e: np.ndarray) -> np.ndarray:
+    """Geodetic coordinates of ECEF points (same algorithm as the scalar callbacks use).
+
+    Parameters
+    ----------
+    r_e : array_like, shape (..., 3)
+        ECEF position, m.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        (lat rad, lon rad, h m).
+    """
+    r = _check_r("r_e", r_e)
+    return _geodetic(r)
+
+
+def _geodetic(r: np.ndarray) -> np.ndarray:
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    p = np.hypot(x, y)
+    lon = np.arctan2(y, x)
+    beta = np.arctan2(z, _ONE_F * p)
+    for _ in range(3):
+        sb = np.sin(beta)
+        cb = np.cos(beta)
+        lat = np.arctan2(z + _EP2 * _B * sb**3, p - _E2 * _A * cb**3)
+        beta = np.arctan2(_ONE_F * np.sin(lat), np.cos(lat))
+    sl = np.sin(lat)
+    h = p * np.cos(lat) + z * sl - _A * np.sqrt(1.0 - _E2 * sl * sl)
+    return np.stack([lat, lon, h], axis=-1)
+
+
+def _basis(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+    n_e = np.stack([-sl * co, -sl * so, cl], axis=-1)
+    e_e = np.stack([-so, co, np.zeros_like(lon)], axis=-1)
+    u_e = np.stack([cl * co, cl * so, sl], axis=-1)
+    return n_e, e_e, u_e
+
+
+def geodetic_height_and_gradient(r_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ellipsoidal (geodetic) height of ECEF points and its gradient.
+
+    Parameters
+    ----------
+    r_e : array_like, shape (..., 3)
+        ECEF position, m.
+
+    Returns
+    -------
+    h : ndarray, shape (...)
+        Height above the WGS84 ellipsoid, m.
+    dh_dr : ndarray, shape (..., 3)
+        ``dh / dr_e``: the up unit normal at the point in ECEF (exact for geodetic height,
+        dimensionless).
+    """
+    r = _check_r("r_e", r_e)
+    lla = _geodetic(r)
+    _, _, u_e = _basis(lla[..., 0], lla[..., 1])
+    return lla[..., 2], u_e
+
+
+def ne_basis(r_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """North and east unit vectors (ECEF components) of the local geodetic frame at points.
+
+    Parameters
+    ----------
+    r_e : array_like, shape (..., 3)
+        ECEF position, m.
+
+    Returns
+    -------
+    n_e, e_e : ndarray, shape (..., 3)
+        North and east unit vectors; with the down vector they are the columns of
+        ``earth.C_en(lat, lon)``.
+    """
+    r = _check_r("r_e", r_e)
+    lla = _geodetic(r)
+    n_e, e_e, _ = _basis(lla[..., 0], lla[..., 1])
+    return n_e, e_e
+
+
+def local_frame(r_e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Geodetic coordinates and the north, east and up unit vectors at ECEF points.
+
+    Parameters
+    ----------
+    r_e : array_like, shape (..., 3)
+        ECEF position, m.
+
+    Returns
+    -------
+    lla : ndarray, shape (..., 3)
+        (lat rad, lon rad, h m).
+    n_e, e_e, u_e : ndarray, shape (..., 3)
+        North, east and up unit vectors in ECEF.
+    """
+    r = _check_r("r_e", r_e)
+    lla = _geodetic(r)
+    return (lla, *_basis(lla[..., 0], lla[..., 1]))
+
+
+def position_to_pose_jacobian(
+    jac_r: np.ndarray, R: np.ndarray, offset_b: np.ndarray | None = None
+) -> np.ndarray:
+    """Chain a Jacobian with respect to an ECEF point into one with respect to a Pose3.
+
+    The point is ``p = t + R @ offset_b`` of the pose ``(R = C_eb, t)``; with GTSAM's
+    perturbation ``R' = R Exp(w)``, ``t' = t + R v`` (tangent ``[w, v]``), ``dp/dw = -R
+    [offset_b]_x`` and ``dp/dv = R``, so a row ``a = d res / dp`` becomes
+    ``[offset_b x (R^T a), R^T a]``.
+
+    Parameters
+    ----------
+    jac_r : array_like, shape (m, 3) or (m, k, 3)
+        ``d res / d p`` per pose (k residual rows per pose).
+    R : array_like, shape (m, 3, 3)
+        Pose rotations ``C_eb``.
+    offset_b : array_like, shape (m, 3) or (3,), optional
+        Body-frame offset of the point from the pose origin, m (default zero).
+
+    Returns
+    -------
+    ndarray, shape (m, 6) or (m, k, 6)
+        ``d res / d xi`` with ``xi = [rotation (rad), translation (m, body frame)]``.
+    """
+    a = np.asarray(jac_r, dtype=np.float64)
+    rot = np.asarray(R, dtype=np.float64)
+    if a.ndim not in (2, 3) or a.shape[-1] != 3:
+        raise ValueError(f"jac_r: expected shape (m, 3) or (m, k, 3), got {a.shape}")
+    if rot.shape != (a.shape[0], 3, 3):
+        raise ValueError(f"R: expected shape ({a.shape[0]}, 3, 3), got {rot.shape}")
+    squeeze = a.ndim == 2
+    if squeeze:
+        a = a[:, None, :]
+    b = np.einsum("mji,mkj->mki", rot, a)  # R^T a, per row
+    out = np.zeros(a.shape[:2] + (6,))
+    out[..., 3:] = b
+    if offset_b is not None:
+        o = np.asarray(offset_b, dtype=np.float64)
+        if o.shape not in ((3,), (a.shape[0], 3)):
+            raise ValueError(f"offset_b: expected shape (3,) or ({a.shape[0]}, 3), got {o.shape}")
+        o = np.broadcast_to(o, (a.shape[0], 3))[:, None, :]
+        out[..., :3] = np.cross(o, b)
+    return out[:, 0, :] if squeeze else out

@@ -1,0 +1,273 @@
+"""Gradiometer-ellipse likelihood factor: one shot's (S0, S1) against the predicted ellipse.
+
+Model
+-----
+A shot measures the normalised pair ``(S0, S1)``, which lies (up to shot noise ``sigma_s``) on
+the ellipse ``E(dphi) = {(sin u + b0, sin(u - dphi) + b1)}`` with the unknown common laser phase
+``u`` and ``dphi = k_phase * dgz_dz(p)`` (see :mod:`gravfg.gradiometer`). The laser phase is
+profiled out exactly: the error is the *signed* Euclidean distance from the measured pair to the
+ellipse predicted at the shot position ``p`` (negative inside), which is smooth through the curve
+and, to first order in the noise, the normal component of the signal noise, so its standard
+deviation is ``sigma_s``.
+
+The shot position is ``p = t + R @ offset_b`` for a Pose3 ``(R = C_eb, t = r_e)``; ``offset_b``
+is the body-frame displacement of the shot from the keyframe (a lever arm, or the
+IMU-predicted displacement when keyframes are sparser than shots).
+
+Jacobian (1 x 6, tangent ``[w, v]``, ``R' = R Exp(w)``, ``t' = t + R v``)::
+
+    a      = d_signed/d_dphi * k_phase * (d_north n_e + d_east e_e)      # d e / d p, ECEF
+    H_rot  = offset_b x (R^T a),   H_trans = R^T a
+
+The vertical derivative of ``dgz_dz`` (about 1.4e-12 s^-2 per m for the normal field, i.e.
+1.4 mE/m) is neglected: the altimeter factor holds the height within metres, where it changes
+the predicted gradient by a few mE against the ~5 E a shot resolves, and leaving it out keeps
+the gradiometer from pulling on the vertical channel. Numerical derivatives of the error along
+the local vertical therefore differ from the analytic (zero) ones by that amount.
+
+The signed distance is smooth except inside the ellipse beyond its smallest radius of
+curvature (``b^2 / a`` ~ 0.12 normalised units at dphi = 0.58 rad), where the nearest point
+can jump; measured pairs lie within a few ``sigma_s`` = 1e-3 of the curve, far from that.
+
+Outside the database's coverage the factor contributes nothing (error 0, Jacobian 0) unless
+``strict=True``, in which case the database's ``OutsideCoverageError`` propagates (GTSAM
+passes Python exceptions from callbacks through to the caller).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from .. import gradiometer as _gr
+from .altimeter import _check_finite, _check_key, _check_noise, _check_sigma
+from .geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
+
+
+@dataclass(frozen=True)
+class ShotModel:
+    """Measurement model of one gradiometer shot.
+
+    Attributes
+    ----------
+    k_phase : float
+        Phase difference per vertical gradient, rad per s^-2 (``dphi = k_phase * dgz_dz``).
+    sigma_s : float
+        Standard deviation of the normalised signals (and of the signed distance).
+    bias0, bias1 : float
+        Signal biases: the centre of the ellipse, normalised units.
+    """
+
+    k_phase: float
+    sigma_s: float
+    bias0: float = 0.0
+    bias1: float = 0.0
+
+    def __post_init__(self):
+        k = _check_finite("ShotModel.k_phase", self.k_phase)
+        if k <= 0.0:
+            raise ValueError(f"ShotModel.k_phase = {self.k_phase!r}: expected > 0 rad per s^-2")
+        _check_sigma("ShotModel.sigma_s", self.sigma_s)
+        _check_finite("ShotModel.bias0", self.bias0)
+        _check_finite("ShotModel.bias1", self.bias1)
+        for name in ("k_phase", "sigma_s", "bias0", "bias1"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    @classmethod
+    def from_config(cls, gradiometer_cfg) -> ShotModel:
+        """Model of a :class:`gravfg.scenario.Gradiometer` configuration.
+
+        ``k_phase = phase_scale(cfg)``, ``sigma_s = sigma_s(cfg)`` (atom shot noise and phase
+        noise), biases ``cfg.bias_s0``, ``cfg.bias_s1``.
+        """
+        from ..scenario import Gradiometer
+
+        if not isinstance(gradiometer_cfg, Gradiometer):
+            raise ValueError(
+                f"gradiometer_cfg = {gradiometer_cfg!r}: expected a gravfg.scenario.Gradiometer, "
+                f"got {type(gradiometer_cfg).__name__}"
+            )
+        return cls(
+            k_phase=_gr.phase_scale(gradiometer_cfg),
+            sigma_s=_gr.sigma_s(gradiometer_cfg),
+            bias0=gradiometer_cfg.bias_s0,
+            bias1=gradiometer_cfg.bias_s1,
+        )
+
+
+def _check_model(model) -> ShotModel:
+    if not isinstance(model, ShotModel):
+        raise ValueError(f"model = {model!r}: expected a gravfg.factors.ShotModel")
+    return model
+
+
+def _check_database(database):
+    if not callable(getattr(database, "evaluate", None)):
+        raise ValueError(
+            f"database = {database!r}: expected an object with evaluate(lat, lon, h, "
+            "gradient=True, strict=...) (e.g. gravfg.maps.GravityDatabase)"
+        )
+    return database
+
+
+def gradiometer_factor(
+    pose_key: int,
+    s0: float,
+    s1: float,
+    model: ShotModel,
+    database,
+    offset_b: np.ndarray | None = None,
+    noise_model=None,
+    strict: bool = False,
+) -> gtsam.CustomFactor:
+    """Gradiometer-ellipse likelihood factor on one Pose3 (ECEF navigation frame).
+
+    Parameters
+    ----------
+    pose_key : int
+        Key of the ``gtsam.Pose3`` (R = C_eb, t = ECEF position, m).
+    s0, s1 : float
+        Measured normalised signals of the shot (finite: failed shots get no factor).
+    model : ShotModel
+        ``k_phase``, ``sigma_s`` and biases.
+    database : GravityDatabase or compatible
+        ``evaluate(lat, lon, h, gradient=True, strict=False)`` giving ``dgz_dz`` (s^-2) and
+        ``d_north``, ``d_east`` (s^-2/m).
+    offset_b : array_like, shape (3,), optional
+        Body-frame displacement of the shot position from the pose origin, m (default zero).
+    noise_model : gtsam.noiseModel.Base, optional
+        Replaces the default ``Isotropic.Sigma(1, model.sigma_s)`` (e.g. a robust model); dim 1.
+    strict : bool
+        If True, a shot position outside the database raises ``OutsideCoverageError`` from the
+        callback; if False (default) the factor then gives error 0 and a zero Jacobian.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Error: signed distance (normalised units) of ``(s0, s1)`` to ``E(k_phase dgz_dz(p))``,
+        ``p = t + R offset_b``; Jacobian 1 x 6 (see the module notes).
+    """
+    key = _check_key(pose_key)
+    m0 = _check_finite("s0", s0)
+    m1 = _check_finite("s1", s1)
+    model = _check_model(model)
+    database = _check_database(database)
+    if noise_model is None:
+        noise_model = gtsam.noiseModel.Isotropic.Sigma(1, model.sigma_s)
+    else:
+        _check_noise(noise_model, 1)
+    if offset_b is None:
+        off = None
+    else:
+        off = np.asarray(offset_b, dtype=np.float64)
+        if off.shape != (3,) or not np.all(np.isfinite(off)):
+            raise ValueError(
+                f"offset_b = {offset_b!r}: expected a finite body-frame vector of shape (3,), m"
+            )
+        if not np.any(off):
+            off = None
+    k_phase, b0, b1 = model.k_phase, model.bias0, model.bias1
+    evaluate = database.evaluate
+    strict = bool(strict)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        pose = values.atPose3(this.keys()[0])
+        p = pose.translation()
+        if off is not None or H is not None:
+            rot = pose.rotation().matrix()
+            if off is not None:
+                p = p + rot @ off
+        lat, lon, h = geodetic_scalar(*p.tolist())
+        mv = evaluate(lat, lon, h, gradient=H is not None, strict=strict)
+        dgz = float(mv.dgz_dz)
+        if not math.isfinite(dgz):  # outside coverage (strict=False)
+            if H is not None:
+                H[0] = np.zeros((1, 6))
+            return np.zeros(1)
+        ed = _gr.ellipse_distance(m0, m1, np.array([k_phase * dgz]), b0, b1)
+        if H is not None:
+            n_e, e_e, _ = local_basis_scalar(lat, lon)
+            c = float(ed.d_signed_d_dphi[0]) * k_phase
+            cn = c * float(mv.d_north)
+            ce = c * float(mv.d_east)
+            a = np.array(
+                [cn * n_e[0] + ce * e_e[0], cn * n_e[1] + ce * e_e[1], cn * n_e[2] + ce * e_e[2]]
+            )
+            b = a @ rot  # R^T a
+            j = np.zeros((1, 6))
+            j[0, 3:] = b
+            if off is not None:  # offset x (R^T a), written out: np.cross costs ~15 us
+                j[0, 0] = off[1] * b[2] - off[2] * b[1]
+                j[0, 1] = off[2] * b[0] - off[0] * b[2]
+                j[0, 2] = off[0] * b[1] - off[1] * b[0]
+            H[0] = j
+        return np.array([float(ed.signed[0])])
+
+    return gtsam.CustomFactor(noise_model, [key], error)
+
+
+def gradiometer_residuals(
+    r_e: np.ndarray,
+    s0: np.ndarray,
+    s1: np.ndarray,
+    model: ShotModel,
+    database,
+    strict: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batched gradiometer residuals and their ECEF Jacobians (unwhitened), for offline solves.
+
+    Same model as :func:`gradiometer_factor` (vertical derivative of ``dgz_dz`` neglected).
+    Chain into Pose3 Jacobians with :func:`gravfg.factors.position_to_pose_jacobian`.
+
+    Parameters
+    ----------
+    r_e : array_like, shape (m, 3)
+        ECEF shot positions, m.
+    s0, s1 : array_like, shape (m,)
+        Measured normalised signals (finite; leave failed shots out).
+    model : ShotModel
+    database : GravityDatabase or compatible
+    strict : bool
+        If True, positions outside the database raise ``OutsideCoverageError``; if False
+        (default) their residual and Jacobian rows are 0.
+
+    Returns
+    -------
+    res : ndarray, shape (m,)
+        Signed distances, normalised signal units (divide by ``model.sigma_s`` to whiten).
+    jac : ndarray, shape (m, 3)
+        ``d res / d r_e``, per m.
+    """
+    r = _check_r("r_e", r_e)
+    if r.ndim != 2:
+        raise ValueError(f"r_e: expected shape (m, 3), got {r.shape}")
+    m = r.shape[0]
+    sig = []
+    for name, v in (("s0", s0), ("s1", s1)):
+        a = np.asarray(v, dtype=np.float64)
+        if a.shape != (m,):
+            raise ValueError(f"{name}: expected shape ({m},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            bad = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise ValueError(f"{name}[{bad}] = {a[bad]!r}: expected finite signals (skip failed)")
+        sig.append(a)
+    model = _check_model(model)
+    database = _check_database(database)
+    lla = _geodetic(r)
+    lat, lon = lla[:, 0], lla[:, 1]
+    mv = database.evaluate(lat, lon, lla[:, 2], gradient=True, strict=bool(strict))
+    dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
+    ok = np.isfinite(dgz)
+    dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
+    ed = _gr.ellipse_distance(sig[0], sig[1], dphi, model.bias0, model.bias1)
+    n_e, e_e, _ = _basis(lat, lon)
+    c = np.asarray(ed.d_signed_d_dphi) * model.k_phase
+    dn = np.where(ok, np.asarray(mv.d_north, dtype=np.float64), 0.0)
+    de = np.where(ok, np.asarray(mv.d_east, dtype=np.float64), 0.0)
+    jac = (c * dn)[:, None] * n_e + (c * de)[:, None] * e_e
+    res = np.where(ok, np.asarray(ed.signed), 0.0)
+    jac[~ok] = 0.0
+    return res, jac

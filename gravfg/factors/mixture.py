@@ -1,0 +1,464 @@
+"""Multi-modal horizontal position prior: a 2-D Gaussian mixture and its max-mixture factor.
+
+The particle filter's cloud is summarised as a few Gaussian components in a local north/east
+tangent plane (metres) at ``origin_lla``; a point's plane coordinates are the exact tangent-plane
+projection ``p_ne = (C_en(origin)^T (r_e - r_origin))[:2]``.
+
+Max-mixture (Olson & Agarwal, "Inference on networks of mixtures for robust robot mapping",
+2013): the mixture density is replaced by its largest weighted component at the current
+estimate, ``-log p(x) ~ min_k [-log c_k + |L_k^-1 (p_ne - mu_k)|^2 / 2]`` with
+``c_k = w_k / sqrt(det(2 pi S_k))``, ``S_k = inflation * Sigma_k = L_k L_k^T``. As a 3-dim
+unit-noise factor::
+
+    e = [L_k^-1 (p_ne - mu_k),  sqrt(2 (log c_max - log c_k))]
+
+so that ``|e|^2 / 2`` is the negative log of the chosen component up to the constant
+``-log c_max`` (the third entry is a constant >= 0 that keeps component costs comparable).
+The selection is re-made at every linearisation, so the solver moves between modes; the cost is
+continuous although its gradient switches. Jacobian (3 x 6): rotation part 0, translation part
+``[L_k^-1 P R; 0]`` with ``P`` the first two rows of ``C_en(origin)^T``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from .. import earth
+from .altimeter import _check_finite, _check_key
+from .geodesy import _check_r, local_frame
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _plane(origin_lla: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ECEF origin (3,) and the 2 x 3 projection onto the north/east plane at ``origin_lla``."""
+    r0 = earth.lla_to_ecef(origin_lla)
+    c_en = earth.C_en(origin_lla[0], origin_lla[1])
+    return r0, np.ascontiguousarray(c_en.T[:2])
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianMixture2D:
+    """Gaussian mixture over horizontal position in a local north/east plane.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (k,)
+        Component weights, > 0, normalised to sum 1 on construction.
+    means_ne : ndarray, shape (k, 2)
+        Component means (north, east) in the plane, m.
+    covs : ndarray, shape (k, 2, 2)
+        Component covariances, m^2 (symmetric positive definite).
+    origin_lla : ndarray, shape (3,)
+        Tangent point of the plane: lat rad, lon rad, h m.
+    """
+
+    weights: np.ndarray
+    means_ne: np.ndarray
+    covs: np.ndarray
+    origin_lla: np.ndarray
+
+    def __post_init__(self):
+        w = np.array(self.weights, dtype=np.float64).reshape(-1)
+        k = w.shape[0]
+        mu = np.array(self.means_ne, dtype=np.float64)
+        cov = np.array(self.covs, dtype=np.float64)
+        org = np.array(self.origin_lla, dtype=np.float64)
+        if k == 0 or not np.all(np.isfinite(w)) or np.any(w <= 0.0):
+            raise ValueError(
+                f"GaussianMixture2D.weights = {self.weights!r}: expected >= 1 finite weights > 0"
+            )
+        if mu.shape != (k, 2) or not np.all(np.isfinite(mu)):
+            raise ValueError(
+                f"GaussianMixture2D.means_ne: expected finite shape ({k}, 2), got {mu.shape}"
+            )
+        if cov.shape != (k, 2, 2) or not np.all(np.isfinite(cov)):
+            raise ValueError(
+                f"GaussianMixture2D.covs: expected finite shape ({k}, 2, 2), got {cov.shape}"
+            )
+        if not np.allclose(cov, cov.transpose(0, 2, 1), rtol=1e-9, atol=0.0):
+            raise ValueError("GaussianMixture2D.covs: expected symmetric matrices")
+        det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+        if np.any(cov[:, 0, 0] <= 0.0) or np.any(det <= 0.0):
+            bad = int(np.flatnonzero((cov[:, 0, 0] <= 0.0) | (det <= 0.0))[0])
+            raise ValueError(
+                f"GaussianMixture2D.covs[{bad}] = {cov[bad].tolist()}: expected positive definite"
+            )
+        if org.shape != (3,) or not np.all(np.isfinite(org)) or abs(org[0]) > math.pi / 2:
+            raise ValueError(
+                f"GaussianMixture2D.origin_lla = {self.origin_lla!r}: expected finite "
+                "(lat rad, lon rad, h m) with |lat| <= pi/2"
+            )
+        for name, v in (("weights", w / w.sum()), ("means_ne", mu), ("covs", cov),
+                        ("origin_lla", org)):  # fmt: skip
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "_plane_cache", _plane(org))  # (r_origin, P), not a field
+
+    @property
+    def k(self) -> int:
+        """Number of components."""
+        return int(self.weights.shape[0])
+
+    # ------------------------------------------------------------------ geometry
+    def to_ne(self, r_e: np.ndarray) -> np.ndarray:
+        """Tangent-plane (north, east), m, ``(..., 2)`` of ECEF points ``(..., 3)``."""
+        r = _check_r("r_e", r_e)
+        r0, proj = self._plane_cache
+        return (r - r0) @ proj.T
+
+    def to_ecef(self, ne: np.ndarray, h: float | None = None) -> np.ndarray:
+        """ECEF points ``(..., 3)`` whose tangent-plane coordinates are exactly ``ne``, m.
+
+        The point is ``r_origin + P^T ne + s u_origin`` (``u_origin`` the plane's normal), with
+        ``s`` solved by Newton's method for the ellipsoidal height ``h`` (default the
+        origin's), so :meth:`to_ne` inverts it to rounding.
+        """
+        ne = np.asarray(ne, dtype=np.float64)
+        if ne.ndim < 1 or ne.shape[-1] != 2 or not np.all(np.isfinite(ne)):
+            raise ValueError(f"ne: expected a finite array of shape (..., 2), m, got {ne.shape}")
+        h_t = self.origin_lla[2] if h is None else _check_finite("h", h)
+        r0, proj = self._plane_cache
+        up0 = -earth.C_en(self.origin_lla[0], self.origin_lla[1])[:, 2]
+        base = r0 + ne @ proj
+        s = np.zeros(ne.shape[:-1])
+        for _ in range(4):
+            lla, _, _, u_e = local_frame(base + s[..., None] * up0)
+            s = s - (lla[..., 2] - h_t) / (u_e @ up0)
+        return base + s[..., None] * up0
+
+    def mean_ecef(self, h: float | None = None) -> np.ndarray:
+        """ECEF positions (k, 3) of the component means at height ``h`` (default the origin's)."""
+        return self.to_ecef(self.means_ne, h)
+
+    # ------------------------------------------------------------------ densities
+    def _chol(self, inflation: float) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse Cholesky factors L_k^-1 (k, 2, 2) and log c_k (k,) for ``inflation``."""
+        cov = self.covs * inflation
+        a = np.sqrt(cov[:, 0, 0])
+        b = cov[:, 1, 0] / a
+        c = np.sqrt(cov[:, 1, 1] - b * b)
+        linv = np.zeros((self.k, 2, 2))
+        linv[:, 0, 0] = 1.0 / a
+        linv[:, 1, 0] = -b / (a * c)
+        linv[:, 1, 1] = 1.0 / c
+        log_c = np.log(self.weights) - _LOG_2PI - np.log(a * c)
+        return linv, log_c
+
+    def component_scores(self, ne: np.ndarray, inflation: float = 1.0) -> np.ndarray:
+        """Log weighted densities ``log c_k - |L_k^-1 (ne - mu_k)|^2 / 2``, shape (m, k)."""
+        ne = np.asarray(ne, dtype=np.float64)
+        if ne.ndim != 2 or ne.shape[1] != 2:
+            raise ValueError(f"ne: expected shape (m, 2), m, got {ne.shape}")
+        infl = _check_inflation(inflation)
+        linv, log_c = self._chol(infl)
+        z = np.einsum("kij,mkj->mki", linv, ne[:, None, :] - self.means_ne[None])
+        return log_c[None, :] - 0.5 * np.einsum("mki,mki->mk", z, z)
+
+    def loglik(self, ne: np.ndarray, inflation: float = 1.0) -> np.ndarray:
+        """Log density of the mixture at plane points.
+
+        Parameters
+        ----------
+        ne : array_like, shape (m, 2)
+            (north, east) in the mixture's plane, m.
+        inflation : float
+            Covariance inflation factor (> 0), as in :func:`max_mixture_factor`.
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            ``log sum_k w_k N(ne; mu_k, inflation Sigma_k)``, log m^-2.
+        """
+        s = self.component_scores(ne, inflation)
+        top = s.max(axis=1)
+        return top + np.log(np.exp(s - top[:, None]).sum(axis=1))
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def from_particles(
+        cls,
+        lla: np.ndarray,
+        weights: np.ndarray,
+        k_max: int = 3,
+        rng: np.random.Generator | None = None,
+        min_weight: float = 0.01,
+        origin_lla: np.ndarray | None = None,
+        cov_floor_m2: float = 1.0,
+        n_init: int = 3,
+        max_iter: int = 100,
+    ) -> GaussianMixture2D:
+        """Fit a mixture to a weighted particle cloud by weighted EM in the local N/E plane.
+
+        For every ``k = 1 .. k_max`` (with at least ``6 k`` distinct particles), ``n_init``
+        weighted k-means++ initialisations are refined by weighted EM; the best likelihood is
+        kept, components lighter than ``min_weight`` are dropped (and EM re-run on the rest),
+        and the ``k`` with the smallest BIC, ``-2 n_eff L + (6 k - 1) log n_eff`` with the
+        Kish effective sample size ``n_eff = 1 / sum w^2`` and ``L`` the weighted mean log
+        density, is returned.
+
+        Parameters
+        ----------
+        lla : array_like, shape (n, 3)
+            Particle positions (lat rad, lon rad, h m).
+        weights : array_like, shape (n,)
+            Particle weights, >= 0, not all zero (normalised here).
+        k_max : int
+            Largest number of components, >= 1.
+        rng : numpy.random.Generator, optional
+            For the k-means++ seeds; default ``numpy.random.default_rng(0)`` (deterministic).
+        min_weight : float
+            Components below this weight are dropped, in [0, 1).
+        origin_lla : array_like, shape (3,), optional
+            Tangent point; default the weighted mean position (height: weighted mean height).
+        cov_floor_m2 : float
+            Added to the diagonal of every covariance, m^2 (> 0): resampled clouds hold
+            duplicates and a component can collapse onto a few particles.
+        n_init : int
+            Initialisations per ``k``.
+        max_iter : int
+            EM iterations per run.
+
+        Returns
+        -------
+        GaussianMixture2D
+        """
+        x = np.asarray(lla, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0 or not np.all(np.isfinite(x)):
+            raise ValueError(f"lla: expected a finite array of shape (n, 3), got {x.shape}")
+        n = x.shape[0]
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+            raise ValueError(
+                f"weights: expected shape ({n},), finite, >= 0 and not all zero, got shape "
+                f"{w.shape}"
+            )
+        if isinstance(k_max, bool) or not isinstance(k_max, int | np.integer) or k_max < 1:
+            raise ValueError(f"k_max = {k_max!r}: expected an integer >= 1")
+        if not (isinstance(min_weight, int | float) and 0.0 <= min_weight < 1.0):
+            raise ValueError(f"min_weight = {min_weight!r}: expected a number in [0, 1)")
+        if not (isinstance(cov_floor_m2, int | float) and cov_floor_m2 > 0.0):
+            raise ValueError(f"cov_floor_m2 = {cov_floor_m2!r}: expected a number > 0 (m^2)")
+        if rng is None:
+            rng = np.random.default_rng(0)
+        elif not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng = {rng!r}: expected a numpy.random.Generator or None")
+        w = w / w.sum()
+        r = earth.lla_to_ecef(x)
+        if origin_lla is None:
+            org = earth.ecef_to_lla(w @ r)
+            org[2] = float(w @ x[:, 2])
+        else:
+            org = np.asarray(origin_lla, dtype=np.float64)
+            if org.shape != (3,) or not np.all(np.isfinite(org)):
+                raise ValueError(f"origin_lla = {origin_lla!r}: expected finite shape (3,)")
+        r0, proj = _plane(org)
+        ne = (r - r0) @ proj.T
+        n_eff = 1.0 / float(w @ w)
+        n_distinct = np.unique(np.round(ne[w > 0], 6), axis=0).shape[0]
+        best = None
+        for k in range(1, int(k_max) + 1):
+            if k > 1 and n_distinct < 6 * k:
+                break
+            fit = None
+            for _ in range(max(1, int(n_init)) if k > 1 else 1):  # k = 1: EM is exact
+                cand = _em(ne, w, _kmeanspp(ne, w, k, rng), cov_floor_m2, max_iter)
+                if fit is None or cand[3] > fit[3]:
+                    fit = cand
+            keep = fit[0] >= min_weight
+            if not keep.all():
+                if not keep.any():
+                    keep[np.argmax(fit[0])] = True
+                fit = _em(ne, w, fit[1][keep], cov_floor_m2, max_iter, covs=fit[2][keep],
+                          wts=fit[0][keep])  # fmt: skip
+            kk = fit[0].shape[0]
+            bic = -2.0 * n_eff * fit[3] + (6 * kk - 1) * math.log(max(n_eff, 1.0 + 1e-12))
+            if best is None or bic < best[0] - 1e-9:
+                best = (bic, fit)
+        wts, mu, cov, _ = best[1]
+        return cls(weights=wts, means_ne=mu, covs=cov, origin_lla=org)
+
+
+def _check_inflation(inflation) -> float:
+    v = _check_finite("inflation", inflation)
+    if v <= 0.0:
+        raise ValueError(f"inflation = {inflation!r}: expected a covariance factor > 0")
+    return v
+
+
+def _kmeanspp(x: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Weighted k-means++ seeds followed by a few weighted Lloyd iterations; means (k, 2)."""
+    n = x.shape[0]
+    centres = [x[rng.choice(n, p=w)]]
+    d2 = ((x - centres[0]) ** 2).sum(axis=1)
+    for _ in range(1, k):
+        p = w * d2
+        tot = p.sum()
+        centres.append(x[rng.choice(n, p=p / tot)] if tot > 0 else x[rng.choice(n, p=w)])
+        d2 = np.minimum(d2, ((x - centres[-1]) ** 2).sum(axis=1))
+    c = np.array(centres)
+    for _ in range(10):
+        lab = np.argmin(((x[:, None, :] - c[None]) ** 2).sum(axis=2), axis=1)
+        for j in range(k):
+            m = lab == j
+            sw = w[m].sum()
+            if sw > 0:
+                c[j] = w[m] @ x[m] / sw
+    return c
+
+
+def _em(x, w, means, floor, max_iter, covs=None, wts=None, tol=1e-7):
+    """Weighted EM for a 2-D Gaussian mixture; returns (weights, means, covs, mean loglik).
+
+    Written with explicit 2 x 2 algebra per component (k is small): about 10x faster than the
+    einsum form for a few hundred particles.
+    """
+    k = means.shape[0]
+    xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
+    mu = means.copy()
+    if covs is None:
+        mx, my = w @ xs, w @ ys
+        sxx = w @ (xs - mx) ** 2 / max(k * k, 1) + floor
+        syy = w @ (ys - my) ** 2 / max(k * k, 1) + floor
+        cov = np.repeat(np.array([[[sxx, 0.0], [0.0, syy]]]), k, axis=0)
+    else:
+        cov = covs.copy()
+    pi = np.full(k, 1.0 / k) if wts is None else wts / wts.sum()
+    logp = np.empty((k, x.shape[0]))
+    prev = -np.inf
+    ll = -np.inf
+    for _ in range(max_iter):
+        for j in range(k):  # E step: log of pi_j N(x_i; mu_j, cov_j)
+            a, b, c = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 1]
+            det = a * c - b * b
+            dx = xs - mu[j, 0]
+            dy = ys - mu[j, 1]
+            q = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+            logp[j] = math.log(max(pi[j], 1e-300)) - _LOG_2PI - 0.5 * math.log(det) - 0.5 * q
+        top = logp.max(axis=0)
+        lse = top + np.log(np.exp(logp - top).sum(axis=0))
+        ll = float(w @ lse)
+        resp = np.exp(logp - lse) * w  # (k, n), sums to 1 overall
+        nk = resp.sum(axis=1)
+        pi = nk / nk.sum()
+        for j in range(k):  # M step (a component that lost all mass keeps its parameters)
+            if nk[j] <= 1e-12:
+                continue
+            r = resp[j]
+            mx = r @ xs / nk[j]
+            my = r @ ys / nk[j]
+            dx = xs - mx
+            dy = ys - my
+            mu[j] = mx, my
+            sxy = r @ (dx * dy) / nk[j]
+            cov[j] = [[r @ (dx * dx) / nk[j] + floor, sxy], [sxy, r @ (dy * dy) / nk[j] + floor]]
+        if abs(ll - prev) <= tol * max(1.0, abs(ll)):
+            break
+        prev = ll
+    live = pi > 0
+    return pi[live], mu[live], cov[live], ll
+
+
+def max_mixture_factor(
+    pose_key: int, mixture: GaussianMixture2D, inflation: float = 1.0
+) -> gtsam.CustomFactor:
+    """Max-mixture prior on the horizontal position of a Pose3 (ECEF navigation frame).
+
+    Parameters
+    ----------
+    pose_key : int
+        Key of the ``gtsam.Pose3`` (R = C_eb, t = ECEF position, m).
+    mixture : GaussianMixture2D
+        The prior over (north, east) in the mixture's tangent plane.
+    inflation : float
+        Every component covariance is multiplied by this (> 0); > 1 down-weights a prior whose
+        information the graph partly holds already (e.g. the same gradiometer shots).
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        3-dim error ``[L_k^-1 (p_ne - mu_k), sqrt(2 (log c_max - log c_k))]`` with the best
+        component ``k`` at the current estimate, unit noise, Jacobian 3 x 6 (rotation part 0).
+    """
+    key = _check_key(pose_key)
+    if not isinstance(mixture, GaussianMixture2D):
+        raise ValueError(f"mixture = {mixture!r}: expected a gravfg.factors.GaussianMixture2D")
+    infl = _check_inflation(inflation)
+    linv, log_c = mixture._chol(infl)
+    gap = np.sqrt(2.0 * (log_c.max() - log_c))
+    mu = mixture.means_ne
+    r0, proj = mixture._plane_cache
+    # fold the projection into the whitening: A_k = L_k^-1 P (k, 2, 3), b_k = L_k^-1 (P r0 + mu_k)
+    a_k = np.einsum("kij,jl->kil", linv, proj)
+    b_k = np.einsum("kij,kj->ki", linv, proj @ r0 + mu)
+    a_list = [np.ascontiguousarray(a_k[j]) for j in range(mixture.k)]
+    b_list = [b_k[j].copy() for j in range(mixture.k)]
+    lc = log_c.tolist()
+    gaps = gap.tolist()
+    noise = gtsam.noiseModel.Unit.Create(3)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        pose = values.atPose3(this.keys()[0])
+        t = pose.translation()
+        best = 0
+        best_s = -math.inf
+        best_z = None
+        for j in range(len(lc)):
+            z = a_list[j] @ t - b_list[j]
+            s = lc[j] - 0.5 * (z[0] * z[0] + z[1] * z[1])
+            if s > best_s:
+                best, best_s, best_z = j, s, z
+        if H is not None:
+            jac = np.zeros((3, 6))
+            jac[:2, 3:] = a_list[best] @ pose.rotation().matrix()
+            H[0] = jac
+        return np.array([best_z[0], best_z[1], gaps[best]])
+
+    return gtsam.CustomFactor(noise, [key], error)
+
+
+def max_mixture_residuals(
+    r_e: np.ndarray, mixture: GaussianMixture2D, inflation: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched max-mixture residuals (whitened) and their ECEF Jacobians.
+
+    Parameters
+    ----------
+    r_e : array_like, shape (m, 3)
+        ECEF positions, m.
+    mixture : GaussianMixture2D
+    inflation : float
+        Covariance inflation (> 0), as in :func:`max_mixture_factor`.
+
+    Returns
+    -------
+    res : ndarray, shape (m, 3)
+        ``[L_k^-1 (p_ne - mu_k), sqrt(2 (log c_max - log c_k))]`` (unit noise).
+    jac : ndarray, shape (m, 3, 3)
+        ``d res / d r_e`` (third row zero), per m.
+    k : ndarray of int, shape (m,)
+        Selected component per point.
+    """
+    r = _check_r("r_e", r_e)
+    if r.ndim != 2:
+        raise ValueError(f"r_e: expected shape (m, 3), got {r.shape}")
+    if not isinstance(mixture, GaussianMixture2D):
+        raise ValueError(f"mixture = {mixture!r}: expected a gravfg.factors.GaussianMixture2D")
+    infl = _check_inflation(inflation)
+    linv, log_c = mixture._chol(infl)
+    r0, proj = mixture._plane_cache
+    ne = (r - r0) @ proj.T
+    z = np.einsum("kij,mkj->mki", linv, ne[:, None, :] - mixture.means_ne[None])
+    score = log_c[None, :] - 0.5 * np.einsum("mki,mki->mk", z, z)
+    k = np.argmax(score, axis=1)
+    m = r.shape[0]
+    res = np.empty((m, 3))
+    res[:, :2] = z[np.arange(m), k]
+    res[:, 2] = np.sqrt(2.0 * (log_c.max() - log_c[k]))
+    jac = np.zeros((m, 3, 3))
+    jac[:, :2, :] = np.einsum("mij,jl->mil", linv[k], proj)
+    return res, jac, k
