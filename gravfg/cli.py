@@ -209,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         register_map(sub)
+    try:  # gravfg simulate / gravfg smooth (recorded-flight logs)
+        from .logs.cli import register as register_logs
+    except ImportError:
+        pass
+    else:
+        register_logs(sub)
     return p
 
 
