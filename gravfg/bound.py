@@ -1,0 +1,273 @@
+"""Posterior Cramér–Rao bound of the horizontal position (Tichavský, Muravchik & Nehorai 1998).
+
+The bound answers "how well could any estimator do, given this INS, this gradiometer and this
+map?". It uses
+
+- a linear INS error model (the Schuler loop in each horizontal channel, with the Table 1
+  accelerometer and gyro biases as random constants and their white noise), discretised at the
+  shot interval;
+- the expected Fisher information of one gradiometer shot about the horizontal position at the
+  true position: ``I = i(dphi) k^2 grad g grad g^T`` with ``k`` the phase scale and ``grad g``
+  the map's horizontal gradient of dg_z/dz. ``i(dphi)`` is the shot's information about dphi
+  once the unknown laser phase ``u`` (uniform) is accounted for: the Schur complement of the
+  2-D Gaussian shot's information, averaged over ``u``, with the simulator's *own* noise (eqs.
+  1-2 of the paper: atom-number noise multiplies each signal, so its variance is
+  ``sin^2 / N``; phase noise adds ``sigma_phi^2 cos^2`` on interferometer 1). With
+  ``c0 = cos u``, ``c1 = cos(u - dphi)``, ``s0 = sin u``, ``s1 = sin(u - dphi)``::
+
+      i(dphi) = E_u[ c0^2 c1^2 / (c1^2 s0^2 / N + c0^2 s1^2 / N + sigma_phi^2 c0^2 c1^2) ]
+
+  This is larger than the isotropic ``E_u[(dd/d dphi)^2] / sigma_S^2`` the paper's filter
+  assumes (the multiplicative noise vanishes where a signal crosses zero).
+
+Tichavský's recursion is ``J+ = D22 - D21 (J + D11)^-1 D12`` with ``D11 = F^T Q^-1 F``,
+``D12 = -F^T Q^-1``, ``D22 = Q^-1 + I``. For additive Gaussian dynamics it reduces (matrix
+inversion lemma) to ``J+ = (F J^-1 F^T + Q)^-1 + I``, which needs no ``Q^-1`` (the biases are
+random constants, so ``Q`` is singular): :func:`pcrb_filter` uses that form and
+:func:`pcrb_filter_tichavsky` the general one (they agree where both apply, tested). The
+smoothing bound is the Rauch–Tung–Striebel pass over the same model. For a linear-Gaussian
+model both equal the Kalman filter's and smoother's covariances (tested).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+from . import earth
+from .gradiometer import ellipse_distance, phase_scale
+
+#: Error-state order of :func:`ins_error_model`.
+STATES = ("dN", "dE", "dvN", "dvE", "psiN", "psiE", "baN", "baE", "bgN", "bgE")
+
+
+def ins_error_model(
+    dt: float,
+    lat: float,
+    accel_noise: float,
+    gyro_noise: float,
+    g: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete horizontal INS error model (Schuler loop with biases), one step of ``dt``.
+
+    Continuous model (NED, small errors, Earth-rate coupling neglected)::
+
+        d(dN)/dt = dvN                  d(dvN)/dt = -g psiE + baN + w_a
+        d(dE)/dt = dvE                  d(dvE)/dt =  g psiN + baE + w_a
+        d(psiN)/dt = -dvE / R + bgN + w_g
+        d(psiE)/dt =  dvN / R + bgE + w_g
+
+    (the tilt is defined so that both channels oscillate at the Schuler frequency sqrt(g/R)).
+        biases constant
+
+    Parameters
+    ----------
+    dt : float
+        Step, s.
+    lat : float
+        Latitude for g and R, rad.
+    accel_noise, gyro_noise : float
+        White-noise densities, m/s^2/sqrt(Hz) and rad/s/sqrt(Hz).
+    g : float, optional
+        Gravity, m/s^2 (default: normal gravity at ``lat``).
+
+    Returns
+    -------
+    F, Q : ndarray, shape (10, 10)
+        Transition matrix and process-noise covariance (Van Loan).
+    """
+    g = float(earth.normal_gravity(lat, 0.0)) if g is None else g
+    r = math.sqrt(float(np.prod(earth.radii(lat))))
+    A = np.zeros((10, 10))
+    A[0, 2] = A[1, 3] = 1.0
+    A[2, 5], A[2, 6] = -g, 1.0
+    A[3, 4], A[3, 7] = g, 1.0
+    A[4, 3], A[4, 8] = -1.0 / r, 1.0
+    A[5, 2], A[5, 9] = 1.0 / r, 1.0
+    G = np.zeros((10, 4))
+    G[2, 0] = G[3, 1] = 1.0
+    G[4, 2] = G[5, 3] = 1.0
+    Qc = np.diag([accel_noise**2] * 2 + [gyro_noise**2] * 2)
+    n = 10
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = G @ Qc @ G.T
+    M[n:, n:] = A.T
+    E = expm(M * dt)
+    F = E[n:, n:].T
+    Q = F @ E[:n, n:]
+    return F, 0.5 * (Q + Q.T)
+
+
+def shot_information(dphi: float, atom_number: float, phase_noise: float, n_phase=4096) -> float:
+    """Expected Fisher information of one shot about dphi, rad^-2 (see the module docstring).
+
+    Parameters
+    ----------
+    dphi : float
+        Phase difference, rad.
+    atom_number : float
+        Mean atom number N (shot-noise variance 1/N on the normalised signals).
+    phase_noise : float
+        sigma_phi, rad.
+    n_phase : int
+        Quadrature points over the laser phase.
+    """
+    u = (np.arange(n_phase) + 0.5) * (2 * math.pi / n_phase)
+    c0, c1 = np.cos(u), np.cos(u - dphi)
+    s0, s1 = np.sin(u), np.sin(u - dphi)
+    num = c0**2 * c1**2
+    den = (c1**2 * s0**2 + c0**2 * s1**2) / atom_number + phase_noise**2 * c0**2 * c1**2
+    return float(np.mean(np.where(num > 0, num / np.maximum(den, 1e-300), 0.0)))
+
+
+def isotropic_shot_information(dphi: float, sigma: float, n_phase: int = 720) -> float:
+    """E_u[(dd/d dphi)^2] / sigma^2: the information the paper's isotropic likelihood assumes."""
+    u = (np.arange(n_phase) + 0.5) * (2 * math.pi / n_phase)
+    der = ellipse_distance(np.sin(u), np.sin(u - dphi), dphi).d_signed_d_dphi
+    return float(np.mean(der**2)) / sigma**2
+
+
+def position_information(
+    grad_ne: np.ndarray, dphi: np.ndarray, cfg, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-shot Fisher information about the horizontal position.
+
+    Parameters
+    ----------
+    grad_ne : ndarray, shape (m, 2)
+        Map gradient of dg_z/dz at the true positions, s^-2 per metre (north, east).
+    dphi : ndarray, shape (m,)
+        True phase differences, rad.
+    cfg : gravfg.scenario.Gradiometer
+    valid : ndarray of bool, shape (m,), optional
+        Shots that were taken (failed shots carry no information).
+
+    Returns
+    -------
+    ndarray, shape (m, 2, 2)
+        m^-2.
+    """
+    k = phase_scale(cfg)
+    # E_u depends on dphi only through the ellipse's shape; dphi varies by < 1e-4 rad along a
+    # route, so evaluate it on a grid and interpolate.
+    grid = np.linspace(float(np.min(dphi)) - 1e-6, float(np.max(dphi)) + 1e-6, 5)
+    info = [shot_information(d, cfg.atom_number, cfg.phase_noise_rad) for d in grid]
+    scale = np.interp(dphi, grid, info) * k**2
+    if valid is not None:
+        scale = np.where(valid, scale, 0.0)
+    return scale[:, None, None] * np.einsum("mi,mj->mij", grad_ne, grad_ne)
+
+
+def pcrb_filter(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
+    """Filtering PCRB for additive Gaussian dynamics: ``J+ = (F J^-1 F^T + Q)^-1 + I``.
+
+    Parameters and returns as :func:`pcrb_filter_tichavsky`; ``Q`` may be singular.
+    """
+    out = np.empty((infos.shape[0] + 1,) + P0.shape)
+    out[0] = P = P0
+    n = P0.shape[0]
+    eye = np.eye(n)
+    for k, info in enumerate(infos):
+        Pp = F @ P @ F.T + Q
+        # P+ = (Pp^-1 + I)^-1 = Pp (I + I_k Pp)^-1, stable when Pp is singular
+        P = np.linalg.solve((eye + info @ Pp).T, Pp.T).T
+        P = 0.5 * (P + P.T)
+        out[k + 1] = P
+    return out
+
+
+def pcrb_filter_tichavsky(
+    F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray
+) -> np.ndarray:
+    """Filtering PCRB by Tichavský's general recursion (needs an invertible ``Q``).
+
+    Parameters
+    ----------
+    F, Q : ndarray, shape (n, n)
+        Transition and process-noise covariance (constant).
+    P0 : ndarray, shape (n, n)
+        Prior covariance at step 0 (before any measurement).
+    infos : ndarray, shape (m, n, n)
+        Measurement information at steps 1..m (after each transition).
+
+    Returns
+    -------
+    ndarray, shape (m + 1, n, n)
+        Bound on the covariance at steps 0..m.
+    """
+    Qi = np.linalg.inv(Q)
+    D11 = F.T @ Qi @ F
+    D12 = -F.T @ Qi
+    D21 = D12.T
+    J = np.linalg.inv(P0)
+    out = np.empty((infos.shape[0] + 1,) + P0.shape)
+    out[0] = P0
+    for k, info in enumerate(infos):
+        J = Qi + info - D21 @ np.linalg.solve(J + D11, D12)
+        J = 0.5 * (J + J.T)
+        out[k + 1] = np.linalg.inv(J)
+    return out
+
+
+def pcrb_smoother(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
+    """Smoothing PCRB: the RTS backward pass over the filtering bound (same arguments)."""
+    Pf = pcrb_filter(F, Q, P0, infos)
+    out = Pf.copy()
+    for k in range(Pf.shape[0] - 2, -1, -1):
+        Pp = F @ Pf[k] @ F.T + Q
+        C = np.linalg.solve(Pp.T, (Pf[k] @ F.T).T).T
+        out[k] = Pf[k] + C @ (out[k + 1] - Pp) @ C.T
+        out[k] = 0.5 * (out[k] + out[k].T)
+    return out
+
+
+def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> dict:
+    """Filtering and smoothing bounds of the horizontal position along a flight.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    truth : Truth
+        True 1 Hz positions (the map gradient is taken there).
+    database : GravityDatabase
+        The navigation map.
+    valid : ndarray of bool, shape (m,), optional
+        Shots taken (default: every shot; pass ``~shots.failed`` for one flight's failures).
+
+    Returns
+    -------
+    dict
+        ``t`` (m+1,), ``filter_sigma_m`` and ``smoother_sigma_m`` (m+1,): the square root of the
+        trace of the horizontal-position bound; ``filter_rms_m`` and ``smoother_rms_m``:
+        route-averaged RMS (the ``bound_m`` of summary.json).
+    """
+    ins = scenario.ins
+    g = scenario.gradiometer
+    lla = truth.lla
+    v = database.evaluate(lla[1:, 0], lla[1:, 1], lla[1:, 2], gradient=True)
+    grad = np.stack([v.d_north, v.d_east], axis=-1)
+    dphi = phase_scale(g) * v.dgz_dz
+    infos10 = np.zeros((grad.shape[0], 10, 10))
+    infos10[:, :2, :2] = position_information(grad, dphi, g, valid)
+    F, Q = ins_error_model(
+        1.0 / g.rate_hz, float(np.mean(lla[:, 0])), ins.accel_noise_density, ins.gyro_noise_density
+    )
+    # accelerometer misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug)
+    g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
+    ba2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
+    # the paper's perfect alignment, softened to 1 m, 1 cm/s and 10 urad
+    P0 = np.diag([1.0, 1.0, 1e-4, 1e-4, 1e-10, 1e-10] + [ba2] * 2 + [ins.gyro_bias**2] * 2)
+    Pf = pcrb_filter(F, Q, P0, infos10)
+    Ps = pcrb_smoother(F, Q, P0, infos10)
+    sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
+    ss = np.sqrt(Ps[:, 0, 0] + Ps[:, 1, 1])
+    return {
+        "t": truth.t,
+        "filter_sigma_m": sf,
+        "smoother_sigma_m": ss,
+        "filter_rms_m": float(np.sqrt(np.mean(sf**2))),
+        "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
+    }

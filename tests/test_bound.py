@@ -1,0 +1,148 @@
+"""Posterior CRB: equals the Kalman filter/smoother on a linear-Gaussian model; shot information."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from gravfg import bound
+
+
+def _linear_problem(seed=0, n=3, m=25):
+    rng = np.random.default_rng(seed)
+    F = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    A = rng.normal(size=(n, n))
+    Q = 0.05 * A @ A.T + 0.01 * np.eye(n)
+    P0 = np.diag(rng.uniform(0.5, 2.0, n))
+    H = [rng.normal(size=(1 + k % 2, n)) for k in range(m)]
+    R = [np.diag(rng.uniform(0.1, 1.0, h.shape[0])) for h in H]
+    infos = np.array([h.T @ np.linalg.inv(r) @ h for h, r in zip(H, R, strict=True)])
+    return F, Q, P0, H, R, infos
+
+
+def _kalman(F, Q, P0, H, R):
+    """Covariance-form Kalman filter (Joseph update): independent of the bound's algebra."""
+    P = P0
+    out = [P0]
+    for h, r in zip(H, R, strict=True):
+        P = F @ P @ F.T + Q
+        K = P @ h.T @ np.linalg.inv(h @ P @ h.T + r)
+        I_KH = np.eye(P.shape[0]) - K @ h
+        P = I_KH @ P @ I_KH.T + K @ r @ K.T
+        out.append(P)
+    return np.array(out)
+
+
+def _batch_smoother(F, Q, P0, infos):
+    """Smoothed covariances as the diagonal blocks of the inverse joint information matrix."""
+    n, m = F.shape[0], infos.shape[0]
+    N = n * (m + 1)
+    Lam = np.zeros((N, N))
+    Lam[:n, :n] += np.linalg.inv(P0)
+    Qi = np.linalg.inv(Q)
+    for k in range(m):
+        a, b = slice(k * n, (k + 1) * n), slice((k + 1) * n, (k + 2) * n)
+        Lam[a, a] += F.T @ Qi @ F
+        Lam[a, b] -= F.T @ Qi
+        Lam[b, a] -= Qi @ F
+        Lam[b, b] += Qi + infos[k]
+    C = np.linalg.inv(Lam)
+    return np.array([C[k * n : (k + 1) * n, k * n : (k + 1) * n] for k in range(m + 1)])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_filter_bound_equals_kalman(seed):
+    """Linear-Gaussian: the PCRB is the KF covariance (to 1e-9 relative, round-off)."""
+    F, Q, P0, H, R, infos = _linear_problem(seed)
+    kf = _kalman(F, Q, P0, H, R)
+    assert np.allclose(bound.pcrb_filter(F, Q, P0, infos), kf, rtol=1e-9, atol=1e-12)
+    assert np.allclose(bound.pcrb_filter_tichavsky(F, Q, P0, infos), kf, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_smoother_bound_equals_batch_inverse(seed):
+    F, Q, P0, _, _, infos = _linear_problem(seed)
+    assert np.allclose(
+        bound.pcrb_smoother(F, Q, P0, infos),
+        _batch_smoother(F, Q, P0, infos),
+        rtol=1e-8,
+        atol=1e-11,
+    )
+
+
+def test_singular_process_noise():
+    """Random-constant states (singular Q) are handled; a constant observed m times with unit
+    information has variance 1 / (1/P0 + m)."""
+    F = np.eye(1)
+    Q = np.zeros((1, 1))
+    P = bound.pcrb_filter(F, Q, np.array([[4.0]]), np.ones((10, 1, 1)))
+    assert P[-1, 0, 0] == pytest.approx(1.0 / (0.25 + 10))
+
+
+def test_scalar_random_walk_steady_state():
+    """Random walk q with information I per step: the closed-form Riccati fixed point."""
+    q, info = 625.0, 5e-6
+    P = bound.pcrb_filter(
+        np.eye(1), np.array([[q]]), np.array([[1.0]]), np.full((5000, 1, 1), info)
+    )
+    pp = (q + math.sqrt(q * q + 4 * q / info)) / 2  # predicted steady state
+    assert P[-1, 0, 0] == pytest.approx(pp / (1 + info * pp), rel=1e-9)
+
+
+def test_schuler_model_oscillates():
+    """Without measurements the error model is the Schuler loop: a velocity error returns
+    after 84.4 min (to 1 %)."""
+    F, _ = bound.ins_error_model(1.0, math.radians(48.0), 0.0, 0.0)
+    x = np.zeros(10)
+    x[2] = 1.0
+    v = []
+    for _ in range(12000):
+        x = F @ x
+        v.append(x[2])
+    v = np.array(v)
+    up = np.flatnonzero((v[:-1] < 0) & (v[1:] >= 0))
+    assert (up[1] - up[0]) / 60 == pytest.approx(84.4, rel=0.01)
+
+
+def test_shot_information_is_a_schur_complement():
+    """i(dphi) from the closed form equals, at each laser phase, the Schur complement of the
+    2x2 Fisher matrix of (dphi, u) built by finite differences of the signal means and the
+    simulator's noise covariance (mean term)."""
+    N, sphi, dphi = 1e6, 0.002, 0.576
+    us = np.linspace(0.1, 6.2, 40)
+    vals = []
+    for u in us:
+
+        def mean(dp, uu):
+            return np.array([math.sin(uu), math.sin(uu - dp)])
+
+        e = 1e-6
+        J = np.column_stack(
+            [
+                (mean(dphi + e, u) - mean(dphi - e, u)) / (2 * e),
+                (mean(dphi, u + e) - mean(dphi, u - e)) / (2 * e),
+            ]
+        )
+        S = np.diag(
+            [math.sin(u) ** 2 / N, math.sin(u - dphi) ** 2 / N + sphi**2 * math.cos(u - dphi) ** 2]
+        )
+        Fm = J.T @ np.linalg.inv(S) @ J
+        vals.append(Fm[0, 0] - Fm[0, 1] ** 2 / Fm[1, 1])
+    c0, c1, s0, s1 = np.cos(us), np.cos(us - dphi), np.sin(us), np.sin(us - dphi)
+    closed = c0**2 * c1**2 / ((c1**2 * s0**2 + c0**2 * s1**2) / N + sphi**2 * c0**2 * c1**2)
+    assert np.allclose(vals, closed, rtol=1e-5)
+    # the isotropic likelihood of the paper assumes less information than the simulator has
+    assert bound.shot_information(dphi, N, 0.0) > bound.isotropic_shot_information(dphi, 1e-3)
+
+
+def test_route_bound_fast_and_below_unaided(paper, paper_truth):
+    from gravfg.maps import default_database
+
+    db = default_database()
+    t0 = time.perf_counter()
+    b = bound.route_bound(paper, paper_truth, db)
+    assert time.perf_counter() - t0 < 10.0  # the issue's target for a full flight
+    none = bound.route_bound(paper, paper_truth, db, valid=np.zeros(paper_truth.t.size - 1, bool))
+    assert b["smoother_rms_m"] < b["filter_rms_m"] < none["filter_rms_m"]
+    assert np.all(b["smoother_sigma_m"] <= b["filter_sigma_m"] + 1e-6)
