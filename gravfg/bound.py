@@ -271,3 +271,33 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
         "filter_rms_m": float(np.sqrt(np.mean(sf**2))),
         "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
     }
+
+
+def map_information_profile(truth, database) -> dict:
+    """Along-route information the map offers: its horizontal gradient split along/cross track.
+
+    Parameters
+    ----------
+    truth : Truth
+        True 1 Hz positions and attitudes (heading gives the track direction).
+    database : GravityDatabase
+
+    Returns
+    -------
+    dict
+        ``t`` (m,) s; ``grad_E_per_km``, ``along_E_per_km``, ``cross_E_per_km`` (m,): the norm of
+        the horizontal gradient of dg_z/dz and its components along and across the track, in
+        E/km (1 E/km = 1e-12 s^-2/m).
+    """
+    lla = truth.lla
+    v = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=True, strict=False)
+    yaw = np.arctan2(truth.C_nb[:, 1, 0], truth.C_nb[:, 0, 0])
+    along = v.d_north * np.cos(yaw) + v.d_east * np.sin(yaw)
+    cross = -v.d_north * np.sin(yaw) + v.d_east * np.cos(yaw)
+    k = 1e-12
+    return {
+        "t": truth.t,
+        "grad_E_per_km": np.hypot(along, cross) / k,
+        "along_E_per_km": along / k,
+        "cross_E_per_km": cross / k,
+    }

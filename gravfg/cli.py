@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -40,12 +41,23 @@ def _estimators(text: str | None, default: list[str]) -> list[str]:
     return [e for e in ESTIMATORS if e in names]
 
 
-@functools.lru_cache(maxsize=4)
-def _land_along(route, ins_cfg):
-    from .report import land_along_route
-    from .trajectory import generate
+def _executor(args: argparse.Namespace):
+    """The executor of ``--executor``/``--scheduler``/``--workers`` (a context manager)."""
+    from .executors import make_executor
 
-    return land_along_route(generate(route, ins_cfg).lla)
+    kind = args.executor or ("dask" if args.scheduler else "process")
+    if args.workers is not None and args.workers <= 0:
+        raise CliError(f"--workers {args.workers}: expected a positive integer")
+    try:
+        return make_executor(kind, args.workers, args.scheduler)
+    except (ImportError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -82,28 +94,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"in {truth.duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
     )
     t0 = time.perf_counter()
-    results = montecarlo.run(
-        s,
-        flights,
-        est,
-        out,
-        workers=args.workers,
-        overwrite=args.overwrite,
-        progress=None if not quiet else False,
-        log=log,
-    )
-    summary = montecarlo.summarise(results, s, est)
-    results.to_netcdf(out / "flights.nc")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    land = _land_along(s.route, s.ins)
-    map_figs = []
-    if est != ["ins"]:
-        from .maps import GravityDatabase
-        from .maps.figures import figure2
-
-        db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
-        map_figs = figure2(s, db, out / "figures")
-    rep = report.write_report(out, results, summary, s, est, land, map_figs)
+    with _executor(args) as ex:
+        results = montecarlo.run(
+            s,
+            flights,
+            est,
+            out,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            progress=None if not quiet else False,
+            log=log,
+            executor=ex,
+            overrides=ov,
+        )
+    with results:
+        summary = montecarlo.summarise(results, s, est)
+        rep = report.finalize_run(out, results, summary, s, est)
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]
@@ -123,22 +130,26 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if missing:
         raise CliError(f"--estimators: {missing} not available")
     flights = args.flights if args.flights is not None else s.montecarlo.flights
+    if flights <= 0:
+        raise CliError(f"--flights {flights}: expected a positive integer")
     out = Path(args.out or Path("runs") / f"{s.name}_sweep")
 
     def log(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
-    summary = run_sweep(
-        s,
-        grid,
-        flights,
-        est,
-        out,
-        workers=args.workers,
-        progress=None if not args.quiet else False,
-        log=log,
-    )
+    with _executor(args) as ex:  # one pool (or cluster) for every point of the sweep
+        summary = run_sweep(
+            s,
+            grid,
+            flights,
+            est,
+            out,
+            workers=args.workers,
+            progress=None if not args.quiet else False,
+            log=log,
+            executor=ex,
+        )
     log(f"{out / 'sweep.json'}, {out / 'report.md'}")
     for r in summary["points"]:
         cells = ", ".join(
@@ -153,6 +164,20 @@ def cmd_validate(args: argparse.Namespace) -> int:
     s = load(args.scenario, _overrides(args.set))
     print(f"{s.source}: OK ({s.name})")
     return 0
+
+
+def _executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--executor",
+        choices=["process", "dask"],
+        help="where flights run: local processes (default) or a Dask cluster",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="Dask scheduler (e.g. tcp://host:8786; implies --executor dask); "
+        "without it --executor dask starts a local cluster of --workers processes",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -175,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="replace another run's results in --out"
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    _executor_args(r)
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("sweep", help="run a grid of overrides (one resumable job)")
@@ -194,8 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--flights", type=int)
     w.add_argument("--estimators")
     w.add_argument("--out")
-    w.add_argument("--workers", type=int)
-    w.add_argument("--quiet", action="store_true")
+    w.add_argument("--workers", type=int, help="processes (default: all cores)")
+    w.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    _executor_args(w)
     w.set_defaults(func=cmd_sweep)
 
     v = sub.add_parser("validate", help="check a scenario file")
@@ -222,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = _stop_on_sigterm()
     try:
         return args.func(args)
     except (ScenarioError, CliError, RunDirError) as exc:
@@ -232,6 +260,20 @@ def main(argv: list[str] | None = None) -> int:
             "gravfg: interrupted; finished flights are kept (run again to resume)", file=sys.stderr
         )
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _stop_on_sigterm():
+    """Treat SIGTERM like Ctrl-C, so a terminated run stops its workers (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _interrupt)
 
 
 if __name__ == "__main__":

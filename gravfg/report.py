@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import matplotlib
@@ -80,10 +81,25 @@ def _shade_sea(ax, t: np.ndarray, land: np.ndarray | None) -> None:
 
 
 def radial_error_figure(
-    results: xr.Dataset, estimators: list[str], path: Path, land: np.ndarray | None = None
+    results: xr.Dataset,
+    estimators: list[str],
+    path: Path,
+    land: np.ndarray | None = None,
+    bound: dict | None = None,
+    profile: dict | None = None,
 ) -> Path:
-    """Mean radial error over flights vs time (the paper's Figure 3), one curve per estimator."""
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    """Mean radial error over flights vs time (the paper's Figure 3), one curve per estimator.
+
+    With ``bound`` (from :func:`gravfg.bound.route_bound`) the filtering and smoothing PCRB are
+    drawn as reference lines; with ``profile`` (:func:`gravfg.bound.map_information_profile`)
+    a lower panel shows the map's horizontal gradient along and across the track.
+    """
+    if profile is not None:
+        fig, (ax, ax2) = plt.subplots(
+            2, 1, figsize=(9, 6.2), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
+        )
+    else:
+        fig, ax = plt.subplots(figsize=(9, 4.5))
     _shade_sea(ax, results["time"].values, land)
     t_h = results["time"].values / 3600.0
     for e in estimators:
@@ -96,11 +112,53 @@ def radial_error_figure(
         if err.shape[0] > 1:
             lo, hi = np.nanpercentile(err, [16, 84], axis=0)
             ax.fill_between(t_h, lo / 1e3, hi / 1e3, color=COLORS.get(e), alpha=0.15, lw=0)
-    ax.set_xlabel("time since departure (h)")
+    if bound is not None:
+        tb = bound["t"] / 3600.0
+        ax.plot(tb, bound["filter_sigma_m"] / 1e3, "k--", lw=1.0, label="PCRB, filtering (RMS)")
+        ax.plot(tb, bound["smoother_sigma_m"] / 1e3, "k:", lw=1.2, label="PCRB, smoothing (RMS)")
     ax.set_ylabel("radial position error (km)")
     ax.set_title(f"Mean radial error over {results.sizes['flight']} flights (band: 16-84 %)")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
+    if profile is not None:
+        tp = profile["t"] / 3600.0
+        ax2.plot(tp, np.abs(profile["along_E_per_km"]), lw=0.7, label="|along-track|")
+        ax2.plot(tp, np.abs(profile["cross_E_per_km"]), lw=0.7, label="|cross-track|")
+        ax2.set_ylabel("map gradient (E/km)")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="upper right")
+        _shade_sea(ax2, results["time"].values, land)
+        ax2.set_xlabel("time since departure (h)")
+    else:
+        ax.set_xlabel("time since departure (h)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
+    """Mean NEES over flights per epoch with the two-sided 95 % chi-square band (2 dof)."""
+    from .metrics import nees_band
+
+    est = [e for e in estimators if f"{e}_nees" in results]
+    if not est:
+        return None
+    n = results.sizes["flight"]
+    lo, hi = nees_band(2, n)
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    t_h = results["time"].values / 3600.0
+    for e in est:
+        ax.plot(t_h, np.nanmean(results[f"{e}_nees"].values, axis=0), lw=0.8,
+                color=COLORS.get(e), label=LABELS.get(e, e))  # fmt: skip
+    ax.axhspan(lo, hi, color="grey", alpha=0.2, label=f"95 % band, {n} flights")
+    ax.axhline(2.0, color="k", lw=0.6)
+    ax.set_yscale("log")
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("mean NEES (horizontal)")
+    ax.set_title("Consistency: NEES of the horizontal position (2 dof)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -210,11 +268,14 @@ def write_report(
     estimators: list[str],
     land: np.ndarray | None = None,
     map_figures: list[Path] | None = None,
+    bound: dict | None = None,
+    profile: dict | None = None,
 ) -> Path:
     """Write ``report.md`` and its figures into ``out``.
 
     ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures;
-    ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2).
+    ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2); ``bound`` and
+    ``profile`` add the PCRB and the map-information profile to the radial-error figure.
     """
     out = Path(out)
     figs = out / "figures"
@@ -231,8 +292,17 @@ def write_report(
         "## Radial position error",
         "",
     ]
-    p = radial_error_figure(results, estimators, figs / "radial_error.png", land)
+    p = radial_error_figure(results, estimators, figs / "radial_error.png", land, bound, profile)
     lines += [f"![mean radial error vs time]({p.relative_to(out)})", ""]
+    if bound is not None:
+        lines += [
+            f"Posterior Cramér-Rao bound (route-averaged RMS): filtering "
+            f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m.",
+            "",
+        ]
+    p = nees_figure(results, estimators, figs / "nees.png")
+    if p is not None:
+        lines += [f"![NEES]({p.relative_to(out)})", ""]
     lines += [
         "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
         "| NEES mean | wall s/flight |",
@@ -247,6 +317,17 @@ def write_report(
             f"| {'' if nees is None else f'{nees:.2f}'} | {entry['wall_s_per_flight']:.2f} |"
         )
     lines.append("")
+    if "bound_m" in summary:
+        lines += [
+            "| estimator | RMS / filtering bound | RMS / smoothing bound |",
+            "|---|---|---|",
+        ]
+        for e, entry in summary["estimators"].items():
+            lines.append(
+                f"| {LABELS.get(e, e)} | {entry['rms_over_filtering_bound']:.2f} "
+                f"| {entry['rms_over_smoothing_bound']:.2f} |"
+            )
+        lines.append("")
     if "ins" in summary["estimators"]:
         ins_final = summary["estimators"]["ins"]["radial_error_m"]["final_mean"]
         lines += [
@@ -289,3 +370,41 @@ def write_report(
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+@functools.lru_cache(maxsize=4)
+def _land_cached(route, ins_cfg) -> np.ndarray | None:
+    from .trajectory import generate
+
+    return land_along_route(generate(route, ins_cfg).lla)
+
+
+def finalize_run(
+    out: Path, results: xr.Dataset, summary: dict, scenario: Scenario, estimators: list[str]
+) -> Path:
+    """Everything after the flights: bound and multiples into ``summary``, figures, report.
+
+    Computes the land/sea track, the paper's Figure 2, the PCRB and the map-information
+    profile (when a map is in use), adds ``bound_m`` and each estimator's RMS as a multiple of
+    the bound to ``summary``, and writes ``report.md``. Returns the report's path.
+    """
+    from . import bound as bound_mod
+    from .trajectory import generate
+
+    truth = generate(scenario.route, scenario.ins)
+    land = _land_cached(scenario.route, scenario.ins)
+    map_figs, bnd, prof = [], None, None
+    if estimators != ["ins"]:
+        from .maps import GravityDatabase
+        from .maps.figures import figure2
+
+        db = GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
+        map_figs = figure2(scenario, db, Path(out) / "figures")
+        bnd = bound_mod.route_bound(scenario, truth, db)
+        prof = bound_mod.map_information_profile(truth, db)
+        summary["bound_m"] = {"filtering": bnd["filter_rms_m"], "smoothing": bnd["smoother_rms_m"]}
+        for entry in summary["estimators"].values():
+            rms = entry["radial_error_m"]["rms"]
+            entry["rms_over_filtering_bound"] = rms / bnd["filter_rms_m"]
+            entry["rms_over_smoothing_bound"] = rms / bnd["smoother_rms_m"]
+    return write_report(out, results, summary, scenario, estimators, land, map_figs, bnd, prof)
