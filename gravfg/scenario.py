@@ -195,6 +195,29 @@ class Smoother:
 
 
 @dataclass(frozen=True, kw_only=True)
+class MapError:
+    """How the field the gradiometer measures differs from the navigation map (default: not).
+
+    ``kind``: ``"none"``; ``"random_field"`` adds a Gaussian random field of model error
+    (``amplitude_E`` RMS, Gaussian correlation ``correlation_km``, drawn once per scenario seed);
+    ``"truth_database"`` lets the gradiometer measure another grid (``truth_database``, e.g. full
+    degree EGM2008 while ``[map] database`` is a degree-1000 grid). The gradiometer's constant
+    bias and scale error apply in every case.
+    """
+
+    kind: str = _f(
+        "none", kind="choice", choices=("none", "random_field", "truth_database"), doc="model"
+    )
+    amplitude_E: float = _f(1.0, kind="nonneg", doc="RMS of the model-error field, E")
+    correlation_km: float = _f(10.0, kind="pos", doc="correlation length of the field, km")
+    truth_database: str = _f("default", kind="str", doc="grid the gradiometer measures")
+    gradiometer_bias_E: float = _f(0.0, kind="range", lo=-1e4, hi=1e4, doc="constant bias, E")
+    gradiometer_scale_ppm: float = _f(
+        0.0, kind="range", lo=-1e5, hi=1e5, doc="scale-factor error, ppm"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class MonteCarlo:
     """Monte Carlo defaults."""
 
@@ -211,6 +234,7 @@ SECTIONS: dict[str, type] = {
     "ellipse_fit": EllipseFit,
     "pf": Pf,
     "smoother": Smoother,
+    "map_error": MapError,
     "montecarlo": MonteCarlo,
 }
 TOP_KEYS = {"name": str, "seed": int, "description": str}
@@ -230,6 +254,7 @@ class Scenario:
     ellipse_fit: EllipseFit
     pf: Pf
     smoother: Smoother
+    map_error: MapError
     montecarlo: MonteCarlo
     description: str = ""
     source: str = "<dict>"
