@@ -215,3 +215,17 @@ def test_run_flight_pf_outputs(paper):
     assert np.isfinite(ds["pf_radial_error_m"].values).all()
     again = runner.run_flight(s, 0, ["pf"], default_database())
     assert np.array_equal(ds["pf_radial_error_m"].values, again["pf_radial_error_m"].values)
+
+
+def test_starved_pf_shows_inconsistent(paper):
+    """Ten particles and almost no process noise collapse the cloud: its NEES leaves the
+    chi-square band (mean >> 2), while the paper's settings stay conservative (mean < 2)."""
+    from gravfg.maps import default_database
+
+    s = paper.with_overrides({"route.duration_s": 1200.0})
+    starved = s.with_overrides({"pf.particles": 10, "pf.sigma_pos_m": 0.5, "pf.sigma_vel_mps": 0.0})
+    db = default_database()
+    good = runner.run_flight(s, 1, ["pf"], db)["pf_nees"].values
+    bad = runner.run_flight(starved, 1, ["pf"], db)["pf_nees"].values
+    assert np.nanmean(good) < 2.0
+    assert np.nanmean(bad) > 20.0
