@@ -1,0 +1,149 @@
+"""IMU preintegration in ECEF: error-free samples chained through the factors give the truth."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from gravfg import earth, ins, scenario, sensors, trajectory
+from gravfg.smoother.imu_model import (
+    OMEGA_IE_E,
+    ImuChain,
+    ImuModelError,
+    ImuNoise,
+    make_params,
+    navstate_from_packed,
+)
+
+ERROR_FREE = {
+    f"ins.{k}": 0.0
+    for k in (
+        "accel_bias_ug",
+        "accel_nonorthogonality_urad",
+        "accel_scale_ppm",
+        "accel_noise_ug_rthz",
+        "gyro_bias_urad_s",
+        "gyro_nonorthogonality_urad",
+        "gyro_scale_ppm",
+        "gyro_noise_urad_s_rthz",
+    )
+}
+
+
+@pytest.fixture(scope="module")
+def flight():
+    s = scenario.load("liverpool_toulouse").with_overrides(
+        {"route.duration_s": 1000.0, **ERROR_FREE}
+    )
+    truth = trajectory.generate(s.route, s.ins)
+    data = sensors.simulate(s, truth, 0)
+    return s, truth, data
+
+
+def _horizontal_error(states, truth):
+    r = np.array([st.position() for st in states])
+    lla = earth.ecef_to_lla(r)
+    return np.hypot(*ins.horizontal_error_ne(lla, truth.lla[: len(states)]).T)
+
+
+def test_error_free_imu_samples_are_the_truth(flight):
+    _, truth, data = flight
+    assert np.array_equal(data.f_ib_b, truth.f_ib_b)
+    assert np.array_equal(data.omega_ib_b, truth.omega_ib_b)
+
+
+def test_ecef_preintegration_reproduces_truth_over_1000_s(flight):
+    s, truth, data = flight
+    chain = ImuChain(data, ImuNoise.from_config(s.ins), 1.0)
+    states = chain.predict(navstate_from_packed(data.x0))
+    err = _horizontal_error(states, truth)
+    print(f"ECEF chain: horizontal error {err[100]:.3f} m at 100 s, {err[-1]:.3f} m at 1000 s")
+    assert err.max() < 1.0
+    # the truth's velocity is matched too (ECEF, Earth-relative)
+    v_true = np.einsum("ij,j->i", earth.C_en(truth.lla[-1, 0], truth.lla[-1, 1]), truth.v_n[-1])
+    assert np.linalg.norm(states[-1].velocity() - v_true) < 0.01
+
+
+def _flat_chain(data, truth, noise, coriolis: bool, constant_gravity: bool, n: int):
+    """The shortcuts: one gravity vector (gravity incl. centrifugal) and/or no Earth rate."""
+    st = navstate_from_packed(data.x0)
+    r0 = st.position()
+    g_const = earth.gravitation_e(r0) + earth.OMEGA_E**2 * np.array([r0[0], r0[1], 0.0])
+    out = [st]
+    for k in range(n - 1):
+        if constant_gravity:
+            g = g_const
+        else:
+            mid = st.position() + 0.5 * st.velocity()
+            g = earth.gravitation_e(mid) + earth.OMEGA_E**2 * np.array([mid[0], mid[1], 0.0])
+        p = make_params(g, noise)
+        if not coriolis:
+            p.setOmegaCoriolis(np.zeros(3))
+        pim = gtsam.PreintegratedImuMeasurements(p)
+        for i in range(k * 100, (k + 1) * 100):
+            pim.integrateMeasurement(data.f_ib_b[i], data.omega_ib_b[i], data.dt)
+        st = pim.predict(st, gtsam.imuBias.ConstantBias())
+        out.append(st)
+    return out
+
+
+def test_flat_frame_shortcuts_visibly_fail(flight):
+    s, truth, data = flight
+    noise = ImuNoise.from_config(s.ins)
+    n = 601
+    const_g = _horizontal_error(_flat_chain(data, truth, noise, True, True, n), truth)
+    no_rate = _horizontal_error(_flat_chain(data, truth, noise, False, False, n), truth)
+    print(
+        f"after 600 s: constant gravity vector {const_g[-1]:.0f} m, "
+        f"no Earth rate {no_rate[-1]:.0f} m horizontal error"
+    )
+    assert const_g[-1] > 1000.0
+    assert no_rate[-1] > 1000.0
+
+
+def test_coriolis_is_the_earth_rate_about_ecef_z():
+    p = make_params(np.zeros(3), ImuNoise(1e-4, 1e-6, 1e-4, 1e-7))
+    np.testing.assert_array_equal(p.getOmegaCoriolis(), OMEGA_IE_E)
+    assert OMEGA_IE_E[2] == pytest.approx(7.292115e-5)
+
+
+def test_gtsam_adds_the_centrifugal_term():
+    """A body at rest on the rotating Earth measures f = -(gravitation + centrifugal)."""
+    r = earth.lla_to_ecef(np.array([np.radians(48.0), np.radians(2.0), 3000.0]))
+    grav = earth.gravitation_e(r)
+    centrifugal = earth.OMEGA_E**2 * np.array([r[0], r[1], 0.0])
+    p = make_params(grav, ImuNoise(1e-4, 1e-6, 1e-4, 1e-7))
+    pim = gtsam.PreintegratedImuMeasurements(p)
+    # body axes = ECEF axes, rotating with the Earth
+    for _ in range(100):
+        pim.integrateMeasurement(-(grav + centrifugal), OMEGA_IE_E, 0.01)
+    st = pim.predict(gtsam.NavState(gtsam.Rot3(), r, np.zeros(3)), gtsam.imuBias.ConstantBias())
+    assert np.linalg.norm(st.position() - r) < 1e-4  # 1.6 cm if centrifugal were missing
+    assert np.linalg.norm(st.velocity()) < 1e-4
+
+
+def test_reanchoring_changes_built_factors_gravity(flight):
+    s, _, data = flight
+    chain = ImuChain(data, ImuNoise.from_config(s.ins), 1.0, n_keyframes=3)
+    f = chain.factor(0)
+    r = np.array([navstate_from_packed(data.x0).position()] * 3)
+    chain.anchor(r)
+    g1 = np.array(
+        f.preintegratedMeasurements()
+        .predict(gtsam.NavState(), gtsam.imuBias.ConstantBias())
+        .velocity()
+    )
+    chain.anchor(r * 1.01)
+    g2 = np.array(
+        f.preintegratedMeasurements()
+        .predict(gtsam.NavState(), gtsam.imuBias.ConstantBias())
+        .velocity()
+    )
+    assert np.linalg.norm(g1 - g2) > 0.1
+
+
+def test_bad_keyframe_interval_raises(flight):
+    s, _, data = flight
+    with pytest.raises(ImuModelError, match="keyframe_interval_s"):
+        ImuChain(data, ImuNoise.from_config(s.ins), 0.015)

@@ -1,0 +1,121 @@
+"""Smoother pieces: chain marginals, PF priors' rng handling, failure fallback, batch vs online."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import N
+
+from gravfg import earth, scenario, sensors, trajectory
+from gravfg.ins import horizontal_error_ne
+from gravfg.maps import default_database
+from gravfg.smoother import Problem, SmootherError, pf_priors, run_batch, solve_batch
+from gravfg.smoother import solve as solve_mod
+from gravfg.smoother.graph import nav_arrays
+from gravfg.smoother.priors import split_rng
+
+
+@pytest.fixture(scope="module")
+def short():
+    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": 120.0})
+    db = default_database()
+    truth = trajectory.generate(s.route, s.ins)
+    data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)
+    rng = sensors.flight_streams(s.seed, 0)["smoother"]
+    pri = pf_priors(s, data, db, rng)
+    return s, db, truth, data, pri
+
+
+def test_rng_is_copied_not_advanced():
+    rng = np.random.default_rng(5)
+    before = rng.bit_generator.state
+    a, _ = split_rng(rng)
+    assert rng.bit_generator.state == before
+    a2, _ = split_rng(rng)
+    assert a.random() == a2.random()
+
+
+def test_priors_every_k_seconds(short):
+    s, _, _, data, pri = short
+    K = s.smoother.prior_interval_s
+    assert pri.prior_index == [int(k) for k in np.arange(K, 121, K)]
+    assert pri.x_key.shape == (121, 15)
+    assert np.isfinite(pri.x_key).all()
+    assert all(m.k <= s.smoother.mixture_components for m in pri.mixtures)
+
+
+def test_chain_marginals_match_isam2(short):
+    s, db, _, data, pri = short
+    prob = Problem(s, data, db, pri, n_keyframes=40)
+    res = solve_batch(prob, prob.initial_values(pri.x_key))
+    assert res.converged
+    # reference: the same final linear system through ISAM2 (QR) and its marginals
+    lin = prob.batch_linear_graph(res.values, (res.r, res.R, res.v))
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(lin.size()):
+        graph.add(gtsam.LinearContainerFactor(lin.at(i), res.values))
+    isam = gtsam.ISAM2(solve_mod.isam2_params())
+    isam.update(graph, res.values)
+    cov = solve_mod.chain_marginals(solve_mod._eliminate(lin, prob.n, "test"), prob.n)
+    for k in (0, 10, 39):
+        ref = isam.marginalCovariance(N(k))
+        np.testing.assert_allclose(cov[k][3:, 3:], ref[3:6, 3:6], rtol=1e-3, atol=1e-9)
+
+
+def test_imu_gravity_coupling_matches_numerical_derivative(short):
+    s, db, _, data, pri = short
+    prob = Problem(s, data, db, pri, n_keyframes=3)
+    vals = prob.nav_values(prob.initial_values(pri.x_key))
+    r, R, v = nav_arrays(vals, prob.n)
+    prob.chain.anchor(r)
+    g = prob.batch_graph()
+    f = g.at(1)  # IMU factor of interval 0
+    C_i, _ = prob.imu_gravity_coupling(r, R)
+    W = prob.imu_sqrt_info[0]
+    # numerical: move N(0)'s position by d (body frame) and re-anchor gravity only
+    num = np.zeros((9, 3))
+    e0 = f.unwhitenedError(vals)
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = 50.0
+        r2 = r.copy()
+        r2[0] += R[0] @ d
+        prob.chain.anchor(r2)
+        num[:, j] = (f.unwhitenedError(vals) - e0) / 50.0
+    prob.chain.anchor(r)
+    np.testing.assert_allclose(W @ num, C_i[0], rtol=2e-3, atol=1e-3 * np.abs(C_i[0]).max())
+
+
+def test_batch_improves_on_its_initial_pf_solution_and_is_finite(short):
+    s, db, truth, data, pri = short
+    prob = Problem(s, data, db, pri)
+    res = solve_batch(prob, prob.initial_values(pri.x_key))
+    assert res.converged and res.cost[-1] < res.cost[0]
+    err = horizontal_error_ne(earth.ecef_to_lla(res.r), truth.lla)
+    assert np.isfinite(res.cov_ne).all()
+    assert np.all(np.linalg.eigvalsh(res.cov_ne[1:]) > 0)
+    assert np.sqrt(np.mean(np.sum(err**2, -1))) < 50.0
+
+
+def test_solver_failure_falls_back_to_pf(short, monkeypatch):
+    s, db, _, data, pri = short
+
+    def boom(*a, **k):
+        raise SmootherError("batch Gauss-Newton iteration 1: elimination failed: test")
+
+    monkeypatch.setattr("gravfg.smoother.solve_batch", boom)
+    with pytest.warns(UserWarning, match="falling back to the PF"):
+        est = run_batch(s, data, db, sensors.flight_streams(s.seed, 0)["smoother"])
+    assert np.all(est.extra["fallback"] == 1)
+    np.testing.assert_array_equal(est.lla, pri.estimate.lla)
+
+
+def test_bad_inputs_raise_clear_errors(short):
+    s, db, _, data, _ = short
+    with pytest.raises(ValueError, match="database"):
+        run_batch(s, data, None, np.random.default_rng(0))
+    with pytest.raises(TypeError, match="rng"):
+        split_rng(1)
+    with pytest.raises(ValueError, match="prior_interval_s"):
+        pf_priors(s, data, db, np.random.default_rng(0), prior_interval_s=1.5)
