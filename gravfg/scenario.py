@@ -192,6 +192,15 @@ class Smoother:
     prior_interval_s: float = _f(60.0, kind="pos", doc="K: PF mixture prior every K s")
     mixture_components: int = _f(3, kind="int_pos", doc="Gaussian components per PF prior")
     lag_s: float = _f(60.0, kind="pos", doc="fixed-lag window of the online smoother, s")
+    prior_inflation: float = _f(
+        10.0, kind="pos", doc="covariance factor on the PF mixture priors (double counting)"
+    )
+    shot_noise: str = _f(
+        "signal",
+        kind="choice",
+        choices=("signal", "isotropic"),
+        doc="shot noise of the smoother's factors: the signal model's, or the PF's sigma_S",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

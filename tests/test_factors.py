@@ -677,3 +677,30 @@ def test_two_mode_graph_gradiometer_shots_select_the_true_mode(init_mode):
     assert np.argmin(d) == 1
     # shots (77 m) and the mode's prior (250 m) both centred on the truth: ~75 m combined
     assert d[1] < 250.0
+
+
+def test_shot_sigma_matches_monte_carlo_of_the_simulator():
+    """The per-shot sigma of the signed distance predicted by shot_sigma equals the spread of
+    signed distances of simulated shots (atom-number noise multiplying each signal, phase
+    noise on interferometer 1) at fixed laser phases, within 5 % (4000 draws each)."""
+    from gravfg.factors import ShotModel, shot_sigma
+    from gravfg.gradiometer import ellipse_distance
+
+    rng = np.random.default_rng(11)
+    dphi, n_atoms, sphi = 0.576, 1e6, 0.0007
+    model = ShotModel(
+        k_phase=1.875e5,
+        sigma_s=math.sqrt(1 / n_atoms + sphi**2),
+        atom_number=n_atoms,
+        phase_noise=sphi,
+    )
+    for u in (0.05, 0.7, 1.6, 2.9, 4.0, 5.5):
+        e0 = rng.standard_normal(4000) / math.sqrt(n_atoms)
+        e1 = rng.standard_normal(4000) / math.sqrt(n_atoms)
+        dp = sphi * rng.standard_normal(4000)
+        s0 = (1 + e0) * math.sin(u)
+        s1 = (1 + e1) * np.sin(u - dphi + dp)
+        d = ellipse_distance(s0, s1, dphi).signed
+        pred = shot_sigma(np.array([math.sin(u)]), np.array([math.sin(u - dphi)]), dphi, model)
+        assert d.std() == pytest.approx(float(pred[0]), rel=0.05)
+        assert pred[0] <= model.sigma_s

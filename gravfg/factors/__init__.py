@@ -37,12 +37,13 @@ from .geodesy import (
     ne_basis,
     position_to_pose_jacobian,
 )
-from .gradiometer import ShotModel, gradiometer_factor, gradiometer_residuals
+from .gradiometer import ShotModel, gradiometer_factor, gradiometer_residuals, shot_sigma
 from .mixture import GaussianMixture2D, max_mixture_factor, max_mixture_residuals
 
 __all__ = [
     "GaussianMixture2D",
     "ShotModel",
+    "shot_sigma",
     "altimeter_factor",
     "altimeter_residuals",
     "geodetic",

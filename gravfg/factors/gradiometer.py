@@ -59,12 +59,18 @@ class ShotModel:
         Standard deviation of the normalised signals (and of the signed distance).
     bias0, bias1 : float
         Signal biases: the centre of the ellipse, normalised units.
+    atom_number : float
+        Mean atom number N (for :func:`shot_sigma`).
+    phase_noise : float
+        Phase noise sigma_phi of interferometer 1, rad (for :func:`shot_sigma`).
     """
 
     k_phase: float
     sigma_s: float
     bias0: float = 0.0
     bias1: float = 0.0
+    atom_number: float = 1.0e6
+    phase_noise: float = 0.0
 
     def __post_init__(self):
         k = _check_finite("ShotModel.k_phase", self.k_phase)
@@ -95,7 +101,49 @@ class ShotModel:
             sigma_s=_gr.sigma_s(gradiometer_cfg),
             bias0=gradiometer_cfg.bias_s0,
             bias1=gradiometer_cfg.bias_s1,
+            atom_number=gradiometer_cfg.atom_number,
+            phase_noise=gradiometer_cfg.phase_noise_rad,
         )
+
+
+def shot_sigma(s0, s1, dphi, model: ShotModel, floor: float = 0.05) -> np.ndarray:
+    """Standard deviation of a shot's signed distance under the simulator's own noise.
+
+    In the paper's signal model (eqs. 1-2) the atom-number noise multiplies each signal, so its
+    standard deviation is ``|sin| / sqrt(N)``, and phase noise adds ``sigma_phi |cos|`` on
+    interferometer 1. Projected on the ellipse's normal at the nearest point ``u*``
+    (normal ``∝ (cos(u* - dphi), -cos u*)``)::
+
+        var = (c1^2 s0^2 / N + c0^2 (s1^2 / N + sigma_phi^2 c1^2)) / (c0^2 + c1^2)
+
+    with ``c0 = cos u*``, ``c1 = cos(u* - dphi)``, ``s0 = sin u*``, ``s1 = sin(u* - dphi)``.
+    It ranges from 0.28 to 1 times ``1/sqrt(N)`` at dphi = 0.576 rad; the isotropic
+    ``sigma_S = sqrt(1/N + sigma_phi^2)`` of the paper's filter is its upper envelope. ``u*``
+    hardly moves with dphi, so a nominal dphi (a few E off) gives the same sigma.
+
+    Parameters
+    ----------
+    s0, s1 : array_like, shape (m,)
+        Measured normalised signals.
+    dphi : array_like
+        Nominal phase difference(s), rad (broadcast).
+    model : ShotModel
+    floor : float
+        Lower bound as a fraction of ``model.sigma_s`` (guards against a zero variance).
+
+    Returns
+    -------
+    ndarray, shape (m,)
+    """
+    model = _check_model(model)
+    ed = _gr.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
+    u = np.asarray(ed.phi, dtype=np.float64)
+    d = np.broadcast_to(np.asarray(dphi, dtype=np.float64), u.shape)
+    c0, c1 = np.cos(u), np.cos(u - d)
+    a0, a1 = np.sin(u), np.sin(u - d)
+    n = model.atom_number
+    var = (c1**2 * a0**2 / n + c0**2 * (a1**2 / n + model.phase_noise**2 * c1**2)) / (c0**2 + c1**2)
+    return np.sqrt(np.maximum(var, (floor * model.sigma_s) ** 2))
 
 
 def _check_model(model) -> ShotModel:

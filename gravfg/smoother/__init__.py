@@ -97,7 +97,7 @@ def run_batch(
     database,
     rng: np.random.Generator,
     *,
-    inflation: float = PRIOR_INFLATION,
+    inflation: float | None = None,
 ) -> Estimate:
     """Offline batch smoother over the whole flight, initialised from the PF.
 
@@ -109,8 +109,9 @@ def run_batch(
     database : GravityDatabase
     rng : numpy.random.Generator
         Copied (not advanced) for the internal PF and the mixture fits.
-    inflation : float
-        Covariance inflation of the PF mixture priors (:mod:`gravfg.smoother.priors`).
+    inflation : float, optional
+        Covariance inflation of the PF mixture priors (:mod:`gravfg.smoother.priors`); default
+        ``scenario.smoother.prior_inflation``.
 
     Returns
     -------
@@ -119,6 +120,8 @@ def run_batch(
         ``fallback`` (1 where the PF solution was substituted).
     """
     _check_inputs(scenario, data, database)
+    if inflation is None:
+        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
     pf = pf_priors(scenario, data, database, rng, inflation=inflation)
     try:
         prob = Problem(scenario, data, database, pf)
@@ -148,7 +151,7 @@ def run_isam2(
     database,
     rng: np.random.Generator,
     *,
-    inflation: float = PRIOR_INFLATION,
+    inflation: float | None = None,
 ) -> Estimate:
     """Online fixed-lag iSAM2 smoother (filtered and lag-smoothed trajectories).
 
@@ -166,6 +169,8 @@ def run_isam2(
         keyframe) and ``fallback`` (1 where an update failed and its measurements were dropped).
     """
     _check_inputs(scenario, data, database)
+    if inflation is None:
+        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
     pf = pf_priors(scenario, data, database, rng, inflation=inflation)
     try:
         prob = Problem(scenario, data, database, pf)

@@ -33,6 +33,7 @@ from ..factors import (
     gradiometer_residuals,
     max_mixture_residuals,
     position_to_pose_jacobian,
+    shot_sigma,
 )
 from ..scenario import Scenario
 from ..sensors import SensorData
@@ -128,6 +129,7 @@ class Problem:
         n = self.chain.n
         self.n = n
         self.model = ShotModel.from_config(scenario.gradiometer)
+        self.shot_noise = getattr(scenario.smoother, "shot_noise", "isotropic")
         self.alt_sigma = max(scenario.altimeter.noise_m, 1e-3)
         shots = data.shots
         valid = ~np.asarray(shots.failed, bool)
@@ -135,6 +137,14 @@ class Problem:
         sel = np.flatnonzero(valid)[: self.shots.t.size]
         self.s0 = np.asarray(shots.s0, float)[sel]
         self.s1 = np.asarray(shots.s1, float)[sel]
+        # Per-shot noise of the signed distance: the signal model's (smaller than the PF's
+        # isotropic sigma_S where a signal is near zero), at the nominal normal-field dphi.
+        if self.shot_noise == "signal" and self.s0.size:
+            lat0, h0 = float(data.x0[0]), float(data.x0[2])
+            dphi0 = self.model.k_phase * float(earth.normal_gradient(lat0, h0))
+            self.shot_sig = shot_sigma(self.s0, self.s1, dphi0, self.model)
+        else:
+            self.shot_sig = np.full(self.s0.size, self.model.sigma_s)
         self.alt = _tie(data.t_alt, data, self.kf, n)
         self.alt_h = np.asarray(data.alt_h, float)[: self.alt.t.size]
         self.priors = priors
@@ -287,7 +297,8 @@ class Problem:
                 res, jac = res / self.alt_sigma, jac / self.alt_sigma
             else:
                 res, jac = gradiometer_residuals(p, self.s0, self.s1, self.model, self.database)
-                res, jac = res / self.model.sigma_s, jac / self.model.sigma_s
+                sig = self.shot_sig[: res.size]
+                res, jac = res / sig, jac / sig[:, None]
             if not np.all(np.isfinite(res)):
                 bad = int(np.flatnonzero(~np.isfinite(res))[0])
                 raise SmootherError(

@@ -347,6 +347,7 @@ def solve_online(
                 gradiometer_factor(
                     X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model,
                     problem.database,
+                    noise_model=gtsam.noiseModel.Isotropic.Sigma(1, float(problem.shot_sig[j])),
                 )
             )  # fmt: skip
         if k in prior_at:
