@@ -242,8 +242,12 @@ class Cloud:
     x_ins: np.ndarray
 
 
-def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Generator) -> Estimate:
+def run_pf(
+    scenario: Scenario, data: SensorData, database, rng: np.random.Generator, progress=None
+) -> Estimate:
     """Run the paper's PF-corrected INS over one flight.
+
+    ``progress(t_s)``, if given, is called with the simulated time reached (every 60 shots).
 
     Returns
     -------
@@ -251,7 +255,7 @@ def run_pf(scenario: Scenario, data: SensorData, database, rng: np.random.Genera
         1 Hz corrected INS positions, the particle cloud's position covariance, the database
         gradient at the estimate, and diagnostics ``n_eff`` and ``resampled``.
     """
-    return run_pf_with_clouds(scenario, data, database, rng)[0]
+    return run_pf_with_clouds(scenario, data, database, rng, progress=progress)[0]
 
 
 def run_pf_with_clouds(
@@ -260,6 +264,7 @@ def run_pf_with_clouds(
     database,
     rng: np.random.Generator,
     every_s: float | None = None,
+    progress=None,
 ) -> tuple[Estimate, list[Cloud]]:
     """Run the PF and also return its cloud every ``every_s`` seconds of flight.
 
@@ -269,6 +274,8 @@ def run_pf_with_clouds(
         As for :func:`run_pf`; the same ``rng`` gives exactly the same filter.
     every_s : float, optional
         Cloud spacing, s (default: no clouds).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
 
     Returns
     -------
@@ -310,6 +317,8 @@ def run_pf_with_clouds(
     block = 256  # shots per block of pre-drawn process noise
     k0 = 0
     for j in range(m):
+        if progress is not None and j % 60 == 0:
+            progress(float(t_shot[j]))
         if j % block == 0:
             noise = rng.standard_normal((min(block, m - j), cfg.particles, N_STATE))
         k1 = k_shot[j]

@@ -2,11 +2,15 @@
 
 :func:`run_flight` simulates one flight's sensors, runs the requested estimators on them (each
 sees only :class:`~gravfg.sensors.SensorData` and the database) and compares each estimate with
-the truth into one ``xarray.Dataset`` on the 1 Hz epoch axis.
+the truth into one ``xarray.Dataset`` on the 1 Hz epoch axis. It is :func:`simulate_flight`
+followed by :func:`evaluate_flight` (= :func:`run_estimators` + :func:`compare`); ``gravfg
+simulate`` / ``gravfg smooth`` (:mod:`gravfg.logs`) run the same steps with a flight log in
+between, which is why they reproduce ``gravfg run`` exactly.
 """
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -97,62 +101,136 @@ def available_estimators() -> list[str]:
 NEEDS_GRADIOMETER = {"ellipse_fit", "pf", "isam2", "batch"}
 
 
-def run_flight(
+def simulate_flight(
     scenario: Scenario,
     flight_index: int,
-    estimators: list[str],
     database=None,
-) -> xr.Dataset:
-    """Simulate one flight and evaluate the estimators on it.
+    *,
+    gradiometer: bool = True,
+) -> tuple[trajectory.Truth, SensorData]:
+    """Simulate one flight: its truth and its sensor data (the producer of a flight log).
 
     Parameters
     ----------
     scenario : Scenario
     flight_index : int
         Monte Carlo index (selects the random streams).
-    estimators : list of str
-        Names from :data:`gravfg.scenario.ESTIMATORS`.
     database : GravityDatabase, optional
-        Required by every estimator but ``ins``.
+        The field the gradiometer measures; required when ``gradiometer`` is true.
+    gradiometer : bool
+        Simulate gradiometer shots.
 
     Returns
     -------
-    xarray.Dataset
-        Dimension ``time`` (1 Hz epochs, s). Per estimator ``e``: ``{e}_north_error_m``,
-        ``{e}_east_error_m``, ``{e}_radial_error_m``, optionally ``{e}_nees`` and
-        ``{e}_dgz_error_E``; attribute ``{e}_wall_s``. Also ``truth_dgz_E`` when a
-        database is given.
+    truth : Truth
+    data : SensorData
     """
+    truth = trajectory.generate(scenario.route, scenario.ins)
+    data = simulate(scenario, truth, flight_index, database=database, gradiometer=gradiometer)
+    return truth, data
+
+
+def check_estimators(estimators: list[str], database=None) -> None:
+    """Raise ``ValueError`` if an estimator is unavailable or needs a missing database."""
     reg = _registry()
     unknown = [e for e in estimators if e not in reg]
     if unknown:
         raise ValueError(f"estimators {unknown} are not available; expected some of {list(reg)}")
-    need_grad = bool(NEEDS_GRADIOMETER & set(estimators))
-    if need_grad and database is None:
-        raise ValueError(
-            f"estimators {sorted(NEEDS_GRADIOMETER & set(estimators))} need a database"
-        )
-    truth = trajectory.generate(scenario.route, scenario.ins)
-    data = simulate(scenario, truth, flight_index, database=database, gradiometer=need_grad)
-    rngs = flight_streams(scenario.seed, flight_index)
-    t = truth.t
+    need = sorted(NEEDS_GRADIOMETER & set(estimators))
+    if need and database is None:
+        raise ValueError(f"estimators {need} need a database")
+
+
+def run_estimators(
+    scenario: Scenario,
+    data: SensorData,
+    estimators: list[str],
+    database=None,
+    *,
+    seed: int | None = None,
+    flight_index: int = 0,
+    progress: Callable[[str, float], None] | None = None,
+) -> dict[str, tuple[Estimate, float]]:
+    """Run estimators on one flight's sensor data (they see nothing else).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Estimator settings (and the sensor constants the estimators model).
+    data : SensorData
+    estimators : list of str
+        Run in this order.
+    database : GravityDatabase, optional
+    seed, flight_index : int
+        Select the estimators' random streams, :func:`gravfg.sensors.flight_streams`
+        (``seed`` defaults to ``scenario.seed``).
+    progress : callable, optional
+        ``progress(name, t_s)``: each estimator's start (``t_s = 0``) and, for estimators
+        that accept a ``progress`` argument, the simulated time reached inside their loops.
+
+    Returns
+    -------
+    dict
+        ``name -> (Estimate, wall-clock seconds)``, in the order run.
+    """
+    check_estimators(estimators, database)
+    reg = _registry()
+    rngs = flight_streams(scenario.seed if seed is None else seed, flight_index)
+    out: dict[str, tuple[Estimate, float]] = {}
+    for name in estimators:
+        kw = {}
+        if progress is not None:
+            progress(name, 0.0)
+            if _accepts_progress(reg[name]):
+                kw["progress"] = lambda t_s, name=name: progress(name, float(t_s))
+        t0 = time.perf_counter()
+        est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]), **kw)
+        out[name] = (est, time.perf_counter() - t0)
+    return out
+
+
+def compare(
+    t: np.ndarray,
+    lla_true: np.ndarray,
+    estimates: dict[str, tuple[Estimate, float]],
+    database=None,
+    flight_index: int = 0,
+) -> xr.Dataset:
+    """Compare estimates with the truth on the truth's 1 Hz epochs.
+
+    Parameters
+    ----------
+    t : ndarray, shape (m,)
+        Truth epochs, s.
+    lla_true : ndarray, shape (m, 3)
+        True position at ``t`` (rad, rad, m).
+    estimates : dict
+        From :func:`run_estimators`.
+    database : GravityDatabase, optional
+        Gives the true gradient (for gradient errors).
+    flight_index : int
+        Stored as the ``flight`` attribute.
+
+    Returns
+    -------
+    xarray.Dataset
+        As :func:`run_flight`.
+    """
     ds = xr.Dataset(coords={"time": ("time", t, {"units": "s"})})
     ds.attrs["flight"] = flight_index
     if database is not None:
-        tv = database.evaluate(truth.lla[:, 0], truth.lla[:, 1], truth.lla[:, 2])
+        tv = database.evaluate(lla_true[:, 0], lla_true[:, 1], lla_true[:, 2])
         true_dgz = tv.dgz_dz
         ds["truth_dgz_E"] = ("time", true_dgz / 1e-9, {"units": "E"})
         ds["truth_layer"] = ("time", tv.layer.astype(np.int16))
         ds.attrs["layer_names"] = ",".join(database.layer_names)
 
-    for name in estimators:
-        t0 = time.perf_counter()
-        est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]))
-        ds.attrs[f"{name}_wall_s"] = time.perf_counter() - t0
+    for name, (est, wall) in estimates.items():
+        ds.attrs[f"{name}_wall_s"] = wall
         idx = np.searchsorted(t, est.t)
         if est.lla is not None:
             err_ne = np.full((t.size, 2), np.nan)
-            err_ne[idx] = ins.horizontal_error_ne(est.lla, truth.lla[idx])
+            err_ne[idx] = ins.horizontal_error_ne(est.lla, lla_true[idx])
             ds[f"{name}_north_error_m"] = ("time", err_ne[:, 0], {"units": "m"})
             ds[f"{name}_east_error_m"] = ("time", err_ne[:, 1], {"units": "m"})
             ds[f"{name}_radial_error_m"] = (
@@ -176,4 +254,92 @@ def run_flight(
             v = np.full(t.size, np.nan)
             v[idx] = val
             ds[f"{name}_{key}"] = ("time", v)
+    return ds
+
+
+def _accepts_progress(fn: Callable) -> bool:
+    try:
+        return "progress" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def evaluate_flight(
+    scenario: Scenario,
+    data: SensorData,
+    truth,
+    estimators: list[str],
+    database=None,
+    *,
+    seed: int | None = None,
+    flight_index: int = 0,
+) -> xr.Dataset:
+    """Run the estimators on sensor data and compare them with a truth.
+
+    Parameters
+    ----------
+    scenario, data, estimators, database, seed, flight_index
+        As for :func:`run_estimators`.
+    truth : object
+        Anything with ``t`` (m,) epochs, s, and ``lla`` (m, 3) (e.g. :class:`Truth`).
+
+    Returns
+    -------
+    xarray.Dataset
+        As :func:`run_flight`.
+    """
+    est = run_estimators(scenario, data, estimators, database, seed=seed, flight_index=flight_index)
+    return compare(np.asarray(truth.t), np.asarray(truth.lla), est, database, flight_index)
+
+
+def run_flight(
+    scenario: Scenario,
+    flight_index: int,
+    estimators: list[str],
+    database=None,
+    *,
+    progress: Callable[[str, float], None] | None = None,
+) -> xr.Dataset:
+    """Simulate one flight and evaluate the estimators on it.
+
+    Equivalent to :func:`simulate_flight` then :func:`evaluate_flight`; ``gravfg simulate``
+    then ``gravfg smooth`` go through the same two steps with a log file in between.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    flight_index : int
+        Monte Carlo index (selects the random streams).
+    estimators : list of str
+        Names from :data:`gravfg.scenario.ESTIMATORS`.
+    database : GravityDatabase, optional
+        Required by every estimator but ``ins``.
+    progress : callable, optional
+        ``progress(stage, t_s)``: called with the simulated time ``t_s`` (s) reached in each
+        stage (``"sensors"``, then each estimator; ``0`` when it starts) and ``("done",
+        duration)`` at the end. Estimators that accept a ``progress`` argument report
+        from inside their loops too.
+
+    Returns
+    -------
+    xarray.Dataset
+        Dimension ``time`` (1 Hz epochs, s). Per estimator ``e``: ``{e}_north_error_m``,
+        ``{e}_east_error_m``, ``{e}_radial_error_m``, optionally ``{e}_nees`` and
+        ``{e}_dgz_error_E``; attribute ``{e}_wall_s``. Also ``truth_dgz_E`` when a
+        database is given.
+    """
+    check_estimators(estimators, database)
+    need_grad = bool(NEEDS_GRADIOMETER & set(estimators))
+    if progress is not None:
+        progress("sensors", 0.0)
+    truth, data = simulate_flight(scenario, flight_index, database, gradiometer=need_grad)
+    if progress is None:
+        return evaluate_flight(
+            scenario, data, truth, estimators, database, flight_index=flight_index
+        )
+    est = run_estimators(
+        scenario, data, estimators, database, flight_index=flight_index, progress=progress
+    )
+    ds = compare(np.asarray(truth.t), np.asarray(truth.lla), est, database, flight_index)
+    progress("done", float(truth.t[-1]))
     return ds

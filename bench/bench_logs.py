@@ -1,0 +1,136 @@
+"""Flight logs on the paper's 3-hour flight (issue 8).
+
+Targets: reading and validating a 3-hour log (~1.14 M IMU samples) <= 3 s; ``smooth`` on it
+within 10 % of ``run``'s time for the same estimators (ratio <= 1.1). ``run`` here is
+:func:`gravfg.runner.run_flight` (truth, sensors, estimators, evaluation) with the truth cache
+cleared; ``smooth`` is reading the log plus :func:`gravfg.logs.smooth.smooth` (coverage
+check, estimators, evaluation). Neither writes a report.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gravfg import runner, scenario, trajectory
+from gravfg.logs import flight_groups, read_log, write_log
+from gravfg.logs.csv import write_csv_log
+from gravfg.logs.smooth import smooth
+from gravfg.maps import default_database
+
+ESTIMATORS = ["ins", "ellipse_fit", "pf"]
+
+
+def _median(f, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def run(quick: bool = False) -> list[dict]:
+    s = scenario.load("liverpool_toulouse")
+    db = default_database()
+    reps = 1 if quick else 3
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        truth, data = runner.simulate_flight(s, 0, db)
+        groups = flight_groups(s, data, flight_index=0, truth=truth)
+        path = Path(tmp) / "flight.nc"
+        t_write = _median(lambda: write_log(path, groups), 1)
+        read_log(path)  # warm the imports and the page cache
+        t_read = _median(lambda: read_log(path), 3 if quick else 5)
+        n = data.f_ib_b.shape[0]
+        rows.append(
+            dict(
+                name=f"log write, netCDF, 3 h ({n / 1e6:.2f} M IMU samples)",
+                median=t_write,
+                unit="s",
+                target=None,
+                passed=None,
+            )  # fmt: skip
+        )
+        rows.append(
+            dict(
+                name="log read + validate, netCDF, 3 h",
+                median=t_read,
+                unit="s",
+                target=3.0,
+                passed=t_read <= 3.0,
+            )  # fmt: skip
+        )
+        if not quick:
+            header = Path(tmp) / "lab.toml"
+            t_csv_w = _median(lambda: write_csv_log(header, groups), 1)
+            t_csv = _median(lambda: read_log(header), 1)
+            rows.append(
+                dict(
+                    name="log write, CSV variant, 3 h",
+                    median=t_csv_w,
+                    unit="s",
+                    target=None,
+                    passed=None,
+                )  # fmt: skip
+            )
+            rows.append(
+                dict(
+                    name="log read + validate, CSV variant, 3 h",
+                    median=t_csv,
+                    unit="s",
+                    target=None,
+                    passed=None,
+                )  # fmt: skip
+            )
+
+        def do_run():
+            trajectory.generate.cache_clear()
+            runner.run_flight(s, 0, ESTIMATORS, db)
+
+        def do_smooth():
+            smooth(read_log(path), ESTIMATORS, db)
+
+        do_smooth()  # compile
+        t_run = _median(do_run, reps)
+        t_smooth = _median(do_smooth, reps)
+    ratio = t_smooth / t_run
+    rows.append(
+        dict(
+            name=f"run, 3 h, {'+'.join(ESTIMATORS)}",
+            median=t_run,
+            unit="s",
+            target=None,
+            passed=None,
+        )  # fmt: skip
+    )
+    rows.append(
+        dict(
+            name=f"smooth, 3 h, {'+'.join(ESTIMATORS)}",
+            median=t_smooth,
+            unit="s",
+            target=None,
+            passed=None,
+        )  # fmt: skip
+    )
+    rows.append(
+        dict(
+            name="smooth / run wall time, 3 h",
+            median=ratio,
+            unit="x",
+            target=1.1,
+            passed=ratio <= 1.1,
+        )  # fmt: skip
+    )
+    return rows
+
+
+if __name__ == "__main__":
+    import sys
+
+    from bench.__main__ import print_table
+
+    print_table(run(quick="--quick" in sys.argv))
