@@ -116,7 +116,9 @@ def simulate_flight(
     flight_index : int
         Monte Carlo index (selects the random streams).
     database : GravityDatabase, optional
-        The field the gradiometer measures; required when ``gradiometer`` is true.
+        The navigation map; required when ``gradiometer`` is true. The gradiometer measures
+        :func:`gravfg.maperror.truth_field` of it: the map itself unless ``[map_error]`` says
+        otherwise.
     gradiometer : bool
         Simulate gradiometer shots.
 
@@ -126,7 +128,12 @@ def simulate_flight(
     data : SensorData
     """
     truth = trajectory.generate(scenario.route, scenario.ins)
-    data = simulate(scenario, truth, flight_index, database=database, gradiometer=gradiometer)
+    field = database
+    if gradiometer and database is not None:
+        from .maperror import truth_field
+
+        field = truth_field(scenario, database, truth)
+    data = simulate(scenario, truth, flight_index, database=field, gradiometer=gradiometer)
     return truth, data
 
 

@@ -58,3 +58,19 @@ def test_random_field_along_route(paper, paper_truth):
     d2 = tf2.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz - a
     assert np.array_equal(d1, d2)
     assert 1.0e-9 < d1.std() < 3.0e-9
+
+
+def test_map_error_reaches_the_gradiometer_only(paper):
+    """With a gradiometer bias the simulated shots change (the measured field moved) while the
+    truth, the IMU and the map the estimators use do not."""
+    from gravfg import runner
+    from gravfg.maps import default_database
+
+    db = default_database()
+    s = paper.with_overrides({"route.duration_s": 60.0})
+    biased = s.with_overrides({"map_error.gradiometer_bias_E": 50.0})
+    _, a = runner.simulate_flight(s, 0, db)
+    _, b = runner.simulate_flight(biased, 0, db)
+    assert np.array_equal(a.f_ib_b, b.f_ib_b)
+    k = 1.8750946e5  # rad per s^-2
+    assert np.allclose(b.shots.dphi_true - a.shots.dphi_true, k * 50e-9, rtol=1e-4)
