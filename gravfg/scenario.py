@@ -124,7 +124,7 @@ class Altimeter:
 class Gradiometer:
     """Cold-atom gradiometer (two interferometers, common Raman laser), paper section 2."""
 
-    rate_hz: float = _f(1.0, kind="range", lo=0.01, hi=100.0, doc="shot rate, Hz")
+    rate_hz: float = _f(1.0, kind="range", lo=0.01, hi=1.0, doc="shot rate, Hz (1/whole seconds)")
     atom_mass_kg: float = _f(2.20693925e-25, kind="pos", doc="Cs-133 mass, kg")
     pulse_separation_s: float = _f(0.16, kind="pos", doc="T, time between pulses, s")
     recoil_velocity_mps: float = _f(7.0e-3, kind="pos", doc="v_rec, m/s")
@@ -390,11 +390,12 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
             f"unknown {bad}; expected some of {list(ESTIMATORS)}"
         )
-    ratio = s.ins.rate_hz / s.gradiometer.rate_hz
-    if abs(ratio - round(ratio)) > 1e-9:
+    period = 1.0 / s.gradiometer.rate_hz
+    if abs(period - round(period)) > 1e-9:
         raise ScenarioError(
-            f"{s.source}: [gradiometer] key 'rate_hz' = {s.gradiometer.rate_hz}: expected the "
-            f"INS rate ({s.ins.rate_hz} Hz) to be an integer multiple of it"
+            f"{s.source}: [gradiometer] key 'rate_hz' = {s.gradiometer.rate_hz}: expected one "
+            "shot every whole number of seconds (1, 0.5, 0.25 ... Hz): shots fall on the 1 Hz "
+            "epochs"
         )
     ratio = s.ins.rate_hz / s.altimeter.rate_hz
     if abs(ratio - round(ratio)) > 1e-9:

@@ -67,7 +67,7 @@ def test_roundtrip(paper, tmp_path):
         (lambda d: d.update(seed=-1), ["seed", "-1", "integer >= 0"]),
         (lambda d: d.update(route=5), ["[route]", "table"]),
         (lambda d: d["montecarlo"].update(estimators=["ins", "kalman"]), ["kalman", "estimators"]),
-        (lambda d: d["gradiometer"].update(rate_hz=0.3), ["rate_hz", "integer multiple"]),
+        (lambda d: d["gradiometer"].update(rate_hz=0.3), ["rate_hz", "whole number of seconds"]),
     ],
 )
 def test_bad_values_name_file_key_value(tmp_path, mutate, words):
