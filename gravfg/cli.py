@@ -85,13 +85,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not quiet:
             print(msg, file=sys.stderr, flush=True)
 
-    from .trajectory import generate
-
-    truth = generate(s.route, s.ins)
+    length_m, duration_s = montecarlo.route_length_duration(s)
     log(
-        f"{s.name}: route {truth.route_length_m / 1e3:.1f} km, flying "
-        f"{truth.length_m / 1e3:.1f} km "
-        f"in {truth.duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
+        f"{s.name}: route {length_m / 1e3:.1f} km, flying "
+        f"{min(length_m, duration_s * s.route.speed_mps) / 1e3:.1f} km "
+        f"in {duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
     )
     t0 = time.perf_counter()
     with _executor(args) as ex:
@@ -107,10 +105,27 @@ def cmd_run(args: argparse.Namespace) -> int:
             executor=ex,
             overrides=ov,
         )
+    stamp = out / montecarlo.OUTPUTS_STAMP
     with results:
-        summary = montecarlo.summarise(results, s, est)
-        rep = report.finalize_run(out, results, summary, s, est)
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        key = montecarlo.outputs_key(results, s, est)
+        rep = out / "report.md"
+        up_to_date = (
+            key is not None
+            and stamp.exists()
+            and stamp.read_text() == key
+            and rep.exists()
+            and (out / "summary.json").exists()
+        )
+        if up_to_date:  # nothing new since the outputs were written: keep them
+            summary = json.loads((out / "summary.json").read_text())
+            log(f"{out}: up to date (summary.json and report.md describe these flights)")
+        else:
+            stamp.unlink(missing_ok=True)
+            summary = montecarlo.summarise(results, s, est)
+            rep = report.finalize_run(out, results, summary, s, est)
+            _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+            if key is not None:
+                _write_atomic(stamp, key)
     log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]

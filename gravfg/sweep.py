@@ -56,11 +56,14 @@ def run_sweep(
     workers: int | None = None,
     progress: bool | None = None,
     log=None,
+    executor=None,
 ) -> dict:
     """Run every point of the sweep; returns and writes ``DIR/sweep.json``.
 
     Each point's entry holds, per estimator, the route-averaged mean radial error of each
     flight and their mean and standard deviation over flights (the paper's error bars).
+    ``executor`` (:func:`gravfg.executors.make_executor`) serves every point, so its workers
+    start, and load the database, once for the whole sweep.
     """
     out = Path(out)
     keys = list(grid)
@@ -80,18 +83,20 @@ def run_sweep(
             workers=workers,
             progress=progress,
             log=log,
+            executor=executor,
         )
         row = {"point": p, "estimators": {}}
-        for e in estimators:
-            key = f"{e}_radial_error_m"
-            if key not in res:
-                continue
-            per_flight = np.nanmean(res[key].values, axis=1)
-            row["estimators"][e] = {
-                "route_mean_m": per_flight.tolist(),
-                "mean": float(per_flight.mean()),
-                "std": float(per_flight.std()),
-            }
+        with res:
+            for e in estimators:
+                key = f"{e}_radial_error_m"
+                if key not in res:
+                    continue
+                per_flight = np.nanmean(res[key].values, axis=1)
+                row["estimators"][e] = {
+                    "route_mean_m": per_flight.tolist(),
+                    "mean": float(per_flight.mean()),
+                    "std": float(per_flight.std()),
+                }
         rows.append(row)
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
