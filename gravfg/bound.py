@@ -40,7 +40,7 @@ from . import earth
 from .gradiometer import ellipse_distance, phase_scale
 
 #: Error-state order of :func:`ins_error_model`.
-STATES = ("dN", "dE", "dvN", "dvE", "psiN", "psiE", "baN", "baE", "bgN", "bgE")
+STATES = ("dN", "dE", "dvN", "dvE", "psiN", "psiE", "psiD", "baN", "baE", "bgN", "bgE", "bgD")
 
 
 def ins_error_model(
@@ -48,49 +48,67 @@ def ins_error_model(
     lat: float,
     accel_noise: float,
     gyro_noise: float,
+    v_n: np.ndarray | None = None,
     g: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete horizontal INS error model (Schuler loop with biases), one step of ``dt``.
+    """Discrete horizontal INS error model (psi-angle form), one step of ``dt``.
 
-    Continuous model (NED, small errors, Earth-rate coupling neglected)::
+    The psi-angle error equations of a local-level INS (Groves 2013, section 14.2.2), with the
+    vertical channel held by the altimeter (its errors left out) and constant coefficients at a
+    representative latitude and velocity::
 
-        d(dN)/dt = dvN                  d(dvN)/dt = -g psiE + baN + w_a
-        d(dE)/dt = dvE                  d(dvE)/dt =  g psiN + baE + w_a
-        d(psiN)/dt = -dvE / R + bgN + w_g
-        d(psiE)/dt =  dvN / R + bgE + w_g
-
-    (the tilt is defined so that both channels oscillate at the Schuler frequency sqrt(g/R)).
+        d(dr_h)/dt   = dv_h
+        d(dv_h)/dt   = [-psi x f_n]_h - w_s^2 dr_h - [(2 w_ie + w_en) x dv]_h + ba_h + w_a
+        d(psi)/dt    = -(w_ie + w_en) x psi + bg + w_g
         biases constant
+
+    with ``f_n = (0, 0, -g)`` (level flight) and ``w_s^2 = g / R``: the Schuler loop closes
+    through the gravity error of the position error, the Foucault and gyrocompassing terms
+    through the Earth rate.
 
     Parameters
     ----------
     dt : float
         Step, s.
     lat : float
-        Latitude for g and R, rad.
+        Latitude for g, R and the Earth rate, rad.
     accel_noise, gyro_noise : float
         White-noise densities, m/s^2/sqrt(Hz) and rad/s/sqrt(Hz).
+    v_n : ndarray, shape (3,), optional
+        Velocity for the transport rate, m/s (default: at rest).
     g : float, optional
         Gravity, m/s^2 (default: normal gravity at ``lat``).
 
     Returns
     -------
-    F, Q : ndarray, shape (10, 10)
+    F, Q : ndarray, shape (12, 12)
         Transition matrix and process-noise covariance (Van Loan).
     """
     g = float(earth.normal_gravity(lat, 0.0)) if g is None else g
-    r = math.sqrt(float(np.prod(earth.radii(lat))))
-    A = np.zeros((10, 10))
+    r_n, r_e = earth.radii(lat)
+    r = math.sqrt(float(r_n * r_e))
+    v = np.zeros(3) if v_n is None else np.asarray(v_n, float)
+    w_ie = earth.earth_rate_n(lat)
+    w_en = earth.transport_rate_n(np.array([lat, 0.0, 0.0]), v)
+    w_in = w_ie + w_en
+    w_c = 2 * w_ie + w_en
+    n = len(STATES)
+    A = np.zeros((n, n))
     A[0, 2] = A[1, 3] = 1.0
-    A[2, 5], A[2, 6] = -g, 1.0
-    A[3, 4], A[3, 7] = g, 1.0
-    A[4, 3], A[4, 8] = -1.0 / r, 1.0
-    A[5, 2], A[5, 9] = 1.0 / r, 1.0
-    G = np.zeros((10, 4))
+    # -psi x f with f = (0, 0, -g): (g psiE, -g psiN)
+    A[2, 5], A[3, 4] = g, -g
+    A[2, 0] = A[3, 1] = -g / r
+    # -(w_c x dv)_h with dvD = 0: (w_c,D dvE, -w_c,D dvN)
+    A[2, 3], A[3, 2] = w_c[2], -w_c[2]
+    A[2, 7], A[3, 8] = 1.0, 1.0
+    # -(w_in x psi)
+    wx = np.array([[0.0, -w_in[2], w_in[1]], [w_in[2], 0.0, -w_in[0]], [-w_in[1], w_in[0], 0.0]])
+    A[4:7, 4:7] = -wx
+    A[4:7, 9:12] = np.eye(3)
+    G = np.zeros((n, 5))
     G[2, 0] = G[3, 1] = 1.0
-    G[4, 2] = G[5, 3] = 1.0
-    Qc = np.diag([accel_noise**2] * 2 + [gyro_noise**2] * 2)
-    n = 10
+    G[4:7, 2:5] = np.eye(3)
+    Qc = np.diag([accel_noise**2] * 2 + [gyro_noise**2] * 3)
     M = np.zeros((2 * n, 2 * n))
     M[:n, :n] = -A
     M[:n, n:] = G @ Qc @ G.T
@@ -250,18 +268,24 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
     v = database.evaluate(lla[1:, 0], lla[1:, 1], lla[1:, 2], gradient=True)
     grad = np.stack([v.d_north, v.d_east], axis=-1)
     dphi = phase_scale(g) * v.dgz_dz
-    infos10 = np.zeros((grad.shape[0], 10, 10))
-    infos10[:, :2, :2] = position_information(grad, dphi, g, valid)
+    n = len(STATES)
+    infos = np.zeros((grad.shape[0], n, n))
+    infos[:, :2, :2] = position_information(grad, dphi, g, valid)
+    mid = lla.shape[0] // 2
     F, Q = ins_error_model(
-        1.0 / g.rate_hz, float(np.mean(lla[:, 0])), ins.accel_noise_density, ins.gyro_noise_density
+        1.0 / g.rate_hz,
+        float(lla[mid, 0]),
+        ins.accel_noise_density,
+        ins.gyro_noise_density,
+        v_n=truth.v_n[mid],
     )
     # accelerometer misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug)
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
     ba2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
     # the paper's perfect alignment, softened to 1 m, 1 cm/s and 10 urad
-    P0 = np.diag([1.0, 1.0, 1e-4, 1e-4, 1e-10, 1e-10] + [ba2] * 2 + [ins.gyro_bias**2] * 2)
-    Pf = pcrb_filter(F, Q, P0, infos10)
-    Ps = pcrb_smoother(F, Q, P0, infos10)
+    P0 = np.diag([1.0, 1.0, 1e-4, 1e-4] + [1e-10] * 3 + [ba2] * 2 + [ins.gyro_bias**2] * 3)
+    Pf = pcrb_filter(F, Q, P0, infos)
+    Ps = pcrb_smoother(F, Q, P0, infos)
     sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
     ss = np.sqrt(Ps[:, 0, 0] + Ps[:, 1, 1])
     return {

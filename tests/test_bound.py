@@ -93,8 +93,8 @@ def test_scalar_random_walk_steady_state():
 def test_schuler_model_oscillates():
     """Without measurements the error model is the Schuler loop: a velocity error returns
     after 84.4 min (to 1 %)."""
-    F, _ = bound.ins_error_model(1.0, math.radians(48.0), 0.0, 0.0)
-    x = np.zeros(10)
+    F, _ = bound.ins_error_model(1.0, 0.0, 0.0, 0.0)  # equator: no Foucault rotation
+    x = np.zeros(len(bound.STATES))
     x[2] = 1.0
     v = []
     for _ in range(12000):
