@@ -263,7 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed its usage and error line
+        return int(exc.code or 0)
     previous = _stop_on_sigterm()
     try:
         return args.func(args)

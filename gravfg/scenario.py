@@ -294,7 +294,10 @@ def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     if kind in ("pos", "nonneg", "range", "prob"):
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ScenarioError(f"{pre}: expected a number ({doc}), got {_type_name(value)}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ScenarioError(f"{pre}: expected a finite number ({doc}): too large") from None
         if not math.isfinite(value):
             raise ScenarioError(f"{pre}: expected a finite number ({doc})")
         if kind == "pos" and value <= 0:
@@ -453,6 +456,8 @@ def parse_value(raw: str, where: str) -> Any:
     """A TOML value from text; an unquoted word that is not TOML becomes a string."""
     if raw == "":
         raise ScenarioError(f"{where}: empty value")
+    if "\n" in raw or "\r" in raw:
+        raise ScenarioError(f"{where}: value {raw!r} spans several lines: expected one value")
     try:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:

@@ -94,11 +94,6 @@ def test_bare_words_are_strings(word):
     assert S.parse_override(f"pf.resampling={word}") == ("pf.resampling", word)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="scenario.parse_value parses 'v = {raw}' as a TOML document, so text after a "
-    "newline is silently dropped ('pf.particles=1\\nx=2' gives 1): reported to the lead",
-)
 @SETTINGS
 @given(idents, st.integers(0, 9))
 def test_value_with_trailing_lines_is_rejected(key, n):
@@ -222,22 +217,17 @@ def test_parse_sweep_any_text(items):
 @settings(max_examples=40, deadline=None)
 @given(st.text(max_size=30))
 def test_cli_validate_never_tracebacks(text):
-    """`gravfg validate SCENARIO --set TEXT`: exit 0, or exit 2 with one 'gravfg: error:'
-    line; never an exception."""
+    """`gravfg validate SCENARIO --set TEXT`: exit 0, or exit 2 with an error line (ours, or
+    argparse's for a value that looks like an option, e.g. '-:'); never an exception."""
     buf = io.StringIO()
     with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(io.StringIO()):
         code = cli.main(["validate", "liverpool_toulouse", "--set", text])
     err = buf.getvalue()
     assert code in (0, 2)
     if code == 2:
-        assert err.startswith("gravfg: error: ")
+        assert err.startswith("gravfg: error: ") or "error: argument --set" in err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="scenario._check_value calls float() on any int: an integer beyond 1.8e308 (TOML "
-    "files and --set accept them) raises OverflowError instead of ScenarioError: reported",
-)
 @settings(max_examples=20, deadline=None)
 @given(
     st.sampled_from([(s, f) for s, f in FIELDS if f.metadata["kind"] != "int_pos"]),
