@@ -174,6 +174,32 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Rebuild summary.json and report.md of a finished run directory (no flight recomputed)."""
+    from . import montecarlo, report
+    from .scenario import from_dict
+
+    out = Path(args.dir)
+    meta_path = out / "run.json"
+    if not meta_path.is_file():
+        raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")
+    meta = json.loads(meta_path.read_text())
+    # keys added to the schema since the run take their defaults
+    s = from_dict(meta["scenario"], str(meta_path))
+    est = list(meta["estimators"])
+    flights = 0
+    while (out / "flights" / f"flight_{flights:04d}.nc").is_file():
+        flights += 1
+    if flights == 0:
+        raise CliError(f"{out}/flights: no flight files")
+    results = montecarlo.combine(out, flights)
+    summary = montecarlo.summarise(results, s, est)
+    rep = report.finalize_run(out, results, summary, s, est)
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    print(f"{out / 'summary.json'}, {rep} ({flights} flights)")
+    return 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     """Check a scenario file."""
     s = load(args.scenario, _overrides(args.set))
@@ -239,6 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
     _executor_args(w)
     w.set_defaults(func=cmd_sweep)
+
+    rp = sub.add_parser("report", help="rebuild summary.json and report.md of a finished run")
+    rp.add_argument("dir", help="output directory of gravfg run")
+    rp.set_defaults(func=cmd_report)
 
     v = sub.add_parser("validate", help="check a scenario file")
     v.add_argument("scenario")

@@ -87,3 +87,13 @@ def test_bad_cli_input(capsys):
     assert cli.main(["run", "--estimators", "ins,kalman", "--flights", "1"]) == 2
     assert "kalman" in capsys.readouterr().err
     assert cli.main(["run", "--flights", "0", "--estimators", "ins"]) == 2
+
+
+def test_report_rebuilds_from_flight_files(tmp_path):
+    out = _run(tmp_path)
+    before = json.loads((out / "summary.json").read_text())
+    (out / "report.md").unlink()
+    assert cli.main(["report", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text()) == before
+    assert (out / "report.md").exists()
+    assert cli.main(["report", str(tmp_path / "nothing")]) == 2
