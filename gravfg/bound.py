@@ -253,7 +253,9 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
     database : GravityDatabase
         The navigation map.
     valid : ndarray of bool, shape (m,), optional
-        Shots taken (default: every shot; pass ``~shots.failed`` for one flight's failures).
+        Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
+        each with its information scaled by ``1 - failure_probability`` (the expected
+        information under random failures).
 
     Returns
     -------
@@ -271,6 +273,8 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
     n = len(STATES)
     infos = np.zeros((grad.shape[0], n, n))
     infos[:, :2, :2] = position_information(grad, dphi, g, valid)
+    if valid is None:
+        infos *= 1.0 - g.failure_probability
     mid = lla.shape[0] // 2
     F, Q = ins_error_model(
         1.0 / g.rate_hz,

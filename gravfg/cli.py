@@ -175,11 +175,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Rebuild summary.json and report.md of a finished run directory (no flight recomputed)."""
+    """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
     from . import montecarlo, report
     from .scenario import from_dict
 
     out = Path(args.dir)
+    if (out / "sweep.json").is_file():
+        from .sweep import rebuild
+
+        rebuild(out)
+        print(f"{out / 'sweep.json'}, {out / 'report.md'}")
+        return 0
     meta_path = out / "run.json"
     if not meta_path.is_file():
         raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")

@@ -85,23 +85,61 @@ def run_sweep(
             log=log,
             executor=executor,
         )
-        row = {"point": p, "estimators": {}}
-        with res:
-            for e in estimators:
-                key = f"{e}_radial_error_m"
-                if key not in res:
-                    continue
-                per_flight = np.nanmean(res[key].values, axis=1)
-                row["estimators"][e] = {
-                    "route_mean_m": per_flight.tolist(),
-                    "mean": float(per_flight.mean()),
-                    "std": float(per_flight.std()),
-                }
-        rows.append(row)
+        rows.append(_row(p, s, res, estimators))
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, estimators)
     return summary
+
+
+def _row(point: dict, s: Scenario, res, estimators: list[str]) -> dict:
+    """One point's entry of sweep.json from its combined results."""
+    row: dict = {"point": point, "estimators": {}}
+    with res:
+        for e in estimators:
+            key = f"{e}_radial_error_m"
+            if key not in res:
+                continue
+            per_flight = np.nanmean(res[key].values, axis=1)
+            row["estimators"][e] = {
+                "route_mean_m": per_flight.tolist(),
+                "mean": float(per_flight.mean()),
+                "std": float(per_flight.std()),
+            }
+    if set(estimators) - {"ins"}:
+        row["bound_m"] = _bound(s)
+    return row
+
+
+def rebuild(out: str | Path) -> dict:
+    """Rebuild ``sweep.json`` and the sweep report from the points' flight files."""
+    from .scenario import from_dict
+
+    out = Path(out)
+    old = json.loads((out / "sweep.json").read_text())
+    rows = []
+    for r in old["points"]:
+        d = out / "points" / _label(r["point"])
+        meta = json.loads((d / "run.json").read_text())
+        s = from_dict(meta["scenario"], str(d / "run.json"))
+        est = list(meta["estimators"])
+        res = montecarlo.combine(d, old["flights"])
+        rows.append(_row(r["point"], s, res, est))
+    summary = {**old, "points": rows}
+    (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_sweep_report(out, summary, est)
+    return summary
+
+
+def _bound(s: Scenario) -> dict:
+    """Route-averaged PCRB (filtering, smoothing) of a sweep point, m."""
+    from .bound import route_bound
+    from .maps import GravityDatabase
+    from .trajectory import generate
+
+    db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
+    b = route_bound(s, generate(s.route, s.ins), db)
+    return {"filtering": b["filter_rms_m"], "smoothing": b["smoother_rms_m"]}
 
 
 def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> Path:
@@ -134,6 +172,14 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
                 color=COLORS.get(e),
                 label=lab,
             )
+        rows = [r for r in summary["points"] if "bound_m" in r
+                and all(r["point"][k] == v for k, v in fixed.items())]  # fmt: skip
+        if rows:
+            xb = np.array([r["point"][key] for r in rows], float)
+            o = np.argsort(xb)
+            for kind, style in (("filtering", "k--"), ("smoothing", "k:")):
+                yb = np.array([r["bound_m"][kind] for r in rows])[o] / 1e3
+                ax.plot(xb[o], yb, style, lw=1.0, label=f"PCRB, {kind} (RMS)")
     xs_all = [v for v in grid[key] if isinstance(v, int | float)]
     if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 50:
         ax.set_xscale("log")
