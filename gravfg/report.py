@@ -19,6 +19,7 @@ LABELS = {
     "ellipse_fit": "ellipse fit",
     "pf": "particle filter (paper)",
     "isam2": "iSAM2 (smoothed)",
+    "isam2_filtered": "iSAM2 (filtered)",
     "batch": "batch smoother",
 }
 COLORS = {
@@ -26,6 +27,7 @@ COLORS = {
     "ellipse_fit": "tab:orange",
     "pf": "tab:green",
     "isam2": "tab:blue",
+    "isam2_filtered": "tab:cyan",
     "batch": "tab:purple",
 }
 
@@ -102,7 +104,7 @@ def radial_error_figure(
         fig, ax = plt.subplots(figsize=(9, 4.5))
     _shade_sea(ax, results["time"].values, land)
     t_h = results["time"].values / 3600.0
-    for e in estimators:
+    for e in [x for name in estimators for x in (name, f"{name}_filtered")]:
         key = f"{e}_radial_error_m"
         if key not in results:
             continue
@@ -137,11 +139,39 @@ def radial_error_figure(
     return path
 
 
+def envelope_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
+    """North and east error of flight 0 against the +-3 sigma the smoothers report."""
+    est = [e for e in estimators if f"{e}_sigma_north_m" in results and e != "pf"]
+    if not est:
+        return None
+    d = results.isel(flight=0)
+    t_h = d["time"].values / 3600.0
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    for ax, comp in zip(axes, ("north", "east"), strict=True):
+        for e in est:
+            c = COLORS.get(e)
+            err = d[f"{e}_{comp}_error_m"].values
+            sig = d[f"{e}_sigma_{comp}_m"].values
+            ax.plot(t_h, err, color=c, lw=0.8, label=f"{LABELS.get(e, e)} error")
+            ax.fill_between(t_h, -3 * sig, 3 * sig, color=c, alpha=0.15, lw=0,
+                            label=f"{LABELS.get(e, e)} +-3 sigma")  # fmt: skip
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_ylabel(f"{comp} error (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title("Smoother error against its reported +-3 sigma (flight 0)")
+    axes[1].set_xlabel("time since departure (h)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
     """Mean NEES over flights per epoch with the two-sided 95 % chi-square band (2 dof)."""
     from .metrics import nees_band
 
-    est = [e for e in estimators if f"{e}_nees" in results]
+    est = [x for e in estimators for x in (e, f"{e}_filtered") if f"{x}_nees" in results]
     if not est:
         return None
     n = results.sizes["flight"]
@@ -303,6 +333,9 @@ def write_report(
     p = nees_figure(results, estimators, figs / "nees.png")
     if p is not None:
         lines += [f"![NEES]({p.relative_to(out)})", ""]
+    p = envelope_figure(results, estimators, figs / "envelope.png")
+    if p is not None:
+        lines += [f"![error and 3 sigma]({p.relative_to(out)})", ""]
     lines += [
         "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
         "| NEES mean | wall s/flight |",

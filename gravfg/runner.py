@@ -236,23 +236,17 @@ def compare(
         ds.attrs[f"{name}_wall_s"] = wall
         idx = np.searchsorted(t, est.t)
         if est.lla is not None:
-            err_ne = np.full((t.size, 2), np.nan)
-            err_ne[idx] = ins.horizontal_error_ne(est.lla, lla_true[idx])
-            ds[f"{name}_north_error_m"] = ("time", err_ne[:, 0], {"units": "m"})
-            ds[f"{name}_east_error_m"] = ("time", err_ne[:, 1], {"units": "m"})
-            ds[f"{name}_radial_error_m"] = (
-                "time",
-                np.hypot(err_ne[:, 0], err_ne[:, 1]),
-                {"units": "m"},
-            )
-            if est.cov_ne is not None:
-                n = np.full(t.size, np.nan)
-                n[idx] = metrics.nees(err_ne[idx], est.cov_ne)
-                ds[f"{name}_nees"] = ("time", n, {"units": "1"})
-                sd = np.full((t.size, 2), np.nan)
-                sd[idx] = np.sqrt(np.stack([est.cov_ne[:, 0, 0], est.cov_ne[:, 1, 1]], -1))
-                ds[f"{name}_sigma_north_m"] = ("time", sd[:, 0], {"units": "m"})
-                ds[f"{name}_sigma_east_m"] = ("time", sd[:, 1], {"units": "m"})
+            _position_errors(ds, name, t, idx, est.lla, est.cov_ne, lla_true)
+        x = est.extra
+        if "filtered_lat" in x and "filtered_lon" in x and est.lla is not None:
+            # the online smoother's causal (filtered) estimate, evaluated like an estimator
+            lla_f = np.column_stack([x["filtered_lat"], x["filtered_lon"], est.lla[:, 2]])
+            cov_f = None
+            if all(f"filtered_cov_{c}" in x for c in ("nn", "ne", "ee")):
+                cov_f = np.empty((lla_f.shape[0], 2, 2))
+                cov_f[:, 0, 0], cov_f[:, 1, 1] = x["filtered_cov_nn"], x["filtered_cov_ee"]
+                cov_f[:, 0, 1] = cov_f[:, 1, 0] = x["filtered_cov_ne"]
+            _position_errors(ds, f"{name}_filtered", t, idx, lla_f, cov_f, lla_true)
         if est.dgz_dz is not None and database is not None:
             g = np.full(t.size, np.nan)
             g[idx] = (est.dgz_dz - true_dgz[idx]) / 1e-9
@@ -262,6 +256,25 @@ def compare(
             v[idx] = val
             ds[f"{name}_{key}"] = ("time", v)
     return ds
+
+
+def _position_errors(ds, name, t, idx, lla, cov_ne, lla_true) -> None:
+    """Add ``{name}_north/east/radial_error_m`` (and NEES, sigmas when ``cov_ne``) to ``ds``."""
+    err_ne = np.full((t.size, 2), np.nan)
+    err_ne[idx] = ins.horizontal_error_ne(lla, lla_true[idx])
+    ds[f"{name}_north_error_m"] = ("time", err_ne[:, 0], {"units": "m"})
+    ds[f"{name}_east_error_m"] = ("time", err_ne[:, 1], {"units": "m"})
+    ds[f"{name}_radial_error_m"] = ("time", np.hypot(err_ne[:, 0], err_ne[:, 1]), {"units": "m"})
+    if cov_ne is None:
+        return
+    ok = np.isfinite(cov_ne).all(axis=(1, 2)) & np.isfinite(err_ne[idx]).all(axis=1)
+    n = np.full(t.size, np.nan)
+    n[idx[ok]] = metrics.nees(err_ne[idx[ok]], cov_ne[ok])
+    ds[f"{name}_nees"] = ("time", n, {"units": "1"})
+    sd = np.full((t.size, 2), np.nan)
+    sd[idx] = np.sqrt(np.stack([cov_ne[:, 0, 0], cov_ne[:, 1, 1]], -1))
+    ds[f"{name}_sigma_north_m"] = ("time", sd[:, 0], {"units": "m"})
+    ds[f"{name}_sigma_east_m"] = ("time", sd[:, 1], {"units": "m"})
 
 
 def _accepts_progress(fn: Callable) -> bool:
