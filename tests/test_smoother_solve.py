@@ -119,3 +119,25 @@ def test_bad_inputs_raise_clear_errors(short):
         split_rng(1)
     with pytest.raises(ValueError, match="prior_interval_s"):
         pf_priors(s, data, db, np.random.default_rng(0), prior_interval_s=1.5)
+
+
+def test_missing_altimeter_readings_add_no_factor():
+    """NaN altimeter readings (as a log may hold) are skipped, not a solver failure."""
+    import dataclasses
+
+    from gravfg import runner, scenario, sensors
+    from gravfg.maps import default_database
+    from gravfg.smoother import run_batch
+    from gravfg.smoother.graph import Problem
+
+    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": 200.0})
+    db = default_database()
+    _, data = runner.simulate_flight(s, 0, db)
+    alt = data.alt_h.copy()
+    alt[10:20] = np.nan
+    data = dataclasses.replace(data, alt_h=alt)
+    prob = Problem(s, data, db)
+    assert prob.alt.t.size == np.isfinite(alt).sum()
+    est = run_batch(s, data, db, sensors.flight_streams(s.seed, 0)["smoother"])
+    assert np.all(est.extra["fallback"] == 0)
+    assert np.all(np.isfinite(est.lla))

@@ -145,8 +145,10 @@ class Problem:
             self.shot_sig = shot_sigma(self.s0, self.s1, dphi0, self.model)
         else:
             self.shot_sig = np.full(self.s0.size, self.model.sigma_s)
-        self.alt = _tie(data.t_alt, data, self.kf, n)
-        self.alt_h = np.asarray(data.alt_h, float)[: self.alt.t.size]
+        # missing altimeter readings (NaN, as a log may hold) add no factor
+        have = np.isfinite(np.asarray(data.alt_h, float))
+        self.alt = _tie(np.asarray(data.t_alt, float)[have], data, self.kf, n)
+        self.alt_h = np.asarray(data.alt_h, float)[have][: self.alt.t.size]
         self.priors = priors
         if priors is not None:
             keep = [i for i, k in enumerate(priors.prior_index) if k < n]
