@@ -12,21 +12,13 @@ from pathlib import Path
 
 from . import __version__
 from .montecarlo import RunDirError
-from .scenario import ESTIMATORS, ScenarioError, load, parse_override
+from .scenario import ESTIMATORS, ScenarioError, load, parse_overrides
 
 DEFAULT_SCENARIO = "liverpool_toulouse"
 
 
 class CliError(Exception):
     """A command-line argument is invalid."""
-
-
-def _overrides(items: list[str] | None) -> dict:
-    out = {}
-    for item in items or []:
-        k, v = parse_override(item)
-        out[k] = v
-    return out
 
 
 def _estimators(text: str | None, default: list[str]) -> list[str]:
@@ -64,7 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
     from . import montecarlo, report, runner
 
-    ov = _overrides(args.set)
+    ov = parse_overrides(args.set)
     if args.seed is not None:
         ov["seed"] = args.seed
     s = load(args.scenario, ov)
@@ -139,7 +131,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import parse_sweep, run_sweep
 
     grid = parse_sweep(args.set or [])
-    s = load(args.scenario, _overrides(args.fix))
+    s = load(args.scenario, parse_overrides(args.fix))
     est = _estimators(args.estimators, s.montecarlo.estimators)
     missing = [e for e in est if e not in runner.available_estimators()]
     if missing:
@@ -208,7 +200,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     """Check a scenario file."""
-    s = load(args.scenario, _overrides(args.set))
+    s = load(args.scenario, parse_overrides(args.set))
     print(f"{s.source}: OK ({s.name})")
     return 0
 

@@ -34,23 +34,11 @@ STATE_SIZE = 15
 
 
 @njit(cache=True)
-def _skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-@njit(cache=True)
 def _rodrigues(v):
     """Rotation matrix exp([v x]) for a rotation vector v (rad)."""
-    th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    if th2 < 1e-8:
-        a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
-        b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
-    K = _skew(v)
-    return np.eye(3) + a * K + b * (K @ K)
+    R = np.empty((3, 3))
+    _rodrigues_into(v[0], v[1], v[2], R)
+    return R
 
 
 @njit(cache=True)

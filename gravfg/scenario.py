@@ -452,6 +452,15 @@ def parse_override(text: str, source: str = "--set") -> tuple[str, Any]:
     return key, parse_value(raw.strip(), f"{source} {text!r}")
 
 
+def parse_overrides(items: list[str] | None, source: str = "--set") -> dict[str, Any]:
+    """Parse a list of ``section.key=value`` texts into an override dict (later ones win)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        k, v = parse_override(item, source)
+        out[k] = v
+    return out
+
+
 def parse_value(raw: str, where: str) -> Any:
     """A TOML value from text; an unquoted word that is not TOML becomes a string."""
     if raw == "":

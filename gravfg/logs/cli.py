@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..scenario import ESTIMATORS, ScenarioError, load, parse_override
+from ..scenario import ESTIMATORS, ScenarioError, load, parse_overrides
 from .format import MAX_GAP_SAMPLES, LogError
 
 
@@ -30,14 +30,6 @@ def _guard(func):
             return _fail(str(exc))
 
     return wrapper
-
-
-def _overrides(items: list[str] | None) -> dict:
-    out = {}
-    for item in items or []:
-        k, v = parse_override(item)
-        out[k] = v
-    return out
 
 
 def _estimators(text: str | None, default: list[str]) -> list[str]:
@@ -64,7 +56,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .. import runner
     from ..maps import GravityDatabase
 
-    ov = _overrides(args.set)
+    ov = parse_overrides(args.set)
     if args.seed is not None:
         ov["seed"] = args.seed
     s = load(args.scenario, ov)
@@ -117,7 +109,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         max_gap_samples=args.max_imu_gap,
         check_magnitudes=not args.no_magnitude_check,
         scenario=base,
-        overrides=_overrides(args.set),
+        overrides=parse_overrides(args.set),
     )
 
     def say(msg: str) -> None:
