@@ -14,6 +14,7 @@ MODULES = [
     "bench_pf",
     "bench_factors",
     "bench_smoother",
+    "bench_logs",
     "bench_montecarlo",
 ]
 
