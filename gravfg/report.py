@@ -199,7 +199,7 @@ def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> l
     """Draw the paper's Figures 1 and 2 for flight 0.
 
     Estimated dg_z/dz along the route against the database's value at the true position
-    (with an inset), and the estimation errors.
+    (with a 10-minute section below it, the paper's inset), and the estimation errors.
     """
     d = results.isel(flight=0)
     if "truth_dgz_E" not in d:
@@ -207,7 +207,9 @@ def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> l
     t_h = d["time"].values / 3600.0
     truth = d["truth_dgz_E"].values
     ests = [e for e in estimators if f"{e}_dgz_error_E" in d and e != "ins"]
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, (ax, ins_ax) = plt.subplots(
+        2, 1, figsize=(9, 6.5), gridspec_kw={"height_ratios": [1.6, 1]}
+    )
     ax.plot(t_h, truth, color="tab:blue", lw=1.0, label="database at the true position")
     for e in ests:
         ax.plot(
@@ -224,14 +226,16 @@ def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> l
     ax.grid(alpha=0.3)
     i0 = int(0.45 * t_h.size)
     sl = slice(i0, min(i0 + 600, t_h.size))
-    ins_ax = ax.inset_axes([0.58, 0.08, 0.4, 0.38])
+    ax.axvspan(t_h[sl][0], t_h[sl][-1], color="grey", alpha=0.2, lw=0)
     ins_ax.plot(t_h[sl], truth[sl], color="tab:blue", lw=1.2)
     for e in ests:
         ins_ax.plot(
             t_h[sl], truth[sl] + d[f"{e}_dgz_error_E"].values[sl], color=COLORS.get(e), lw=0.8
         )
-    ins_ax.set_title("10 min section", fontsize=7)
-    ins_ax.tick_params(labelsize=6)
+    ins_ax.set_title("the shaded 10 min section", fontsize=8)
+    ins_ax.set_xlabel("time since departure (h)")
+    ins_ax.set_ylabel("dg_z/dz (E)")
+    ins_ax.grid(alpha=0.3)
     fig.tight_layout()
     p1 = out / "gradient_along_route.png"
     fig.savefig(p1, dpi=120)
