@@ -34,10 +34,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.linalg import expm
 
 from . import earth
 from .gradiometer import ellipse_distance, phase_scale
+from .ins import _rodrigues_into, _step
 
 #: Error-state order of :func:`ins_error_model`.
 STATES = ("dN", "dE", "dvN", "dvE", "psiN", "psiE", "psiD", "baN", "baE", "bgN", "bgE", "bgD")
@@ -182,14 +184,16 @@ def position_information(
 def pcrb_filter(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
     """Filtering PCRB for additive Gaussian dynamics: ``J+ = (F J^-1 F^T + Q)^-1 + I``.
 
-    Parameters and returns as :func:`pcrb_filter_tichavsky`; ``Q`` may be singular.
+    Parameters and returns as :func:`pcrb_filter_tichavsky`; ``Q`` may be singular, and ``F``
+    and ``Q`` may vary per step (shape (m, n, n): step k maps state k to k+1).
     """
     out = np.empty((infos.shape[0] + 1,) + P0.shape)
     out[0] = P = P0
     n = P0.shape[0]
     eye = np.eye(n)
     for k, info in enumerate(infos):
-        Pp = F @ P @ F.T + Q
+        Fk = F[k] if F.ndim == 3 else F
+        Pp = Fk @ P @ Fk.T + (Q[k] if Q.ndim == 3 else Q)
         # P+ = (Pp^-1 + I)^-1 = Pp (I + I_k Pp)^-1, stable when Pp is singular
         P = np.linalg.solve((eye + info @ Pp).T, Pp.T).T
         P = 0.5 * (P + P.T)
@@ -235,14 +239,17 @@ def pcrb_smoother(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarra
     Pf = pcrb_filter(F, Q, P0, infos)
     out = Pf.copy()
     for k in range(Pf.shape[0] - 2, -1, -1):
-        Pp = F @ Pf[k] @ F.T + Q
-        C = np.linalg.solve(Pp.T, (Pf[k] @ F.T).T).T
+        Fk = F[k] if F.ndim == 3 else F
+        Pp = Fk @ Pf[k] @ Fk.T + (Q[k] if Q.ndim == 3 else Q)
+        C = np.linalg.solve(Pp.T, (Pf[k] @ Fk.T).T).T
         out[k] = Pf[k] + C @ (out[k + 1] - Pp) @ C.T
         out[k] = 0.5 * (out[k] + out[k].T)
     return out
 
 
-def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> dict:
+def route_bound(
+    scenario, truth, database, valid: np.ndarray | None = None, model: str = "psi"
+) -> dict:
     """Filtering and smoothing bounds of the horizontal position along a flight.
 
     Parameters
@@ -252,6 +259,10 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
         True 1 Hz positions (the map gradient is taken there).
     database : GravityDatabase
         The navigation map.
+    model : str
+        INS error model: ``"psi"`` (the textbook psi-angle model, constant coefficients, 1 s)
+        or ``"linearised"`` (our own strapdown step differentiated along the truth, about 15 s
+        per flight); on the paper's route they agree to 0.2 %.
     valid : ndarray of bool, shape (m,), optional
         Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
         each with its information scaled by ``1 - failure_probability`` (the expected
@@ -270,24 +281,32 @@ def route_bound(scenario, truth, database, valid: np.ndarray | None = None) -> d
     v = database.evaluate(lla[1:, 0], lla[1:, 1], lla[1:, 2], gradient=True)
     grad = np.stack([v.d_north, v.d_east], axis=-1)
     dphi = phase_scale(g) * v.dgz_dz
-    n = len(STATES)
+    if model not in ("psi", "linearised"):
+        raise ValueError(f"route_bound: model = {model!r}: expected 'psi' or 'linearised'")
+    n = len(STATES) if model == "psi" else len(LIN_STATES)
     infos = np.zeros((grad.shape[0], n, n))
     infos[:, :2, :2] = position_information(grad, dphi, g, valid)
     if valid is None:
         infos *= 1.0 - g.failure_probability
-    mid = lla.shape[0] // 2
-    F, Q = ins_error_model(
-        1.0 / g.rate_hz,
-        float(lla[mid, 0]),
-        ins.accel_noise_density,
-        ins.gyro_noise_density,
-        v_n=truth.v_n[mid],
-    )
     # accelerometer misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug)
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
     ba2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
+    bg2 = ins.gyro_bias**2
     # the paper's perfect alignment, softened to 1 m, 1 cm/s and 10 urad
-    P0 = np.diag([1.0, 1.0, 1e-4, 1e-4] + [1e-10] * 3 + [ba2] * 2 + [ins.gyro_bias**2] * 3)
+    if model == "psi":
+        mid = lla.shape[0] // 2
+        F, Q = ins_error_model(
+            1.0 / g.rate_hz,
+            float(lla[mid, 0]),
+            ins.accel_noise_density,
+            ins.gyro_noise_density,
+            v_n=truth.v_n[mid],
+        )
+        P0 = np.diag([1.0, 1.0, 1e-4, 1e-4] + [1e-10] * 3 + [ba2] * 2 + [bg2] * 3)
+    else:
+        F, Q = linearised_ins_model(scenario, truth)
+        P0 = np.diag([1.0] * 3 + [1e-4] * 3 + [1e-10] * 3 + [ba2, ba2, ins.accel_bias**2]
+                     + [bg2] * 3)  # fmt: skip
     Pf = pcrb_filter(F, Q, P0, infos)
     Ps = pcrb_smoother(F, Q, P0, infos)
     sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
@@ -329,3 +348,104 @@ def map_information_profile(truth, database) -> dict:
         "along_E_per_km": along / k,
         "cross_E_per_km": cross / k,
     }
+
+
+#: Error-state order of :func:`linearised_ins_model` (body-frame biases).
+LIN_STATES = ("dN", "dE", "dh", "dvN", "dvE", "dvD", "thN", "thE", "thD",
+              "bax", "bay", "baz", "bgx", "bgy", "bgz")  # fmt: skip
+_STEP = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-6,
+                  1e-5, 1e-5, 1e-5, 1e-8, 1e-8, 1e-8])  # fmt: skip
+
+
+@njit(cache=True)
+def _perturbed_steps(x0, f, w, dt, h_alt, k_h, k_v, pert, out):
+    """Propagate the truth state and its perturbations over one interval (numba).
+
+    ``pert[j]`` holds (dN m, dE m, dh m, dv NED m/s, dtheta rad, b_a, b_g); the result
+    ``out[j]`` is the packed state at the end of the interval.
+    """
+    work = np.empty((4, 3, 3))
+    n = f.shape[0]
+    for j in range(pert.shape[0]):
+        x = x0.copy()
+        r_n, r_e = earth.radii_kernel(x[0])
+        x[0] += pert[j, 0] / (r_n + x[2])
+        x[1] += pert[j, 1] / ((r_e + x[2]) * math.cos(x[0]))
+        x[2] += pert[j, 2]
+        x[3:6] += pert[j, 3:6]
+        R = np.empty((3, 3))
+        _rodrigues_into(pert[j, 6], pert[j, 7], pert[j, 8], R)
+        C = R @ x[6:15].reshape(3, 3)
+        x[6:15] = C.ravel()
+        fb = np.empty(3)
+        wb = np.empty(3)
+        for i in range(n):
+            for c in range(3):
+                fb[c] = f[i, c] + pert[j, 9 + c]
+                wb[c] = w[i, c] + pert[j, 12 + c]
+            _step(x, fb, wb, dt, work)
+        dh = x[2] - h_alt
+        x[2] -= k_h * dh
+        x[5] += k_v * dh
+        out[j] = x
+
+
+def _state_error(x, x_ref):
+    """Error-state (first 9 components) of packed state x relative to x_ref."""
+    r_n, r_e = earth.radii(x_ref[0])
+    e = np.empty(9)
+    e[0] = (x[0] - x_ref[0]) * (r_n + x_ref[2])
+    e[1] = (x[1] - x_ref[1]) * (r_e + x_ref[2]) * math.cos(x_ref[0])
+    e[2] = x[2] - x_ref[2]
+    e[3:6] = x[3:6] - x_ref[3:6]
+    d = x[6:15].reshape(3, 3) @ x_ref[6:15].reshape(3, 3).T
+    e[6:9] = 0.5 * np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
+    return e
+
+
+def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Error dynamics of *our own* INS along the truth, by numerical differentiation.
+
+    Each 1 s step of :mod:`gravfg.ins` (with its altimeter loop) is differentiated by forward
+    differences about the truth for a 15-state error: position, velocity, attitude and the
+    body-frame accelerometer and gyro biases (constant). Process noise per step: the IMU white
+    noise integrated over the step (velocity and attitude) and the altimeter noise through the
+    loop gains.
+
+    Returns
+    -------
+    F, Q : ndarray, shape (m, 15, 15)
+    """
+    from .ins import AltimeterLoop
+
+    ins_cfg, alt = scenario.ins, scenario.altimeter
+    loop = AltimeterLoop(1.0 / alt.rate_hz, alt.loop_time_constant_s)
+    n = len(LIN_STATES)
+    spe = truth.steps_per_epoch
+    m = truth.t.size - 1
+    pert = np.zeros((n + 1, n))
+    for j in range(n):
+        pert[j + 1, j] = _STEP[j]
+    F = np.zeros((m, n, n))
+    F[:, 9:, 9:] = np.eye(6)
+    out = np.empty((n + 1, 15))
+    for k in range(m):
+        x0 = (
+            truth.initial_state
+            if k == 0
+            else np.concatenate([truth.lla[k], truth.v_n[k], truth.C_nb[k].ravel()])
+        )
+        sl = slice(k * spe, (k + 1) * spe)
+        _perturbed_steps(x0, truth.f_ib_b[sl], truth.omega_ib_b[sl], truth.dt,
+                         truth.lla[k + 1, 2], loop.k_h, loop.k_v, pert, out)  # fmt: skip
+        ref = out[0]
+        for j in range(n):
+            F[k, :9, j] = (_state_error(out[j + 1], ref)) / _STEP[j]
+    dt = 1.0 / scenario.gradiometer.rate_hz
+    q = np.zeros(n)
+    q[3:6] = ins_cfg.accel_noise_density**2 * dt
+    q[6:9] = ins_cfg.gyro_noise_density**2 * dt
+    q[2] = (loop.k_h * alt.noise_m) ** 2
+    q[5] += (loop.k_v * alt.noise_m) ** 2
+    Q = np.broadcast_to(np.diag(q), (m, n, n)).copy()
+    return F, Q

@@ -146,3 +146,20 @@ def test_route_bound_fast_and_below_unaided(paper, paper_truth):
     none = bound.route_bound(paper, paper_truth, db, valid=np.zeros(paper_truth.t.size - 1, bool))
     assert b["smoother_rms_m"] < b["filter_rms_m"] < none["filter_rms_m"]
     assert np.all(b["smoother_sigma_m"] <= b["filter_sigma_m"] + 1e-6)
+
+
+def test_psi_model_agrees_with_our_linearised_ins(paper):
+    """The textbook psi-angle error model and our own strapdown step differentiated along the
+    truth give the same bound over 20 min of the route (unaided and aided, within 3 %)."""
+    from gravfg import trajectory
+    from gravfg.maps import default_database
+
+    s = paper.with_overrides({"route.duration_s": 1200.0})
+    tr = trajectory.generate(s.route, s.ins)
+    db = default_database()
+    none = np.zeros(tr.t.size - 1, bool)
+    for valid in (none, None):
+        a = bound.route_bound(s, tr, db, valid=valid, model="psi")
+        b = bound.route_bound(s, tr, db, valid=valid, model="linearised")
+        assert b["filter_rms_m"] == pytest.approx(a["filter_rms_m"], rel=0.03)
+        assert b["smoother_rms_m"] == pytest.approx(a["smoother_rms_m"], rel=0.03)
