@@ -16,11 +16,10 @@ budget of issue 5. The per-call factor figures have no target (reported beside t
 
 from __future__ import annotations
 
-import time
-
 import gtsam
 import numpy as np
 
+from bench import median_time
 from gravfg import earth
 from gravfg.factors import (
     GaussianMixture2D,
@@ -40,14 +39,8 @@ BATCH_TARGET_US = 10.0
 
 
 def _median_us(f, repeats: int, number: int) -> float:
-    f()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            f()
-        ts.append((time.perf_counter() - t0) / number)
-    return float(np.median(ts)) * 1e6
+    f()  # warm up
+    return median_time(f, repeats, number) * 1e6
 
 
 def _row(name: str, us: float, target: float | None = None) -> dict:

@@ -7,24 +7,13 @@ simulating the flight's shots likewise.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from bench import median_time
 from gravfg import gradiometer as gr
 from gravfg.scenario import Gradiometer
 
 N_FLIGHT = 11370
-
-
-def _median(f, repeats: int, number: int = 1) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            f()
-        ts.append((time.perf_counter() - t0) / number)
-    return float(np.median(ts))
 
 
 def _flight(cfg: Gradiometer, rng: np.random.Generator):
@@ -46,23 +35,23 @@ def run(quick: bool = False) -> list[dict]:
     s1 = float(np.sin(u - dphi_true) - 1e-3)
     particles = dphi_true + gr.phase_scale(cfg) * rng.normal(0.0, 30e-9, 500)
     gr.ellipse_distance(s0, s1, particles)  # compile / load the cache
-    t_pf = _median(lambda: gr.ellipse_distance(s0, s1, particles), reps)
+    t_pf = median_time(lambda: gr.ellipse_distance(s0, s1, particles), reps)
 
     # Arbitrary points (mostly far from their ellipse: the robust path does more work).
     x, y = rng.uniform(-2, 2, (2, 500))
     d_any = rng.uniform(-4, 4, 500)
     gr.ellipse_distance(x, y, d_any)
-    t_any = _median(lambda: gr.ellipse_distance(x, y, d_any), reps // 4)
+    t_any = median_time(lambda: gr.ellipse_distance(x, y, d_any), reps // 4)
 
     # The smoother's call: every shot of the flight against its own ellipse.
     t, g, shots = _flight(cfg, rng)
     ok = shots.valid
     sx, sy, sd = shots.s0[ok], shots.s1[ok], shots.dphi_true[ok]
-    t_smooth = _median(lambda: gr.ellipse_distance(sx, sy, sd), 20)
+    t_smooth = median_time(lambda: gr.ellipse_distance(sx, sy, sd), 20)
 
-    t_sim = _median(lambda: gr.simulate_shots(t, g, cfg, np.random.default_rng(1)), 10)
+    t_sim = median_time(lambda: gr.simulate_shots(t, g, cfg, np.random.default_rng(1)), 10)
     gr.fit_gradient(shots, cfg, 20)
-    t_fit = _median(lambda: gr.fit_gradient(shots, cfg, 20), 5 if quick else 20)
+    t_fit = median_time(lambda: gr.fit_gradient(shots, cfg, 20), 5 if quick else 20)
 
     rows = [
         dict(

@@ -10,20 +10,10 @@ import resource
 import tempfile
 import time
 
-import numpy as np
-
+from bench import median_time
 from gravfg import scenario, trajectory
 from gravfg.runner import run_ins
 from gravfg.sensors import simulate
-
-
-def _median(f, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -34,9 +24,9 @@ def run(quick: bool = False) -> list[dict]:
         trajectory.generate.cache_clear()
         trajectory.generate(s.route, s.ins)
 
-    t_truth = _median(truth, 3)
+    t_truth = median_time(truth, 3)
     tr = trajectory.generate(s.route, s.ins)
-    t_flight = _median(lambda: run_ins(s, simulate(s, tr, 0)), 5)
+    t_flight = median_time(lambda: run_ins(s, simulate(s, tr, 0)), 5)
     rows = [
         dict(
             name="truth trajectory + ideal IMU, full flight", median=t_truth, unit="s", target=None

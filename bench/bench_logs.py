@@ -10,11 +10,9 @@ check, estimators, evaluation). Neither writes a report.
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
-
+from bench import median_time
 from gravfg import runner, scenario, trajectory
 from gravfg.logs import flight_groups, read_log, write_log
 from gravfg.logs.csv import write_csv_log
@@ -22,15 +20,6 @@ from gravfg.logs.smooth import smooth
 from gravfg.maps import default_database
 
 ESTIMATORS = ["ins", "ellipse_fit", "pf"]
-
-
-def _median(f, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -42,9 +31,9 @@ def run(quick: bool = False) -> list[dict]:
         truth, data = runner.simulate_flight(s, 0, db)
         groups = flight_groups(s, data, flight_index=0, truth=truth)
         path = Path(tmp) / "flight.nc"
-        t_write = _median(lambda: write_log(path, groups), 1)
+        t_write = median_time(lambda: write_log(path, groups), 1)
         read_log(path)  # warm the imports and the page cache
-        t_read = _median(lambda: read_log(path), 3 if quick else 5)
+        t_read = median_time(lambda: read_log(path), 3 if quick else 5)
         n = data.f_ib_b.shape[0]
         rows.append(
             dict(
@@ -66,8 +55,8 @@ def run(quick: bool = False) -> list[dict]:
         )
         if not quick:
             header = Path(tmp) / "lab.toml"
-            t_csv_w = _median(lambda: write_csv_log(header, groups), 1)
-            t_csv = _median(lambda: read_log(header), 1)
+            t_csv_w = median_time(lambda: write_csv_log(header, groups), 1)
+            t_csv = median_time(lambda: read_log(header), 1)
             rows.append(
                 dict(
                     name="log write, CSV variant, 3 h",
@@ -95,8 +84,8 @@ def run(quick: bool = False) -> list[dict]:
             smooth(read_log(path), ESTIMATORS, db)
 
         do_smooth()  # compile
-        t_run = _median(do_run, reps)
-        t_smooth = _median(do_smooth, reps)
+        t_run = median_time(do_run, reps)
+        t_smooth = median_time(do_smooth, reps)
     ratio = t_smooth / t_run
     rows.append(
         dict(

@@ -28,6 +28,21 @@ import numpy as np
 
 from .scenario import Ins
 
+#: ``--set`` overrides that make the IMU error-free (every Table 1 term zero).
+ERROR_FREE_OVERRIDES = {
+    f"ins.{k}": 0.0
+    for k in (
+        "accel_bias_ug",
+        "accel_nonorthogonality_urad",
+        "accel_scale_ppm",
+        "accel_noise_ug_rthz",
+        "gyro_bias_urad_s",
+        "gyro_nonorthogonality_urad",
+        "gyro_scale_ppm",
+        "gyro_noise_urad_s_rthz",
+    )
+}
+
 
 @dataclass(frozen=True)
 class ImuErrors:

@@ -164,19 +164,8 @@ def test_pf_error_matches_information_balance(paper):
     sigma_ss = (sigma_pos^2 / I)^(1/4), about 110 m. The PF's reported spread must match it
     within 30 % (the particle approximation of that posterior), and its error must be below
     it (the true correction does not random-walk, so the filter is conservative)."""
-    ideal = {
-        f"ins.{k}": 0.0
-        for k in (
-            "accel_bias_ug",
-            "accel_nonorthogonality_urad",
-            "accel_scale_ppm",
-            "accel_noise_ug_rthz",
-            "gyro_bias_urad_s",
-            "gyro_nonorthogonality_urad",
-            "gyro_scale_ppm",
-            "gyro_noise_urad_s_rthz",
-        )
-    }
+    from gravfg.imu import ERROR_FREE_OVERRIDES as ideal
+
     s = paper.with_overrides({"route.duration_s": 600.0, "pf.sigma_vel_mps": 0.0, **ideal})
     tr = trajectory.generate(s.route, s.ins)
     a, b = 2e-11, 1.5e-11  # s^-2 per metre north / east: |grad| = 25 E/km

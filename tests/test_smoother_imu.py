@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from gravfg import earth, ins, scenario, sensors, trajectory
+from gravfg.imu import ERROR_FREE_OVERRIDES
 from gravfg.smoother.imu_model import (
     OMEGA_IE_E,
     ImuChain,
@@ -16,19 +17,7 @@ from gravfg.smoother.imu_model import (
     navstate_from_packed,
 )
 
-ERROR_FREE = {
-    f"ins.{k}": 0.0
-    for k in (
-        "accel_bias_ug",
-        "accel_nonorthogonality_urad",
-        "accel_scale_ppm",
-        "accel_noise_ug_rthz",
-        "gyro_bias_urad_s",
-        "gyro_nonorthogonality_urad",
-        "gyro_scale_ppm",
-        "gyro_noise_urad_s_rthz",
-    )
-}
+ERROR_FREE = ERROR_FREE_OVERRIDES
 
 
 @pytest.fixture(scope="module")
