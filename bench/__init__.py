@@ -14,3 +14,9 @@ def median_time(f, repeats: int, number: int = 1) -> float:
             f()
         ts.append((time.perf_counter() - t0) / number)
     return float(np.median(ts))
+
+
+def row(name: str, median: float, unit: str, target: float | None = None) -> dict:
+    """One benchmark row for the table; ``passed`` is ``median <= target`` (None without one)."""
+    return dict(name=name, median=median, unit=unit, target=target,
+                passed=None if target is None else median <= target)  # fmt: skip

@@ -12,7 +12,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from bench import median_time
+from bench import median_time, row
 from gravfg import runner, scenario, trajectory
 from gravfg.logs import flight_groups, read_log, write_log
 from gravfg.logs.csv import write_csv_log
@@ -35,46 +35,14 @@ def run(quick: bool = False) -> list[dict]:
         read_log(path)  # warm the imports and the page cache
         t_read = median_time(lambda: read_log(path), 3 if quick else 5)
         n = data.f_ib_b.shape[0]
-        rows.append(
-            dict(
-                name=f"log write, netCDF, 3 h ({n / 1e6:.2f} M IMU samples)",
-                median=t_write,
-                unit="s",
-                target=None,
-                passed=None,
-            )  # fmt: skip
-        )
-        rows.append(
-            dict(
-                name="log read + validate, netCDF, 3 h",
-                median=t_read,
-                unit="s",
-                target=3.0,
-                passed=t_read <= 3.0,
-            )  # fmt: skip
-        )
+        rows.append(row(f"log write, netCDF, 3 h ({n / 1e6:.2f} M IMU samples)", t_write, "s"))
+        rows.append(row("log read + validate, netCDF, 3 h", t_read, "s", 3.0))
         if not quick:
             header = Path(tmp) / "lab.toml"
             t_csv_w = median_time(lambda: write_csv_log(header, groups), 1)
             t_csv = median_time(lambda: read_log(header), 1)
-            rows.append(
-                dict(
-                    name="log write, CSV variant, 3 h",
-                    median=t_csv_w,
-                    unit="s",
-                    target=None,
-                    passed=None,
-                )  # fmt: skip
-            )
-            rows.append(
-                dict(
-                    name="log read + validate, CSV variant, 3 h",
-                    median=t_csv,
-                    unit="s",
-                    target=None,
-                    passed=None,
-                )  # fmt: skip
-            )
+            rows.append(row("log write, CSV variant, 3 h", t_csv_w, "s"))
+            rows.append(row("log read + validate, CSV variant, 3 h", t_csv, "s"))
 
         def do_run():
             trajectory.generate.cache_clear()
@@ -87,33 +55,9 @@ def run(quick: bool = False) -> list[dict]:
         t_run = median_time(do_run, reps)
         t_smooth = median_time(do_smooth, reps)
     ratio = t_smooth / t_run
-    rows.append(
-        dict(
-            name=f"run, 3 h, {'+'.join(ESTIMATORS)}",
-            median=t_run,
-            unit="s",
-            target=None,
-            passed=None,
-        )  # fmt: skip
-    )
-    rows.append(
-        dict(
-            name=f"smooth, 3 h, {'+'.join(ESTIMATORS)}",
-            median=t_smooth,
-            unit="s",
-            target=None,
-            passed=None,
-        )  # fmt: skip
-    )
-    rows.append(
-        dict(
-            name="smooth / run wall time, 3 h",
-            median=ratio,
-            unit="x",
-            target=1.1,
-            passed=ratio <= 1.1,
-        )  # fmt: skip
-    )
+    rows.append(row(f"run, 3 h, {'+'.join(ESTIMATORS)}", t_run, "s"))
+    rows.append(row(f"smooth, 3 h, {'+'.join(ESTIMATORS)}", t_smooth, "s"))
+    rows.append(row("smooth / run wall time, 3 h", ratio, "x", 1.1))
     return rows
 
 

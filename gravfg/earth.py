@@ -230,11 +230,16 @@ def gravitation_e(r_e: np.ndarray) -> np.ndarray:
         Gravitational acceleration in ECEF, m/s^2.
     """
     r = np.asarray(r_e, float)
-    flat = r.reshape(-1, 3)
+    flat = np.ascontiguousarray(r.reshape(-1, 3))
     out = np.empty_like(flat)
-    for i in range(flat.shape[0]):
-        out[i] = gravitation_e_kernel(flat[i, 0], flat[i, 1], flat[i, 2])
+    _fill_gravitation(flat, out)
     return out.reshape(r.shape)
+
+
+@njit(cache=True)
+def _fill_gravitation(r, out):
+    for i in range(r.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = gravitation_e_kernel(r[i, 0], r[i, 1], r[i, 2])
 
 
 def earth_rate_n(lat: np.ndarray | float) -> np.ndarray:

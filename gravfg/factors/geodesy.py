@@ -98,11 +98,9 @@ def _geodetic(r: np.ndarray) -> np.ndarray:
 
 
 def _basis(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-    n_e = np.stack([-sl * co, -sl * so, cl], axis=-1)
-    e_e = np.stack([-so, co, np.zeros_like(lon)], axis=-1)
-    u_e = np.stack([cl * co, cl * so, sl], axis=-1)
-    return n_e, e_e, u_e
+    """North, east and up unit vectors in ECEF: the columns of ``earth.C_en`` (up = -down)."""
+    C = earth.C_en(lat, lon)
+    return C[..., :, 0], C[..., :, 1], -C[..., :, 2]
 
 
 def geodetic_height_and_gradient(r_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

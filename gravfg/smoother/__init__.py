@@ -91,6 +91,14 @@ def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
                     extra=extra)  # fmt: skip
 
 
+def _pf_priors(scenario, data, database, rng, inflation):
+    """Checked inputs, then the PF's mixture priors (inflation: scenario default if None)."""
+    _check_inputs(scenario, data, database)
+    if inflation is None:
+        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
+    return pf_priors(scenario, data, database, rng, inflation=inflation)
+
+
 def run_batch(
     scenario: Scenario,
     data: SensorData,
@@ -119,10 +127,7 @@ def run_batch(
         1 Hz ``lla``, ``cov_ne`` (m^2), ``dgz_dz`` (database at the estimate), ``extra``:
         ``fallback`` (1 where the PF solution was substituted).
     """
-    _check_inputs(scenario, data, database)
-    if inflation is None:
-        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
-    pf = pf_priors(scenario, data, database, rng, inflation=inflation)
+    pf = _pf_priors(scenario, data, database, rng, inflation)
     try:
         prob = Problem(scenario, data, database, pf)
         res = solve_batch(prob, prob.initial_values(pf.x_key))
@@ -168,10 +173,7 @@ def run_isam2(
         ``filtered_cov_ee`` m^2), ``update_ms`` (wall time of the update that added each
         keyframe) and ``fallback`` (1 where an update failed and its measurements were dropped).
     """
-    _check_inputs(scenario, data, database)
-    if inflation is None:
-        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
-    pf = pf_priors(scenario, data, database, rng, inflation=inflation)
+    pf = _pf_priors(scenario, data, database, rng, inflation)
     try:
         prob = Problem(scenario, data, database, pf)
         res = solve_online(prob)
