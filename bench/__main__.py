@@ -13,6 +13,7 @@ MODULES = [
     "bench_gradiometer",
     "bench_pf",
     "bench_factors",
+    "bench_bound",
     "bench_smoother",
     "bench_logs",
     "bench_montecarlo",

@@ -3,9 +3,15 @@
 The bound answers "how well could any estimator do, given this INS, this gradiometer and this
 map?". It uses
 
-- a linear INS error model (the Schuler loop in each horizontal channel, with the Table 1
-  accelerometer and gyro biases as random constants and their white noise), discretised at the
-  shot interval;
+- a linear free-inertial INS error model in 3-D (the Schuler loop in each horizontal channel,
+  the unstable vertical channel, Coriolis coupling between them, the Table 1 accelerometer and
+  gyro biases as random constants and their white noise), discretised at the shot interval;
+- the altimeter as a *measurement* of the height (``1 / sigma_alt^2`` per reading), not as the
+  INS's damping loop: through the Coriolis (Eötvös) term ``(2 w_ie cos(lat) + v_E / R) dv_E``
+  in the vertical acceleration, a precise altimeter observes the east velocity error, which
+  halves the unaided east-position error over 20 min. An estimator that uses the altimeter as
+  a measurement (the smoother) has this information; a bound that held the vertical channel
+  fixed did not, and was exceeded by the smoother (0.69 x) on the paper's route;
 - the expected Fisher information of one gradiometer shot about the horizontal position at the
   true position: ``I = i(dphi) k^2 grad g grad g^T`` with ``k`` the phase scale and ``grad g``
   the map's horizontal gradient of dg_z/dz. ``i(dphi)`` is the shot's information about dphi
@@ -41,84 +47,101 @@ from . import earth
 from .gradiometer import ellipse_distance, phase_scale
 from .ins import _rodrigues_into, _step
 
-#: Error-state order of :func:`ins_error_model`.
-STATES = ("dN", "dE", "dvN", "dvE", "psiN", "psiE", "psiD", "baN", "baE", "bgN", "bgE", "bgD")
+#: Error-state order of :func:`ins_error_model` (NED position, velocity, psi angles, NED biases).
+STATES = ("dN", "dE", "dD", "dvN", "dvE", "dvD", "psiN", "psiE", "psiD",
+          "baN", "baE", "baD", "bgN", "bgE", "bgD")  # fmt: skip
+
+
+def _psi_matrices(lat, v_n, g, r):
+    """Continuous-time system matrix A (15 x 15) of the 3-D psi-angle error model."""
+    w_ie = earth.earth_rate_n(lat)
+    w_en = earth.transport_rate_n(np.array([lat, 0.0, 0.0]), v_n)
+    w_in = w_ie + w_en
+    w_c = 2 * w_ie + w_en
+
+    def skew(w):
+        return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+    A = np.zeros((15, 15))
+    A[0:3, 3:6] = np.eye(3)
+    # gravity error of a position error: Schuler (-g/R) horizontally, +2g/R down (unstable)
+    A[3, 0] = A[4, 1] = -g / r
+    A[5, 2] = 2.0 * g / r
+    # -psi x f = f x psi with f = (0, 0, -g): (g psiE, -g psiN, 0)
+    A[3:6, 6:9] = skew(np.array([0.0, 0.0, -g]))
+    A[3:6, 3:6] = -skew(w_c)  # Coriolis and transport: the Eotvos term couples dvE into dvD
+    A[3:6, 9:12] = np.eye(3)
+    A[6:9, 6:9] = -skew(w_in)
+    A[6:9, 12:15] = np.eye(3)
+    return A
 
 
 def ins_error_model(
     dt: float,
-    lat: float,
+    lat: float | np.ndarray,
     accel_noise: float,
     gyro_noise: float,
     v_n: np.ndarray | None = None,
     g: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete horizontal INS error model (psi-angle form), one step of ``dt``.
+    """Discrete free-inertial INS error model (3-D psi-angle form), steps of ``dt``.
 
-    The psi-angle error equations of a local-level INS (Groves 2013, section 14.2.2), with the
-    vertical channel held by the altimeter (its errors left out) and constant coefficients at a
-    representative latitude and velocity::
+    The psi-angle error equations of a local-level INS (Groves 2013, section 14.2.2) in NED,
+    vertical channel included and *free* (no altimeter loop: the altimeter enters the bound as a
+    measurement, see :func:`route_bound`)::
 
-        d(dr_h)/dt   = dv_h
-        d(dv_h)/dt   = [-psi x f_n]_h - w_s^2 dr_h - [(2 w_ie + w_en) x dv]_h + ba_h + w_a
-        d(psi)/dt    = -(w_ie + w_en) x psi + bg + w_g
+        d(dr)/dt   = dv
+        d(dv)/dt   = -psi x f_n + dg(dr) - (2 w_ie + w_en) x dv + ba + w_a
+        d(psi)/dt  = -(w_ie + w_en) x psi + bg + w_g
         biases constant
 
-    with ``f_n = (0, 0, -g)`` (level flight) and ``w_s^2 = g / R``: the Schuler loop closes
-    through the gravity error of the position error, the Foucault and gyrocompassing terms
-    through the Earth rate.
+    with ``f_n = (0, 0, -g)`` (level flight) and ``dg(dr) = (-g/R dN, -g/R dE, 2g/R dD)``: the
+    Schuler loop closes horizontally through the gravity error of the position error, the
+    vertical channel diverges (time constant ``sqrt(R / 2g)``, 9.5 min) unless measured. The
+    Coriolis term couples the east velocity error into the vertical channel
+    (``2 w_ie cos(lat) + v_E / R``, ~9e-5 s^-1), so an altimeter observes it.
 
     Parameters
     ----------
     dt : float
         Step, s.
-    lat : float
-        Latitude for g, R and the Earth rate, rad.
+    lat : float or ndarray, shape (m,)
+        Latitude for g, R and the Earth rate, rad; an array gives one step per entry
+        (time-varying coefficients along a route).
     accel_noise, gyro_noise : float
         White-noise densities, m/s^2/sqrt(Hz) and rad/s/sqrt(Hz).
-    v_n : ndarray, shape (3,), optional
+    v_n : ndarray, shape (3,) or (m, 3), optional
         Velocity for the transport rate, m/s (default: at rest).
     g : float, optional
         Gravity, m/s^2 (default: normal gravity at ``lat``).
 
     Returns
     -------
-    F, Q : ndarray, shape (12, 12)
+    F, Q : ndarray, shape (15, 15), or (m, 15, 15) for an array ``lat``
         Transition matrix and process-noise covariance (Van Loan).
     """
-    g = float(earth.normal_gravity(lat, 0.0)) if g is None else g
-    r_n, r_e = earth.radii(lat)
-    r = math.sqrt(float(r_n * r_e))
-    v = np.zeros(3) if v_n is None else np.asarray(v_n, float)
-    w_ie = earth.earth_rate_n(lat)
-    w_en = earth.transport_rate_n(np.array([lat, 0.0, 0.0]), v)
-    w_in = w_ie + w_en
-    w_c = 2 * w_ie + w_en
+    lats = np.atleast_1d(np.asarray(lat, float))
+    vs = np.zeros((lats.size, 3)) if v_n is None else np.broadcast_to(v_n, (lats.size, 3))
     n = len(STATES)
-    A = np.zeros((n, n))
-    A[0, 2] = A[1, 3] = 1.0
-    # -psi x f with f = (0, 0, -g): (g psiE, -g psiN)
-    A[2, 5], A[3, 4] = g, -g
-    A[2, 0] = A[3, 1] = -g / r
-    # -(w_c x dv)_h with dvD = 0: (w_c,D dvE, -w_c,D dvN)
-    A[2, 3], A[3, 2] = w_c[2], -w_c[2]
-    A[2, 7], A[3, 8] = 1.0, 1.0
-    # -(w_in x psi)
-    wx = np.array([[0.0, -w_in[2], w_in[1]], [w_in[2], 0.0, -w_in[0]], [-w_in[1], w_in[0], 0.0]])
-    A[4:7, 4:7] = -wx
-    A[4:7, 9:12] = np.eye(3)
-    G = np.zeros((n, 5))
-    G[2, 0] = G[3, 1] = 1.0
-    G[4:7, 2:5] = np.eye(3)
-    Qc = np.diag([accel_noise**2] * 2 + [gyro_noise**2] * 3)
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n] = -A
-    M[:n, n:] = G @ Qc @ G.T
-    M[n:, n:] = A.T
+    G = np.zeros((n, 6))
+    G[3:6, 0:3] = np.eye(3)
+    G[6:9, 3:6] = np.eye(3)
+    GQG = G @ np.diag([accel_noise**2] * 3 + [gyro_noise**2] * 3) @ G.T
+    M = np.zeros((lats.size, 2 * n, 2 * n))
+    for i, (la, v) in enumerate(zip(lats, vs, strict=True)):
+        gi = float(earth.normal_gravity(la, 0.0)) if g is None else g
+        r_n, r_e = earth.radii(la)
+        A = _psi_matrices(float(la), np.asarray(v, float), gi, math.sqrt(float(r_n * r_e)))
+        M[i, :n, :n] = -A
+        M[i, :n, n:] = GQG
+        M[i, n:, n:] = A.T
     E = expm(M * dt)
-    F = E[n:, n:].T
-    Q = F @ E[:n, n:]
-    return F, 0.5 * (Q + Q.T)
+    F = np.swapaxes(E[:, n:, n:], 1, 2)
+    Q = F @ E[:, :n, n:]
+    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    if np.ndim(lat) == 0:
+        return F[0], Q[0]
+    return F, Q
 
 
 def shot_information(dphi: float, atom_number: float, phase_noise: float, n_phase=4096) -> float:
@@ -277,36 +300,39 @@ def route_bound(
     """
     ins = scenario.ins
     g = scenario.gradiometer
+    alt = scenario.altimeter
     lla = truth.lla
     v = database.evaluate(lla[1:, 0], lla[1:, 1], lla[1:, 2], gradient=True)
     grad = np.stack([v.d_north, v.d_east], axis=-1)
     dphi = phase_scale(g) * v.dgz_dz
     if model not in ("psi", "linearised"):
         raise ValueError(f"route_bound: model = {model!r}: expected 'psi' or 'linearised'")
-    n = len(STATES) if model == "psi" else len(LIN_STATES)
+    n = len(STATES)
     infos = np.zeros((grad.shape[0], n, n))
     infos[:, :2, :2] = position_information(grad, dphi, g, valid)
     if valid is None:
         infos *= 1.0 - g.failure_probability
-    # accelerometer misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug)
+    # the altimeter measures the height: its information spread over the bound's steps
+    infos[:, 2, 2] += (alt.rate_hz / g.rate_hz) / max(alt.noise_m, 1e-3) ** 2
+    # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
+    # vertical scale factor as a vertical one (the smoother folds them in the same way)
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
-    ba2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
-    bg2 = ins.gyro_bias**2
+    ba_h2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
+    ba_v2 = ins.accel_bias**2 + (ins.accel_scale_ppm * 1e-6 * g0) ** 2
     # the paper's perfect alignment, softened to 1 m, 1 cm/s and 10 urad
+    P0 = np.diag([1.0] * 3 + [1e-4] * 3 + [1e-10] * 3 + [ba_h2, ba_h2, ba_v2]
+                 + [ins.gyro_bias**2] * 3)  # fmt: skip
     if model == "psi":
-        mid = lla.shape[0] // 2
+        # coefficients along the route (latitude, velocity), one step per shot interval
         F, Q = ins_error_model(
             1.0 / g.rate_hz,
-            float(lla[mid, 0]),
+            lla[:-1, 0],
             ins.accel_noise_density,
             ins.gyro_noise_density,
-            v_n=truth.v_n[mid],
+            v_n=truth.v_n[:-1],
         )
-        P0 = np.diag([1.0, 1.0, 1e-4, 1e-4] + [1e-10] * 3 + [ba2] * 2 + [bg2] * 3)
     else:
         F, Q = linearised_ins_model(scenario, truth)
-        P0 = np.diag([1.0] * 3 + [1e-4] * 3 + [1e-10] * 3 + [ba2, ba2, ins.accel_bias**2]
-                     + [bg2] * 3)  # fmt: skip
     Pf = pcrb_filter(F, Q, P0, infos)
     Ps = pcrb_smoother(F, Q, P0, infos)
     sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
@@ -358,8 +384,8 @@ _STEP = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-6,
 
 
 @njit(cache=True)
-def _perturbed_steps(x0, f, w, dt, h_alt, k_h, k_v, pert, out):
-    """Propagate the truth state and its perturbations over one interval (numba).
+def _perturbed_steps(x0, f, w, dt, pert, out):
+    """Propagate the truth state and its perturbations over one free-inertial interval (numba).
 
     ``pert[j]`` holds (dN m, dE m, dh m, dv NED m/s, dtheta rad, b_a, b_g); the result
     ``out[j]`` is the packed state at the end of the interval.
@@ -384,9 +410,6 @@ def _perturbed_steps(x0, f, w, dt, h_alt, k_h, k_v, pert, out):
                 fb[c] = f[i, c] + pert[j, 9 + c]
                 wb[c] = w[i, c] + pert[j, 12 + c]
             _step(x, fb, wb, dt, work)
-        dh = x[2] - h_alt
-        x[2] -= k_h * dh
-        x[5] += k_v * dh
         out[j] = x
 
 
@@ -406,20 +429,17 @@ def _state_error(x, x_ref):
 def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
     """Error dynamics of *our own* INS along the truth, by numerical differentiation.
 
-    Each 1 s step of :mod:`gravfg.ins` (with its altimeter loop) is differentiated by forward
+    Each 1 s step of the free-inertial strapdown step of :mod:`gravfg.ins` (without its
+    altimeter loop: the bound takes the altimeter as a measurement) is differentiated by forward
     differences about the truth for a 15-state error: position, velocity, attitude and the
     body-frame accelerometer and gyro biases (constant). Process noise per step: the IMU white
-    noise integrated over the step (velocity and attitude) and the altimeter noise through the
-    loop gains.
+    noise integrated over the step (velocity and attitude).
 
     Returns
     -------
     F, Q : ndarray, shape (m, 15, 15)
     """
-    from .ins import AltimeterLoop
-
-    ins_cfg, alt = scenario.ins, scenario.altimeter
-    loop = AltimeterLoop(1.0 / alt.rate_hz, alt.loop_time_constant_s)
+    ins_cfg = scenario.ins
     n = len(LIN_STATES)
     spe = truth.steps_per_epoch
     m = truth.t.size - 1
@@ -436,8 +456,7 @@ def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
             else np.concatenate([truth.lla[k], truth.v_n[k], truth.C_nb[k].ravel()])
         )
         sl = slice(k * spe, (k + 1) * spe)
-        _perturbed_steps(x0, truth.f_ib_b[sl], truth.omega_ib_b[sl], truth.dt,
-                         truth.lla[k + 1, 2], loop.k_h, loop.k_v, pert, out)  # fmt: skip
+        _perturbed_steps(x0, truth.f_ib_b[sl], truth.omega_ib_b[sl], truth.dt, pert, out)
         ref = out[0]
         for j in range(n):
             F[k, :9, j] = (_state_error(out[j + 1], ref)) / _STEP[j]
@@ -445,7 +464,5 @@ def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
     q = np.zeros(n)
     q[3:6] = ins_cfg.accel_noise_density**2 * dt
     q[6:9] = ins_cfg.gyro_noise_density**2 * dt
-    q[2] = (loop.k_h * alt.noise_m) ** 2
-    q[5] += (loop.k_v * alt.noise_m) ** 2
     Q = np.broadcast_to(np.diag(q), (m, n, n)).copy()
     return F, Q

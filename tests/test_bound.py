@@ -1,7 +1,6 @@
 """Posterior CRB: equals the Kalman filter/smoother on a linear-Gaussian model; shot information."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -91,18 +90,48 @@ def test_scalar_random_walk_steady_state():
 
 
 def test_schuler_model_oscillates():
-    """Without measurements the error model is the Schuler loop: a velocity error returns
-    after 84.4 min (to 1 %)."""
+    """Without measurements the horizontal error model is the Schuler loop: a velocity error
+    returns after 84.4 min (to 1 %)."""
     F, _ = bound.ins_error_model(1.0, 0.0, 0.0, 0.0)  # equator: no Foucault rotation
     x = np.zeros(len(bound.STATES))
-    x[2] = 1.0
+    x[bound.STATES.index("dvN")] = 1.0
     v = []
     for _ in range(12000):
         x = F @ x
-        v.append(x[2])
+        v.append(x[bound.STATES.index("dvN")])
     v = np.array(v)
     up = np.flatnonzero((v[:-1] < 0) & (v[1:] >= 0))
     assert (up[1] - up[0]) / 60 == pytest.approx(84.4, rel=0.01)
+
+
+def test_free_vertical_channel_diverges():
+    """A height error of the free-inertial vertical channel grows like cosh(t / tau) with
+    tau = sqrt(R / 2g) (9.5 min): to 0.01 % over 20 min at the pole, where the Earth rate is
+    vertical and does not couple the vertical channel to the horizontal ones."""
+    from gravfg import earth
+
+    lat = math.pi / 2
+    F, _ = bound.ins_error_model(1.0, lat, 0.0, 0.0)
+    g = float(earth.normal_gravity(lat, 0.0))
+    r_n, r_e = earth.radii(lat)
+    tau = math.sqrt(math.sqrt(float(r_n * r_e)) / (2 * g))
+    x = np.zeros(len(bound.STATES))
+    x[bound.STATES.index("dD")] = 1.0
+    x = np.linalg.matrix_power(F, 1200) @ x
+    assert x[bound.STATES.index("dD")] == pytest.approx(math.cosh(1200 / tau), rel=1e-4)
+
+
+def test_coriolis_couples_east_velocity_into_vertical():
+    """An east velocity error dvE makes the vertical acceleration error -2 w_ie cos(lat) dvE
+    (the Eotvos term), which is how an altimeter observes dvE; a north one does not (at rest).
+    Checked over 1 s against the closed form 0.5 a t^2 to 1 %."""
+    from gravfg import earth
+
+    lat = math.radians(48.0)
+    F, _ = bound.ins_error_model(1.0, lat, 0.0, 0.0)
+    iD, iE, iN = (bound.STATES.index(k) for k in ("dD", "dvE", "dvN"))
+    assert F[iD, iE] == pytest.approx(-0.5 * 2 * earth.OMEGA_E * math.cos(lat), rel=0.01)
+    assert abs(F[iD, iN]) < 1e-3 * abs(F[iD, iE])
 
 
 def test_shot_information_is_a_schur_complement():
@@ -136,13 +165,13 @@ def test_shot_information_is_a_schur_complement():
     assert bound.shot_information(dphi, N, 0.0) > bound.isotropic_shot_information(dphi, 1e-3)
 
 
-def test_route_bound_fast_and_below_unaided(paper, paper_truth):
+def test_route_bound_below_unaided(paper, paper_truth):
+    """Shots can only add information: smoothing <= filtering <= the bound without shots
+    (its speed, issue 7's 10 s per flight, is measured in bench/bench_bound.py)."""
     from gravfg.maps import default_database
 
     db = default_database()
-    t0 = time.perf_counter()
     b = bound.route_bound(paper, paper_truth, db)
-    assert time.perf_counter() - t0 < 10.0  # the issue's target for a full flight
     none = bound.route_bound(paper, paper_truth, db, valid=np.zeros(paper_truth.t.size - 1, bool))
     assert b["smoother_rms_m"] < b["filter_rms_m"] < none["filter_rms_m"]
     assert np.all(b["smoother_sigma_m"] <= b["filter_sigma_m"] + 1e-6)
@@ -150,7 +179,9 @@ def test_route_bound_fast_and_below_unaided(paper, paper_truth):
 
 def test_psi_model_agrees_with_our_linearised_ins(paper):
     """The textbook psi-angle error model and our own strapdown step differentiated along the
-    truth give the same bound over 20 min of the route (unaided and aided, within 3 %)."""
+    truth give the same bound over 20 min of the route (unaided and aided, within 3 %): two
+    derivations of the same free-inertial error dynamics, vertical channel and Coriolis
+    coupling included."""
     from gravfg import trajectory
     from gravfg.maps import default_database
 
@@ -163,3 +194,42 @@ def test_psi_model_agrees_with_our_linearised_ins(paper):
         b = bound.route_bound(s, tr, db, valid=valid, model="linearised")
         assert b["filter_rms_m"] == pytest.approx(a["filter_rms_m"], rel=0.03)
         assert b["smoother_rms_m"] == pytest.approx(a["smoother_rms_m"], rel=0.03)
+
+
+def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
+    """The GTSAM batch smoother without PF priors (ECEF preintegration, altimeter and shot
+    factors: code independent of the bound's) is an efficient estimator of a nearly linear
+    problem, so its marginal horizontal sigma must equal the smoothing bound: within 5 % along
+    20 min, with and without gradiometer shots. Before the bound took the altimeter as a
+    measurement, the smoother's east sigma was half the bound's (the Coriolis term)."""
+    import dataclasses
+
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    from gravfg import earth, runner
+    from gravfg.maps import default_database
+    from gravfg.smoother.graph import Problem
+    from gravfg.smoother.solve import solve_batch
+
+    s = paper.with_overrides({"route.duration_s": 1200.0})
+    db = default_database()
+    truth, data = runner.simulate_flight(s, 0, db)
+    no_shots = dataclasses.replace(
+        data, shots=dataclasses.replace(data.shots, failed=np.ones_like(data.shots.failed))
+    )
+    for d in (no_shots, data):
+        prob = Problem(s, d, db, None)
+        vals = gtsam.Values()
+        r = earth.lla_to_ecef(truth.lla[: prob.n])
+        for k in range(prob.n):
+            C_en = earth.C_en(truth.lla[k, 0], truth.lla[k, 1])
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(C_en @ truth.C_nb[k]), r[k]))
+            vals.insert(V(k), C_en @ truth.v_n[k])
+            vals.insert(B(k), gtsam.imuBias.ConstantBias())
+        res = solve_batch(prob, vals)
+        sm = np.sqrt(res.cov_ne[:, 0, 0] + res.cov_ne[:, 1, 1])
+        b = bound.route_bound(s, truth, db, valid=~d.shots.failed)["smoother_sigma_m"][: prob.n]
+        assert np.allclose(sm[60:], b[60:], rtol=0.05)
+        # the east channel too, not only the trace
+        assert np.sqrt(res.cov_ne[-1, 1, 1]) < 0.7 * np.sqrt(res.cov_ne[-1, 0, 0])
