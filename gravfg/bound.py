@@ -270,8 +270,44 @@ def pcrb_smoother(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarra
     return out
 
 
+def pcrb_fixed_lag(
+    F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray, lag: int
+) -> np.ndarray:
+    """Fixed-lag smoothing PCRB: state k given the data up to step ``k + lag``.
+
+    The last ``lag`` states are given all the data; arguments as :func:`pcrb_smoother`.
+
+    One RTS pass of ``lag`` steps back from each filtered ``P(k + lag | k + lag)``, vectorised
+    over ``k``; ``lag = 0`` is the filtering bound, ``lag >= m`` the smoothing bound.
+    """
+    if int(lag) != lag or lag < 0:
+        raise ValueError(f"pcrb_fixed_lag: lag = {lag!r}: expected a whole number of steps >= 0")
+    lag = int(lag)
+    Pf = pcrb_filter(F, Q, P0, infos)
+    m = infos.shape[0]
+    Fk = F if F.ndim == 3 else np.broadcast_to(F, (m,) + F.shape)
+    Qk = Q if Q.ndim == 3 else np.broadcast_to(Q, (m,) + Q.shape)
+    Pp = Fk @ Pf[:-1] @ np.swapaxes(Fk, 1, 2) + Qk  # predicted covariance of step j + 1
+    C = np.swapaxes(np.linalg.solve(Pp, Fk @ Pf[:-1]), 1, 2)  # Pf_j F_j^T Pp_{j+1}^-1
+    k = np.arange(m + 1)
+    S = Pf[np.minimum(k + lag, m)].copy()
+    for i in range(lag - 1, -1, -1):
+        j = k + i
+        sel = np.flatnonzero(j < m)
+        if sel.size == 0:
+            continue
+        jj = j[sel]
+        S[sel] = Pf[jj] + C[jj] @ (S[sel] - Pp[jj]) @ np.swapaxes(C[jj], 1, 2)
+    return 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
 def route_bound(
-    scenario, truth, database, valid: np.ndarray | None = None, model: str = "psi"
+    scenario,
+    truth,
+    database,
+    valid: np.ndarray | None = None,
+    model: str = "psi",
+    lag_s: float | None = None,
 ) -> dict:
     """Filtering and smoothing bounds of the horizontal position along a flight.
 
@@ -290,13 +326,17 @@ def route_bound(
         Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
         each with its information scaled by ``1 - failure_probability`` (the expected
         information under random failures).
+    lag_s : float, optional
+        Also the fixed-lag smoothing bound for this lag (the online smoother's
+        ``smoother.lag_s``), rounded to whole shot intervals.
 
     Returns
     -------
     dict
         ``t`` (m+1,), ``filter_sigma_m`` and ``smoother_sigma_m`` (m+1,): the square root of the
         trace of the horizontal-position bound; ``filter_rms_m`` and ``smoother_rms_m``:
-        route-averaged RMS (the ``bound_m`` of summary.json).
+        route-averaged RMS (the ``bound_m`` of summary.json); with ``lag_s`` also
+        ``fixed_lag_sigma_m``, ``fixed_lag_rms_m`` and ``lag_s`` (the lag used, s).
     """
     ins = scenario.ins
     g = scenario.gradiometer
@@ -337,13 +377,20 @@ def route_bound(
     Ps = pcrb_smoother(F, Q, P0, infos)
     sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
     ss = np.sqrt(Ps[:, 0, 0] + Ps[:, 1, 1])
-    return {
+    out = {
         "t": truth.t,
         "filter_sigma_m": sf,
         "smoother_sigma_m": ss,
         "filter_rms_m": float(np.sqrt(np.mean(sf**2))),
         "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
     }
+    if lag_s is not None:
+        lag = int(round(float(lag_s) * g.rate_hz))
+        Pl = pcrb_fixed_lag(F, Q, P0, infos, lag)
+        sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
+        out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
+                   lag_s=lag / g.rate_hz)  # fmt: skip
+    return out
 
 
 def map_information_profile(truth, database) -> dict:

@@ -118,6 +118,9 @@ def radial_error_figure(
         tb = bound["t"] / 3600.0
         ax.plot(tb, bound["filter_sigma_m"] / 1e3, "k--", lw=1.0, label="PCRB, filtering (RMS)")
         ax.plot(tb, bound["smoother_sigma_m"] / 1e3, "k:", lw=1.2, label="PCRB, smoothing (RMS)")
+        if "fixed_lag_sigma_m" in bound:
+            ax.plot(tb, bound["fixed_lag_sigma_m"] / 1e3, "k-.", lw=0.8,
+                    label=f"PCRB, fixed lag {bound['lag_s']:.0f} s (RMS)")  # fmt: skip
     ax.set_ylabel("radial position error (km)")
     ax.set_title(f"Mean radial error over {results.sizes['flight']} flights (band: 16-84 %)")
     ax.grid(alpha=0.3)
@@ -331,7 +334,13 @@ def write_report(
     if bound is not None:
         lines += [
             f"Posterior Cramér-Rao bound (route-averaged RMS): filtering "
-            f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m.",
+            f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m"
+            + (
+                f", fixed-lag smoothing ({bound['lag_s']:.0f} s, the online smoother's lag) "
+                f"{bound['fixed_lag_rms_m']:.0f} m."
+                if "fixed_lag_rms_m" in bound
+                else "."
+            ),
             "",
         ]
     p = nees_figure(results, estimators, figs / "nees.png")
@@ -355,14 +364,18 @@ def write_report(
         )
     lines.append("")
     if "bound_m" in summary:
+        lag = "fixed_lag" in summary["bound_m"]
         lines += [
-            "| estimator | RMS / filtering bound | RMS / smoothing bound |",
-            "|---|---|---|",
+            "| estimator | RMS / filtering bound | RMS / smoothing bound |"
+            + (" RMS / fixed-lag bound |" if lag else ""),
+            "|---|---|---|" + ("---|" if lag else ""),
         ]
         for e, entry in summary["estimators"].items():
+            fl = entry.get("rms_over_fixed_lag_bound")
             lines.append(
                 f"| {LABELS.get(e, e)} | {entry['rms_over_filtering_bound']:.2f} "
                 f"| {entry['rms_over_smoothing_bound']:.2f} |"
+                + ((f" {fl:.2f} |" if fl is not None else " |") if lag else "")
             )
         lines.append("")
     if "ins" in summary["estimators"]:
@@ -437,11 +450,18 @@ def finalize_run(
 
         db = GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
         map_figs = figure2(scenario, db, Path(out) / "figures")
-        bnd = bound_mod.route_bound(scenario, truth, db)
+        # the fixed-lag bound is the reference of the online smoother's lag-smoothed output
+        lag = scenario.smoother.lag_s if "isam2" in estimators else None
+        bnd = bound_mod.route_bound(scenario, truth, db, lag_s=lag)
         prof = bound_mod.map_information_profile(truth, db)
         summary["bound_m"] = {"filtering": bnd["filter_rms_m"], "smoothing": bnd["smoother_rms_m"]}
-        for entry in summary["estimators"].values():
+        if lag is not None:
+            summary["bound_m"]["fixed_lag"] = bnd["fixed_lag_rms_m"]
+            summary["bound_m"]["fixed_lag_s"] = bnd["lag_s"]
+        for name, entry in summary["estimators"].items():
             rms = entry["radial_error_m"]["rms"]
             entry["rms_over_filtering_bound"] = rms / bnd["filter_rms_m"]
             entry["rms_over_smoothing_bound"] = rms / bnd["smoother_rms_m"]
+            if lag is not None and name == "isam2":
+                entry["rms_over_fixed_lag_bound"] = rms / bnd["fixed_lag_rms_m"]
     return write_report(out, results, summary, scenario, estimators, land, map_figs, bnd, prof)

@@ -70,6 +70,25 @@ def test_smoother_bound_equals_batch_inverse(seed):
     )
 
 
+@pytest.mark.parametrize("lag", [0, 1, 4, 30])
+def test_fixed_lag_bound_equals_truncated_batch_inverse(lag):
+    """P(k | k + lag) is the k-th block of the inverse joint information of the steps up to
+    k + lag (an independent computation); lag 0 is the filter, a lag past the end the smoother."""
+    F, Q, P0, _, _, infos = _linear_problem(1, m=25)
+    got = bound.pcrb_fixed_lag(F, Q, P0, infos, lag)
+    m = infos.shape[0]
+    for k in range(m + 1):
+        end = min(k + lag, m)
+        want = _batch_smoother(F, Q, P0, infos[:end])[k]
+        assert np.allclose(got[k], want, rtol=1e-8, atol=1e-11), k
+    if lag == 0:
+        assert np.allclose(got, bound.pcrb_filter(F, Q, P0, infos), rtol=1e-9)
+    if lag >= m:
+        assert np.allclose(got, bound.pcrb_smoother(F, Q, P0, infos), rtol=1e-8)
+    with pytest.raises(ValueError, match="lag"):
+        bound.pcrb_fixed_lag(F, Q, P0, infos, -1)
+
+
 def test_singular_process_noise():
     """Random-constant states (singular Q) are handled; a constant observed m times with unit
     information has variance 1 / (1/P0 + m)."""
@@ -171,7 +190,10 @@ def test_route_bound_below_unaided(paper, paper_truth):
     from gravfg.maps import default_database
 
     db = default_database()
-    b = bound.route_bound(paper, paper_truth, db)
+    b = bound.route_bound(paper, paper_truth, db, lag_s=60.0)
+    assert b["lag_s"] == 60.0
+    assert np.all(b["smoother_sigma_m"] <= b["fixed_lag_sigma_m"] + 1e-6)
+    assert np.all(b["fixed_lag_sigma_m"] <= b["filter_sigma_m"] + 1e-6)
     none = bound.route_bound(paper, paper_truth, db, valid=np.zeros(paper_truth.t.size - 1, bool))
     assert b["smoother_rms_m"] < b["filter_rms_m"] < none["filter_rms_m"]
     assert np.all(b["smoother_sigma_m"] <= b["filter_sigma_m"] + 1e-6)
