@@ -319,9 +319,10 @@ def route_bound(
     database : GravityDatabase
         The navigation map.
     model : str
-        INS error model: ``"psi"`` (the textbook psi-angle model, constant coefficients, 1 s)
-        or ``"linearised"`` (our own strapdown step differentiated along the truth, about 15 s
-        per flight); on the paper's route they agree to 0.2 %.
+        INS error model: ``"psi"`` (the textbook 3-D psi-angle model, coefficients along the
+        route, 1.5 s per flight) or ``"linearised"`` (our own free-inertial strapdown step
+        differentiated along the truth, 7.4 s per flight); on the paper's route they agree to
+        0.6 %. Either way the altimeter is a measurement of the height.
     valid : ndarray of bool, shape (m,), optional
         Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
         each with its information scaled by ``1 - failure_probability`` (the expected
