@@ -32,7 +32,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -176,6 +176,10 @@ def _prepare(
     (out / "flights").mkdir(exist_ok=True)
     lock = _lock(out)
     try:
+        # A flight depends on the physics, not on the [montecarlo] defaults (how many flights,
+        # which estimators: both given here): changing those in a scenario file must not
+        # invalidate finished flights, so they are left out of the run's identity.
+        scenario = replace(scenario, montecarlo=scen_mod.MonteCarlo())
         meta = {
             "gravfg_version": __version__,
             "scenario": scenario.to_dict(),
@@ -187,6 +191,8 @@ def _prepare(
                 old = json.loads(meta_path.read_text())
             except (OSError, ValueError):
                 old = {}
+            if isinstance(old.get("scenario"), dict):  # written before montecarlo was ignored
+                old["scenario"]["montecarlo"] = meta["scenario"]["montecarlo"]
             diff = [k for k in meta if old.get(k) != meta[k]]
             if diff and not overwrite:
                 raise RunDirError(

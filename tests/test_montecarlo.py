@@ -185,3 +185,15 @@ def test_progress_bars_and_log_lines(short, tmp_path, capsys):
     with montecarlo.run(short, 3, ["ins"], tmp_path / "r", workers=1, progress=False):
         pass
     assert capsys.readouterr().err == ""
+
+
+def test_montecarlo_defaults_are_not_part_of_the_run(short, tmp_path):
+    """Changing a scenario's [montecarlo] defaults (flight count, estimator list) changes no
+    flight, so a finished directory resumes instead of being refused or recomputed."""
+    out = tmp_path / "run"
+    ref, _ = _run(short, out, flights=2)
+    mtimes = [p.stat().st_mtime_ns for p in sorted((out / "flights").iterdir())]
+    other = short.with_overrides({"montecarlo.flights": 50, "montecarlo.estimators": ["ins", "pf"]})
+    res, _ = _run(other, out, flights=2)
+    assert [p.stat().st_mtime_ns for p in sorted((out / "flights").iterdir())] == mtimes
+    _same(res, ref)
