@@ -459,9 +459,6 @@ def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.
     tmp = path.with_name(f".flights.nc.{os.getpid()}.tmp")
     try:
         with _open(files[0]) as d0:
-            names = [n for n in d0.data_vars if d0[n].dims == ("time",)]
-            kinds = {n: (d0[n].dtype, dict(d0[n].attrs)) for n in names}
-            walls = sorted(k for k in d0.attrs if k.endswith("_wall_s"))
             t = d0["time"].values
             t_attrs = dict(d0["time"].attrs)
         with netCDF4.Dataset(tmp, "w", format="NETCDF4") as nc:
@@ -473,22 +470,30 @@ def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.
             v = nc.createVariable("time", t.dtype, ("time",))
             v.setncatts(t_attrs)
             v[:] = t
-            for n, (dtype, attrs) in kinds.items():
-                fill = np.nan if dtype.kind == "f" else None
-                v = nc.createVariable(n, dtype, ("flight", "time"), fill_value=fill)
-                v.setncatts({k: a for k, a in attrs.items() if k != "_FillValue"})
-            for k in walls:
-                nc.createVariable(k, "f8", ("flight",), fill_value=np.nan)
+            # The union of every flight's variables: one a flight lacks (a file from an older
+            # gravfg that did not write it) stays at the fill value there, never dropped.
             for i, f in enumerate(files):
                 with _open(f) as d:
                     if d.sizes["time"] != t.size:
                         raise RunDirError(
                             f"{f}: {d.sizes['time']} epochs, expected {t.size} as in {files[0]}"
                         )
-                    for n in names:
+                    for n in d.data_vars:
+                        if d[n].dims != ("time",):
+                            continue
+                        if n not in nc.variables:
+                            fill = np.nan if d[n].dtype.kind == "f" else None
+                            var = nc.createVariable(n, d[n].dtype, ("flight", "time"),
+                                                    fill_value=fill)  # fmt: skip
+                            var.setncatts(
+                                {k: a for k, a in d[n].attrs.items() if k != "_FillValue"}
+                            )
                         nc[n][i, :] = d[n].values
-                    for k in walls:
-                        nc[k][i] = float(d.attrs.get(k, np.nan))
+                    for k in d.attrs:
+                        if k.endswith("_wall_s"):
+                            if k not in nc.variables:
+                                nc.createVariable(k, "f8", ("flight",), fill_value=np.nan)
+                            nc[k][i] = float(d.attrs[k])
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)

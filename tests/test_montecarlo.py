@@ -197,3 +197,18 @@ def test_montecarlo_defaults_are_not_part_of_the_run(short, tmp_path):
     res, _ = _run(other, out, flights=2)
     assert [p.stat().st_mtime_ns for p in sorted((out / "flights").iterdir())] == mtimes
     _same(res, ref)
+
+
+def test_combine_keeps_variables_a_flight_lacks(short, tmp_path):
+    """A flight file from an older gravfg may lack a variable the others have: the combined
+    file holds the union, NaN where a flight lacks it (never dropping it for every flight)."""
+    out = tmp_path / "run"
+    ref, _ = _run(short, out, flights=2)
+    f0 = out / "flights" / "flight_0000.nc"
+    with xr.open_dataset(f0) as d:
+        old = d.load().drop_vars("ins_nees" if "ins_nees" in d else "ins_east_error_m")
+    gone = next(n for n in ref.data_vars if n.startswith("ins_") and n not in old)
+    old.to_netcdf(f0)
+    ds = montecarlo.combine(out, 2).load()
+    assert np.isnan(ds[gone].values[0]).all()
+    np.testing.assert_array_equal(ds[gone].values[1], ref[gone].values[1])
