@@ -181,12 +181,18 @@ def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path 
     lo, hi = nees_band(2, n)
     fig, ax = plt.subplots(figsize=(9, 3.8))
     t_h = results["time"].values / 3600.0
+    top = 2.0 * hi
     for e in est:
-        ax.plot(t_h, np.nanmean(results[f"{e}_nees"].values, axis=0), lw=0.8,
-                color=COLORS.get(e), label=LABELS.get(e, e))  # fmt: skip
+        mean = np.nanmean(results[f"{e}_nees"].values, axis=0)
+        ax.plot(t_h, mean, lw=0.8, color=COLORS.get(e), label=LABELS.get(e, e))
+        if np.isfinite(mean).any():
+            top = max(top, 2.0 * float(np.nanmax(mean)))
     ax.axhspan(lo, hi, color="grey", alpha=0.2, label=f"95 % band, {n} flights")
     ax.axhline(2.0, color="k", lw=0.6)
     ax.set_yscale("log")
+    # the exact (perfectly aligned) start inside a 1 m prior gives NEES ~ 0 for the first
+    # seconds; 1e-2 keeps the scale on the part that says something
+    ax.set_ylim(1e-2, top)
     ax.set_xlabel("time since departure (h)")
     ax.set_ylabel("mean NEES (horizontal)")
     ax.set_title("Consistency: NEES of the horizontal position (2 dof)")
