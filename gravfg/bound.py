@@ -323,13 +323,14 @@ def route_bound(
         route, 1.5 s per flight) or ``"linearised"`` (our own free-inertial strapdown step
         differentiated along the truth, 7.4 s per flight); on the paper's route they agree to
         0.6 %. Either way the altimeter is a measurement of the height.
-    valid : ndarray of bool, shape (m,), optional
+    valid : ndarray of bool, shape (number of shots,), optional
         Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
         each with its information scaled by ``1 - failure_probability`` (the expected
-        information under random failures).
+        information under random failures). Shots fall on every ``1 / rate_hz``-th epoch and
+        altimeter readings at their own rate, as the simulator takes them.
     lag_s : float, optional
         Also the fixed-lag smoothing bound for this lag (the online smoother's
-        ``smoother.lag_s``), rounded to whole shot intervals.
+        ``smoother.lag_s``), rounded to whole epochs.
 
     Returns
     -------
@@ -342,19 +343,36 @@ def route_bound(
     ins = scenario.ins
     g = scenario.gradiometer
     alt = scenario.altimeter
-    lla = truth.lla
-    v = database.evaluate(lla[1:, 0], lla[1:, 1], lla[1:, 2], gradient=True)
-    grad = np.stack([v.d_north, v.d_east], axis=-1)
-    dphi = phase_scale(g) * v.dgz_dz
     if model not in ("psi", "linearised"):
         raise ValueError(f"route_bound: model = {model!r}: expected 'psi' or 'linearised'")
+    lla = truth.lla
+    m = lla.shape[0] - 1  # bound steps: the truth's epochs (1 s)
+    dt = float(truth.t[1] - truth.t[0])
+    # shots at every `every`-th epoch, as the simulator takes them (gravfg.sensors)
+    every = int(round(1.0 / g.rate_hz))
+    at = np.arange(every, m + 1, every)  # epoch index of each shot
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != at.shape:
+            raise ValueError(
+                f"route_bound: valid has shape {valid.shape}: expected ({at.size},), one entry "
+                f"per shot of the {m * dt:.0f} s route at {g.rate_hz:g} Hz"
+            )
+    v = database.evaluate(lla[at, 0], lla[at, 1], lla[at, 2], gradient=True)
+    grad = np.stack([v.d_north, v.d_east], axis=-1)
+    dphi = phase_scale(g) * v.dgz_dz
     n = len(STATES)
-    infos = np.zeros((grad.shape[0], n, n))
-    infos[:, :2, :2] = position_information(grad, dphi, g, valid)
+    infos = np.zeros((m, n, n))  # infos[k]: the measurements at epoch k + 1
+    shot = position_information(grad, dphi, g, valid)
     if valid is None:
-        infos *= 1.0 - g.failure_probability
-    # the altimeter measures the height: its information spread over the bound's steps
-    infos[:, 2, 2] += (alt.rate_hz / g.rate_hz) / max(alt.noise_m, 1e-3) ** 2
+        shot = shot * (1.0 - g.failure_probability)
+    infos[at - 1, :2, :2] = shot
+    # the altimeter measures the height: each reading's 1/sigma^2 at the epoch ending its step
+    n_imu = int(round(m * dt * ins.rate_hz))
+    step = int(round(ins.rate_hz / alt.rate_hz))
+    t_alt = np.arange(step, n_imu + 1, step) / ins.rate_hz
+    k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
+    infos[:, 2, 2] += np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
     # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
     # vertical scale factor as a vertical one (the smoother folds them in the same way)
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
@@ -366,7 +384,7 @@ def route_bound(
     if model == "psi":
         # coefficients along the route (latitude, velocity), one step per shot interval
         F, Q = ins_error_model(
-            1.0 / g.rate_hz,
+            dt,
             lla[:-1, 0],
             ins.accel_noise_density,
             ins.gyro_noise_density,
@@ -386,11 +404,11 @@ def route_bound(
         "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
     }
     if lag_s is not None:
-        lag = int(round(float(lag_s) * g.rate_hz))
+        lag = int(round(float(lag_s) / dt))
         Pl = pcrb_fixed_lag(F, Q, P0, infos, lag)
         sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
         out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
-                   lag_s=lag / g.rate_hz)  # fmt: skip
+                   lag_s=lag * dt)  # fmt: skip
     return out
 
 
@@ -508,7 +526,7 @@ def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
         ref = out[0]
         for j in range(n):
             F[k, :9, j] = (_state_error(out[j + 1], ref)) / _STEP[j]
-    dt = 1.0 / scenario.gradiometer.rate_hz
+    dt = float(truth.t[1] - truth.t[0])
     q = np.zeros(n)
     q[3:6] = ins_cfg.accel_noise_density**2 * dt
     q[6:9] = ins_cfg.gyro_noise_density**2 * dt

@@ -255,3 +255,26 @@ def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
         assert np.allclose(sm[60:], b[60:], rtol=0.05)
         # the east channel too, not only the trace
         assert np.sqrt(res.cov_ne[-1, 1, 1]) < 0.7 * np.sqrt(res.cov_ne[-1, 0, 0])
+
+
+def test_bound_follows_the_sensor_rates(paper):
+    """Shots every 2 s give the bound of 1 Hz shots with every other one missing, and a 4 Hz
+    altimeter of sigma 2 m the bound of a 1 Hz one of sigma 1 m (the same information per
+    second): exact, since the bound places each reading at the epoch that ends its step."""
+    from gravfg import trajectory
+    from gravfg.maps import default_database
+
+    s = paper.with_overrides({"route.duration_s": 600.0})
+    tr = trajectory.generate(s.route, s.ins)
+    db = default_database()
+    every_other = np.arange(1, 601) % 2 == 0
+    ref = bound.route_bound(s, tr, db, valid=every_other)
+    half = s.with_overrides({"gradiometer.rate_hz": 0.5})
+    got = bound.route_bound(half, tr, db, valid=np.ones(300, bool))
+    np.testing.assert_allclose(got["filter_sigma_m"], ref["filter_sigma_m"], rtol=1e-12)
+    fast = s.with_overrides({"altimeter.rate_hz": 4.0, "altimeter.noise_m": 2.0})
+    a = bound.route_bound(s, tr, db)
+    b = bound.route_bound(fast, tr, db)
+    np.testing.assert_allclose(b["smoother_sigma_m"], a["smoother_sigma_m"], rtol=1e-9)
+    with pytest.raises(ValueError, match=r"valid has shape \(600,\): expected \(300,\)"):
+        bound.route_bound(half, tr, db, valid=np.ones(600, bool))
