@@ -346,7 +346,11 @@ def write_report(
                 f"{bound['fixed_lag_rms_m']:.0f} m."
                 if "fixed_lag_rms_m" in bound
                 else "."
-            ),
+            )
+            + " It is what any estimator could reach with this INS (free-inertial error model,"
+            " Table 1 biases and noise), the altimeter as a measurement of height and the"
+            " gradiometer's expected information at the true positions on the navigation map"
+            " (`gravfg.bound`); each estimator's RMS as a multiple of it is in the table below.",
             "",
         ]
     p = nees_figure(results, estimators, figs / "nees.png")
