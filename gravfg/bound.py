@@ -5,7 +5,8 @@ map?". It uses
 
 - a linear free-inertial INS error model in 3-D (the Schuler loop in each horizontal channel,
   the unstable vertical channel, Coriolis coupling between them, the Table 1 accelerometer and
-  gyro biases as random constants and their white noise), discretised at the shot interval;
+  gyro biases as random constants and their white noise), discretised at the truth's 1 s
+  epochs (shots and altimeter readings at their own rates);
 - the altimeter as a *measurement* of the height (``1 / sigma_alt^2`` per reading), not as the
   INS's damping loop: through the Coriolis (Eötvös) term ``(2 w_ie cos(lat) + v_E / R) dv_E``
   in the vertical acceleration, a precise altimeter observes the east velocity error, which
@@ -382,7 +383,7 @@ def route_bound(
     P0 = np.diag([1.0] * 3 + [1e-4] * 3 + [1e-10] * 3 + [ba_h2, ba_h2, ba_v2]
                  + [ins.gyro_bias**2] * 3)  # fmt: skip
     if model == "psi":
-        # coefficients along the route (latitude, velocity), one step per shot interval
+        # coefficients along the route (latitude, velocity), one step per 1 s epoch
         F, Q = ins_error_model(
             dt,
             lla[:-1, 0],
