@@ -258,17 +258,51 @@ def pcrb_filter_tichavsky(
     return out
 
 
+def _rts_gains(F: np.ndarray, Q: np.ndarray, Pf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted covariances and RTS gains of every step at once.
+
+    ``Pp[j] = P(j+1 | j)`` and ``C[j] = Pf_j F_j^T Pp[j]^-1``, shapes (m, n, n).
+    """
+    m = Pf.shape[0] - 1
+    Fk = F if F.ndim == 3 else np.broadcast_to(F, (m,) + F.shape)
+    Qk = Q if Q.ndim == 3 else np.broadcast_to(Q, (m,) + Q.shape)
+    Pp = Fk @ Pf[:-1] @ np.swapaxes(Fk, 1, 2) + Qk
+    C = np.swapaxes(np.linalg.solve(Pp, Fk @ Pf[:-1]), 1, 2)
+    return Pp, C
+
+
+def _smoothed(Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """RTS backward pass from the filtered covariances and :func:`_rts_gains`."""
+    out = Pf.copy()
+    for k in range(Pf.shape[0] - 2, -1, -1):
+        out[k] = Pf[k] + C[k] @ (out[k + 1] - Pp[k]) @ C[k].T
+        out[k] = 0.5 * (out[k] + out[k].T)
+    return out
+
+
+def _fixed_lag(Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray, lag: int) -> np.ndarray:
+    """``lag`` RTS steps back from each ``P(k + lag | k + lag)``, vectorised over ``k``.
+
+    At step ``i`` the states ``k < m - i`` take the gain of step ``k + i`` (contiguous slices).
+    """
+    m = Pf.shape[0] - 1
+    S = Pf[np.minimum(np.arange(m + 1) + lag, m)].copy()
+    for i in range(min(lag, m) - 1, -1, -1):
+        Ci = C[i:m]
+        S[: m - i] = Pf[i:m] + Ci @ (S[: m - i] - Pp[i:m]) @ np.swapaxes(Ci, 1, 2)
+    return 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def _check_lag(lag) -> int:
+    if int(lag) != lag or lag < 0:
+        raise ValueError(f"pcrb_fixed_lag: lag = {lag!r}: expected a whole number of steps >= 0")
+    return int(lag)
+
+
 def pcrb_smoother(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
     """Smoothing PCRB: the RTS backward pass over the filtering bound (same arguments)."""
     Pf = pcrb_filter(F, Q, P0, infos)
-    out = Pf.copy()
-    for k in range(Pf.shape[0] - 2, -1, -1):
-        Fk = F[k] if F.ndim == 3 else F
-        Pp = Fk @ Pf[k] @ Fk.T + (Q[k] if Q.ndim == 3 else Q)
-        C = np.linalg.solve(Pp.T, (Pf[k] @ Fk.T).T).T
-        out[k] = Pf[k] + C @ (out[k + 1] - Pp) @ C.T
-        out[k] = 0.5 * (out[k] + out[k].T)
-    return out
+    return _smoothed(Pf, *_rts_gains(F, Q, Pf))
 
 
 def pcrb_fixed_lag(
@@ -281,25 +315,9 @@ def pcrb_fixed_lag(
     One RTS pass of ``lag`` steps back from each filtered ``P(k + lag | k + lag)``, vectorised
     over ``k``; ``lag = 0`` is the filtering bound, ``lag >= m`` the smoothing bound.
     """
-    if int(lag) != lag or lag < 0:
-        raise ValueError(f"pcrb_fixed_lag: lag = {lag!r}: expected a whole number of steps >= 0")
-    lag = int(lag)
+    lag = _check_lag(lag)
     Pf = pcrb_filter(F, Q, P0, infos)
-    m = infos.shape[0]
-    Fk = F if F.ndim == 3 else np.broadcast_to(F, (m,) + F.shape)
-    Qk = Q if Q.ndim == 3 else np.broadcast_to(Q, (m,) + Q.shape)
-    Pp = Fk @ Pf[:-1] @ np.swapaxes(Fk, 1, 2) + Qk  # predicted covariance of step j + 1
-    C = np.swapaxes(np.linalg.solve(Pp, Fk @ Pf[:-1]), 1, 2)  # Pf_j F_j^T Pp_{j+1}^-1
-    k = np.arange(m + 1)
-    S = Pf[np.minimum(k + lag, m)].copy()
-    for i in range(lag - 1, -1, -1):
-        j = k + i
-        sel = np.flatnonzero(j < m)
-        if sel.size == 0:
-            continue
-        jj = j[sel]
-        S[sel] = Pf[jj] + C[jj] @ (S[sel] - Pp[jj]) @ np.swapaxes(C[jj], 1, 2)
-    return 0.5 * (S + np.swapaxes(S, 1, 2))
+    return _fixed_lag(Pf, *_rts_gains(F, Q, Pf), lag)
 
 
 def route_bound(
@@ -394,7 +412,8 @@ def route_bound(
     else:
         F, Q = linearised_ins_model(scenario, truth)
     Pf = pcrb_filter(F, Q, P0, infos)
-    Ps = pcrb_smoother(F, Q, P0, infos)
+    gains = _rts_gains(F, Q, Pf)
+    Ps = _smoothed(Pf, *gains)
     sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
     ss = np.sqrt(Ps[:, 0, 0] + Ps[:, 1, 1])
     out = {
@@ -405,8 +424,8 @@ def route_bound(
         "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
     }
     if lag_s is not None:
-        lag = int(round(float(lag_s) / dt))
-        Pl = pcrb_fixed_lag(F, Q, P0, infos, lag)
+        lag = _check_lag(int(round(float(lag_s) / dt)))
+        Pl = _fixed_lag(Pf, *gains, lag)
         sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
         out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
                    lag_s=lag * dt)  # fmt: skip
