@@ -535,14 +535,10 @@ def linearised_ins_model(scenario, truth) -> tuple[np.ndarray, np.ndarray]:
     F = np.zeros((m, n, n))
     F[:, 9:, 9:] = np.eye(6)
     out = np.empty((n + 1, 15))
+    states = truth.packed_states
     for k in range(m):
-        x0 = (
-            truth.initial_state
-            if k == 0
-            else np.concatenate([truth.lla[k], truth.v_n[k], truth.C_nb[k].ravel()])
-        )
         sl = slice(k * spe, (k + 1) * spe)
-        _perturbed_steps(x0, truth.f_ib_b[sl], truth.omega_ib_b[sl], truth.dt, pert, out)
+        _perturbed_steps(states[k], truth.f_ib_b[sl], truth.omega_ib_b[sl], truth.dt, pert, out)
         ref = out[0]
         for j in range(n):
             F[k, :9, j] = (_state_error(out[j + 1], ref)) / _STEP[j]

@@ -83,6 +83,11 @@ class Truth:
         """Packed INS state (lat, lon, h, vN, vE, vD, C_nb row-major), shape (15,)."""
         return np.concatenate([self.lla[0], self.v_n[0], self.C_nb[0].ravel()])
 
+    @property
+    def packed_states(self) -> np.ndarray:
+        """Packed INS states of every epoch (as :attr:`initial_state`), shape (m, 15)."""
+        return np.concatenate([self.lla, self.v_n, self.C_nb.reshape(-1, 9)], axis=1)
+
 
 def route_geometry(route: Route) -> tuple[float, float]:
     """Initial azimuth (rad) and length (m) of the route's geodesic."""

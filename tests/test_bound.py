@@ -226,10 +226,7 @@ def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
     measurement, the smoother's east sigma was half the bound's (the Coriolis term)."""
     import dataclasses
 
-    import gtsam
-    from gtsam.symbol_shorthand import B, V, X
-
-    from gravfg import earth, runner
+    from gravfg import runner
     from gravfg.maps import default_database
     from gravfg.smoother.graph import Problem
     from gravfg.smoother.solve import solve_batch
@@ -242,13 +239,7 @@ def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
     )
     for d in (no_shots, data):
         prob = Problem(s, d, db, None)
-        vals = gtsam.Values()
-        r = earth.lla_to_ecef(truth.lla[: prob.n])
-        for k in range(prob.n):
-            C_en = earth.C_en(truth.lla[k, 0], truth.lla[k, 1])
-            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(C_en @ truth.C_nb[k]), r[k]))
-            vals.insert(V(k), C_en @ truth.v_n[k])
-            vals.insert(B(k), gtsam.imuBias.ConstantBias())
+        vals = prob.initial_values(truth.packed_states)
         res = solve_batch(prob, vals)
         sm = np.sqrt(res.cov_ne[:, 0, 0] + res.cov_ne[:, 1, 1])
         b = bound.route_bound(s, truth, db, valid=~d.shots.failed)["smoother_sigma_m"][: prob.n]
