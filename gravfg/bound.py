@@ -47,6 +47,7 @@ from scipy.linalg import expm
 from . import earth
 from .gradiometer import ellipse_distance, phase_scale
 from .ins import _rodrigues_into, _step
+from .sensors import altimeter_times, shot_epochs
 
 #: Error-state order of :func:`ins_error_model` (NED position, velocity, psi angles, NED biases).
 STATES = ("dN", "dE", "dD", "dvN", "dvE", "dvD", "psiN", "psiE", "psiD",
@@ -367,9 +368,7 @@ def route_bound(
     lla = truth.lla
     m = lla.shape[0] - 1  # bound steps: the truth's epochs (1 s)
     dt = float(truth.t[1] - truth.t[0])
-    # shots at every `every`-th epoch, as the simulator takes them (gravfg.sensors)
-    every = int(round(1.0 / g.rate_hz))
-    at = np.arange(every, m + 1, every)  # epoch index of each shot
+    at = shot_epochs(scenario, m + 1)  # the epochs the simulator takes shots at
     if valid is not None:
         valid = np.asarray(valid, bool)
         if valid.shape != at.shape:
@@ -387,9 +386,7 @@ def route_bound(
         shot = shot * (1.0 - g.failure_probability)
     infos[at - 1, :2, :2] = shot
     # the altimeter measures the height: each reading's 1/sigma^2 at the epoch ending its step
-    n_imu = int(round(m * dt * ins.rate_hz))
-    step = int(round(ins.rate_hz / alt.rate_hz))
-    t_alt = np.arange(step, n_imu + 1, step) / ins.rate_hz
+    t_alt = altimeter_times(scenario, truth.f_ib_b.shape[0], truth.dt)
     k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
     infos[:, 2, 2] += np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
     # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the

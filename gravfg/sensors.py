@@ -63,6 +63,25 @@ class SensorData:
         return int(round((self.t_alt[1] - self.t_alt[0]) / self.dt)) if self.t_alt.size > 1 else 1
 
 
+def altimeter_times(scenario: Scenario, n_imu: int, dt: float) -> np.ndarray:
+    """Times of the altimeter readings over ``n_imu`` IMU intervals of ``dt`` seconds, s.
+
+    One reading at the end of every ``1 / (altimeter.rate_hz * dt)`` IMU intervals (the
+    scenario checks that this is a whole number).
+    """
+    step = int(round(1.0 / (scenario.altimeter.rate_hz * dt)))
+    return np.arange(step, n_imu + 1, step) * dt
+
+
+def shot_epochs(scenario: Scenario, n_epochs: int) -> np.ndarray:
+    """Indices of the 1 s truth epochs (of ``n_epochs``) that carry a gradiometer shot.
+
+    Every ``1 / gradiometer.rate_hz``-th epoch, the first one after the start.
+    """
+    every = int(round(1.0 / scenario.gradiometer.rate_hz))
+    return np.arange(every, n_epochs, every)
+
+
 def simulate(
     scenario: Scenario,
     truth: Truth,
@@ -89,9 +108,7 @@ def simulate(
     errors = ImuErrors.draw(scenario.ins, rng["imu"])
     f, w = errors.measure(truth.f_ib_b, truth.omega_ib_b, rng["imu"])
     alt_cfg = scenario.altimeter
-    step = int(round(1.0 / (alt_cfg.rate_hz * truth.dt)))
-    n = truth.f_ib_b.shape[0]
-    t_alt = np.arange(step, n + 1, step) * truth.dt
+    t_alt = altimeter_times(scenario, truth.f_ib_b.shape[0], truth.dt)
     # Truth height at reading times: the route is flown at constant height.
     h_true = np.interp(t_alt, truth.t, truth.lla[:, 2])
     alt_h = h_true + alt_cfg.noise_m * rng["altimeter"].standard_normal(t_alt.size)
@@ -101,12 +118,10 @@ def simulate(
 
         if database is None:
             raise ValueError("simulate(gradiometer=True) needs a gravity database")
-        g = scenario.gradiometer
-        every = int(round(1.0 / g.rate_hz))
-        t_shot = truth.t[every::every]
-        lla = truth.lla[every::every]
+        at = shot_epochs(scenario, truth.t.size)
+        lla = truth.lla[at]
         dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
-        shots = grad.simulate_shots(t_shot, dgz, g, rng["gradiometer"])
+        shots = grad.simulate_shots(truth.t[at], dgz, scenario.gradiometer, rng["gradiometer"])
     return SensorData(
         dt=truth.dt,
         f_ib_b=f,
