@@ -44,10 +44,10 @@ import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
-from . import earth
-from .gradiometer import ellipse_distance, phase_scale
-from .ins import _rodrigues_into, _step
-from .sensors import altimeter_times, shot_epochs
+from gravfg import earth
+from gravfg.gradiometer import ellipse_distance, phase_scale
+from gravfg.ins import _rodrigues_into, _step
+from gravfg.sensors import altimeter_times, shot_epochs
 
 #: Error-state order of :func:`ins_error_model` (NED position, velocity, psi angles, NED biases).
 STATES = ("dN", "dE", "dD", "dvN", "dvE", "dvD", "psiN", "psiE", "psiD",

@@ -10,9 +10,9 @@ import threading
 import time
 from pathlib import Path
 
-from . import __version__
-from .montecarlo import RunDirError
-from .scenario import ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg import __version__
+from gravfg.montecarlo import RunDirError
+from gravfg.scenario import ESTIMATORS, ScenarioError, load, parse_overrides
 
 DEFAULT_SCENARIO = "liverpool_toulouse"
 
@@ -35,7 +35,7 @@ def _estimators(text: str | None, default: list[str]) -> list[str]:
 
 def _executor(args: argparse.Namespace):
     """The executor of ``--executor``/``--scheduler``/``--workers`` (a context manager)."""
-    from .executors import make_executor
+    from gravfg.executors import make_executor
 
     kind = args.executor or ("dask" if args.scheduler else "process")
     if args.workers is not None and args.workers <= 0:
@@ -54,7 +54,7 @@ def _write_atomic(path: Path, text: str) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
-    from . import montecarlo, report, runner
+    from gravfg import montecarlo, report, runner
 
     ov = parse_overrides(args.set)
     if args.seed is not None:
@@ -127,8 +127,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of overrides as one resumable job and write the sweep report."""
-    from . import runner
-    from .sweep import parse_sweep, run_sweep
+    from gravfg import runner
+    from gravfg.sweep import parse_sweep, run_sweep
 
     grid = parse_sweep(args.set or [])
     s = load(args.scenario, parse_overrides(args.fix))
@@ -168,12 +168,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
-    from . import montecarlo, report
-    from .scenario import from_dict
+    from gravfg import montecarlo, report
+    from gravfg.scenario import from_dict
 
     out = Path(args.dir)
     if (out / "sweep.json").is_file():
-        from .sweep import rebuild
+        from gravfg.sweep import rebuild
 
         rebuild(out)
         print(f"{out / 'sweep.json'}, {out / 'report.md'}")
@@ -274,13 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_validate)
 
     try:
-        from .maps.cli import register as register_map
+        from gravfg.maps.cli import register as register_map
     except ImportError:
         pass
     else:
         register_map(sub)
     try:  # gravfg simulate / gravfg smooth (recorded-flight logs)
-        from .logs.cli import register as register_logs
+        from gravfg.logs.cli import register as register_logs
     except ImportError:
         pass
     else:

@@ -74,7 +74,7 @@ class FlightSpec:
         Stamped into every flight file, so a file from another run is recognised even
         without ``run.json``.
         """
-        from . import __version__
+        from gravfg import __version__
 
         blob = json.dumps([__version__, self.toml, list(self.estimators)])
         return hashlib.sha256(blob.encode()).hexdigest()
@@ -188,7 +188,7 @@ def _scenario_and_db(spec: FlightSpec):
             return hit
         import tomllib
 
-        from . import scenario as scen_mod
+        from gravfg import scenario as scen_mod
 
         s = scen_mod.from_dict(tomllib.loads(spec.toml), spec.source)
         db = None
@@ -196,7 +196,7 @@ def _scenario_and_db(spec: FlightSpec):
             db_key = ("db", repr(s.map), spec.source)
             db = _CACHE.get(db_key)
             if db is None:
-                from .maps import GravityDatabase
+                from gravfg.maps import GravityDatabase
 
                 base = Path(spec.source).parent if spec.source else None
                 db = _CACHE[db_key] = GravityDatabase.from_config(s.map, base_dir=base)
@@ -208,7 +208,7 @@ def compute_flight(
     spec: FlightSpec, index: int, progress: Callable[[str, float], None] | None = None
 ) -> tuple[xr.Dataset, dict]:
     """Run one flight; returns its dataset and wall times (s: ``flight`` and per estimator)."""
-    from .runner import run_flight
+    from gravfg.runner import run_flight
 
     t0 = time.perf_counter()
     s, db = _scenario_and_db(spec)

@@ -69,7 +69,7 @@ from typing import Literal
 import numpy as np
 from numba import njit
 
-from .scenario import Gradiometer
+from gravfg.scenario import Gradiometer
 
 HBAR = 1.054571817e-34  #: reduced Planck constant, J s (CODATA 2018, exact in SI 2019)
 SQRT2 = math.sqrt(2.0)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scenario import Ins
+from gravfg.scenario import Ins
 
 #: ``--set`` overrides that make the IMU error-free (every Table 1 term zero).
 ERROR_FREE_OVERRIDES = {

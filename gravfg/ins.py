@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from . import earth
+from gravfg import earth
 
 STATE_SIZE = 15
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
 
-from . import earth
-from .scenario import Scenario
+from gravfg import earth
+from gravfg.scenario import Scenario
 
 
 @dataclass
@@ -106,7 +106,7 @@ def truth_field(scenario: Scenario, nav_db, truth=None):
         return nav_db
     base = nav_db
     if me.kind == "truth_database":
-        from .maps import GravityDatabase
+        from gravfg.maps import GravityDatabase
 
         cfg = type(scenario.map)(database=me.truth_database, layers=list(scenario.map.layers))
         base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
@@ -115,7 +115,7 @@ def truth_field(scenario: Scenario, nav_db, truth=None):
     )
     if me.kind == "random_field" and me.amplitude_E > 0:
         if truth is None:
-            from .trajectory import generate
+            from gravfg.trajectory import generate
 
             truth = generate(scenario.route, scenario.ins)
         lat, lon = truth.lla[:, 0], truth.lla[:, 1]

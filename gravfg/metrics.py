@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats
 
-from .ins import horizontal_error_ne
+from gravfg.ins import horizontal_error_ne
 
 
 def radial_error(lla_est: np.ndarray, lla_true: np.ndarray) -> np.ndarray:

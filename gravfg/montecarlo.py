@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from . import __version__
-from . import scenario as scen_mod
-from .executors import FlightSpec, Task, flight_checksum, make_executor
-from .scenario import Scenario
+from gravfg import __version__
+from gravfg import scenario as scen_mod
+from gravfg.executors import FlightSpec, Task, flight_checksum, make_executor
+from gravfg.scenario import Scenario
 
 try:
     import fcntl
@@ -335,7 +335,7 @@ def _fmt_eta(seconds: float) -> str:
 
 
 def _execute(job: _Job, executor, progress: bool, log: Callable[[str], None] | None) -> None:
-    from .executors import write_flight
+    from gravfg.executors import write_flight
 
     tasks = [Task(job.spec, i, str(_flight_path(job.out, i))) for i in job.todo]
     total = job.flights
@@ -504,7 +504,7 @@ def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.
 
 def summarise(results: xr.Dataset, scenario: Scenario, estimators: list[str]) -> dict:
     """The ``summary.json`` of DESIGN.md from combined results (read one variable at a time)."""
-    from . import metrics
+    from gravfg import metrics
 
     summary: dict = {
         "gravfg_version": __version__,

@@ -39,12 +39,12 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from . import earth, ins
-from .gradiometer import ellipse_distance, phase_scale, sigma_s
-from .resampling import effective_sample_size, resample
-from .runner import Estimate
-from .scenario import Scenario
-from .sensors import SensorData
+from gravfg import earth, ins
+from gravfg.gradiometer import ellipse_distance, phase_scale, sigma_s
+from gravfg.resampling import effective_sample_size, resample
+from gravfg.runner import Estimate
+from gravfg.scenario import Scenario
+from gravfg.sensors import SensorData
 
 N_STATE = 8
 POS, VEL, ATT = slice(0, 2), slice(2, 5), slice(5, 8)

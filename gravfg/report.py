@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
-from .scenario import Scenario  # noqa: E402
+from gravfg.scenario import Scenario  # noqa: E402
 
 LABELS = {
     "ins": "unaided INS",
@@ -47,7 +47,7 @@ def land_along_route(lla: np.ndarray) -> np.ndarray | None:
     once per report, not per flight.
     """
     try:
-        from .maps.landmask import land_mask_grid
+        from gravfg.maps.landmask import land_mask_grid
     except ImportError:
         return None
     lat = np.degrees(lla[:, 0])
@@ -172,7 +172,7 @@ def envelope_figure(results: xr.Dataset, estimators: list[str], path: Path) -> P
 
 def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
     """Mean NEES over flights per epoch with the two-sided 95 % chi-square band (2 dof)."""
-    from .metrics import nees_band
+    from gravfg.metrics import nees_band
 
     est = [x for e in estimators for x in (e, f"{e}_filtered") if f"{x}_nees" in results]
     if not est:
@@ -434,7 +434,7 @@ def write_report(
 
 @functools.lru_cache(maxsize=4)
 def _land_cached(route, ins_cfg) -> np.ndarray | None:
-    from .trajectory import generate
+    from gravfg.trajectory import generate
 
     return land_along_route(generate(route, ins_cfg).lla)
 
@@ -448,15 +448,15 @@ def finalize_run(
     profile (when a map is in use), adds ``bound_m`` and each estimator's RMS as a multiple of
     the bound to ``summary``, and writes ``report.md``. Returns the report's path.
     """
-    from . import bound as bound_mod
-    from .trajectory import generate
+    from gravfg import bound as bound_mod
+    from gravfg.trajectory import generate
 
     truth = generate(scenario.route, scenario.ins)
     land = _land_cached(scenario.route, scenario.ins)
     map_figs, bnd, prof = [], None, None
     if estimators != ["ins"]:
-        from .maps import GravityDatabase
-        from .maps.figures import figure2
+        from gravfg.maps import GravityDatabase
+        from gravfg.maps.figures import figure2
 
         db = GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
         map_figs = figure2(scenario, db, Path(out) / "figures")

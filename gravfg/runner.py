@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import xarray as xr
 
-from . import ins, metrics, trajectory
-from .scenario import ESTIMATORS, Scenario
-from .sensors import SensorData, flight_streams, simulate
+from gravfg import ins, metrics, trajectory
+from gravfg.scenario import ESTIMATORS, Scenario
+from gravfg.sensors import SensorData, flight_streams, simulate
 
 
 @dataclass
@@ -68,7 +68,7 @@ def run_ins(scenario: Scenario, data: SensorData, database=None, rng=None) -> Es
 
 def run_ellipse_fit(scenario: Scenario, data: SensorData, database=None, rng=None) -> Estimate:
     """The standard method: a conic fitted to a sliding window of shots gives dg_z/dz."""
-    from .gradiometer import fit_gradient
+    from gravfg.gradiometer import fit_gradient
 
     dgz = fit_gradient(data.shots, scenario.gradiometer, scenario.ellipse_fit.window)
     return Estimate(t=np.asarray(data.shots.t, float), dgz_dz=dgz)
@@ -77,13 +77,13 @@ def run_ellipse_fit(scenario: Scenario, data: SensorData, database=None, rng=Non
 def _registry() -> dict[str, Callable[..., Estimate]]:
     reg: dict[str, Callable[..., Estimate]] = {"ins": run_ins, "ellipse_fit": run_ellipse_fit}
     try:
-        from .pf import run_pf
+        from gravfg.pf import run_pf
 
         reg["pf"] = run_pf
     except ImportError:
         pass
     try:
-        from .smoother import run_batch, run_isam2
+        from gravfg.smoother import run_batch, run_isam2
 
         reg["isam2"] = run_isam2
         reg["batch"] = run_batch
@@ -130,7 +130,7 @@ def simulate_flight(
     truth = trajectory.generate(scenario.route, scenario.ins)
     field = database
     if gradiometer and database is not None:
-        from .maperror import truth_field
+        from gravfg.maperror import truth_field
 
         field = truth_field(scenario, database, truth)
     data = simulate(scenario, truth, flight_index, database=field, gradiometer=gradiometer)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from . import earth
+from gravfg import earth
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 ESTIMATORS = ("ins", "ellipse_fit", "pf", "isam2", "batch")

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .imu import ImuErrors
-from .scenario import Scenario
-from .trajectory import Truth
+from gravfg.imu import ImuErrors
+from gravfg.scenario import Scenario
+from gravfg.trajectory import Truth
 
 STREAMS = ("imu", "altimeter", "gradiometer", "pf", "smoother")
 
@@ -114,7 +114,7 @@ def simulate(
     alt_h = h_true + alt_cfg.noise_m * rng["altimeter"].standard_normal(t_alt.size)
     shots = None
     if gradiometer:
-        from . import gradiometer as grad
+        from gravfg import gradiometer as grad
 
         if database is None:
             raise ValueError("simulate(gradiometer=True) needs a gravity database")

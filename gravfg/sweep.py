@@ -18,9 +18,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import montecarlo  # noqa: E402
-from .report import COLORS, LABELS  # noqa: E402
-from .scenario import Scenario, ScenarioError, parse_value  # noqa: E402
+from gravfg import montecarlo  # noqa: E402
+from gravfg.report import COLORS, LABELS  # noqa: E402
+from gravfg.scenario import Scenario, ScenarioError, parse_value  # noqa: E402
 
 
 def parse_sweep(items: list[str]) -> dict[str, list]:
@@ -113,7 +113,7 @@ def _row(point: dict, s: Scenario, res, estimators: list[str]) -> dict:
 
 def rebuild(out: str | Path) -> dict:
     """Rebuild ``sweep.json`` and the sweep report from the points' flight files."""
-    from .scenario import from_dict
+    from gravfg.scenario import from_dict
 
     out = Path(out)
     old = json.loads((out / "sweep.json").read_text())
@@ -133,9 +133,9 @@ def rebuild(out: str | Path) -> dict:
 
 def _bound(s: Scenario) -> dict:
     """Route-averaged PCRB (filtering, smoothing) of a sweep point, m."""
-    from .bound import route_bound
-    from .maps import GravityDatabase
-    from .trajectory import generate
+    from gravfg.bound import route_bound
+    from gravfg.maps import GravityDatabase
+    from gravfg.trajectory import generate
 
     db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
     b = route_bound(s, generate(s.route, s.ins), db)

@@ -25,9 +25,9 @@ import numpy as np
 from numba import njit
 from pyproj import Geod
 
-from . import earth
-from .ins import _matmul_into, _rodrigues_into, _so3_log, gravity_and_rates
-from .scenario import Ins, Route
+from gravfg import earth
+from gravfg.ins import _matmul_into, _rodrigues_into, _so3_log, gravity_and_rates
+from gravfg.scenario import Ins, Route
 
 _GEOD = Geod(ellps="WGS84")
 

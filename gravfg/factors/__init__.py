@@ -29,16 +29,21 @@ respect to the ECEF position (chain into Pose3 Jacobians with
 callback per factor.
 """
 
-from .altimeter import altimeter_factor, altimeter_residuals
-from .geodesy import (
+from gravfg.factors.altimeter import altimeter_factor, altimeter_residuals
+from gravfg.factors.geodesy import (
     geodetic,
     geodetic_height_and_gradient,
     local_frame,
     ne_basis,
     position_to_pose_jacobian,
 )
-from .gradiometer import ShotModel, gradiometer_factor, gradiometer_residuals, shot_sigma
-from .mixture import GaussianMixture2D, max_mixture_factor, max_mixture_residuals
+from gravfg.factors.gradiometer import (
+    ShotModel,
+    gradiometer_factor,
+    gradiometer_residuals,
+    shot_sigma,
+)
+from gravfg.factors.mixture import GaussianMixture2D, max_mixture_factor, max_mixture_residuals
 
 __all__ = [
     "GaussianMixture2D",

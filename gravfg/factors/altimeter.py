@@ -13,7 +13,7 @@ import math
 import gtsam
 import numpy as np
 
-from .geodesy import _check_r, _geodetic, geodetic_scalar
+from gravfg.factors.geodesy import _check_r, _geodetic, geodetic_scalar
 
 
 def _check_key(pose_key) -> int:

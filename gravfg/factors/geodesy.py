@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from .. import earth
+from gravfg import earth
 
 _A = earth.A
 _B = earth.B

@@ -42,9 +42,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from .. import gradiometer as _gr
-from .altimeter import _check_finite, _check_key, _check_noise, _check_sigma
-from .geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
+from gravfg import gradiometer as _gr
+from gravfg.factors.altimeter import _check_finite, _check_key, _check_noise, _check_sigma
+from gravfg.factors.geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ class ShotModel:
         ``k_phase = phase_scale(cfg)``, ``sigma_s = sigma_s(cfg)`` (atom shot noise and phase
         noise), biases ``cfg.bias_s0``, ``cfg.bias_s1``.
         """
-        from ..scenario import Gradiometer
+        from gravfg.scenario import Gradiometer
 
         if not isinstance(gradiometer_cfg, Gradiometer):
             raise ValueError(

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from .. import earth
-from .altimeter import _check_finite, _check_key
-from .geodesy import _check_r, local_frame
+from gravfg import earth
+from gravfg.factors.altimeter import _check_finite, _check_key
+from gravfg.factors.geodesy import _check_r, local_frame
 
 _LOG_2PI = math.log(2.0 * math.pi)
 

@@ -15,7 +15,7 @@ Public interface::
     log.data, log.scenario, log.truth, log.notes
 """
 
-from .format import (
+from gravfg.logs.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
     MAX_GAP_SAMPLES,

@@ -8,8 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..scenario import ESTIMATORS, ScenarioError, load, parse_overrides
-from .format import MAX_GAP_SAMPLES, LogError
+from gravfg.logs.format import MAX_GAP_SAMPLES, LogError
+from gravfg.scenario import ESTIMATORS, ScenarioError, load, parse_overrides
 
 
 def _fail(msg: str) -> int:
@@ -22,7 +22,7 @@ def _guard(func):
 
     @functools.wraps(func)
     def wrapper(args: argparse.Namespace) -> int:
-        from ..maps import MapError
+        from gravfg.maps import MapError
 
         try:
             return func(args)
@@ -33,7 +33,7 @@ def _guard(func):
 
 
 def _estimators(text: str | None, default: list[str]) -> list[str]:
-    from .. import runner
+    from gravfg import runner
 
     names = list(default) if text is None else [e.strip() for e in text.split(",") if e.strip()]
     bad = [e for e in names if e not in ESTIMATORS]
@@ -53,8 +53,8 @@ def _estimators(text: str | None, default: list[str]) -> list[str]:
 @_guard
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate one flight and write it as a log (netCDF, or CSV when --out ends in .toml)."""
-    from .. import runner
-    from ..maps import GravityDatabase
+    from gravfg import runner
+    from gravfg.maps import GravityDatabase
 
     ov = parse_overrides(args.set)
     if args.seed is not None:
@@ -65,7 +65,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
     t0 = time.perf_counter()
     truth, data = runner.simulate_flight(s, args.flight, db, gradiometer=True)
-    from .format import flight_groups, write_log
+    from gravfg.logs.format import flight_groups, write_log
 
     groups = flight_groups(
         s,
@@ -77,7 +77,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     if out.suffix.lower() in (".toml", ".json"):
-        from .csv import write_csv_log
+        from gravfg.logs.csv import write_csv_log
 
         paths = write_csv_log(out, groups)
     else:
@@ -95,10 +95,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 @_guard
 def cmd_smooth(args: argparse.Namespace) -> int:
     """Run the estimators on a log and write trajectories, summary and (with truth) report."""
-    from ..maps import GravityDatabase
-    from ..scenario import MapConfig
-    from .format import read_log
-    from .smooth import smooth, write_outputs
+    from gravfg.logs.format import read_log
+    from gravfg.logs.smooth import smooth, write_outputs
+    from gravfg.maps import GravityDatabase
+    from gravfg.scenario import MapConfig
 
     t_start = time.perf_counter()
     base = load(args.scenario) if args.scenario else None

@@ -58,7 +58,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from .format import FORMAT_NAME, FORMAT_VERSION, LogError
+from gravfg.logs.format import FORMAT_NAME, FORMAT_VERSION, LogError
 
 VECTORS = {
     "mean_rate": ("specific_force", "angular_rate"),

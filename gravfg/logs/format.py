@@ -40,10 +40,10 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from .. import __version__
-from ..gradiometer import HBAR, Shots, k_eff, phase_scale, sigma_s
-from ..scenario import Gradiometer, Ins, Scenario, ScenarioError, from_dict, load, to_toml
-from ..sensors import SensorData
+from gravfg import __version__
+from gravfg.gradiometer import HBAR, Shots, k_eff, phase_scale, sigma_s
+from gravfg.scenario import Gradiometer, Ins, Scenario, ScenarioError, from_dict, load, to_toml
+from gravfg.sensors import SensorData
 
 FORMAT_NAME = "gravfg-flight-log"
 FORMAT_VERSION = 1
@@ -333,7 +333,7 @@ def flight_groups(
     x0 = np.asarray(data.x0, float)
     if initial_sigma is None:
         try:
-            from ..smoother.imu_model import INITIAL_SIGMAS
+            from gravfg.smoother.imu_model import INITIAL_SIGMAS
         except ImportError:  # the smoother's prior of a perfect alignment, if gtsam is absent
             INITIAL_SIGMAS = {"position": 1.0, "velocity": 0.01, "attitude": 1.0e-5}
         initial_sigma = {k: np.full(3, float(v)) for k, v in INITIAL_SIGMAS.items()}
@@ -493,7 +493,7 @@ def read_log(
     """
     p = Path(path)
     if p.suffix.lower() in (".toml", ".json"):
-        from .csv import open_csv_groups
+        from gravfg.logs.csv import open_csv_groups
 
         groups = open_csv_groups(p)
     else:

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from .. import __version__, earth
-from ..runner import NEEDS_GRADIOMETER, Estimate, compare, run_estimators, run_ins
-from .format import FlightLog, LogError
+from gravfg import __version__, earth
+from gravfg.logs.format import FlightLog, LogError
+from gravfg.runner import NEEDS_GRADIOMETER, Estimate, compare, run_estimators, run_ins
 
 #: Margin around the INS-propagated track that the database must also cover, m.
 COVERAGE_MARGIN_M = 2000.0
@@ -229,7 +229,7 @@ def smooth(
     -------
     SmoothResult
     """
-    from ..montecarlo import summarise
+    from gravfg.montecarlo import summarise
 
     _check_shots(log, estimators)
     smoothers = sorted({"isam2", "batch"} & set(estimators))
@@ -280,7 +280,7 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
     """
     import json
 
-    from .. import report
+    from gravfg import report
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -305,7 +305,7 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
         land = report.land_along_route(log.truth.lla)
         map_figs = []
         if list(estimators) != ["ins"] and database is not None and log.scenario_toml:
-            from ..maps.figures import figure2
+            from gravfg.maps.figures import figure2
 
             map_figs = figure2(log.scenario, database, out / "figures")
         scen = dataclasses.replace(log.scenario, seed=log.seed)

@@ -17,9 +17,9 @@ Liverpool-Toulouse corridor plus a margin, and Provence); it serves 2700-3300 m 
 Taylor step in height, error < 0.03 E).
 """
 
-from .database import GravityDatabase, MapValues, default_database, map_dir
-from .errors import CoefficientFileError, GridFileError, MapError, OutsideCoverageError
-from .grid import GridLayer, read_layer, write_layer
+from gravfg.maps.database import GravityDatabase, MapValues, default_database, map_dir
+from gravfg.maps.errors import CoefficientFileError, GridFileError, MapError, OutsideCoverageError
+from gravfg.maps.grid import GridLayer, read_layer, write_layer
 
 __all__ = [
     "CoefficientFileError",

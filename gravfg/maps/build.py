@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
-from .egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
-from .errors import MapError
-from .grid import DEFAULT_HEIGHT_RANGE_M, GridLayer, write_layer
+from gravfg import __version__
+from gravfg.maps.egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
+from gravfg.maps.errors import MapError
+from gravfg.maps.grid import DEFAULT_HEIGHT_RANGE_M, GridLayer, write_layer
 
 #: Region of the embedded default grid: the Liverpool-Toulouse corridor plus ~1 deg.
 DEFAULT_REGION = (42.5, 54.5, -5.5, 3.5)
@@ -126,7 +126,7 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
     Keys: ``dgz_dz_E``, ``disturbance_E``, ``normal_E``, ``d_north_E_per_km``,
     ``d_east_E_per_km``, ``layer`` (name), plus the inputs.
     """
-    from .database import default_database
+    from gravfg.maps.database import default_database
 
     db = db or default_database()
     for key, v, lim in (("LAT_DEG", lat_deg, 90.0), ("LON_DEG", lon_deg, 360.0)):

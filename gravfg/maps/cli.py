@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import MapError
+from gravfg.maps.errors import MapError
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -70,12 +70,12 @@ def _run(fn, args) -> int:
 
 def _sample(args) -> int:
     def go(a):
-        from .build import sample
+        from gravfg.maps.build import sample
 
         db = None
         if a.scenario:
-            from .. import scenario as scen
-            from .database import GravityDatabase
+            from gravfg import scenario as scen
+            from gravfg.maps.database import GravityDatabase
 
             sc = scen.load(a.scenario)
             db = GravityDatabase.from_config(sc.map, base_dir=Path(sc.source).parent)
@@ -87,7 +87,7 @@ def _sample(args) -> int:
 
 def _build(args) -> int:
     def go(a):
-        from .build import build_grid
+        from gravfg.maps.build import build_grid
 
         out = build_grid(tuple(a.region), a.height, a.step_arcmin, a.out, a.degree,
                          a.coefficients, a.height_range)  # fmt: skip
@@ -99,8 +99,8 @@ def _build(args) -> int:
 
 def _terrain(args) -> int:
     def go(a):
-        from .database import map_dir
-        from .terrain import build_terrain_layer
+        from gravfg.maps.database import map_dir
+        from gravfg.maps.terrain import build_terrain_layer
 
         out = Path(a.out) if a.out else map_dir() / f"{a.name}.nc"
         build_terrain_layer(a.srtm_dir, out, height=a.height, step_arcsec=a.step_arcsec,
@@ -113,9 +113,9 @@ def _terrain(args) -> int:
 
 def _figure(args) -> int:
     def go(a):
-        from .. import scenario as scen
-        from .database import GravityDatabase
-        from .figures import figure2
+        from gravfg import scenario as scen
+        from gravfg.maps.database import GravityDatabase
+        from gravfg.maps.figures import figure2
 
         sc = scen.load(a.scenario)
         db = GravityDatabase.from_config(sc.map, base_dir=Path(sc.source).parent)

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import MapError, OutsideCoverageError
-from .grid import GridLayer, layer_kernel, read_layer
+from gravfg.maps.errors import MapError, OutsideCoverageError
+from gravfg.maps.grid import GridLayer, layer_kernel, read_layer
 
 DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
 DEFAULT_NAME = "egm2008"

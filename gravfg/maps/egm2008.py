@@ -46,8 +46,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
-from .. import earth
-from .errors import CoefficientFileError
+from gravfg import earth
+from gravfg.maps.errors import CoefficientFileError
 
 #: EGM2008 defining constants (the model file's header; GeographicLib's egm2008.egm).
 EGM2008_GM = 3.986004415e14

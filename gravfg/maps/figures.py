@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .database import GravityDatabase
+from gravfg.maps.database import GravityDatabase
 
 _COLOURS = ["tab:red", "tab:orange", "tab:green", "tab:purple", "tab:blue"]
 
@@ -50,7 +50,7 @@ def figure2(scenario, db: GravityDatabase, out_dir: str | Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from .landmask import land_mask_grid
+    from gravfg.maps.landmask import land_mask_grid
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

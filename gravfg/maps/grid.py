@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from .. import earth
-from .errors import GridFileError
+from gravfg import earth
+from gravfg.maps.errors import GridFileError
 
 E_UNITS = {"E": 1e-9, "Eotvos": 1e-9, "eotvos": 1e-9, "s-2": 1.0, "s^-2": 1.0, "1/s^2": 1.0,
            "1/s2": 1.0}  # fmt: skip
@@ -403,7 +403,7 @@ def read_layer(
     if dvals is None:
         dvals = fft_height_derivative(vals, lat, lon, src)
     if serve == "land" and land is None:
-        from .landmask import land_mask_grid
+        from gravfg.maps.landmask import land_mask_grid
 
         land = land_mask_grid(lat, lon)
     return GridLayer(

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from .errors import MapError
+from gravfg.maps.errors import MapError
 
 
 def _mask_file() -> str:

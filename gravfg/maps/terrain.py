@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__, earth
-from .errors import GridFileError, MapError
-from .grid import GridLayer, write_layer
+from gravfg import __version__, earth
+from gravfg.maps.errors import GridFileError, MapError
+from gravfg.maps.grid import GridLayer, write_layer
 
 #: Served height band of terrain layers, m. Residual terrain ~1 km below has short wavelengths
 #: whose second height derivative makes a first-order step good only over tens of metres (the
@@ -225,7 +225,7 @@ def build_terrain_layer(
     """
     from scipy.ndimage import gaussian_filter
 
-    from .landmask import land_mask_grid
+    from gravfg.maps.landmask import land_mask_grid
 
     say = log or (lambda s: None)
     t0 = time.perf_counter()
@@ -317,7 +317,7 @@ def build_terrain_layer(
 
 
 def _egm_on_nodes(lat_deg, lon_deg, height, coef_path):
-    from .egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
+    from gravfg.maps.egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
 
     coef = read_egm_cof(coef_path or default_coefficient_path()).disturbing()
     return Synthesizer(coef).grid(np.radians(lat_deg), np.radians(lon_deg), height)

@@ -29,13 +29,13 @@ import warnings
 
 import numpy as np
 
-from .. import earth
-from ..runner import Estimate
-from ..scenario import Scenario
-from ..sensors import SensorData
-from .graph import Problem, SmootherError, whole_seconds
-from .priors import PRIOR_INFLATION, PfPriors, pf_priors
-from .solve import BatchResult, OnlineResult, solve_batch, solve_online
+from gravfg import earth
+from gravfg.runner import Estimate
+from gravfg.scenario import Scenario
+from gravfg.sensors import SensorData
+from gravfg.smoother.graph import Problem, SmootherError, whole_seconds
+from gravfg.smoother.priors import PRIOR_INFLATION, PfPriors, pf_priors
+from gravfg.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
 
 __all__ = [
     "PRIOR_INFLATION",
@@ -134,7 +134,7 @@ def run_batch(
     except SmootherError as exc:
         return _fallback(pf, database, f"batch: {exc}")
     t, k = _epochs(prob)
-    from .graph import _tie
+    from gravfg.smoother.graph import _tie
 
     m = _tie(t, data, prob.kf, prob.n)
     r = prob.predicted_positions(m, res.r, res.R, res.v)

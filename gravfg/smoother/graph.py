@@ -26,8 +26,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, N, V, X
 
-from .. import earth
-from ..factors import (
+from gravfg import earth
+from gravfg.factors import (
     ShotModel,
     altimeter_residuals,
     gradiometer_residuals,
@@ -35,10 +35,16 @@ from ..factors import (
     position_to_pose_jacobian,
     shot_sigma,
 )
-from ..scenario import Scenario
-from ..sensors import SensorData
-from .imu_model import INITIAL_SIGMAS, ImuChain, ImuNoise, initial_priors, poses_to_arrays
-from .priors import PfPriors
+from gravfg.scenario import Scenario
+from gravfg.sensors import SensorData
+from gravfg.smoother.imu_model import (
+    INITIAL_SIGMAS,
+    ImuChain,
+    ImuNoise,
+    initial_priors,
+    poses_to_arrays,
+)
+from gravfg.smoother.priors import PfPriors
 
 
 class SmootherError(RuntimeError):
@@ -350,12 +356,12 @@ class Problem:
 
         Without ``x_key`` the IMU chain is dead-reckoned from ``data.x0``.
         """
-        from .imu_model import packed_to_ecef
+        from gravfg.smoother.imu_model import packed_to_ecef
 
         vals = gtsam.Values()
         zero = gtsam.imuBias.ConstantBias()
         if x_key is None:
-            from .imu_model import navstate_from_packed
+            from gravfg.smoother.imu_model import navstate_from_packed
 
             states = self.chain.predict(navstate_from_packed(self.data.x0))
             for k, st in enumerate(states):

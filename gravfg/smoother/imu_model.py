@@ -46,9 +46,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from .. import earth
-from ..scenario import Ins
-from ..sensors import SensorData
+from gravfg import earth
+from gravfg.scenario import Ins
+from gravfg.sensors import SensorData
 
 OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
 ACCEL_BIAS_RW = 1.0e-7  #: accelerometer bias random walk, m/s^2/sqrt(s)

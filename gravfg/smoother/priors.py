@@ -35,11 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..factors import GaussianMixture2D
-from ..pf import run_pf_with_clouds
-from ..runner import Estimate
-from ..scenario import Scenario
-from ..sensors import SensorData
+from gravfg.factors import GaussianMixture2D
+from gravfg.pf import run_pf_with_clouds
+from gravfg.runner import Estimate
+from gravfg.scenario import Scenario
+from gravfg.sensors import SensorData
 
 #: Default covariance inflation of the PF mixture priors (see the module docstring).
 PRIOR_INFLATION = 10.0

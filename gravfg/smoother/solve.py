@@ -37,8 +37,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, N, V, X
 
-from ..factors import altimeter_factor, gradiometer_factor, max_mixture_factor
-from .graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
+from gravfg.factors import altimeter_factor, gradiometer_factor, max_mixture_factor
+from gravfg.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
 MAX_HALVINGS = 6  #: step halvings per iteration before giving up on a descent step
@@ -424,6 +424,6 @@ def solve_online(
 
 
 def _gravitation(r: np.ndarray) -> np.ndarray:
-    from .. import earth
+    from gravfg import earth
 
     return earth.gravitation_e(np.asarray(r, float))
