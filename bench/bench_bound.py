@@ -8,12 +8,14 @@ rows time the bound alone (map gradient at 11,372 positions, filtering and smoot
 from __future__ import annotations
 
 from bench import median_time, row
-from gravfg import bound, scenario, trajectory
+from gravfg import config
+from gravfg.analysis import bound
 from gravfg.maps import default_database
+from gravfg.sim import trajectory
 
 
 def run(quick: bool = False) -> list[dict]:
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     truth = trajectory.generate(s.route, s.ins)
     db = default_database()
     rows = []

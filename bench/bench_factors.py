@@ -21,6 +21,7 @@ import numpy as np
 
 from bench import median_time
 from gravfg import earth
+from gravfg.config import Gradiometer
 from gravfg.factors import (
     GaussianMixture2D,
     ShotModel,
@@ -32,7 +33,6 @@ from gravfg.factors import (
     max_mixture_residuals,
 )
 from gravfg.maps import default_database
-from gravfg.scenario import Gradiometer
 
 N_FLIGHT = 11370
 BATCH_TARGET_US = 10.0

@@ -11,13 +11,14 @@ import tempfile
 import time
 
 from bench import median_time
-from gravfg import scenario, trajectory
-from gravfg.runner import run_ins
-from gravfg.sensors import simulate
+from gravfg import config
+from gravfg.estimators.ins import run_ins
+from gravfg.sim import trajectory
+from gravfg.sim.sensors import simulate
 
 
 def run(quick: bool = False) -> list[dict]:
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     trajectory.generate(s.route, s.ins)  # compile and warm the cache
 
     def truth():
@@ -45,7 +46,7 @@ def run(quick: bool = False) -> list[dict]:
         ),
     ]
     if not quick:
-        from gravfg import montecarlo
+        from gravfg.runs import montecarlo
 
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 
 Targets: reading and validating a 3-hour log (~1.14 M IMU samples) <= 3 s; ``smooth`` on it
 within 10 % of ``run``'s time for the same estimators (ratio <= 1.1). ``run`` here is
-:func:`gravfg.runner.run_flight` (truth, sensors, estimators, evaluation) with the truth cache
+:func:`gravfg.runs.runner.run_flight` (truth, sensors, estimators, evaluation) with the truth cache
 cleared; ``smooth`` is reading the log plus :func:`gravfg.logs.smooth.smooth` (coverage
 check, estimators, evaluation). Neither writes a report.
 """
@@ -13,17 +13,19 @@ import tempfile
 from pathlib import Path
 
 from bench import median_time, row
-from gravfg import runner, scenario, trajectory
+from gravfg import config
 from gravfg.logs import flight_groups, read_log, write_log
-from gravfg.logs.csv import write_csv_log
 from gravfg.logs.smooth import smooth
+from gravfg.logs.tables import write_csv_log
 from gravfg.maps import default_database
+from gravfg.runs import runner
+from gravfg.sim import trajectory
 
 ESTIMATORS = ["ins", "ellipse_fit", "pf"]
 
 
 def run(quick: bool = False) -> list[dict]:
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     db = default_database()
     reps = 1 if quick else 3
     rows = []

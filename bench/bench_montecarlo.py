@@ -44,7 +44,7 @@ def _one_flight_s(n: int, overrides: dict) -> float:
     code = f"""
 import json, time
 from gravfg import scenario
-from gravfg.executors import FlightSpec, compute_flight
+from gravfg.runs.executors import FlightSpec, compute_flight
 s = scenario.load({SCEN!r}, {overrides!r})
 spec = FlightSpec(scenario.to_toml(s), s.source, {tuple(EST)!r})
 walls = []
@@ -109,7 +109,7 @@ def _replicate(src: Path, flights: int) -> None:
     """Fill ``src/flights`` up to ``flights`` files from the real ones (index, checksum new)."""
     import xarray as xr
 
-    from gravfg.executors import write_flight
+    from gravfg.runs.store import write_flight
 
     real = sorted((src / "flights").glob("flight_*.nc"))
     for i in range(len(real), flights):

@@ -10,14 +10,16 @@ import time
 
 import numpy as np
 
-from gravfg import pf, scenario, trajectory
+from gravfg import config
+from gravfg.estimators import pf
 from gravfg.maps import default_database
-from gravfg.runner import run_flight
-from gravfg.sensors import simulate
+from gravfg.runs.runner import run_flight
+from gravfg.sim import trajectory
+from gravfg.sim.sensors import simulate
 
 
 def _update_timings(repeats: int = 3000) -> np.ndarray:
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     db = default_database()
     tr = trajectory.generate(s.route, s.ins)
     data = simulate(s, tr.__class__(**{**tr.__dict__}), 0, database=db, gradiometer=True)
@@ -47,7 +49,7 @@ def run(quick: bool = False) -> list[dict]:
             target=150.0,
         )
     ]
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     db = default_database()
     run_flight(s.with_overrides({"route.duration_s": 60.0}), 0, ["pf"], db)  # compile
     walls = []

@@ -17,11 +17,12 @@ import time
 
 import numpy as np
 
-from gravfg import scenario, sensors, trajectory
-from gravfg.ins import horizontal_error_ne
+from gravfg import config, streams
+from gravfg.analysis.metrics import nees
+from gravfg.earth.geodesy import horizontal_error_ne
 from gravfg.maps import default_database
-from gravfg.metrics import nees
-from gravfg.runner import run_flight
+from gravfg.runs.runner import run_flight
+from gravfg.sim import sensors, trajectory
 
 
 def _rms(ds, name):
@@ -34,7 +35,7 @@ def _row(name, value, unit, target=None, passed=None):
 
 
 def run(quick: bool = False) -> list[dict]:
-    s = scenario.load("liverpool_toulouse")
+    s = config.load("liverpool_toulouse")
     db = default_database()
     n_flights = 1 if quick else 3
     rows: list[dict] = []
@@ -80,10 +81,10 @@ def run(quick: bool = False) -> list[dict]:
         fil.append(np.sqrt(np.nanmean(np.sum(horizontal_error_ne(lla, truth.lla) ** 2, -1))))
     rows.append(_row("iSAM2 filtered route RMS radial error", float(np.mean(fil)), "m"))
     if not quick:
-        from gravfg.smoother import run_batch
+        from gravfg.estimators.smoother import run_batch
 
         data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)
-        rng = sensors.flight_streams(s.seed, 0)["smoother"]
+        rng = streams.flight_streams(s.seed, 0)["smoother"]
         for infl in (1.0, 100.0):
             est = run_batch(s, data, db, rng, inflation=infl)
             err = horizontal_error_ne(est.lla, truth.lla)

@@ -22,7 +22,7 @@ Gravity gradient
     normal field.
 GTSAM
     GTSAM's conventions (``nRb``, ``Pose3``, ``NavState``; navigation frame = ECEF in the
-    smoother) appear only in :mod:`gravfg.smoother` and :mod:`gravfg.factors`.
+    smoother) appear only in :mod:`gravfg.estimators.smoother` and :mod:`gravfg.factors`.
 Randomness
     Every random draw takes a ``numpy.random.Generator``; the same scenario and seed give
     identical results.

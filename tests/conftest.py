@@ -1,18 +1,18 @@
 import numpy as np
 import pytest
 
-from gravfg import scenario
+from gravfg import config
 
 
 @pytest.fixture(scope="session")
 def paper():
     """The paper's scenario as shipped."""
-    return scenario.load("liverpool_toulouse")
+    return config.load("liverpool_toulouse")
 
 
 @pytest.fixture(scope="session")
 def paper_truth(paper):
-    from gravfg import trajectory
+    from gravfg.sim import trajectory
 
     return trajectory.generate(paper.route, paper.ins)
 

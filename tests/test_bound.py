@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from gravfg import bound
+from gravfg.analysis import bound, error_models, information
 
 
 def _linear_problem(seed=0, n=3, m=25):
@@ -111,13 +111,13 @@ def test_scalar_random_walk_steady_state():
 def test_schuler_model_oscillates():
     """Without measurements the horizontal error model is the Schuler loop: a velocity error
     returns after 84.4 min (to 1 %)."""
-    F, _ = bound.ins_error_model(1.0, 0.0, 0.0, 0.0)  # equator: no Foucault rotation
-    x = np.zeros(len(bound.STATES))
-    x[bound.STATES.index("dvN")] = 1.0
+    F, _ = error_models.ins_error_model(1.0, 0.0, 0.0, 0.0)  # equator: no Foucault rotation
+    x = np.zeros(len(error_models.STATES))
+    x[error_models.STATES.index("dvN")] = 1.0
     v = []
     for _ in range(12000):
         x = F @ x
-        v.append(x[bound.STATES.index("dvN")])
+        v.append(x[error_models.STATES.index("dvN")])
     v = np.array(v)
     up = np.flatnonzero((v[:-1] < 0) & (v[1:] >= 0))
     assert (up[1] - up[0]) / 60 == pytest.approx(84.4, rel=0.01)
@@ -130,14 +130,14 @@ def test_free_vertical_channel_diverges():
     from gravfg import earth
 
     lat = math.pi / 2
-    F, _ = bound.ins_error_model(1.0, lat, 0.0, 0.0)
+    F, _ = error_models.ins_error_model(1.0, lat, 0.0, 0.0)
     g = float(earth.normal_gravity(lat, 0.0))
     r_n, r_e = earth.radii(lat)
     tau = math.sqrt(math.sqrt(float(r_n * r_e)) / (2 * g))
-    x = np.zeros(len(bound.STATES))
-    x[bound.STATES.index("dD")] = 1.0
+    x = np.zeros(len(error_models.STATES))
+    x[error_models.STATES.index("dD")] = 1.0
     x = np.linalg.matrix_power(F, 1200) @ x
-    assert x[bound.STATES.index("dD")] == pytest.approx(math.cosh(1200 / tau), rel=1e-4)
+    assert x[error_models.STATES.index("dD")] == pytest.approx(math.cosh(1200 / tau), rel=1e-4)
 
 
 def test_coriolis_couples_east_velocity_into_vertical():
@@ -147,8 +147,8 @@ def test_coriolis_couples_east_velocity_into_vertical():
     from gravfg import earth
 
     lat = math.radians(48.0)
-    F, _ = bound.ins_error_model(1.0, lat, 0.0, 0.0)
-    iD, iE, iN = (bound.STATES.index(k) for k in ("dD", "dvE", "dvN"))
+    F, _ = error_models.ins_error_model(1.0, lat, 0.0, 0.0)
+    iD, iE, iN = (error_models.STATES.index(k) for k in ("dD", "dvE", "dvN"))
     assert F[iD, iE] == pytest.approx(-0.5 * 2 * earth.OMEGA_E * math.cos(lat), rel=0.01)
     assert abs(F[iD, iN]) < 1e-3 * abs(F[iD, iE])
 
@@ -181,7 +181,9 @@ def test_shot_information_is_a_schur_complement():
     closed = c0**2 * c1**2 / ((c1**2 * s0**2 + c0**2 * s1**2) / N + sphi**2 * c0**2 * c1**2)
     assert np.allclose(vals, closed, rtol=1e-5)
     # the isotropic likelihood of the paper assumes less information than the simulator has
-    assert bound.shot_information(dphi, N, 0.0) > bound.isotropic_shot_information(dphi, 1e-3)
+    assert information.shot_information(dphi, N, 0.0) > information.isotropic_shot_information(
+        dphi, 1e-3
+    )
 
 
 def test_route_bound_below_unaided(paper, paper_truth):
@@ -204,8 +206,8 @@ def test_psi_model_agrees_with_our_linearised_ins(paper):
     truth give the same bound over 20 min of the route (unaided and aided, within 3 %): two
     derivations of the same free-inertial error dynamics, vertical channel and Coriolis
     coupling included."""
-    from gravfg import trajectory
     from gravfg.maps import default_database
+    from gravfg.sim import trajectory
 
     s = paper.with_overrides({"route.duration_s": 1200.0})
     tr = trajectory.generate(s.route, s.ins)
@@ -226,10 +228,10 @@ def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
     measurement, the smoother's east sigma was half the bound's (the Coriolis term)."""
     import dataclasses
 
-    from gravfg import runner
+    from gravfg.estimators.smoother.graph import Problem
+    from gravfg.estimators.smoother.solve import solve_batch
     from gravfg.maps import default_database
-    from gravfg.smoother.graph import Problem
-    from gravfg.smoother.solve import solve_batch
+    from gravfg.runs import runner
 
     s = paper.with_overrides({"route.duration_s": 1200.0})
     db = default_database()
@@ -252,8 +254,8 @@ def test_bound_follows_the_sensor_rates(paper):
     """Shots every 2 s give the bound of 1 Hz shots with every other one missing, and a 4 Hz
     altimeter of sigma 2 m the bound of a 1 Hz one of sigma 1 m (the same information per
     second): exact, since the bound places each reading at the epoch that ends its step."""
-    from gravfg import trajectory
     from gravfg.maps import default_database
+    from gravfg.sim import trajectory
 
     s = paper.with_overrides({"route.duration_s": 600.0})
     tr = trajectory.generate(s.route, s.ins)

@@ -15,13 +15,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from gravfg import cli
-from gravfg import scenario as S
-from gravfg.scenario import ScenarioError
-from gravfg.sweep import parse_sweep
+from gravfg import cli, config
+from gravfg.config import ScenarioError
+from gravfg.runs.sweep import parse_sweep
 
-BASE = S.load("liverpool_toulouse").to_dict()
-FIELDS = [(sec, f) for sec, cls in S.SECTIONS.items() for f in dataclasses.fields(cls)]
+BASE = config.load("liverpool_toulouse").to_dict()
+FIELDS = [(sec, f) for sec, cls in config.SECTIONS.items() for f in dataclasses.fields(cls)]
 
 scalars = st.one_of(
     st.integers(-(10**6), 10**6),
@@ -60,7 +59,7 @@ def test_parse_override_any_text(text):
     """Any text either parses to a key of one or two non-empty parts, or is a ScenarioError
     quoting the argument."""
     try:
-        key, _ = S.parse_override(text)
+        key, _ = config.parse_override(text)
     except ScenarioError as exc:
         assert "--set" in str(exc) and repr(text) in str(exc)
         return
@@ -82,7 +81,7 @@ def test_parse_override_any_text(text):
 )
 def test_parse_override_round_trips_toml_values(sec, key, value):
     """A TOML value comes back exactly (type and value): nothing is coerced silently."""
-    k, v = S.parse_override(f"{sec}.{key}={_toml(value)}")
+    k, v = config.parse_override(f"{sec}.{key}={_toml(value)}")
     assert k == f"{sec}.{key}" and type(v) is type(value) and v == value
 
 
@@ -91,7 +90,7 @@ def test_parse_override_round_trips_toml_values(sec, key, value):
 def test_bare_words_are_strings(word):
     """An unquoted word that is not a TOML value (`pf.resampling=residual`) is that string."""
     assume(word not in ("true", "false", "inf", "nan"))
-    assert S.parse_override(f"pf.resampling={word}") == ("pf.resampling", word)
+    assert config.parse_override(f"pf.resampling={word}") == ("pf.resampling", word)
 
 
 @SETTINGS
@@ -99,7 +98,7 @@ def test_bare_words_are_strings(word):
 def test_value_with_trailing_lines_is_rejected(key, n):
     """A value with more TOML after a newline is malformed, not the first line."""
     with pytest.raises(ScenarioError):
-        S.parse_override(f"pf.particles=1\n{key} = {n}")
+        config.parse_override(f"pf.particles=1\n{key} = {n}")
 
 
 @SETTINGS
@@ -107,7 +106,7 @@ def test_value_with_trailing_lines_is_rejected(key, n):
 def test_from_dict_arbitrary_tables(data):
     """Any table (as TOML could give) is a Scenario or a ScenarioError, nothing else."""
     try:
-        S.from_dict(data, "x.toml")
+        config.from_dict(data, "x.toml")
     except ScenarioError as exc:
         assert str(exc).startswith("x.toml")
 
@@ -122,7 +121,7 @@ def test_one_bad_value_is_named_or_kept_exactly(field, value):
     data = copy.deepcopy(BASE)
     data[sec][f.name] = value
     try:
-        s = S.from_dict(data, "x.toml")
+        s = config.from_dict(data, "x.toml")
     except ScenarioError as exc:
         msg = str(exc)
         assert msg.startswith("x.toml") and (f"'{f.name}'" in msg or f"[{sec}]" in msg), msg
@@ -141,11 +140,13 @@ def test_overrides_go_through_the_same_validation(field, value):
     data = copy.deepcopy(BASE)
     data[sec][f.name] = value
     try:
-        direct = S.from_dict(data, "x.toml")
+        direct = config.from_dict(data, "x.toml")
     except ScenarioError:
         direct = None
     try:
-        via = S.from_dict(S.apply_overrides(BASE, {f"{sec}.{f.name}": value}, "x.toml"), "x.toml")
+        via = config.from_dict(
+            config.apply_overrides(BASE, {f"{sec}.{f.name}": value}, "x.toml"), "x.toml"
+        )
     except ScenarioError:
         via = None
     assert (direct is None) == (via is None)
@@ -166,20 +167,20 @@ def test_missing_required_key_is_named(sec, key):
     data = copy.deepcopy(BASE)
     del data[sec][key]
     with pytest.raises(ScenarioError, match=f"missing required key '{key}'"):
-        S.from_dict(data, "x.toml")
+        config.from_dict(data, "x.toml")
 
 
 @SETTINGS
-@given(st.sampled_from(list(S.SECTIONS)), idents)
+@given(st.sampled_from(list(config.SECTIONS)), idents)
 def test_unknown_keys_are_rejected(sec, key):
     """A misspelt key is an error listing it and the known keys (not ignored)."""
     assume(key not in BASE[sec])
     data = copy.deepcopy(BASE)
     data[sec][key] = 1
     with pytest.raises(ScenarioError, match=f"unknown key.*{key}"):
-        S.from_dict(data, "x.toml")
+        config.from_dict(data, "x.toml")
     with pytest.raises(ScenarioError, match=f"unknown key '{key}'"):
-        S.apply_overrides(BASE, {f"{sec}.{key}": 1}, "x.toml")
+        config.apply_overrides(BASE, {f"{sec}.{key}": 1}, "x.toml")
 
 
 @SETTINGS
@@ -187,7 +188,7 @@ def test_unknown_keys_are_rejected(sec, key):
 def test_apply_overrides_arbitrary_keys(overrides):
     """Any override keys give a dict or a ScenarioError."""
     try:
-        S.apply_overrides(BASE, overrides, "x.toml")
+        config.apply_overrides(BASE, overrides, "x.toml")
     except ScenarioError:
         pass
 
@@ -199,7 +200,7 @@ def test_load_garbage_file(tmp_path_factory, blob):
     p = tmp_path_factory.mktemp("g") / "bad.toml"
     p.write_bytes(blob)
     with pytest.raises(ScenarioError) as exc:
-        S.load(p)
+        config.load(p)
     assert str(p) in str(exc.value)
 
 
@@ -240,4 +241,4 @@ def test_huge_integer_is_a_scenario_error(field, value):
     data = copy.deepcopy(BASE)
     data[sec][f.name] = value
     with pytest.raises(ScenarioError):
-        S.from_dict(data, "x.toml")
+        config.from_dict(data, "x.toml")

@@ -17,8 +17,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from gravfg import earth
-from gravfg import gradiometer as gr
+from gravfg import earth, instrument
+from gravfg.config import Gradiometer
 from gravfg.factors import (
     GaussianMixture2D,
     ShotModel,
@@ -35,7 +35,6 @@ from gravfg.factors import (
     position_to_pose_jacobian,
 )
 from gravfg.maps.database import MapValues
-from gravfg.scenario import Gradiometer
 
 N_POSES = 60
 KEY = gtsam.symbol("x", 0)
@@ -247,7 +246,7 @@ def test_altimeter_rejects_bad_input(kwargs, match):
 def test_shot_model_from_config():
     cfg = dataclasses.replace(Gradiometer(), bias_s0=0.01, bias_s1=-0.02, phase_noise_rad=0.005)
     m = ShotModel.from_config(cfg)
-    assert m.k_phase == pytest.approx(gr.phase_scale(cfg))
+    assert m.k_phase == pytest.approx(instrument.phase_scale(cfg))
     assert m.sigma_s == pytest.approx(math.sqrt(1e-6 + 0.005**2))
     assert (m.bias0, m.bias1) == (0.01, -0.02)
     with pytest.raises(ValueError, match="gradiometer_cfg"):
@@ -684,7 +683,7 @@ def test_shot_sigma_matches_monte_carlo_of_the_simulator():
     signed distances of simulated shots (atom-number noise multiplying each signal, phase
     noise on interferometer 1) at fixed laser phases, within 5 % (4000 draws each)."""
     from gravfg.factors import ShotModel, shot_sigma
-    from gravfg.gradiometer import ellipse_distance
+    from gravfg.instrument import ellipse_distance
 
     rng = np.random.default_rng(11)
     dphi, n_atoms, sphi = 0.576, 1e6, 0.0007

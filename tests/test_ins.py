@@ -5,10 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from gravfg import earth, ins
-from gravfg.imu import ImuErrors
+from gravfg import earth, strapdown, units
+from gravfg.earth import geodesy, rotations
+from gravfg.sim.imu import ImuErrors
 
-LOOP = ins.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
+LOOP = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
 
 
 def stationary(lat, h, seconds, rate=100):
@@ -17,14 +18,14 @@ def stationary(lat, h, seconds, rate=100):
     g = earth.gravity_n(lat, h)
     f_b = np.tile(-g, (n, 1))  # at rest: specific force balances gravity (centrifugal in g)
     w_b = np.tile(earth.earth_rate_n(lat), (n, 1))
-    x0 = ins.pack(np.array([lat, 0.0, h]), np.zeros(3), np.eye(3))
+    x0 = strapdown.pack(np.array([lat, 0.0, h]), np.zeros(3), np.eye(3))
     return x0, f_b, w_b, 1.0 / rate
 
 
 def run(x0, f, w, dt, h, out_every=100):
     x = x0.copy()
     alt = np.full(f.shape[0] // int(round(1 / dt)), h)
-    return ins.propagate(x, f, w, dt, alt, int(round(1 / dt)), LOOP, out_every)
+    return strapdown.propagate(x, f, w, dt, alt, int(round(1 / dt)), LOOP, out_every)
 
 
 # Per-state tolerances after one hour at rest with an ideal IMU (style of pyins' stationary
@@ -46,9 +47,9 @@ def test_stationary_tolerance_table():
     lat, h = math.radians(53.0), 100.0
     x0, f, w, dt = stationary(lat, h, 3600)
     out = run(x0, f, w, dt, h)
-    lla, v, C = ins.unpack(out)
-    ne = ins.horizontal_error_ne(lla, np.array([lat, 0.0, h]))
-    eul = ins.euler_from_C_nb(C)
+    lla, v, C = strapdown.unpack(out)
+    ne = geodesy.horizontal_error_ne(lla, np.array([lat, 0.0, h]))
+    eul = rotations.euler_from_C_nb(C)
     err = {
         "north_m": ne[:, 0],
         "east_m": ne[:, 1],
@@ -68,9 +69,9 @@ def test_error_free_imu_reproduces_whole_flight(paper_truth):
     """The whole 11,372 s flight with ideal sensors: within 1 cm horizontally (asked: 5 m)."""
     tr = paper_truth
     x = tr.initial_state.copy()
-    out = ins.propagate(x, tr.f_ib_b, tr.omega_ib_b, tr.dt, tr.lla[1:, 2], 100, LOOP, 100)
-    lla, v, C = ins.unpack(out)
-    ne = ins.horizontal_error_ne(lla, tr.lla[1:])
+    out = strapdown.propagate(x, tr.f_ib_b, tr.omega_ib_b, tr.dt, tr.lla[1:, 2], 100, LOOP, 100)
+    lla, v, C = strapdown.unpack(out)
+    ne = geodesy.horizontal_error_ne(lla, tr.lla[1:])
     assert np.max(np.hypot(ne[:, 0], ne[:, 1])) < 0.01
     assert np.max(np.abs(v - tr.v_n[1:])) < 1e-6
     assert np.max(np.abs(C - tr.C_nb[1:])) < 1e-9
@@ -91,7 +92,7 @@ def test_schuler_oscillation(kind):
     g = earth.normal_gravity(lat, h)
     axis = 0
     if kind == "accel_bias":
-        b = 30 * earth.MICRO_G
+        b = 30 * units.MICRO_G
         f = f + np.array([b, 0.0, 0.0])
     else:
         axis = 1
@@ -102,8 +103,8 @@ def test_schuler_oscillation(kind):
         x0[6:] = C.ravel()
         b = float((C @ f[0])[1])  # east force error as the tilted INS resolves it: g sin(d)
     out = run(x0, f, w, dt, h, out_every=20)
-    lla, v, _ = ins.unpack(out)
-    dn = ins.horizontal_error_ne(lla, np.array([lat, 0.0, h]))[:, axis]
+    lla, v, _ = strapdown.unpack(out)
+    dn = geodesy.horizontal_error_ne(lla, np.array([lat, 0.0, h]))[:, axis]
     t = np.arange(1, dn.size + 1) * 1.0
     r = earth.radii(lat)[axis]  # R_N for the north channel, R_E for the east channel
     ws = math.sqrt(g / (r + h))
@@ -128,12 +129,12 @@ def test_imu_error_draws_statistics(paper, rng):
     ab = np.array([d.accel_bias for d in draws])
     gb = np.array([d.gyro_bias for d in draws])
     am = np.array([d.accel_M for d in draws])
-    assert ab.std() == pytest.approx(30 * earth.MICRO_G, rel=0.1)
+    assert ab.std() == pytest.approx(30 * units.MICRO_G, rel=0.1)
     assert gb.std() == pytest.approx(0.05e-6, rel=0.1)
     assert am[:, 0, 0].std() == pytest.approx(10e-6, rel=0.1)  # scale factor 10 ppm
     assert am[:, 0, 1].std() == pytest.approx(10e-6, rel=0.1)  # misalignment 10 urad
     d = draws[0]
-    assert d.accel_noise_sd == pytest.approx(15 * earth.MICRO_G * 10)  # 150 ug per 100 Hz sample
+    assert d.accel_noise_sd == pytest.approx(15 * units.MICRO_G * 10)  # 150 ug per 100 Hz sample
     assert d.gyro_noise_sd == pytest.approx(2e-6 * 10)
 
 

@@ -6,11 +6,15 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from gravfg import cli, montecarlo, report, runner, scenario
+from gravfg import cli, config
+from gravfg.analysis import diagnostics
+from gravfg.analysis import summary as summary_mod
+from gravfg.estimators import registry
 from gravfg.logs import FORMAT_NAME, flight_groups, parse_groups, read_log, write_log
-from gravfg.logs.csv import write_csv_log
 from gravfg.logs.smooth import one_flight, smooth
+from gravfg.logs.tables import write_csv_log
 from gravfg.maps import default_database
+from gravfg.runs import runner
 
 FLIGHT = 1
 OVERRIDE = {"route.duration_s": 300}
@@ -18,7 +22,7 @@ OVERRIDE = {"route.duration_s": 300}
 
 @pytest.fixture(scope="module")
 def short():
-    return scenario.load("liverpool_toulouse", OVERRIDE)
+    return config.load("liverpool_toulouse", OVERRIDE)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +45,7 @@ def log_path(tmp_path_factory, short, sim):
 
 
 def _estimators():
-    return [e for e in runner.available_estimators() if e in scenario.ESTIMATORS]
+    return [e for e in registry.available_estimators() if e in config.ESTIMATORS]
 
 
 def _same_data(a, b):
@@ -87,7 +91,7 @@ def test_netcdf_round_trip_is_exact(log_path, short, sim):
 
 def test_simulate_then_smooth_equals_run(tmp_path, short, db, monkeypatch):
     """The issue's acceptance check: same seed, bit-identical per-epoch results."""
-    monkeypatch.setattr(report, "land_along_route", lambda lla: None)  # 1 GB mask: not here
+    monkeypatch.setattr(diagnostics, "land_along_route", lambda lla: None)  # 1 GB mask: not here
     est = _estimators()
     assert {"ins", "pf"} <= set(est)
     path = tmp_path / "f.nc"
@@ -102,7 +106,7 @@ def test_simulate_then_smooth_equals_run(tmp_path, short, db, monkeypatch):
     _same_results(expected, got.isel(flight=0))
     # the summary is montecarlo.summarise of the same one-flight results
     summary = json.loads((out / "summary.json").read_text())
-    want = montecarlo.summarise(one_flight(expected, FLIGHT), short, est)
+    want = summary_mod.summarise(one_flight(expected, FLIGHT), short, est)
     for entry in (*summary["estimators"].values(), *want["estimators"].values()):
         entry.pop("wall_s_per_flight")
     assert summary == want

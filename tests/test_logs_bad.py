@@ -6,17 +6,18 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from gravfg import runner, scenario
+from gravfg import config
 from gravfg.logs import LogError, flight_groups, parse_groups, read_log, write_log
 from gravfg.logs.smooth import MapCoverageError, smooth
 from gravfg.maps import default_database
+from gravfg.runs import runner
 
 FLIGHT = 0
 
 
 @pytest.fixture(scope="module")
 def clean():
-    s = scenario.load("liverpool_toulouse", {"route.duration_s": 120})
+    s = config.load("liverpool_toulouse", {"route.duration_s": 120})
     truth, data = runner.simulate_flight(s, FLIGHT, default_database())
     return s, data, flight_groups(s, data, flight_index=FLIGHT, truth=truth)
 
@@ -218,7 +219,7 @@ def test_missing_sensor_constants_are_refused(g):
 def test_phase_scale_alone_is_enough(g, clean):
     for k in ("atom_mass_kg", "recoil_velocity_mps", "baseline_m", "pulse_separation_s"):
         del g["gradiometer"].attrs[k]
-    from gravfg.gradiometer import phase_scale
+    from gravfg.instrument import phase_scale
 
     log = _parse(g)
     assert phase_scale(log.scenario.gradiometer) == pytest.approx(

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from gravfg import maperror
+from gravfg.sim import maperror
 
 
 def test_random_field_statistics():
@@ -63,8 +63,8 @@ def test_random_field_along_route(paper, paper_truth):
 def test_map_error_reaches_the_gradiometer_only(paper):
     """With a gradiometer bias the simulated shots change (the measured field moved) while the
     truth, the IMU and the map the estimators use do not."""
-    from gravfg import runner
     from gravfg.maps import default_database
+    from gravfg.runs import runner
 
     db = default_database()
     s = paper.with_overrides({"route.duration_s": 60.0})

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from gravfg.maps.cli import register
+from gravfg.cli.maps import register
 
 
 def _run(argv):

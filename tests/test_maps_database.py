@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from gravfg.config import MapConfig
 from gravfg.maps import (
     GravityDatabase,
     GridLayer,
@@ -15,7 +16,6 @@ from gravfg.maps import (
     default_database,
     write_layer,
 )
-from gravfg.scenario import MapConfig
 
 LIVERPOOL = (math.radians(53.407579), math.radians(-2.967853))
 TOULOUSE = (math.radians(43.604652), math.radians(1.444209))

@@ -196,7 +196,7 @@ def test_missing_derivative_from_fft(tmp_path):
     # cos(k x) decays as exp(-k h), so d/dh = -k * field away from the edges (10 % tolerance:
     # padding/edge effects of the FFT on a small grid).
     pytest.importorskip("harmonica")
-    from gravfg.maps.grid import _local_metres
+    from gravfg.maps.spectral import _local_metres
 
     lat = np.linspace(44, 45, 61)
     lon = np.linspace(1, 2.4, 81)
@@ -216,7 +216,7 @@ def test_upward_continuation_of_a_surface_grid():
     # A harmonic field cos(k x) continued up by dh is multiplied by exp(-k dh). Interior
     # tolerance 3 % of the amplitude (FFT padding/edge effects on a small grid).
     pytest.importorskip("harmonica")
-    from gravfg.maps.grid import _local_metres, upward_continue
+    from gravfg.maps.spectral import _local_metres, upward_continue
 
     lat = np.linspace(44, 45, 61)
     lon = np.linspace(1, 2.4, 81)

@@ -99,21 +99,21 @@ def test_real_tiles_voids_and_relief():
 @pytest.mark.shared_data
 def test_provence_scenario_config_resolves_built_layer(srtm_layer, monkeypatch):
     # scenarios/provence.toml names the layer by its bare name, found in GRAVFG_MAP_DIR.
-    from gravfg import scenario
+    from gravfg import config
     from gravfg.maps import GravityDatabase
 
     _, path = srtm_layer
     monkeypatch.setenv("GRAVFG_MAP_DIR", str(path.parent))
-    sc = scenario.load("provence")
+    sc = config.load("provence")
     db = GravityDatabase.from_config(sc.map, base_dir=Path(sc.source).parent)
     assert db.layer_names == ["srtm_provence", "egm2008"]
 
 
 @pytest.mark.shared_data
 def test_provence_layer_and_scenario(srtm_layer):
-    from gravfg import scenario
+    from gravfg import config
     from gravfg.maps import GravityDatabase, default_database, read_layer
-    from gravfg.maps.figures import route_points
+    from gravfg.report.maps import route_points
 
     layer, path = srtm_layer
     assert layer.serve == "land" and 0.3 < layer.land.mean() < 0.8
@@ -122,7 +122,7 @@ def test_provence_layer_and_scenario(srtm_layer):
     assert 5 < float(layer.attrs["rtm_rms_E"]) < 60
     back = read_layer(path)
     db = GravityDatabase([back, default_database().layers[0]])
-    sc = scenario.load("provence")
+    sc = config.load("provence")
     lat, lon, dist = route_points(sc.route)
     assert dist[-1] >= 150e3
     v = db.evaluate(np.radians(lat), np.radians(lon), sc.route.height_m)

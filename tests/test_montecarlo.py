@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from gravfg import executors, montecarlo, runner
-from gravfg.montecarlo import RunDirError
+from gravfg import config
+from gravfg.analysis import summary as summary_mod
+from gravfg.runs import executors, montecarlo, runner, store
+from gravfg.runs.store import RunDirError
 
 EST = ["ins"]
 
@@ -25,7 +27,7 @@ def short(paper):
 def _run(s, out, flights=3, est=EST, **kw):
     kw.setdefault("workers", 1)
     with montecarlo.run(s, flights, est, out, progress=False, **kw) as res:
-        return res.load(), montecarlo.summarise(res, s, est)
+        return res.load(), summary_mod.summarise(res, s, est)
 
 
 def _values(ds):
@@ -50,14 +52,12 @@ def _no_walls(summary):
 def test_checksum_survives_the_round_trip(short, tmp_path):
     """A flight's checksum, computed in memory before writing, matches the file read back."""
     ds, walls = executors.compute_flight(
-        executors.FlightSpec(
-            montecarlo.scen_mod.to_toml(short), short.source, ("ins", "ellipse_fit")
-        ),
+        executors.FlightSpec(config.to_toml(short), short.source, ("ins", "ellipse_fit")),
         0,
     )
     path = tmp_path / "flight_0000.nc"
-    checksum = executors.write_flight(ds, walls, path)
-    assert montecarlo.check_flight(path, 0, ["ins", "ellipse_fit"]) == (checksum, None)
+    checksum = store.write_flight(ds, walls, path)
+    assert store.check_flight(path, 0, ["ins", "ellipse_fit"]) == (checksum, None)
     assert not list(tmp_path.glob(".*.tmp"))  # the temporary file was renamed, not left
 
 
@@ -129,7 +129,7 @@ def test_one_run_per_directory(short, tmp_path):
     """While a run holds a directory, a second run into it is refused (not interleaved)."""
     out = tmp_path / "run"
     out.mkdir()
-    held = montecarlo._lock(out)
+    held = store._lock(out)
     try:
         with pytest.raises(RunDirError, match="another gravfg run"):
             _run(short, out, flights=1)
@@ -209,6 +209,6 @@ def test_combine_keeps_variables_a_flight_lacks(short, tmp_path):
         old = d.load().drop_vars("ins_nees" if "ins_nees" in d else "ins_east_error_m")
     gone = next(n for n in ref.data_vars if n.startswith("ins_") and n not in old)
     old.to_netcdf(f0)
-    ds = montecarlo.combine(out, 2).load()
+    ds = store.combine(out, 2).load()
     assert np.isnan(ds[gone].values[0]).all()
     np.testing.assert_array_equal(ds[gone].values[1], ref[gone].values[1])

@@ -25,8 +25,9 @@ import time
 import numpy as np
 import pytest
 
-from gravfg import montecarlo
-from gravfg.executors import DaskExecutor
+from gravfg.analysis import summary as summary_mod
+from gravfg.runs import montecarlo
+from gravfg.runs.executors import DaskExecutor
 
 ROUTE = {"route.duration_s": 300.0}
 EST = ["ins", "pf"]
@@ -42,7 +43,7 @@ def reference(short, tmp_path_factory):
     """An uninterrupted run in this process (the serial executor), 6 flights."""
     out = tmp_path_factory.mktemp("ref") / "run"
     with montecarlo.run(short, 6, EST, out, workers=1, progress=False) as res:
-        return res.load(), montecarlo.summarise(res, short, EST)
+        return res.load(), summary_mod.summarise(res, short, EST)
 
 
 def _no_walls(summary):
@@ -98,12 +99,12 @@ def test_sigkill_and_resume(short, tmp_path):
     mtimes = {p: (out / "flights" / p).stat().st_mtime_ns for p in finished}
     lines: list[str] = []
     with montecarlo.run(short, flights, EST, out, workers=1, progress=False, log=lines.append) as r:
-        resumed, summary = r.load(), montecarlo.summarise(r, short, EST)
+        resumed, summary = r.load(), summary_mod.summarise(r, short, EST)
     assert all((out / "flights" / p).stat().st_mtime_ns == m for p, m in mtimes.items())
     assert sum("done in" in s for s in lines) == flights - len(finished)
     ref_out = tmp_path / "ref"
     with montecarlo.run(short, flights, EST, ref_out, workers=1, progress=False) as r:
-        ref, ref_summary = r.load(), montecarlo.summarise(r, short, EST)
+        ref, ref_summary = r.load(), summary_mod.summarise(r, short, EST)
     _assert_same(resumed, ref)
     assert json.dumps(_no_walls(summary)) == json.dumps(_no_walls(ref_summary))
 
@@ -125,7 +126,7 @@ def test_dask_local_cluster_matches_local(short, reference, tmp_path):
         ex = DaskExecutor(client=client)
         lines: list[str] = []
         with montecarlo.run(short, 6, EST, tmp_path / "d", executor=ex, log=lines.append) as r:
-            res, summary = r.load(), montecarlo.summarise(r, short, EST)
+            res, summary = r.load(), summary_mod.summarise(r, short, EST)
         assert sum("done in" in s for s in lines) == 6
     _assert_same(res, reference[0])
     assert _no_walls(summary) == _no_walls(reference[1])
@@ -170,7 +171,7 @@ def test_cli_executor_options(tmp_path, capsys):
     """--executor/--scheduler/--workers combinations that cannot work are clear errors (exit 2)
     before anything runs; the executors behind the options are the ones tested above."""
     from gravfg import cli
-    from gravfg.executors import ProcessExecutor, SerialExecutor, make_executor
+    from gravfg.runs.executors import ProcessExecutor, SerialExecutor, make_executor
 
     base = ["run", "--estimators", "ins", "--flights", "1", "--quiet", "--out", str(tmp_path)]
     assert cli.main([*base, "--executor", "process", "--scheduler", "tcp://x:1"]) == 2

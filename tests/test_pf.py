@@ -5,10 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from gravfg import pf, resampling, runner, trajectory
-from gravfg.gradiometer import ellipse_distance, phase_scale, sigma_s
+from gravfg.estimators import pf, resampling
+from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
 from gravfg.maps.database import MapValues
-from gravfg.sensors import simulate
+from gravfg.runs import runner
+from gravfg.sim import trajectory
+from gravfg.sim.sensors import simulate
 
 
 class PlaneMap:
@@ -164,7 +166,7 @@ def test_pf_error_matches_information_balance(paper):
     sigma_ss = (sigma_pos^2 / I)^(1/4), about 110 m. The PF's reported spread must match it
     within 30 % (the particle approximation of that posterior), and its error must be below
     it (the true correction does not random-walk, so the filter is conservative)."""
-    from gravfg.imu import ERROR_FREE_OVERRIDES as ideal
+    from gravfg.sim.imu import ERROR_FREE_OVERRIDES as ideal
 
     s = paper.with_overrides({"route.duration_s": 600.0, "pf.sigma_vel_mps": 0.0, **ideal})
     tr = trajectory.generate(s.route, s.ins)
@@ -172,7 +174,7 @@ def test_pf_error_matches_information_balance(paper):
     db = PlaneMap(tr.lla[0, 0], tr.lla[0, 1], a=a, b=b)
     data = simulate(s, tr, 0, database=db, gradiometer=True)
     est = pf.run_pf(s, data, db, np.random.default_rng(4))
-    from gravfg.ins import horizontal_error_ne
+    from gravfg.earth.geodesy import horizontal_error_ne
 
     ne = horizontal_error_ne(est.lla, tr.lla)
     along = ne @ np.array([a, b]) / math.hypot(a, b)

@@ -4,18 +4,18 @@ import tomllib
 
 import pytest
 
-from gravfg import cli, scenario
-from gravfg.scenario import ScenarioError
+from gravfg import cli, config
+from gravfg.config import ScenarioError
 
 
 def _paper_dict():
-    return tomllib.loads(scenario.resolve_path("liverpool_toulouse").read_text())
+    return tomllib.loads(config.resolve_path("liverpool_toulouse").read_text())
 
 
 def _write(tmp_path, data):
-    s = scenario.from_dict(data)
+    s = config.from_dict(data)
     p = tmp_path / "s.toml"
-    p.write_text(scenario.to_toml(s))
+    p.write_text(config.to_toml(s))
     return p
 
 
@@ -34,8 +34,8 @@ def test_paper_values(paper):
 
 def test_roundtrip(paper, tmp_path):
     p = tmp_path / "x.toml"
-    p.write_text(scenario.to_toml(paper))
-    again = scenario.load(p)
+    p.write_text(config.to_toml(paper))
+    again = config.load(p)
     assert again.to_dict() == paper.to_dict()
 
 
@@ -87,7 +87,7 @@ def test_bad_values_name_file_key_value(tmp_path, mutate, words):
             lines += [f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()]
     p.write_text("\n".join(lines).replace("true", "true"))
     with pytest.raises(ScenarioError) as exc:
-        scenario.load(p)
+        config.load(p)
     msg = str(exc.value)
     assert str(p) in msg
     for w in words:
@@ -98,12 +98,12 @@ def test_not_toml(tmp_path):
     p = tmp_path / "broken.toml"
     p.write_text("[route\nx = 1")
     with pytest.raises(ScenarioError, match="not valid TOML"):
-        scenario.load(p)
+        config.load(p)
 
 
 def test_missing_file():
     with pytest.raises(ScenarioError, match="no such scenario"):
-        scenario.load("/nonexistent/x.toml")
+        config.load("/nonexistent/x.toml")
 
 
 def test_overrides_are_validated(paper):
@@ -129,13 +129,13 @@ def test_overrides_are_validated(paper):
     ],
 )
 def test_parse_override(text, expected):
-    assert scenario.parse_override(text) == expected
+    assert config.parse_override(text) == expected
 
 
 @pytest.mark.parametrize("text", ["pf.particles", "=3", "a.b.c=1", "pf.particles=", "pf.x=1 2 3"])
 def test_parse_override_rejects(text):
     with pytest.raises(ScenarioError):
-        scenario.parse_override(text)
+        config.parse_override(text)
 
 
 def test_cli_validate(capsys, tmp_path):

@@ -11,16 +11,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gravfg import metrics, scenario
+from gravfg import config
+from gravfg.analysis import metrics
 from gravfg.maps import default_database
-from gravfg.runner import run_flight
+from gravfg.runs.runner import run_flight
 
 DURATION_S = 2400.0
 
 
 @pytest.fixture(scope="module")
 def flight():
-    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": DURATION_S})
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": DURATION_S})
     return run_flight(s, 0, ["ins", "pf", "isam2", "batch"], default_database())
 
 
@@ -62,7 +63,7 @@ def test_nees_mostly_within_chi2_band(flight, name):
 
 
 def test_estimators_do_not_read_truth_and_are_deterministic(flight):
-    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": 300.0})
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 300.0})
     db = default_database()
     a = run_flight(s, 0, ["batch"], db)
     b = run_flight(s, 0, ["batch"], db)

@@ -6,9 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from gravfg import earth, ins, scenario, sensors, trajectory
-from gravfg.imu import ERROR_FREE_OVERRIDES
-from gravfg.smoother.imu_model import (
+from gravfg import config, earth
+from gravfg.earth import geodesy
+from gravfg.estimators.smoother.imu_model import (
     OMEGA_IE_E,
     ImuChain,
     ImuModelError,
@@ -16,15 +16,15 @@ from gravfg.smoother.imu_model import (
     make_params,
     navstate_from_packed,
 )
+from gravfg.sim import sensors, trajectory
+from gravfg.sim.imu import ERROR_FREE_OVERRIDES
 
 ERROR_FREE = ERROR_FREE_OVERRIDES
 
 
 @pytest.fixture(scope="module")
 def flight():
-    s = scenario.load("liverpool_toulouse").with_overrides(
-        {"route.duration_s": 1000.0, **ERROR_FREE}
-    )
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 1000.0, **ERROR_FREE})
     truth = trajectory.generate(s.route, s.ins)
     data = sensors.simulate(s, truth, 0)
     return s, truth, data
@@ -33,7 +33,7 @@ def flight():
 def _horizontal_error(states, truth):
     r = np.array([st.position() for st in states])
     lla = earth.ecef_to_lla(r)
-    return np.hypot(*ins.horizontal_error_ne(lla, truth.lla[: len(states)]).T)
+    return np.hypot(*geodesy.horizontal_error_ne(lla, truth.lla[: len(states)]).T)
 
 
 def test_error_free_imu_samples_are_the_truth(flight):

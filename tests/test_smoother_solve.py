@@ -7,22 +7,29 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import N
 
-from gravfg import earth, scenario, sensors, trajectory
-from gravfg.ins import horizontal_error_ne
+from gravfg import config, earth, streams
+from gravfg.earth.geodesy import horizontal_error_ne
+from gravfg.estimators.smoother import (
+    Problem,
+    SmootherError,
+    pf_priors,
+    run_batch,
+    solve,
+    solve_batch,
+)
+from gravfg.estimators.smoother.graph import nav_arrays
+from gravfg.estimators.smoother.priors import split_rng
 from gravfg.maps import default_database
-from gravfg.smoother import Problem, SmootherError, pf_priors, run_batch, solve_batch
-from gravfg.smoother import solve as solve_mod
-from gravfg.smoother.graph import nav_arrays
-from gravfg.smoother.priors import split_rng
+from gravfg.sim import sensors, trajectory
 
 
 @pytest.fixture(scope="module")
 def short():
-    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": 120.0})
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 120.0})
     db = default_database()
     truth = trajectory.generate(s.route, s.ins)
     data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)
-    rng = sensors.flight_streams(s.seed, 0)["smoother"]
+    rng = streams.flight_streams(s.seed, 0)["smoother"]
     pri = pf_priors(s, data, db, rng)
     return s, db, truth, data, pri
 
@@ -55,9 +62,9 @@ def test_chain_marginals_match_isam2(short):
     graph = gtsam.NonlinearFactorGraph()
     for i in range(lin.size()):
         graph.add(gtsam.LinearContainerFactor(lin.at(i), res.values))
-    isam = gtsam.ISAM2(solve_mod.isam2_params())
+    isam = gtsam.ISAM2(solve.isam2_params())
     isam.update(graph, res.values)
-    cov = solve_mod.chain_marginals(solve_mod._eliminate(lin, prob.n, "test"), prob.n)
+    cov = solve.chain_marginals(solve._eliminate(lin, prob.n, "test"), prob.n)
     for k in (0, 10, 39):
         ref = isam.marginalCovariance(N(k))
         np.testing.assert_allclose(cov[k][3:, 3:], ref[3:6, 3:6], rtol=1e-3, atol=1e-9)
@@ -104,9 +111,9 @@ def test_solver_failure_falls_back_to_pf(short, monkeypatch):
     def boom(*a, **k):
         raise SmootherError("batch Gauss-Newton iteration 1: elimination failed: test")
 
-    monkeypatch.setattr("gravfg.smoother.solve_batch", boom)
+    monkeypatch.setattr("gravfg.estimators.smoother.solve_batch", boom)
     with pytest.warns(UserWarning, match="falling back to the PF"):
-        est = run_batch(s, data, db, sensors.flight_streams(s.seed, 0)["smoother"])
+        est = run_batch(s, data, db, streams.flight_streams(s.seed, 0)["smoother"])
     assert np.all(est.extra["fallback"] == 1)
     np.testing.assert_array_equal(est.lla, pri.estimate.lla)
 
@@ -125,12 +132,13 @@ def test_missing_altimeter_readings_add_no_factor():
     """NaN altimeter readings (as a log may hold) are skipped, not a solver failure."""
     import dataclasses
 
-    from gravfg import runner, scenario, sensors
+    from gravfg import config, streams
+    from gravfg.estimators.smoother import run_batch
+    from gravfg.estimators.smoother.graph import Problem
     from gravfg.maps import default_database
-    from gravfg.smoother import run_batch
-    from gravfg.smoother.graph import Problem
+    from gravfg.runs import runner
 
-    s = scenario.load("liverpool_toulouse").with_overrides({"route.duration_s": 200.0})
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 200.0})
     db = default_database()
     _, data = runner.simulate_flight(s, 0, db)
     alt = data.alt_h.copy()
@@ -138,6 +146,6 @@ def test_missing_altimeter_readings_add_no_factor():
     data = dataclasses.replace(data, alt_h=alt)
     prob = Problem(s, data, db)
     assert prob.alt.t.size == np.isfinite(alt).sum()
-    est = run_batch(s, data, db, sensors.flight_streams(s.seed, 0)["smoother"])
+    est = run_batch(s, data, db, streams.flight_streams(s.seed, 0)["smoother"])
     assert np.all(est.extra["fallback"] == 0)
     assert np.all(np.isfinite(est.lla))

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from gravfg import cli, metrics
-from gravfg.scenario import ScenarioError
-from gravfg.sweep import parse_sweep
+from gravfg import cli
+from gravfg.analysis import metrics
+from gravfg.config import ScenarioError
+from gravfg.runs.sweep import parse_sweep
 
 
 def test_parse_sweep():

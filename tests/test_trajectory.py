@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from gravfg import earth, trajectory
+from gravfg import earth
+from gravfg.earth import rotations
+from gravfg.sim import trajectory
 
 
 def test_route_length_and_duration(paper, paper_truth, capsys):
@@ -57,7 +59,7 @@ def test_imu_matches_continuous_kinematics(paper):
         w_ie = earth.earth_rate_n(lla[1, 0])
         w_en = earth.transport_rate_n(lla[1], v[1])
         f_n = dv - g + np.cross(2 * w_ie + w_en, v[1])
-        C_nb = trajectory.yaw_to_C_nb(yaw[1])
+        C_nb = rotations.yaw_to_C_nb(yaw[1])
         f_b = C_nb.T @ f_n
         w_b = C_nb.T @ (w_ie + w_en) + np.array([0, 0, dyaw])
         assert np.allclose(truth.f_ib_b[k], f_b, atol=1e-9), (truth.f_ib_b[k], f_b)

@@ -4,7 +4,7 @@ Model
 -----
 A shot measures the normalised pair ``(S0, S1)``, which lies (up to shot noise ``sigma_s``) on
 the ellipse ``E(dphi) = {(sin u + b0, sin(u - dphi) + b1)}`` with the unknown common laser phase
-``u`` and ``dphi = k_phase * dgz_dz(p)`` (see :mod:`gravfg.gradiometer`). The laser phase is
+``u`` and ``dphi = k_phase * dgz_dz(p)`` (see :mod:`gravfg.instrument`). The laser phase is
 profiled out exactly: the error is the *signed* Euclidean distance from the measured pair to the
 ellipse predicted at the shot position ``p`` (negative inside), which is smooth through the curve
 and, to first order in the noise, the normal component of the signal noise, so its standard
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from gravfg import gradiometer as _gr
+from gravfg import instrument
 from gravfg.factors.altimeter import _check_finite, _check_key, _check_noise, _check_sigma
 from gravfg.factors.geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
 
@@ -84,21 +84,21 @@ class ShotModel:
 
     @classmethod
     def from_config(cls, gradiometer_cfg) -> ShotModel:
-        """Model of a :class:`gravfg.scenario.Gradiometer` configuration.
+        """Model of a :class:`gravfg.config.Gradiometer` configuration.
 
         ``k_phase = phase_scale(cfg)``, ``sigma_s = sigma_s(cfg)`` (atom shot noise and phase
         noise), biases ``cfg.bias_s0``, ``cfg.bias_s1``.
         """
-        from gravfg.scenario import Gradiometer
+        from gravfg.config import Gradiometer
 
         if not isinstance(gradiometer_cfg, Gradiometer):
             raise ValueError(
-                f"gradiometer_cfg = {gradiometer_cfg!r}: expected a gravfg.scenario.Gradiometer, "
+                f"gradiometer_cfg = {gradiometer_cfg!r}: expected a gravfg.config.Gradiometer, "
                 f"got {type(gradiometer_cfg).__name__}"
             )
         return cls(
-            k_phase=_gr.phase_scale(gradiometer_cfg),
-            sigma_s=_gr.sigma_s(gradiometer_cfg),
+            k_phase=instrument.phase_scale(gradiometer_cfg),
+            sigma_s=instrument.sigma_s(gradiometer_cfg),
             bias0=gradiometer_cfg.bias_s0,
             bias1=gradiometer_cfg.bias_s1,
             atom_number=gradiometer_cfg.atom_number,
@@ -136,7 +136,7 @@ def shot_sigma(s0, s1, dphi, model: ShotModel, floor: float = 0.05) -> np.ndarra
     ndarray, shape (m,)
     """
     model = _check_model(model)
-    ed = _gr.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
+    ed = instrument.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
     u = np.asarray(ed.phi, dtype=np.float64)
     d = np.broadcast_to(np.asarray(dphi, dtype=np.float64), u.shape)
     c0, c1 = np.cos(u), np.cos(u - d)
@@ -235,7 +235,7 @@ def gradiometer_factor(
             if H is not None:
                 H[0] = np.zeros((1, 6))
             return np.zeros(1)
-        ed = _gr.ellipse_distance(m0, m1, np.array([k_phase * dgz]), b0, b1)
+        ed = instrument.ellipse_distance(m0, m1, np.array([k_phase * dgz]), b0, b1)
         if H is not None:
             n_e, e_e, _ = local_basis_scalar(lat, lon)
             c = float(ed.d_signed_d_dphi[0]) * k_phase
@@ -310,7 +310,7 @@ def gradiometer_residuals(
     dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
     ok = np.isfinite(dgz)
     dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
-    ed = _gr.ellipse_distance(sig[0], sig[1], dphi, model.bias0, model.bias1)
+    ed = instrument.ellipse_distance(sig[0], sig[1], dphi, model.bias0, model.bias1)
     n_e, e_e, _ = _basis(lat, lon)
     c = np.asarray(ed.d_signed_d_dphi) * model.k_phase
     dn = np.where(ok, np.asarray(mv.d_north, dtype=np.float64), 0.0)

@@ -15,19 +15,16 @@ Public interface::
     log.data, log.scenario, log.truth, log.notes
 """
 
-from gravfg.logs.format import (
+from gravfg.logs.netcdf import flight_groups, open_groups, read_log, write_log
+from gravfg.logs.schema import (
     FORMAT_NAME,
     FORMAT_VERSION,
     MAX_GAP_SAMPLES,
     FlightLog,
     LogError,
     LogTruth,
-    flight_groups,
-    open_groups,
-    parse_groups,
-    read_log,
-    write_log,
 )
+from gravfg.logs.validation import parse_groups
 
 __all__ = [
     "FORMAT_NAME",

@@ -1,10 +1,10 @@
 """Run the estimators on a flight log: coverage check, estimates, trajectories, evaluation.
 
-The estimators see the log's :class:`~gravfg.sensors.SensorData` and the gravity database,
-nothing else; they run through :func:`gravfg.runner.run_estimators` with the random streams of
-the log's ``(seed, flight_index)``, and the evaluation is :func:`gravfg.runner.compare` against
-the log's truth -- the same two functions ``gravfg run`` uses, so a simulated log gives exactly
-``run``'s per-epoch results.
+The estimators see the log's :class:`~gravfg.types.SensorData` and the gravity database, nothing
+else; they run through :func:`gravfg.estimators.registry.run_estimators` with the random streams of
+the log's ``(seed, flight_index)``, and the evaluation is :func:`gravfg.analysis.evaluation.compare`
+against the log's truth -- the same two functions ``gravfg run`` uses, so a simulated log gives
+exactly ``run``'s per-epoch results.
 """
 
 from __future__ import annotations
@@ -18,9 +18,13 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from gravfg import __version__, earth
-from gravfg.logs.format import FlightLog, LogError
-from gravfg.runner import NEEDS_GRADIOMETER, Estimate, compare, run_estimators, run_ins
+from gravfg import earth
+from gravfg._version import __version__
+from gravfg.analysis.evaluation import compare
+from gravfg.estimators.ins import run_ins
+from gravfg.estimators.registry import NEEDS_GRADIOMETER, run_estimators
+from gravfg.logs.schema import FlightLog, LogError
+from gravfg.types import Estimate
 
 #: Margin around the INS-propagated track that the database must also cover, m.
 COVERAGE_MARGIN_M = 2000.0
@@ -194,7 +198,7 @@ def trajectories_dataset(log: FlightLog, estimates: dict, t: np.ndarray) -> xr.D
 
 
 def one_flight(ds: xr.Dataset, flight_index: int) -> xr.Dataset:
-    """A :func:`gravfg.runner.compare` dataset as ``gravfg run``'s combined results."""
+    """A :func:`gravfg.analysis.evaluation.compare` dataset as ``gravfg run``'s combined results."""
     d = ds.copy()
     walls = {k: v for k, v in d.attrs.items() if k.endswith("_wall_s")}
     d.attrs = {}
@@ -219,7 +223,7 @@ def smooth(
         From :func:`gravfg.logs.read_log`.
     estimators : list of str
         Run in this order (``gravfg run`` uses the canonical order of
-        :data:`gravfg.scenario.ESTIMATORS`).
+        :data:`gravfg.config.ESTIMATORS`).
     database : GravityDatabase, optional
         Required by every estimator but ``ins``.
     check_map : bool
@@ -229,7 +233,7 @@ def smooth(
     -------
     SmoothResult
     """
-    from gravfg.montecarlo import summarise
+    from gravfg.analysis.summary import summarise
 
     _check_shots(log, estimators)
     smoothers = sorted({"isam2", "batch"} & set(estimators))
@@ -280,7 +284,8 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
     """
     import json
 
-    from gravfg import report
+    from gravfg.analysis import diagnostics
+    from gravfg.report import markdown
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -302,15 +307,15 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
     if res.results is not None:
         res.results.to_netcdf(out / "flights.nc")
         paths.append(out / "flights.nc")
-        land = report.land_along_route(log.truth.lla)
+        land = diagnostics.land_along_route(log.truth.lla)
         map_figs = []
         if list(estimators) != ["ins"] and database is not None and log.scenario_toml:
-            from gravfg.maps.figures import figure2
+            from gravfg.report.maps import figure2
 
             map_figs = figure2(log.scenario, database, out / "figures")
         scen = dataclasses.replace(log.scenario, seed=log.seed)
         paths.append(
-            report.write_report(
+            markdown.write_report(
                 out, res.results, res.summary, scen, list(estimators), land, map_figs
             )  # fmt: skip
         )

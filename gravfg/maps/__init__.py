@@ -19,7 +19,8 @@ Taylor step in height, error < 0.03 E).
 
 from gravfg.maps.database import GravityDatabase, MapValues, default_database, map_dir
 from gravfg.maps.errors import CoefficientFileError, GridFileError, MapError, OutsideCoverageError
-from gravfg.maps.grid import GridLayer, read_layer, write_layer
+from gravfg.maps.gridio import read_layer, write_layer
+from gravfg.maps.layer import GridLayer
 
 __all__ = [
     "CoefficientFileError",

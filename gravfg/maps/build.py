@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gravfg import __version__
+from gravfg._version import __version__
 from gravfg.maps.egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
 from gravfg.maps.errors import MapError
-from gravfg.maps.grid import DEFAULT_HEIGHT_RANGE_M, GridLayer, write_layer
+from gravfg.maps.gridio import write_layer
+from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, GridLayer
 
 #: Region of the embedded default grid: the Liverpool-Toulouse corridor plus ~1 deg.
 DEFAULT_REGION = (42.5, 54.5, -5.5, 3.5)

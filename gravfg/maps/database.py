@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from gravfg.maps.errors import MapError, OutsideCoverageError
-from gravfg.maps.grid import GridLayer, layer_kernel, read_layer
+from gravfg.maps.gridio import read_layer
+from gravfg.maps.kernels import layer_kernel
+from gravfg.maps.layer import GridLayer
 
 DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
 DEFAULT_NAME = "egm2008"
@@ -118,7 +120,7 @@ class GravityDatabase:
 
     @classmethod
     def from_config(cls, map_cfg, base_dir: str | Path | None = None) -> GravityDatabase:
-        """Database from a :class:`gravfg.scenario.MapConfig` (``database``, ``layers``).
+        """Database from a :class:`gravfg.config.MapConfig` (``database``, ``layers``).
 
         Parameters
         ----------

@@ -38,9 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gravfg import __version__, earth
+from gravfg import earth
+from gravfg._version import __version__
 from gravfg.maps.errors import GridFileError, MapError
-from gravfg.maps.grid import GridLayer, write_layer
+from gravfg.maps.gridio import write_layer
+from gravfg.maps.layer import GridLayer
 
 #: Served height band of terrain layers, m. Residual terrain ~1 km below has short wavelengths
 #: whose second height derivative makes a first-order step good only over tens of metres (the

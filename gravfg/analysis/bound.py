@@ -1,0 +1,275 @@
+"""Posterior Cramér–Rao bound of the horizontal position (Tichavský, Muravchik & Nehorai 1998).
+
+The bound answers "how well could any estimator do, given this INS, this gradiometer and this
+map?". It uses
+
+- a linear free-inertial INS error model in 3-D (the Schuler loop in each horizontal channel,
+  the unstable vertical channel, Coriolis coupling between them, the Table 1 accelerometer and
+  gyro biases as random constants and their white noise), discretised at the truth's 1 s
+  epochs (shots and altimeter readings at their own rates);
+- the altimeter as a *measurement* of the height (``1 / sigma_alt^2`` per reading), not as the
+  INS's damping loop: through the Coriolis (Eötvös) term ``(2 w_ie cos(lat) + v_E / R) dv_E``
+  in the vertical acceleration, a precise altimeter observes the east velocity error, which
+  halves the unaided east-position error over 20 min. An estimator that uses the altimeter as
+  a measurement (the smoother) has this information; a bound that held the vertical channel
+  fixed did not, and was exceeded by the smoother (0.69 x) on the paper's route;
+- the expected Fisher information of one gradiometer shot about the horizontal position at the
+  true position: ``I = i(dphi) k^2 grad g grad g^T`` with ``k`` the phase scale and ``grad g``
+  the map's horizontal gradient of dg_z/dz. ``i(dphi)`` is the shot's information about dphi
+  once the unknown laser phase ``u`` (uniform) is accounted for: the Schur complement of the
+  2-D Gaussian shot's information, averaged over ``u``, with the simulator's *own* noise (eqs.
+  1-2 of the paper: atom-number noise multiplies each signal, so its variance is
+  ``sin^2 / N``; phase noise adds ``sigma_phi^2 cos^2`` on interferometer 1). With
+  ``c0 = cos u``, ``c1 = cos(u - dphi)``, ``s0 = sin u``, ``s1 = sin(u - dphi)``::
+
+      i(dphi) = E_u[ c0^2 c1^2 / (c1^2 s0^2 / N + c0^2 s1^2 / N + sigma_phi^2 c0^2 c1^2) ]
+
+  This is larger than the isotropic ``E_u[(dd/d dphi)^2] / sigma_S^2`` the paper's filter
+  assumes (the multiplicative noise vanishes where a signal crosses zero).
+
+Tichavský's recursion is ``J+ = D22 - D21 (J + D11)^-1 D12`` with ``D11 = F^T Q^-1 F``,
+``D12 = -F^T Q^-1``, ``D22 = Q^-1 + I``. For additive Gaussian dynamics it reduces (matrix
+inversion lemma) to ``J+ = (F J^-1 F^T + Q)^-1 + I``, which needs no ``Q^-1`` (the biases are
+random constants, so ``Q`` is singular): :func:`pcrb_filter` uses that form and
+:func:`pcrb_filter_tichavsky` the general one (they agree where both apply, tested). The
+smoothing bound is the Rauch–Tung–Striebel pass over the same model. For a linear-Gaussian
+model both equal the Kalman filter's and smoother's covariances (tested).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gravfg import earth
+from gravfg.analysis.error_models import STATES, ins_error_model, linearised_ins_model
+from gravfg.analysis.information import position_information
+from gravfg.config import INITIAL_SIGMAS
+from gravfg.instrument import phase_scale
+from gravfg.sim.sensors import altimeter_times, shot_epochs
+
+
+def pcrb_filter(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
+    """Filtering PCRB for additive Gaussian dynamics: ``J+ = (F J^-1 F^T + Q)^-1 + I``.
+
+    Parameters and returns as :func:`pcrb_filter_tichavsky`; ``Q`` may be singular, and ``F``
+    and ``Q`` may vary per step (shape (m, n, n): step k maps state k to k+1).
+    """
+    out = np.empty((infos.shape[0] + 1,) + P0.shape)
+    out[0] = P = P0
+    n = P0.shape[0]
+    eye = np.eye(n)
+    for k, info in enumerate(infos):
+        Fk = F[k] if F.ndim == 3 else F
+        Pp = Fk @ P @ Fk.T + (Q[k] if Q.ndim == 3 else Q)
+        # P+ = (Pp^-1 + I)^-1 = Pp (I + I_k Pp)^-1, stable when Pp is singular
+        P = np.linalg.solve((eye + info @ Pp).T, Pp.T).T
+        P = 0.5 * (P + P.T)
+        out[k + 1] = P
+    return out
+
+
+def pcrb_filter_tichavsky(
+    F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray
+) -> np.ndarray:
+    """Filtering PCRB by Tichavský's general recursion (needs an invertible ``Q``).
+
+    Parameters
+    ----------
+    F, Q : ndarray, shape (n, n)
+        Transition and process-noise covariance (constant).
+    P0 : ndarray, shape (n, n)
+        Prior covariance at step 0 (before any measurement).
+    infos : ndarray, shape (m, n, n)
+        Measurement information at steps 1..m (after each transition).
+
+    Returns
+    -------
+    ndarray, shape (m + 1, n, n)
+        Bound on the covariance at steps 0..m.
+    """
+    Qi = np.linalg.inv(Q)
+    D11 = F.T @ Qi @ F
+    D12 = -F.T @ Qi
+    D21 = D12.T
+    J = np.linalg.inv(P0)
+    out = np.empty((infos.shape[0] + 1,) + P0.shape)
+    out[0] = P0
+    for k, info in enumerate(infos):
+        J = Qi + info - D21 @ np.linalg.solve(J + D11, D12)
+        J = 0.5 * (J + J.T)
+        out[k + 1] = np.linalg.inv(J)
+    return out
+
+
+def _rts_gains(F: np.ndarray, Q: np.ndarray, Pf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted covariances and RTS gains of every step at once.
+
+    ``Pp[j] = P(j+1 | j)`` and ``C[j] = Pf_j F_j^T Pp[j]^-1``, shapes (m, n, n).
+    """
+    m = Pf.shape[0] - 1
+    Fk = F if F.ndim == 3 else np.broadcast_to(F, (m,) + F.shape)
+    Qk = Q if Q.ndim == 3 else np.broadcast_to(Q, (m,) + Q.shape)
+    Pp = Fk @ Pf[:-1] @ np.swapaxes(Fk, 1, 2) + Qk
+    C = np.swapaxes(np.linalg.solve(Pp, Fk @ Pf[:-1]), 1, 2)
+    return Pp, C
+
+
+def _smoothed(Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """RTS backward pass from the filtered covariances and :func:`_rts_gains`."""
+    out = Pf.copy()
+    for k in range(Pf.shape[0] - 2, -1, -1):
+        out[k] = Pf[k] + C[k] @ (out[k + 1] - Pp[k]) @ C[k].T
+        out[k] = 0.5 * (out[k] + out[k].T)
+    return out
+
+
+def _fixed_lag(Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray, lag: int) -> np.ndarray:
+    """``lag`` RTS steps back from each ``P(k + lag | k + lag)``, vectorised over ``k``.
+
+    At step ``i`` the states ``k < m - i`` take the gain of step ``k + i`` (contiguous slices).
+    """
+    m = Pf.shape[0] - 1
+    S = Pf[np.minimum(np.arange(m + 1) + lag, m)].copy()
+    for i in range(min(lag, m) - 1, -1, -1):
+        Ci = C[i:m]
+        S[: m - i] = Pf[i:m] + Ci @ (S[: m - i] - Pp[i:m]) @ np.swapaxes(Ci, 1, 2)
+    return 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def _check_lag(lag) -> int:
+    if int(lag) != lag or lag < 0:
+        raise ValueError(f"pcrb_fixed_lag: lag = {lag!r}: expected a whole number of steps >= 0")
+    return int(lag)
+
+
+def pcrb_smoother(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
+    """Smoothing PCRB: the RTS backward pass over the filtering bound (same arguments)."""
+    Pf = pcrb_filter(F, Q, P0, infos)
+    return _smoothed(Pf, *_rts_gains(F, Q, Pf))
+
+
+def pcrb_fixed_lag(
+    F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray, lag: int
+) -> np.ndarray:
+    """Fixed-lag smoothing PCRB: state k given the data up to step ``k + lag``.
+
+    The last ``lag`` states are given all the data; arguments as :func:`pcrb_smoother`.
+
+    One RTS pass of ``lag`` steps back from each filtered ``P(k + lag | k + lag)``, vectorised
+    over ``k``; ``lag = 0`` is the filtering bound, ``lag >= m`` the smoothing bound.
+    """
+    lag = _check_lag(lag)
+    Pf = pcrb_filter(F, Q, P0, infos)
+    return _fixed_lag(Pf, *_rts_gains(F, Q, Pf), lag)
+
+
+def route_bound(
+    scenario,
+    truth,
+    database,
+    valid: np.ndarray | None = None,
+    model: str = "psi",
+    lag_s: float | None = None,
+) -> dict:
+    """Filtering and smoothing bounds of the horizontal position along a flight.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    truth : Truth or LogTruth
+        True 1 Hz epochs ``t``, positions ``lla`` (the map gradient is taken there) and
+        velocity ``v_n`` (the error model's coefficients); a log's truth serves as well.
+    database : GravityDatabase
+        The navigation map.
+    model : str
+        INS error model: ``"psi"`` (the textbook 3-D psi-angle model, coefficients along the
+        route, 1.5 s per flight) or ``"linearised"`` (our own free-inertial strapdown step
+        differentiated along the truth, 7.4 s per flight); on the paper's route they agree to
+        0.6 %. Either way the altimeter is a measurement of the height.
+    valid : ndarray of bool, shape (number of shots,), optional
+        Shots taken (pass ``~shots.failed`` for one flight's failures). Default: every shot,
+        each with its information scaled by ``1 - failure_probability`` (the expected
+        information under random failures). Shots fall on every ``1 / rate_hz``-th epoch and
+        altimeter readings at their own rate, as the simulator takes them.
+    lag_s : float, optional
+        Also the fixed-lag smoothing bound for this lag (the online smoother's
+        ``smoother.lag_s``), rounded to whole epochs.
+
+    Returns
+    -------
+    dict
+        ``t`` (m+1,), ``filter_sigma_m`` and ``smoother_sigma_m`` (m+1,): the square root of the
+        trace of the horizontal-position bound; ``filter_rms_m`` and ``smoother_rms_m``:
+        route-averaged RMS (the ``bound_m`` of summary.json); with ``lag_s`` also
+        ``fixed_lag_sigma_m``, ``fixed_lag_rms_m`` and ``lag_s`` (the lag used, s).
+    """
+    ins = scenario.ins
+    g = scenario.gradiometer
+    alt = scenario.altimeter
+    if model not in ("psi", "linearised"):
+        raise ValueError(f"route_bound: model = {model!r}: expected 'psi' or 'linearised'")
+    lla = truth.lla
+    m = lla.shape[0] - 1  # bound steps: the truth's epochs (1 s)
+    dt = float(truth.t[1] - truth.t[0])
+    at = shot_epochs(scenario, m + 1)  # the epochs the simulator takes shots at
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != at.shape:
+            raise ValueError(
+                f"route_bound: valid has shape {valid.shape}: expected ({at.size},), one entry "
+                f"per shot of the {m * dt:.0f} s route at {g.rate_hz:g} Hz"
+            )
+    v = database.evaluate(lla[at, 0], lla[at, 1], lla[at, 2], gradient=True)
+    grad = np.stack([v.d_north, v.d_east], axis=-1)
+    dphi = phase_scale(g) * v.dgz_dz
+    n = len(STATES)
+    infos = np.zeros((m, n, n))  # infos[k]: the measurements at epoch k + 1
+    shot = position_information(grad, dphi, g, valid)
+    if valid is None:
+        shot = shot * (1.0 - g.failure_probability)
+    infos[at - 1, :2, :2] = shot
+    # the altimeter measures the height: each reading's 1/sigma^2 at the epoch ending its step
+    spe = int(round(ins.rate_hz))  # IMU samples per second: the readings' grid
+    t_alt = altimeter_times(scenario, int(round(m * dt * spe)), 1.0 / spe)
+    k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
+    infos[:, 2, 2] += np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
+    # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
+    # vertical scale factor as a vertical one (the smoother folds them in the same way)
+    g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
+    ba_h2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
+    ba_v2 = ins.accel_bias**2 + (ins.accel_scale_ppm * 1e-6 * g0) ** 2
+    # the paper's perfect alignment, softened (config.INITIAL_SIGMAS, as the smoother's priors)
+    s0 = INITIAL_SIGMAS
+    P0 = np.diag([s0["position"] ** 2] * 3 + [s0["velocity"] ** 2] * 3
+                 + [s0["attitude"] ** 2] * 3 + [ba_h2, ba_h2, ba_v2]
+                 + [ins.gyro_bias**2] * 3)  # fmt: skip
+    if model == "psi":
+        # coefficients along the route (latitude, velocity), one step per 1 s epoch
+        F, Q = ins_error_model(
+            dt,
+            lla[:-1, 0],
+            ins.accel_noise_density,
+            ins.gyro_noise_density,
+            v_n=truth.v_n[:-1],
+        )
+    else:
+        F, Q = linearised_ins_model(scenario, truth)
+    Pf = pcrb_filter(F, Q, P0, infos)
+    gains = _rts_gains(F, Q, Pf)
+    Ps = _smoothed(Pf, *gains)
+    sf = np.sqrt(Pf[:, 0, 0] + Pf[:, 1, 1])
+    ss = np.sqrt(Ps[:, 0, 0] + Ps[:, 1, 1])
+    out = {
+        "t": truth.t,
+        "filter_sigma_m": sf,
+        "smoother_sigma_m": ss,
+        "filter_rms_m": float(np.sqrt(np.mean(sf**2))),
+        "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
+    }
+    if lag_s is not None:
+        lag = _check_lag(int(round(float(lag_s) / dt)))
+        Pl = _fixed_lag(Pf, *gains, lag)
+        sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
+        out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
+                   lag_s=lag * dt)  # fmt: skip
+    return out

@@ -1,0 +1,91 @@
+"""One evaluation for every estimator: each estimate against the truth on the 1 Hz epochs."""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from gravfg.analysis import metrics
+from gravfg.earth import geodesy
+from gravfg.types import Estimate
+
+
+def compare(
+    t: np.ndarray,
+    lla_true: np.ndarray,
+    estimates: dict[str, tuple[Estimate, float]],
+    database=None,
+    flight_index: int = 0,
+) -> xr.Dataset:
+    """Compare estimates with the truth on the truth's 1 Hz epochs.
+
+    Parameters
+    ----------
+    t : ndarray, shape (m,)
+        Truth epochs, s.
+    lla_true : ndarray, shape (m, 3)
+        True position at ``t`` (rad, rad, m).
+    estimates : dict
+        From :func:`run_estimators`.
+    database : GravityDatabase, optional
+        Gives the true gradient (for gradient errors).
+    flight_index : int
+        Stored as the ``flight`` attribute.
+
+    Returns
+    -------
+    xarray.Dataset
+        As :func:`run_flight`.
+    """
+    ds = xr.Dataset(coords={"time": ("time", t, {"units": "s"})})
+    ds.attrs["flight"] = flight_index
+    if database is not None:
+        tv = database.evaluate(lla_true[:, 0], lla_true[:, 1], lla_true[:, 2])
+        true_dgz = tv.dgz_dz
+        ds["truth_dgz_E"] = ("time", true_dgz / 1e-9, {"units": "E"})
+        ds["truth_layer"] = ("time", tv.layer.astype(np.int16))
+        ds.attrs["layer_names"] = ",".join(database.layer_names)
+
+    for name, (est, wall) in estimates.items():
+        ds.attrs[f"{name}_wall_s"] = wall
+        idx = np.searchsorted(t, est.t)
+        if est.lla is not None:
+            _position_errors(ds, name, t, idx, est.lla, est.cov_ne, lla_true)
+        x = est.extra
+        if "filtered_lat" in x and "filtered_lon" in x and est.lla is not None:
+            # the online smoother's causal (filtered) estimate, evaluated like an estimator
+            lla_f = np.column_stack([x["filtered_lat"], x["filtered_lon"], est.lla[:, 2]])
+            cov_f = None
+            if all(f"filtered_cov_{c}" in x for c in ("nn", "ne", "ee")):
+                cov_f = np.empty((lla_f.shape[0], 2, 2))
+                cov_f[:, 0, 0], cov_f[:, 1, 1] = x["filtered_cov_nn"], x["filtered_cov_ee"]
+                cov_f[:, 0, 1] = cov_f[:, 1, 0] = x["filtered_cov_ne"]
+            _position_errors(ds, f"{name}_filtered", t, idx, lla_f, cov_f, lla_true)
+        if est.dgz_dz is not None and database is not None:
+            g = np.full(t.size, np.nan)
+            g[idx] = (est.dgz_dz - true_dgz[idx]) / 1e-9
+            ds[f"{name}_dgz_error_E"] = ("time", g, {"units": "E"})
+        for key, val in est.extra.items():
+            v = np.full(t.size, np.nan)
+            v[idx] = val
+            ds[f"{name}_{key}"] = ("time", v)
+    return ds
+
+
+def _position_errors(ds, name, t, idx, lla, cov_ne, lla_true) -> None:
+    """Add ``{name}_north/east/radial_error_m`` (and NEES, sigmas when ``cov_ne``) to ``ds``."""
+    err_ne = np.full((t.size, 2), np.nan)
+    err_ne[idx] = geodesy.horizontal_error_ne(lla, lla_true[idx])
+    ds[f"{name}_north_error_m"] = ("time", err_ne[:, 0], {"units": "m"})
+    ds[f"{name}_east_error_m"] = ("time", err_ne[:, 1], {"units": "m"})
+    ds[f"{name}_radial_error_m"] = ("time", np.hypot(err_ne[:, 0], err_ne[:, 1]), {"units": "m"})
+    if cov_ne is None:
+        return
+    ok = np.isfinite(cov_ne).all(axis=(1, 2)) & np.isfinite(err_ne[idx]).all(axis=1)
+    n = np.full(t.size, np.nan)
+    n[idx[ok]] = metrics.nees(err_ne[idx[ok]], cov_ne[ok])
+    ds[f"{name}_nees"] = ("time", n, {"units": "1"})
+    sd = np.full((t.size, 2), np.nan)
+    sd[idx] = np.sqrt(np.stack([cov_ne[:, 0, 0], cov_ne[:, 1, 1]], -1))
+    ds[f"{name}_sigma_north_m"] = ("time", sd[:, 0], {"units": "m"})
+    ds[f"{name}_sigma_east_m"] = ("time", sd[:, 1], {"units": "m"})

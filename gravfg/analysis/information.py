@@ -1,0 +1,99 @@
+"""Fisher information of a gradiometer shot about position, and the map's information profile."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gravfg.instrument import ellipse_distance, phase_scale
+
+
+def shot_information(dphi: float, atom_number: float, phase_noise: float, n_phase=4096) -> float:
+    """Expected Fisher information of one shot about dphi, rad^-2 (see the module docstring).
+
+    Parameters
+    ----------
+    dphi : float
+        Phase difference, rad.
+    atom_number : float
+        Mean atom number N (shot-noise variance 1/N on the normalised signals).
+    phase_noise : float
+        sigma_phi, rad.
+    n_phase : int
+        Quadrature points over the laser phase.
+    """
+    u = (np.arange(n_phase) + 0.5) * (2 * math.pi / n_phase)
+    c0, c1 = np.cos(u), np.cos(u - dphi)
+    s0, s1 = np.sin(u), np.sin(u - dphi)
+    num = c0**2 * c1**2
+    den = (c1**2 * s0**2 + c0**2 * s1**2) / atom_number + phase_noise**2 * c0**2 * c1**2
+    return float(np.mean(np.where(num > 0, num / np.maximum(den, 1e-300), 0.0)))
+
+
+def isotropic_shot_information(dphi: float, sigma: float, n_phase: int = 720) -> float:
+    """E_u[(dd/d dphi)^2] / sigma^2: the information the paper's isotropic likelihood assumes."""
+    u = (np.arange(n_phase) + 0.5) * (2 * math.pi / n_phase)
+    der = ellipse_distance(np.sin(u), np.sin(u - dphi), dphi).d_signed_d_dphi
+    return float(np.mean(der**2)) / sigma**2
+
+
+def position_information(
+    grad_ne: np.ndarray, dphi: np.ndarray, cfg, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-shot Fisher information about the horizontal position.
+
+    Parameters
+    ----------
+    grad_ne : ndarray, shape (m, 2)
+        Map gradient of dg_z/dz at the true positions, s^-2 per metre (north, east).
+    dphi : ndarray, shape (m,)
+        True phase differences, rad.
+    cfg : gravfg.config.Gradiometer
+    valid : ndarray of bool, shape (m,), optional
+        Shots that were taken (failed shots carry no information).
+
+    Returns
+    -------
+    ndarray, shape (m, 2, 2)
+        m^-2.
+    """
+    k = phase_scale(cfg)
+    # E_u depends on dphi only through the ellipse's shape; dphi varies by < 1e-4 rad along a
+    # route, so evaluate it on a grid and interpolate.
+    grid = np.linspace(float(np.min(dphi)) - 1e-6, float(np.max(dphi)) + 1e-6, 5)
+    info = [shot_information(d, cfg.atom_number, cfg.phase_noise_rad) for d in grid]
+    scale = np.interp(dphi, grid, info) * k**2
+    if valid is not None:
+        scale = np.where(valid, scale, 0.0)
+    return scale[:, None, None] * np.einsum("mi,mj->mij", grad_ne, grad_ne)
+
+
+def map_information_profile(truth, database) -> dict:
+    """Along-route information the map offers: its horizontal gradient split along/cross track.
+
+    Parameters
+    ----------
+    truth : Truth
+        True 1 Hz positions and attitudes (heading gives the track direction).
+    database : GravityDatabase
+
+    Returns
+    -------
+    dict
+        ``t`` (m,) s; ``grad_E_per_km``, ``along_E_per_km``, ``cross_E_per_km`` (m,): the norm of
+        the horizontal gradient of dg_z/dz and its components along and across the track, in
+        E/km (1 E/km = 1e-12 s^-2/m).
+    """
+    lla = truth.lla
+    v = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=True, strict=False)
+    yaw = np.arctan2(truth.C_nb[:, 1, 0], truth.C_nb[:, 0, 0])
+    along = v.d_north * np.cos(yaw) + v.d_east * np.sin(yaw)
+    cross = -v.d_north * np.sin(yaw) + v.d_east * np.cos(yaw)
+    k = 1e-12
+    return {
+        "t": truth.t,
+        "grad_E_per_km": np.hypot(along, cross) / k,
+        "along_E_per_km": along / k,
+        "cross_E_per_km": cross / k,
+    }

@@ -1,0 +1,80 @@
+"""Error metrics: radial error, pooled statistics, NEES, gradient error.
+
+Only this module (and the runner that calls it) compares estimates with the truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from gravfg.earth.geodesy import horizontal_error_ne
+
+
+def radial_error(lla_est: np.ndarray, lla_true: np.ndarray) -> np.ndarray:
+    """Horizontal distance between estimate and truth, m, shape (...,)."""
+    return np.hypot(*np.moveaxis(horizontal_error_ne(lla_est, lla_true), -1, 0))
+
+
+def pooled_stats(err: np.ndarray) -> dict[str, float]:
+    """DESIGN.md statistics of radial error over flights x epochs.
+
+    Parameters
+    ----------
+    err : ndarray, shape (flights, epochs)
+        Radial error, m (NaN epochs are ignored).
+
+    Returns
+    -------
+    dict
+        ``mean``, ``rms``, ``median``, ``p95``, ``max`` pooled over every epoch of every flight
+        (the paper's "averaged along route") and ``final_mean``, the mean over flights of the
+        last epoch.
+    """
+    e = np.asarray(err, float)
+    flat = e[np.isfinite(e)]
+    if flat.size == 0:
+        return {k: float("nan") for k in ("mean", "rms", "median", "p95", "max", "final_mean")}
+    return {
+        "mean": float(flat.mean()),
+        "rms": float(np.sqrt(np.mean(flat**2))),
+        "median": float(np.median(flat)),
+        "p95": float(np.percentile(flat, 95)),
+        "max": float(flat.max()),
+        "final_mean": float(np.nanmean(e[:, -1])),
+    }
+
+
+def nees(err_ne: np.ndarray, cov_ne: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared of the horizontal position.
+
+    Parameters
+    ----------
+    err_ne : ndarray, shape (..., 2)
+        North/east error, m.
+    cov_ne : ndarray, shape (..., 2, 2)
+        Reported covariance, m^2.
+
+    Returns
+    -------
+    ndarray, shape (...,)
+        e^T P^-1 e; chi-square with 2 degrees of freedom for a consistent estimator.
+    """
+    sol = np.linalg.solve(cov_ne, err_ne[..., None])[..., 0]
+    return np.einsum("...i,...i->...", err_ne, sol)
+
+
+def nees_band(dof: int, n_runs: int, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided chi-square band of the NEES averaged over ``n_runs`` runs (per epoch)."""
+    lo = stats.chi2.ppf((1 - level) / 2, dof * n_runs) / n_runs
+    hi = stats.chi2.ppf(1 - (1 - level) / 2, dof * n_runs) / n_runs
+    return float(lo), float(hi)
+
+
+def mean_std(x: np.ndarray) -> dict[str, float]:
+    """Mean and standard deviation of the finite values of ``x``."""
+    v = np.asarray(x, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"mean": float("nan"), "std": float("nan")}
+    return {"mean": float(v.mean()), "std": float(v.std())}

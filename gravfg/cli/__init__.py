@@ -1,0 +1,327 @@
+"""The ``gravfg`` command: run, validate, map (see DESIGN.md "Stable interfaces")."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from gravfg._version import __version__
+from gravfg.config import ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg.runs.store import RunDirError
+
+DEFAULT_SCENARIO = "liverpool_toulouse"
+
+
+class CliError(Exception):
+    """A command-line argument is invalid."""
+
+
+def _estimators(text: str | None, default: list[str]) -> list[str]:
+    if text is None:
+        return list(default)
+    names = [e.strip() for e in text.split(",") if e.strip()]
+    bad = [e for e in names if e not in ESTIMATORS]
+    if not names or bad:
+        raise CliError(
+            f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+        )
+    return [e for e in ESTIMATORS if e in names]
+
+
+def _executor(args: argparse.Namespace):
+    """The executor of ``--executor``/``--scheduler``/``--workers`` (a context manager)."""
+    from gravfg.runs.executors import make_executor
+
+    kind = args.executor or ("dask" if args.scheduler else "process")
+    if args.workers is not None and args.workers <= 0:
+        raise CliError(f"--workers {args.workers}: expected a positive integer")
+    try:
+        return make_executor(kind, args.workers, args.scheduler)
+    except (ImportError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
+    from gravfg.analysis import summary as summary_mod
+    from gravfg.estimators import registry
+    from gravfg.report import markdown
+    from gravfg.runs import montecarlo, store
+
+    ov = parse_overrides(args.set)
+    if args.seed is not None:
+        ov["seed"] = args.seed
+    s = load(args.scenario, ov)
+    est = _estimators(args.estimators, s.montecarlo.estimators)
+    missing = [e for e in est if e not in registry.available_estimators()]
+    if missing:
+        raise CliError(
+            f"--estimators: {missing} not available in this installation "
+            f"(available: {registry.available_estimators()})"
+        )
+    flights = args.flights if args.flights is not None else s.montecarlo.flights
+    if flights <= 0:
+        raise CliError(f"--flights {flights}: expected a positive integer")
+    out = Path(args.out or Path("runs") / s.name)
+    quiet = args.quiet
+
+    def log(msg: str) -> None:
+        if not quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    length_m, duration_s = montecarlo.route_length_duration(s)
+    log(
+        f"{s.name}: route {length_m / 1e3:.1f} km, flying "
+        f"{min(length_m, duration_s * s.route.speed_mps) / 1e3:.1f} km "
+        f"in {duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
+    )
+    t0 = time.perf_counter()
+    with _executor(args) as ex:
+        results = montecarlo.run(
+            s,
+            flights,
+            est,
+            out,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            progress=None if not quiet else False,
+            log=log,
+            executor=ex,
+            overrides=ov,
+        )
+    stamp = out / store.OUTPUTS_STAMP
+    with results:
+        key = store.outputs_key(results, s, est)
+        rep = out / "report.md"
+        up_to_date = (
+            key is not None
+            and stamp.exists()
+            and stamp.read_text() == key
+            and rep.exists()
+            and (out / "summary.json").exists()
+        )
+        if up_to_date:  # nothing new since the outputs were written: keep them
+            summary = json.loads((out / "summary.json").read_text())
+            log(f"{out}: up to date (summary.json and report.md describe these flights)")
+        else:
+            stamp.unlink(missing_ok=True)
+            summary = summary_mod.summarise(results, s, est)
+            rep = markdown.finalize_run(out, results, summary, s, est)
+            _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+            if key is not None:
+                _write_atomic(stamp, key)
+    log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
+    for e, entry in summary["estimators"].items():
+        r = entry["radial_error_m"]
+        log(f"  {e:12s} radial error mean {r['mean']:9.1f} m  final {r['final_mean']:9.1f} m")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a grid of overrides as one resumable job and write the sweep report."""
+    from gravfg.estimators import registry
+    from gravfg.runs.sweep import parse_sweep, run_sweep
+
+    grid = parse_sweep(args.set or [])
+    s = load(args.scenario, parse_overrides(args.fix))
+    est = _estimators(args.estimators, s.montecarlo.estimators)
+    missing = [e for e in est if e not in registry.available_estimators()]
+    if missing:
+        raise CliError(f"--estimators: {missing} not available")
+    flights = args.flights if args.flights is not None else s.montecarlo.flights
+    if flights <= 0:
+        raise CliError(f"--flights {flights}: expected a positive integer")
+    out = Path(args.out or Path("runs") / f"{s.name}_sweep")
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    with _executor(args) as ex:  # one pool (or cluster) for every point of the sweep
+        summary = run_sweep(
+            s,
+            grid,
+            flights,
+            est,
+            out,
+            workers=args.workers,
+            progress=None if not args.quiet else False,
+            log=log,
+            executor=ex,
+        )
+    log(f"{out / 'sweep.json'}, {out / 'report.md'}")
+    for r in summary["points"]:
+        cells = ", ".join(
+            f"{e} {v['mean']:.0f}±{v['std']:.0f} m" for e, v in r["estimators"].items()
+        )
+        log(f"  {r['point']}: {cells}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
+    from gravfg.analysis import summary as summary_mod
+    from gravfg.config import from_dict
+    from gravfg.report import markdown
+    from gravfg.runs import store
+
+    out = Path(args.dir)
+    if (out / "sweep.json").is_file():
+        from gravfg.runs.sweep import rebuild
+
+        rebuild(out)
+        print(f"{out / 'sweep.json'}, {out / 'report.md'}")
+        return 0
+    meta_path = out / "run.json"
+    if not meta_path.is_file():
+        raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")
+    meta = json.loads(meta_path.read_text())
+    # keys added to the schema since the run take their defaults
+    s = from_dict(meta["scenario"], str(meta_path))
+    est = list(meta["estimators"])
+    flights = 0
+    while (out / "flights" / f"flight_{flights:04d}.nc").is_file():
+        flights += 1
+    if flights == 0:
+        raise CliError(f"{out}/flights: no flight files")
+    results = store.combine(out, flights)
+    summary = summary_mod.summarise(results, s, est)
+    rep = markdown.finalize_run(out, results, summary, s, est)
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    print(f"{out / 'summary.json'}, {rep} ({flights} flights)")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    """Check a scenario file."""
+    s = load(args.scenario, parse_overrides(args.set))
+    print(f"{s.source}: OK ({s.name})")
+    return 0
+
+
+def _executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--executor",
+        choices=["process", "dask"],
+        help="where flights run: local processes (default) or a Dask cluster",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="Dask scheduler (e.g. tcp://host:8786; implies --executor dask); "
+        "without it --executor dask starts a local cluster of --workers processes",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``gravfg`` command."""
+    p = argparse.ArgumentParser(prog="gravfg", description=__doc__)
+    p.add_argument("--version", action="version", version=f"gravfg {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run Monte Carlo flights and write a report")
+    r.add_argument(
+        "scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name"
+    )
+    r.add_argument("--flights", type=int, help="number of flights (default: the scenario's)")
+    r.add_argument("--seed", type=int, help="override the scenario's seed")
+    r.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a value")
+    r.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    r.add_argument("--workers", type=int, help="processes (default: all cores)")
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace another run's results in --out"
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    _executor_args(r)
+    r.set_defaults(func=cmd_run)
+
+    w = sub.add_parser("sweep", help="run a grid of overrides (one resumable job)")
+    w.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
+    w.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=V1,V2,...",
+        help="a swept parameter (repeat for a grid)",
+    )
+    w.add_argument(
+        "--fix",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="a fixed override for every point",
+    )
+    w.add_argument("--flights", type=int)
+    w.add_argument("--estimators")
+    w.add_argument("--out")
+    w.add_argument("--workers", type=int, help="processes (default: all cores)")
+    w.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    _executor_args(w)
+    w.set_defaults(func=cmd_sweep)
+
+    rp = sub.add_parser("report", help="rebuild summary.json and report.md of a finished run")
+    rp.add_argument("dir", help="output directory of gravfg run")
+    rp.set_defaults(func=cmd_report)
+
+    v = sub.add_parser("validate", help="check a scenario file")
+    v.add_argument("scenario")
+    v.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    v.set_defaults(func=cmd_validate)
+
+    try:
+        from gravfg.cli.maps import register as register_map
+    except ImportError:
+        pass
+    else:
+        register_map(sub)
+    try:  # gravfg simulate / gravfg smooth (recorded-flight logs)
+        from gravfg.cli.logs import register as register_logs
+    except ImportError:
+        pass
+    else:
+        register_logs(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed its usage and error line
+        return int(exc.code or 0)
+    previous = _stop_on_sigterm()
+    try:
+        return args.func(args)
+    except (ScenarioError, CliError, RunDirError) as exc:
+        print(f"gravfg: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "gravfg: interrupted; finished flights are kept (run again to resume)", file=sys.stderr
+        )
+        return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _stop_on_sigterm():
+    """Treat SIGTERM like Ctrl-C, so a terminated run stops its workers (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _interrupt)

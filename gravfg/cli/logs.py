@@ -1,0 +1,203 @@
+"""``gravfg simulate`` and ``gravfg smooth``: write a simulated flight log, smooth any log."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from pathlib import Path
+
+from gravfg.config import ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg.logs.schema import MAX_GAP_SAMPLES, LogError
+
+
+def _fail(msg: str) -> int:
+    print(f"gravfg: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _guard(func):
+    """Report log, map and scenario errors as one line and exit code 2."""
+
+    @functools.wraps(func)
+    def wrapper(args: argparse.Namespace) -> int:
+        from gravfg.maps import MapError
+
+        try:
+            return func(args)
+        except (LogError, MapError, ScenarioError) as exc:
+            return _fail(str(exc))
+
+    return wrapper
+
+
+def _estimators(text: str | None, default: list[str]) -> list[str]:
+
+    from gravfg.estimators import registry
+
+    names = list(default) if text is None else [e.strip() for e in text.split(",") if e.strip()]
+    bad = [e for e in names if e not in ESTIMATORS]
+    if not names or bad:
+        raise LogError(
+            f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+        )
+    missing = [e for e in names if e not in registry.available_estimators()]
+    if missing:
+        raise LogError(
+            f"--estimators: {missing} not available in this installation "
+            f"(available: {registry.available_estimators()})"
+        )
+    return [e for e in ESTIMATORS if e in names]
+
+
+@_guard
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Simulate one flight and write it as a log (netCDF, or CSV when --out ends in .toml)."""
+    from gravfg.maps import GravityDatabase
+    from gravfg.runs import runner
+
+    ov = parse_overrides(args.set)
+    if args.seed is not None:
+        ov["seed"] = args.seed
+    s = load(args.scenario, ov)
+    if args.flight < 0:
+        return _fail(f"--flight {args.flight}: expected an integer >= 0")
+    db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
+    t0 = time.perf_counter()
+    truth, data = runner.simulate_flight(s, args.flight, db, gradiometer=True)
+    from gravfg.logs.netcdf import flight_groups, write_log
+
+    groups = flight_groups(
+        s,
+        data,
+        flight_index=args.flight,
+        truth=None if args.no_truth else truth,
+        measurement=args.measurement,
+        history=f"gravfg simulate {args.scenario} --flight {args.flight} (seed {s.seed})",
+    )
+    out = Path(args.out)
+    if out.suffix.lower() in (".toml", ".json"):
+        from gravfg.logs.tables import write_csv_log
+
+        paths = write_csv_log(out, groups)
+    else:
+        paths = [write_log(out, groups)]
+    if not args.quiet:
+        print(
+            f"{s.name}: flight {args.flight}, seed {s.seed}, {truth.duration_s:.0f} s "
+            f"({data.f_ib_b.shape[0]} IMU samples, {len(data.shots)} shots) in "
+            f"{time.perf_counter() - t0:.1f} s -> {', '.join(map(str, paths))}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+@_guard
+def cmd_smooth(args: argparse.Namespace) -> int:
+    """Run the estimators on a log and write trajectories, summary and (with truth) report."""
+    from gravfg.config import MapConfig
+    from gravfg.logs.netcdf import read_log
+    from gravfg.logs.smooth import smooth, write_outputs
+    from gravfg.maps import GravityDatabase
+
+    t_start = time.perf_counter()
+    base = load(args.scenario) if args.scenario else None
+    if args.max_imu_gap < 0:
+        return _fail(f"--max-imu-gap {args.max_imu_gap}: expected an integer >= 0")
+    log = read_log(
+        args.log,
+        max_gap_samples=args.max_imu_gap,
+        check_magnitudes=not args.no_magnitude_check,
+        scenario=base,
+        overrides=parse_overrides(args.set),
+    )
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    say(
+        f"{log.source}: {log.duration_s:.0f} s of IMU at {1 / log.data.dt:g} Hz, "
+        f"{0 if log.data.shots is None else len(log.data.shots)} shots, "
+        f"{'with' if log.truth is not None else 'no'} truth; seed {log.seed}, flight "
+        f"{log.flight_index} (read in {time.perf_counter() - t_start:.2f} s)"
+    )
+    for note in log.notes:
+        say(f"  note: {note}")
+    if args.check:
+        return 0
+    if not args.out:
+        return _fail("--out DIR is required (or --check to validate only)")
+    est = _estimators(args.estimators, log.scenario.montecarlo.estimators)
+    db = None
+    if args.map is not None or est != ["ins"]:
+        s = log.scenario
+        if args.map is None:
+            base_dir = Path(args.scenario).parent if args.scenario else Path(log.source).parent
+            db = GravityDatabase.from_config(s.map, base_dir=base_dir)
+        else:
+            cfg = MapConfig(database=args.map, layers=[], disturbance_scale=s.map.disturbance_scale)
+            db = GravityDatabase.from_config(cfg, base_dir=Path.cwd())
+    res = smooth(log, est, db)
+    paths = write_outputs(args.out, log, res, est, db)
+    say(f"done in {time.perf_counter() - t_start:.1f} s: {', '.join(str(p) for p in paths)}")
+    for e, entry in res.summary["estimators"].items():
+        r = entry.get("radial_error_m")
+        extra = (
+            ""
+            if r is None
+            else f"radial error mean {r['mean']:9.1f} m  final {r['final_mean']:9.1f} m"
+        )
+        say(f"  {e:12s} {extra}  ({entry['wall_s_per_flight']:.2f} s)")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``simulate`` and ``smooth`` to the ``gravfg`` command's subparsers ``sub``."""
+    p = sub.add_parser(
+        "simulate",
+        help="simulate one flight and write it as a flight log (docs/log_format.md)",
+        description=cmd_simulate.__doc__,
+    )
+    p.add_argument("scenario", nargs="?", default="liverpool_toulouse")
+    p.add_argument("--flight", type=int, default=0, help="Monte Carlo flight index (default 0)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a value")
+    p.add_argument("--out", required=True, help="FLIGHT.nc (netCDF) or FLIGHT.toml (CSV variant)")
+    p.add_argument(
+        "--measurement",
+        choices=("mean_rate", "increment"),
+        default="mean_rate",
+        help="store interval-mean rates (default) or velocity/angle increments",
+    )
+    p.add_argument("--no-truth", action="store_true", help="leave the truth out")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+
+    m = sub.add_parser(
+        "smooth",
+        help="run the estimators on a flight log; trajectories, summary and report",
+        description=cmd_smooth.__doc__,
+    )
+    m.add_argument("log", help="FLIGHT.nc, or the .toml header of a CSV log")
+    m.add_argument("--map", help="'default' (embedded EGM2008 grid) or a grid file")
+    m.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")
+    m.add_argument("--scenario", help="scenario file for the estimator settings")
+    m.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override an estimator setting")  # fmt: skip
+    m.add_argument("--out", help="output directory")
+    m.add_argument(
+        "--max-imu-gap",
+        type=int,
+        default=MAX_GAP_SAMPLES,
+        help=f"longest IMU gap bridged, samples (default {MAX_GAP_SAMPLES})",
+    )
+    m.add_argument(
+        "--no-magnitude-check",
+        action="store_true",
+        help="skip the gravity / Earth-rate / altimeter / signal magnitude checks",
+    )
+    m.add_argument("--check", action="store_true", help="validate the log and exit")
+    m.add_argument("--quiet", action="store_true")
+    m.set_defaults(func=cmd_smooth)

@@ -1,0 +1,528 @@
+"""Scenario files: TOML in, a validated and frozen configuration out.
+
+Every unit conversion from the file's units (named in the keys: ``_deg``, ``_ug``, ``_ppm`` ...)
+to SI happens in the properties of these dataclasses, nowhere else. Unknown keys, missing keys,
+wrong types and out-of-range values raise :class:`ScenarioError` with a message naming the file,
+the key, the value seen and what was expected.
+
+Overrides ``section.key=value`` (the CLI's ``--set``) are parsed as TOML values and go through
+exactly the same validation as the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gravfg import units
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+ESTIMATORS = ("ins", "ellipse_fit", "pf", "isam2", "batch")
+#: Sigmas of the initial navigation state: the paper's perfect alignment, softened to a proper
+#: prior (position m, velocity m/s, attitude rad per axis). The one source for the smoother's
+#: initial priors, the bound's initial covariance and a simulated log's ``initial_state``.
+INITIAL_SIGMAS = {"position": 1.0, "velocity": 0.01, "attitude": 1.0e-5}
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is invalid; the message says where and why."""
+
+
+def _rule(kind: str, lo: float | None = None, hi: float | None = None, choices=None, doc=""):
+    """Attach a validation rule to a dataclass field."""
+    return {"kind": kind, "lo": lo, "hi": hi, "choices": choices, "doc": doc}
+
+
+def _f(default=dataclasses.MISSING, **rule):
+    meta = _rule(**rule)
+    if default is dataclasses.MISSING:
+        return field(metadata=meta)
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# Rule kinds: "pos" > 0, "nonneg" >= 0, "range" lo <= x <= hi, "prob" 0 <= x < 1,
+# "int_pos" integer > 0, "choice" one of choices, "str", "bool", "list_str".
+
+
+@dataclass(frozen=True, kw_only=True)
+class Route:
+    """Geodesic route flown at constant speed and height."""
+
+    start_lat_deg: float = _f(kind="range", lo=-89.0, hi=89.0, doc="start latitude, deg")
+    start_lon_deg: float = _f(kind="range", lo=-180.0, hi=180.0, doc="start longitude, deg")
+    end_lat_deg: float = _f(kind="range", lo=-89.0, hi=89.0, doc="end latitude, deg")
+    end_lon_deg: float = _f(kind="range", lo=-180.0, hi=180.0, doc="end longitude, deg")
+    height_m: float = _f(kind="range", lo=-400.0, hi=20000.0, doc="ellipsoidal height, m")
+    speed_mps: float = _f(kind="range", lo=1.0, hi=1000.0, doc="ground speed, m/s")
+    waypoint_interval_s: float = _f(1.0, kind="pos", doc="truth waypoint spacing, s")
+    duration_s: float = _f(0.0, kind="nonneg", doc="fly only the first N s; 0 = whole route")
+
+    @property
+    def start_lla(self) -> np.ndarray:
+        """Start position (lat rad, lon rad, h m)."""
+        return np.array(
+            [math.radians(self.start_lat_deg), math.radians(self.start_lon_deg), self.height_m]
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Ins:
+    """Aviation-grade IMU errors (the paper's Table 1, 1 sigma per flight) and INS rate."""
+
+    rate_hz: float = _f(100.0, kind="range", lo=1.0, hi=2000.0, doc="IMU/INS rate, Hz")
+    accel_bias_ug: float = _f(kind="nonneg", doc="static bias, micro-g")
+    accel_nonorthogonality_urad: float = _f(kind="nonneg", doc="axis misalignment, micro-rad")
+    accel_scale_ppm: float = _f(kind="nonneg", doc="scale-factor error, ppm")
+    accel_noise_ug_rthz: float = _f(kind="nonneg", doc="white noise, micro-g/sqrt(Hz)")
+    gyro_bias_urad_s: float = _f(kind="nonneg", doc="static bias, micro-rad/s")
+    gyro_nonorthogonality_urad: float = _f(kind="nonneg", doc="axis misalignment, micro-rad")
+    gyro_scale_ppm: float = _f(kind="nonneg", doc="scale-factor error, ppm")
+    gyro_noise_urad_s_rthz: float = _f(kind="nonneg", doc="angle random walk, micro-rad/s/sqrt(Hz)")
+
+    @property
+    def dt(self) -> float:
+        """IMU sample interval, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def accel_bias(self) -> float:
+        """Accelerometer bias sigma, m/s^2."""
+        return self.accel_bias_ug * units.MICRO_G
+
+    @property
+    def accel_noise_density(self) -> float:
+        """Accelerometer white-noise density, m/s^2/sqrt(Hz) (= m/s^1.5)."""
+        return self.accel_noise_ug_rthz * units.MICRO_G
+
+    @property
+    def gyro_bias(self) -> float:
+        """Gyro bias sigma, rad/s."""
+        return self.gyro_bias_urad_s * 1e-6
+
+    @property
+    def gyro_noise_density(self) -> float:
+        """Gyro white-noise density, rad/s/sqrt(Hz) (= rad/sqrt(s))."""
+        return self.gyro_noise_urad_s_rthz * 1e-6
+
+
+@dataclass(frozen=True, kw_only=True)
+class Altimeter:
+    """Altimeter that holds the INS vertical channel."""
+
+    rate_hz: float = _f(1.0, kind="range", lo=0.01, hi=100.0, doc="reading rate, Hz")
+    noise_m: float = _f(1.0, kind="nonneg", doc="white noise per reading, m (1 sigma)")
+    loop_time_constant_s: float = _f(
+        20.0, kind="pos", doc="time constant of the INS vertical damping loop, s"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Gradiometer:
+    """Cold-atom gradiometer (two interferometers, common Raman laser), paper section 2."""
+
+    rate_hz: float = _f(1.0, kind="range", lo=0.01, hi=1.0, doc="shot rate, Hz (1/whole seconds)")
+    atom_mass_kg: float = _f(2.20693925e-25, kind="pos", doc="Cs-133 mass, kg")
+    pulse_separation_s: float = _f(0.16, kind="pos", doc="T, time between pulses, s")
+    recoil_velocity_mps: float = _f(7.0e-3, kind="pos", doc="v_rec, m/s")
+    baseline_m: float = _f(0.5, kind="pos", doc="vertical separation dz, m")
+    atom_number: float = _f(1.0e6, kind="pos", doc="mean atom number per cloud N")
+    efficiency: float = _f(0.5, kind="range", lo=1e-6, hi=1.0, doc="contrast eta")
+    phase_noise_rad: float = _f(0.0, kind="nonneg", doc="sigma_phi, rad")
+    bias_s0: float = _f(0.0, kind="range", lo=-1.0, hi=1.0, doc="signal bias s0 (normalised)")
+    bias_s1: float = _f(0.0, kind="range", lo=-1.0, hi=1.0, doc="signal bias s1 (normalised)")
+    failure_probability: float = _f(0.0, kind="prob", doc="explicit failure probability")
+    beam_radius_m: float = _f(5.0e-3, kind="pos", doc="Raman beam radius, m")
+    cloud_walk_m_rts: float = _f(
+        0.0, kind="nonneg", doc="horizontal random walk of the clouds, m/sqrt(s)"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapConfig:
+    """Gravity database selection."""
+
+    database: str = _f("default", kind="str", doc="'default' (embedded EGM2008 grid) or a path")
+    layers: list = _f([], kind="list_str", doc="high-resolution layer files, highest first")
+    disturbance_scale: float = _f(
+        1.0, kind="pos", doc="multiplies every layer's disturbance (sensitivity studies)"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class EllipseFit:
+    """Standard ellipse-fitting baseline (Foster et al. 2002)."""
+
+    window: int = _f(20, kind="int_pos", doc="consecutive valid shots per fit")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Pf:
+    """The paper's bootstrap particle filter (section 4)."""
+
+    particles: int = _f(500, kind="int_pos", doc="Np")
+    resample_threshold: float = _f(0.5, kind="range", lo=0.0, hi=1.0, doc="N_eff/Np trigger")
+    resampling: str = _f(
+        "systematic",
+        kind="choice",
+        choices=("systematic", "stratified", "multinomial", "residual"),
+        doc="resampling scheme",
+    )
+    gain: float = _f(0.05, kind="range", lo=1e-6, hi=1.0, doc="fixed correction gain alpha")
+    sigma_pos_m: float = _f(25.0, kind="nonneg", doc="process noise, position, m per shot")
+    sigma_vel_mps: float = _f(0.05, kind="nonneg", doc="process noise, velocity, m/s per shot")
+    sigma_att_deg: float = _f(0.005, kind="nonneg", doc="process noise, attitude, deg per shot")
+    initial_sigma_pos_m: float = _f(25.0, kind="nonneg", doc="initial particle spread, m")
+    feedback: str = _f(
+        "position_velocity",
+        kind="choice",
+        choices=("position", "position_velocity", "all"),
+        doc="parts of the mean correction fed back into the INS",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Smoother:
+    """GTSAM factor-graph smoother."""
+
+    keyframe_interval_s: float = _f(1.0, kind="pos", doc="spacing of graph states, s")
+    prior_interval_s: float = _f(60.0, kind="pos", doc="K: PF mixture prior every K s")
+    mixture_components: int = _f(3, kind="int_pos", doc="Gaussian components per PF prior")
+    lag_s: float = _f(60.0, kind="pos", doc="fixed-lag window of the online smoother, s")
+    prior_inflation: float = _f(
+        10.0, kind="pos", doc="covariance factor on the PF mixture priors (double counting)"
+    )
+    shot_noise: str = _f(
+        "signal",
+        kind="choice",
+        choices=("signal", "isotropic"),
+        doc="shot noise of the smoother's factors: the signal model's, or the PF's sigma_S",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapError:
+    """How the field the gradiometer measures differs from the navigation map (default: not).
+
+    ``kind``: ``"none"``; ``"random_field"`` adds a Gaussian random field of model error
+    (``amplitude_E`` RMS, Gaussian correlation ``correlation_km``, drawn once per scenario seed);
+    ``"truth_database"`` lets the gradiometer measure another grid (``truth_database``, e.g. full
+    degree EGM2008 while ``[map] database`` is a degree-1000 grid). The gradiometer's constant
+    bias and scale error apply in every case.
+    """
+
+    kind: str = _f(
+        "none", kind="choice", choices=("none", "random_field", "truth_database"), doc="model"
+    )
+    amplitude_E: float = _f(1.0, kind="nonneg", doc="RMS of the model-error field, E")
+    correlation_km: float = _f(10.0, kind="pos", doc="correlation length of the field, km")
+    truth_database: str = _f("default", kind="str", doc="grid the gradiometer measures")
+    gradiometer_bias_E: float = _f(0.0, kind="range", lo=-1e4, hi=1e4, doc="constant bias, E")
+    gradiometer_scale_ppm: float = _f(
+        0.0, kind="range", lo=-1e5, hi=1e5, doc="scale-factor error, ppm"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class MonteCarlo:
+    """Monte Carlo defaults."""
+
+    flights: int = _f(10, kind="int_pos", doc="number of flights")
+    estimators: list = _f(["ins"], kind="list_str", doc="estimators to run")
+
+
+SECTIONS: dict[str, type] = {
+    "route": Route,
+    "ins": Ins,
+    "altimeter": Altimeter,
+    "gradiometer": Gradiometer,
+    "map": MapConfig,
+    "ellipse_fit": EllipseFit,
+    "pf": Pf,
+    "smoother": Smoother,
+    "map_error": MapError,
+    "montecarlo": MonteCarlo,
+}
+TOP_KEYS = {"name": str, "seed": int, "description": str}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """A complete, validated scenario. Build it with :func:`load` or :func:`from_dict`."""
+
+    name: str
+    seed: int
+    route: Route
+    ins: Ins
+    altimeter: Altimeter
+    gradiometer: Gradiometer
+    map: MapConfig
+    ellipse_fit: EllipseFit
+    pf: Pf
+    smoother: Smoother
+    map_error: MapError
+    montecarlo: MonteCarlo
+    description: str = ""
+    source: str = "<dict>"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (TOML-able) of every value, defaults included."""
+        out: dict[str, Any] = {"name": self.name, "seed": self.seed}
+        if self.description:
+            out["description"] = self.description
+        for sec in SECTIONS:
+            out[sec] = dataclasses.asdict(getattr(self, sec))
+        return out
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
+        """A new scenario with ``{"section.key": value}`` applied and re-validated."""
+        return from_dict(apply_overrides(self.to_dict(), overrides, self.source), self.source)
+
+
+def _type_name(v: Any) -> str:
+    return type(v).__name__
+
+
+def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
+    meta = f.metadata
+    kind = meta["kind"]
+    doc = meta.get("doc", "")
+    pre = f"{where}: key '{key}' = {value!r}"
+    if kind in ("pos", "nonneg", "range", "prob"):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{pre}: expected a number ({doc}), got {_type_name(value)}")
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ScenarioError(f"{pre}: expected a finite number ({doc}): too large") from None
+        if not math.isfinite(value):
+            raise ScenarioError(f"{pre}: expected a finite number ({doc})")
+        if kind == "pos" and value <= 0:
+            raise ScenarioError(f"{pre}: expected a value > 0 ({doc})")
+        if kind == "nonneg" and value < 0:
+            raise ScenarioError(f"{pre}: expected a value >= 0 ({doc})")
+        if kind == "prob" and not 0.0 <= value < 1.0:
+            raise ScenarioError(f"{pre}: expected a probability in [0, 1) ({doc})")
+        if kind == "range" and not meta["lo"] <= value <= meta["hi"]:
+            raise ScenarioError(f"{pre}: expected a value in [{meta['lo']}, {meta['hi']}] ({doc})")
+        return value
+    if kind == "int_pos":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{pre}: expected an integer ({doc}), got {_type_name(value)}")
+        if value <= 0:
+            raise ScenarioError(f"{pre}: expected an integer > 0 ({doc})")
+        return value
+    if kind in ("str", "choice"):
+        if not isinstance(value, str):
+            raise ScenarioError(f"{pre}: expected a string ({doc}), got {_type_name(value)}")
+        if kind == "choice" and value not in meta["choices"]:
+            raise ScenarioError(f"{pre}: expected one of {list(meta['choices'])} ({doc})")
+        return value
+    if kind == "list_str":
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ScenarioError(f"{pre}: expected a list of strings ({doc})")
+        return list(value)
+    raise AssertionError(f"unknown rule kind {kind}")  # programming error, not input
+
+
+def _build_section(src: str, name: str, cls: type, data: Any):
+    where = f"{src}: [{name}]"
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{where}: expected a table, got {_type_name(data)}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")
+    kwargs = {}
+    for k, f in known.items():
+        if k in data:
+            kwargs[k] = _check_value(where, k, data[k], f)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"{where}: missing required key '{k}' ({f.metadata['doc']})")
+    return cls(**kwargs)
+
+
+def from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate a nested dict (as parsed from TOML) into a :class:`Scenario`."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: expected a table at the top level")
+    unknown = sorted(set(data) - set(SECTIONS) - set(TOP_KEYS))
+    if unknown:
+        raise ScenarioError(
+            f"{source}: unknown top-level key(s) {unknown}; expected {sorted(TOP_KEYS)} "
+            f"and sections {sorted(SECTIONS)}"
+        )
+    for k in ("name", "seed"):
+        if k not in data:
+            raise ScenarioError(f"{source}: missing required top-level key '{k}'")
+    name, seed = data["name"], data["seed"]
+    if not isinstance(name, str) or not name.strip():
+        raise ScenarioError(f"{source}: key 'name' = {name!r}: expected a non-empty string")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"{source}: key 'seed' = {seed!r}: expected an integer >= 0")
+    desc = data.get("description", "")
+    if not isinstance(desc, str):
+        raise ScenarioError(f"{source}: key 'description' = {desc!r}: expected a string")
+    secs = {}
+    for sname, cls in SECTIONS.items():
+        required = any(
+            f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            for f in fields(cls)
+        )
+        if sname not in data and required:
+            raise ScenarioError(f"{source}: missing required section [{sname}]")
+        secs[sname] = _build_section(source, sname, cls, data.get(sname, {}))
+    scen = Scenario(name=name, seed=seed, description=desc, source=source, **secs)
+    _cross_checks(scen)
+    return scen
+
+
+def _cross_checks(s: Scenario) -> None:
+    r = s.route
+    if abs(r.start_lat_deg - r.end_lat_deg) < 1e-9 and abs(r.start_lon_deg - r.end_lon_deg) < 1e-9:
+        raise ScenarioError(
+            f"{s.source}: [route] start and end points are identical "
+            f"({r.start_lat_deg}, {r.start_lon_deg}): expected two distinct points"
+        )
+    bad = [e for e in s.montecarlo.estimators if e not in ESTIMATORS]
+    if bad:
+        raise ScenarioError(
+            f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
+            f"unknown {bad}; expected some of {list(ESTIMATORS)}"
+        )
+    period = 1.0 / s.gradiometer.rate_hz
+    if abs(period - round(period)) > 1e-9:
+        raise ScenarioError(
+            f"{s.source}: [gradiometer] key 'rate_hz' = {s.gradiometer.rate_hz}: expected one "
+            "shot every whole number of seconds (1, 0.5, 0.25 ... Hz): shots fall on the 1 Hz "
+            "epochs"
+        )
+    ratio = s.ins.rate_hz / s.altimeter.rate_hz
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ScenarioError(
+            f"{s.source}: [altimeter] key 'rate_hz' = {s.altimeter.rate_hz}: expected the "
+            f"INS rate ({s.ins.rate_hz} Hz) to be an integer multiple of it"
+        )
+
+
+def load(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Load and validate a scenario file, applying ``{"section.key": value}`` overrides.
+
+    ``path`` may also be the bare name of a scenario shipped with gravfg
+    (e.g. ``"liverpool_toulouse"``).
+    """
+    p = resolve_path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: not a UTF-8 text file: {exc}") from None
+    if overrides:
+        data = apply_overrides(data, overrides, str(p))
+    return from_dict(data, str(p))
+
+
+def resolve_path(path: str | Path) -> Path:
+    """A scenario path, or the shipped scenario of that name; raises if neither exists."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    shipped = SCENARIO_DIR / f"{p.name.removesuffix('.toml')}.toml"
+    if p.parent == Path(".") and shipped.is_file():
+        return shipped
+    names = sorted(q.stem for q in SCENARIO_DIR.glob("*.toml"))
+    raise ScenarioError(f"{path}: no such scenario file (shipped scenarios: {names})")
+
+
+def parse_override(text: str, source: str = "--set") -> tuple[str, Any]:
+    """Parse ``section.key=value``; the value is TOML (a bare word is taken as a string)."""
+    if not isinstance(text, str) or "=" not in text:
+        raise ScenarioError(f"{source} {text!r}: expected section.key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    parts = key.split(".")
+    if len(parts) not in (1, 2) or not all(parts):
+        raise ScenarioError(
+            f"{source} {text!r}: expected section.key=value (e.g. pf.particles=500)"
+        )
+    return key, parse_value(raw.strip(), f"{source} {text!r}")
+
+
+def parse_overrides(items: list[str] | None, source: str = "--set") -> dict[str, Any]:
+    """Parse a list of ``section.key=value`` texts into an override dict (later ones win)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        k, v = parse_override(item, source)
+        out[k] = v
+    return out
+
+
+def parse_value(raw: str, where: str) -> Any:
+    """A TOML value from text; an unquoted word that is not TOML becomes a string."""
+    if raw == "":
+        raise ScenarioError(f"{where}: empty value")
+    if "\n" in raw or "\r" in raw:
+        raise ScenarioError(f"{where}: value {raw!r} spans several lines: expected one value")
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if (
+            raw.replace("_", "").replace("-", "").replace("/", "").replace(".", "").isalnum()
+            and not raw[0].isdigit()
+        ):
+            return raw
+        raise ScenarioError(f"{where}: value {raw!r} is not a TOML value") from None
+
+
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str) -> dict[str, Any]:
+    """Copy ``data`` with ``{"section.key": value}`` (or top-level ``"key"``) applied."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        where = f"{source}: --set {key}={value!r}"
+        if len(parts) == 1:
+            if parts[0] not in TOP_KEYS:
+                raise ScenarioError(f"{where}: unknown top-level key; expected {sorted(TOP_KEYS)}")
+            out[parts[0]] = value
+            continue
+        sec, k = parts
+        if sec not in SECTIONS:
+            raise ScenarioError(f"{where}: unknown section [{sec}]; expected {sorted(SECTIONS)}")
+        known = {f.name for f in fields(SECTIONS[sec])}
+        if k not in known:
+            raise ScenarioError(f"{where}: unknown key '{k}' in [{sec}]; expected {sorted(known)}")
+        out.setdefault(sec, {})
+        if not isinstance(out[sec], dict):
+            raise ScenarioError(f"{where}: [{sec}] is not a table")
+        out[sec][k] = value
+    return out
+
+
+def to_toml(s: Scenario) -> str:
+    """Serialise a scenario to TOML text (round-trips through :func:`from_dict`)."""
+
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, float):
+            return repr(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return str(v)
+
+    d = s.to_dict()
+    lines = [f"{k} = {val(d[k])}" for k in TOP_KEYS if k in d]
+    for sec in SECTIONS:
+        lines.append(f"\n[{sec}]")
+        lines += [f"{k} = {val(v)}" for k, v in d[sec].items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,27 @@
+"""The unaided INS: the strapdown mechanisation with its vertical channel held by the altimeter."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gravfg import strapdown
+from gravfg.config import Scenario
+from gravfg.types import Estimate, SensorData
+
+
+def run_ins(scenario: Scenario, data: SensorData, database=None, rng=None) -> Estimate:
+    """Unaided INS (vertical channel held by the altimeter)."""
+    loop = strapdown.AltimeterLoop(
+        interval_s=1.0 / scenario.altimeter.rate_hz,
+        time_constant_s=scenario.altimeter.loop_time_constant_s,
+    )
+    x = data.x0.copy()
+    spe = int(round(1.0 / data.dt))
+    states = strapdown.propagate(
+        x, data.f_ib_b, data.omega_ib_b, data.dt, data.alt_h, data.steps_per_alt, loop, spe
+    )
+    states = np.vstack([data.x0[None], states])
+    lla, _, _ = strapdown.unpack(states)
+    t = np.arange(states.shape[0], dtype=float)
+    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz if database else None
+    return Estimate(t=t, lla=lla.copy(), dgz_dz=dgz)

@@ -1,0 +1,355 @@
+"""The paper's bootstrap particle filter (Phillips et al., section 4), vectorised over particles.
+
+Each particle is a *correction* to the running INS solution,
+``dX = (dN, dE, du, dv, dw, dpsi, dtheta, dphi)``: north and east position (m), body-axis
+velocity (m/s) and heading/pitch/roll (rad). A particle's candidate navigation solution is the
+INS solution plus its correction. Every shot:
+
+1. the INS integrates the 100 Hz IMU over the interval (vertical held by the altimeter);
+2. **predict** -- each correction moves with the simple kinematic model of the paper: the
+   position correction integrates the velocity correction (rotated to NED with the INS
+   attitude); velocity and attitude corrections carry over; then process noise sigma_pos,
+   sigma_vel, sigma_att is added. (Letting the attitude correction also drive the velocity
+   correction, ``d(dv_n)/dt = eps_n x f_n``, was tried and rejected: without the Schuler
+   restoring term a 0.005 deg-per-shot tilt random walk spreads the cloud by kilometres, and
+   the route-averaged error of the first two flights rose from 0.54 to 1.7 km.)
+3. **reweight** -- the database gives dg_z/dz at every candidate position, hence a candidate
+   ellipse; the weight is multiplied by ``exp(-d^2 / (2 sigma_S^2))`` with ``d`` the exact
+   point-to-ellipse distance of the measured pair and ``sigma_S = sqrt(1/N + sigma_phi^2)``;
+   failed shots leave the weights unchanged;
+4. **resample** by the named scheme when ``N_eff < threshold * Np``;
+5. **correct** -- the weighted-mean correction times the fixed gain alpha is applied to the INS
+   and subtracted from every particle (re-centring), so candidates are unchanged by it. By
+   default only the position and velocity parts are fed back (``pf.feedback``): the attitude
+   corrections are carried and noised as in the paper, but nothing in the model informs them,
+   and feeding their weighted mean back tilts the INS by a random walk (measured on the first
+   two flights of the paper's scenario: route-averaged error 34 km with ``feedback = "all"``
+   against 0.55 km).
+
+The model (correction dynamics and likelihood) is kept apart from the algorithm (weights,
+resampling, gain) as in nchopin/particles. The filter reads only the sensor data and the
+database, never the truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from gravfg import earth, strapdown
+from gravfg.config import Scenario
+from gravfg.earth import rotations
+from gravfg.estimators.resampling import effective_sample_size, resample
+from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+from gravfg.types import Estimate, SensorData
+
+N_STATE = 8
+POS, VEL, ATT = slice(0, 2), slice(2, 5), slice(5, 8)
+
+
+def euler_to_rotvec_matrix(C_nb: np.ndarray) -> np.ndarray:
+    """Matrix mapping small (heading, pitch, roll) corrections to a NED rotation vector.
+
+    With ``C_nb = Rz(psi) Ry(theta) Rx(phi)``, a change ``(dpsi, dtheta, dphi)`` rotates the body
+    by ``eps_n = dpsi z + dtheta Rz(psi) y + dphi Rz(psi) Ry(theta) x`` to first order.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        Columns: NED axes of the heading, pitch and roll corrections.
+    """
+    yaw, pitch, _ = rotations.euler_from_C_nb(C_nb)
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
+
+
+@njit(cache=True)
+def _predict(p, C_nb, dt, noise, sig):
+    """Kinematic propagation of corrections (in place) plus scaled process noise.
+
+    The position correction integrates the velocity correction rotated to NED; velocity and
+    attitude corrections are random walks.
+    """
+    for i in range(p.shape[0]):
+        vb0, vb1, vb2 = p[i, 2], p[i, 3], p[i, 4]
+        p[i, 0] += (C_nb[0, 0] * vb0 + C_nb[0, 1] * vb1 + C_nb[0, 2] * vb2) * dt
+        p[i, 1] += (C_nb[1, 0] * vb0 + C_nb[1, 1] * vb1 + C_nb[1, 2] * vb2) * dt
+        for k in range(8):
+            p[i, k] += sig[k] * noise[i, k]
+
+
+@dataclass
+class CorrectionModel:
+    """State-space model of the corrections: dynamics and gradiometer likelihood.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Supplies the PF process noise and the gradiometer constants.
+    database : GravityDatabase
+        The navigation map.
+    """
+
+    scenario: Scenario
+    database: object
+
+    def __post_init__(self) -> None:
+        pf = self.scenario.pf
+        self.sig = np.array(
+            [pf.sigma_pos_m] * 2 + [pf.sigma_vel_mps] * 3 + [math.radians(pf.sigma_att_deg)] * 3
+        )
+        g = self.scenario.gradiometer
+        self.k_phase = phase_scale(g)
+        self.sigma_s = sigma_s(g)
+        self.bias = (g.bias_s0, g.bias_s1)
+
+    def initial(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Initial corrections, shape (n, 8).
+
+        Position spread ``initial_sigma_pos_m``; the rest spread by one step of process noise
+        (the paper starts perfectly aligned).
+        """
+        sig = self.sig.copy()
+        sig[POS] = self.scenario.pf.initial_sigma_pos_m
+        return rng.standard_normal((n, N_STATE)) * sig
+
+    def predict(self, p: np.ndarray, x: np.ndarray, dt: float, noise: np.ndarray) -> None:
+        """Propagate corrections ``p`` (in place) over ``dt`` given the INS state ``x``."""
+        _predict(p, x[6:15].reshape(3, 3), dt, noise, self.sig)
+
+    def candidates(self, p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Latitude and longitude (rad) of each particle's candidate position."""
+        lat, lon, h = x[0], x[1], x[2]
+        r_n, r_e = earth.radii_kernel(lat)
+        return lat + p[:, 0] / (r_n + h), lon + p[:, 1] / ((r_e + h) * math.cos(lat))
+
+    def loglik(self, p: np.ndarray, x: np.ndarray, s0: float, s1: float) -> np.ndarray:
+        """Log-likelihood of a shot ``(s0, s1)`` for each particle (-inf off the map)."""
+        lat, lon = self.candidates(p, x)
+        dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
+        d = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1]).distance
+        ll = -0.5 * (d / self.sigma_s) ** 2
+        return np.where(np.isfinite(ll), ll, -np.inf)
+
+
+def apply_correction(x: np.ndarray, dx: np.ndarray) -> None:
+    """Add a correction ``dx`` (8,) to the packed INS state ``x`` in place."""
+    lat, h = x[0], x[2]
+    r_n, r_e = earth.radii_kernel(lat)
+    C = x[6:15].reshape(3, 3).copy()
+    x[0] += dx[0] / (r_n + h)
+    x[1] += dx[1] / ((r_e + h) * math.cos(lat))
+    x[3:6] += C @ dx[VEL]
+    eps = euler_to_rotvec_matrix(C) @ dx[ATT]
+    x[6:15] = (rotations._rodrigues(eps) @ C).ravel()
+
+
+@dataclass
+class PfStep:
+    """Diagnostics of one filter step."""
+
+    n_eff: float
+    resampled: bool
+    updated: bool
+
+
+class BootstrapPF:
+    """The algorithm: weights, resampling and the fixed-gain correction.
+
+    Parameters
+    ----------
+    model : CorrectionModel
+    n : int
+        Number of particles.
+    rng : numpy.random.Generator
+    scheme : str
+        Resampling scheme (see :mod:`gravfg.estimators.resampling`).
+    threshold : float
+        Resample when ``N_eff < threshold * n``.
+    gain : float
+        Fixed gain alpha of the correction.
+    """
+
+    def __init__(
+        self, model, n, rng, scheme="systematic", threshold=0.5, gain=0.05, feedback="all"
+    ):
+        self.model, self.n, self.rng = model, n, rng
+        self.scheme, self.threshold, self.gain = scheme, threshold, gain
+        self.mask = np.zeros(N_STATE)
+        self.mask[: {"position": 2, "position_velocity": 5, "all": 8}[feedback]] = 1.0
+        self.p = model.initial(n, rng)
+        self.logw = np.full(n, -math.log(n))
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (n,)."""
+        w = np.exp(self.logw - self.logw.max())
+        return w / w.sum()
+
+    def step(self, x, dt, shot: tuple[float, float] | None, noise) -> PfStep:
+        """Predict, reweight (unless ``shot`` is None), resample and correct ``x`` in place."""
+        self.model.predict(self.p, x, dt, noise)
+        updated = False
+        if shot is not None:
+            ll = self.model.loglik(self.p, x, *shot)
+            new = self.logw + ll
+            if np.isfinite(new.max()):  # else every particle is off the map: keep old weights
+                self.logw = new - new.max()
+                updated = True
+        w = self.weights
+        n_eff = effective_sample_size(w)
+        resampled = n_eff < self.threshold * self.n
+        if resampled:
+            self.p = self.p[resample(w, self.rng, self.scheme)]
+            self.logw = np.full(self.n, -math.log(self.n))
+            w = np.full(self.n, 1.0 / self.n)
+        else:
+            self.logw = np.log(w)
+        dx = self.gain * (w @ self.p) * self.mask
+        apply_correction(x, dx)
+        self.p -= dx
+        return PfStep(n_eff=n_eff, resampled=resampled, updated=updated)
+
+    def position_covariance(self) -> np.ndarray:
+        """Weighted second moment of candidate positions about the corrected INS, m^2 (2, 2)."""
+        w = self.weights
+        d = self.p[:, POS]
+        return (d * w[:, None]).T @ d
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """The particle cloud at one epoch, as handed to the smoother.
+
+    Attributes
+    ----------
+    t : float
+        Epoch time, s.
+    lla : ndarray, shape (n, 3)
+        Candidate positions (INS solution plus each particle's correction), rad, rad, m.
+    weights : ndarray, shape (n,)
+        Normalised weights.
+    x_ins : ndarray, shape (15,)
+        The corrected INS state at ``t`` (packed, see :mod:`gravfg.strapdown`).
+    """
+
+    t: float
+    lla: np.ndarray
+    weights: np.ndarray
+    x_ins: np.ndarray
+
+
+def run_pf(
+    scenario: Scenario, data: SensorData, database, rng: np.random.Generator, progress=None
+) -> Estimate:
+    """Run the paper's PF-corrected INS over one flight.
+
+    ``progress(t_s)``, if given, is called with the simulated time reached (every 60 shots).
+
+    Returns
+    -------
+    Estimate
+        1 Hz corrected INS positions, the particle cloud's position covariance, the database
+        gradient at the estimate, and diagnostics ``n_eff`` and ``resampled``.
+    """
+    return run_pf_with_clouds(scenario, data, database, rng, progress=progress)[0]
+
+
+def run_pf_with_clouds(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    every_s: float | None = None,
+    progress=None,
+) -> tuple[Estimate, list[Cloud]]:
+    """Run the PF and also return its cloud every ``every_s`` seconds of flight.
+
+    Parameters
+    ----------
+    scenario, data, database, rng
+        As for :func:`run_pf`; the same ``rng`` gives exactly the same filter.
+    every_s : float, optional
+        Cloud spacing, s (default: no clouds).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
+
+    Returns
+    -------
+    estimate : Estimate
+    clouds : list of Cloud
+        At the shots whose time is a multiple of ``every_s``.
+    """
+    if data.shots is None:
+        raise ValueError("run_pf: the sensor data hold no gradiometer shots")
+    cfg = scenario.pf
+    model = CorrectionModel(scenario, database)
+    pf = BootstrapPF(
+        model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback
+    )
+    loop = strapdown.AltimeterLoop(
+        interval_s=1.0 / scenario.altimeter.rate_hz,
+        time_constant_s=scenario.altimeter.loop_time_constant_s,
+    )
+    shots = data.shots
+    spa = data.steps_per_alt
+    t_shot = np.asarray(shots.t, float)
+    k_shot = np.rint(t_shot / data.dt).astype(np.int64)
+    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0):
+        raise ValueError(
+            "run_pf: shot times must be increasing multiples of the altimeter interval "
+            f"({spa * data.dt} s)"
+        )
+    m = t_shot.size
+    x = data.x0.copy()
+    out = np.empty((m + 1, strapdown.STATE_SIZE))
+    out[0] = x
+    cov = np.empty((m + 1, 2, 2))
+    cov[0] = pf.position_covariance()
+    n_eff = np.empty(m + 1)
+    n_eff[0] = cfg.particles
+    resampled = np.zeros(m + 1)
+    clouds: list[Cloud] = []
+    every_k = None if not every_s else int(round(every_s / data.dt))
+    block = 256  # shots per block of pre-drawn process noise
+    k0 = 0
+    for j in range(m):
+        if progress is not None and j % 60 == 0:
+            progress(float(t_shot[j]))
+        if j % block == 0:
+            noise = rng.standard_normal((min(block, m - j), cfg.particles, N_STATE))
+        k1 = k_shot[j]
+        strapdown.propagate(
+            x,
+            data.f_ib_b[k0:k1],
+            data.omega_ib_b[k0:k1],
+            data.dt,
+            data.alt_h[k0 // spa : k1 // spa],
+            spa,
+            loop,
+        )
+        shot = None if shots.failed[j] else (float(shots.s0[j]), float(shots.s1[j]))
+        st = pf.step(x, (k1 - k0) * data.dt, shot, noise[j % block])
+        out[j + 1] = x
+        cov[j + 1] = pf.position_covariance()
+        n_eff[j + 1] = st.n_eff
+        resampled[j + 1] = st.resampled
+        if every_k and k1 % every_k == 0:
+            lat, lon = model.candidates(pf.p, x)
+            lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
+            clouds.append(Cloud(t=k1 * data.dt, lla=lla_c, weights=pf.weights, x_ins=x.copy()))
+        k0 = k1
+    lla = out[:, 0:3]
+    t = np.concatenate([[0.0], t_shot])
+    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
+    est = Estimate(
+        t=t,
+        lla=lla.copy(),
+        cov_ne=cov,
+        dgz_dz=dgz,
+        extra={"n_eff": n_eff, "resampled": resampled},
+    )
+    return est, clouds

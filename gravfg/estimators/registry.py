@@ -1,0 +1,110 @@
+"""The estimator registry: names, availability, the "needs a database" rule, and one runner.
+
+One runner for every estimator (after MagNav.jl's ``eval_filt``): :func:`run_estimators` gives
+each the flight's sensor data, the map and its own random stream, and times it.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from collections.abc import Callable
+
+from gravfg.config import ESTIMATORS, Scenario
+from gravfg.estimators.ellipse_fit import run_ellipse_fit
+from gravfg.estimators.ins import run_ins
+from gravfg.streams import flight_streams
+from gravfg.types import Estimate, SensorData
+
+
+def _registry() -> dict[str, Callable[..., Estimate]]:
+    reg: dict[str, Callable[..., Estimate]] = {"ins": run_ins, "ellipse_fit": run_ellipse_fit}
+    try:
+        from gravfg.estimators.pf import run_pf
+
+        reg["pf"] = run_pf
+    except ImportError:
+        pass
+    try:
+        from gravfg.estimators.smoother import run_batch, run_isam2
+
+        reg["isam2"] = run_isam2
+        reg["batch"] = run_batch
+    except ImportError:
+        pass
+    return reg
+
+
+def available_estimators() -> list[str]:
+    """Estimators this installation can run, in the canonical order."""
+    reg = _registry()
+    return [e for e in ESTIMATORS if e in reg]
+
+
+NEEDS_GRADIOMETER = {"ellipse_fit", "pf", "isam2", "batch"}
+
+
+def check_estimators(estimators: list[str], database=None) -> None:
+    """Raise ``ValueError`` if an estimator is unavailable or needs a missing database."""
+    reg = _registry()
+    unknown = [e for e in estimators if e not in reg]
+    if unknown:
+        raise ValueError(f"estimators {unknown} are not available; expected some of {list(reg)}")
+    need = sorted(NEEDS_GRADIOMETER & set(estimators))
+    if need and database is None:
+        raise ValueError(f"estimators {need} need a database")
+
+
+def run_estimators(
+    scenario: Scenario,
+    data: SensorData,
+    estimators: list[str],
+    database=None,
+    *,
+    seed: int | None = None,
+    flight_index: int = 0,
+    progress: Callable[[str, float], None] | None = None,
+) -> dict[str, tuple[Estimate, float]]:
+    """Run estimators on one flight's sensor data (they see nothing else).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Estimator settings (and the sensor constants the estimators model).
+    data : SensorData
+    estimators : list of str
+        Run in this order.
+    database : GravityDatabase, optional
+    seed, flight_index : int
+        Select the estimators' random streams, :func:`gravfg.streams.flight_streams`
+        (``seed`` defaults to ``scenario.seed``).
+    progress : callable, optional
+        ``progress(name, t_s)``: each estimator's start (``t_s = 0``) and, for estimators
+        that accept a ``progress`` argument, the simulated time reached inside their loops.
+
+    Returns
+    -------
+    dict
+        ``name -> (Estimate, wall-clock seconds)``, in the order run.
+    """
+    check_estimators(estimators, database)
+    reg = _registry()
+    rngs = flight_streams(scenario.seed if seed is None else seed, flight_index)
+    out: dict[str, tuple[Estimate, float]] = {}
+    for name in estimators:
+        kw = {}
+        if progress is not None:
+            progress(name, 0.0)
+            if _accepts_progress(reg[name]):
+                kw["progress"] = lambda t_s, name=name: progress(name, float(t_s))
+        t0 = time.perf_counter()
+        est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]), **kw)
+        out[name] = (est, time.perf_counter() - t0)
+    return out
+
+
+def _accepts_progress(fn: Callable) -> bool:
+    try:
+        return "progress" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False

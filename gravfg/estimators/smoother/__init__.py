@@ -1,0 +1,197 @@
+"""GTSAM factor-graph smoother: ECEF IMU preintegration, gradiometer factors, PF priors.
+
+Altimeter and gradiometer-ellipse factors and the PF's mixture priors on top of IMU
+preintegration in ECEF, solved online (fixed-lag iSAM2) and offline (batch Gauss-Newton).
+
+Entry points (the runner's estimator signature, :func:`gravfg.runs.runner.run_flight`):
+
+:func:`run_isam2`
+    Online: ``gtsam.IncrementalFixedLagSmoother`` (QR) updated every keyframe. ``lla`` and
+    ``cov_ne`` are the lag-smoothed trajectory (each keyframe's estimate when it leaves the
+    ``smoother.lag_s`` window); the causal *filtered* trajectory (estimate right after each
+    update) is in ``extra["filtered_lat"]``, ``extra["filtered_lon"]`` (rad) and its covariance
+    in ``extra["filtered_cov_nn"|"filtered_cov_ne"|"filtered_cov_ee"]`` (m^2).
+:func:`run_batch`
+    Offline: Gauss-Newton over the whole flight initialised from the PF.
+
+Both first run the paper's PF (:mod:`gravfg.estimators.smoother.priors`), never read the truth, and
+return 1 Hz epochs ``t = 0 .. T`` (epoch 0 is the initial state). When a solver fails they warn,
+fall back to the PF's solution and flag the affected epochs with ``extra["fallback"] = 1``.
+
+Modules: :mod:`~gravfg.estimators.smoother.imu_model` (navigation model),
+:mod:`~gravfg.estimators.smoother.priors` (PF -> mixtures), :mod:`~gravfg.estimators.smoother.graph`
+(the problem), :mod:`~gravfg.estimators.smoother.solve` (solvers).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from gravfg import earth
+from gravfg.config import Scenario
+from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
+from gravfg.estimators.smoother.priors import PRIOR_INFLATION, PfPriors, pf_priors
+from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
+from gravfg.types import Estimate, SensorData
+
+__all__ = [
+    "PRIOR_INFLATION",
+    "BatchResult",
+    "OnlineResult",
+    "PfPriors",
+    "Problem",
+    "SmootherError",
+    "pf_priors",
+    "run_batch",
+    "run_isam2",
+    "solve_batch",
+    "solve_online",
+]
+
+
+def _check_inputs(scenario: Scenario, data: SensorData, database) -> None:
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario = {scenario!r}: expected a gravfg.config.Scenario")
+    if not isinstance(data, SensorData):
+        raise TypeError(f"data = {data!r}: expected a gravfg.types.SensorData")
+    if data.shots is None:
+        raise ValueError("data.shots is None: the smoother needs gradiometer shots")
+    if database is None or not callable(getattr(database, "evaluate", None)):
+        raise ValueError(f"database = {database!r}: expected a gravfg.maps.GravityDatabase")
+
+
+def _epochs(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """1 Hz epoch times and the keyframe index serving each (keyframes must include them)."""
+    t = whole_seconds(prob.chain.t[-1])
+    k = np.rint(t / prob.kf).astype(np.int64)
+    if np.any(np.abs(k * prob.kf - t) > 1e-9):
+        # epochs between keyframes: served by their keyframe (batch interpolates positions)
+        k = np.floor(t / prob.kf + 1e-9).astype(np.int64)
+    return t, np.minimum(k, prob.n - 1)
+
+
+def _dgz(database, lla: np.ndarray) -> np.ndarray:
+    return database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
+
+
+def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
+    warnings.warn(f"smoother failed, falling back to the PF solution: {why}", stacklevel=3)
+    e = pf.estimate
+    t = np.asarray(e.t, float)
+    extra = {"fallback": np.ones(t.size)}
+    for key in extra_keys:
+        extra[key] = np.full(t.size, np.nan)
+    if "filtered_lat" in extra:
+        extra["filtered_lat"] = e.lla[:, 0].copy()
+        extra["filtered_lon"] = e.lla[:, 1].copy()
+    return Estimate(t=t, lla=e.lla.copy(), cov_ne=e.cov_ne.copy(), dgz_dz=_dgz(database, e.lla),
+                    extra=extra)  # fmt: skip
+
+
+def _pf_priors(scenario, data, database, rng, inflation):
+    """Checked inputs, then the PF's mixture priors (inflation: scenario default if None)."""
+    _check_inputs(scenario, data, database)
+    if inflation is None:
+        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
+    return pf_priors(scenario, data, database, rng, inflation=inflation)
+
+
+def run_batch(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    *,
+    inflation: float | None = None,
+) -> Estimate:
+    """Offline batch smoother over the whole flight, initialised from the PF.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    data : SensorData
+        With gradiometer shots.
+    database : GravityDatabase
+    rng : numpy.random.Generator
+        Copied (not advanced) for the internal PF and the mixture fits.
+    inflation : float, optional
+        Covariance inflation of the PF mixture priors (:mod:`gravfg.estimators.smoother.priors`);
+        default ``scenario.smoother.prior_inflation``.
+
+    Returns
+    -------
+    Estimate
+        1 Hz ``lla``, ``cov_ne`` (m^2), ``dgz_dz`` (database at the estimate), ``extra``:
+        ``fallback`` (1 where the PF solution was substituted).
+    """
+    pf = _pf_priors(scenario, data, database, rng, inflation)
+    try:
+        prob = Problem(scenario, data, database, pf)
+        res = solve_batch(prob, prob.initial_values(pf.x_key))
+    except SmootherError as exc:
+        return _fallback(pf, database, f"batch: {exc}")
+    t, k = _epochs(prob)
+    from gravfg.estimators.smoother.graph import _tie
+
+    m = _tie(t, data, prob.kf, prob.n)
+    r = prob.predicted_positions(m, res.r, res.R, res.v)
+    lla = earth.ecef_to_lla(r)
+    cov = res.cov_ne[m.k]
+    extra = {"fallback": np.zeros(t.size), "iterations": np.full(t.size, float(res.iterations))}
+    if not np.all(np.isfinite(cov)):
+        extra["fallback"][~np.isfinite(cov).all(axis=(1, 2))] = 1.0
+    return Estimate(t=t, lla=lla, cov_ne=cov, dgz_dz=_dgz(database, lla), extra=extra)
+
+
+_FILTERED = ("filtered_lat", "filtered_lon", "filtered_cov_nn", "filtered_cov_ne",
+             "filtered_cov_ee")  # fmt: skip
+
+
+def run_isam2(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    *,
+    inflation: float | None = None,
+) -> Estimate:
+    """Online fixed-lag iSAM2 smoother (filtered and lag-smoothed trajectories).
+
+    Parameters
+    ----------
+    scenario, data, database, rng, inflation
+        As for :func:`run_batch`.
+
+    Returns
+    -------
+    Estimate
+        ``lla``/``cov_ne``: the lag-smoothed trajectory; ``extra``: the filtered trajectory
+        (``filtered_lat``, ``filtered_lon`` rad; ``filtered_cov_nn``, ``filtered_cov_ne``,
+        ``filtered_cov_ee`` m^2), ``update_ms`` (wall time of the update that added each
+        keyframe) and ``fallback`` (1 where an update failed and its measurements were dropped).
+    """
+    pf = _pf_priors(scenario, data, database, rng, inflation)
+    try:
+        prob = Problem(scenario, data, database, pf)
+        res = solve_online(prob)
+    except SmootherError as exc:
+        return _fallback(pf, database, f"isam2: {exc}", _FILTERED)
+    t, k = _epochs(prob)
+    if np.any(np.abs(k * prob.kf - t) > 1e-9):
+        return _fallback(pf, database, "isam2: epochs between keyframes", _FILTERED)
+    lla = earth.ecef_to_lla(res.r_smoothed[k])
+    lla_f = earth.ecef_to_lla(res.r_filtered[k])
+    cf = res.cov_filtered[k]
+    extra = {
+        "filtered_lat": lla_f[:, 0],
+        "filtered_lon": lla_f[:, 1],
+        "filtered_cov_nn": cf[:, 0, 0],
+        "filtered_cov_ne": cf[:, 0, 1],
+        "filtered_cov_ee": cf[:, 1, 1],
+        "update_ms": res.update_s[k] * 1e3,
+        "fallback": res.failed[k].astype(float),
+    }
+    return Estimate(t=t, lla=lla, cov_ne=res.cov_smoothed[k], dgz_dz=_dgz(database, lla),
+                    extra=extra)  # fmt: skip

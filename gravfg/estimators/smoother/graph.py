@@ -1,0 +1,458 @@
+"""The smoother's factor graph: built-in IMU factors plus the measurement tables.
+
+:class:`Problem` holds everything both solvers need:
+
+- the keyframe chain (:class:`~gravfg.estimators.smoother.imu_model.ImuChain`) and its built-in
+factors:
+  the perfectly aligned initial-state priors, one ``ImuFactor`` and one bias random-walk
+  ``BetweenFactorConstantBias`` per interval;
+- the altimeter readings and valid gradiometer shots, each tied to a keyframe ``k`` and a time
+  offset ``tau`` after it (``tau = 0`` when keyframes and measurements coincide, the default);
+  a measurement between keyframes is placed at the IMU-predicted position
+  ``r(t) = r_k + v_k tau + C_eb,k dp_b + g_k tau^2 / 2`` with ``dp_b`` the body-frame double
+  integral of the specific force since the keyframe (Coriolis over tau neglected: 7 mm at 1 s);
+- the PF mixture priors (:mod:`gravfg.estimators.smoother.priors`).
+
+Measurement terms are evaluated in batched numpy (:func:`measurement_terms`) for the offline
+solver and the residual costs; the online solver wraps the same models in the custom factors of
+:mod:`gravfg.factors`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, N, V, X
+
+from gravfg import earth
+from gravfg.config import INITIAL_SIGMAS, Scenario
+from gravfg.estimators.smoother.imu_model import (
+    ImuChain,
+    ImuNoise,
+    initial_priors,
+    poses_to_arrays,
+)
+from gravfg.estimators.smoother.priors import PfPriors
+from gravfg.factors import (
+    ShotModel,
+    altimeter_residuals,
+    gradiometer_residuals,
+    max_mixture_residuals,
+    position_to_pose_jacobian,
+    shot_sigma,
+)
+from gravfg.types import SensorData
+
+
+class SmootherError(RuntimeError):
+    """The smoother could not produce a solution; the message says which step failed and why."""
+
+
+@dataclass
+class Measurements:
+    """Scalar measurements tied to keyframes.
+
+    Attributes
+    ----------
+    k : ndarray of int, shape (m,)
+        Keyframe index.
+    tau : ndarray, shape (m,)
+        Time after the keyframe, s.
+    offset_b : ndarray, shape (m, 3)
+        Body-frame double integral of the specific force from the keyframe to the measurement.
+    t : ndarray, shape (m,)
+        Measurement time, s.
+    """
+
+    k: np.ndarray
+    tau: np.ndarray
+    offset_b: np.ndarray
+    t: np.ndarray
+
+    @property
+    def at_keyframe(self) -> bool:
+        """True when every measurement sits exactly on its keyframe."""
+        return bool(np.all(self.tau == 0.0))
+
+
+def _tie(t: np.ndarray, data: SensorData, kf: float, n: int) -> Measurements:
+    """Tie measurement times to keyframes; times beyond the last keyframe are dropped."""
+    t = np.asarray(t, float)
+    k = np.floor(t / kf + 1e-9).astype(np.int64)
+    keep = (k < n) & (t >= 0.0)
+    keep &= ~((k == n - 1) & (t - k * kf > 1e-9))
+    t, k = t[keep], k[keep]
+    tau = np.where(np.abs(t - k * kf) < 1e-9, 0.0, t - k * kf)
+    off = np.zeros((t.size, 3))
+    spk = int(round(kf / data.dt))
+    for j in np.flatnonzero(tau > 0):
+        i0 = k[j] * spk
+        m = int(round(tau[j] / data.dt))
+        f = data.f_ib_b[i0 : i0 + m]
+        w = tau[j] - (np.arange(m) + 0.5) * data.dt
+        off[j] = (w[:, None] * f).sum(axis=0) * data.dt
+    return Measurements(k=k, tau=tau, offset_b=off, t=t)
+
+
+class Problem:
+    """The smoothing problem of one flight.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    data : SensorData
+        Must hold gradiometer shots.
+    database : GravityDatabase
+    priors : PfPriors, optional
+        Mixture priors (and initial states) from the PF.
+    n_keyframes : int, optional
+        Use only the first keyframes (default: the whole flight).
+    keyframe_interval_s : float, optional
+        Override ``scenario.smoother.keyframe_interval_s``.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        data: SensorData,
+        database,
+        priors: PfPriors | None = None,
+        *,
+        n_keyframes: int | None = None,
+        keyframe_interval_s: float | None = None,
+    ) -> None:
+        if data.shots is None:
+            raise SmootherError("the sensor data hold no gradiometer shots")
+        self.scenario = scenario
+        self.data = data
+        self.database = database
+        self.kf = float(keyframe_interval_s or scenario.smoother.keyframe_interval_s)
+        self.noise = ImuNoise.from_config(scenario.ins)
+        self.chain = ImuChain(data, self.noise, self.kf, n_keyframes)
+        n = self.chain.n
+        self.n = n
+        self.model = ShotModel.from_config(scenario.gradiometer)
+        self.shot_noise = getattr(scenario.smoother, "shot_noise", "isotropic")
+        self.alt_sigma = max(scenario.altimeter.noise_m, 1e-3)
+        shots = data.shots
+        valid = ~np.asarray(shots.failed, bool)
+        self.shots = _tie(np.asarray(shots.t, float)[valid], data, self.kf, n)
+        sel = np.flatnonzero(valid)[: self.shots.t.size]
+        self.s0 = np.asarray(shots.s0, float)[sel]
+        self.s1 = np.asarray(shots.s1, float)[sel]
+        # Per-shot noise of the signed distance: the signal model's (smaller than the PF's
+        # isotropic sigma_S where a signal is near zero), at the nominal normal-field dphi.
+        if self.shot_noise == "signal" and self.s0.size:
+            lat0, h0 = float(data.x0[0]), float(data.x0[2])
+            dphi0 = self.model.k_phase * float(earth.normal_gradient(lat0, h0))
+            self.shot_sig = shot_sigma(self.s0, self.s1, dphi0, self.model)
+        else:
+            self.shot_sig = np.full(self.s0.size, self.model.sigma_s)
+        # missing altimeter readings (NaN, as a log may hold) add no factor
+        have = np.isfinite(np.asarray(data.alt_h, float))
+        self.alt = _tie(np.asarray(data.t_alt, float)[have], data, self.kf, n)
+        self.alt_h = np.asarray(data.alt_h, float)[have][: self.alt.t.size]
+        self.priors = priors
+        if priors is not None:
+            keep = [i for i, k in enumerate(priors.prior_index) if k < n]
+            self.prior_k = np.array([priors.prior_index[i] for i in keep], dtype=np.int64)
+            self.mixtures = [priors.mixtures[i] for i in keep]
+            self.inflation = priors.inflation
+        else:
+            self.prior_k = np.zeros(0, dtype=np.int64)
+            self.mixtures = []
+            self.inflation = 1.0
+        factors, self.values0 = initial_priors(data.x0, self.noise)
+        self.initial_factors = factors
+        self.graph = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            self.graph.add(f)
+        for k in range(n - 1):
+            self.graph.add(self.chain.factor(k))
+            self.graph.add(self.chain.bias_factor(k))
+
+    # ------------------------------------------------------------------ batch (NavState) form
+    def batch_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The built-in factors over NavState keys ``N(k)`` (for the offline solver).
+
+        ``ImuFactor2`` (3 keys) instead of ``ImuFactor`` (5 keys) so that its linearisation can
+        be rebuilt from Python with the gravity-gradient coupling added
+        (:meth:`imu_gravity_coupling`); the priors are those of :func:`initial_priors`.
+        Factor ``1 + 2 k`` is the IMU factor of interval ``k``.
+        """
+        if getattr(self, "_batch_graph", None) is not None:
+            return self._batch_graph
+        g = gtsam.NonlinearFactorGraph()
+        st0 = gtsam.NavState(self.values0.atPose3(X(0)), self.values0.atVector(V(0)))
+        s = INITIAL_SIGMAS
+        g.add(gtsam.PriorFactorNavState(N(0), st0, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, s["attitude"]), np.full(3, s["position"]),
+                  np.full(3, s["velocity"])])))  # fmt: skip
+        self.imu_sqrt_info = np.empty((self.n - 1, 9, 9))
+        for k in range(self.n - 1):
+            f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.chain.pims[k])
+            g.add(f)
+            self.imu_sqrt_info[k] = f.noiseModel().R()
+            g.add(self.chain.bias_factor(k))
+        g.add(self.initial_factors[2])  # bias prior
+        self._batch_graph = g
+        return g
+
+    def imu_gravity_coupling(self, r: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened Jacobian of each IMU factor's error through its gravity vector.
+
+        The gravity of interval k is taken at ``(r_k + r_{k+1}) / 2``; GTSAM treats it as a
+        constant, which drops the Schuler feedback from the linearisation (Gauss-Newton then
+        converges only linearly, ratio ~0.5, and the marginals grow like a free integrator's).
+        With ``de/dg = [0; C_be,j dt^2 / 2; C_be,j dt]`` (checked numerically in the tests),
+        the gravitation gradient ``Gamma`` of the J2..J8 field (:func:`gravitation_gradient`;
+        the point-mass ``GM / r^3 (3 u u^T - I)`` is 0.3 % off, visible in the coupling) and
+        ``d r / d dp = C_eb`` for NavState's body-frame position perturbation::
+
+            C_i = W de/dg Gamma C_eb,i / 2,   C_j = W de/dg Gamma C_eb,j / 2
+
+        Returns
+        -------
+        C_i, C_j : ndarray, shape (n - 1, 9, 3)
+            To add to the position columns of ``N(k)`` and ``N(k + 1)``.
+        """
+        dt = self.chain.interval
+        mid = 0.5 * (r[:-1] + r[1:])
+        gam = gravitation_gradient(mid)
+        Rj_T = np.swapaxes(R[1:], 1, 2)
+        de_dg = np.zeros((self.n - 1, 9, 3))
+        de_dg[:, 3:6] = 0.5 * dt * dt * Rj_T
+        de_dg[:, 6:9] = dt * Rj_T
+        base = self.imu_sqrt_info @ de_dg @ gam
+        return 0.5 * base @ R[:-1], 0.5 * base @ R[1:]
+
+    def batch_linear_graph(self, values: gtsam.Values, arrays) -> gtsam.GaussianFactorGraph:
+        """Linearise the batch graph at ``values``.
+
+        Built-in factors by GTSAM (IMU factors with the gravity coupling added), measurement
+        terms from batched numpy.
+        """
+        g = self.batch_graph()
+        lin = g.linearize(values)
+        r, R, v = arrays
+        C_i, C_j = self.imu_gravity_coupling(r, R)
+        out = gtsam.GaussianFactorGraph()
+        unit9 = gtsam.noiseModel.Unit.Create(9)
+        for i in range(lin.size()):
+            f = lin.at(i)
+            k = (i - 1) // 2
+            if i % 2 == 1 and 0 <= k < self.n - 1:
+                A, b = f.jacobian()
+                A[:, 3:6] += C_i[k]
+                A[:, 12:15] += C_j[k]
+                f = gtsam.JacobianFactor(N(k), A[:, :9], N(k + 1), A[:, 9:18], B(k), A[:, 18:],
+                                         b, unit9)  # fmt: skip
+            out.push_back(f)
+        unit = {d: gtsam.noiseModel.Unit.Create(d) for d in (1, 3)}
+        for _, ks, res, jp, jv in self.measurement_terms(r, R, v):
+            d = res.shape[1]
+            for i, k in enumerate(ks):
+                A = np.zeros((d, 9))
+                A[:, :6] = jp[i]
+                if jv is not None:
+                    A[:, 6:] = jv[i] @ R[k]  # NavState velocity perturbation is body-frame
+                out.push_back(gtsam.JacobianFactor(N(k), A, -res[i], unit[d]))
+        return out
+
+    def nav_values(self, values: gtsam.Values) -> gtsam.Values:
+        """Pose3/velocity/bias values to NavState/bias values."""
+        out = gtsam.Values()
+        for k in range(self.n):
+            out.insert(N(k), gtsam.NavState(values.atPose3(X(k)), values.atVector(V(k))))
+            out.insert(B(k), values.atConstantBias(B(k)))
+        return out
+
+    # ------------------------------------------------------------------ measurement terms
+    def predicted_positions(self, m: Measurements, r, R, v) -> np.ndarray:
+        """ECEF positions (m, 3) of measurements from keyframe states (see module doc)."""
+        k = m.k
+        p = r[k].copy()
+        if not m.at_keyframe:
+            g = earth.gravitation_e(r[k]) + earth.OMEGA_E**2 * np.c_[r[k][:, :2], np.zeros(k.size)]
+            tau = m.tau[:, None]
+            p += v[k] * tau + np.einsum("mij,mj->mi", R[k], m.offset_b) + 0.5 * g * tau**2
+        return p
+
+    def measurement_terms(self, r, R, v, *, with_jacobians: bool = True):
+        """Whitened residuals and Jacobians of all altimeter, shot and prior terms.
+
+        Parameters
+        ----------
+        r, R, v : ndarray
+            Keyframe ECEF positions (n, 3), rotations C_eb (n, 3, 3), velocities (n, 3).
+
+        Returns
+        -------
+        list of tuple
+            ``(kind, k, res (m, d), J_pose (m, d, 6) or None, J_vel (m, d, 3) or None)`` for
+            kinds ``"alt"``, ``"shot"``, ``"prior"``.
+        """
+        out = []
+        for kind, m in (("alt", self.alt), ("shot", self.shots)):
+            if m.t.size == 0:
+                continue
+            p = self.predicted_positions(m, r, R, v)
+            if kind == "alt":
+                res, jac = altimeter_residuals(p, self.alt_h)
+                res, jac = res / self.alt_sigma, jac / self.alt_sigma
+            else:
+                res, jac = gradiometer_residuals(p, self.s0, self.s1, self.model, self.database)
+                sig = self.shot_sig[: res.size]
+                res, jac = res / sig, jac / sig[:, None]
+            if not np.all(np.isfinite(res)):
+                bad = int(np.flatnonzero(~np.isfinite(res))[0])
+                raise SmootherError(
+                    f"{kind} residual {bad} (t = {m.t[bad]} s) is not finite: the estimate "
+                    "has diverged"
+                )
+            jp = jv = None
+            if with_jacobians:
+                jp = position_to_pose_jacobian(jac, R[m.k], m.offset_b)[:, None, :]
+                jv = (jac * m.tau[:, None])[:, None, :]
+            out.append((kind, m.k, res[:, None], jp, jv))
+        if self.mixtures:
+            res = np.empty((len(self.mixtures), 3))
+            jp = np.empty((len(self.mixtures), 3, 6)) if with_jacobians else None
+            for i, (k, mix) in enumerate(zip(self.prior_k, self.mixtures, strict=True)):
+                e, j, _ = max_mixture_residuals(r[k][None], mix, self.inflation)
+                res[i] = e[0]
+                if with_jacobians:
+                    jp[i] = position_to_pose_jacobian(j, R[k][None])[0]
+            out.append(("prior", self.prior_k, res, jp, None))
+        return out
+
+    def cost(self, values: gtsam.Values, arrays=None) -> float:
+        """Total cost ``sum |e|^2 / 2`` of the graph and every measurement term."""
+        r, R, v = arrays if arrays is not None else poses_to_arrays(values, self.n)
+        c = self.graph.error(values)
+        for _, _, res, _, _ in self.measurement_terms(r, R, v, with_jacobians=False):
+            c += 0.5 * float(np.sum(res * res))
+        return c
+
+    def linear_terms(self, r, R, v) -> list[gtsam.JacobianFactor]:
+        """The measurement terms as unit-noise JacobianFactors on (X(k)[, V(k)])."""
+        out = []
+        unit = {d: gtsam.noiseModel.Unit.Create(d) for d in (1, 3)}
+        for _, ks, res, jp, jv in self.measurement_terms(r, R, v):
+            d = res.shape[1]
+            for i, k in enumerate(ks):
+                if jv is not None and _has_velocity_block(jv[i]):
+                    f = gtsam.JacobianFactor(X(k), jp[i], V(k), jv[i], -res[i], unit[d])
+                else:
+                    f = gtsam.JacobianFactor(X(k), jp[i], -res[i], unit[d])
+                out.append(f)
+        return out
+
+    def initial_values(self, x_key: np.ndarray | None = None) -> gtsam.Values:
+        """Initial values: the given packed states per keyframe (e.g. the PF), or the INS.
+
+        Without ``x_key`` the IMU chain is dead-reckoned from ``data.x0``.
+        """
+        from gravfg.estimators.smoother.imu_model import packed_to_ecef
+
+        vals = gtsam.Values()
+        zero = gtsam.imuBias.ConstantBias()
+        if x_key is None:
+            from gravfg.estimators.smoother.imu_model import navstate_from_packed
+
+            states = self.chain.predict(navstate_from_packed(self.data.x0))
+            for k, st in enumerate(states):
+                vals.insert(X(k), st.pose())
+                vals.insert(V(k), st.velocity())
+                vals.insert(B(k), zero)
+            return vals
+        x_key = np.asarray(x_key, float)
+        if x_key.shape[0] < self.n:
+            raise SmootherError(f"x_key: {x_key.shape[0]} initial states for {self.n} keyframes")
+        r, v, C = packed_to_ecef(x_key[: self.n])
+        for k in range(self.n):
+            vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(_orthonormal(C[k])), r[k]))
+            vals.insert(V(k), v[k])
+            vals.insert(B(k), zero)
+        return vals
+
+
+def _has_velocity_block(jv: np.ndarray) -> bool:
+    """True when a velocity Jacobian block is non-zero (measurement between keyframes)."""
+    return bool(np.any(jv != 0.0))
+
+
+def _orthonormal(C: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (the packed INS attitude drifts from orthonormality at 1e-12)."""
+    u, _, vt = np.linalg.svd(C)
+    return u @ vt
+
+
+def horizontal_cov_ne(cov_pose: np.ndarray, r: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """North/east covariance (m^2) from Pose3 marginal covariances.
+
+    Parameters
+    ----------
+    cov_pose : ndarray, shape (m, 6, 6)
+        Marginals in the Pose3 tangent [rotation, translation (body frame)].
+    r : ndarray, shape (m, 3)
+        ECEF positions.
+    R : ndarray, shape (m, 3, 3)
+        C_eb.
+
+    Returns
+    -------
+    ndarray, shape (m, 2, 2)
+    """
+    lla = earth.ecef_to_lla(r)
+    C_ne = np.swapaxes(earth.C_en(lla[:, 0], lla[:, 1]), -1, -2)
+    T = C_ne @ R  # body -> NED
+    P = T @ cov_pose[:, 3:, 3:] @ np.swapaxes(T, -1, -2)
+    return P[:, :2, :2]
+
+
+def whole_seconds(t_end: float) -> np.ndarray:
+    """1 Hz epochs 0..floor(t_end), s."""
+    return np.arange(int(math.floor(t_end + 1e-9)) + 1, dtype=float)
+
+
+def nav_arrays(values: gtsam.Values, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF positions (n, 3), C_eb (n, 3, 3) and velocities (n, 3) of NavState keys N(k)."""
+    r = np.empty((n, 3))
+    R = np.empty((n, 3, 3))
+    v = np.empty((n, 3))
+    for k in range(n):
+        s = values.atNavState(N(k))
+        r[k] = s.position()
+        R[k] = s.attitude().matrix()
+        v[k] = s.velocity()
+    return r, R, v
+
+
+def gravitation_gradient(r_e: np.ndarray, step_m: float = 10.0) -> np.ndarray:
+    """Gradient ``d g / d r`` of :func:`gravfg.earth.gravitation_e` at ECEF points.
+
+    Central differences of the J2..J8 normal field (the field is smooth: a 10 m step is exact
+    to ~1e-6 relative).
+
+    Parameters
+    ----------
+    r_e : ndarray, shape (m, 3)
+        ECEF points, m.
+    step_m : float
+        Difference step, m.
+
+    Returns
+    -------
+    ndarray, shape (m, 3, 3)
+        s^-2; ``[i, :, j]`` is the derivative along ECEF axis j.
+    """
+    r = np.asarray(r_e, float)
+    m = r.shape[0]
+    d = step_m * np.eye(3)
+    pts = np.concatenate([r[:, None, :] + d[None], r[:, None, :] - d[None]], axis=1)
+    g = earth.gravitation_e(pts.reshape(-1, 3)).reshape(m, 6, 3)
+    return np.swapaxes((g[:, :3] - g[:, 3:]) / (2.0 * step_m), 1, 2)

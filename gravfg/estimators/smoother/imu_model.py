@@ -1,0 +1,364 @@
+"""Navigation model of the smoother: ECEF keyframe states and IMU preintegration.
+
+Frame (DESIGN.md decision 4)
+    GTSAM's preintegration assumes one Cartesian navigation frame rotating at a constant rate
+    and one constant gravity vector per :class:`gtsam.PreintegrationParams`. The smoother
+    navigates in ECEF: ``omegaCoriolis = omega_ie_e = [0, 0, 7.292115e-5]`` rad/s (the Earth
+    rate about the ECEF z axis, :data:`gravfg.earth.OMEGA_E`), and every keyframe interval gets
+    its *own* params object whose ``n_gravity`` is the *gravitation* (no centrifugal term, which
+    GTSAM adds itself from ``omegaCoriolis``) of the J2..J8 normal field
+    (:func:`gravfg.earth.gravitation_e`, the same field the truth and the INS use) at the
+    mid-interval position. Chaining the factors' predictions with error-free IMU samples
+    reproduces the truth to ~1 m horizontally over 1000 s (tests/test_smoother_imu.py); one
+    constant gravity vector, or no Earth rate, is kilometres off.
+Re-anchoring
+    Gravity is read from the params object whenever a factor is evaluated (the factor keeps a
+    shared pointer to it), so :meth:`ImuChain.anchor` moves every interval's gravity to a new
+    trajectory estimate in place, without re-integrating the 100 Hz samples (GTSAM pitfall:
+    "params are shared by pointer", used here on purpose).
+States
+    At keyframe ``k`` (time ``k * keyframe_interval_s``): ``X(k)`` :class:`gtsam.Pose3` with
+    ``R = C_eb`` and ``t = r_e`` (ECEF position, m), ``V(k)`` ECEF velocity relative to the
+    Earth (m/s, 3-vector), ``B(k)`` :class:`gtsam.imuBias.ConstantBias` (accelerometer m/s^2,
+    gyro rad/s). The Pose3 tangent is [rotation, translation] with the translation perturbation
+    in the body frame.
+Noise
+    White-noise densities from the scenario's Table 1 (``ins.accel_noise_density``,
+    ``ins.gyro_noise_density``); bias priors from the Table 1 bias sigmas, *inflated* by the
+    scale-factor and misalignment errors, which GTSAM does not model: in straight and level
+    flight the body-frame specific force is ``(0, 0, -g)`` and the angular rate is the Earth
+    plus transport rate, both nearly constant, so ``M f`` and ``M omega`` are constant biases
+    of sigma ``sqrt(2) * 10e-6 * g`` (~14 micro-g, added in quadrature to the 30 micro-g bias)
+    and ~1e-9 rad/s (negligible beside 5e-8 rad/s). Biases are constant; between consecutive
+    keyframes a tiny random walk (``ACCEL_BIAS_RW``, ``GYRO_BIAS_RW``, about 1 micro-g and
+    0.01 micro-rad/s over the whole flight) keeps the chain well posed.
+Initial state
+    The paper starts perfectly aligned: ``data.x0`` with sigmas ``INITIAL_SIGMAS`` (1 m, 0.01
+    m/s, 10 micro-rad).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from gravfg import earth
+from gravfg.config import INITIAL_SIGMAS, Ins
+from gravfg.types import SensorData
+
+OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
+ACCEL_BIAS_RW = 1.0e-7  #: accelerometer bias random walk, m/s^2/sqrt(s)
+GYRO_BIAS_RW = 1.0e-10  #: gyro bias random walk, rad/s/sqrt(s)
+INTEGRATION_SIGMA = 1.0e-5  #: preintegration position-integration noise, m/s/sqrt(s)
+G0 = 9.80665
+
+
+class ImuModelError(ValueError):
+    """The sensor data cannot be cut into keyframe intervals; the message says why."""
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Noise model of the preintegration factors (SI units).
+
+    Attributes
+    ----------
+    accel_density : float
+        Accelerometer white noise, m/s^2/sqrt(Hz).
+    gyro_density : float
+        Gyro white noise, rad/s/sqrt(Hz).
+    accel_bias_sigma, gyro_bias_sigma : float
+        Prior sigma of each bias component (m/s^2, rad/s), scale factor and misalignment
+        folded in.
+    accel_bias_rw, gyro_bias_rw : float
+        Bias random walk between keyframes, per sqrt(s).
+    integration_sigma : float
+        Position-integration noise of the preintegration, m/s/sqrt(s).
+    """
+
+    accel_density: float
+    gyro_density: float
+    accel_bias_sigma: float
+    gyro_bias_sigma: float
+    accel_bias_rw: float = ACCEL_BIAS_RW
+    gyro_bias_rw: float = GYRO_BIAS_RW
+    integration_sigma: float = INTEGRATION_SIGMA
+
+    @classmethod
+    def from_config(cls, ins: Ins) -> ImuNoise:
+        """Noise from the scenario's ``[ins]`` section (Table 1 sigmas, see module doc)."""
+        if not isinstance(ins, Ins):
+            raise TypeError(f"ins = {ins!r}: expected a gravfg.config.Ins")
+        acc_m = math.hypot(ins.accel_scale_ppm, ins.accel_nonorthogonality_urad) * 1e-6 * G0
+        # body rate in level flight ~ Earth rate + transport rate (< 1e-4 rad/s)
+        gyr_m = math.hypot(ins.gyro_scale_ppm, ins.gyro_nonorthogonality_urad) * 1e-6 * 1e-4
+        # floors keep the noise models invertible for error-free test scenarios
+        return cls(
+            accel_density=max(ins.accel_noise_density, 1e-8),
+            gyro_density=max(ins.gyro_noise_density, 1e-10),
+            accel_bias_sigma=max(math.hypot(ins.accel_bias, acc_m), 1e-7),
+            gyro_bias_sigma=max(math.hypot(ins.gyro_bias, gyr_m), 1e-11),
+        )
+
+    def bias_prior(self) -> gtsam.noiseModel.Diagonal:
+        """Prior noise on ``B(0)`` (accelerometer first, as in ConstantBias.vector())."""
+        return gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, self.accel_bias_sigma), np.full(3, self.gyro_bias_sigma)]
+        )
+
+    def bias_between(self, dt: float) -> gtsam.noiseModel.Diagonal:
+        """Random-walk noise of a bias between keyframes ``dt`` seconds apart."""
+        s = math.sqrt(dt)
+        return gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, self.accel_bias_rw * s), np.full(3, self.gyro_bias_rw * s)]
+        )
+
+
+def make_params(gravitation_e: np.ndarray, noise: ImuNoise) -> gtsam.PreintegrationParams:
+    """A fresh ECEF preintegration params object.
+
+    Parameters
+    ----------
+    gravitation_e : array_like, shape (3,)
+        Gravitation (no centrifugal part) in ECEF, m/s^2.
+    noise : ImuNoise
+
+    Returns
+    -------
+    gtsam.PreintegrationParams
+        With ``omegaCoriolis`` = Earth rate and every covariance set (GTSAM defaults them to I).
+    """
+    p = gtsam.PreintegrationParams(np.asarray(gravitation_e, float).reshape(3))
+    p.setOmegaCoriolis(OMEGA_IE_E)
+    p.setAccelerometerCovariance(np.eye(3) * noise.accel_density**2)
+    p.setGyroscopeCovariance(np.eye(3) * noise.gyro_density**2)
+    p.setIntegrationCovariance(np.eye(3) * noise.integration_sigma**2)
+    return p
+
+
+# ------------------------------------------------------------------ frame conversions
+def packed_to_ecef(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Packed INS state(s) (..., 15) to ECEF position, velocity and C_eb.
+
+    Returns
+    -------
+    r_e : ndarray, shape (..., 3)
+        m.
+    v_e : ndarray, shape (..., 3)
+        Earth-relative velocity resolved in ECEF, m/s.
+    C_eb : ndarray, shape (..., 3, 3)
+    """
+    x = np.asarray(x, float)
+    lla = x[..., 0:3]
+    C_en = earth.C_en(lla[..., 0], lla[..., 1])
+    C_nb = x[..., 6:15].reshape(x.shape[:-1] + (3, 3))
+    r_e = earth.lla_to_ecef(lla)
+    v_e = np.einsum("...ij,...j->...i", C_en, x[..., 3:6])
+    return r_e, v_e, C_en @ C_nb
+
+
+def navstate_from_packed(x: np.ndarray) -> gtsam.NavState:
+    """GTSAM NavState (ECEF) of one packed INS state (15,)."""
+    r_e, v_e, C_eb = packed_to_ecef(x)
+    return gtsam.NavState(gtsam.Rot3(C_eb), r_e, v_e)
+
+
+def ned_rotation(r_e: np.ndarray) -> np.ndarray:
+    """``C_ne`` at ECEF points, shape (..., 3, 3) (NED axes of the local ellipsoid normal)."""
+    lla = earth.ecef_to_lla(r_e)
+    return np.swapaxes(earth.C_en(lla[..., 0], lla[..., 1]), -1, -2)
+
+
+# ------------------------------------------------------------------ preintegration
+def mid_step_to_start(f_b: np.ndarray, omega_b: np.ndarray, dt: float) -> np.ndarray:
+    """Resolve interval-mean specific forces in the body frame at the *start* of each step.
+
+    A sample is the mean over its interval, i.e. it belongs to the mid-step attitude (as in
+    :mod:`gravfg.strapdown`, step 2), while GTSAM's ``integrateMeasurement`` rotates it with the
+    attitude at the start of the step. Without this rotation by ``exp([omega dt / 2])`` the
+    difference is ``omega x f dt / 2`` (~2e-6 m/s^2 at the Earth rate), which put the 1000 s
+    error-free chain ~1 m east of the truth; with it the chain is within 2 cm.
+
+    Parameters
+    ----------
+    f_b, omega_b : ndarray, shape (n, 3)
+        Specific force (m/s^2) and angular rate (rad/s) samples.
+    dt : float
+        Sample interval, s.
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+    """
+    a = 0.5 * dt * omega_b
+    th = np.linalg.norm(a, axis=1, keepdims=True)
+    c1 = np.sinc(th / np.pi)
+    th2 = np.maximum(th * th, 1e-300)
+    c2 = np.where(th > 1e-6, (1.0 - np.cos(th)) / th2, 0.5)
+    return (
+        f_b * np.cos(th) + c1 * np.cross(a, f_b) + c2 * np.sum(a * f_b, axis=1, keepdims=True) * a
+    )
+
+
+class ImuChain:
+    """Preintegrated IMU between consecutive keyframes, one params object per interval.
+
+    Parameters
+    ----------
+    data : SensorData
+        The 100 Hz samples (``f_ib_b``, ``omega_ib_b``, interval means) and ``dt``.
+    noise : ImuNoise
+    keyframe_interval_s : float
+        Keyframe spacing; must be a whole number of IMU samples.
+    n_keyframes : int, optional
+        Build only the first ``n_keyframes`` keyframes (default: as many as the data hold).
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        Keyframe times, s.
+    params : list of gtsam.PreintegrationParams
+        One per interval (n - 1).
+    pims : list of gtsam.PreintegratedImuMeasurements
+        One per interval (n - 1).
+    """
+
+    def __init__(
+        self,
+        data: SensorData,
+        noise: ImuNoise,
+        keyframe_interval_s: float = 1.0,
+        n_keyframes: int | None = None,
+    ) -> None:
+        steps = keyframe_interval_s / data.dt
+        if keyframe_interval_s <= 0 or abs(steps - round(steps)) > 1e-6:
+            raise ImuModelError(
+                f"smoother.keyframe_interval_s = {keyframe_interval_s}: expected a positive "
+                f"multiple of the IMU interval {data.dt} s"
+            )
+        self.steps = int(round(steps))
+        self.dt = float(data.dt)
+        self.interval = self.steps * self.dt
+        n_max = data.f_ib_b.shape[0] // self.steps + 1
+        n = n_max if n_keyframes is None else int(n_keyframes)
+        if not 2 <= n <= n_max:
+            raise ImuModelError(
+                f"n_keyframes = {n_keyframes}: expected 2..{n_max} for {data.f_ib_b.shape[0]} "
+                f"IMU samples at {self.steps} samples per keyframe"
+            )
+        m = (n - 1) * self.steps
+        w = np.asarray(data.omega_ib_b[:m], float)
+        f = mid_step_to_start(np.asarray(data.f_ib_b[:m], float), w, self.dt)
+        if not (np.isfinite(f).all() and np.isfinite(w).all()):
+            raise ImuModelError("SensorData: non-finite IMU samples in f_ib_b or omega_ib_b")
+        self.noise = noise
+        self.t = np.arange(n) * self.interval
+        self.params: list[gtsam.PreintegrationParams] = []
+        self.pims: list[gtsam.PreintegratedImuMeasurements] = []
+        g0 = np.zeros(3)
+        for k in range(n - 1):
+            p = make_params(g0, noise)
+            pim = gtsam.PreintegratedImuMeasurements(p)
+            for i in range(k * self.steps, (k + 1) * self.steps):
+                pim.integrateMeasurement(f[i], w[i], self.dt)
+            self.params.append(p)
+            self.pims.append(pim)
+        self._anchor = None
+
+    @property
+    def n(self) -> int:
+        """Number of keyframes."""
+        return self.t.size
+
+    def anchor(self, r_e: np.ndarray, only: slice | None = None) -> None:
+        """Set every interval's gravity at the midpoint of a keyframe trajectory.
+
+        Parameters
+        ----------
+        r_e : ndarray, shape (n, 3)
+            ECEF keyframe positions, m (only the rows the intervals need are read).
+        only : slice, optional
+            Restrict to these intervals.
+        """
+        r = np.asarray(r_e, float)
+        sl = only or slice(0, self.n - 1)
+        k = np.arange(self.n - 1)[sl]
+        if k.size == 0:
+            return
+        mid = 0.5 * (r[k] + r[k + 1])
+        g = earth.gravitation_e(mid)
+        for j, kk in enumerate(k):
+            self.params[kk].n_gravity = g[j]
+
+    def factor(self, k: int) -> gtsam.ImuFactor:
+        """The preintegration factor between keyframes ``k`` and ``k + 1``."""
+        return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), self.pims[k])
+
+    def bias_factor(self, k: int) -> gtsam.BetweenFactorConstantBias:
+        """Bias random-walk factor between keyframes ``k`` and ``k + 1``."""
+        return gtsam.BetweenFactorConstantBias(
+            B(k), B(k + 1), gtsam.imuBias.ConstantBias(), self.noise.bias_between(self.interval)
+        )
+
+    def predict(self, state0: gtsam.NavState, bias: gtsam.imuBias.ConstantBias | None = None):
+        """Dead-reckon through the chain, anchoring gravity at each predicted midpoint.
+
+        Parameters
+        ----------
+        state0 : gtsam.NavState
+            State at keyframe 0 (ECEF).
+        bias : gtsam.imuBias.ConstantBias, optional
+            Bias to remove (default zero).
+
+        Returns
+        -------
+        list of gtsam.NavState
+            ``n`` states, the first being ``state0``.
+        """
+        b = bias or gtsam.imuBias.ConstantBias()
+        out = [state0]
+        st = state0
+        for k in range(self.n - 1):
+            # midpoint from a constant-velocity guess: gravity changes ~150 micro-g per km
+            mid = st.position() + 0.5 * self.interval * st.velocity()
+            self.params[k].n_gravity = earth.gravitation_e(mid)
+            st = self.pims[k].predict(st, b)
+            out.append(st)
+        return out
+
+
+def initial_priors(x0: np.ndarray, noise: ImuNoise) -> tuple[list, gtsam.Values]:
+    """Prior factors and values for keyframe 0 from the perfectly aligned ``x0`` (15,)."""
+    st = navstate_from_packed(x0)
+    s = INITIAL_SIGMAS
+    pose_noise = gtsam.noiseModel.Diagonal.Sigmas(
+        np.r_[np.full(3, s["attitude"]), np.full(3, s["position"])]
+    )
+    vel_noise = gtsam.noiseModel.Isotropic.Sigma(3, s["velocity"])
+    factors = [
+        gtsam.PriorFactorPose3(X(0), st.pose(), pose_noise),
+        gtsam.PriorFactorVector(V(0), st.velocity(), vel_noise),
+        gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), noise.bias_prior()),
+    ]
+    vals = gtsam.Values()
+    vals.insert(X(0), st.pose())
+    vals.insert(V(0), st.velocity())
+    vals.insert(B(0), gtsam.imuBias.ConstantBias())
+    return factors, vals
+
+
+def poses_to_arrays(values: gtsam.Values, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF positions (n, 3), C_eb (n, 3, 3) and velocities (n, 3) of keyframes 0..n-1."""
+    r = np.empty((n, 3))
+    R = np.empty((n, 3, 3))
+    v = np.empty((n, 3))
+    for k in range(n):
+        p = values.atPose3(X(k))
+        r[k] = p.translation()
+        R[k] = p.rotation().matrix()
+        v[k] = values.atVector(V(k))
+    return r, R, v

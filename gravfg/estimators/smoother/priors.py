@@ -1,0 +1,163 @@
+"""PF -> smoother: the particle filter's clouds as multi-modal (max-mixture) position priors.
+
+The paper's PF runs first, on the same sensor data. Every ``smoother.prior_interval_s`` (K)
+seconds its weighted cloud is summarised by :meth:`gravfg.factors.GaussianMixture2D.from_particles`
+(at most ``smoother.mixture_components`` components) and attached to that keyframe as a
+max-mixture prior. The PF's corrected INS state at every keyframe also initialises the batch
+solve.
+
+Double counting (DESIGN.md decision 6)
+    A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
+    again through the gradiometer factors; consecutive clouds also share most of their shots.
+    Choice: the mixture's covariances are inflated by ``inflation`` (default
+    :data:`PRIOR_INFLATION`), so a prior counts as ``1 / inflation`` of the PF's information.
+    The PF's process noise (25 m per shot) limits its memory to its last few hundred shots, so
+    the information it holds is at most that of the shots since the previous prior plus the
+    correlated remainder; with K = 60 s and the PF's few-hundred-shot memory, a factor of order
+    ten leaves the priors as mode selectors and weak anchors while the gradiometer factors carry
+    the information. The effect on NEES is measured in tests/test_smoother_e2e.py and
+    bench/bench_smoother.py (``inflation = 1``: the smoother is over-confident and pulled
+    onto the PF's errors; see the report of the session that added this module).
+
+Random numbers
+    The estimator's ``rng`` is *copied*, never advanced, and the copy is split with
+    ``Generator.spawn`` into the PF's stream and the mixture fitting's stream, so the ``isam2``
+    and ``batch`` estimators of one flight see the same PF realisation whatever their order.
+    (This PF is an independent realisation of the standalone ``pf`` estimator's, which uses
+    the flight's ``pf`` stream.)
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gravfg.config import Scenario
+from gravfg.estimators.pf import run_pf_with_clouds
+from gravfg.factors import GaussianMixture2D
+from gravfg.types import Estimate, SensorData
+
+#: Default covariance inflation of the PF mixture priors (see the module docstring).
+PRIOR_INFLATION = 10.0
+
+
+@dataclass
+class PfPriors:
+    """What the PF hands to the smoother.
+
+    Attributes
+    ----------
+    estimate : Estimate
+        The PF's own 1 Hz estimate.
+    t_key : ndarray, shape (n,)
+        Keyframe times, s.
+    x_key : ndarray, shape (n, 15)
+        The PF-corrected INS state at each keyframe (packed, see :mod:`gravfg.strapdown`).
+    prior_index : list of int
+        Keyframe index of each prior.
+    mixtures : list of GaussianMixture2D
+        One per prior.
+    inflation : float
+        Covariance inflation applied when the priors enter the graph.
+    """
+
+    estimate: Estimate
+    t_key: np.ndarray
+    x_key: np.ndarray
+    prior_index: list
+    mixtures: list
+    inflation: float
+
+
+def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
+    """Two independent generators derived from a *copy* of ``rng`` (``rng`` is not advanced)."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng = {rng!r}: expected a numpy.random.Generator")
+    a, b = copy.deepcopy(rng).spawn(2)
+    return a, b
+
+
+def pf_priors(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    *,
+    keyframe_interval_s: float | None = None,
+    prior_interval_s: float | None = None,
+    inflation: float = PRIOR_INFLATION,
+    n_keyframes: int | None = None,
+) -> PfPriors:
+    """Run the PF and build the mixture priors and keyframe initial states.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    data : SensorData
+    database : GravityDatabase
+    rng : numpy.random.Generator
+        The estimator's generator (copied, not advanced; see the module docstring).
+    keyframe_interval_s, prior_interval_s : float, optional
+        Override ``scenario.smoother``'s values.
+    inflation : float
+        Covariance inflation of every prior (>= 1 avoids double counting; see module doc).
+    n_keyframes : int, optional
+        Number of keyframes (default: as many as the IMU data hold).
+
+    Returns
+    -------
+    PfPriors
+    """
+    cfg = scenario.smoother
+    kf = float(keyframe_interval_s or cfg.keyframe_interval_s)
+    K = float(prior_interval_s or cfg.prior_interval_s)
+    if not (math.isfinite(inflation) and inflation > 0):
+        raise ValueError(f"inflation = {inflation!r}: expected a covariance factor > 0")
+    ratio = K / kf
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ValueError(
+            f"smoother.prior_interval_s = {K}: expected a positive multiple of "
+            f"smoother.keyframe_interval_s = {kf}"
+        )
+    shot_dt = float(np.median(np.diff(data.shots.t))) if len(data.shots) > 1 else kf
+    r = kf / shot_dt
+    if abs(r - round(r)) > 1e-6 or round(r) < 1:
+        raise ValueError(
+            f"smoother.keyframe_interval_s = {kf}: expected a positive multiple of the shot "
+            f"interval {shot_dt} s"
+        )
+    pf_rng, mix_rng = split_rng(rng)
+    est, clouds = run_pf_with_clouds(scenario, data, database, pf_rng, every_s=kf)
+    n_max = data.f_ib_b.shape[0] // int(round(kf / data.dt)) + 1
+    n = n_max if n_keyframes is None else min(int(n_keyframes), n_max)
+    t_key = np.arange(n) * kf
+    x_key = np.empty((n, data.x0.size))
+    x_key[0] = data.x0
+    every = int(round(ratio))
+    idx, mixtures = [], []
+    for c in clouds:
+        k = int(round(c.t / kf))
+        if k >= n:
+            break
+        x_key[k] = c.x_ins
+        if k % every == 0:
+            mixtures.append(
+                GaussianMixture2D.from_particles(
+                    c.lla, c.weights, k_max=cfg.mixture_components, rng=mix_rng, n_init=1
+                )
+            )
+            idx.append(k)
+    got = {0} | {int(round(c.t / kf)) for c in clouds}
+    missing = [k for k in range(n) if k not in got]
+    if missing:
+        raise ValueError(
+            f"PF produced no state at keyframe(s) {missing[:5]} (t = {t_key[missing[0]]} s): "
+            "expected a shot at every keyframe"
+        )
+    return PfPriors(
+        estimate=est, t_key=t_key, x_key=x_key, prior_index=idx, mixtures=mixtures,
+        inflation=float(inflation),
+    )  # fmt: skip

@@ -1,0 +1,429 @@
+"""Solvers: offline batch Gauss-Newton and the online fixed-lag iSAM2 smoother.
+
+Offline (:func:`solve_batch`)
+    DESIGN.md decision 5: GTSAM's own optimisers call Python ``CustomFactor`` callbacks with a
+    copy of every value, which is hopeless over a whole flight. The batch solve is a
+    Gauss-Newton loop driven from Python: each iteration linearises the *built-in* factors with
+    ``graph.linearize`` (C++), evaluates the altimeter, gradiometer and max-mixture terms for
+    all keyframes at once in numpy (:meth:`Problem.measurement_terms`) and adds them as unit-noise
+    ``JacobianFactor`` s, eliminates with QR (``EliminateQR``; Cholesky fails on
+    navigation-grade IMU noise) and retracts. A step that raises the total cost is halved (up to
+    :data:`MAX_HALVINGS` times); the IMU factors' gravity is re-anchored on the new trajectory
+    every iteration. The per-keyframe marginals come from the final QR Bayes tree
+    (``GaussianBayesTree.marginalCovariance``); the Pose3 translation block is body-frame and is
+    rotated to NED.
+Online (:func:`solve_online`)
+    ``gtsam.IncrementalFixedLagSmoother`` (iSAM2 inside, QR factorisation) with lag
+    ``smoother.lag_s``, updated once per keyframe as the data arrive: the new IMU and bias
+    factors, that keyframe's altimeter and gradiometer custom factors and, every K s, the PF's
+    max-mixture prior. Custom factors leave the window with their keyframes (marginalised), so
+    every update calls only the few Python callbacks of the window. The *filtered* estimate of a
+    keyframe is the one right after the update that added it; its *smoothed* estimate is the one
+    just before it leaves the window (a fixed-lag smoother with lag ``lag_s``), or the final
+    one for the last ``lag_s`` seconds.
+Failures
+    Indeterminate systems, non-finite residuals and divergence raise :class:`SmootherError` inside
+    the solvers; the public entry points (:mod:`gravfg.estimators.smoother`) catch it and fall back
+    to the PF's solution, flagging every affected epoch in ``extra["fallback"]``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, N, V, X
+
+from gravfg.estimators.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
+from gravfg.factors import altimeter_factor, gradiometer_factor, max_mixture_factor
+
+MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
+MAX_HALVINGS = 6  #: step halvings per iteration before giving up on a descent step
+STEP_TOL_M = 0.5  #: converged when no keyframe moves more than this, m
+DIVERGED_M = 5.0e4  #: a step moving a keyframe further than this is divergence, m
+
+
+@dataclass
+class BatchResult:
+    """Outcome of :func:`solve_batch`.
+
+    Attributes
+    ----------
+    values : gtsam.Values
+        Final estimate.
+    r, R, v : ndarray
+        Keyframe ECEF positions (n, 3), C_eb (n, 3, 3), velocities (n, 3).
+    cov_ne : ndarray, shape (n, 2, 2)
+        North/east marginal covariance, m^2.
+    iterations : int
+    cost : list of float
+        Total cost after each iteration (the first entry is the initial cost).
+    converged : bool
+    timings : dict
+        Wall time per phase, s.
+    """
+
+    values: gtsam.Values
+    r: np.ndarray
+    R: np.ndarray
+    v: np.ndarray
+    cov_ne: np.ndarray
+    iterations: int
+    cost: list
+    converged: bool
+    timings: dict = field(default_factory=dict)
+
+
+def time_ordering(n: int) -> gtsam.Ordering:
+    """Elimination order N(0), B(0), N(1), B(1), ... (time order).
+
+    The graph is a chain, so the conditionals of keyframe k depend only on keyframe k + 1 (no
+    fill-in beyond the next keyframe).
+    """
+    o = gtsam.Ordering()
+    for k in range(n):
+        o.push_back(N(k))
+        o.push_back(B(k))
+    return o
+
+
+def _eliminate(lin: gtsam.GaussianFactorGraph, n: int, what: str) -> gtsam.GaussianBayesNet:
+    try:
+        return lin.eliminateSequential(time_ordering(n), gtsam.EliminateQR)
+    except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException and friends
+        raise SmootherError(f"{what}: elimination failed: {exc}") from exc
+
+
+_BLOCK = {ord("n"): (0, 9), ord("b"): (9, 6)}
+
+
+def chain_marginals(bn: gtsam.GaussianBayesNet, n: int) -> np.ndarray:
+    """Pose marginal covariances of every keyframe from a time-ordered QR Bayes net.
+
+    The conditionals of keyframe k (N, B: 15 dims ``z_k``) form ``R z_k + S z_{k+1} = d``
+    with unit noise, so ``Sigma_k = R^-1 R^-T + G Sigma_{k+1} G^T`` with ``G = R^-1 S``: one
+    backward pass of 15 x 15 products (``GaussianBayesTree.marginalCovariance`` eliminates
+    with Cholesky, which fails on navigation-grade IMU noise, and costs ~1.5 ms per key).
+
+    Returns
+    -------
+    ndarray, shape (n, 6, 6)
+        Covariances of [rotation, position (body frame)], the Pose3 tangent layout.
+    """
+    if bn.size() != 2 * n:
+        raise SmootherError(f"marginals: Bayes net of {bn.size()} conditionals for {n} keyframes")
+    A = np.zeros((n, 15, 30))
+    for k in range(n):
+        for c in (2 * k, 2 * k + 1):
+            cond = bn.at(c)
+            Aw, _ = cond.jacobian()
+            keys = cond.keys()
+            r0, dr = _BLOCK[gtsam.Symbol(keys[0]).chr()]
+            col = 0
+            for key in keys:
+                sy = gtsam.Symbol(key)
+                off, d = _BLOCK[sy.chr()]
+                idx = sy.index()
+                if idx == k + 1:
+                    off += 15
+                elif idx != k:
+                    raise SmootherError(f"marginals: conditional of keyframe {k} on {sy.string()}")
+                A[k, r0 : r0 + dr, off : off + d] = Aw[:, col : col + d]
+                col += d
+    # R is upper triangular (N before B); inv() of a triangular matrix is exact to rounding,
+    # and batching it over keyframes is 20x faster than one solve per keyframe
+    Rinv = np.linalg.inv(A[:, :, :15])
+    own = Rinv @ np.swapaxes(Rinv, 1, 2)
+    G = Rinv @ A[:, :, 15:]
+    out = np.empty((n, 6, 6))
+    sig = own[n - 1]
+    out[n - 1] = sig[:6, :6]
+    for k in range(n - 2, -1, -1):
+        sig = own[k] + G[k] @ sig @ G[k].T
+        out[k] = sig[:6, :6]
+    return out
+
+
+def _max_translation_step(delta: gtsam.VectorValues, n: int) -> float:
+    return max(float(np.linalg.norm(delta.at(N(k))[3:6])) for k in range(n))
+
+
+def _cost(problem: Problem, values: gtsam.Values, arrays) -> float:
+    c = problem.batch_graph().error(values)
+    for _, _, res, _, _ in problem.measurement_terms(*arrays, with_jacobians=False):
+        c += 0.5 * float(np.sum(res * res))
+    return c
+
+
+def solve_batch(
+    problem: Problem,
+    values: gtsam.Values,
+    *,
+    max_iterations: int = MAX_ITERATIONS,
+    covariances: bool = True,
+) -> BatchResult:
+    """Gauss-Newton over the whole flight (see the module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+    values : gtsam.Values
+        Initial estimate of every X, V, B key (e.g. from the PF).
+    max_iterations : int
+    covariances : bool
+        Compute the per-keyframe north/east marginals.
+
+    Returns
+    -------
+    BatchResult
+
+    Raises
+    ------
+    SmootherError
+        Elimination failed, a residual became non-finite, or the estimate diverged.
+    """
+    n = problem.n
+    tm = {"linearize": 0.0, "eliminate": 0.0, "cost": 0.0, "marginals": 0.0}
+    values = problem.nav_values(values)
+    arrays = nav_arrays(values, n)
+    problem.chain.anchor(arrays[0])
+    t0 = time.perf_counter()
+    cost = _cost(problem, values, arrays)
+    tm["cost"] += time.perf_counter() - t0
+    costs = [cost]
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        t0 = time.perf_counter()
+        lin = problem.batch_linear_graph(values, arrays)
+        tm["linearize"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        delta = _eliminate(lin, n, f"batch Gauss-Newton iteration {it}").optimize()
+        tm["eliminate"] += time.perf_counter() - t0
+        step = _max_translation_step(delta, n)
+        if not math.isfinite(step) or step > DIVERGED_M:
+            raise SmootherError(
+                f"batch Gauss-Newton iteration {it}: step of {step:.3g} m: diverged "
+                f"(limit {DIVERGED_M:g} m)"
+            )
+        t0 = time.perf_counter()
+        alpha = 1.0
+        for _ in range(MAX_HALVINGS + 1):
+            cand = values.retract(delta.scale(alpha) if alpha != 1.0 else delta)
+            cand_arrays = nav_arrays(cand, n)
+            problem.chain.anchor(cand_arrays[0])
+            new_cost = _cost(problem, cand, cand_arrays)
+            if new_cost <= cost * (1.0 + 1e-12):
+                break
+            alpha *= 0.5
+        tm["cost"] += time.perf_counter() - t0
+        if new_cost > cost * (1.0 + 1e-12):
+            # no descent along the Gauss-Newton direction: we are at a (max-mixture) kink
+            problem.chain.anchor(arrays[0])
+            converged = step * alpha < 1.0
+            break
+        values, arrays, cost = cand, cand_arrays, new_cost
+        costs.append(cost)
+        if alpha * step < STEP_TOL_M:
+            converged = True
+            break
+    cov = np.full((n, 2, 2), np.nan)
+    if covariances:
+        t0 = time.perf_counter()
+        bn = _eliminate(problem.batch_linear_graph(values, arrays), n, "batch marginals")
+        cov = horizontal_cov_ne(chain_marginals(bn, n), arrays[0], arrays[1])
+        tm["marginals"] = time.perf_counter() - t0
+    return BatchResult(
+        values=values,
+        r=arrays[0],
+        R=arrays[1],
+        v=arrays[2],
+        cov_ne=cov,
+        iterations=it,
+        cost=costs,
+        converged=converged,
+        timings=tm,
+    )
+
+
+# ---------------------------------------------------------------------- online
+@dataclass
+class OnlineResult:
+    """Outcome of :func:`solve_online`.
+
+    Attributes
+    ----------
+    r_filtered, r_smoothed : ndarray, shape (n, 3)
+        Keyframe ECEF positions: right after the keyframe's own update, and the lag-smoothed.
+    R_filtered, R_smoothed : ndarray, shape (n, 3, 3)
+        C_eb of the same estimates.
+    cov_filtered, cov_smoothed : ndarray, shape (n, 2, 2)
+        North/east marginal covariances, m^2.
+    update_s : ndarray, shape (n,)
+        Wall time of each update, s.
+    failed : ndarray of bool, shape (n,)
+        Keyframes whose update failed and were filled by dead reckoning from the last estimate.
+    """
+
+    r_filtered: np.ndarray
+    r_smoothed: np.ndarray
+    R_filtered: np.ndarray
+    R_smoothed: np.ndarray
+    cov_filtered: np.ndarray
+    cov_smoothed: np.ndarray
+    update_s: np.ndarray
+    failed: np.ndarray
+
+
+def isam2_params() -> gtsam.ISAM2Params:
+    """ISAM2 parameters: QR factorisation (Cholesky fails on navigation-grade IMU noise)."""
+    p = gtsam.ISAM2Params()
+    p.setFactorization("QR")
+    # relinearise every 5th update, variables whose tangent step exceeds 0.05 (rad or m):
+    # the window's Python callbacks dominate the cost of an update
+    p.relinearizeSkip = 5
+    p.setRelinearizeThreshold(0.05)
+    return p
+
+
+def solve_online(
+    problem: Problem,
+    *,
+    lag_s: float | None = None,
+) -> OnlineResult:
+    """Fixed-lag iSAM2 over the flight, one update per keyframe (see the module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+    lag_s : float, optional
+        Smoother lag, s (default ``scenario.smoother.lag_s``).
+
+    Returns
+    -------
+    OnlineResult
+
+    Raises
+    ------
+    SmootherError
+        The very first update failed (nothing to recover from).
+    """
+    sc = problem.scenario
+    lag = float(lag_s or sc.smoother.lag_s)
+    n = problem.n
+    kf = problem.kf
+    chain = problem.chain
+    smoother = gtsam.IncrementalFixedLagSmoother(lag, isam2_params())
+    alt_noise = problem.alt_sigma
+    # measurements per keyframe (tau = 0 only: the online solver needs shots at keyframes)
+    if not (problem.alt.at_keyframe and problem.shots.at_keyframe):
+        raise SmootherError(
+            "online solver: measurements between keyframes are not supported; set "
+            "smoother.keyframe_interval_s to the shot interval"
+        )
+    alt_at = {int(k): i for i, k in enumerate(problem.alt.k)}
+    shot_at = {int(k): i for i, k in enumerate(problem.shots.k)}
+    prior_at = {int(k): i for i, k in enumerate(problem.prior_k)}
+    lag_steps = int(math.ceil(lag / kf))
+    r_f = np.full((n, 3), np.nan)
+    R_f = np.full((n, 3, 3), np.nan)
+    cov_f = np.full((n, 2, 2), np.nan)
+    r_s = np.full((n, 3), np.nan)
+    R_s = np.full((n, 3, 3), np.nan)
+    cov_s = np.full((n, 2, 2), np.nan)
+    upd = np.zeros(n)
+    failed = np.zeros(n, bool)
+    bias_est = gtsam.imuBias.ConstantBias()
+
+    def measurement_factors(k: int, graph: gtsam.NonlinearFactorGraph) -> None:
+        if k in alt_at:
+            graph.add(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise))
+        if k in shot_at:
+            j = shot_at[k]
+            graph.add(
+                gradiometer_factor(
+                    X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model,
+                    problem.database,
+                    noise_model=gtsam.noiseModel.Isotropic.Sigma(1, float(problem.shot_sig[j])),
+                )
+            )  # fmt: skip
+        if k in prior_at:
+            j = prior_at[k]
+            graph.add(max_mixture_factor(X(k), problem.mixtures[j], problem.inflation))
+
+    def record(k: int, est: gtsam.Values, target_r, target_R, target_cov) -> None:
+        p = est.atPose3(X(k))
+        target_r[k] = p.translation()
+        target_R[k] = p.rotation().matrix()
+        try:
+            c = smoother.marginalCovariance(X(k))
+        except RuntimeError:
+            c = np.full((6, 6), np.nan)
+        target_cov[k] = horizontal_cov_ne(c[None], target_r[k][None], target_R[k][None])[0]
+
+    state = None
+    for k in range(n):
+        graph = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        stamps = {}
+        if k == 0:
+            for f in problem.initial_factors:
+                graph.add(f)
+            vals = gtsam.Values(problem.values0)
+            state = gtsam.NavState(problem.values0.atPose3(X(0)), problem.values0.atVector(V(0)))
+        else:
+            mid = state.position() + 0.5 * kf * state.velocity()
+            chain.params[k - 1].n_gravity = _gravitation(mid)
+            pred = chain.pims[k - 1].predict(state, bias_est)
+            graph.add(chain.factor(k - 1))
+            graph.add(chain.bias_factor(k - 1))
+            vals.insert(X(k), pred.pose())
+            vals.insert(V(k), pred.velocity())
+            vals.insert(B(k), bias_est)
+        measurement_factors(k, graph)
+        for key in (X(k), V(k), B(k)):
+            stamps[key] = float(k * kf)
+        t0 = time.perf_counter()
+        try:
+            smoother.update(graph, vals, stamps)
+            est = smoother.calculateEstimate()
+        except RuntimeError as exc:
+            if k == 0:
+                raise SmootherError(f"online solver: first update failed: {exc}") from exc
+            # keep the prediction, drop this keyframe's measurements: retry with IMU only
+            failed[k] = True
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(chain.factor(k - 1))
+            graph.add(chain.bias_factor(k - 1))
+            try:
+                smoother.update(graph, vals, stamps)
+                est = smoother.calculateEstimate()
+            except RuntimeError as exc2:
+                raise SmootherError(
+                    f"online solver: update at keyframe {k} (t = {k * kf} s) failed even "
+                    f"without measurements: {exc2}"
+                ) from exc2
+        upd[k] = time.perf_counter() - t0
+        state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
+        bias_est = est.atConstantBias(B(k))
+        record(k, est, r_f, R_f, cov_f)
+        old = k - lag_steps + 1
+        if old >= 0:
+            # the oldest keyframe leaves the window at the next update: its smoothed value
+            record(old, est, r_s, R_s, cov_s)
+    est = smoother.calculateEstimate()
+    for k in range(max(0, n - lag_steps + 1), n):
+        record(k, est, r_s, R_s, cov_s)
+    return OnlineResult(
+        r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
+        cov_smoothed=cov_s, update_s=upd, failed=failed,
+    )  # fmt: skip
+
+
+def _gravitation(r: np.ndarray) -> np.ndarray:
+    from gravfg import earth
+
+    return earth.gravitation_e(np.asarray(r, float))

@@ -1,0 +1,219 @@
+"""Reading and writing grid layers as netCDF, with the unit and axis checks of every input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from gravfg.maps.errors import GridFileError
+from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, SERVE_CHOICES, GridLayer
+from gravfg.maps.spectral import fft_height_derivative
+
+E_UNITS = {"E": 1e-9, "Eotvos": 1e-9, "eotvos": 1e-9, "s-2": 1.0, "s^-2": 1.0, "1/s^2": 1.0,
+           "1/s2": 1.0}  # fmt: skip
+E_PER_M_UNITS = {"E m-1": 1e-9, "E/m": 1e-9, "E m^-1": 1e-9, "s-2 m-1": 1.0, "s^-2 m^-1": 1.0,
+                 "1/(s^2 m)": 1.0, "s-3": None}  # fmt: skip
+DIM_NAMES = (("lat", "lon"), ("latitude", "longitude"))
+
+
+def write_layer(layer: GridLayer, path: str | Path, attrs: dict | None = None) -> Path:
+    """Write a layer to netCDF (float32, zlib level 9, shuffle; 0.001 E quantisation).
+
+    The disturbance is kept to 1e-3 E and its height derivative to 1e-6 E/m (both far below the
+    0.05 E accuracy the layers are tested to), which lets zlib compress the noise-like data.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ds = layer.to_dataset(attrs)
+    enc = {
+        "disturbance": {"zlib": True, "complevel": 9, "shuffle": True,
+                        "least_significant_digit": 3},
+        "disturbance_dh": {"zlib": True, "complevel": 9, "shuffle": True,
+                           "least_significant_digit": 6},
+    }  # fmt: skip
+    if "land" in ds:
+        enc["land"] = {"zlib": True, "complevel": 9}
+    ds.to_netcdf(path, encoding=enc, engine="netcdf4")
+    return path
+
+
+def _units_factor(src: str, var: str, units, table: dict) -> float:
+    if units is None:
+        raise GridFileError(
+            f"{src}: variable '{var}' has no 'units' attribute: expected one of {sorted(table)}"
+        )
+    units = str(units).strip()
+    if units not in table or table[units] is None:
+        raise GridFileError(
+            f"{src}: variable '{var}' units = {units!r}: expected one of "
+            f"{sorted(k for k, v in table.items() if v is not None)}"
+        )
+    return table[units]
+
+
+def _check_axis(src: str, name: str, values: np.ndarray, units, expect_units: str) -> np.ndarray:
+    if units is None or str(units).strip() not in (expect_units, "degrees", "degree"):
+        raise GridFileError(
+            f"{src}: coordinate '{name}' units = {units!r}: expected '{expect_units}'"
+        )
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 1 or v.size < 4:
+        raise GridFileError(f"{src}: coordinate '{name}' has shape {v.shape}: expected >= 4 values")
+    if not np.all(np.isfinite(v)):
+        raise GridFileError(f"{src}: coordinate '{name}' contains NaN/inf: expected finite degrees")
+    d = np.diff(v)
+    if not (np.all(d > 0) or np.all(d < 0)):
+        bad = int(np.argmax((d <= 0) if d[0] > 0 else (d >= 0)))
+        raise GridFileError(
+            f"{src}: coordinate '{name}' is not strictly monotonic (at index {bad + 1}: "
+            f"{v[bad]} then {v[bad + 1]}): expected evenly spaced values"
+        )
+    step = (v[-1] - v[0]) / (v.size - 1)
+    dev = np.max(np.abs(d - step))
+    if dev > 1e-6 * abs(step) + 1e-9:
+        raise GridFileError(
+            f"{src}: coordinate '{name}' is irregular (spacing varies by {dev:.3g} deg around "
+            f"{step:.6g} deg): expected a regular grid"
+        )
+    return v
+
+
+def read_layer(
+    path: str | Path,
+    name: str | None = None,
+    serve: str | None = None,
+    default_serve: str = "everywhere",
+) -> GridLayer:
+    """Load and validate a layer file (format in the module docstring).
+
+    Parameters
+    ----------
+    path : path
+        netCDF file.
+    name : str, optional
+        Layer name; default the file's ``layer_name`` attribute or its stem.
+    serve : str, optional
+        Override the file's ``serve`` attribute (``"everywhere"`` / ``"land"``).
+    default_serve : str
+        Used when neither ``serve`` nor the file's attribute says.
+
+    Raises
+    ------
+    GridFileError
+        Any problem with the file (named, with the value seen and what was expected).
+    """
+    import xarray as xr
+
+    p = Path(path)
+    src = str(p)
+    if not p.is_file():
+        raise GridFileError(f"{src}: grid file not found")
+    try:
+        ds = xr.open_dataset(p, engine="netcdf4", mask_and_scale=True)
+    except Exception as exc:  # netCDF4 raises OSError / ValueError variants
+        raise GridFileError(f"{src}: cannot be read as netCDF: {exc}") from None
+    with ds:
+        if "disturbance" not in ds.data_vars:
+            raise GridFileError(
+                f"{src}: no variable 'disturbance': expected the dg_z/dz disturbance "
+                f"(found {sorted(ds.data_vars)})"
+            )
+        var = ds["disturbance"]
+        dims = tuple(var.dims)
+        if dims not in DIM_NAMES:
+            raise GridFileError(
+                f"{src}: variable 'disturbance' has dimensions {dims}: expected one of "
+                f"{[list(d) for d in DIM_NAMES]}"
+            )
+        ydim, xdim = dims
+        for d in dims:
+            if d not in ds.coords:
+                raise GridFileError(f"{src}: dimension '{d}' has no coordinate variable")
+        lat = _check_axis(src, ydim, ds[ydim].values, ds[ydim].attrs.get("units"),
+                          "degrees_north")  # fmt: skip
+        lon = _check_axis(src, xdim, ds[xdim].values, ds[xdim].attrs.get("units"),
+                          "degrees_east")  # fmt: skip
+        if lat[0] < -90 or lat[-1] > 90 or lat[-1] < -90 or lat[0] > 90:
+            raise GridFileError(f"{src}: latitudes {lat[0]}..{lat[-1]}: expected within +-90")
+        fac = _units_factor(src, "disturbance", var.attrs.get("units"), E_UNITS)
+        vals = np.asarray(var.values, dtype=float) * fac
+        n_bad = int(np.count_nonzero(~np.isfinite(vals)))
+        if n_bad:
+            iy, ix = np.argwhere(~np.isfinite(vals))[0]
+            raise GridFileError(
+                f"{src}: variable 'disturbance' has {n_bad} NaN/void value(s) (first at lat "
+                f"{lat[iy]:.5f}, lon {lon[ix]:.5f}): expected a complete grid (fill voids first)"
+            )
+        if "disturbance_dh" in ds.data_vars:
+            dv = ds["disturbance_dh"]
+            if tuple(dv.dims) != dims:
+                raise GridFileError(
+                    f"{src}: variable 'disturbance_dh' has dimensions {tuple(dv.dims)}: "
+                    f"expected {dims}"
+                )
+            dfac = _units_factor(src, "disturbance_dh", dv.attrs.get("units"), E_PER_M_UNITS)
+            dvals = np.asarray(dv.values, dtype=float) * dfac
+            if not np.all(np.isfinite(dvals)):
+                raise GridFileError(
+                    f"{src}: variable 'disturbance_dh' has NaN/void values: expected a "
+                    f"complete grid"
+                )
+        else:
+            dvals = None
+        attrs = dict(ds.attrs)
+        if "height_m" not in attrs:
+            raise GridFileError(
+                f"{src}: no global attribute 'height_m': expected the grid's ellipsoidal height"
+            )
+        try:
+            height = float(attrs["height_m"])
+            hrange = float(attrs.get("height_range_m", DEFAULT_HEIGHT_RANGE_M))
+        except (TypeError, ValueError):
+            raise GridFileError(
+                f"{src}: attribute 'height_m' = {attrs['height_m']!r} / 'height_range_m' = "
+                f"{attrs.get('height_range_m')!r}: expected numbers in metres"
+            ) from None
+        if not (math.isfinite(height) and -1000 <= height <= 50000) or not hrange >= 0:
+            raise GridFileError(
+                f"{src}: attribute 'height_m' = {height}, 'height_range_m' = {hrange}: expected "
+                f"a height in [-1000, 50000] m and a range >= 0"
+            )
+        serve = serve or str(attrs.get("serve", default_serve))
+        if serve not in SERVE_CHOICES:
+            raise GridFileError(
+                f"{src}: attribute 'serve' = {serve!r}: expected one of {list(SERVE_CHOICES)}"
+            )
+        land = None
+        if "land" in ds.data_vars:
+            land = (np.asarray(ds["land"].values) > 0).astype(np.uint8)
+    if lat[1] < lat[0]:
+        lat = lat[::-1]
+        vals = vals[::-1]
+        dvals = None if dvals is None else dvals[::-1]
+        land = None if land is None else land[::-1]
+    if lon[1] < lon[0]:
+        lon = lon[::-1]
+        vals = vals[:, ::-1]
+        dvals = None if dvals is None else dvals[:, ::-1]
+        land = None if land is None else land[:, ::-1]
+    if dvals is None:
+        dvals = fft_height_derivative(vals, lat, lon, src)
+    if serve == "land" and land is None:
+        from gravfg.maps.landmask import land_mask_grid
+
+        land = land_mask_grid(lat, lon)
+    return GridLayer(
+        name=name or str(attrs.get("layer_name", p.stem)),
+        lat=np.radians(lat),
+        lon=np.radians(lon),
+        height=height,
+        height_range=hrange,
+        disturbance=np.ascontiguousarray(vals),
+        disturbance_dh=np.ascontiguousarray(dvals),
+        serve=serve,
+        land=land,
+        source=src,
+        attrs=attrs,
+    )

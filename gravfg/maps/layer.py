@@ -1,0 +1,212 @@
+"""Regular lat/lon grid layers: netCDF I/O with validation, and numba bicubic lookups.
+
+Layer file format (netCDF, read with xarray)
+--------------------------------------------
+dimensions ``lat``, ``lon`` (or ``latitude``, ``longitude``), 1-D coordinates in degrees with a
+``units`` attribute (``degrees_north`` / ``degrees_east``), strictly monotonic and evenly spaced
+(descending is accepted and flipped).
+
+``disturbance`` (lat, lon)
+    Disturbance of dg_z/dz (z down) with respect to the WGS84 normal field at the layer height;
+    ``units`` one of ``E``, ``Eotvos``, ``s-2``, ``s^-2``, ``1/s^2``. No NaN allowed.
+``disturbance_dh`` (lat, lon), optional
+    Its derivative with respect to ellipsoidal height (up), ``units`` ``E m-1`` or ``s-2 m-1``
+    (and spelling variants). If absent it is computed at load time by FFT
+    (``harmonica.derivative_upward``, needs the ``terrain`` extra).
+``land`` (lat, lon), optional, 0/1
+    Land mask on the grid nodes; computed from ``global-land-mask`` at load time if the layer
+    serves land only and the variable is absent.
+global attributes
+    ``height_m`` (required): ellipsoidal height of the grid, m. ``height_range_m`` (default
+    300): the layer serves ``height_m +- height_range_m`` by a first-order Taylor step in height.
+    ``serve``: ``"everywhere"`` or ``"land"``. ``layer_name`` (default: file stem).
+
+Interpolation
+-------------
+Tensor-product Catmull-Rom (cubic convolution, a = -0.5) on the 4 x 4 nodes around the point:
+C1-continuous, third-order accurate, and the returned horizontal gradient is the exact derivative
+of the returned value (so finite differences of the values reproduce it). A layer covers the
+points whose 4 x 4 stencil lies inside the grid, i.e. it loses one node at every edge.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gravfg import earth
+from gravfg.maps.errors import GridFileError
+
+DEFAULT_HEIGHT_RANGE_M = 300.0
+SERVE_CHOICES = ("everywhere", "land")
+
+
+@dataclass
+class GridLayer:
+    """One prioritised layer: a regular lat/lon grid of the dg_z/dz disturbance at a height.
+
+    Attributes
+    ----------
+    name : str
+        Layer name (reported in ``GravityDatabase.layer_names``).
+    lat, lon : ndarray, shape (nlat,), (nlon,)
+        Ascending node coordinates, rad.
+    height : float
+        Grid height (ellipsoidal), m.
+    height_range : float
+        Half-width of the served height band, m.
+    disturbance, disturbance_dh : ndarray, shape (nlat, nlon)
+        s^-2 and s^-2 m^-1 (float64).
+    serve : str
+        ``"everywhere"`` or ``"land"``.
+    land : ndarray of uint8, shape (nlat, nlon), or None
+        Land mask on the nodes (used when ``serve == "land"``).
+    source : str
+        File it came from (for messages).
+    attrs : dict
+        Global attributes of the file (provenance).
+    """
+
+    name: str
+    lat: np.ndarray
+    lon: np.ndarray
+    height: float
+    height_range: float
+    disturbance: np.ndarray
+    disturbance_dh: np.ndarray
+    serve: str = "everywhere"
+    land: np.ndarray | None = None
+    source: str = "<memory>"
+    attrs: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.lat = np.ascontiguousarray(self.lat, dtype=float)
+        self.lon = np.ascontiguousarray(self.lon, dtype=float)
+        shape = (self.lat.size, self.lon.size)
+        for key in ("disturbance", "disturbance_dh"):
+            arr = np.asarray(getattr(self, key), dtype=float)
+            if arr.shape != shape:
+                raise GridFileError(
+                    f"{self.source}: variable '{key}' has shape {arr.shape}: expected {shape}"
+                )
+        if self.lat.size < 4 or self.lon.size < 4:
+            raise GridFileError(f"{self.source}: grid {shape}: expected at least 4 x 4 nodes")
+        self.dlat = (self.lat[-1] - self.lat[0]) / (self.lat.size - 1)
+        self.dlon = (self.lon[-1] - self.lon[0]) / (self.lon.size - 1)
+        # Packed arrays for the kernel: fields (nlat, nlon, 2) float32 with value and height
+        # derivative side by side (one cache line per node pair; the grid files are float32
+        # anyway), the normal field per row (2, nlat), and per-row metric (3, nlat).
+        self._fields = np.ascontiguousarray(
+            np.stack([self.disturbance, self.disturbance_dh], axis=-1), dtype=np.float32
+        )
+        nh = earth.normal_gradient(self.lat, self.height)
+        d = 100.0  # earth.normal_gradient is itself a 1 m difference: keep its noise small here
+        nh_dh = (
+            earth.normal_gradient(self.lat, self.height + d)
+            - earth.normal_gradient(self.lat, self.height - d)
+        ) / (2 * d)
+        self._normal = np.ascontiguousarray(np.stack([nh, nh_dh]))
+        r_n, r_e = earth.radii(self.lat)
+        self._rows = np.ascontiguousarray(np.stack([r_n, r_e, np.cos(self.lat)]))
+        self._geom = np.array(
+            [self.lat[0], self.dlat, self.lon[0], self.dlon, self.height, self.height_range]
+        )
+        if self.serve not in SERVE_CHOICES:
+            raise GridFileError(
+                f"{self.source}: attribute 'serve' = {self.serve!r}: expected one of "
+                f"{list(SERVE_CHOICES)}"
+            )
+        if self.serve == "land":
+            if self.land is None:
+                raise GridFileError(f"{self.source}: serve = 'land' but no land mask given")
+            self._land = np.ascontiguousarray(self.land, dtype=np.uint8)
+        else:
+            self._land = np.ones((1, 1), dtype=np.uint8)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(nlat, nlon)."""
+        return self.lat.size, self.lon.size
+
+    @property
+    def bounds_deg(self) -> tuple[float, float, float, float]:
+        """Covered region (south, north, west, east) in degrees (one node inside the edges)."""
+        return (
+            math.degrees(self.lat[1]),
+            math.degrees(self.lat[-2]),
+            math.degrees(self.lon[1]),
+            math.degrees(self.lon[-2]),
+        )
+
+    def covers(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+        """True where the bicubic stencil fits (lat, lon in rad); ignores the land mask."""
+        fy = (np.asarray(lat, float) - self.lat[0]) / self.dlat
+        fx = (np.asarray(lon, float) - self.lon[0]) / self.dlon
+        return (fy >= 1.0) & (fy <= self.lat.size - 2) & (fx >= 1.0) & (fx <= self.lon.size - 2)
+
+    def serves(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+        """True where this layer would serve (coverage and, for land layers, the land mask)."""
+        lat = np.asarray(lat, float)
+        lon = np.asarray(lon, float)
+        ok = self.covers(lat, lon)
+        if self.serve == "land":
+            iy = np.clip(np.rint((lat - self.lat[0]) / self.dlat), 0, self.lat.size - 1)
+            ix = np.clip(np.rint((lon - self.lon[0]) / self.dlon), 0, self.lon.size - 1)
+            ok &= self._land[iy.astype(np.int64), ix.astype(np.int64)] != 0
+        return ok
+
+    def nbytes(self) -> int:
+        """Memory held by the layer's arrays, bytes."""
+        arrays = [
+            self.disturbance,
+            self.disturbance_dh,
+            self._fields,
+            self._normal,
+            self._land,
+            self._rows,
+        ]
+        return int(sum(np.asarray(a).nbytes for a in arrays))
+
+    def to_dataset(self, attrs: dict | None = None):
+        """The layer as an ``xarray.Dataset`` in the file format (float32, E units)."""
+        import xarray as xr
+
+        data_vars = {
+            "disturbance": (
+                ("lat", "lon"),
+                (self.disturbance / 1e-9).astype(np.float32),
+                {"units": "E", "long_name": "disturbance of dg_z/dz (z down) w.r.t. WGS84 "
+                 "normal gravity at height_m"},
+            ),
+            "disturbance_dh": (
+                ("lat", "lon"),
+                (self.disturbance_dh / 1e-9).astype(np.float32),
+                {"units": "E m-1", "long_name": "derivative of 'disturbance' with respect to "
+                 "ellipsoidal height (up)"},
+            ),
+        }  # fmt: skip
+        if self.land is not None:
+            data_vars["land"] = (("lat", "lon"), self.land.astype(np.uint8),
+                                 {"units": "1", "long_name": "land mask (1 = land)"})  # fmt: skip
+        ds = xr.Dataset(
+            data_vars,
+            coords={
+                "lat": ("lat", np.degrees(self.lat), {"units": "degrees_north"}),
+                "lon": ("lon", np.degrees(self.lon), {"units": "degrees_east"}),
+            },
+        )
+        ds.attrs.update(self.attrs)
+        ds.attrs.update(
+            {
+                "layer_name": self.name,
+                "height_m": float(self.height),
+                "height_range_m": float(self.height_range),
+                "serve": self.serve,
+                "Conventions": "CF-1.8",
+            }
+        )
+        if attrs:
+            ds.attrs.update(attrs)
+        return ds

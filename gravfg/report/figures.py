@@ -1,0 +1,239 @@
+"""The figures of a run report, drawn from a combined results dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import xarray as xr  # noqa: E402
+
+LABELS = {
+    "ins": "unaided INS",
+    "ellipse_fit": "ellipse fit",
+    "pf": "particle filter (paper)",
+    "isam2": "iSAM2 (smoothed)",
+    "isam2_filtered": "iSAM2 (filtered)",
+    "batch": "batch smoother",
+}
+COLORS = {
+    "ins": "tab:red",
+    "ellipse_fit": "tab:orange",
+    "pf": "tab:green",
+    "isam2": "tab:blue",
+    "isam2_filtered": "tab:cyan",
+    "batch": "tab:purple",
+}
+
+
+def _shade_sea(ax, t: np.ndarray, land: np.ndarray | None) -> None:
+    """Shade the parts of the route over the sea (where the paper had only EGM2008)."""
+    if land is None:
+        return
+    t_h = t / 3600.0
+    sea = land == 0
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], sea.astype(int), [0]])))
+    for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(
+            t_h[a],
+            t_h[min(b, t_h.size - 1)],
+            color="tab:cyan",
+            alpha=0.12,
+            lw=0,
+            label="over sea" if k == 0 else None,
+        )
+
+
+def radial_error_figure(
+    results: xr.Dataset,
+    estimators: list[str],
+    path: Path,
+    land: np.ndarray | None = None,
+    bound: dict | None = None,
+    profile: dict | None = None,
+) -> Path:
+    """Mean radial error over flights vs time (the paper's Figure 3), one curve per estimator.
+
+    With ``bound`` (from :func:`gravfg.analysis.bound.route_bound`) the filtering and smoothing PCRB
+    are drawn as reference lines; with ``profile``
+    (:func:`gravfg.analysis.information.map_information_profile`) a lower panel shows the map's
+    horizontal gradient along and across the track.
+    """
+    if profile is not None:
+        fig, (ax, ax2) = plt.subplots(
+            2, 1, figsize=(9, 6.2), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
+        )
+    else:
+        fig, ax = plt.subplots(figsize=(9, 4.5))
+    _shade_sea(ax, results["time"].values, land)
+    t_h = results["time"].values / 3600.0
+    for e in [x for name in estimators for x in (name, f"{name}_filtered")]:
+        key = f"{e}_radial_error_m"
+        if key not in results:
+            continue
+        err = results[key].values
+        mean = np.nanmean(err, axis=0)
+        ax.plot(t_h, mean / 1e3, color=COLORS.get(e), label=LABELS.get(e, e), lw=1.4)
+        if err.shape[0] > 1:
+            lo, hi = np.nanpercentile(err, [16, 84], axis=0)
+            ax.fill_between(t_h, lo / 1e3, hi / 1e3, color=COLORS.get(e), alpha=0.15, lw=0)
+    if bound is not None:
+        tb = bound["t"] / 3600.0
+        ax.plot(tb, bound["filter_sigma_m"] / 1e3, "k--", lw=1.0, label="PCRB, filtering (RMS)")
+        ax.plot(tb, bound["smoother_sigma_m"] / 1e3, "k:", lw=1.2, label="PCRB, smoothing (RMS)")
+        if "fixed_lag_sigma_m" in bound:
+            ax.plot(tb, bound["fixed_lag_sigma_m"] / 1e3, "k-.", lw=0.8,
+                    label=f"PCRB, fixed lag {bound['lag_s']:.0f} s (RMS)")  # fmt: skip
+    ax.set_ylabel("radial position error (km)")
+    ax.set_title(f"Mean radial error over {results.sizes['flight']} flights (band: 16-84 %)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if profile is not None:
+        tp = profile["t"] / 3600.0
+        ax2.plot(tp, np.abs(profile["along_E_per_km"]), lw=0.7, label="|along-track|")
+        ax2.plot(tp, np.abs(profile["cross_E_per_km"]), lw=0.7, label="|cross-track|")
+        ax2.set_ylabel("map gradient (E/km)")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="upper right")
+        _shade_sea(ax2, results["time"].values, land)
+        ax2.set_xlabel("time since departure (h)")
+    else:
+        ax.set_xlabel("time since departure (h)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def envelope_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
+    """North and east error of flight 0 against the +-3 sigma the smoothers report."""
+    est = [e for e in estimators if f"{e}_sigma_north_m" in results and e != "pf"]
+    if not est:
+        return None
+    d = results.isel(flight=0)
+    t_h = d["time"].values / 3600.0
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    for ax, comp in zip(axes, ("north", "east"), strict=True):
+        for e in est:
+            c = COLORS.get(e)
+            err = d[f"{e}_{comp}_error_m"].values
+            sig = d[f"{e}_sigma_{comp}_m"].values
+            ax.plot(t_h, err, color=c, lw=0.8, label=f"{LABELS.get(e, e)} error")
+            ax.fill_between(t_h, -3 * sig, 3 * sig, color=c, alpha=0.15, lw=0,
+                            label=f"{LABELS.get(e, e)} +-3 sigma")  # fmt: skip
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_ylabel(f"{comp} error (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title("Smoother error against its reported +-3 sigma (flight 0)")
+    axes[1].set_xlabel("time since departure (h)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
+    """Mean NEES over flights per epoch with the two-sided 95 % chi-square band (2 dof)."""
+    from gravfg.analysis.metrics import nees_band
+
+    est = [x for e in estimators for x in (e, f"{e}_filtered") if f"{x}_nees" in results]
+    if not est:
+        return None
+    n = results.sizes["flight"]
+    lo, hi = nees_band(2, n)
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    t_h = results["time"].values / 3600.0
+    top = 2.0 * hi
+    for e in est:
+        mean = np.nanmean(results[f"{e}_nees"].values, axis=0)
+        ax.plot(t_h, mean, lw=0.8, color=COLORS.get(e), label=LABELS.get(e, e))
+        if np.isfinite(mean).any():
+            top = max(top, 2.0 * float(np.nanmax(mean)))
+    ax.axhspan(lo, hi, color="grey", alpha=0.2, label=f"95 % band, {n} flights")
+    ax.axhline(2.0, color="k", lw=0.6)
+    ax.set_yscale("log")
+    # the exact (perfectly aligned) start inside a 1 m prior gives NEES ~ 0 for the first
+    # seconds; 1e-2 keeps the scale on the part that says something
+    ax.set_ylim(1e-2, top)
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("mean NEES (horizontal)")
+    ax.set_title("Consistency: NEES of the horizontal position (2 dof)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> list[Path]:
+    """Draw the paper's Figures 1 and 2 for flight 0.
+
+    Estimated dg_z/dz along the route against the database's value at the true position
+    (with a 10-minute section below it, the paper's inset), and the estimation errors.
+    """
+    d = results.isel(flight=0)
+    if "truth_dgz_E" not in d:
+        return []
+    t_h = d["time"].values / 3600.0
+    truth = d["truth_dgz_E"].values
+    ests = [e for e in estimators if f"{e}_dgz_error_E" in d and e != "ins"]
+    fig, (ax, ins_ax) = plt.subplots(
+        2, 1, figsize=(9, 6.5), gridspec_kw={"height_ratios": [1.6, 1]}
+    )
+    ax.plot(t_h, truth, color="tab:blue", lw=1.0, label="database at the true position")
+    for e in ests:
+        ax.plot(
+            t_h,
+            truth + d[f"{e}_dgz_error_E"].values,
+            color=COLORS.get(e),
+            lw=0.7,
+            label=LABELS.get(e, e),
+        )
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("dg_z/dz (E)")
+    ax.set_title("Estimated vertical gravity gradient along the route (flight 0)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    i0 = int(0.45 * t_h.size)
+    sl = slice(i0, min(i0 + 600, t_h.size))
+    ax.axvspan(t_h[sl][0], t_h[sl][-1], color="grey", alpha=0.2, lw=0)
+    ins_ax.plot(t_h[sl], truth[sl], color="tab:blue", lw=1.2)
+    for e in ests:
+        ins_ax.plot(
+            t_h[sl], truth[sl] + d[f"{e}_dgz_error_E"].values[sl], color=COLORS.get(e), lw=0.8
+        )
+    ins_ax.set_title("the shaded 10 min section", fontsize=8)
+    ins_ax.set_xlabel("time since departure (h)")
+    ins_ax.set_ylabel("dg_z/dz (E)")
+    ins_ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p1 = out / "gradient_along_route.png"
+    fig.savefig(p1, dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    for e in ests:
+        err = d[f"{e}_dgz_error_E"].values
+        ok = np.isfinite(err)
+        ax.plot(
+            t_h,
+            err,
+            color=COLORS.get(e),
+            lw=0.6,
+            label=f"{LABELS.get(e, e)}: mean {err[ok].mean():.2f} E, std {err[ok].std():.2f} E",
+        )
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("time since departure (h)")
+    ax.set_ylabel("gradient error (E)")
+    ax.set_title("Gradient estimation error (flight 0)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p2 = out / "gradient_error.png"
+    fig.savefig(p2, dpi=120)
+    plt.close(fig)
+    return [p1, p2]

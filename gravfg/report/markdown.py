@@ -1,0 +1,203 @@
+"""Figures and side-by-side tables of a Monte Carlo run, written as ``report.md``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+from gravfg.analysis.diagnostics import _land_cached, ellipse_fit_lag
+from gravfg.report.figures import (
+    LABELS,
+    envelope_figure,
+    gradient_figures,
+    nees_figure,
+    radial_error_figure,
+)
+
+matplotlib.use("Agg")
+import numpy as np  # noqa: E402
+import xarray as xr  # noqa: E402
+
+from gravfg.config import Scenario  # noqa: E402  # noqa: E402
+
+#: The paper's numbers (Phillips et al.), for side-by-side tables.
+PAPER = {
+    "ins_final_mean_m": "> 4000",
+    "pf_mean_m": "300-500",
+    "ellipse_fit_dgz_E": (-3.0, 9.4),
+    "pf_dgz_E": (-0.17, 3.6),
+}
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:,.1f}"
+
+
+def write_report(
+    out: Path,
+    results: xr.Dataset,
+    summary: dict,
+    scenario: Scenario,
+    estimators: list[str],
+    land: np.ndarray | None = None,
+    map_figures: list[Path] | None = None,
+    bound: dict | None = None,
+    profile: dict | None = None,
+) -> Path:
+    """Write ``report.md`` and its figures into ``out``.
+
+    ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures;
+    ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2); ``bound`` and
+    ``profile`` add the PCRB and the map-information profile to the radial-error figure.
+    """
+    out = Path(out)
+    figs = out / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    lines = [
+        f"# gravfg report: {scenario.name}",
+        "",
+        f"{scenario.description}",
+        "",
+        f"- flights: {summary['flights']}, seed {summary['seed']}, duration "
+        f"{summary['duration_s']:.0f} s, gravfg {summary['gravfg_version']}",
+        f"- estimators: {', '.join(estimators)}",
+        "",
+        "## Radial position error",
+        "",
+    ]
+    p = radial_error_figure(results, estimators, figs / "radial_error.png", land, bound, profile)
+    lines += [f"![mean radial error vs time]({p.relative_to(out)})", ""]
+    if bound is not None:
+        lines += [
+            f"Posterior Cramér-Rao bound (route-averaged RMS): filtering "
+            f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m"
+            + (
+                f", fixed-lag smoothing ({bound['lag_s']:.0f} s, the online smoother's lag) "
+                f"{bound['fixed_lag_rms_m']:.0f} m."
+                if "fixed_lag_rms_m" in bound
+                else "."
+            )
+            + " It is what any estimator could reach with this INS (free-inertial error model,"
+            " Table 1 biases and noise), the altimeter as a measurement of height and the"
+            " gradiometer's expected information at the true positions on the navigation map"
+            " (`gravfg.analysis.bound`); each estimator's RMS as a multiple of it is in the table"
+            " below.",
+            "",
+        ]
+    p = nees_figure(results, estimators, figs / "nees.png")
+    if p is not None:
+        lines += [f"![NEES]({p.relative_to(out)})", ""]
+    p = envelope_figure(results, estimators, figs / "envelope.png")
+    if p is not None:
+        lines += [f"![error and 3 sigma]({p.relative_to(out)})", ""]
+    lines += [
+        "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
+        "| NEES mean | wall s/flight |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e, entry in summary["estimators"].items():
+        r = entry["radial_error_m"]
+        nees = entry.get("nees_mean")
+        lines.append(
+            f"| {LABELS.get(e, e)} | {_fmt(r['mean'])} | {_fmt(r['rms'])} | {_fmt(r['median'])} "
+            f"| {_fmt(r['p95'])} | {_fmt(r['max'])} | {_fmt(r['final_mean'])} "
+            f"| {'' if nees is None else f'{nees:.2f}'} | {entry['wall_s_per_flight']:.2f} |"
+        )
+    lines.append("")
+    if "bound_m" in summary:
+        lag = "fixed_lag" in summary["bound_m"]
+        lines += [
+            "| estimator | RMS / filtering bound | RMS / smoothing bound |"
+            + (" RMS / fixed-lag bound |" if lag else ""),
+            "|---|---|---|" + ("---|" if lag else ""),
+        ]
+        for e, entry in summary["estimators"].items():
+            fl = entry.get("rms_over_fixed_lag_bound")
+            lines.append(
+                f"| {LABELS.get(e, e)} | {entry['rms_over_filtering_bound']:.2f} "
+                f"| {entry['rms_over_smoothing_bound']:.2f} |"
+                + ((f" {fl:.2f} |" if fl is not None else " |") if lag else "")
+            )
+        lines.append("")
+    if "ins" in summary["estimators"]:
+        ins_final = summary["estimators"]["ins"]["radial_error_m"]["final_mean"]
+        lines += [
+            "Paper (Liverpool-Toulouse, 50 flights): unaided INS mean radial error "
+            f"{PAPER['ins_final_mean_m']} m after 3 h, with Schuler oscillations; "
+            f"here {_fmt(ins_final)} m at the last epoch.",
+            "",
+        ]
+    if summary.get("gradient_error_E"):
+        for p in gradient_figures(results, estimators, figs):
+            lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
+        lines += [
+            "## Gradient error (estimate minus truth of dg_z/dz)",
+            "",
+            "| estimator | mean (E) | std (E) | paper mean (E) | paper std (E) |",
+            "|---|---|---|---|---|",
+        ]
+        for e, g in summary["gradient_error_E"].items():
+            pm, ps = PAPER.get(f"{e}_dgz_E", (None, None))
+            lines.append(
+                f"| {LABELS.get(e, e)} | {g['mean']:.2f} | {g['std']:.2f} "
+                f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"
+            )
+        lines.append("")
+    lag = ellipse_fit_lag(results)
+    if lag is not None:
+        w = scenario.ellipse_fit.window
+        lines += [
+            "Ellipse-fit bias from the field varying within each window: regressing its error "
+            "on the rate of change of dg_z/dz along the route gives a slope of "
+            f"{lag['slope_s']:.2f} s "
+            f"(a causal window of {w} shots predicts -(w-1)/2 = {-(w - 1) / 2:.1f} s). The field "
+            f"changes by {lag['rate_std_E_per_s']:.3f} E/s (std), so the lag adds "
+            f"{abs(lag['slope_s']) * lag['rate_std_E_per_s']:.2f} E (std) to the shot-noise error "
+            f"of {lag['residual_std_E']:.2f} E.",
+            "",
+        ]
+    for p in map_figures or []:
+        lines += [f"![{Path(p).stem}]({Path(p).relative_to(out)})", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def finalize_run(
+    out: Path, results: xr.Dataset, summary: dict, scenario: Scenario, estimators: list[str]
+) -> Path:
+    """Everything after the flights: bound and multiples into ``summary``, figures, report.
+
+    Computes the land/sea track, the paper's Figure 2, the PCRB and the map-information
+    profile (when a map is in use), adds ``bound_m`` and each estimator's RMS as a multiple of
+    the bound to ``summary``, and writes ``report.md``. Returns the report's path.
+    """
+    from gravfg.analysis import bound as bound_mod
+    from gravfg.analysis import information
+    from gravfg.sim.trajectory import generate
+
+    truth = generate(scenario.route, scenario.ins)
+    land = _land_cached(scenario.route, scenario.ins)
+    map_figs, bnd, prof = [], None, None
+    if estimators != ["ins"]:
+        from gravfg.maps import GravityDatabase
+        from gravfg.report.maps import figure2
+
+        db = GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
+        map_figs = figure2(scenario, db, Path(out) / "figures")
+        # the fixed-lag bound is the reference of the online smoother's lag-smoothed output
+        lag = scenario.smoother.lag_s if "isam2" in estimators else None
+        bnd = bound_mod.route_bound(scenario, truth, db, lag_s=lag)
+        prof = information.map_information_profile(truth, db)
+        summary["bound_m"] = {"filtering": bnd["filter_rms_m"], "smoothing": bnd["smoother_rms_m"]}
+        if lag is not None:
+            summary["bound_m"]["fixed_lag"] = bnd["fixed_lag_rms_m"]
+            summary["bound_m"]["fixed_lag_s"] = bnd["lag_s"]
+        for name, entry in summary["estimators"].items():
+            rms = entry["radial_error_m"]["rms"]
+            entry["rms_over_filtering_bound"] = rms / bnd["filter_rms_m"]
+            entry["rms_over_smoothing_bound"] = rms / bnd["smoother_rms_m"]
+            if lag is not None and name == "isam2":
+                entry["rms_over_fixed_lag_bound"] = rms / bnd["fixed_lag_rms_m"]
+    return write_report(out, results, summary, scenario, estimators, land, map_figs, bnd, prof)

@@ -1,0 +1,98 @@
+"""The sweep figures (route-averaged error against the swept value) and the sweep report."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+pass  # noqa: E402
+from gravfg.report.figures import COLORS, LABELS  # noqa: E402  # noqa: E402
+
+
+def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> Path:
+    """Route-averaged radial error vs one swept parameter, error bars 1 sigma over flights."""
+    grid = summary["grid"]
+    others = [k for k in grid if k != key]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    combos = list(itertools.product(*(grid[k] for k in others))) or [()]
+    for combo in combos:
+        fixed = dict(zip(others, combo, strict=True))
+        for e in estimators:
+            xs, ms, ss = [], [], []
+            for row in summary["points"]:
+                if any(row["point"][k] != v for k, v in fixed.items()):
+                    continue
+                if e in row["estimators"]:
+                    xs.append(row["point"][key])
+                    ms.append(row["estimators"][e]["mean"])
+                    ss.append(row["estimators"][e]["std"])
+            if not xs:
+                continue
+            o = np.argsort(xs)
+            lab = LABELS.get(e, e) + ("" if not fixed else f" ({fixed})")
+            ax.errorbar(
+                np.array(xs)[o],
+                np.array(ms)[o] / 1e3,
+                np.array(ss)[o] / 1e3,
+                marker="o",
+                capsize=3,
+                color=COLORS.get(e),
+                label=lab,
+            )
+        rows = [r for r in summary["points"] if "bound_m" in r
+                and all(r["point"][k] == v for k, v in fixed.items())]  # fmt: skip
+        if rows:
+            xb = np.array([r["point"][key] for r in rows], float)
+            o = np.argsort(xb)
+            for kind, style in (("filtering", "k--"), ("smoothing", "k:")):
+                yb = np.array([r["bound_m"][kind] for r in rows])[o] / 1e3
+                ax.plot(xb[o], yb, style, lw=1.0, label=f"PCRB, {kind} (RMS)")
+    xs_all = [v for v in grid[key] if isinstance(v, int | float)]
+    if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 50:
+        ax.set_xscale("log")
+    ax.set_xlabel(key)
+    ax.set_ylabel("route-averaged radial error (km)")
+    ax.set_title(f"{summary['flights']} flights per point, error bars 1 sigma over flights")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_sweep_report(out: Path, summary: dict, estimators: list[str]) -> Path:
+    """``DIR/report.md`` with one figure per swept key and a table of every point."""
+    figs = out / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    lines = [
+        f"# gravfg sweep: {summary['scenario']}",
+        "",
+        f"{summary['flights']} flights per point; grid {summary['grid']}",
+        "",
+    ]
+    for key in summary["grid"]:
+        p = sweep_figure(summary, key, estimators, figs / f"sweep_{key.replace('.', '_')}.png")
+        lines += [f"![{key}]({p.relative_to(out)})", ""]
+    est = [e for e in estimators if any(e in r["estimators"] for r in summary["points"])]
+    lines += [
+        "| point | " + " | ".join(f"{LABELS.get(e, e)} mean ± std (m)" for e in est) + " |",
+        "|---|" + "---|" * len(est),
+    ]
+    for r in summary["points"]:
+        cells = [
+            f"{r['estimators'][e]['mean']:.0f} ± {r['estimators'][e]['std']:.0f}"
+            if e in r["estimators"]
+            else ""
+            for e in est
+        ]
+        lines.append(f"| {r['point']} | " + " | ".join(cells) + " |")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

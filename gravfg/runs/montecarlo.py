@@ -1,0 +1,259 @@
+"""Monte Carlo over flights: parallel, streamed to disk, resumable.
+
+Each finished flight is written atomically (to a temporary name, flushed, then renamed) as
+``DIR/flights/flight_NNNN.nc`` the moment it completes, with its wall times and a SHA-256
+checksum of its contents in its attributes, next to ``DIR/run.json``, which records the exact
+scenario (after overrides), the overrides given, the estimators and the gravfg version. So a
+run killed at any moment (Ctrl-C, SIGKILL, a lost machine) loses at most the flights that were
+running. Running the same command again on the same directory checks every flight file
+(readable, complete, checksum) and computes only the flights that are missing or bad (a bad
+file is reported and kept aside as ``flight_NNNN.nc.corrupt``). A directory made by a
+different scenario, estimator set or version is refused unless ``overwrite`` is set, and a
+lock file keeps two runs from writing into one directory at once.
+
+The per-flight files are then streamed one at a time into ``DIR/flights.nc`` and the
+summary is computed one variable at a time, so memory does not grow with the number of
+flights beyond one (flights, epochs) array. Everything in the summary, wall times included
+(the mean of the per-flight walls stored in the files), is a function of the flight files
+only: a resumed run's summary is identical to an uninterrupted one's apart from those walls,
+and re-running a finished directory reproduces its summary byte for byte.
+
+Flights run on an executor from :mod:`gravfg.runs.executors`: this process, a local process pool,
+or a Dask cluster.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import xarray as xr
+
+from gravfg import config
+from gravfg._version import __version__
+from gravfg.config import Scenario
+from gravfg.runs.executors import FlightSpec, Task, make_executor
+from gravfg.runs.progress import FlightBars, fmt_eta
+from gravfg.runs.store import (
+    OUTPUTS_STAMP,
+    RunDirError,
+    _flight_path,
+    _lock,
+    _write_text_atomic,
+    check_flight,
+    combine,
+)
+
+
+@dataclass
+class _Job:
+    scenario: Scenario
+    flights: int
+    estimators: list[str]
+    out: Path
+    spec: FlightSpec
+    todo: list[int] = field(default_factory=list)
+    checksums: dict[int, str | None] = field(default_factory=dict)
+    lock: object = None
+
+    def unlock(self) -> None:
+        if self.lock is not None:
+            self.lock.close()
+            self.lock = None
+
+
+def _prepare(
+    scenario: Scenario,
+    flights: int,
+    estimators: list[str],
+    out: Path,
+    overwrite: bool,
+    overrides: dict | None,
+    log: Callable[[str], None] | None,
+) -> _Job:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "flights").mkdir(exist_ok=True)
+    lock = _lock(out)
+    try:
+        # A flight depends on the physics, not on the [montecarlo] defaults (how many flights,
+        # which estimators: both given here): changing those in a scenario file must not
+        # invalidate finished flights, so they are left out of the run's identity.
+        scenario = replace(scenario, montecarlo=config.MonteCarlo())
+        meta = {
+            "gravfg_version": __version__,
+            "scenario": scenario.to_dict(),
+            "estimators": list(estimators),
+        }
+        meta_path = out / "run.json"
+        if meta_path.exists():
+            try:
+                old = json.loads(meta_path.read_text())
+            except (OSError, ValueError):
+                old = {}
+            if isinstance(old.get("scenario"), dict):  # written before montecarlo was ignored
+                old["scenario"]["montecarlo"] = meta["scenario"]["montecarlo"]
+            diff = [k for k in meta if old.get(k) != meta[k]]
+            if diff and not overwrite:
+                raise RunDirError(
+                    f"{out}: holds results of a different run ({', '.join(diff)} differ; see "
+                    f"{meta_path}, holding gravfg {old.get('gravfg_version')!r}, scenario "
+                    f"{(old.get('scenario') or {}).get('name')!r}, estimators "
+                    f"{old.get('estimators')!r}); use another --out, or --overwrite to discard "
+                    "them"
+                )
+            if diff:
+                if log:
+                    log(f"{out}: --overwrite: discarding the results of a different run")
+                for p in (out / "flights").glob("flight_*.nc*"):
+                    p.unlink()
+                for name in ("flights.nc", "summary.json", OUTPUTS_STAMP):
+                    (out / name).unlink(missing_ok=True)
+        # Temporary files of a killed run (we hold the lock: nobody else is writing them).
+        for p in list((out / "flights").glob(".flight_*.tmp")) + list(out.glob(".*.tmp")):
+            p.unlink(missing_ok=True)
+        meta["overrides"] = {k: v for k, v in (overrides or {}).items()}
+        meta["flights"] = flights
+        _write_text_atomic(meta_path, json.dumps(meta, indent=1, default=str) + "\n")
+        spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
+        job = _Job(scenario, flights, list(estimators), out, spec, lock=lock)
+        for i in range(flights):
+            p = _flight_path(out, i)
+            if not p.exists():
+                job.todo.append(i)
+                continue
+            checksum, problem = check_flight(p, i, estimators, spec.run_key)
+            if problem is None:
+                job.checksums[i] = checksum
+                continue
+            if log:
+                log(f"flight {i}: {p} is {problem}; recomputing it")
+            os.replace(p, p.with_name(p.name + ".corrupt"))
+            job.todo.append(i)
+        return job
+    except BaseException:
+        lock.close()
+        raise
+
+
+def route_length_duration(s: Scenario) -> tuple[float, float]:
+    """Route length (m) and simulated duration of one flight (s), without building the truth.
+
+    The duration is approximate to the second (the truth generator's own rounding governs);
+    it serves log lines and progress bars.
+    """
+    from pyproj import Geod
+
+    r = s.route
+    _, _, dist = Geod(ellps="WGS84").inv(
+        r.start_lon_deg, r.start_lat_deg, r.end_lon_deg, r.end_lat_deg
+    )
+    full = math.floor(dist / r.speed_mps)
+    return float(dist), float(min(r.duration_s, full) if r.duration_s > 0 else full)
+
+
+def _route_duration(s: Scenario) -> float:
+    return route_length_duration(s)[1]
+
+
+def _execute(job: _Job, executor, progress: bool, log: Callable[[str], None] | None) -> None:
+    from gravfg.runs.store import write_flight
+
+    tasks = [Task(job.spec, i, str(_flight_path(job.out, i))) for i in job.todo]
+    total = job.flights
+    done0 = total - len(tasks)
+    duration = _route_duration(job.scenario) if progress else 0.0
+    bars = FlightBars(progress, total, done0, ["sensors", *job.estimators], duration)
+    t_start = time.perf_counter()
+    n = 0
+    try:
+        for ev in executor.run(tasks, bars.flight if progress else None):
+            checksum = ev.checksum
+            if ev.dataset is not None:  # streamed back to the client: write it here
+                checksum = write_flight(ev.dataset, ev.walls, ev.task.path)
+            job.checksums[ev.task.index] = checksum
+            n += 1
+            bars.done(ev.task)
+            if log:
+                rate = (time.perf_counter() - t_start) / n
+                est = ", ".join(f"{e} {ev.walls[e]:.1f} s" for e in job.estimators)
+                bars.write(
+                    f"flight {ev.task.index} done in {ev.walls['flight']:.1f} s ({est}); "
+                    f"{done0 + n}/{total} flights, ETA {fmt_eta(rate * (len(tasks) - n))}",
+                    log,
+                )
+    finally:
+        bars.close()
+
+
+def run(
+    scenario: Scenario,
+    flights: int,
+    estimators: list[str],
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
+    executor=None,
+    overrides: dict | None = None,
+) -> xr.Dataset:
+    """Run (or resume) a Monte Carlo and return the combined per-flight results.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    flights : int
+        Number of flights (indices 0..flights-1).
+    estimators : list of str
+    out : path
+        Output directory; created if needed.
+    workers : int, optional
+        Processes when no ``executor`` is given (default: the machine's cores, at most the
+        flights to compute; one runs in this process).
+    overwrite : bool
+        Accept a directory that holds another run's results (they are discarded).
+    progress : bool, optional
+        Show progress bars (default: when stderr is a terminal).
+    log : callable, optional
+        Receives one line per finished flight and a line per bad flight file found.
+    executor : optional
+        From :func:`gravfg.runs.executors.make_executor`; shared by the caller (sweeps), not
+        closed here. Default: a process pool for this run.
+    overrides : dict, optional
+        The ``--set`` overrides given, recorded in ``run.json`` (the comparison with an
+        earlier run uses the resulting scenario).
+
+    Returns
+    -------
+    xarray.Dataset
+        ``DIR/flights.nc``, opened lazily: per-flight results along a ``flight`` dimension.
+    """
+    out = Path(out)
+    job = _prepare(scenario, flights, estimators, out, overwrite, overrides, log)
+    try:
+        if job.todo:
+            if progress is None:
+                progress = sys.stderr.isatty()
+            own = executor is None
+            ex = executor
+            if own:
+                n = max(1, min(workers or os.cpu_count() or 1, len(job.todo)))
+                ex = make_executor("process", n)
+            try:
+                _execute(job, ex, bool(progress), log)
+            except BaseException:
+                ex.abort()
+                raise
+            finally:
+                if own:
+                    ex.close()
+        return combine(out, flights, job.checksums)
+    finally:
+        job.unlock()

@@ -1,0 +1,256 @@
+"""The run directory: flight files written atomically with checksums, checked, combined; a lock."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from gravfg._version import __version__
+from gravfg.config import Scenario
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX
+    fcntl = None
+
+
+class RunDirError(RuntimeError):
+    """The output directory holds results of a different run, or another run is using it."""
+
+
+#: File in the output directory naming the flights its summary and report were made from.
+OUTPUTS_STAMP = ".outputs.sha256"
+
+
+def outputs_key(results: xr.Dataset, scenario: Scenario, estimators: list[str]) -> str | None:
+    """A digest of everything ``summary.json`` and ``report.md`` are made from.
+
+    The flights (their checksums), the scenario, the estimators and the gravfg version; None
+    when some flight file predates checksums. Equal keys mean equal outputs, so a re-run of a
+    finished directory can keep them (see :data:`OUTPUTS_STAMP`).
+    """
+    digest = results.attrs.get("flights_digest")
+    if not digest:
+        return None
+    blob = json.dumps([digest, __version__, scenario.to_dict(), list(estimators)], default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _flight_path(out: Path, i: int) -> Path:
+    return out / "flights" / f"flight_{i:04d}.nc"
+
+
+def _open(path: Path) -> xr.Dataset:
+    return xr.open_dataset(path, decode_times=False, decode_timedelta=False)
+
+
+def check_flight(
+    path: Path, index: int, estimators: list[str], run_key: str | None = None
+) -> tuple[str | None, str | None]:
+    """Check one flight file (of the run identified by ``run_key``, if given).
+
+    Returns
+    -------
+    checksum : str or None
+        The file's verified checksum (None for a file written before checksums, or a bad one).
+    problem : str or None
+        Why the file cannot be used (unreadable, truncated, incomplete, checksum mismatch),
+        or None if it is good.
+    """
+    try:
+        with _open(path) as ds:
+            ds.load()
+    except Exception as exc:  # any file the reader rejects is recomputed
+        return None, f"unreadable or truncated ({type(exc).__name__}: {exc})"
+    attrs = ds.attrs
+    try:
+        held = int(attrs.get("flight", -1))
+    except (TypeError, ValueError):
+        held = None
+    if held != index:
+        return None, f"holds flight {attrs.get('flight')!r}, expected {index}"
+    if run_key is not None and attrs.get("run_key", run_key) != run_key:
+        return None, "from a different run (scenario, estimators or gravfg version)"
+    for e in estimators:
+        w = attrs.get(f"{e}_wall_s")
+        if w is None or not math.isfinite(float(w)):
+            return None, f"incomplete (no result of estimator {e!r})"
+    stored = attrs.get("checksum")
+    if stored is None:
+        return None, None  # written before checksums existed: readable and complete
+    actual = flight_checksum(ds)
+    if actual != stored:
+        return None, f"corrupt (checksum {actual[:12]}..., stored {str(stored)[:12]}...)"
+    return stored, None
+
+
+def _lock(out: Path):
+    f = open(out / ".lock", "a+")  # noqa: SIM115 - held for the whole run
+    if fcntl is None:
+        return f
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise RunDirError(
+            f"{out}: another gravfg run (pid {holder}) is writing into this directory; "
+            "wait for it to finish or use another --out"
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _digest(checksums: dict[int, str | None], flights: int) -> str | None:
+    if any(checksums.get(i) is None for i in range(flights)):
+        return None
+    return hashlib.sha256("\n".join(checksums[i] for i in range(flights)).encode()).hexdigest()
+
+
+def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.Dataset:
+    """Stream ``flight_0000.nc`` ... into ``DIR/flights.nc`` and open it (lazily).
+
+    Flights are read and written one at a time, so memory does not grow with their number.
+    Variables are ``(flight, time)``; each flight's wall times become ``(flight,)``
+    variables ``{e}_wall_s`` and ``flight_wall_s``. When ``checksums`` (flight index ->
+    checksum) are given and ``flights.nc`` already holds exactly those flights, it is kept.
+    """
+    import netCDF4
+
+    out = Path(out)
+    path = out / "flights.nc"
+    digest = _digest(checksums or {}, flights)
+    if digest is not None and path.exists():
+        with contextlib.suppress(Exception):
+            with netCDF4.Dataset(path) as nc:
+                if getattr(nc, "flights_digest", None) == digest:
+                    return _open(path)
+    files = [_flight_path(out, i) for i in range(flights)]
+    tmp = path.with_name(f".flights.nc.{os.getpid()}.tmp")
+    try:
+        with _open(files[0]) as d0:
+            t = d0["time"].values
+            t_attrs = dict(d0["time"].attrs)
+        with netCDF4.Dataset(tmp, "w", format="NETCDF4") as nc:
+            if digest is not None:
+                nc.flights_digest = digest
+            nc.createDimension("flight", flights)
+            nc.createDimension("time", t.size)
+            nc.createVariable("flight", "i8", ("flight",))[:] = np.arange(flights)
+            v = nc.createVariable("time", t.dtype, ("time",))
+            v.setncatts(t_attrs)
+            v[:] = t
+            # The union of every flight's variables: one a flight lacks (a file from an older
+            # gravfg that did not write it) stays at the fill value there, never dropped.
+            for i, f in enumerate(files):
+                with _open(f) as d:
+                    if d.sizes["time"] != t.size:
+                        raise RunDirError(
+                            f"{f}: {d.sizes['time']} epochs, expected {t.size} as in {files[0]}"
+                        )
+                    for n in d.data_vars:
+                        if d[n].dims != ("time",):
+                            continue
+                        if n not in nc.variables:
+                            fill = np.nan if d[n].dtype.kind == "f" else None
+                            var = nc.createVariable(n, d[n].dtype, ("flight", "time"),
+                                                    fill_value=fill)  # fmt: skip
+                            var.setncatts(
+                                {k: a for k, a in d[n].attrs.items() if k != "_FillValue"}
+                            )
+                        nc[n][i, :] = d[n].values
+                    for k in d.attrs:
+                        if k.endswith("_wall_s"):
+                            if k not in nc.variables:
+                                nc.createVariable(k, "f8", ("flight",), fill_value=np.nan)
+                            nc[k][i] = float(d.attrs[k])
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return _open(path)
+
+
+# --- flight files -------------------------------------------------------------------------
+
+
+def _plain(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
+def flight_checksum(ds: xr.Dataset) -> str:
+    """SHA-256 of a flight's values, dimensions and attributes (but ``checksum`` itself).
+
+    Computed on the in-memory dataset before writing and again on the dataset read back
+    (NaN payloads are canonicalised, so a round trip through netCDF gives the same digest).
+    """
+    h = hashlib.sha256()
+    for name in sorted(ds.variables):
+        v = ds.variables[name]
+        a = np.ascontiguousarray(v.values)
+        if a.dtype.kind == "f":
+            a = np.where(np.isnan(a), np.nan, a)
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|{v.dims}\n".encode())
+        h.update(a.tobytes())
+    attrs = {k: _plain(v) for k, v in ds.attrs.items() if k != "checksum"}
+    h.update(json.dumps(attrs, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_flight(ds: xr.Dataset, walls: dict, path: str | Path) -> str:
+    """Stamp a flight's wall times and checksum into ``ds`` and write it atomically.
+
+    Written to a temporary name in the same directory, flushed to disk, then renamed over
+    ``path``: a reader (or a resumed run after a crash) sees the old file, no file, or the
+    complete new one, never a partial one. Returns the checksum.
+    """
+    path = Path(path)
+    ds.attrs["flight_wall_s"] = float(walls["flight"])
+    ds.attrs["checksum"] = flight_checksum(ds)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        ds.to_netcdf(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(path.parent)
+    return ds.attrs["checksum"]

@@ -1,0 +1,10 @@
+"""Units used at the edges (scenario files, logs, reports), in SI.
+
+Inside the package everything is SI; a quantity in another unit carries it in its name
+(``_E``, ``_ug``, ...) and is converted with these factors where it enters or leaves.
+"""
+
+from __future__ import annotations
+
+EOTVOS = 1e-9  #: 1 E in s^-2
+MICRO_G = 9.80665e-6  #: 1 micro-g in m/s^2
