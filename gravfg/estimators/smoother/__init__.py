@@ -32,12 +32,11 @@ import numpy as np
 from gravfg import earth
 from gravfg.config import Scenario
 from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
-from gravfg.estimators.smoother.priors import PRIOR_INFLATION, PfPriors, pf_priors
+from gravfg.estimators.smoother.priors import PfPriors, pf_priors
 from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
 from gravfg.types import Estimate, SensorData
 
 __all__ = [
-    "PRIOR_INFLATION",
     "BatchResult",
     "OnlineResult",
     "PfPriors",
@@ -93,8 +92,6 @@ def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
 def _pf_priors(scenario, data, database, rng, inflation):
     """Checked inputs, then the PF's mixture priors (inflation: scenario default if None)."""
     _check_inputs(scenario, data, database)
-    if inflation is None:
-        inflation = getattr(scenario.smoother, "prior_inflation", PRIOR_INFLATION)
     return pf_priors(scenario, data, database, rng, inflation=inflation)
 
 

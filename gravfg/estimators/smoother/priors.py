@@ -10,7 +10,8 @@ Double counting (DESIGN.md decision 6)
     A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
     again through the gradiometer factors; consecutive clouds also share most of their shots.
     Choice: the mixture's covariances are inflated by ``inflation`` (default
-    :data:`PRIOR_INFLATION`), so a prior counts as ``1 / inflation`` of the PF's information.
+    ``scenario.smoother.prior_inflation``), so a prior counts as ``1 / inflation`` of the PF's
+    information.
     The PF's process noise (25 m per shot) limits its memory to its last few hundred shots, so
     the information it holds is at most that of the shots since the previous prior plus the
     correlated remainder; with K = 60 s and the PF's few-hundred-shot memory, a factor of order
@@ -39,9 +40,6 @@ from gravfg.config import Scenario
 from gravfg.estimators.pf import run_pf_with_clouds
 from gravfg.factors import GaussianMixture2D
 from gravfg.types import Estimate, SensorData
-
-#: Default covariance inflation of the PF mixture priors (see the module docstring).
-PRIOR_INFLATION = 10.0
 
 
 @dataclass
@@ -88,7 +86,7 @@ def pf_priors(
     *,
     keyframe_interval_s: float | None = None,
     prior_interval_s: float | None = None,
-    inflation: float = PRIOR_INFLATION,
+    inflation: float | None = None,
     n_keyframes: int | None = None,
 ) -> PfPriors:
     """Run the PF and build the mixture priors and keyframe initial states.
@@ -102,8 +100,9 @@ def pf_priors(
         The estimator's generator (copied, not advanced; see the module docstring).
     keyframe_interval_s, prior_interval_s : float, optional
         Override ``scenario.smoother``'s values.
-    inflation : float
-        Covariance inflation of every prior (>= 1 avoids double counting; see module doc).
+    inflation : float, optional
+        Covariance inflation of every prior (>= 1 avoids double counting; see module doc);
+        default ``scenario.smoother.prior_inflation``.
     n_keyframes : int, optional
         Number of keyframes (default: as many as the IMU data hold).
 
@@ -114,6 +113,8 @@ def pf_priors(
     cfg = scenario.smoother
     kf = float(keyframe_interval_s or cfg.keyframe_interval_s)
     K = float(prior_interval_s or cfg.prior_interval_s)
+    if inflation is None:
+        inflation = cfg.prior_inflation
     if not (math.isfinite(inflation) and inflation > 0):
         raise ValueError(f"inflation = {inflation!r}: expected a covariance factor > 0")
     ratio = K / kf
