@@ -112,6 +112,50 @@ class Ins:
         """Gyro white-noise density, rad/s/sqrt(Hz) (= rad/sqrt(s))."""
         return self.gyro_noise_urad_s_rthz * 1e-6
 
+    def level_flight_bias_sigmas(self, g: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per-axis sigmas of the constant body-frame errors in straight and level flight.
+
+        The one formula for folding scale factor and misalignment into the bias priors (the
+        smoother's ``B(0)`` prior and the bound's initial covariance both use it).
+
+        The simulator (:mod:`gravfg.sim.imu`) measures ``f_meas = b + (I + M) f + w`` with
+        ``b ~ N(0, b^2)`` per axis and ``M`` constant per flight: scale factors ``M_ii ~
+        N(0, s^2)``, misalignments ``M_ij ~ N(0, m^2)`` (``i != j``), all independent. In
+        straight and level flight the body axes are forward, right, down and the specific
+        force is ``f = (0, 0, -g)``, constant, so the error ``b + M f`` is a constant bias::
+
+            e_x = b_x - g M_xz,   e_y = b_y - g M_yz,   e_z = b_z - g M_zz
+
+        with independent axes and ``sigma_x = sigma_y = hypot(b, m g)``, ``sigma_z =
+        hypot(b, s g)``: the horizontal axes see one misalignment each, the vertical axis the
+        scale factor. (Adding both errors on every axis would over-inflate: with s = m = 10 ppm
+        and b = 30 micro-g, 33.2 instead of 31.6 micro-g.)
+
+        Gyro: bias only. In level flight the body rate is the Earth plus transport rate,
+        ``|omega| < 1e-4`` rad/s, so ``M omega`` is below ``max(s, m) * 1e-4`` rad/s per axis,
+        1e-9 rad/s for Table 1's 10 ppm / 10 micro-rad: it changes the 5e-8 rad/s bias sigma
+        by 0.02 %, far below what either estimator resolves.
+
+        Parameters
+        ----------
+        g : float
+            Magnitude of the specific force, m/s^2: normal gravity at the start of the route
+            (:func:`gravfg.earth.normal_gravity`).
+
+        Returns
+        -------
+        accel : ndarray, shape (3,)
+            Accelerometer sigmas (x, y, z body = forward, right, down), m/s^2.
+        gyro : ndarray, shape (3,)
+            Gyro sigmas, rad/s.
+        """
+        g = float(g)
+        if not (math.isfinite(g) and g > 0):
+            raise ValueError(f"g = {g!r}: expected the specific-force magnitude in m/s^2, > 0")
+        h = math.hypot(self.accel_bias, self.accel_nonorthogonality_urad * 1e-6 * g)
+        v = math.hypot(self.accel_bias, self.accel_scale_ppm * 1e-6 * g)
+        return np.array([h, h, v]), np.full(3, self.gyro_bias)
+
 
 @dataclass(frozen=True, kw_only=True)
 class Altimeter:

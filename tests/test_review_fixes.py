@@ -43,3 +43,36 @@ def test_A2_pf_prior_inflation_defaults_to_the_scenario(short, db, sim):
     s = short.with_overrides({"smoother.prior_inflation": 3.0})
     assert priors.pf_priors(s, data, db, np.random.default_rng(0)).inflation == 3.0
     assert not hasattr(priors, "PRIOR_INFLATION")
+
+
+# ------------------------------------------------------------------ A3
+def test_A3_bias_prior_is_the_level_flight_equivalent_bias():
+    """In level flight the simulator's constant error b + M f, f = (0, 0, -g), has per-axis
+    sigma hypot(b, m g) (x, y) and hypot(b, s g) (z): the smoother's B(0) prior and the bound's
+    initial bias covariance are both that one formula (scale and misalignment chosen unequal,
+    40 ppm and 5 micro-rad, so that the axes differ: 30.4 / 30.4 / 50 micro-g)."""
+    from gravfg import earth
+    from gravfg.estimators.smoother.imu_model import ImuNoise
+    from gravfg.sim.imu import ImuErrors
+
+    s = config.load(
+        "liverpool_toulouse",
+        {"ins.accel_scale_ppm": 40.0, "ins.accel_nonorthogonality_urad": 5.0},
+    )
+    g = float(earth.normal_gravity(np.radians(s.route.start_lat_deg), s.route.height_m))
+    f = np.array([0.0, 0.0, -g])
+    rng = np.random.default_rng(1)
+    draws = np.empty((20000, 3))
+    for i in range(draws.shape[0]):
+        e = ImuErrors.draw(s.ins, rng)
+        draws[i] = e.accel_bias + e.accel_M @ f
+    want = draws.std(axis=0)
+    noise = ImuNoise.from_config(s.ins, g)
+    got = np.asarray(noise.bias_prior().sigmas())
+    np.testing.assert_allclose(got[:3], want, rtol=0.03)
+    assert got[2] > 1.5 * got[0]  # the axes do differ
+    np.testing.assert_allclose(got[3:], s.ins.gyro_bias, rtol=1e-12)
+    # the bound's initial covariance uses the same sigmas
+    accel, gyro = s.ins.level_flight_bias_sigmas(g)
+    np.testing.assert_allclose(got, np.r_[accel, gyro], rtol=1e-12)
+

@@ -30,6 +30,11 @@ def flight():
     return s, truth, data
 
 
+def _noise(s, data):
+    """The smoother's noise model, bias priors at normal gravity at the start (as Problem)."""
+    return ImuNoise.from_config(s.ins, float(earth.normal_gravity(data.x0[0], data.x0[2])))
+
+
 def _horizontal_error(states, truth):
     r = np.array([st.position() for st in states])
     lla = earth.ecef_to_lla(r)
@@ -44,7 +49,7 @@ def test_error_free_imu_samples_are_the_truth(flight):
 
 def test_ecef_preintegration_reproduces_truth_over_1000_s(flight):
     s, truth, data = flight
-    chain = ImuChain(data, ImuNoise.from_config(s.ins), 1.0)
+    chain = ImuChain(data, _noise(s, data), 1.0)
     states = chain.predict(navstate_from_packed(data.x0))
     err = _horizontal_error(states, truth)
     print(f"ECEF chain: horizontal error {err[100]:.3f} m at 100 s, {err[-1]:.3f} m at 1000 s")
@@ -79,7 +84,7 @@ def _flat_chain(data, truth, noise, coriolis: bool, constant_gravity: bool, n: i
 
 def test_flat_frame_shortcuts_visibly_fail(flight):
     s, truth, data = flight
-    noise = ImuNoise.from_config(s.ins)
+    noise = _noise(s, data)
     n = 601
     const_g = _horizontal_error(_flat_chain(data, truth, noise, True, True, n), truth)
     no_rate = _horizontal_error(_flat_chain(data, truth, noise, False, False, n), truth)
@@ -114,7 +119,7 @@ def test_gtsam_adds_the_centrifugal_term():
 
 def test_reanchoring_changes_built_factors_gravity(flight):
     s, _, data = flight
-    chain = ImuChain(data, ImuNoise.from_config(s.ins), 1.0, n_keyframes=3)
+    chain = ImuChain(data, _noise(s, data), 1.0, n_keyframes=3)
     f = chain.factor(0)
     r = np.array([navstate_from_packed(data.x0).position()] * 3)
     chain.anchor(r)
@@ -135,4 +140,4 @@ def test_reanchoring_changes_built_factors_gravity(flight):
 def test_bad_keyframe_interval_raises(flight):
     s, _, data = flight
     with pytest.raises(ImuModelError, match="keyframe_interval_s"):
-        ImuChain(data, ImuNoise.from_config(s.ins), 0.015)
+        ImuChain(data, _noise(s, data), 0.015)

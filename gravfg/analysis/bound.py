@@ -234,15 +234,14 @@ def route_bound(
     k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
     infos[:, 2, 2] += np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
     # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
-    # vertical scale factor as a vertical one (the smoother folds them in the same way)
+    # vertical scale factor as a vertical one: the smoother's bias prior, the same formula
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
-    ba_h2 = ins.accel_bias**2 + (ins.accel_nonorthogonality_urad * 1e-6 * g0) ** 2
-    ba_v2 = ins.accel_bias**2 + (ins.accel_scale_ppm * 1e-6 * g0) ** 2
+    sig_a, sig_g = ins.level_flight_bias_sigmas(g0)
     # the paper's perfect alignment, softened (config.INITIAL_SIGMAS, as the smoother's priors)
     s0 = INITIAL_SIGMAS
     P0 = np.diag([s0["position"] ** 2] * 3 + [s0["velocity"] ** 2] * 3
-                 + [s0["attitude"] ** 2] * 3 + [ba_h2, ba_h2, ba_v2]
-                 + [ins.gyro_bias**2] * 3)  # fmt: skip
+                 + [s0["attitude"] ** 2] * 3 + list(sig_a**2)
+                 + list(sig_g**2))  # fmt: skip
     if model == "psi":
         # coefficients along the route (latitude, velocity), one step per 1 s epoch
         F, Q = ins_error_model(

@@ -130,7 +130,8 @@ class Problem:
         self.data = data
         self.database = database
         self.kf = float(keyframe_interval_s or scenario.smoother.keyframe_interval_s)
-        self.noise = ImuNoise.from_config(scenario.ins)
+        g0 = float(earth.normal_gravity(float(data.x0[0]), float(data.x0[2])))
+        self.noise = ImuNoise.from_config(scenario.ins, g0)
         self.chain = ImuChain(data, self.noise, self.kf, n_keyframes)
         n = self.chain.n
         self.n = n

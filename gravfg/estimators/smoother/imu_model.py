@@ -24,12 +24,14 @@ States
     in the body frame.
 Noise
     White-noise densities from the scenario's Table 1 (``ins.accel_noise_density``,
-    ``ins.gyro_noise_density``); bias priors from the Table 1 bias sigmas, *inflated* by the
-    scale-factor and misalignment errors, which GTSAM does not model: in straight and level
-    flight the body-frame specific force is ``(0, 0, -g)`` and the angular rate is the Earth
-    plus transport rate, both nearly constant, so ``M f`` and ``M omega`` are constant biases
-    of sigma ``sqrt(2) * 10e-6 * g`` (~14 micro-g, added in quadrature to the 30 micro-g bias)
-    and ~1e-9 rad/s (negligible beside 5e-8 rad/s). Biases are constant; between consecutive
+    ``ins.gyro_noise_density``); per-axis bias priors from the Table 1 bias sigmas with the
+    scale-factor and misalignment errors, which GTSAM does not model, folded in by
+    :meth:`gravfg.config.Ins.level_flight_bias_sigmas` (the bound uses the same formula): in
+    straight and level flight the body-frame specific force is ``(0, 0, -g)``, so ``M f`` is
+    a constant bias, ``hypot(b, m g)`` on the horizontal axes and ``hypot(b, s g)`` on the
+    vertical one (31.6 micro-g on each axis for Table 1); the gyro prior is its bias alone
+    (``M omega`` ~ 1e-9 rad/s, negligible beside 5e-8 rad/s). ``g`` is normal gravity at
+    ``data.x0``. Biases are constant; between consecutive
     keyframes a tiny random walk (``ACCEL_BIAS_RW``, ``GYRO_BIAS_RW``, about 1 micro-g and
     0.01 micro-rad/s over the whole flight) keeps the chain well posed.
 Initial state
@@ -54,7 +56,6 @@ OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
 ACCEL_BIAS_RW = 1.0e-7  #: accelerometer bias random walk, m/s^2/sqrt(s)
 GYRO_BIAS_RW = 1.0e-10  #: gyro bias random walk, rad/s/sqrt(s)
 INTEGRATION_SIGMA = 1.0e-5  #: preintegration position-integration noise, m/s/sqrt(s)
-G0 = 9.80665
 
 
 class ImuModelError(ValueError):
@@ -71,9 +72,9 @@ class ImuNoise:
         Accelerometer white noise, m/s^2/sqrt(Hz).
     gyro_density : float
         Gyro white noise, rad/s/sqrt(Hz).
-    accel_bias_sigma, gyro_bias_sigma : float
-        Prior sigma of each bias component (m/s^2, rad/s), scale factor and misalignment
-        folded in.
+    accel_bias_sigma, gyro_bias_sigma : float or ndarray, shape (3,)
+        Prior sigma of each body-axis bias component (m/s^2, rad/s), scale factor and
+        misalignment folded in; a float means the same sigma on every axis.
     accel_bias_rw, gyro_bias_rw : float
         Bias random walk between keyframes, per sqrt(s).
     integration_sigma : float
@@ -82,33 +83,40 @@ class ImuNoise:
 
     accel_density: float
     gyro_density: float
-    accel_bias_sigma: float
-    gyro_bias_sigma: float
+    accel_bias_sigma: np.ndarray
+    gyro_bias_sigma: np.ndarray
     accel_bias_rw: float = ACCEL_BIAS_RW
     gyro_bias_rw: float = GYRO_BIAS_RW
     integration_sigma: float = INTEGRATION_SIGMA
 
+    def __post_init__(self) -> None:
+        for name in ("accel_bias_sigma", "gyro_bias_sigma"):
+            v = np.broadcast_to(np.asarray(getattr(self, name), float), (3,)).copy()
+            if not np.all(np.isfinite(v) & (v > 0)):
+                raise ValueError(f"{name} = {v!r}: expected sigmas > 0")
+            object.__setattr__(self, name, v)
+
     @classmethod
-    def from_config(cls, ins: Ins) -> ImuNoise:
-        """Noise from the scenario's ``[ins]`` section (Table 1 sigmas, see module doc)."""
+    def from_config(cls, ins: Ins, g: float) -> ImuNoise:
+        """Noise from the scenario's ``[ins]`` section (Table 1 sigmas, see module doc).
+
+        ``g`` is the level-flight specific force, m/s^2 (normal gravity at the start): the
+        bias priors are :meth:`gravfg.config.Ins.level_flight_bias_sigmas`.
+        """
         if not isinstance(ins, Ins):
             raise TypeError(f"ins = {ins!r}: expected a gravfg.config.Ins")
-        acc_m = math.hypot(ins.accel_scale_ppm, ins.accel_nonorthogonality_urad) * 1e-6 * G0
-        # body rate in level flight ~ Earth rate + transport rate (< 1e-4 rad/s)
-        gyr_m = math.hypot(ins.gyro_scale_ppm, ins.gyro_nonorthogonality_urad) * 1e-6 * 1e-4
+        accel, gyro = ins.level_flight_bias_sigmas(g)
         # floors keep the noise models invertible for error-free test scenarios
         return cls(
             accel_density=max(ins.accel_noise_density, 1e-8),
             gyro_density=max(ins.gyro_noise_density, 1e-10),
-            accel_bias_sigma=max(math.hypot(ins.accel_bias, acc_m), 1e-7),
-            gyro_bias_sigma=max(math.hypot(ins.gyro_bias, gyr_m), 1e-11),
+            accel_bias_sigma=np.maximum(accel, 1e-7),
+            gyro_bias_sigma=np.maximum(gyro, 1e-11),
         )
 
     def bias_prior(self) -> gtsam.noiseModel.Diagonal:
         """Prior noise on ``B(0)`` (accelerometer first, as in ConstantBias.vector())."""
-        return gtsam.noiseModel.Diagonal.Sigmas(
-            np.r_[np.full(3, self.accel_bias_sigma), np.full(3, self.gyro_bias_sigma)]
-        )
+        return gtsam.noiseModel.Diagonal.Sigmas(np.r_[self.accel_bias_sigma, self.gyro_bias_sigma])
 
     def bias_between(self, dt: float) -> gtsam.noiseModel.Diagonal:
         """Random-walk noise of a bias between keyframes ``dt`` seconds apart."""
