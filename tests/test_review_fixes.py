@@ -5,6 +5,10 @@ Each test fails on the code before its fix (the item's name is in the test's nam
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -76,3 +80,40 @@ def test_A3_bias_prior_is_the_level_flight_equivalent_bias():
     accel, gyro = s.ins.level_flight_bias_sigmas(g)
     np.testing.assert_allclose(got, np.r_[accel, gyro], rtol=1e-12)
 
+
+# ------------------------------------------------------------------ A4 + A5
+def _config_fallbacks() -> list[str]:
+    """``getattr(x, "<config key>", default)`` and ``d.get("<config key>", default)`` calls in
+    gravfg/, where ``<config key>`` is a field of any scenario section."""
+    import gravfg
+
+    keys = {f.name for cls in config.SECTIONS.values() for f in dataclasses.fields(cls)}
+    pkg = Path(gravfg.__file__).resolve().parent
+    hits = []
+    for p in sorted(pkg.rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.Call):
+                continue
+            f = node.func
+            if isinstance(f, ast.Name) and f.id == "getattr" and len(node.args) == 3:
+                key = node.args[1]
+            elif (
+                isinstance(f, ast.Attribute)
+                and f.attr in ("get", "pop", "setdefault")
+                and len(node.args) == 2
+            ):
+                key = node.args[0]
+            else:
+                continue
+            if isinstance(key, ast.Constant) and key.value in keys:
+                hits.append(f"{p.relative_to(pkg.parent)}:{node.lineno} {key.value}")
+    return hits
+
+
+def test_A4_A5_no_fallback_defaults_on_validated_config():
+    """A validated scenario section always holds every key, so the schema's default is the only
+    default: no getattr(section, key, default) or dict.get(key, default) that could silently
+    pick another one (graph.py fell back to shot_noise "isotropic" where the schema says
+    "signal")."""
+    hits = _config_fallbacks()
+    assert hits == [], hits

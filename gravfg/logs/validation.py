@@ -624,11 +624,11 @@ def _estimator_scenario(
                     f"{src}: gradiometer noise: expected 'atom_number' (and 'phase_noise_rad') "
                     f"or 'sigma_s' as attributes of '/gradiometer'"
                 )
-            var = sig**2 - gd.get("phase_noise_rad", 0.0) ** 2
+            var = sig**2 - gd["phase_noise_rad"] ** 2
             if var <= 0:
                 raise LogError(
                     f"{src}: gradiometer 'sigma_s' = {sig} is not above 'phase_noise_rad' = "
-                    f"{gd.get('phase_noise_rad', 0.0)}: expected sigma_s^2 = 1/N + phase_noise^2"
+                    f"{gd['phase_noise_rad']}: expected sigma_s^2 = 1/N + phase_noise^2"
                 )
             gd["atom_number"] = 1.0 / var
         for k in ("bias_s0", "bias_s1"):

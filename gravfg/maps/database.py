@@ -120,18 +120,19 @@ class GravityDatabase:
 
     @classmethod
     def from_config(cls, map_cfg, base_dir: str | Path | None = None) -> GravityDatabase:
-        """Database from a :class:`gravfg.config.MapConfig` (``database``, ``layers``).
+        """Database from a :class:`gravfg.config.MapConfig`.
 
         Parameters
         ----------
         map_cfg : MapConfig
             ``database``: ``"default"`` or a grid file; ``layers``: high-resolution layer files
-            or bare names of built layers (looked up in ``base_dir``, then :func:`map_dir`).
+            or bare names of built layers (looked up in ``base_dir``, then :func:`map_dir`);
+            ``disturbance_scale``: multiplies every layer's disturbance.
         base_dir : path, optional
             Directory for relative paths (usually the scenario file's directory); default the
             current directory.
         """
-        scale = float(getattr(map_cfg, "disturbance_scale", 1.0))
+        scale = float(map_cfg.disturbance_scale)
         if str(map_cfg.database) == "default" and not map_cfg.layers:
             db = default_database()
             return db if scale == 1.0 else cls(db.layers, scale)

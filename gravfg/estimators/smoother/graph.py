@@ -136,7 +136,7 @@ class Problem:
         n = self.chain.n
         self.n = n
         self.model = ShotModel.from_config(scenario.gradiometer)
-        self.shot_noise = getattr(scenario.smoother, "shot_noise", "isotropic")
+        self.shot_noise = scenario.smoother.shot_noise
         self.alt_sigma = max(scenario.altimeter.noise_m, 1e-3)
         shots = data.shots
         valid = ~np.asarray(shots.failed, bool)
