@@ -15,8 +15,10 @@ Entry points (the runner's estimator signature, :func:`gravfg.runs.runner.run_fl
     Offline: Gauss-Newton over the whole flight initialised from the PF.
 
 Both first run the paper's PF (:mod:`gravfg.estimators.smoother.priors`), never read the truth, and
-return 1 Hz epochs ``t = 0 .. T`` (epoch 0 is the initial state). When a solver fails they warn,
-fall back to the PF's solution and flag the affected epochs with ``extra["fallback"] = 1``.
+return 1 Hz epochs ``t = 0 .. T`` (epoch 0 is the initial state). When a solver fails (raises
+:class:`SmootherError`) they warn, fall back to the PF's solution and flag every epoch with
+``extra["fallback"] = 1``; an iSAM2 update that fails only drops that keyframe's measurements
+and flags its epoch (see :mod:`~gravfg.estimators.smoother.solve`).
 
 Modules: :mod:`~gravfg.estimators.smoother.imu_model` (navigation model),
 :mod:`~gravfg.estimators.smoother.priors` (PF -> mixtures), :mod:`~gravfg.estimators.smoother.graph`

@@ -9,9 +9,11 @@ Offline (:func:`solve_batch`)
     ``JacobianFactor`` s, eliminates with QR (``EliminateQR``; Cholesky fails on
     navigation-grade IMU noise) and retracts. A step that raises the total cost is halved (up to
     :data:`MAX_HALVINGS` times); the IMU factors' gravity is re-anchored on the new trajectory
-    every iteration. The per-keyframe marginals come from the final QR Bayes tree
-    (``GaussianBayesTree.marginalCovariance``); the Pose3 translation block is body-frame and is
-    rotated to NED.
+    every iteration. The per-keyframe marginals come from the final linearisation, eliminated
+    in time order with QR into a Gaussian Bayes *net*, by one backward pass over its
+    conditionals (:func:`chain_marginals`; GTSAM's ``marginalCovariance`` eliminates with
+    Cholesky, which fails here); the Pose3 translation block is body-frame and is rotated to
+    NED.
 Online (:func:`solve_online`)
     ``gtsam.IncrementalFixedLagSmoother`` (iSAM2 inside, QR factorisation) with lag
     ``smoother.lag_s``, updated once per keyframe as the data arrive: the new IMU and bias
@@ -23,8 +25,12 @@ Online (:func:`solve_online`)
     one for the last ``lag_s`` seconds.
 Failures
     Indeterminate systems, non-finite residuals and divergence raise :class:`SmootherError` inside
-    the solvers; the public entry points (:mod:`gravfg.estimators.smoother`) catch it and fall back
-    to the PF's solution, flagging every affected epoch in ``extra["fallback"]``.
+    the solvers; the public entry points (:mod:`gravfg.estimators.smoother`) catch it and fall
+    back to the PF's solution, flagging every epoch with ``extra["fallback"] = 1``. The online
+    solver raises only when its first update fails, or an update fails again without
+    measurements: when an update with measurements fails, it drops that keyframe's altimeter,
+    gradiometer and prior factors, keeps the IMU prediction and flags that keyframe
+    (``OnlineResult.failed``, ``extra["fallback"] = 1``).
 """
 
 from __future__ import annotations
