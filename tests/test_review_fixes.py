@@ -117,3 +117,29 @@ def test_A4_A5_no_fallback_defaults_on_validated_config():
     "signal")."""
     hits = _config_fallbacks()
     assert hits == [], hits
+
+
+# ------------------------------------------------------------------ B3c
+def test_B3c_pf_class_defaults_are_the_schemas():
+    """BootstrapPF's defaults are the scenario schema's [pf] defaults (one source): in particular
+    its default feedback does not feed the attitude correction back into the INS (the "all"
+    setting drifts to 34 km against 0.55 km), and it equals config.Pf().feedback."""
+    import inspect
+
+    from gravfg.estimators.pf import ATT, FEEDBACK_PARTS, POS, VEL, BootstrapPF
+
+    class _Model:
+        def initial(self, n, rng):
+            return np.zeros((n, 8))
+
+    cfg = config.Pf()
+    pf = BootstrapPF(_Model(), 4, np.random.default_rng(0))
+    assert np.all(pf.mask[ATT] == 0.0)
+    assert np.all(pf.mask[POS] == 1.0) and np.all(pf.mask[VEL] == 1.0)
+    ref = BootstrapPF(_Model(), 4, np.random.default_rng(0), feedback=cfg.feedback)
+    np.testing.assert_array_equal(pf.mask, ref.mask)
+    assert (pf.scheme, pf.threshold, pf.gain) == (cfg.resampling, cfg.resample_threshold, cfg.gain)
+    defaults = {k: p.default for k, p in inspect.signature(BootstrapPF).parameters.items()}
+    assert defaults["feedback"] == cfg.feedback
+    choices = next(f for f in dataclasses.fields(config.Pf) if f.name == "feedback")
+    assert set(FEEDBACK_PARTS) == set(choices.metadata["choices"])

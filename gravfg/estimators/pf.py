@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 
 from gravfg import earth, strapdown
-from gravfg.config import Scenario
+from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
 from gravfg.estimators.resampling import effective_sample_size, resample
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
@@ -48,6 +48,9 @@ from gravfg.types import Estimate, SensorData
 
 N_STATE = 8
 POS, VEL, ATT = slice(0, 2), slice(2, 5), slice(5, 8)
+#: Number of leading correction components fed back into the INS, per ``pf.feedback``.
+FEEDBACK_PARTS = {"position": 2, "position_velocity": 5, "all": 8}
+_DEFAULTS = Pf()  # the schema's [pf] defaults: the one source of the class's defaults
 
 
 def euler_to_rotvec_matrix(C_nb: np.ndarray) -> np.ndarray:
@@ -171,15 +174,32 @@ class BootstrapPF:
         Resample when ``N_eff < threshold * n``.
     gain : float
         Fixed gain alpha of the correction.
+    feedback : str
+        Parts of the weighted-mean correction fed back into the INS: ``"position"``,
+        ``"position_velocity"`` or ``"all"`` (attitude too, which drifts: see the module
+        docstring).
+
+    The defaults of ``scheme``, ``threshold``, ``gain`` and ``feedback`` are the scenario
+    schema's (:class:`gravfg.config.Pf`: ``resampling``, ``resample_threshold``, ``gain``,
+    ``feedback``).
     """
 
     def __init__(
-        self, model, n, rng, scheme="systematic", threshold=0.5, gain=0.05, feedback="all"
+        self,
+        model,
+        n,
+        rng,
+        scheme=_DEFAULTS.resampling,
+        threshold=_DEFAULTS.resample_threshold,
+        gain=_DEFAULTS.gain,
+        feedback=_DEFAULTS.feedback,
     ):
+        if feedback not in FEEDBACK_PARTS:
+            raise ValueError(f"feedback = {feedback!r}: expected one of {list(FEEDBACK_PARTS)}")
         self.model, self.n, self.rng = model, n, rng
         self.scheme, self.threshold, self.gain = scheme, threshold, gain
         self.mask = np.zeros(N_STATE)
-        self.mask[: {"position": 2, "position_velocity": 5, "all": 8}[feedback]] = 1.0
+        self.mask[: FEEDBACK_PARTS[feedback]] = 1.0
         self.p = model.initial(n, rng)
         self.logw = np.full(n, -math.log(n))
 
