@@ -8,13 +8,12 @@ import xarray as xr
 
 from gravfg import cli, config
 from gravfg.analysis import diagnostics
-from gravfg.analysis import summary as summary_mod
 from gravfg.estimators import registry
 from gravfg.logs import FORMAT_NAME, flight_groups, parse_groups, read_log, write_log
 from gravfg.logs.smooth import one_flight, smooth
 from gravfg.logs.tables import write_csv_log
 from gravfg.maps import default_database
-from gravfg.runs import runner
+from gravfg.runs import outputs, runner
 
 FLIGHT = 1
 OVERRIDE = {"route.duration_s": 300}
@@ -104,9 +103,12 @@ def test_simulate_then_smooth_equals_run(tmp_path, short, db, monkeypatch):
     got = xr.open_dataset(out / "flights.nc")
     assert got.sizes["flight"] == 1 and int(got["flight"][0]) == FLIGHT
     _same_results(expected, got.isel(flight=0))
-    # the summary is montecarlo.summarise of the same one-flight results
+    # the summary is gravfg run's (one schema, bound included) of the same one-flight
+    # results: the run's bound comes from the scenario's generated truth, smooth's from the
+    # log's own truth
     summary = json.loads((out / "summary.json").read_text())
-    want = summary_mod.summarise(one_flight(expected, FLIGHT), short, est)
+    want, _ = outputs.analyse(one_flight(expected, FLIGHT), short, est, db)
+    assert summary["bound_m"]["filtering"] > 0
     for entry in (*summary["estimators"].values(), *want["estimators"].values()):
         entry.pop("wall_s_per_flight")
     assert summary == want

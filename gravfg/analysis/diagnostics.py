@@ -59,7 +59,8 @@ def ellipse_fit_lag(results: xr.Dataset) -> dict | None:
 
 
 @functools.lru_cache(maxsize=4)
-def _land_cached(route, ins_cfg) -> np.ndarray | None:
+def land_along_scenario_route(route, ins_cfg) -> np.ndarray | None:
+    """:func:`land_along_route` of a scenario's route (cached: a report per run reads it once)."""
     from gravfg.sim.trajectory import generate
 
     return land_along_route(generate(route, ins_cfg).lla)

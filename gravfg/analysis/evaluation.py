@@ -14,7 +14,7 @@ def compare(
     t: np.ndarray,
     lla_true: np.ndarray,
     estimates: dict[str, tuple[Estimate, float]],
-    database=None,
+    field=None,
     flight_index: int = 0,
 ) -> xr.Dataset:
     """Compare estimates with the truth on the truth's 1 Hz epochs.
@@ -27,8 +27,11 @@ def compare(
         True position at ``t`` (rad, rad, m).
     estimates : dict
         From :func:`run_estimators`.
-    database : GravityDatabase, optional
-        Gives the true gradient (for gradient errors).
+    field : GravityDatabase or TruthField, optional
+        The world's gravity field: gives the true gradient (``truth_dgz_E``, and the
+        reference of every ``{e}_dgz_error_E``). Under ``[map_error]`` this is the field the
+        shots were simulated on, not the navigation map
+        (:func:`gravfg.runs.runner.true_field`).
     flight_index : int
         Stored as the ``flight`` attribute.
 
@@ -39,12 +42,12 @@ def compare(
     """
     ds = xr.Dataset(coords={"time": ("time", t, {"units": "s"})})
     ds.attrs["flight"] = flight_index
-    if database is not None:
-        tv = database.evaluate(lla_true[:, 0], lla_true[:, 1], lla_true[:, 2])
+    if field is not None:
+        tv = field.evaluate(lla_true[:, 0], lla_true[:, 1], lla_true[:, 2])
         true_dgz = tv.dgz_dz
         ds["truth_dgz_E"] = ("time", true_dgz / 1e-9, {"units": "E"})
         ds["truth_layer"] = ("time", tv.layer.astype(np.int16))
-        ds.attrs["layer_names"] = ",".join(database.layer_names)
+        ds.attrs["layer_names"] = ",".join(field.layer_names)
 
     for name, (est, wall) in estimates.items():
         ds.attrs[f"{name}_wall_s"] = wall
@@ -61,7 +64,7 @@ def compare(
                 cov_f[:, 0, 0], cov_f[:, 1, 1] = x["filtered_cov_nn"], x["filtered_cov_ee"]
                 cov_f[:, 0, 1] = cov_f[:, 1, 0] = x["filtered_cov_ne"]
             _position_errors(ds, f"{name}_filtered", t, idx, lla_f, cov_f, lla_true)
-        if est.dgz_dz is not None and database is not None:
+        if est.dgz_dz is not None and field is not None:
             g = np.full(t.size, np.nan)
             g[idx] = (est.dgz_dz - true_dgz[idx]) / 1e-9
             ds[f"{name}_dgz_error_E"] = ("time", g, {"units": "E"})

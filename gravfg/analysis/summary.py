@@ -9,8 +9,35 @@ from gravfg._version import __version__
 from gravfg.config import Scenario
 
 
-def summarise(results: xr.Dataset, scenario: Scenario, estimators: list[str]) -> dict:
-    """The ``summary.json`` of DESIGN.md from combined results (read one variable at a time)."""
+def summarise(
+    results: xr.Dataset,
+    scenario: Scenario,
+    estimators: list[str],
+    *,
+    bound: dict | None = None,
+    uses_map: bool = False,
+) -> dict:
+    """``summary.json`` from combined results (read one variable at a time).
+
+    Parameters
+    ----------
+    results : xarray.Dataset
+        Combined flights (dimensions ``flight``, ``time``).
+    scenario : Scenario
+    estimators : list of str
+    bound : dict, optional
+        :func:`gravfg.analysis.bound.route_bound` of the run: adds ``bound_m`` (route RMS of
+        the filtering, smoothing and, with iSAM2, fixed-lag bound, m; ``fixed_lag_s``) and each
+        estimator's ``rms_over_filtering_bound``, ``rms_over_smoothing_bound`` (iSAM2 also
+        ``rms_over_fixed_lag_bound``).
+    uses_map : bool
+        An estimator used the map: ``bound_m`` is always present then (None when no bound
+        could be computed), so every run with a map has one schema.
+
+    Returns
+    -------
+    dict
+    """
     from gravfg.analysis import metrics
 
     summary: dict = {
@@ -38,4 +65,23 @@ def summarise(results: xr.Dataset, scenario: Scenario, estimators: list[str]) ->
             grad[e] = metrics.mean_std(results[f"{e}_dgz_error_E"].values)
     if grad:
         summary["gradient_error_E"] = grad
+    if bound is not None:
+        _add_bound(summary, bound)
+    elif uses_map:
+        summary["bound_m"] = None
     return summary
+
+
+def _add_bound(summary: dict, bound: dict) -> None:
+    """``bound_m`` and each estimator's RMS as a multiple of the bound of its kind."""
+    lag = "fixed_lag_rms_m" in bound
+    summary["bound_m"] = {"filtering": bound["filter_rms_m"], "smoothing": bound["smoother_rms_m"]}
+    if lag:
+        summary["bound_m"]["fixed_lag"] = bound["fixed_lag_rms_m"]
+        summary["bound_m"]["fixed_lag_s"] = bound["lag_s"]
+    for name, entry in summary["estimators"].items():
+        rms = entry["radial_error_m"]["rms"]
+        entry["rms_over_filtering_bound"] = rms / bound["filter_rms_m"]
+        entry["rms_over_smoothing_bound"] = rms / bound["smoother_rms_m"]
+        if lag and name == "isam2":
+            entry["rms_over_fixed_lag_bound"] = rms / bound["fixed_lag_rms_m"]

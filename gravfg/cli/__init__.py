@@ -54,10 +54,8 @@ def _write_atomic(path: Path, text: str) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
-    from gravfg.analysis import summary as summary_mod
     from gravfg.estimators import registry
-    from gravfg.report import markdown
-    from gravfg.runs import montecarlo, store
+    from gravfg.runs import montecarlo, outputs, store
 
     ov = parse_overrides(args.set)
     if args.seed is not None:
@@ -116,8 +114,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             log(f"{out}: up to date (summary.json and report.md describe these flights)")
         else:
             stamp.unlink(missing_ok=True)
-            summary = summary_mod.summarise(results, s, est)
-            rep = markdown.finalize_run(out, results, summary, s, est)
+            db = outputs.map_database(s, est)
+            summary, rep = outputs.write_outputs(out, results, s, est, db)
             _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
             if key is not None:
                 _write_atomic(stamp, key)
@@ -171,10 +169,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
-    from gravfg.analysis import summary as summary_mod
     from gravfg.config import from_dict
-    from gravfg.report import markdown
-    from gravfg.runs import store
+    from gravfg.runs import outputs, store
 
     out = Path(args.dir)
     if (out / "sweep.json").is_file():
@@ -196,8 +192,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if flights == 0:
         raise CliError(f"{out}/flights: no flight files")
     results = store.combine(out, flights)
-    summary = summary_mod.summarise(results, s, est)
-    rep = markdown.finalize_run(out, results, summary, s, est)
+    summary, rep = outputs.write_outputs(out, results, s, est, outputs.map_database(s, est))
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     print(f"{out / 'summary.json'}, {rep} ({flights} flights)")
     return 0

@@ -97,6 +97,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_smooth(args: argparse.Namespace) -> int:
     """Run the estimators on a log and write trajectories, summary and (with truth) report."""
     from gravfg.config import MapConfig
+    from gravfg.estimators import registry
     from gravfg.logs.netcdf import read_log
     from gravfg.logs.smooth import smooth, write_outputs
     from gravfg.maps import GravityDatabase
@@ -131,7 +132,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         return _fail("--out DIR is required (or --check to validate only)")
     est = _estimators(args.estimators, log.scenario.montecarlo.estimators)
     db = None
-    if args.map is not None or est != ["ins"]:
+    if args.map is not None or registry.needs_map(est):
         s = log.scenario
         if args.map is None:
             base_dir = Path(args.scenario).parent if args.scenario else Path(log.source).parent

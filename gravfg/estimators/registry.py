@@ -41,7 +41,14 @@ def available_estimators() -> list[str]:
     return [e for e in ESTIMATORS if e in reg]
 
 
-NEEDS_GRADIOMETER = {"ellipse_fit", "pf", "isam2", "batch"}
+#: Estimators that read the gradiometer: their shots are simulated on, and matched against, the
+#: gravity map, so each needs a database. Every estimator but the unaided INS.
+NEEDS_MAP = frozenset({"ellipse_fit", "pf", "isam2", "batch"})
+
+
+def needs_map(estimators) -> bool:
+    """Whether any of ``estimators`` needs the gravity database: the one rule, used everywhere."""
+    return bool(NEEDS_MAP & set(estimators))
 
 
 def check_estimators(estimators: list[str], database=None) -> None:
@@ -50,7 +57,7 @@ def check_estimators(estimators: list[str], database=None) -> None:
     unknown = [e for e in estimators if e not in reg]
     if unknown:
         raise ValueError(f"estimators {unknown} are not available; expected some of {list(reg)}")
-    need = sorted(NEEDS_GRADIOMETER & set(estimators))
+    need = sorted(NEEDS_MAP & set(estimators))
     if need and database is None:
         raise ValueError(f"estimators {need} need a database")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from gravfg import earth
 from gravfg._version import __version__
 from gravfg.analysis.evaluation import compare
 from gravfg.estimators.ins import run_ins
-from gravfg.estimators.registry import NEEDS_GRADIOMETER, run_estimators
+from gravfg.estimators.registry import NEEDS_MAP, run_estimators
 from gravfg.logs.schema import FlightLog, LogError
 from gravfg.types import Estimate
 
@@ -48,13 +47,17 @@ class SmoothResult:
         With the log's truth: the one-flight evaluation (dimension ``flight`` of size 1, as
         ``gravfg run``'s ``flights.nc``).
     summary : dict
-        ``summary.json``: the DESIGN.md schema when the log has a truth, else wall times only.
+        ``summary.json``: the schema of ``gravfg run`` (bound included) when the log has a
+        truth, else wall times only.
+    bound : dict or None
+        The bound behind ``summary["bound_m"]`` (:func:`gravfg.runs.outputs.run_bound`).
     """
 
     estimates: dict
     trajectories: xr.Dataset
     results: xr.Dataset | None
     summary: dict
+    bound: dict | None = None
 
 
 def check_coverage(log: FlightLog, database, margin_m: float = COVERAGE_MARGIN_M) -> None:
@@ -106,7 +109,7 @@ def check_coverage(log: FlightLog, database, margin_m: float = COVERAGE_MARGIN_M
 
 
 def _check_shots(log: FlightLog, estimators: list[str]) -> None:
-    need = sorted(NEEDS_GRADIOMETER & set(estimators))
+    need = sorted(NEEDS_MAP & set(estimators))
     if not need:
         return
     shots = log.data.shots
@@ -233,17 +236,10 @@ def smooth(
     -------
     SmoothResult
     """
-    from gravfg.analysis.summary import summarise
+    from gravfg.runs import outputs
+    from gravfg.sim.maperror import truth_field
 
     _check_shots(log, estimators)
-    smoothers = sorted({"isam2", "batch"} & set(estimators))
-    if smoothers and not np.isfinite(log.data.alt_h).all():
-        warnings.warn(
-            f"{log.source}: {int((~np.isfinite(log.data.alt_h)).sum())} missing altimeter "
-            f"reading(s): the INS and the PF skip them, but {smoothers} do not yet and will "
-            f"fall back to the PF's solution (flagged in '{{e}}_fallback')",
-            stacklevel=2,
-        )
     if database is not None and check_map:
         check_coverage(log, database)
     est = run_estimators(
@@ -257,6 +253,7 @@ def smooth(
     truth_t = None if log.truth is None else log.truth.t
     traj = trajectories_dataset(log, est, epochs(est, truth_t))
     scen = dataclasses.replace(log.scenario, seed=log.seed)
+    bound = None
     if log.truth is None:
         results = None
         summary = {
@@ -270,10 +267,16 @@ def smooth(
             "estimators": {e: {"wall_s_per_flight": w} for e, (_, w) in est.items()},
         }
     else:
-        ds = compare(log.truth.t, log.truth.lla, est, database, log.flight_index)
+        # the true gradient: the field the shots measured (the map itself unless [map_error])
+        field = None
+        if database is not None:
+            field = truth_field(scen, database, log.truth, instrument=False)
+        ds = compare(log.truth.t, log.truth.lla, est, field, log.flight_index)
         results = one_flight(ds, log.flight_index)
-        summary = summarise(results, scen, estimators)
-    return SmoothResult(estimates=est, trajectories=traj, results=results, summary=summary)
+        summary, bound = outputs.analyse(results, scen, estimators, database, log.truth)
+    return SmoothResult(
+        estimates=est, trajectories=traj, results=results, summary=summary, bound=bound
+    )
 
 
 def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators, database):
@@ -284,8 +287,7 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
     """
     import json
 
-    from gravfg.analysis import diagnostics
-    from gravfg.report import markdown
+    from gravfg.runs import outputs
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -307,16 +309,18 @@ def write_outputs(out: str | Path, log: FlightLog, res: SmoothResult, estimators
     if res.results is not None:
         res.results.to_netcdf(out / "flights.nc")
         paths.append(out / "flights.nc")
-        land = diagnostics.land_along_route(log.truth.lla)
-        map_figs = []
-        if list(estimators) != ["ins"] and database is not None and log.scenario_toml:
-            from gravfg.report.maps import figure2
-
-            map_figs = figure2(log.scenario, database, out / "figures")
         scen = dataclasses.replace(log.scenario, seed=log.seed)
         paths.append(
-            markdown.write_report(
-                out, res.results, res.summary, scen, list(estimators), land, map_figs
+            outputs.write_report(
+                out,
+                res.results,
+                scen,
+                list(estimators),
+                res.summary,
+                res.bound,
+                database,
+                log.truth,
+                map_figures=bool(log.scenario_toml),
             )  # fmt: skip
         )
     return paths

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import matplotlib
 
-from gravfg.analysis.diagnostics import _land_cached, ellipse_fit_lag
 from gravfg.report.figures import (
     LABELS,
     envelope_figure,
@@ -40,16 +39,20 @@ def write_report(
     summary: dict,
     scenario: Scenario,
     estimators: list[str],
+    *,
     land: np.ndarray | None = None,
     map_figures: list[Path] | None = None,
     bound: dict | None = None,
     profile: dict | None = None,
+    fit_lag: dict | None = None,
 ) -> Path:
     """Write ``report.md`` and its figures into ``out``.
 
     ``land`` (epochs,) marks land (1) and sea (0) along the route for the figures;
     ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2); ``bound`` and
-    ``profile`` add the PCRB and the map-information profile to the radial-error figure.
+    ``profile`` add the PCRB and the map-information profile to the radial-error figure;
+    ``fit_lag`` (:func:`gravfg.analysis.diagnostics.ellipse_fit_lag`) adds the ellipse fit's lag
+    regression. Everything shown was computed before (:mod:`gravfg.runs.outputs`).
     """
     out = Path(out)
     figs = out / "figures"
@@ -105,7 +108,7 @@ def write_report(
             f"| {'' if nees is None else f'{nees:.2f}'} | {entry['wall_s_per_flight']:.2f} |"
         )
     lines.append("")
-    if "bound_m" in summary:
+    if summary.get("bound_m"):
         lag = "fixed_lag" in summary["bound_m"]
         lines += [
             "| estimator | RMS / filtering bound | RMS / smoothing bound |"
@@ -144,7 +147,7 @@ def write_report(
                 f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"
             )
         lines.append("")
-    lag = ellipse_fit_lag(results)
+    lag = fit_lag
     if lag is not None:
         w = scenario.ellipse_fit.window
         lines += [
@@ -162,42 +165,3 @@ def write_report(
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def finalize_run(
-    out: Path, results: xr.Dataset, summary: dict, scenario: Scenario, estimators: list[str]
-) -> Path:
-    """Everything after the flights: bound and multiples into ``summary``, figures, report.
-
-    Computes the land/sea track, the paper's Figure 2, the PCRB and the map-information
-    profile (when a map is in use), adds ``bound_m`` and each estimator's RMS as a multiple of
-    the bound to ``summary``, and writes ``report.md``. Returns the report's path.
-    """
-    from gravfg.analysis import bound as bound_mod
-    from gravfg.analysis import information
-    from gravfg.sim.trajectory import generate
-
-    truth = generate(scenario.route, scenario.ins)
-    land = _land_cached(scenario.route, scenario.ins)
-    map_figs, bnd, prof = [], None, None
-    if estimators != ["ins"]:
-        from gravfg.maps import GravityDatabase
-        from gravfg.report.maps import figure2
-
-        db = GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
-        map_figs = figure2(scenario, db, Path(out) / "figures")
-        # the fixed-lag bound is the reference of the online smoother's lag-smoothed output
-        lag = scenario.smoother.lag_s if "isam2" in estimators else None
-        bnd = bound_mod.route_bound(scenario, truth, db, lag_s=lag)
-        prof = information.map_information_profile(truth, db)
-        summary["bound_m"] = {"filtering": bnd["filter_rms_m"], "smoothing": bnd["smoother_rms_m"]}
-        if lag is not None:
-            summary["bound_m"]["fixed_lag"] = bnd["fixed_lag_rms_m"]
-            summary["bound_m"]["fixed_lag_s"] = bnd["lag_s"]
-        for name, entry in summary["estimators"].items():
-            rms = entry["radial_error_m"]["rms"]
-            entry["rms_over_filtering_bound"] = rms / bnd["filter_rms_m"]
-            entry["rms_over_smoothing_bound"] = rms / bnd["smoother_rms_m"]
-            if lag is not None and name == "isam2":
-                entry["rms_over_fixed_lag_bound"] = rms / bnd["fixed_lag_rms_m"]
-    return write_report(out, results, summary, scenario, estimators, land, map_figs, bnd, prof)

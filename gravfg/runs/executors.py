@@ -37,6 +37,7 @@ from pathlib import Path
 
 import xarray as xr
 
+from gravfg.estimators.registry import needs_map
 from gravfg.runs.store import write_flight
 
 EXECUTORS = ("process", "dask")
@@ -127,7 +128,7 @@ def _scenario_and_db(spec: FlightSpec):
 
         s = config.from_dict(tomllib.loads(spec.toml), spec.source)
         db = None
-        if list(spec.estimators) != ["ins"]:
+        if needs_map(spec.estimators):
             db_key = ("db", repr(s.map), spec.source)
             db = _CACHE.get(db_key)
             if db is None:

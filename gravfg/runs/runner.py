@@ -18,7 +18,7 @@ import xarray as xr
 from gravfg import types
 from gravfg.analysis.evaluation import compare
 from gravfg.config import Scenario
-from gravfg.estimators.registry import NEEDS_GRADIOMETER, check_estimators, run_estimators
+from gravfg.estimators.registry import check_estimators, needs_map, run_estimators
 from gravfg.sim import trajectory
 from gravfg.sim.sensors import simulate
 from gravfg.types import SensorData
@@ -85,7 +85,21 @@ def evaluate_flight(
         As :func:`run_flight`.
     """
     est = run_estimators(scenario, data, estimators, database, seed=seed, flight_index=flight_index)
-    return compare(np.asarray(truth.t), np.asarray(truth.lla), est, database, flight_index)
+    field = true_field(scenario, database, truth)
+    return compare(np.asarray(truth.t), np.asarray(truth.lla), est, field, flight_index)
+
+
+def true_field(scenario: Scenario, database, truth):
+    """The world's gravity gradient field along ``truth``: the reference of gradient errors.
+
+    The navigation map itself unless ``[map_error]`` makes the world differ from it (then the
+    field the shots were simulated on, without the gradiometer's own bias and scale).
+    """
+    if database is None:
+        return None
+    from gravfg.sim.maperror import truth_field
+
+    return truth_field(scenario, database, truth, instrument=False)
 
 
 def run_flight(
@@ -125,7 +139,7 @@ def run_flight(
         database is given.
     """
     check_estimators(estimators, database)
-    need_grad = bool(NEEDS_GRADIOMETER & set(estimators))
+    need_grad = needs_map(estimators)
     if progress is not None:
         progress("sensors", 0.0)
     truth, data = simulate_flight(scenario, flight_index, database, gradiometer=need_grad)
@@ -136,6 +150,7 @@ def run_flight(
     est = run_estimators(
         scenario, data, estimators, database, flight_index=flight_index, progress=progress
     )
-    ds = compare(np.asarray(truth.t), np.asarray(truth.lla), est, database, flight_index)
+    field = true_field(scenario, database, truth)
+    ds = compare(np.asarray(truth.t), np.asarray(truth.lla), est, field, flight_index)
     progress("done", float(truth.t[-1]))
     return ds

@@ -16,10 +16,7 @@ import numpy as np
 
 from gravfg.config import Scenario, ScenarioError, parse_value
 from gravfg.report.sweep import write_sweep_report
-from gravfg.runs import (
-    montecarlo,
-    store,
-)
+from gravfg.runs import montecarlo, outputs, store
 
 
 def parse_sweep(items: list[str]) -> dict[str, list]:
@@ -84,16 +81,22 @@ def run_sweep(
             log=log,
             executor=executor,
         )
-        rows.append(_row(p, s, res, estimators))
+        rows.append(_row(p, s, res, estimators, out / "points" / _label(p)))
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, estimators)
     return summary
 
 
-def _row(point: dict, s: Scenario, res, estimators: list[str]) -> dict:
-    """One point's entry of sweep.json from its combined results."""
+def _row(point: dict, s: Scenario, res, estimators: list[str], point_dir: Path) -> dict:
+    """One point's entry of sweep.json from its combined results.
+
+    Writes the point's own ``summary.json`` (the schema of ``gravfg run``, bound included);
+    the row carries its ``bound_m``.
+    """
     row: dict = {"point": point, "estimators": {}}
+    summary, _ = outputs.analyse(res, s, estimators, outputs.map_database(s, estimators))
+    (point_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     with res:
         for e in estimators:
             key = f"{e}_radial_error_m"
@@ -105,8 +108,8 @@ def _row(point: dict, s: Scenario, res, estimators: list[str]) -> dict:
                 "mean": float(per_flight.mean()),
                 "std": float(per_flight.std()),
             }
-    if set(estimators) - {"ins"}:
-        row["bound_m"] = _bound(s)
+    if "bound_m" in summary:
+        row["bound_m"] = summary["bound_m"]
     return row
 
 
@@ -123,19 +126,8 @@ def rebuild(out: str | Path) -> dict:
         s = from_dict(meta["scenario"], str(d / "run.json"))
         est = list(meta["estimators"])
         res = store.combine(d, old["flights"])
-        rows.append(_row(r["point"], s, res, est))
+        rows.append(_row(r["point"], s, res, est, d))
     summary = {**old, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, est)
     return summary
-
-
-def _bound(s: Scenario) -> dict:
-    """Route-averaged PCRB (filtering, smoothing) of a sweep point, m."""
-    from gravfg.analysis.bound import route_bound
-    from gravfg.maps import GravityDatabase
-    from gravfg.sim.trajectory import generate
-
-    db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
-    b = route_bound(s, generate(s.route, s.ins), db)
-    return {"filtering": b["filter_rms_m"], "smoothing": b["smoother_rms_m"]}

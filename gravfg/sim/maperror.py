@@ -41,6 +41,11 @@ class TruthField:
     bias: float = 0.0
     scale: float = 0.0
 
+    @property
+    def layer_names(self) -> list[str]:
+        """The base map's layer names (``evaluate``'s ``layer`` indexes them)."""
+        return self.base.layer_names
+
     def _ne(self, lat, lon):
         """Sinusoidal-projection coordinates (north, east), m: locally metric everywhere."""
         lat0, lon0 = self.origin
@@ -99,10 +104,25 @@ def random_field(
     return north, east, f
 
 
-def truth_field(scenario: Scenario, nav_db, truth=None):
-    """The field the gradiometer measures for ``scenario`` (``nav_db`` itself when exact)."""
+def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = True):
+    """The field the gradiometer measures for ``scenario`` (``nav_db`` itself when exact).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its ``[map_error]`` section says how the world differs from the map.
+    nav_db : GravityDatabase
+        The navigation map.
+    truth : Truth, optional
+        The route (the random field covers it); default: the scenario's.
+    instrument : bool
+        Include the gradiometer's own bias and scale factor (what the instrument measures).
+        ``False`` gives the true gravity gradient of the world, the reference of every
+        gradient error.
+    """
     me = scenario.map_error
-    if me.kind == "none" and me.gradiometer_bias_E == 0 and me.gradiometer_scale_ppm == 0:
+    biased = instrument and (me.gradiometer_bias_E != 0 or me.gradiometer_scale_ppm != 0)
+    if me.kind == "none" and not biased:
         return nav_db
     base = nav_db
     if me.kind == "truth_database":
@@ -111,7 +131,9 @@ def truth_field(scenario: Scenario, nav_db, truth=None):
         cfg = type(scenario.map)(database=me.truth_database, layers=list(scenario.map.layers))
         base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
     field = TruthField(
-        base, bias=me.gradiometer_bias_E * 1e-9, scale=me.gradiometer_scale_ppm * 1e-6
+        base,
+        bias=me.gradiometer_bias_E * 1e-9 if instrument else 0.0,
+        scale=me.gradiometer_scale_ppm * 1e-6 if instrument else 0.0,
     )
     if me.kind == "random_field" and me.amplitude_E > 0:
         if truth is None:

@@ -1,0 +1,144 @@
+"""What every run writes after its flights: ``summary.json`` with the bound, and the report.
+
+The one place where ``gravfg run``, ``gravfg report``, ``gravfg smooth`` and every sweep point
+turn combined results into outputs, so all of them write one summary schema: the statistics of
+:func:`gravfg.analysis.summary.summarise` and, whenever an estimator used the map, the
+posterior Cramér-Rao bound (``bound_m``) and each estimator's RMS as a multiple of it. The
+report is then drawn from these values; it computes nothing itself.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import xarray as xr
+
+from gravfg.analysis import diagnostics, information
+from gravfg.analysis.bound import route_bound
+from gravfg.analysis.summary import summarise
+from gravfg.config import Scenario
+from gravfg.estimators.registry import needs_map
+
+
+def run_bound(scenario: Scenario, estimators: list[str], database, truth) -> dict | None:
+    """The bound a run is measured against, or None when no estimator used the map.
+
+    The filtering and smoothing bounds always; the fixed-lag bound at ``smoother.lag_s`` too
+    when the online smoother ran (the reference of its lag-smoothed output). A truth without
+    velocity (a log's) has no bound: its error model needs the velocity along the route.
+    """
+    if not needs_map(estimators) or database is None:
+        return None
+    if getattr(truth, "v_n", None) is None:
+        return None
+    lag = scenario.smoother.lag_s if "isam2" in estimators else None
+    return route_bound(scenario, truth, database, lag_s=lag)
+
+
+def map_database(scenario: Scenario, estimators: list[str]):
+    """The scenario's navigation map when an estimator uses it, else None."""
+    if not needs_map(estimators):
+        return None
+    from gravfg.maps import GravityDatabase
+
+    return GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
+
+
+def analyse(
+    results: xr.Dataset, scenario: Scenario, estimators: list[str], database=None, truth=None
+) -> tuple[dict, dict | None]:
+    """``summary.json`` of combined results and the bound behind its ``bound_m``.
+
+    Parameters
+    ----------
+    results : xarray.Dataset
+        Combined flights (dimensions ``flight``, ``time``).
+    scenario : Scenario
+    estimators : list of str
+    database : GravityDatabase, optional
+        The navigation map (needed for the bound).
+    truth : Truth or LogTruth, optional
+        The route flown; default: the scenario's.
+
+    Returns
+    -------
+    summary : dict
+    bound : dict or None
+        :func:`gravfg.analysis.bound.route_bound` of the run, None without a map.
+    """
+    bound = None
+    if needs_map(estimators) and database is not None:
+        if truth is None:
+            from gravfg.sim.trajectory import generate
+
+            truth = generate(scenario.route, scenario.ins)
+        bound = run_bound(scenario, estimators, database, truth)
+    uses_map = needs_map(estimators)
+    return summarise(results, scenario, estimators, bound=bound, uses_map=uses_map), bound
+
+
+def write_report(
+    out: str | Path,
+    results: xr.Dataset,
+    scenario: Scenario,
+    estimators: list[str],
+    summary: dict,
+    bound: dict | None,
+    database=None,
+    truth=None,
+    *,
+    map_figures: bool = True,
+) -> Path:
+    """Write ``report.md`` with its figures into ``out`` from an :func:`analyse`d run.
+
+    The land track, the map's information profile and the paper's Figure 2 are computed here
+    when a map is in use (``map_figures=False`` leaves Figure 2 out); the report draws them.
+    """
+    from gravfg.report.markdown import write_report as draw
+
+    out = Path(out)
+    if truth is None:
+        land = diagnostics.land_along_scenario_route(scenario.route, scenario.ins)
+    else:
+        land = diagnostics.land_along_route(truth.lla)
+    figs, profile = [], None
+    if database is not None and needs_map(estimators):
+        if truth is None:
+            from gravfg.sim.trajectory import generate
+
+            truth = generate(scenario.route, scenario.ins)
+        profile = information.map_information_profile(truth, database)
+        if map_figures:
+            from gravfg.report.maps import figure2
+
+            figs = figure2(scenario, database, out / "figures")
+    return draw(
+        out,
+        results,
+        summary,
+        scenario,
+        estimators,
+        land=land,
+        map_figures=figs,
+        bound=bound,
+        profile=profile,
+        fit_lag=diagnostics.ellipse_fit_lag(results),
+    )
+
+
+def write_outputs(
+    out: str | Path,
+    results: xr.Dataset,
+    scenario: Scenario,
+    estimators: list[str],
+    database=None,
+    truth=None,
+) -> tuple[dict, Path]:
+    """:func:`analyse`, then :func:`write_report`: returns the summary and the report's path.
+
+    The caller writes ``summary.json`` (atomically, next to its own stamp).
+    """
+    summary, bound = analyse(results, scenario, estimators, database, truth)
+    return summary, write_report(
+        out, results, scenario, estimators, summary, bound, database, truth
+    )
