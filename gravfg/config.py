@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,20 @@ INITIAL_SIGMAS = {"position": 1.0, "velocity": 0.01, "attitude": 1.0e-5}
 
 class ScenarioError(ValueError):
     """A scenario file or override is invalid; the message says where and why."""
+
+
+class RetiredKeyWarning(UserWarning):
+    """A scenario (an old file, a log's ``scenario_toml``, a ``run.json``) sets a retired key."""
+
+
+#: Keys that gravfg once accepted and no longer has, per section, with the reason. Files written
+#: before their removal (logs' ``scenario_toml``, run directories' ``run.json``) still load: the
+#: key is dropped with a :class:`RetiredKeyWarning`. ``--set`` overrides reject them as unknown.
+RETIRED_KEYS: dict[str, dict[str, str]] = {
+    "route": {
+        "waypoint_interval_s": "nothing read it: the truth is densified exactly along the geodesic"
+    },
+}
 
 
 def _rule(kind: str, lo: float | None = None, hi: float | None = None, choices=None, doc=""):
@@ -62,7 +77,6 @@ class Route:
     end_lon_deg: float = _f(kind="range", lo=-180.0, hi=180.0, doc="end longitude, deg")
     height_m: float = _f(kind="range", lo=-400.0, hi=20000.0, doc="ellipsoidal height, m")
     speed_mps: float = _f(kind="range", lo=1.0, hi=1000.0, doc="ground speed, m/s")
-    waypoint_interval_s: float = _f(1.0, kind="pos", doc="truth waypoint spacing, s")
     duration_s: float = _f(0.0, kind="nonneg", doc="fly only the first N s; 0 = whole route")
 
     @property
@@ -178,7 +192,13 @@ class Gradiometer:
     recoil_velocity_mps: float = _f(7.0e-3, kind="pos", doc="v_rec, m/s")
     baseline_m: float = _f(0.5, kind="pos", doc="vertical separation dz, m")
     atom_number: float = _f(1.0e6, kind="pos", doc="mean atom number per cloud N")
-    efficiency: float = _f(0.5, kind="range", lo=1e-6, hi=1.0, doc="contrast eta")
+    efficiency: float = _f(
+        0.5,
+        kind="range",
+        lo=1e-6,
+        hi=1.0,
+        doc="contrast eta; cancels in the normalised signals (recorded for provenance only)",
+    )
     phase_noise_rad: float = _f(0.0, kind="nonneg", doc="sigma_phi, rad")
     bias_s0: float = _f(0.0, kind="range", lo=-1.0, hi=1.0, doc="signal bias s0 (normalised)")
     bias_s1: float = _f(0.0, kind="range", lo=-1.0, hi=1.0, doc="signal bias s1 (normalised)")
@@ -381,6 +401,14 @@ def _build_section(src: str, name: str, cls: type, data: Any):
     if not isinstance(data, dict):
         raise ScenarioError(f"{where}: expected a table, got {_type_name(data)}")
     known = {f.name: f for f in fields(cls)}
+    retired = RETIRED_KEYS.get(name, {})
+    for k in sorted(set(data) & set(retired) - set(known)):
+        warnings.warn(
+            f"{where}: key '{k}' is retired and ignored ({retired[k]}); remove it",
+            RetiredKeyWarning,
+            stacklevel=3,
+        )
+        data = {kk: v for kk, v in data.items() if kk != k}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ScenarioError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")

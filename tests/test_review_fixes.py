@@ -143,3 +143,34 @@ def test_B3c_pf_class_defaults_are_the_schemas():
     assert defaults["feedback"] == cfg.feedback
     choices = next(f for f in dataclasses.fields(config.Pf) if f.name == "feedback")
     assert set(FEEDBACK_PARTS) == set(choices.metadata["choices"])
+
+
+# ------------------------------------------------------------------ B4a
+def test_B4a_unused_route_key_is_gone_and_efficiency_is_documented():
+    """route.waypoint_interval_s was read by nothing (the truth is sampled exactly on the
+    geodesic), so it is not a key any more, not even in the shipped scenarios; the kept
+    gradiometer.efficiency says that it cancels in the normalised signals."""
+    assert "waypoint_interval_s" not in {f.name for f in dataclasses.fields(config.Route)}
+    eff = next(f for f in dataclasses.fields(config.Gradiometer) if f.name == "efficiency")
+    assert "cancels" in eff.metadata["doc"] and "provenance" in eff.metadata["doc"]
+    for p in sorted(config.SCENARIO_DIR.glob("*.toml")):
+        assert "waypoint_interval_s" not in p.read_text(encoding="utf-8"), p
+        config.load(p)
+    with pytest.raises(config.ScenarioError, match="waypoint_interval_s"):
+        config.load("liverpool_toulouse", {"route.waypoint_interval_s": 1.0})
+
+
+def test_B4a_old_files_with_the_retired_key_still_load(tmp_path):
+    """Logs' scenario_toml and run.json written before the removal hold waypoint_interval_s:
+    the key is dropped with a warning naming it, not rejected (else every old log and run
+    directory would become unreadable), and the scenario is otherwise the same."""
+    new = config.load("liverpool_toulouse")
+    d = new.to_dict()
+    d["route"]["waypoint_interval_s"] = 1.0
+    with pytest.warns(config.RetiredKeyWarning, match=r"\[route\].*waypoint_interval_s"):
+        s = config.from_dict(d, "run.json")
+    assert s.to_dict() == new.to_dict()
+    p = tmp_path / "old.toml"
+    p.write_text(config.to_toml(new).replace("[route]\n", "[route]\nwaypoint_interval_s = 1.0\n"))
+    with pytest.warns(config.RetiredKeyWarning, match="waypoint_interval_s"):
+        assert config.load(p).to_dict() == new.to_dict()

@@ -53,7 +53,10 @@ def test_roundtrip(paper, tmp_path):
             lambda d: d["route"].update(start_lat_deg=95.0),
             ["start_lat_deg", "95.0", "[-89.0, 89.0]"],
         ),
-        (lambda d: d["route"].update(waypoint_interval_s=0), ["waypoint_interval_s", "> 0"]),
+        (
+            lambda d: d["altimeter"].update(loop_time_constant_s=0),
+            ["loop_time_constant_s", "> 0"],
+        ),
         (lambda d: d["route"].update(duration_s=-5.0), ["duration_s", ">= 0"]),
         (lambda d: d["ins"].update(accel_noise_ug_rthz=-1.0), ["accel_noise_ug_rthz", ">= 0"]),
         (lambda d: d["ins"].update(gyro_bias_urad_s=True), ["gyro_bias_urad_s", "number", "bool"]),

@@ -2,9 +2,9 @@
 
 The route is the geodesic between the scenario's end points (pyproj.Geod). The aircraft moves
 along it at constant speed over the ellipsoid surface (so the paper's 1137 km take 11,370 s) at
-constant ellipsoidal height, heading along track, zero pitch and roll. Waypoints every
-``waypoint_interval_s`` are densified to the IMU rate *exactly* along the geodesic (the limit of
-perfect interpolation), so the 100 Hz kinematics carry no interpolation error.
+constant ellipsoidal height, heading along track, zero pitch and roll. The states are computed
+at the IMU rate *exactly* on the geodesic (no waypoints to interpolate between), so the 100 Hz
+kinematics carry no interpolation error.
 
 The ideal IMU (specific force and angular rate in the body frame) is obtained by inverting the
 strapdown update of :mod:`gravfg.strapdown` step by step, so that an error-free IMU reproduces the
