@@ -79,13 +79,6 @@ class Route:
     speed_mps: float = _f(kind="range", lo=1.0, hi=1000.0, doc="ground speed, m/s")
     duration_s: float = _f(0.0, kind="nonneg", doc="fly only the first N s; 0 = whole route")
 
-    @property
-    def start_lla(self) -> np.ndarray:
-        """Start position (lat rad, lon rad, h m)."""
-        return np.array(
-            [math.radians(self.start_lat_deg), math.radians(self.start_lon_deg), self.height_m]
-        )
-
 
 @dataclass(frozen=True, kw_only=True)
 class Ins:

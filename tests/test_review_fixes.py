@@ -174,3 +174,49 @@ def test_B4a_old_files_with_the_retired_key_still_load(tmp_path):
     p.write_text(config.to_toml(new).replace("[route]\n", "[route]\nwaypoint_interval_s = 1.0\n"))
     with pytest.warns(config.RetiredKeyWarning, match="waypoint_interval_s"):
         assert config.load(p).to_dict() == new.to_dict()
+
+
+# ------------------------------------------------------------------ B4b
+def test_B4b_no_dead_code():
+    """Every top-level function, class, UPPER_CASE constant and method of gravfg is referenced
+    (loaded by name or attribute) somewhere in gravfg/, tests/ or bench/: code nobody calls is
+    code nobody checks. (Matched by name, so a collision such as Problem.cost against
+    BatchResult.cost escapes it; module dunders like __getattr__ are exempt.)"""
+    import gravfg
+
+    repo = Path(gravfg.__file__).resolve().parent.parent
+    used: set[str] = set()
+    defs: list[tuple[str, str]] = []
+    for root in ("gravfg", "tests", "bench"):
+        for p in sorted((repo / root).rglob("*.py")):
+            tree = ast.parse(p.read_text(encoding="utf-8"))
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Name) and not isinstance(node.ctx, ast.Store):
+                    used.add(node.id)
+                elif isinstance(node, ast.Attribute):
+                    used.add(node.attr)
+            if root != "gravfg":
+                continue
+            where = p.relative_to(repo)
+            for node in tree.body:
+                if isinstance(node, ast.FunctionDef | ast.ClassDef):
+                    if not (node.name.startswith("__") and node.name.endswith("__")):
+                        defs.append((f"{where}:{node.lineno}", node.name))
+                    if isinstance(node, ast.ClassDef):
+                        defs += [
+                            (f"{where}:{m.lineno}", f"{node.name}.{m.name}")
+                            for m in node.body
+                            if isinstance(m, ast.FunctionDef) and not m.name.startswith("__")
+                        ]
+                elif isinstance(node, ast.Assign | ast.AnnAssign):
+                    targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                    for t in targets:
+                        if isinstance(t, ast.Name) and t.id.lstrip("_").isupper():
+                            defs.append((f"{where}:{node.lineno}", t.id))
+    dead = [f"{where} {name}" for where, name in defs if name.split(".")[-1] not in used]
+    assert dead == [], dead
+    # the ones the review found, which the name match alone would not all catch
+    from gravfg.estimators.smoother import graph, imu_model
+
+    assert not hasattr(graph.Problem, "cost") and not hasattr(graph.Problem, "linear_terms")
+    assert not hasattr(imu_model, "poses_to_arrays") and not hasattr(imu_model, "ned_rotation")

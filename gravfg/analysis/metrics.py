@@ -1,4 +1,4 @@
-"""Error metrics: radial error, pooled statistics, NEES, gradient error.
+"""Error metrics: pooled radial-error statistics, NEES and its consistency band, mean and std.
 
 Only this module (and the runner that calls it) compares estimates with the truth.
 """
@@ -7,13 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import stats
-
-from gravfg.earth.geodesy import horizontal_error_ne
-
-
-def radial_error(lla_est: np.ndarray, lla_true: np.ndarray) -> np.ndarray:
-    """Horizontal distance between estimate and truth, m, shape (...,)."""
-    return np.hypot(*np.moveaxis(horizontal_error_ne(lla_est, lla_true), -1, 0))
 
 
 def pooled_stats(err: np.ndarray) -> dict[str, float]:

@@ -38,7 +38,6 @@ from gravfg.earth.geodesy import (
 )
 from gravfg.earth.gravity import (
     GAMMA_E,
-    GAMMA_P,
     J_EVEN,
     gravitation_e,
     gravitation_e_kernel,
@@ -52,7 +51,7 @@ from gravfg.earth.gravity import (
 from gravfg.earth.rotations import euler_from_C_nb, yaw_to_C_nb
 
 __all__ = [
-    "A", "B", "E2", "F", "GM", "OMEGA_E", "GAMMA_E", "GAMMA_P", "J_EVEN",
+    "A", "B", "E2", "F", "GM", "OMEGA_E", "GAMMA_E", "J_EVEN",
     "C_en", "earth_rate_n", "earth_rate_n_kernel", "ecef_to_lla", "horizontal_error_ne",
     "lla_to_ecef", "lla_to_ecef_kernel", "radii", "radii_kernel", "transport_rate_n",
     "transport_rate_n_kernel", "gravitation_e", "gravitation_e_kernel", "gravity_n",

@@ -2,8 +2,8 @@
 
 The normal potential of the level ellipsoid expanded in zonal harmonics J2..J8 plus the
 centrifugal potential (NIMA TR8350.2). Its magnitude on the ellipsoid matches Somigliana's
-closed form (``GAMMA_E``, ``GAMMA_P``) to 1e-9 m/s^2; the north component at altitude (a few
-micro-g) is kept.
+closed form (published: ``GAMMA_E`` at the equator, 9.8321849378 m/s^2 at the poles) to
+1e-9 m/s^2; the north component at altitude (a few micro-g) is kept.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from numba import njit
 from gravfg.earth.geodesy import GM, OMEGA_E, A, B, lla_to_ecef_kernel
 
 GAMMA_E = 9.7803253359  #: normal gravity at the equator, m/s^2 (published)
-GAMMA_P = 9.8321849378  #: normal gravity at the poles, m/s^2 (published)
 #: Even zonal coefficients J2..J8 of the WGS84 normal field (NIMA TR8350.2 table 3.x, unnormalised).
 J_EVEN = (1.08262982131e-3, -2.37091120053e-6, 6.08346498882e-9, -1.42681087920e-11)
 

@@ -14,9 +14,8 @@ from gravfg.maps.egm2008 import Synthesizer, default_coefficient_path, read_egm_
 from gravfg.maps.errors import MapError
 from gravfg.maps.gridio import write_layer
 from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, GridLayer
+from gravfg.units import EOTVOS
 
-#: Region of the embedded default grid: the Liverpool-Toulouse corridor plus ~1 deg.
-DEFAULT_REGION = (42.5, 54.5, -5.5, 3.5)
 DEFAULT_HEIGHT = 3000.0
 
 
@@ -140,10 +139,10 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
         "lat_deg": lat_deg,
         "lon_deg": lon_deg,
         "height_m": height_m,
-        "dgz_dz_E": float(v.dgz_dz) * 1e9,
-        "disturbance_E": float(v.disturbance) * 1e9,
-        "normal_E": float(v.dgz_dz - v.disturbance) * 1e9,
-        "d_north_E_per_km": float(v.d_north) * 1e12,
-        "d_east_E_per_km": float(v.d_east) * 1e12,
+        "dgz_dz_E": float(v.dgz_dz) / EOTVOS,
+        "disturbance_E": float(v.disturbance) / EOTVOS,
+        "normal_E": float(v.dgz_dz - v.disturbance) / EOTVOS,
+        "d_north_E_per_km": float(v.d_north) * 1e3 / EOTVOS,
+        "d_east_E_per_km": float(v.d_east) * 1e3 / EOTVOS,
         "layer": db.layer_names[int(v.layer)],
     }

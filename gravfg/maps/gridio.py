@@ -10,10 +10,11 @@ import numpy as np
 from gravfg.maps.errors import GridFileError
 from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, SERVE_CHOICES, GridLayer
 from gravfg.maps.spectral import fft_height_derivative
+from gravfg.units import EOTVOS
 
-E_UNITS = {"E": 1e-9, "Eotvos": 1e-9, "eotvos": 1e-9, "s-2": 1.0, "s^-2": 1.0, "1/s^2": 1.0,
+E_UNITS = {"E": EOTVOS, "Eotvos": EOTVOS, "eotvos": EOTVOS, "s-2": 1.0, "s^-2": 1.0, "1/s^2": 1.0,
            "1/s2": 1.0}  # fmt: skip
-E_PER_M_UNITS = {"E m-1": 1e-9, "E/m": 1e-9, "E m^-1": 1e-9, "s-2 m-1": 1.0, "s^-2 m^-1": 1.0,
+E_PER_M_UNITS = {"E m-1": EOTVOS, "E/m": EOTVOS, "E m^-1": EOTVOS, "s-2 m-1": 1.0, "s^-2 m^-1": 1.0,
                  "1/(s^2 m)": 1.0, "s-3": None}  # fmt: skip
 DIM_NAMES = (("lat", "lon"), ("latitude", "longitude"))
 

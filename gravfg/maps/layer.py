@@ -38,6 +38,7 @@ import numpy as np
 
 from gravfg import earth
 from gravfg.maps.errors import GridFileError
+from gravfg.units import EOTVOS
 
 DEFAULT_HEIGHT_RANGE_M = 300.0
 SERVE_CHOICES = ("everywhere", "land")
@@ -176,13 +177,13 @@ class GridLayer:
         data_vars = {
             "disturbance": (
                 ("lat", "lon"),
-                (self.disturbance / 1e-9).astype(np.float32),
+                (self.disturbance / EOTVOS).astype(np.float32),
                 {"units": "E", "long_name": "disturbance of dg_z/dz (z down) w.r.t. WGS84 "
                  "normal gravity at height_m"},
             ),
             "disturbance_dh": (
                 ("lat", "lon"),
-                (self.disturbance_dh / 1e-9).astype(np.float32),
+                (self.disturbance_dh / EOTVOS).astype(np.float32),
                 {"units": "E m-1", "long_name": "derivative of 'disturbance' with respect to "
                  "ellipsoidal height (up)"},
             ),

@@ -43,6 +43,7 @@ from gravfg._version import __version__
 from gravfg.maps.errors import GridFileError, MapError
 from gravfg.maps.gridio import write_layer
 from gravfg.maps.layer import GridLayer
+from gravfg.units import EOTVOS
 
 #: Served height band of terrain layers, m. Residual terrain ~1 km below has short wavelengths
 #: whose second height derivative makes a first-order step good only over tens of metres (the
@@ -186,7 +187,7 @@ def residual_gzz(
             kern = np.fft.ifftshift(kern)  # zero offset at index (0, 0)
             conv = np.fft.irfft2(focc * np.fft.rfft2(kern), s=(py, px))
             out[k] += conv[:ny, :nx]
-    return [o * 1e-9 for o in out]  # harmonica returns Eotvos
+    return [o * EOTVOS for o in out]  # harmonica returns Eotvos
 
 
 def build_terrain_layer(
@@ -295,8 +296,8 @@ def build_terrain_layer(
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "build_seconds": round(time.perf_counter() - t0, 1),
         "max_terrain_m": float(np.max(h3)),
-        "rtm_rms_E": float(np.sqrt(np.mean(g0[sl] ** 2)) * 1e9),
-        "taylor_max_error_E": float(taylor_err * 1e9),
+        "rtm_rms_E": float(np.sqrt(np.mean(g0[sl] ** 2)) / EOTVOS),
+        "taylor_max_error_E": float(taylor_err / EOTVOS),
     }
     layer = GridLayer(
         name=name,

@@ -33,7 +33,6 @@ from gravfg.estimators.smoother.imu_model import (
     ImuChain,
     ImuNoise,
     initial_priors,
-    poses_to_arrays,
 )
 from gravfg.estimators.smoother.priors import PfPriors
 from gravfg.factors import (
@@ -168,12 +167,6 @@ class Problem:
             self.inflation = 1.0
         factors, self.values0 = initial_priors(data.x0, self.noise)
         self.initial_factors = factors
-        self.graph = gtsam.NonlinearFactorGraph()
-        for f in factors:
-            self.graph.add(f)
-        for k in range(n - 1):
-            self.graph.add(self.chain.factor(k))
-            self.graph.add(self.chain.bias_factor(k))
 
     # ------------------------------------------------------------------ batch (NavState) form
     def batch_graph(self) -> gtsam.NonlinearFactorGraph:
@@ -330,28 +323,6 @@ class Problem:
             out.append(("prior", self.prior_k, res, jp, None))
         return out
 
-    def cost(self, values: gtsam.Values, arrays=None) -> float:
-        """Total cost ``sum |e|^2 / 2`` of the graph and every measurement term."""
-        r, R, v = arrays if arrays is not None else poses_to_arrays(values, self.n)
-        c = self.graph.error(values)
-        for _, _, res, _, _ in self.measurement_terms(r, R, v, with_jacobians=False):
-            c += 0.5 * float(np.sum(res * res))
-        return c
-
-    def linear_terms(self, r, R, v) -> list[gtsam.JacobianFactor]:
-        """The measurement terms as unit-noise JacobianFactors on (X(k)[, V(k)])."""
-        out = []
-        unit = {d: gtsam.noiseModel.Unit.Create(d) for d in (1, 3)}
-        for _, ks, res, jp, jv in self.measurement_terms(r, R, v):
-            d = res.shape[1]
-            for i, k in enumerate(ks):
-                if jv is not None and _has_velocity_block(jv[i]):
-                    f = gtsam.JacobianFactor(X(k), jp[i], V(k), jv[i], -res[i], unit[d])
-                else:
-                    f = gtsam.JacobianFactor(X(k), jp[i], -res[i], unit[d])
-                out.append(f)
-        return out
-
     def initial_values(self, x_key: np.ndarray | None = None) -> gtsam.Values:
         """Initial values: the given packed states per keyframe (e.g. the PF), or the INS.
 
@@ -379,11 +350,6 @@ class Problem:
             vals.insert(V(k), v[k])
             vals.insert(B(k), zero)
         return vals
-
-
-def _has_velocity_block(jv: np.ndarray) -> bool:
-    """True when a velocity Jacobian block is non-zero (measurement between keyframes)."""
-    return bool(np.any(jv != 0.0))
 
 
 def _orthonormal(C: np.ndarray) -> np.ndarray:

@@ -175,12 +175,6 @@ def navstate_from_packed(x: np.ndarray) -> gtsam.NavState:
     return gtsam.NavState(gtsam.Rot3(C_eb), r_e, v_e)
 
 
-def ned_rotation(r_e: np.ndarray) -> np.ndarray:
-    """``C_ne`` at ECEF points, shape (..., 3, 3) (NED axes of the local ellipsoid normal)."""
-    lla = earth.ecef_to_lla(r_e)
-    return np.swapaxes(earth.C_en(lla[..., 0], lla[..., 1]), -1, -2)
-
-
 # ------------------------------------------------------------------ preintegration
 def mid_step_to_start(f_b: np.ndarray, omega_b: np.ndarray, dt: float) -> np.ndarray:
     """Resolve interval-mean specific forces in the body frame at the *start* of each step.
@@ -357,16 +351,3 @@ def initial_priors(x0: np.ndarray, noise: ImuNoise) -> tuple[list, gtsam.Values]
     vals.insert(V(0), st.velocity())
     vals.insert(B(0), gtsam.imuBias.ConstantBias())
     return factors, vals
-
-
-def poses_to_arrays(values: gtsam.Values, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ECEF positions (n, 3), C_eb (n, 3, 3) and velocities (n, 3) of keyframes 0..n-1."""
-    r = np.empty((n, 3))
-    R = np.empty((n, 3, 3))
-    v = np.empty((n, 3))
-    for k in range(n):
-        p = values.atPose3(X(k))
-        r[k] = p.translation()
-        R[k] = p.rotation().matrix()
-        v[k] = values.atVector(V(k))
-    return r, R, v
