@@ -1,11 +1,27 @@
 """gravfg: gravity-gradiometer-aided inertial navigation.
 
+Scripting, without the command line::
+
+    import gravfg
+
+    scenario = gravfg.load_scenario("liverpool_toulouse", {"route.duration_s": 600})
+    db = gravfg.default_database()
+    truth, data = gravfg.simulate_flight(scenario, 0, db)     # the world, and what sensors saw
+    estimates = gravfg.run_estimators(scenario, data, ["ins", "pf", "batch"], db)
+    flight = gravfg.compare(truth, estimates, gravfg.true_field(scenario, db, truth))
+    results = gravfg.stack_flights([flight])                  # add more flights to the list
+    summary, bound = gravfg.analyse(results, scenario, ["ins", "pf", "batch"], db)
+    gravfg.radial_error_figure(results, ["ins", "pf", "batch"], "radial_error.png", bound=bound)
+
+The names below are the public API; they load on first use, so ``import gravfg`` is cheap.
+The layout behind them is ``docs/architecture.md``.
+
 Conventions (written once, used everywhere)
 -------------------------------------------
 Units
     SI inside, radians for angles. Other units appear only at the edges (scenario files, CLI,
     reports) and then in the name: ``_deg``, ``_E`` (Eötvös, 1 E = 1e-9 s^-2), ``_ug``
-    (micro-g), ``_dph`` (deg/h), ``_ppm``, ``_urad``.
+    (micro-g), ``_dph`` (deg/h), ``_ppm``, ``_urad``. Conversion factors: :mod:`gravfg.units`.
 Frames
     ``i`` inertial, ``e`` Earth-fixed (ECEF), ``n`` local navigation (North-East-Down),
     ``b`` body (x forward, y right, z down).
@@ -25,9 +41,68 @@ GTSAM
     smoother) appear only in :mod:`gravfg.estimators.smoother` and :mod:`gravfg.factors`.
 Randomness
     Every random draw takes a ``numpy.random.Generator``; the same scenario and seed give
-    identical results.
+    identical results (:mod:`gravfg.streams`: one stream per sensor and estimator per flight).
 """
 
-__version__ = "0.1.0"
+from __future__ import annotations
 
-__all__ = ["__version__"]
+import importlib
+
+from gravfg._version import __version__
+
+#: The public API: name -> module that defines it (loaded on first access).
+_API = {
+    # scenarios
+    "Scenario": "gravfg.config",
+    "ScenarioError": "gravfg.config",
+    "ESTIMATORS": "gravfg.config",
+    "load_scenario": "gravfg.config",
+    # plain values between the stages
+    "Truth": "gravfg.types",
+    "SensorData": "gravfg.types",
+    "Shots": "gravfg.types",
+    "Estimate": "gravfg.types",
+    # the gravity map
+    "GravityDatabase": "gravfg.maps",
+    "default_database": "gravfg.maps",
+    "MapError": "gravfg.maps",
+    # the simulated world
+    "simulate_flight": "gravfg.runs.runner",
+    "true_field": "gravfg.runs.runner",
+    # the estimators
+    "run_estimators": "gravfg.estimators.registry",
+    "available_estimators": "gravfg.estimators.registry",
+    # evaluation and analysis
+    "compare": "gravfg.analysis.evaluation",
+    "stack_flights": "gravfg.analysis.evaluation",
+    "route_bound": "gravfg.analysis.bound",
+    "analyse": "gravfg.runs.outputs",
+    "evaluate_flight": "gravfg.runs.runner",
+    "run_flight": "gravfg.runs.runner",
+    "run_montecarlo": "gravfg.runs.montecarlo",
+    # flight logs
+    "read_log": "gravfg.logs",
+    "write_log": "gravfg.logs",
+    "flight_groups": "gravfg.logs",
+    # figures
+    "radial_error_figure": "gravfg.report.figures",
+    "nees_figure": "gravfg.report.figures",
+    "envelope_figure": "gravfg.report.figures",
+}
+#: Public names that are another name in their module.
+_RENAMED = {"load_scenario": "load", "run_montecarlo": "run"}
+
+__all__ = ["__version__", *_API]
+
+
+def __getattr__(name: str):
+    """Load a public name from its module on first use (PEP 562)."""
+    if name not in _API:
+        raise AttributeError(f"module 'gravfg' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_API[name]), _RENAMED.get(name, name))
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -134,7 +134,8 @@ def import_graph(root: Path = ROOT) -> tuple[dict[str, set[str]], dict[str, set[
 def _rank(mod: str) -> int | None:
     best = None
     for prefix, r in RANKS.items():
-        if (mod == prefix or mod.startswith(prefix + ".")) and (
+        inside = mod == prefix or (prefix != "gravfg" and mod.startswith(prefix + "."))
+        if inside and (
             best is None or len(prefix) > len(best[0])
         ):
             best = (prefix, r)

@@ -11,8 +11,7 @@ from gravfg.types import Estimate
 
 
 def compare(
-    t: np.ndarray,
-    lla_true: np.ndarray,
+    truth,
     estimates: dict[str, tuple[Estimate, float]],
     field=None,
     flight_index: int = 0,
@@ -21,10 +20,8 @@ def compare(
 
     Parameters
     ----------
-    t : ndarray, shape (m,)
-        Truth epochs, s.
-    lla_true : ndarray, shape (m, 3)
-        True position at ``t`` (rad, rad, m).
+    truth : Truth or LogTruth
+        Anything with epochs ``t`` (m,), s, and true positions ``lla`` (m, 3) (rad, rad, m).
     estimates : dict
         From :func:`run_estimators`.
     field : GravityDatabase or TruthField, optional
@@ -40,6 +37,8 @@ def compare(
     xarray.Dataset
         As :func:`run_flight`.
     """
+    t = np.asarray(truth.t, float)
+    lla_true = np.asarray(truth.lla, float)
     ds = xr.Dataset(coords={"time": ("time", t, {"units": "s"})})
     ds.attrs["flight"] = flight_index
     if field is not None:
@@ -92,3 +91,24 @@ def _position_errors(ds, name, t, idx, lla, cov_ne, lla_true) -> None:
     sd[idx] = np.sqrt(np.stack([cov_ne[:, 0, 0], cov_ne[:, 1, 1]], -1))
     ds[f"{name}_sigma_north_m"] = ("time", sd[:, 0], {"units": "m"})
     ds[f"{name}_sigma_east_m"] = ("time", sd[:, 1], {"units": "m"})
+
+
+def stack_flights(flights: list[xr.Dataset]) -> xr.Dataset:
+    """Per-flight :func:`compare` datasets as one results dataset (dimension ``flight``).
+
+    The layout of ``gravfg run``'s ``flights.nc``: each flight's ``flight`` attribute becomes
+    the ``flight`` coordinate and its ``{e}_wall_s`` attributes become variables, so
+    :func:`gravfg.analysis.summary.summarise` and the report figures read it directly.
+    """
+    if not flights:
+        raise ValueError("stack_flights: no flights given")
+    parts = []
+    for ds in flights:
+        d = ds.copy()
+        walls = {k: v for k, v in d.attrs.items() if k.endswith("_wall_s")}
+        d.attrs = {}
+        for k, v in walls.items():
+            d[k] = ((), v)
+        parts.append(d)
+    index = np.array([int(ds.attrs.get("flight", k)) for k, ds in enumerate(flights)])
+    return xr.concat(parts, dim=xr.DataArray(index, dims="flight", name="flight"))

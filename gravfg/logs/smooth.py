@@ -19,7 +19,7 @@ import xarray as xr
 
 from gravfg import earth
 from gravfg._version import __version__
-from gravfg.analysis.evaluation import compare
+from gravfg.analysis.evaluation import compare, stack_flights
 from gravfg.estimators.ins import run_ins
 from gravfg.estimators.registry import NEEDS_MAP, run_estimators
 from gravfg.logs.schema import FlightLog, LogError
@@ -202,13 +202,7 @@ def trajectories_dataset(log: FlightLog, estimates: dict, t: np.ndarray) -> xr.D
 
 def one_flight(ds: xr.Dataset, flight_index: int) -> xr.Dataset:
     """A :func:`gravfg.analysis.evaluation.compare` dataset as ``gravfg run``'s combined results."""
-    d = ds.copy()
-    walls = {k: v for k, v in d.attrs.items() if k.endswith("_wall_s")}
-    d.attrs = {}
-    for k, v in walls.items():
-        d[k] = ((), v)
-    flight = xr.DataArray(np.array([flight_index]), dims="flight", name="flight")
-    return xr.concat([d], dim=flight)
+    return stack_flights([ds.assign_attrs(flight=flight_index)])
 
 
 def smooth(
@@ -271,7 +265,7 @@ def smooth(
         field = None
         if database is not None:
             field = truth_field(scen, database, log.truth, instrument=False)
-        ds = compare(log.truth.t, log.truth.lla, est, field, log.flight_index)
+        ds = compare(log.truth, est, field, log.flight_index)
         results = one_flight(ds, log.flight_index)
         summary, bound = outputs.analyse(results, scen, estimators, database, log.truth)
     return SmoothResult(

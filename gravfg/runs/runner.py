@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
 import xarray as xr
 
 from gravfg import types
@@ -86,7 +85,7 @@ def evaluate_flight(
     """
     est = run_estimators(scenario, data, estimators, database, seed=seed, flight_index=flight_index)
     field = true_field(scenario, database, truth)
-    return compare(np.asarray(truth.t), np.asarray(truth.lla), est, field, flight_index)
+    return compare(truth, est, field, flight_index)
 
 
 def true_field(scenario: Scenario, database, truth):
@@ -151,6 +150,6 @@ def run_flight(
         scenario, data, estimators, database, flight_index=flight_index, progress=progress
     )
     field = true_field(scenario, database, truth)
-    ds = compare(np.asarray(truth.t), np.asarray(truth.lla), est, field, flight_index)
+    ds = compare(truth, est, field, flight_index)
     progress("done", float(truth.t[-1]))
     return ds
