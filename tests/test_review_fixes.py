@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import xarray as xr
 
 from gravfg import config
 
@@ -220,3 +221,53 @@ def test_B4b_no_dead_code():
 
     assert not hasattr(graph.Problem, "cost") and not hasattr(graph.Problem, "linear_terms")
     assert not hasattr(imu_model, "poses_to_arrays") and not hasattr(imu_model, "ned_rotation")
+
+
+# ------------------------------------------------------------------ B4c
+def test_B4c_flight_files_without_checksum_or_run_key_are_bad(tmp_path):
+    """No compatibility shim: a flight file lacking its checksum or its run key cannot be shown
+    to hold this run's intact results, so check_flight reports it as bad (it used to accept a
+    file without checksum as good, and a file without run key as this run's)."""
+    from gravfg.runs.store import check_flight, write_flight
+
+    ds = xr.Dataset(
+        {"ins_radial_error_m": ("time", np.zeros(3))},
+        coords={"time": ("time", np.arange(3.0))},
+        attrs={"flight": 0, "ins_wall_s": 1.0, "run_key": "k"},
+    )
+    p = tmp_path / "flight_0000.nc"
+    cs = write_flight(ds, {"flight": 1.0}, p)
+    assert check_flight(p, 0, ["ins"], "k") == (cs, None)
+    with xr.open_dataset(p) as d:
+        good = d.load()
+    for attr in ("checksum", "run_key"):
+        old = good.copy()
+        old.attrs = {k: v for k, v in good.attrs.items() if k != attr}
+        q = tmp_path / f"no_{attr}.nc"
+        old.to_netcdf(q)
+        checksum, problem = check_flight(q, 0, ["ins"], "k")
+        assert checksum is None and attr in problem, (attr, problem)
+
+
+def test_B4c_a_run_recomputes_and_reports_a_flight_without_checksum(tmp_path):
+    """A resumed run treats a flight file whose checksum attribute was removed as a bad file:
+    reported, recomputed (it gets its checksum back), results identical; flights.nc then
+    carries the flights' digest, so the summary/report stamp is never skipped."""
+    from gravfg.runs import montecarlo, store
+
+    s = config.load("liverpool_toulouse", {"route.duration_s": 30.0})
+    out = tmp_path / "run"
+    with montecarlo.run(s, 2, ["ins"], out, workers=1, progress=False) as res:
+        ref = res["ins_radial_error_m"].values.copy()
+    f0 = out / "flights" / "flight_0000.nc"
+    with xr.open_dataset(f0, decode_times=False) as d:
+        old = d.load()
+    old.attrs.pop("checksum")
+    old.to_netcdf(f0)
+    lines: list[str] = []
+    with montecarlo.run(s, 2, ["ins"], out, workers=1, progress=False, log=lines.append) as res:
+        np.testing.assert_array_equal(res["ins_radial_error_m"].values, ref)
+        assert store.outputs_key(res, s, ["ins"])
+    assert any("flight 0" in m and "no checksum" in m and "recomputing" in m for m in lines)
+    with xr.open_dataset(f0, decode_times=False) as d:
+        assert "checksum" in d.attrs

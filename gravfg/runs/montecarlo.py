@@ -59,7 +59,7 @@ class _Job:
     out: Path
     spec: FlightSpec
     todo: list[int] = field(default_factory=list)
-    checksums: dict[int, str | None] = field(default_factory=dict)
+    checksums: dict[int, str] = field(default_factory=dict)
     lock: object = None
 
     def unlock(self) -> None:
@@ -96,8 +96,6 @@ def _prepare(
                 old = json.loads(meta_path.read_text())
             except (OSError, ValueError):
                 old = {}
-            if isinstance(old.get("scenario"), dict):  # written before montecarlo was ignored
-                old["scenario"]["montecarlo"] = meta["scenario"]["montecarlo"]
             diff = [k for k in meta if old.get(k) != meta[k]]
             if diff and not overwrite:
                 raise RunDirError(

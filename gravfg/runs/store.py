@@ -30,16 +30,20 @@ class RunDirError(RuntimeError):
 OUTPUTS_STAMP = ".outputs.sha256"
 
 
-def outputs_key(results: xr.Dataset, scenario: Scenario, estimators: list[str]) -> str | None:
+def outputs_key(results: xr.Dataset, scenario: Scenario, estimators: list[str]) -> str:
     """A digest of everything ``summary.json`` and ``report.md`` are made from.
 
-    The flights (their checksums), the scenario, the estimators and the gravfg version; None
-    when some flight file predates checksums. Equal keys mean equal outputs, so a re-run of a
-    finished directory can keep them (see :data:`OUTPUTS_STAMP`).
+    The flights (their checksums), the scenario, the estimators and the gravfg version. Equal
+    keys mean equal outputs, so a re-run of a finished directory can keep them (see
+    :data:`OUTPUTS_STAMP`). ``results`` must come from :func:`combine` given every flight's
+    checksum (as :func:`gravfg.runs.montecarlo.run` does), which stamps ``flights_digest``.
     """
     digest = results.attrs.get("flights_digest")
     if not digest:
-        return None
+        raise ValueError(
+            "results: no 'flights_digest' attribute: expected the output of combine(out, "
+            "flights, checksums) with every flight's checksum"
+        )
     blob = json.dumps([digest, __version__, scenario.to_dict(), list(estimators)], default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -57,13 +61,18 @@ def check_flight(
 ) -> tuple[str | None, str | None]:
     """Check one flight file (of the run identified by ``run_key``, if given).
 
+    A good file holds the flight ``index``, a result of every estimator, a ``checksum``
+    attribute matching its contents and, when ``run_key`` is given, that ``run_key``
+    attribute. A file lacking either attribute (written by an older gravfg) is bad: its run
+    cannot be told, so it is recomputed like any other bad file.
+
     Returns
     -------
     checksum : str or None
-        The file's verified checksum (None for a file written before checksums, or a bad one).
+        The file's verified checksum, or None for a bad file.
     problem : str or None
-        Why the file cannot be used (unreadable, truncated, incomplete, checksum mismatch),
-        or None if it is good.
+        Why the file cannot be used (unreadable, truncated, another flight or run, incomplete,
+        no checksum or run key, checksum mismatch), or None if it is good.
     """
     try:
         with _open(path) as ds:
@@ -77,15 +86,18 @@ def check_flight(
         held = None
     if held != index:
         return None, f"holds flight {attrs.get('flight')!r}, expected {index}"
-    if run_key is not None and attrs.get("run_key", run_key) != run_key:
-        return None, "from a different run (scenario, estimators or gravfg version)"
+    if run_key is not None:
+        if "run_key" not in attrs:
+            return None, "written by an older gravfg (no run_key attribute)"
+        if attrs["run_key"] != run_key:
+            return None, "from a different run (scenario, estimators or gravfg version)"
     for e in estimators:
         w = attrs.get(f"{e}_wall_s")
         if w is None or not math.isfinite(float(w)):
             return None, f"incomplete (no result of estimator {e!r})"
     stored = attrs.get("checksum")
     if stored is None:
-        return None, None  # written before checksums existed: readable and complete
+        return None, "written by an older gravfg (no checksum attribute)"
     actual = flight_checksum(ds)
     if actual != stored:
         return None, f"corrupt (checksum {actual[:12]}..., stored {str(stored)[:12]}...)"
@@ -119,9 +131,13 @@ def _write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _digest(checksums: dict[int, str | None], flights: int) -> str | None:
-    if any(checksums.get(i) is None for i in range(flights)):
+def _digest(checksums: dict[int, str] | None, flights: int) -> str | None:
+    """Digest of the flights' checksums; None when none are given (not a run's own combine)."""
+    if not checksums:
         return None
+    missing = [i for i in range(flights) if i not in checksums]
+    if missing:
+        raise ValueError(f"checksums: none for flight(s) {missing[:5]} of {flights}")
     return hashlib.sha256("\n".join(checksums[i] for i in range(flights)).encode()).hexdigest()
 
 
@@ -158,8 +174,8 @@ def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.
             v = nc.createVariable("time", t.dtype, ("time",))
             v.setncatts(t_attrs)
             v[:] = t
-            # The union of every flight's variables: one a flight lacks (a file from an older
-            # gravfg that did not write it) stays at the fill value there, never dropped.
+            # The union of every flight's variables: one a flight lacks stays at the fill
+            # value there, never dropped.
             for i, f in enumerate(files):
                 with _open(f) as d:
                     if d.sizes["time"] != t.size:
