@@ -135,9 +135,7 @@ def _rank(mod: str) -> int | None:
     best = None
     for prefix, r in RANKS.items():
         inside = mod == prefix or (prefix != "gravfg" and mod.startswith(prefix + "."))
-        if inside and (
-            best is None or len(prefix) > len(best[0])
-        ):
+        if inside and (best is None or len(prefix) > len(best[0])):
             best = (prefix, r)
     return None if best is None else best[1]
 

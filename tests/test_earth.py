@@ -68,6 +68,44 @@ def test_radii_against_geodesic_arcs():
         assert s2 / lon_d == pytest.approx(r_e * math.cos(lat), abs=0.5)
 
 
+def test_ecef_conversions_match_pyproj():
+    """Both directions against pyproj (PROJ's own WGS84 geocentric transform), from below the
+    ellipsoid to geostationary height, poles and antimeridian included. PROJ's inverse agrees
+    to 3e-12 rad and 3e-5 m (20-30 um: it converges to ~2e-12 rad and ~2e-5 m, while ours
+    returns the input of the forward transform to 1e-14 rad and 1e-7 m), far below any sensor
+    error."""
+    from pyproj import Transformer
+
+    to_ecef = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    to_lla = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+    rng = np.random.default_rng(7)
+    lla = np.column_stack(
+        [
+            rng.uniform(-np.pi / 2, np.pi / 2, 300),
+            rng.uniform(-np.pi, np.pi, 300),
+            rng.uniform(-500, 4e4, 300),
+        ]
+    )
+    poles = [[np.pi / 2, 0.3, 10.0], [-np.pi / 2, 0.0, 0.0], [0.0, np.pi, 3.6e7],
+             [math.radians(89.999), -np.pi, 3000.0]]  # fmt: skip
+    lla = np.vstack([lla, poles])
+    ref = np.column_stack(
+        to_ecef.transform(np.degrees(lla[:, 1]), np.degrees(lla[:, 0]), lla[:, 2])
+    )
+    np.testing.assert_allclose(earth.lla_to_ecef(lla), ref, atol=1e-6, rtol=0)
+    lon, lat, h = to_lla.transform(ref[:, 0], ref[:, 1], ref[:, 2])
+    got = earth.ecef_to_lla(ref)
+    np.testing.assert_allclose(got[:, 0], np.radians(lat), atol=3e-12, rtol=0)
+    np.testing.assert_allclose(got[:, 0], lla[:, 0], atol=1e-14, rtol=0)
+    ok = np.abs(lat) < 89.9999  # longitude is undefined at the poles
+    dlon = np.angle(np.exp(1j * (got[ok, 1] - np.radians(lon[ok]))))
+    np.testing.assert_allclose(dlon, 0.0, atol=3e-12)
+    np.testing.assert_allclose(got[:, 2], h, atol=3e-5, rtol=0)
+    np.testing.assert_allclose(got[:, 2], lla[:, 2], atol=1e-7, rtol=0)
+    for row, want in zip(ref[::37], got[::37], strict=True):
+        np.testing.assert_allclose(earth.ecef_to_lla_scalar(*row), want, atol=1e-15, rtol=1e-15)
+
+
 def test_ecef_roundtrip_and_kernel():
     lla = np.array([[math.radians(53.4), math.radians(-2.97), 3000.0], [0.1, 2.0, -50.0]])
     r = earth.lla_to_ecef(lla)

@@ -7,8 +7,8 @@ database's normal gradient all call these functions, so an error-free IMU reprod
 in every mechanisation. Magnitude on the ellipsoid: Somigliana's closed form to 1e-9 m/s^2.
 
 - :mod:`gravfg.earth.geodesy`: defining constants, radii of curvature, geodetic <-> ECEF (the
-  one conversion, pyproj for arrays and a numba kernel for loops), ``C_en``, Earth and
-  transport rates, horizontal position differences in metres;
+  one conversion, vectorised, with scalar and numba twins for callbacks and loops; pyproj is
+  its test reference), ``C_en``, Earth and transport rates, horizontal differences in metres;
 - :mod:`gravfg.earth.gravity`: normal gravity (NED), gravitation (ECEF), the vertical normal
   gradient, the Schuler period;
 - :mod:`gravfg.earth.rotations`: Rodrigues, SO(3) log, Euler angles, allocation-free kernels.
@@ -28,6 +28,7 @@ from gravfg.earth.geodesy import (
     earth_rate_n,
     earth_rate_n_kernel,
     ecef_to_lla,
+    ecef_to_lla_scalar,
     horizontal_error_ne,
     lla_to_ecef,
     lla_to_ecef_kernel,
@@ -52,7 +53,8 @@ from gravfg.earth.rotations import euler_from_C_nb, yaw_to_C_nb
 
 __all__ = [
     "A", "B", "E2", "F", "GM", "OMEGA_E", "GAMMA_E", "J_EVEN",
-    "C_en", "earth_rate_n", "earth_rate_n_kernel", "ecef_to_lla", "horizontal_error_ne",
+    "C_en", "earth_rate_n", "earth_rate_n_kernel", "ecef_to_lla", "ecef_to_lla_scalar",
+    "horizontal_error_ne",
     "lla_to_ecef", "lla_to_ecef_kernel", "radii", "radii_kernel", "transport_rate_n",
     "transport_rate_n_kernel", "gravitation_e", "gravitation_e_kernel", "gravity_n",
     "gravity_n_kernel", "normal_gradient", "normal_gradient_kernel", "normal_gravity",

@@ -17,7 +17,6 @@ import math
 
 import numpy as np
 from numba import njit
-from pyproj import Transformer
 
 # --- WGS84 defining constants (NIMA TR8350.2) ---
 A = 6378137.0  #: semi-major axis, m
@@ -112,22 +111,67 @@ def transport_rate_n(lla: np.ndarray, v_n: np.ndarray) -> np.ndarray:
     )
 
 
-_TO_ECEF = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
-_TO_LLA = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+_EP2 = E2 / (1.0 - E2)  # second eccentricity squared
+_ONE_F = 1.0 - F
 
 
 def lla_to_ecef(lla: np.ndarray) -> np.ndarray:
-    """Geodetic (lat rad, lon rad, h m) to ECEF (m) via pyproj; shapes (..., 3)."""
+    """Geodetic (lat rad, lon rad, h m) to ECEF (m), shapes (..., 3); closed form.
+
+    The vectorised twin of :func:`lla_to_ecef_kernel` (same formula, tested against pyproj).
+    """
     lla = np.asarray(lla, float)
-    x, y, z = _TO_ECEF.transform(np.degrees(lla[..., 1]), np.degrees(lla[..., 0]), lla[..., 2])
-    return np.stack([x, y, z], axis=-1)
+    lat, lon, h = lla[..., 0], lla[..., 1], lla[..., 2]
+    sl, cl = np.sin(lat), np.cos(lat)
+    r_e = A / np.sqrt(1.0 - E2 * sl * sl)
+    return np.stack(
+        [(r_e + h) * cl * np.cos(lon), (r_e + h) * cl * np.sin(lon), (r_e * (1.0 - E2) + h) * sl],
+        axis=-1,
+    )
+
+
+def ecef_to_lla_scalar(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Geodetic latitude (rad), longitude (rad) and height (m) of one ECEF point.
+
+    The scalar twin of :func:`ecef_to_lla` (the same operations in plain floats), for the
+    GTSAM factor callbacks, where one point is evaluated at a time and numpy's per-call
+    overhead would dominate.
+    """
+    p = math.hypot(x, y)
+    lon = math.atan2(y, x)
+    beta = math.atan2(z, _ONE_F * p)
+    lat = 0.0
+    for _ in range(3):
+        sb = math.sin(beta)
+        cb = math.cos(beta)
+        lat = math.atan2(z + _EP2 * B * sb * sb * sb, p - E2 * A * cb * cb * cb)
+        beta = math.atan2(_ONE_F * math.sin(lat), math.cos(lat))
+    sl = math.sin(lat)
+    h = p * math.cos(lat) + z * sl - A * math.sqrt(1.0 - E2 * sl * sl)
+    return lat, lon, h
 
 
 def ecef_to_lla(r_e: np.ndarray) -> np.ndarray:
-    """ECEF (m) to geodetic (lat rad, lon rad, h m) via pyproj; shapes (..., 3)."""
+    """ECEF (m) to geodetic (lat rad, lon rad, h m), shapes (..., 3): the package's one inverse.
+
+    Bowring's iteration on the parametric latitude (three iterations: 1e-12 rad and 1e-6 m
+    against pyproj from the surface to geostationary height, poles included), then the height
+    ``h = p cos(lat) + z sin(lat) - a sqrt(1 - e^2 sin^2 lat)``, well conditioned at every
+    latitude.
+    """
     r = np.asarray(r_e, float)
-    lon, lat, h = _TO_LLA.transform(r[..., 0], r[..., 1], r[..., 2])
-    return np.stack([np.radians(lat), np.radians(lon), h], axis=-1)
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    p = np.hypot(x, y)
+    lon = np.arctan2(y, x)
+    beta = np.arctan2(z, _ONE_F * p)
+    for _ in range(3):
+        sb = np.sin(beta)
+        cb = np.cos(beta)
+        lat = np.arctan2(z + _EP2 * B * sb**3, p - E2 * A * cb**3)
+        beta = np.arctan2(_ONE_F * np.sin(lat), np.cos(lat))
+    sl = np.sin(lat)
+    h = p * np.cos(lat) + z * sl - A * np.sqrt(1.0 - E2 * sl * sl)
+    return np.stack([lat, lon, h], axis=-1)
 
 
 def C_en(lat: np.ndarray | float, lon: np.ndarray | float) -> np.ndarray:

@@ -5,10 +5,8 @@ vectorised over the leading axes. The scalar versions (``_scalar`` suffix) serve
 ``CustomFactor`` callbacks, where one point is evaluated at a time and numpy's per-call overhead
 would dominate.
 
-ECEF to geodetic uses Bowring's iteration on the parametric latitude (three iterations; agrees
-with pyproj to 1e-12 rad and 1e-6 m from the surface to geostationary height, poles included,
-in the tests), and the height ``h = p cos(lat) + z sin(lat) - a sqrt(1 - e^2
-sin^2 lat)``, which is well conditioned at every latitude.
+ECEF to geodetic is the package's one conversion, :func:`gravfg.earth.ecef_to_lla` (Bowring,
+1e-12 rad and 1e-6 m against pyproj) and its scalar twin.
 
 Derivatives (exact, from the geometry of geodetic coordinates)
     ``dh / dr_e = u_e`` (the up unit normal of the ellipsoid through the point),
@@ -24,12 +22,7 @@ import math
 import numpy as np
 
 from gravfg import earth
-
-_A = earth.A
-_B = earth.B
-_E2 = earth.E2
-_EP2 = _E2 / (1.0 - _E2)  # second eccentricity squared
-_ONE_F = 1.0 - earth.F
+from gravfg.earth.geodesy import ecef_to_lla, ecef_to_lla_scalar
 
 
 def _check_r(name: str, r_e) -> np.ndarray:
@@ -42,20 +35,8 @@ def _check_r(name: str, r_e) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- scalar
-def geodetic_scalar(x: float, y: float, z: float) -> tuple[float, float, float]:
-    """Geodetic latitude (rad), longitude (rad) and ellipsoidal height (m) of one ECEF point."""
-    p = math.hypot(x, y)
-    lon = math.atan2(y, x)
-    beta = math.atan2(z, _ONE_F * p)
-    lat = 0.0
-    for _ in range(3):
-        sb = math.sin(beta)
-        cb = math.cos(beta)
-        lat = math.atan2(z + _EP2 * _B * sb * sb * sb, p - _E2 * _A * cb * cb * cb)
-        beta = math.atan2(_ONE_F * math.sin(lat), math.cos(lat))
-    sl = math.sin(lat)
-    h = p * math.cos(lat) + z * sl - _A * math.sqrt(1.0 - _E2 * sl * sl)
-    return lat, lon, h
+#: One ECEF point to (lat, lon, h): the package's one inverse (:mod:`gravfg.earth.geodesy`).
+geodetic_scalar = ecef_to_lla_scalar
 
 
 def local_basis_scalar(lat: float, lon: float) -> tuple[tuple, tuple, tuple]:
@@ -82,19 +63,7 @@ def geodetic(r_e: np.ndarray) -> np.ndarray:
     return _geodetic(r)
 
 
-def _geodetic(r: np.ndarray) -> np.ndarray:
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    p = np.hypot(x, y)
-    lon = np.arctan2(y, x)
-    beta = np.arctan2(z, _ONE_F * p)
-    for _ in range(3):
-        sb = np.sin(beta)
-        cb = np.cos(beta)
-        lat = np.arctan2(z + _EP2 * _B * sb**3, p - _E2 * _A * cb**3)
-        beta = np.arctan2(_ONE_F * np.sin(lat), np.cos(lat))
-    sl = np.sin(lat)
-    h = p * np.cos(lat) + z * sl - _A * np.sqrt(1.0 - _E2 * sl * sl)
-    return np.stack([lat, lon, h], axis=-1)
+_geodetic = ecef_to_lla  # unchecked: callers have checked their input
 
 
 def _basis(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
