@@ -25,6 +25,8 @@ from gravfg import units
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 ESTIMATORS = ("ins", "ellipse_fit", "pf", "isam2", "batch")
+#: The shipped scenario run when none is named (the paper's flight).
+DEFAULT_SCENARIO = "liverpool_toulouse"
 #: Sigmas of the initial navigation state: the paper's perfect alignment, softened to a proper
 #: prior (position m, velocity m/s, attitude rad per axis). The one source for the smoother's
 #: initial priors, the bound's initial covariance and a simulated log's ``initial_state``.

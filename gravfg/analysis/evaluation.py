@@ -8,6 +8,7 @@ import xarray as xr
 from gravfg.analysis import metrics
 from gravfg.earth import geodesy
 from gravfg.types import Estimate
+from gravfg.units import EOTVOS
 
 
 def compare(
@@ -44,7 +45,7 @@ def compare(
     if field is not None:
         tv = field.evaluate(lla_true[:, 0], lla_true[:, 1], lla_true[:, 2])
         true_dgz = tv.dgz_dz
-        ds["truth_dgz_E"] = ("time", true_dgz / 1e-9, {"units": "E"})
+        ds["truth_dgz_E"] = ("time", true_dgz / EOTVOS, {"units": "E"})
         ds["truth_layer"] = ("time", tv.layer.astype(np.int16))
         ds.attrs["layer_names"] = ",".join(field.layer_names)
 
@@ -65,7 +66,7 @@ def compare(
             _position_errors(ds, f"{name}_filtered", t, idx, lla_f, cov_f, lla_true)
         if est.dgz_dz is not None and field is not None:
             g = np.full(t.size, np.nan)
-            g[idx] = (est.dgz_dz - true_dgz[idx]) / 1e-9
+            g[idx] = (est.dgz_dz - true_dgz[idx]) / EOTVOS
             ds[f"{name}_dgz_error_E"] = ("time", g, {"units": "E"})
         for key, val in est.extra.items():
             v = np.full(t.size, np.nan)

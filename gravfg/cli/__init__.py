@@ -11,10 +11,8 @@ import time
 from pathlib import Path
 
 from gravfg._version import __version__
-from gravfg.config import ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg.config import DEFAULT_SCENARIO, ESTIMATORS, ScenarioError, load, parse_overrides
 from gravfg.runs.store import RunDirError
-
-DEFAULT_SCENARIO = "liverpool_toulouse"
 
 
 class CliError(Exception):

@@ -21,7 +21,6 @@ MAX_GAP_SAMPLES = 5
 #: A time stamp may be off its sample grid by this fraction of the IMU interval.
 JITTER = 0.1
 #: Scenario used for estimator settings when a log carries none and none is given.
-DEFAULT_SCENARIO = "liverpool_toulouse"
 #: Specific force: the median of |1 s means| must lie in this range, m/s^2 (gravity ~9.8).
 SPECIFIC_FORCE_RANGE = (7.0, 13.0)
 #: Angular rate: the median of |1 s means| must stay below this, rad/s (Earth rate 7.3e-5).

@@ -24,6 +24,7 @@ from gravfg.estimators.ins import run_ins
 from gravfg.estimators.registry import NEEDS_MAP, run_estimators
 from gravfg.logs.schema import FlightLog, LogError
 from gravfg.types import Estimate
+from gravfg.units import EOTVOS
 
 #: Margin around the INS-propagated track that the database must also cover, m.
 COVERAGE_MARGIN_M = 2000.0
@@ -191,7 +192,7 @@ def trajectories_dataset(log: FlightLog, estimates: dict, t: np.ndarray) -> xr.D
             )
         if est.dgz_dz is not None:
             g = np.full(t.size, np.nan)
-            g[idx] = np.asarray(est.dgz_dz)[rows] / 1e-9
+            g[idx] = np.asarray(est.dgz_dz)[rows] / EOTVOS
             ds[f"{name}_dgz_dz_E"] = ("time", g, {"units": "E", "long_name": "dg_z/dz"})
         for key, val in est.extra.items():
             v = np.full(t.size, np.nan)

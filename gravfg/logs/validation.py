@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from gravfg.config import Scenario, ScenarioError, from_dict, load
+from gravfg import earth
+from gravfg.config import DEFAULT_SCENARIO, Scenario, ScenarioError, from_dict, load
 from gravfg.instrument import HBAR, phase_scale
 from gravfg.logs.schema import (
-    DEFAULT_SCENARIO,
     DEGREE_UNITS,
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -380,11 +380,11 @@ def _check_imu_magnitudes(f: np.ndarray, w: np.ndarray, dt: float, meas: str, sr
         if 1e-3 < med_w * math.pi / 180 < 5e-3 or med_w < 0.5:
             hint = (
                 f" (that looks like deg s-1: it would be {med_w * math.pi / 180:.3g} rad s-1, "
-                f"{med_w * math.pi / 180 / 7.292115e-5:.2g} x Earth rate)"
+                f"{med_w * math.pi / 180 / earth.OMEGA_E:.2g} x Earth rate)"
             )
         raise LogError(
             f"{src}: '{name_w}': median magnitude of the 1 s mean angular rate is "
-            f"{med_w:.4g} rad s-1, {med_w / 7.292115e-5:.0f} x Earth rate{hint}: expected "
+            f"{med_w:.4g} rad s-1, {med_w / earth.OMEGA_E:.0f} x Earth rate{hint}: expected "
             f"below {MAX_MEDIAN_RATE} rad s-1 for mostly straight flight in rad s-1; turn the "
             f"magnitude check off if the vehicle really turns that much"
         )

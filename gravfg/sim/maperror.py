@@ -29,6 +29,7 @@ from scipy.interpolate import RectBivariateSpline
 
 from gravfg import earth
 from gravfg.config import Scenario
+from gravfg.units import EOTVOS
 
 
 @dataclass
@@ -132,7 +133,7 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
         base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
     field = TruthField(
         base,
-        bias=me.gradiometer_bias_E * 1e-9 if instrument else 0.0,
+        bias=me.gradiometer_bias_E * EOTVOS if instrument else 0.0,
         scale=me.gradiometer_scale_ppm * 1e-6 if instrument else 0.0,
     )
     if me.kind == "random_field" and me.amplitude_E > 0:
@@ -148,7 +149,7 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
         ss = np.random.SeedSequence(entropy=scenario.seed, spawn_key=(2**31,))
         north, east, f = random_field(
             float(n.max()) / 1e3 + 50, float(e.max()) / 1e3 + 50,
-            me.amplitude_E * 1e-9, me.correlation_km, np.random.default_rng(ss),
+            me.amplitude_E * EOTVOS, me.correlation_km, np.random.default_rng(ss),
         )  # fmt: skip
         field.error = RectBivariateSpline(north - 25e3, east - 25e3, f, kx=3, ky=3)
     return field
