@@ -1,0 +1,70 @@
+"""Bit-for-bit check of a refactor: one short flight's every array, before and after.
+
+``python -m bench.golden write FILE.npz`` simulates flight 1 of the paper's scenario over
+400 s, runs every estimator and stores every simulated array (truth, IMU, altimeter, shots) and
+every per-epoch result; ``python -m bench.golden compare A.npz B.npz`` lists the arrays that
+differ. A pure move of code changes none but the measured times (``*_update_ms``, wall times).
+The restructure of issue 12 was checked this way (only ``isam2_update_ms`` differed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import numpy as np
+
+#: Arrays that measure time on the machine, not the computation.
+TIMINGS = ("isam2_update_ms",)
+
+
+def arrays(duration_s: float = 400.0, flight: int = 1) -> dict[str, np.ndarray]:
+    """Every simulated array and every estimator output of one short flight."""
+    import gravfg
+
+    s = gravfg.load_scenario("liverpool_toulouse", {"route.duration_s": duration_s})
+    db = gravfg.default_database()
+    truth, data = gravfg.simulate_flight(s, flight, db)
+    out: dict[str, np.ndarray] = {}
+    for obj, prefix in ((truth, "truth"), (data, "data")):
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if isinstance(v, np.ndarray):
+                out[f"{prefix}_{f.name}"] = v
+            elif dataclasses.is_dataclass(v):
+                for g in dataclasses.fields(v):
+                    w = getattr(v, g.name)
+                    if isinstance(w, np.ndarray):
+                        out[f"{prefix}_{f.name}_{g.name}"] = w
+    ds = gravfg.run_flight(s, flight, list(gravfg.ESTIMATORS), db)
+    for k in ds.data_vars:
+        out[f"ds_{k}"] = ds[k].values
+    return out
+
+
+def compare(a: dict, b: dict) -> list[str]:
+    """Names of the arrays that are missing on one side or differ (NaN equal to NaN)."""
+    bad = sorted(set(a) ^ set(b))
+    for k in sorted(set(a) & set(b)):
+        if not np.array_equal(a[k], b[k], equal_nan=True):
+            bad.append(k)
+    return bad
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) == 2 and argv[0] == "write":
+        np.savez(argv[1], **arrays())
+        print(f"wrote {argv[1]}")
+        return 0
+    if len(argv) == 3 and argv[0] == "compare":
+        a, b = dict(np.load(argv[1])), dict(np.load(argv[2]))
+        bad = compare(a, b)
+        real = [k for k in bad if not k.endswith(TIMINGS)]
+        print(f"{len(a)} arrays; differ: {bad or 'none'}")
+        return 1 if real else 0
+    print("usage: python -m bench.golden write FILE.npz | compare A.npz B.npz", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
