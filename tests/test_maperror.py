@@ -29,6 +29,24 @@ def test_truth_field_none_is_the_map(paper):
     assert maperror.truth_field(paper, db) is db
 
 
+def test_truth_database_equal_to_the_map_is_no_map_error(paper, paper_truth):
+    """A world grid identical to the navigation grid gives the navigation map's field exactly,
+    whatever map.disturbance_scale: the scale belongs to both (it was dropped for the world,
+    which then differed from a scaled map by the scaling itself)."""
+    from gravfg.maps import GravityDatabase
+
+    s = paper.with_overrides({"map.disturbance_scale": 3.0})
+    nav = GravityDatabase.from_config(s.map)
+    world = s.with_overrides(
+        {"map_error.kind": "truth_database", "map_error.truth_database": "default"}
+    )
+    tf = maperror.truth_field(world, nav)
+    lla = paper_truth.lla[::500]
+    a = nav.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
+    b = tf.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
+    np.testing.assert_array_equal(a, b)
+
+
 def test_bias_and_scale(paper, paper_truth):
     from gravfg.maps import default_database
 

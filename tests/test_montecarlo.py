@@ -200,7 +200,8 @@ def test_montecarlo_defaults_are_not_part_of_the_run(short, tmp_path):
 
 
 def test_combine_keeps_variables_a_flight_lacks(short, tmp_path):
-    """A flight file from an older gravfg may lack a variable the others have: the combined
+    """A flight file may lack a variable the others have (an estimator output that a flight
+    did not produce): the combined
     file holds the union, NaN where a flight lacks it (never dropping it for every flight)."""
     out = tmp_path / "run"
     ref, _ = _run(short, out, flights=2)

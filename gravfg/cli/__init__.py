@@ -181,7 +181,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not meta_path.is_file():
         raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")
     meta = json.loads(meta_path.read_text())
-    # keys added to the schema since the run take their defaults
+    # keys added to the schema since the run take their defaults; retired keys are dropped
+    # with a warning
     s = from_dict(meta["scenario"], str(meta_path))
     est = list(meta["estimators"])
     flights = 0

@@ -236,8 +236,8 @@ def flight_groups(
             },
             attrs={
                 "comment": "truth: never read by the estimators, only by the evaluation",
-                "length_m": float(getattr(truth, "length_m", np.nan)),
-                "route_length_m": float(getattr(truth, "route_length_m", np.nan)),
+                "length_m": float(truth.length_m),
+                "route_length_m": float(truth.route_length_m),
             },
         )
     return groups

@@ -20,6 +20,7 @@ Only the simulator sees this field; the estimators keep the navigation map.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,7 +130,9 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
     if me.kind == "truth_database":
         from gravfg.maps import GravityDatabase
 
-        cfg = type(scenario.map)(database=me.truth_database, layers=list(scenario.map.layers))
+        # the world's grid with the navigation map's layers and disturbance scale: the two
+        # differ only by what the grids hold
+        cfg = dataclasses.replace(scenario.map, database=me.truth_database)
         base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
     field = TruthField(
         base,
