@@ -100,8 +100,9 @@ def test_report_rebuilds_from_flight_files(tmp_path):
 
 
 def test_summary_has_bound_and_multiples(tmp_path):
-    """With map-aided estimators the summary carries the PCRB (``bound_m``), each estimator's
-    RMS as a multiple of it, and, with iSAM2, the fixed-lag bound at the scenario's lag."""
+    """With map-aided estimators the summary carries the PCRB (``bound_m``) ordered as bounds
+    must be, the fixed-lag ratio for iSAM2 only, and the report shows them (that the values
+    are the run's own bound: tests/test_properties.py)."""
     out = tmp_path / "run"
     argv = ["run", "liverpool_toulouse", "--estimators", "ins,pf,isam2", "--flights", "1",
             "--quiet", "--workers", "1", "--set", "route.duration_s=300",
@@ -112,9 +113,6 @@ def test_summary_has_bound_and_multiples(tmp_path):
     assert b["fixed_lag_s"] == 60.0
     assert 0 < b["smoothing"] <= b["fixed_lag"] <= b["filtering"]
     for name, entry in s["estimators"].items():
-        rms = entry["radial_error_m"]["rms"]
-        assert entry["rms_over_filtering_bound"] == rms / b["filtering"]
-        assert entry["rms_over_smoothing_bound"] == rms / b["smoothing"]
         assert ("rms_over_fixed_lag_bound" in entry) == (name == "isam2")
     report = (out / "report.md").read_text()
     assert "RMS / fixed-lag bound" in report and "fixed-lag smoothing (60 s" in report

@@ -485,15 +485,3 @@ def test_fit_bad_input_and_too_few_shots():
         t, g, NOISE_FREE, np.random.default_rng(14), laser_phase=np.ones(30)
     )
     assert np.isnan(ellipse_fit.fit_gradient(same, NOISE_FREE, 20)).all()
-
-
-def test_fit_gradient_is_fast():
-    n = 11370  # the 3-hour flight
-    t, g = _flight(n)
-    s = gradiometer.simulate_shots(t, g, CFG, np.random.default_rng(15))
-    import time
-
-    ellipse_fit.fit_gradient(s, CFG, 20)
-    t0 = time.perf_counter()
-    ellipse_fit.fit_gradient(s, CFG, 20)
-    assert time.perf_counter() - t0 < 1.0

@@ -62,19 +62,16 @@ def test_bias_and_scale(paper, paper_truth):
 
 
 def test_random_field_along_route(paper, paper_truth):
-    """The field seen along the route has about the requested RMS and is the same for every
-    flight (one world per scenario seed)."""
+    """The field seen along the route has about the requested RMS (that every flight sees the
+    same one: tests/test_properties.py, through the simulator)."""
     from gravfg.maps import default_database
 
     db = default_database()
     s = paper.with_overrides({"map_error.kind": "random_field", "map_error.amplitude_E": 2.0})
     lla = paper_truth.lla
     tf1 = maperror.truth_field(s, db, paper_truth)
-    tf2 = maperror.truth_field(s, db, paper_truth)
     a = db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
     d1 = tf1.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz - a
-    d2 = tf2.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz - a
-    assert np.array_equal(d1, d2)
     assert 1.0e-9 < d1.std() < 3.0e-9
 
 

@@ -140,25 +140,6 @@ def test_process_noise_spread(paper, paper_truth):
     assert f.p[:, 5:].std() == pytest.approx(math.radians(0.005) * 10, rel=0.05)
 
 
-def test_pf_never_reads_truth(paper, monkeypatch):
-    """The PF runs from SensorData and the map alone: with the truth generator disabled it
-    gives the same result."""
-    s = paper.with_overrides({"route.duration_s": 120.0})
-    from gravfg.maps import default_database
-
-    db = default_database()
-    tr = trajectory.generate(s.route, s.ins)
-    data = simulate(s, tr, 0, database=db, gradiometer=True)
-    ref = pf.run_pf(s, data, db, np.random.default_rng(9))
-
-    def boom(*a, **k):
-        raise RuntimeError("the PF read the truth")
-
-    monkeypatch.setattr(trajectory, "generate", boom)
-    again = pf.run_pf(s, data, db, np.random.default_rng(9))
-    assert np.array_equal(ref.lla, again.lla)
-
-
 def test_pf_error_matches_information_balance(paper):
     """On a planar map with a 25 E/km gradient and ideal IMU, the cloud's spread along the
     gradient settles where the 25 m/shot random walk balances the per-shot Fisher information

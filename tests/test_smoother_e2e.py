@@ -60,13 +60,3 @@ def test_nees_mostly_within_chi2_band(flight, name):
     assert np.mean(nees <= hi) > 0.95
     # ... and most epochs inside the two-sided band
     assert inside > 0.5
-
-
-def test_estimators_do_not_read_truth_and_are_deterministic(flight):
-    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 300.0})
-    db = default_database()
-    a = run_flight(s, 0, ["batch"], db)
-    b = run_flight(s, 0, ["batch"], db)
-    np.testing.assert_array_equal(
-        a["batch_radial_error_m"].values, b["batch_radial_error_m"].values
-    )

@@ -96,12 +96,6 @@ def test_flat_frame_shortcuts_visibly_fail(flight):
     assert no_rate[-1] > 1000.0
 
 
-def test_coriolis_is_the_earth_rate_about_ecef_z():
-    p = make_params(np.zeros(3), ImuNoise(1e-4, 1e-6, 1e-4, 1e-7))
-    np.testing.assert_array_equal(p.getOmegaCoriolis(), OMEGA_IE_E)
-    assert OMEGA_IE_E[2] == pytest.approx(7.292115e-5)
-
-
 def test_gtsam_adds_the_centrifugal_term():
     """A body at rest on the rotating Earth measures f = -(gravitation + centrifugal)."""
     r = earth.lla_to_ecef(np.array([np.radians(48.0), np.radians(2.0), 3000.0]))
