@@ -3,9 +3,9 @@
 Figures (median over repeats, this machine):
 - ``factor.unwhitenedError(values)`` and ``factor.linearize(values)`` called from Python for
   the altimeter, gradiometer (real EGM2008 grid, with and without a lever arm) and max-mixture
-  factors, and for ``gtsam.PriorFactorPose3`` as the built-in reference; the custom figures
-  include GTSAM's copy of the Values into the callback (one variable here; DESIGN decision 5
-  measures how that grows with the graph);
+  factors, and for ``gtsam.PriorFactorPose3`` as the built-in reference; the custom figures include
+  GTSAM's copy of the Values into the callback (one variable here; how that grows with the graph:
+  docs/architecture.md, "GTSAM, as measured here");
 - the batched numpy functions, per residual, over a flight's worth of points (11,370);
 - fitting the mixture prior to a 500-particle cloud (ms).
 

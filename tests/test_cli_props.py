@@ -1,8 +1,8 @@
 """Property-based tests (hypothesis) of the scenario loader and the ``--set`` parser.
 
-The contract (DESIGN.md): any malformed input gives a :class:`ScenarioError` whose message
-says where (file, key) and why; never another exception (a traceback for the user) and never
-a silent default. Purpose of each test is in its docstring.
+The contract (docs/architecture.md, Conventions): any malformed input gives a :class:`ScenarioError`
+whose message says where (file, key) and why; never another exception (a traceback for the user) and
+never a silent default. Purpose of each test is in its docstring.
 """
 
 import contextlib

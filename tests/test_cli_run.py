@@ -1,4 +1,4 @@
-"""End to end: `gravfg run` writes summary.json (DESIGN schema), flights.nc and report.md."""
+"""End to end: `gravfg run` writes summary.json (docs/architecture.md), flights.nc, report.md."""
 
 import json
 

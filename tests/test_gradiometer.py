@@ -59,7 +59,7 @@ def brute_distance(x, y, dphi, b0=0.0, b1=0.0, n=20000, newton=6):
 
 
 def test_constants_match_design():
-    # DESIGN.md, decision 2: k_eff ~ 1.4649e7 rad/m, 0.1875 mrad per E, background 0.576 rad.
+    # the paper's constants: k_eff ~ 1.4649e7 rad/m, 0.1875 mrad per E, background 0.576 rad.
     assert instrument.k_eff(CFG) == pytest.approx(1.4649e7, rel=1e-4)
     assert instrument.phase_scale(CFG) * EOTVOS == pytest.approx(1.875e-4, rel=1e-3)
     assert instrument.phase_scale(CFG) * 3.07e-6 == pytest.approx(0.576, abs=1e-3)

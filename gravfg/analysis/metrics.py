@@ -10,7 +10,7 @@ from scipy import stats
 
 
 def pooled_stats(err: np.ndarray) -> dict[str, float]:
-    """DESIGN.md statistics of radial error over flights x epochs.
+    """The summary.json statistics of radial error (docs/architecture.md) over flights x epochs.
 
     Parameters
     ----------

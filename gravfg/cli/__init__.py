@@ -1,4 +1,4 @@
-"""The ``gravfg`` command: run, validate, map (see DESIGN.md "Stable interfaces")."""
+"""The ``gravfg`` command: run, validate, map (docs/architecture.md, "Stable interfaces")."""
 
 from __future__ import annotations
 

@@ -23,8 +23,8 @@ INS solution plus its correction. Every shot:
    default only the position and velocity parts are fed back (``pf.feedback``): the attitude
    corrections are carried and noised as in the paper, but nothing in the model informs them,
    and feeding their weighted mean back tilts the INS by a random walk (measured on the first
-   two flights of the paper's scenario: route-averaged error 34 km with ``feedback = "all"``
-   against 0.55 km).
+   paper's full route, flight 0: RMS 44.7 km with ``feedback = "all"`` against 0.70 km; the
+   slow tier checks > 10 km and > 10 x).
 
 The model (correction dynamics and likelihood) is kept apart from the algorithm (weights,
 resampling, gain) as in nchopin/particles. The filter reads only the sensor data and the

@@ -6,7 +6,7 @@ seconds its weighted cloud is summarised by :meth:`gravfg.factors.GaussianMixtur
 max-mixture prior. The PF's corrected INS state at every keyframe also initialises the batch
 solve.
 
-Double counting (DESIGN.md decision 6)
+Double counting (docs/architecture.md: PF -> smoother)
     A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
     again through the gradiometer factors; consecutive clouds also share most of their shots.
     Choice: the mixture's covariances are inflated by ``inflation`` (default

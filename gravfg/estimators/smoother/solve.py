@@ -1,9 +1,10 @@
 """Solvers: offline batch Gauss-Newton and the online fixed-lag iSAM2 smoother.
 
 Offline (:func:`solve_batch`)
-    DESIGN.md decision 5: GTSAM's own optimisers call Python ``CustomFactor`` callbacks with a
-    copy of every value, which is hopeless over a whole flight. The batch solve is a
-    Gauss-Newton loop driven from Python: each iteration linearises the *built-in* factors with
+    docs/architecture.md (GTSAM, as measured here): GTSAM's own optimisers call Python
+    ``CustomFactor`` callbacks with a copy of every value, which is hopeless over a whole flight.
+    The batch solve is a Gauss-Newton loop driven from Python: each iteration linearises the
+    *built-in* factors with
     ``graph.linearize`` (C++), evaluates the altimeter, gradiometer and max-mixture terms for
     all keyframes at once in numpy (:meth:`Problem.measurement_terms`) and adds them as unit-noise
     ``JacobianFactor`` s, eliminates with QR (``EliminateQR``; Cholesky fails on
