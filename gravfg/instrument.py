@@ -8,9 +8,10 @@ For shot ``n`` the two normalised signals are::
     S1 = (1 + eps1) * sin(u - dphi + dphi_n)    + s1
 
 ``u = phi0 + phi_n`` is the phase of interferometer 0 including the unknown common Raman-laser
-phase (stored as :attr:`Shots.laser_phase`), ``dphi = phi0 - phi1 = phase_scale * dgz_dz``
-(:func:`phase_scale`, 0.1875 mrad per Eötvös), ``dphi_n ~ N(0, sigma_phi^2)`` the phase noise
-of interferometer 1 (that of interferometer 0 is absorbed in ``phi_n``, as in the paper) and
+phase (the simulator records it as :attr:`gravfg.types.ShotTruth.laser_phase`), ``dphi = phi0 - phi1
+= phase_scale * dgz_dz`` (:func:`phase_scale`, 0.1875 mrad per Eötvös), ``dphi_n ~ N(0,
+sigma_phi^2)`` the phase noise of interferometer 1 (that of interferometer 0 is absorbed in
+``phi_n``, as in the paper) and
 ``eps = dN / N`` the relative atom-number shot noise, ``dN ~ N(0, N)``, so ``eps ~ N(0, 1/N)``
 (1e-3 for N = 1e6). The two clouds are different atoms, so ``eps0`` and ``eps1`` are drawn
 independently by default (``common_atom_noise=True`` gives the paper's literal equations, one

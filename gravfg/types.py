@@ -1,8 +1,9 @@
 """Plain values passed between the stages of the pipeline.
 
 - :class:`Truth`: the true flight (produced by :mod:`gravfg.sim`, read only by the evaluation);
-- :class:`Shots`: the gradiometer's shots; :class:`SensorData`: everything an estimator may
-  read about a flight (never the truth);
+- :class:`Shots`: the gradiometer's shots as the instrument reports them;
+  :class:`ShotTruth`: the simulator's record of them (part of the truth);
+  :class:`SensorData`: everything an estimator may read about a flight (never the truth);
 - :class:`Estimate`: what an estimator returns.
 """
 
@@ -37,6 +38,9 @@ class Truth:
         Length of the flown part of the geodesic, m.
     route_length_m : float
         Length of the whole geodesic between the end points, m.
+    shots : ShotTruth or None
+        The simulator's record of one flight's shots (true phase difference and laser phase),
+        when a gradiometer was simulated (:func:`gravfg.runs.runner.simulate_flight`).
     """
 
     t: np.ndarray
@@ -48,6 +52,7 @@ class Truth:
     dt: float
     length_m: float
     route_length_m: float
+    shots: ShotTruth | None = None
 
     @property
     def duration_s(self) -> float:
@@ -112,7 +117,7 @@ class SensorData:
 
 @dataclass(frozen=True)
 class Shots:
-    """Simulated gradiometer shots, all arrays of shape ``(n,)``.
+    """Gradiometer shots as the instrument reports them, all arrays of shape ``(n,)``.
 
     Attributes
     ----------
@@ -122,18 +127,12 @@ class Shots:
         Normalised signals ``S / (eta N)`` of interferometers 0 (upper) and 1; NaN where failed.
     failed : ndarray of bool, (n,)
         True where the measurement failed (no signal); such shots are never dropped.
-    dphi_true : ndarray, (n,)
-        True phase difference ``phase_scale * dgz_dz`` at each shot, rad.
-    laser_phase : ndarray, (n,)
-        ``u = phi0 + phi_n``, the true ellipse parameter of each shot, rad in [0, 2 pi).
     """
 
     t: np.ndarray
     s0: np.ndarray
     s1: np.ndarray
     failed: np.ndarray
-    dphi_true: np.ndarray
-    laser_phase: np.ndarray
 
     @property
     def valid(self) -> np.ndarray:
@@ -142,6 +141,25 @@ class Shots:
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+
+@dataclass(frozen=True)
+class ShotTruth:
+    """The simulator's record of each shot: part of the truth, never given to an estimator.
+
+    Attributes
+    ----------
+    t : ndarray, (n,)
+        Shot times, s.
+    dphi : ndarray, (n,)
+        True phase difference ``phase_scale * dgz_dz`` of the field each shot measured, rad.
+    laser_phase : ndarray, (n,)
+        ``u = phi0 + phi_n``, the true ellipse parameter of each shot, rad in [0, 2 pi).
+    """
+
+    t: np.ndarray
+    dphi: np.ndarray
+    laser_phase: np.ndarray
 
 
 @dataclass

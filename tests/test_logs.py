@@ -78,8 +78,10 @@ def test_netcdf_round_trip_is_exact(log_path, short, sim):
     for sec in ("ins", "altimeter", "gradiometer", "pf", "smoother", "ellipse_fit", "map"):
         assert getattr(log.scenario, sec) == getattr(short, sec), sec
     assert np.array_equal(log.truth.t, truth.t) and np.array_equal(log.truth.lla, truth.lla)
-    # the estimators never see the truth of the shots
-    assert np.isnan(log.data.shots.dphi_true).all() and np.isnan(log.data.shots.laser_phase).all()
+    # the estimators never see the truth of the shots: the log keeps it in its truth group
+    assert not hasattr(log.data.shots, "dphi_true") and not hasattr(log.data.shots, "laser_phase")
+    with xr.open_dataset(log_path, group="truth") as tg:
+        np.testing.assert_array_equal(tg["shot_dphi"].values, truth.shots.dphi)
     with xr.open_dataset(log_path, group="imu") as imu:
         assert imu["specific_force"].attrs["units"] == "m s-2"
         assert imu["angular_rate"].attrs["units"] == "rad s-1"

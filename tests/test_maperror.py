@@ -84,8 +84,8 @@ def test_map_error_reaches_the_gradiometer_only(paper):
     db = default_database()
     s = paper.with_overrides({"route.duration_s": 60.0})
     biased = s.with_overrides({"map_error.gradiometer_bias_E": 50.0})
-    _, a = runner.simulate_flight(s, 0, db)
-    _, b = runner.simulate_flight(biased, 0, db)
+    ta, a = runner.simulate_flight(s, 0, db)
+    tb, b = runner.simulate_flight(biased, 0, db)
     assert np.array_equal(a.f_ib_b, b.f_ib_b)
     k = 1.8750946e5  # rad per s^-2
-    assert np.allclose(b.shots.dphi_true - a.shots.dphi_true, k * 50e-9, rtol=1e-4)
+    assert np.allclose(tb.shots.dphi - ta.shots.dphi, k * 50e-9, rtol=1e-4)

@@ -1,15 +1,14 @@
 """Properties earlier tests only named: estimators never read the truth, one map-error world
 per seed, GTSAM's Coriolis in our ECEF convention, the summary's bound is the run's own.
 
-Each test checks its property through the code path it depends on and carries a control that
-shows the check can fail (a planted defect the earlier test let through: the PF adding
-``0 * dphi_true``, the INS starting from the scenario's route, a random field per flight, a
+Each test checks its property through the code path it depends on and carries a control that shows
+the check can fail (a planted defect the earlier test let through: the PF adding ``0 * dphi_true``
+(now out of its reach), the INS starting from the scenario's route, a random field per flight, a
 bound that ignores the run's overrides; every one fails here). About 30 s in all.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import sys
@@ -22,6 +21,7 @@ from gravfg import config, earth
 from gravfg.estimators.registry import run_estimators
 from gravfg.maps import default_database
 from gravfg.runs.runner import simulate_flight
+from gravfg.types import Shots
 
 
 @pytest.fixture(scope="module")
@@ -60,14 +60,6 @@ def _poison_truth_generator(monkeypatch):
     return patched
 
 
-def _blind(data):
-    """The sensor data with the shots' truth (dphi_true, laser_phase) erased, as in a log."""
-    nan = np.full(len(data.shots), np.nan)
-    return dataclasses.replace(
-        data, shots=dataclasses.replace(data.shots, dphi_true=nan, laser_phase=nan.copy())
-    )
-
-
 def _same_estimates(a, b):
     assert a.keys() == b.keys()
     for name in a:
@@ -88,13 +80,15 @@ def test_estimators_never_read_truth(scen, db, monkeypatch):
     only: with the truth unreachable it is bit-identical.
 
     "Unreachable" means all three ways the truth could leak at run time: (1) the truth
-    generator raises wherever it is bound in gravfg; (2) the shots' truth fields
-    (``dphi_true``, ``laser_phase``) are NaN, as in a recorded log; (3) the scenario the
+    generator raises wherever it is bound in gravfg; (2) the sensor data hold no record of the
+    shots' truth (true phase difference, laser phase: those travel with the Truth); (3) the
+    scenario the
     estimators get describes another route and another truth field (route end point,
     ``[map_error]``), so re-deriving the truth from the scenario would give a wrong one.
     """
     s = scen.with_overrides({"route.duration_s": 300.0})
     truth, data = simulate_flight(s, 0, db)
+    assert type(data.shots) is Shots and truth.shots is not None  # the record stays with truth
     ref = run_estimators(s, data, ALL, db, flight_index=0)
 
     wrong = s.with_overrides(
@@ -112,7 +106,7 @@ def test_estimators_never_read_truth(scen, db, monkeypatch):
     # control: the poison sits on the path the simulation takes to the truth
     with pytest.raises(AssertionError, match="truth generator"):
         simulate_flight(s, 0, db)
-    blind = run_estimators(wrong, _blind(data), ALL, db, flight_index=0)
+    blind = run_estimators(wrong, data, ALL, db, flight_index=0)
     _same_estimates(ref, blind)
     # control: the comparison is sensitive (another flight's data give other estimates)
     monkeypatch.undo()
@@ -139,12 +133,12 @@ def _field_error_E(s, flight, db):
     from gravfg.instrument import phase_scale
 
     truth, data = simulate_flight(s, flight, db)
-    sh = data.shots
+    sh = truth.shots
     k = phase_scale(s.gradiometer)
     idx = np.searchsorted(truth.t, sh.t)
     lla = truth.lla[idx]
     nav = db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
-    return (sh.dphi_true / k - nav) / 1e-9, data
+    return (sh.dphi / k - nav) / 1e-9, data
 
 
 def test_random_field_is_one_world_per_seed(scen, db):

@@ -216,12 +216,12 @@ def flight_groups(
             "velocity": _v(("time", "ned_axis"), truth.v_n, "m s-1", "true velocity, NED"),
             "C_nb": _v(("time", "row", "col"), truth.C_nb, "1", "true body-to-NED rotation"),
         }
-        if data.shots is not None:
+        if data.shots is not None and truth.shots is not None:
             tv["shot_dphi"] = _v(
-                "shot", data.shots.dphi_true, "rad", "true phase difference of each shot"
+                "shot", truth.shots.dphi, "rad", "true phase difference of each shot"
             )
             tv["shot_laser_phase"] = _v(
-                "shot", data.shots.laser_phase, "rad", "true common laser phase of each shot"
+                "shot", truth.shots.laser_phase, "rad", "true common laser phase of each shot"
             )
         groups["truth"] = xr.Dataset(
             tv,

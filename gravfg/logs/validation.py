@@ -528,8 +528,7 @@ def _gradiometer(groups, src, t0, dt, n, notes, check) -> tuple[Shots | None, di
                 f"(largest {dev.max():.4g}): expected signals normalised by eta N, in about "
                 f"[-1, 1] around the biases"
             )
-    nan = np.full(ti.size, np.nan)
-    shots = Shots(t=ti, s0=s0, s1=s1, failed=fail, dphi_true=nan, laser_phase=nan.copy())
+    shots = Shots(t=ti, s0=s0, s1=s1, failed=fail)
     return shots, attrs
 
 

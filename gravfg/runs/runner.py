@@ -10,6 +10,7 @@ between, which is why they reproduce ``gravfg run`` exactly.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import xarray as xr
@@ -19,7 +20,7 @@ from gravfg.analysis.evaluation import compare
 from gravfg.config import Scenario
 from gravfg.estimators.registry import check_estimators, needs_map, run_estimators
 from gravfg.sim import trajectory
-from gravfg.sim.sensors import simulate
+from gravfg.sim.sensors import simulate_recorded
 from gravfg.types import SensorData
 
 
@@ -55,7 +56,11 @@ def simulate_flight(
         from gravfg.sim.maperror import truth_field
 
         field = truth_field(scenario, database, truth)
-    data = simulate(scenario, truth, flight_index, database=field, gradiometer=gradiometer)
+    data, shots = simulate_recorded(
+        scenario, truth, flight_index, database=field, gradiometer=gradiometer
+    )
+    if shots is not None:
+        truth = dataclasses.replace(truth, shots=shots)  # the record of the shots is truth
     return truth, data
 
 

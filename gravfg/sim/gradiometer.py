@@ -29,12 +29,13 @@ Random numbers
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from gravfg.config import Gradiometer
 from gravfg.instrument import TWO_PI, GradiometerInputError, _check_cfg, phase_scale
-from gravfg.types import Shots
+from gravfg.types import Shots, ShotTruth
 
 LASER_PHASE_MODELS = ("uniform", "random_walk")
 
@@ -49,6 +50,35 @@ def _as_1d(name: str, value, n: int | None = None) -> np.ndarray:
         bad = int(np.flatnonzero(~np.isfinite(a))[0])
         raise GradiometerInputError(f"{name}[{bad}] = {a[bad]!r}: expected finite values")
     return a
+
+
+@dataclass(frozen=True)
+class SimulatedShots(Shots):
+    """Shots with the simulator's record of each: what the instrument reports, and the truth.
+
+    :attr:`measured` is what an estimator may see; :attr:`truth` goes with the flight's
+    :class:`~gravfg.types.Truth`, to the evaluation and the tests.
+
+    Attributes
+    ----------
+    dphi_true : ndarray, (n,)
+        True phase difference ``phase_scale * dgz_dz`` at each shot, rad.
+    laser_phase : ndarray, (n,)
+        ``u = phi0 + phi_n``, the true ellipse parameter of each shot, rad in [0, 2 pi).
+    """
+
+    dphi_true: np.ndarray
+    laser_phase: np.ndarray
+
+    @property
+    def measured(self) -> SimulatedShots:
+        """The shots as the instrument reports them (no truth)."""
+        return Shots(t=self.t, s0=self.s0, s1=self.s1, failed=self.failed)
+
+    @property
+    def truth(self) -> ShotTruth:
+        """The simulator's record of the shots."""
+        return ShotTruth(t=self.t, dphi=self.dphi_true, laser_phase=self.laser_phase)
 
 
 def cloud_walk_failures(
@@ -129,7 +159,7 @@ def simulate_shots(
 
     Returns
     -------
-    Shots
+    SimulatedShots
         Signals, failure flags and the true phases, all ``(n,)``.
     """
     _check_cfg(cfg)
@@ -180,4 +210,4 @@ def simulate_shots(
     failed |= cloud_walk_failures(n, cfg, rng, walk_steps=walk_steps)
     s0[failed] = np.nan
     s1[failed] = np.nan
-    return Shots(t=t, s0=s0, s1=s1, failed=failed, dphi_true=dphi, laser_phase=u)
+    return SimulatedShots(t=t, s0=s0, s1=s1, failed=failed, dphi_true=dphi, laser_phase=u)

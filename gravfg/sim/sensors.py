@@ -13,7 +13,7 @@ import numpy as np
 from gravfg.config import Scenario
 from gravfg.sim.imu import ImuErrors
 from gravfg.streams import flight_streams
-from gravfg.types import SensorData, Truth
+from gravfg.types import SensorData, ShotTruth, Truth
 
 
 def altimeter_times(scenario: Scenario, n_imu: int, dt: float) -> np.ndarray:
@@ -43,7 +43,21 @@ def simulate(
     database=None,
     gradiometer: bool = False,
 ) -> SensorData:
-    """Simulate one flight's sensors.
+    """Simulate one flight's sensors: what the estimators see (:func:`simulate_recorded`)."""
+    return simulate_recorded(
+        scenario, truth, flight_index, database=database, gradiometer=gradiometer
+    )[0]
+
+
+def simulate_recorded(
+    scenario: Scenario,
+    truth: Truth,
+    flight_index: int,
+    *,
+    database=None,
+    gradiometer: bool = False,
+) -> tuple[SensorData, ShotTruth | None]:
+    """Simulate one flight's sensors, and keep the simulator's record of its shots apart.
 
     Parameters
     ----------
@@ -56,6 +70,13 @@ def simulate(
         Needed when ``gradiometer`` is true: the field the gradiometer measures.
     gradiometer : bool
         Simulate gradiometer shots.
+
+    Returns
+    -------
+    data : SensorData
+        What the estimators see: no truth (the shots as the instrument reports them).
+    shot_truth : ShotTruth or None
+        The true phase difference and laser phase of every shot, for the flight's truth.
     """
     rng = flight_streams(scenario.seed, flight_index)
     errors = ImuErrors.draw(scenario.ins, rng["imu"])
@@ -65,7 +86,7 @@ def simulate(
     # Truth height at reading times: the route is flown at constant height.
     h_true = np.interp(t_alt, truth.t, truth.lla[:, 2])
     alt_h = h_true + alt_cfg.noise_m * rng["altimeter"].standard_normal(t_alt.size)
-    shots = None
+    shots = shot_truth = None
     if gradiometer:
         from gravfg.sim import gradiometer as gradiometer_mod
 
@@ -74,10 +95,11 @@ def simulate(
         at = shot_epochs(scenario, truth.t.size)
         lla = truth.lla[at]
         dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
-        shots = gradiometer_mod.simulate_shots(
+        sim = gradiometer_mod.simulate_shots(
             truth.t[at], dgz, scenario.gradiometer, rng["gradiometer"]
         )
-    return SensorData(
+        shots, shot_truth = sim.measured, sim.truth
+    data = SensorData(
         dt=truth.dt,
         f_ib_b=f,
         omega_ib_b=w,
@@ -86,3 +108,4 @@ def simulate(
         x0=truth.initial_state,
         shots=shots,
     )
+    return data, shot_truth
