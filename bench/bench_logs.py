@@ -3,8 +3,9 @@
 Targets: reading and validating a 3-hour log (~1.14 M IMU samples) <= 3 s; ``smooth`` on it
 within 10 % of ``run``'s time for the same estimators (ratio <= 1.1). ``run`` here is
 :func:`gravfg.runs.runner.run_flight` (truth, sensors, estimators, evaluation) with the truth cache
-cleared; ``smooth`` is reading the log plus :func:`gravfg.logs.smooth.smooth` (coverage
-check, estimators, evaluation). Neither writes a report.
+cleared, then the run's summary with its bound (:func:`gravfg.runs.outputs.analyse`, as ``gravfg
+run`` does once per run); ``smooth`` is reading the log plus :func:`gravfg.logs.smooth.smooth`
+(coverage check, estimators, evaluation, the same summary and bound). Neither writes a report.
 """
 
 from __future__ import annotations
@@ -14,11 +15,12 @@ from pathlib import Path
 
 from bench import median_time, row
 from gravfg import config
+from gravfg.analysis.evaluation import stack_flights
 from gravfg.logs import flight_groups, read_log, write_log
 from gravfg.logs.smooth import smooth
 from gravfg.logs.tables import write_csv_log
 from gravfg.maps import default_database
-from gravfg.runs import runner
+from gravfg.runs import outputs, runner
 from gravfg.sim import trajectory
 
 ESTIMATORS = ["ins", "ellipse_fit", "pf"]
@@ -48,7 +50,8 @@ def run(quick: bool = False) -> list[dict]:
 
         def do_run():
             trajectory.generate.cache_clear()
-            runner.run_flight(s, 0, ESTIMATORS, db)
+            ds = runner.run_flight(s, 0, ESTIMATORS, db)
+            outputs.analyse(stack_flights([ds]), s, ESTIMATORS, db)  # summary and bound
 
         def do_smooth():
             smooth(read_log(path), ESTIMATORS, db)

@@ -43,10 +43,10 @@ def _py(code: str) -> dict:
 def _one_flight_s(n: int, overrides: dict) -> float:
     code = f"""
 import json, time
-from gravfg import scenario
+from gravfg import config
 from gravfg.runs.executors import FlightSpec, compute_flight
-s = scenario.load({SCEN!r}, {overrides!r})
-spec = FlightSpec(scenario.to_toml(s), s.source, {tuple(EST)!r})
+s = config.load({SCEN!r}, {overrides!r})
+spec = FlightSpec(config.to_toml(s), s.source, {tuple(EST)!r})
 walls = []
 for i in range({n} + 1):
     t0 = time.perf_counter()
@@ -82,12 +82,14 @@ def _many_flights(out: Path, flights: int, overrides: dict, workers: int) -> dic
     code = f"""
 import json, os, time
 {_SAMPLER}
-from gravfg import scenario, montecarlo
-s = scenario.load({SCEN!r}, {overrides!r})
+from gravfg import config
+from gravfg.analysis.summary import summarise
+from gravfg.runs import montecarlo
+s = config.load({SCEN!r}, {overrides!r})
 t0 = time.perf_counter()
 with montecarlo.run(s, {flights}, {EST!r}, {str(out)!r}, workers={workers}, progress=False) as r:
     wall = time.perf_counter() - t0
-    montecarlo.summarise(r, s, {EST!r})
+    summarise(r, s, {EST!r})
     walls = float(r["flight_wall_s"].values.sum())
 time.sleep(0.3)
 print(json.dumps({{"wall": wall, "sum_walls": walls, "load": os.getloadavg()[0], **peak}}))
@@ -124,11 +126,13 @@ def _replicate(src: Path, flights: int) -> None:
 def _combine_memory(out: Path, flights: int, overrides: dict) -> dict:
     code = f"""
 import json, resource, time
-from gravfg import scenario, montecarlo
-s = scenario.load({SCEN!r}, {overrides!r})
+from gravfg import config
+from gravfg.analysis.summary import summarise
+from gravfg.runs import montecarlo
+s = config.load({SCEN!r}, {overrides!r})
 t0 = time.perf_counter()
 with montecarlo.run(s, {flights}, {EST!r}, {str(out)!r}, workers=1, progress=False) as r:
-    montecarlo.summarise(r, s, {EST!r})
+    summarise(r, s, {EST!r})
 print(json.dumps({{"wall": time.perf_counter() - t0,
                   "self_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
 """
