@@ -153,3 +153,22 @@ def test_disturbance_scale_multiplies_disturbance_only():
     assert np.allclose(b.d_north, 3 * a.d_north, atol=1e-18)
     with pytest.raises(Exception, match="disturbance_scale"):
         GravityDatabase(db.layers, -1.0)
+
+
+def test_missing_layer_says_the_exact_command_that_builds_it(tmp_path, monkeypatch):
+    """A shipped scenario whose land layer is not built (a fresh clone: provence) is refused
+    with the one command that builds it, where it will be written and where the tiles come
+    from; a missing EGM2008 grid names its build command too."""
+    from gravfg import config
+    from gravfg.maps import GravityDatabase, MapError
+
+    monkeypatch.setenv("GRAVFG_MAP_DIR", str(tmp_path))
+    s = config.load("provence")
+    with pytest.raises(MapError) as info:
+        GravityDatabase.from_config(s.map)
+    msg = str(info.value)
+    assert "gravfg map terrain --srtm-dir DIR --name srtm_provence" in msg
+    assert str(tmp_path / "srtm_provence.nc") in msg and "SRTM" in msg and ".hgt" in msg
+    grid = s.with_overrides({"map.database": "egm2008_d1000", "map.layers": []})
+    with pytest.raises(MapError, match=r"gravfg map build --region S N W E --height H --out"):
+        GravityDatabase.from_config(grid.map)

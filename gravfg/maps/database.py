@@ -249,8 +249,26 @@ def resolve_layer_path(path: str | Path, base_dir: str | Path | None, key: str) 
             return c
     raise MapError(
         f"[map] key '{key}' = {str(path)!r}: no such grid file (looked in "
-        f"{[str(c) for c in candidates]}); build terrain layers with 'gravfg map terrain' and "
-        f"EGM2008 grids with 'gravfg map build'"
+        f"{[str(c) for c in candidates]}). {build_hint(p, key)}"
+    )
+
+
+def build_hint(path: Path, key: str) -> str:
+    """The exact command that builds a missing layer or grid, and where its inputs come from."""
+    name = path.stem
+    target = map_dir() / f"{name}.nc" if path.parent == Path(".") else path
+    if "layers" in key:
+        return (
+            f"Build the land layer once with: gravfg map terrain --srtm-dir DIR --name {name}"
+            + ("" if path.parent == Path(".") else f" --out {target}")
+            + f" (it writes {target}; DIR holds the SRTM3 .hgt tiles that cover the route, "
+            "named by their south-west corner, e.g. N43E006.hgt for 43-44 N, 6-7 E: NASA/USGS "
+            "SRTM v3, 3 arc-second, public domain; $GRAVFG_MAP_DIR moves the map directory)"
+        )
+    return (
+        f"Build the grid once with: gravfg map build --region S N W E --height H --out {target} "
+        "(S N W E: the route's extent plus a margin, degrees; H: the flight height, m; it "
+        "needs the EGM2008 coefficients: pip install 'gravfg[egm2008]')"
     )
 
 
