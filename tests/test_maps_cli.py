@@ -52,6 +52,30 @@ def test_build_small_grid(tmp_path, capsys):
     assert ly.attrs["command"].startswith("gravfg map build --region 44.0 44.5 -1.0 -0.5")
 
 
+@pytest.mark.parametrize(
+    ("option", "value", "expect"),
+    [
+        ("--height", "nan", "argument '--height' = nan"),
+        ("--height", "1e9", "argument '--height' = 1000000000.0"),
+        ("--degree", "99999", "argument '--degree' = 99999: expected an integer in [2, 2190]"),
+        ("--degree", "1", "argument '--degree' = 1"),
+        ("--height-range", "0", "argument '--height-range' = 0.0"),
+    ],
+)
+def test_build_refuses_arguments_that_would_give_a_wrong_grid(tmp_path, capsys, option, value,
+                                                              expect):  # fmt: skip
+    """A NaN height used to write an all-NaN grid with exit 0, and a degree above EGM2008's
+    2190 was cut silently: both are refused before anything is computed or written."""
+    out = tmp_path / "g.nc"
+    argv = ["map", "build", "--region", "44", "44.5", "-1", "-0.5", "--height", "3000",
+            "--step-arcmin", "2", "--out", str(out)]  # fmt: skip
+    i = argv.index(option) if option in argv else len(argv)
+    argv = argv[:i] + [option, value] + argv[i + 2 :] if option in argv else argv + [option, value]
+    assert _run(argv) == 2
+    assert expect in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_build_bad_region(capsys):
     argv = ["map", "build", "--region", "45", "44", "0", "1", "--height", "3000", "--out", "x"]
     assert _run(argv) == 2

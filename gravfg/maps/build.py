@@ -17,6 +17,30 @@ from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, GridLayer
 from gravfg.units import EOTVOS
 
 DEFAULT_HEIGHT = 3000.0
+#: EGM2008's full degree and order: a grid cannot be synthesised beyond it.
+EGM2008_DEGREE = 2190
+#: Heights a grid may be built at, m: from below the lowest land (the Dead Sea shore, -430 m)
+#: to far above any aircraft; the series converges everywhere above the Earth's masses.
+HEIGHT_LIMITS_M = (-1000.0, 100_000.0)
+
+
+def check_build_arguments(height: float, degree: int | None, height_range: float) -> None:
+    """Refuse a grid that would be wrong (NaN everywhere) or not what was asked (a degree cut)."""
+    lo, hi = HEIGHT_LIMITS_M
+    if not (math.isfinite(height) and lo <= height <= hi):
+        raise MapError(
+            f"argument '--height' = {height}: expected a finite ellipsoidal height in "
+            f"[{lo:g}, {hi:g}] m (the flight height of the grid)"
+        )
+    if degree is not None and not 2 <= degree <= EGM2008_DEGREE:
+        raise MapError(
+            f"argument '--degree' = {degree}: expected an integer in [2, {EGM2008_DEGREE}] "
+            f"(EGM2008 is complete to degree and order {EGM2008_DEGREE}; omit it for all of it)"
+        )
+    if not (math.isfinite(height_range) and height_range > 0):
+        raise MapError(
+            f"argument '--height-range' = {height_range}: expected a finite half-width > 0, m"
+        )
 
 
 def grid_axes(region: tuple[float, float, float, float], step_arcmin: float):
@@ -61,6 +85,7 @@ def synthesize_layer(
     command : str, optional
         The command line recorded in the attributes (default: the equivalent ``map build``).
     """
+    check_build_arguments(height, degree, height_range)
     if command is None:
         command = (
             f"gravfg map build --region {' '.join(str(v) for v in region)} --height {height} "
