@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import platform
@@ -36,9 +37,18 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv: list[str]) -> int:
-    quick = "--quick" in argv
+    ap = argparse.ArgumentParser(
+        prog="python -m bench",
+        description="Run the benchmarks and print one table (figure, median, target, pass); "
+        "exit 1 if a figure misses its target. A full run takes about 10 minutes on 2 cores.",
+    )
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, shorter routes")
+    ap.add_argument("--only", nargs="+", choices=MODULES, metavar="MODULE",
+                    help=f"run only these ({', '.join(MODULES)})")  # fmt: skip
+    args = ap.parse_args(argv)
+    quick = args.quick
     rows: list[dict] = []
-    for name in MODULES:
+    for name in args.only or MODULES:
         try:
             mod = importlib.import_module(f"bench.{name}")
         except ImportError as exc:
