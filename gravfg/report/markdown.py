@@ -57,10 +57,19 @@ def write_report(
     out = Path(out)
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
+    cut = scenario.route.duration_s > 0
+    # the paper's numbers describe its whole 3-hour flight, nothing shorter or elsewhere
+    paper = not cut and scenario.name.startswith("liverpool_toulouse")
     lines = [
         f"# gravfg report: {scenario.name}",
         "",
-        f"{scenario.description}",
+        f"{scenario.description}"
+        + (
+            f" Flown here: the first {summary['duration_s']:.0f} s of the route "
+            "(`route.duration_s`), so the paper's full-flight figures are not compared."
+            if cut
+            else ""
+        ),
         "",
         f"- flights: {summary['flights']}, seed {summary['seed']}, duration "
         f"{summary['duration_s']:.0f} s, gravfg {summary['gravfg_version']}",
@@ -123,7 +132,7 @@ def write_report(
                 + ((f" {fl:.2f} |" if fl is not None else " |") if lag else "")
             )
         lines.append("")
-    if "ins" in summary["estimators"]:
+    if paper and "ins" in summary["estimators"]:
         ins_final = summary["estimators"]["ins"]["radial_error_m"]["final_mean"]
         lines += [
             "Paper (Liverpool-Toulouse, 50 flights): unaided INS mean radial error "
@@ -141,7 +150,7 @@ def write_report(
             "|---|---|---|---|---|",
         ]
         for e, g in summary["gradient_error_E"].items():
-            pm, ps = PAPER.get(f"{e}_dgz_E", (None, None))
+            pm, ps = PAPER.get(f"{e}_dgz_E", (None, None)) if paper else (None, None)
             lines.append(
                 f"| {LABELS.get(e, e)} | {g['mean']:.2f} | {g['std']:.2f} "
                 f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"

@@ -1,0 +1,28 @@
+"""The report says what was flown: the paper's full-flight figures only beside a full flight."""
+
+from __future__ import annotations
+
+from gravfg import config
+from gravfg.analysis.evaluation import stack_flights
+from gravfg.analysis.summary import summarise
+from gravfg.report.markdown import write_report
+from gravfg.runs import runner
+
+
+def _report(tmp_path, scenario, results):
+    summary = summarise(results, scenario, ["ins"])
+    return write_report(tmp_path, results, summary, scenario, ["ins"]).read_text()
+
+
+def test_a_cut_flight_is_not_compared_with_the_papers_three_hours(tmp_path):
+    """With route.duration_s = 60 the report used to repeat the paper's description and set
+    the INS error after 60 s beside the paper's '> 4000 m after 3 h'; now it says what was
+    flown and leaves the comparison out. The whole route keeps it."""
+    s = config.load("liverpool_toulouse", {"route.duration_s": 60.0})
+    results = stack_flights([runner.run_flight(s, 0, ["ins"])])
+    text = _report(tmp_path / "cut", s, results)
+    assert "Flown here: the first 60 s of the route" in text
+    assert "after 3 h" not in text
+    whole = config.load("liverpool_toulouse")  # the same numbers, labelled as the whole flight
+    text = _report(tmp_path / "whole", whole, results)
+    assert "after 3 h" in text and "Flown here" not in text
