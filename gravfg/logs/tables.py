@@ -71,6 +71,8 @@ TABLE_COLUMNS = {
 }
 # pandas < 3 parses floats exactly only when asked; pandas 3 always does (and warns if asked).
 _EXACT = {"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}
+#: Tables whose section may be left out of the header.
+OPTIONAL = ("gradiometer", "truth")
 SCALARS = ("time", "latitude", "longitude", "height")
 STATE_VECTORS = ("velocity", "C_nb", "sigma_position", "sigma_velocity", "sigma_attitude")
 
@@ -210,11 +212,21 @@ def _table(src: Path, sec: dict, name: str, columns) -> pd.DataFrame:
         raise LogError(
             f"{p}: column(s) {missing} missing (have {list(df.columns)}): expected {list(columns)}"
         )
+    if len(df) == 0:
+        optional = " (or remove the section for a log without them)" if name in OPTIONAL else ""
+        raise LogError(
+            f"{p}: [{name}] table has only a header row, no records: expected at least one row "
+            f"of {list(columns)} under the header{optional}"
+        )
     for c in columns:
         if df[c].dtype.kind not in "fiub":
-            bad = pd.to_numeric(df[c], errors="coerce")
-            i = int(np.argmax(bad.isna() & df[c].notna())) if bad.isna().any() else 0
-            raise LogError(f"{p}: column '{c}' row {i + 2} = {df[c].iloc[i]!r}: expected numbers")
+            bad = pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()
+            if bad.any():
+                i = int(np.argmax(bad.to_numpy()))
+                raise LogError(
+                    f"{p}: column '{c}' row {i + 2} = {df[c].iloc[i]!r}: expected numbers"
+                )
+            raise LogError(f"{p}: column '{c}' has dtype {df[c].dtype}: expected numbers")
     return df
 
 
