@@ -294,3 +294,200 @@ def test_shots_between_altimeter_readings(g):
     log = _parse(g)
     with pytest.raises(LogError, match="not at an altimeter reading time"):
         smooth(log, ["pf"], default_database())
+
+
+# ------------------------------------------------------------------ physical ranges
+# Every value beyond what a flight can produce is refused naming the variable, the record and
+# its time, so the error blames the log, not the map or an estimator later on.
+
+
+def test_nan_truth_latitude_is_refused_naming_the_sample(g):
+    g["truth"]["latitude"].values[5] = np.nan
+    with pytest.raises(LogError, match=r"'truth/latitude'\[5\] \(t = 5.000000 s\) = nan rad"):
+        _parse(g)
+
+
+@pytest.mark.parametrize(
+    ("var", "value", "limit"),
+    [("truth/latitude", 3.0, "1.5708"), ("truth/longitude", 1e30, "6.28319"),
+     ("truth/height", np.inf, "100000"), ("truth/height", -5000.0, "-1000")],
+)  # fmt: skip
+def test_truth_position_out_of_range_is_refused(g, var, value, limit):
+    g["truth"][var.split("/")[1]].values[7] = value
+    with pytest.raises(LogError, match=rf"'{var}'\[7\] \(t = 7.000000 s\).*{limit}"):
+        _parse(g)
+
+
+def test_truth_velocity_and_attitude_are_checked(g, clean):
+    g["truth"]["velocity"].values[9, 0] = np.nan
+    with pytest.raises(LogError, match=r"'truth/velocity'\[9\] \(t = 9.000000 s\)"):
+        _parse(g)
+    g["truth"]["velocity"].values[9, 0] = 1e30
+    with pytest.raises(LogError, match=r"'truth/velocity'\[9\].*at most 3000 m/s"):
+        _parse(g)
+    g["truth"] = g["truth"].drop_vars("velocity")
+    g["truth"]["C_nb"].values[4, 1, 2] = np.inf
+    with pytest.raises(LogError, match=r"'truth/C_nb'\[4\] \(t = 4.000000 s\).*finite rotation"):
+        _parse(g)
+
+
+def test_truth_with_mismatched_velocity_length_is_refused(g):
+    tr = g["truth"]
+    v = tr["velocity"].values[:-1]
+    g["truth"] = tr.drop_vars("velocity").assign(
+        velocity=(("vtime", "ned_axis"), v, {"units": "m s-1"})
+    )
+    with pytest.raises(LogError, match=r"'truth/velocity' has shape \(120, 3\): expected \(121"):
+        _parse(g)
+
+
+def test_truth_time_must_strictly_increase(g):
+    t = g["truth"]["time"].values.copy()
+    t[3] = t[2]
+    g["truth"] = g["truth"].assign_coords(time=("time", t, {"units": "s"}))
+    with pytest.raises(LogError, match=r"'truth/time'\[3\] = 2.0 s repeats \[2\]"):
+        _parse(g)
+    t[3] = 1.0
+    g["truth"] = g["truth"].assign_coords(time=("time", t, {"units": "s"}))
+    with pytest.raises(LogError, match=r"'truth/time' is not increasing: \[3\] = 1.0"):
+        _parse(g)
+
+
+def test_empty_truth_and_empty_gradiometer_groups_are_refused(g):
+    bad = dict(g, truth=g["truth"].isel(time=slice(0, 0)))
+    with pytest.raises(LogError, match="group '/truth' has no epochs"):
+        _parse(bad)
+    g["gradiometer"] = g["gradiometer"].isel(shot=slice(0, 0))
+    with pytest.raises(LogError, match="group '/gradiometer' has no shots"):  # IndexError before
+        _parse(g)
+
+
+@pytest.mark.parametrize("check", [True, False])
+def test_imu_spike_is_refused_not_bridged(g, check):
+    g["imu"]["specific_force"].values[500, 0] = 1e30
+    with pytest.raises(
+        LogError, match=r"'imu/specific_force'\[500\] \(t = 5.010000 s\) = \[1e\+30, .*490.3 m s-2"
+    ):
+        _parse(g, check_magnitudes=check)  # even with the magnitude checks off
+
+
+def test_angular_rate_spike_is_refused(g):
+    g["imu"]["angular_rate"].values[1234, 2] = -25.0
+    with pytest.raises(LogError, match=r"'imu/angular_rate'\[1234\] \(t = 12.350000 s\).*20 rad"):
+        _parse(g)
+
+
+def test_increment_spike_is_refused(clean):
+    s, data, _ = clean
+    g = flight_groups(s, data, flight_index=FLIGHT, measurement="increment")
+    assert np.allclose(_parse(g).data.f_ib_b, data.f_ib_b, rtol=1e-12, atol=1e-12)
+    g["imu"]["delta_angle"].values[42] = [0.0, 0.3, 0.0]  # 30 rad/s over 10 ms
+    with pytest.raises(LogError, match=r"'imu/delta_angle'\[42\].*per 0.01 s interval.*30 rad"):
+        _parse(g)
+
+
+def test_hard_but_possible_imu_samples_pass(g, clean):
+    g["imu"]["specific_force"].values[300] = [0.0, 0.0, -30 * 9.80665]  # a 30 g jolt
+    g["imu"]["angular_rate"].values[301] = [15.0, 0.0, 0.0]  # 860 deg/s
+    log = _parse(g)
+    assert log.notes == () and log.data.f_ib_b[300, 2] == -30 * 9.80665
+
+
+def test_altimeter_spike_is_refused(g):
+    g["altimeter"]["height"].values[5] = 1e30
+    with pytest.raises(LogError, match=r"'altimeter/height'\[5\] \(t = 6.000000 s\) = 1e\+30 m"):
+        _parse(g, check_magnitudes=False)
+
+
+def test_shot_signal_off_the_ellipse_is_refused_unless_flagged(g):
+    g["gradiometer"]["s1"].values[17] = 1e30
+    with pytest.raises(LogError, match=r"'gradiometer/s1'\[17\] \(t = 18.000000 s\) = 1e\+30"):
+        _parse(g, check_magnitudes=False)
+    g["gradiometer"]["failed"].values[17] = 1  # a failed shot's signals are not used
+    assert _parse(g).data.shots.failed[17]
+
+
+def test_initial_height_and_speed_out_of_range(g):
+    g["initial_state"]["height"] = ((), 1e7, {"units": "m"})
+    with pytest.raises(LogError, match=r"'initial_state/height' = 10000000.0 m.*\[-1000, 100000\]"):
+        _parse(g)
+    g["initial_state"]["height"] = ((), 3000.0, {"units": "m"})
+    g["initial_state"]["velocity"].values[1] = 1e6
+    with pytest.raises(LogError, match=r"'initial_state/velocity' = .*at most 3000 m/s"):
+        _parse(g)
+
+
+def test_smooth_check_cli_refuses_nan_truth_with_exit_2(tmp_path, g, capsys):
+    from gravfg import cli
+
+    g["truth"]["latitude"].values[5] = np.nan
+    p = write_log(tmp_path / "nan_truth.nc", g)
+    assert cli.main(["smooth", str(p), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "'truth/latitude'[5]" in err and str(p) in err
+    assert "database" not in err  # the log is blamed, not the map
+
+
+def test_smooth_check_cli_refuses_an_imu_spike_with_exit_2(tmp_path, g, capsys):
+    from gravfg import cli
+
+    g["imu"]["angular_rate"].values[500, 0] = 1e30
+    p = write_log(tmp_path / "spike.nc", g)
+    assert cli.main(["smooth", str(p), "--check", "--no-magnitude-check"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "'imu/angular_rate'[500] (t = 5.010000 s)" in err
+
+
+# ------------------------------------------------------------------ CSV tables
+
+
+@pytest.fixture
+def csv_log(tmp_path, clean):
+    from gravfg.logs.tables import write_csv_log
+
+    return write_csv_log(tmp_path / "f.toml", clean[2])
+
+
+@pytest.mark.parametrize("table", ["imu", "shots", "altimeter", "truth"])
+def test_csv_table_with_only_a_header_row(csv_log, table, capsys):
+    from gravfg import cli
+
+    p = csv_log[0].with_name(f"f.{table}.csv")
+    p.write_text(p.read_text().splitlines()[0] + "\n")
+    with pytest.raises(LogError, match=rf"f.{table}.csv: .*only a header row.*expected at least"):
+        read_log(csv_log[0])
+    assert cli.main(["smooth", str(csv_log[0]), "--check"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and f"f.{table}.csv" in err
+
+
+def test_csv_string_in_a_numeric_column(csv_log):
+    p = csv_log[0].with_name("f.altimeter.csv")
+    lines = p.read_text().splitlines()
+    lines[4] = lines[4].split(",")[0] + ",n/a m"  # line 5 of the file
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(LogError, match=r"f.altimeter.csv: column 'height' row 5 = 'n/a m'"):
+        read_log(csv_log[0])
+
+
+def test_csv_imu_spike_names_the_record(csv_log):
+    p = csv_log[0].with_name("f.imu.csv")
+    lines = p.read_text().splitlines()
+    row = lines[101].split(",")
+    lines[101] = ",".join([row[0], "1e30", *row[2:]])
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(LogError, match=r"'imu/specific_force'\[100\] \(t = 1.010000 s\)"):
+        read_log(csv_log[0])
+
+
+# ------------------------------------------------------------------ no false positives
+
+
+def test_a_clean_300_s_flight_passes_unchanged():
+    s = config.load("liverpool_toulouse", {"route.duration_s": 300})
+    truth, data = runner.simulate_flight(s, 1, default_database())
+    log = parse_groups(flight_groups(s, data, flight_index=1, truth=truth), "clean.nc")
+    assert log.notes == ()
+    assert np.array_equal(log.data.f_ib_b, data.f_ib_b)
+    assert np.array_equal(log.data.alt_h, data.alt_h, equal_nan=True)
+    assert np.array_equal(log.truth.lla, truth.lla)

@@ -28,6 +28,34 @@ MAX_MEDIAN_RATE = 1.0e-3
 #: The first altimeter reading must be within this of the initial height, m.
 MAX_ALTIMETER_OFFSET = 500.0
 
+# Physical limits, checked on every sample whatever ``check_magnitudes`` says: a value beyond
+# them is not a measurement of an aircraft's flight but a corrupted record (a 1e30 spike, a
+# fill value, garbage), and letting it through only moves the error somewhere that blames the
+# wrong thing (the map's coverage, a singular matrix). They are deliberately loose.
+STANDARD_GRAVITY = 9.80665
+#: Per IMU sample (mean over its interval), |specific force|, m s-2: 50 g. At or above the
+#: full-scale range of tactical- and navigation-grade IMUs (Honeywell HG1700: +-50 g,
+#: Northrop Grumman LN-200: +-40 g; a value beyond full scale cannot be a reading), and five
+#: times the +-10 g an aerobatic airframe is built for (transport aircraft: +2.5 g limit load).
+MAX_SPECIFIC_FORCE = 50.0 * STANDARD_GRAVITY
+#: Per IMU sample, |angular rate|, rad s-1 (1146 deg/s). Above the full-scale range of the same
+#: IMUs (HG1700 +-1074 deg/s = 18.7 rad/s, LN-200 +-1000 deg/s = 17.5 rad/s) and about three
+#: times the fastest aircraft roll rates (aerobatic aircraft about 400 deg/s = 7 rad/s).
+MAX_ANGULAR_RATE = 20.0
+#: Ellipsoidal height of the initial state, the truth and every altimeter reading, m. Below:
+#: the lowest surface an aircraft can be at is the Dead Sea shore, about -430 m above the geoid,
+#: and the geoid lies within -107 .. +86 m of the WGS84 ellipsoid, so -1 km has a margin of
+#: 400 m. Above: 100 km (the Karman line, where aviation ends); jet aircraft and balloons stay
+#: below 54 km (balloon record 53.7 km), so any log beyond is corrupt or in the wrong unit.
+HEIGHT_RANGE = (-1.0e3, 1.0e5)
+#: |velocity| of the initial state and the truth, m/s: above the fastest aircraft flight ever
+#: (X-15, 2,021 m/s, 1967) with margin; orbital speed (7.8 km/s) is not a flight log.
+MAX_SPEED = 3.0e3
+#: Per valid shot, |S - bias| of each normalised signal: the ellipse has radius 1 (signals
+#: divided by eta N), so a signal off it by more than its own radius needs an atom-number
+#: fluctuation of 100 % (the model's is 1/sqrt(N), 0.1 % for the paper's N = 1e6).
+MAX_SIGNAL_DEVIATION = 2.0
+
 SENSOR_SECTIONS = ("ins", "altimeter", "gradiometer")
 GROUPS = ("imu", "gradiometer", "altimeter", "initial_state", "truth")
 INS_KEYS = tuple(f.name for f in dataclasses.fields(Ins) if f.name != "rate_hz")

@@ -45,14 +45,20 @@ from gravfg.logs.schema import (
     FORMAT_VERSION,
     GRAD_KEYS,
     GRAD_PHYSICAL,
+    HEIGHT_RANGE,
     HINTS,
     INS_KEYS,
     JITTER,
     MAX_ALTIMETER_OFFSET,
+    MAX_ANGULAR_RATE,
     MAX_GAP_SAMPLES,
     MAX_MEDIAN_RATE,
+    MAX_SIGNAL_DEVIATION,
+    MAX_SPECIFIC_FORCE,
+    MAX_SPEED,
     SENSOR_SECTIONS,
     SPECIFIC_FORCE_RANGE,
+    STANDARD_GRAVITY,
     UNITS,
     FlightLog,
     LogError,
@@ -132,6 +138,40 @@ def _check_times(t: np.ndarray, where: str, src: str) -> np.ndarray:
             f"and check for clock resets)"
         )
     return np.flatnonzero(d == 0) + 1
+
+
+def _check_range(x, lo, hi, name, unit, src, t=None, *, skip_nan=False, why="") -> None:
+    """Raise on the first sample of ``x`` (1-D) that is not finite or lies outside [lo, hi].
+
+    ``skip_nan``: non-finite samples are left alone (they have a documented handling).
+    """
+    ok = (x >= lo) & (x <= hi)
+    if skip_nan:
+        ok |= ~np.isfinite(x)
+    if ok.all():
+        return
+    i = int(np.argmax(~ok))
+    at = f"[{i}]" if x.size > 1 or t is not None else ""
+    at += "" if t is None else f" (t = {float(t[i]):.6f} s)"
+    raise LogError(
+        f"{src}: '{name}'{at} = {float(x[i])!r} {unit}: expected a finite value in "
+        f"[{lo:g}, {hi:g}] {unit}{why}"
+    )
+
+
+def _check_speed(v: np.ndarray, name: str, src: str, t=None) -> None:
+    """Raise on the first velocity (rows of ``v``, m/s) faster than any aircraft flies."""
+    with np.errstate(over="ignore"):
+        speed = np.linalg.norm(v.reshape(-1, 3), axis=1)
+    bad = ~(speed <= MAX_SPEED)
+    if bad.any():
+        i = int(np.argmax(bad))
+        at = "" if t is None else f"[{i}] (t = {float(t[i]):.6f} s)"
+        raise LogError(
+            f"{src}: '{name}'{at} = {v.reshape(-1, 3)[i].tolist()} m s-1 (speed "
+            f"{float(speed[i]):.4g} m/s): expected finite values and a speed of at most "
+            f"{MAX_SPEED:g} m/s (faster than any aircraft has flown)"
+        )
 
 
 def _drop_duplicates(
@@ -216,8 +256,11 @@ def _initial_state(groups: dict, src: str, notes: list[str]) -> tuple[float, np.
             f"expected |lat| <= pi/2 and |lon| <= 2 pi in rad (degrees must say "
             f"units = 'degrees_north' / 'degrees_east')"
         )
+    _check_range(np.array([h]), *HEIGHT_RANGE, "initial_state/height", "m", src,
+                 why=" above the WGS84 ellipsoid (feet? km?)")  # fmt: skip
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise LogError(f"{src}: 'initial_state/velocity' = {v!r}: expected 3 finite NED values")
+    _check_speed(v, "initial_state/velocity", src)
     if C.shape != (3, 3) or not np.all(np.isfinite(C)):
         raise LogError(f"{src}: 'initial_state/C_nb' has shape {C.shape}: expected finite 3x3")
     ortho = float(np.abs(C @ C.T - np.eye(3)).max())
@@ -281,6 +324,7 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
             f"{src}: attribute 'imu:sample_interval_s' = {dt} s but the median interval of "
             f"'imu/time' is {d_med} s: expected them to agree"
         )
+    _check_imu_samples(t, a, b, names, dt, meas, src)
     t, (a, b) = _drop_duplicates(t, [a, b], "imu/time", src, notes)
     kf = (t - t0) / dt - 1.0
     k = np.rint(kf).astype(np.int64)
@@ -346,6 +390,32 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
     return dt, f, w, attrs
 
 
+def _check_imu_samples(t, a, b, names, dt, meas, src) -> None:
+    """Refuse a finite IMU sample beyond what any aviation IMU reports (record index, time).
+
+    Non-finite samples are left to the gap handling; a finite spike is not a gap and is never
+    bridged silently.
+    """
+    limits = ((MAX_SPECIFIC_FORCE, "m s-2"), (MAX_ANGULAR_RATE, "rad s-1"))
+    scale = dt if meas == "increment" else 1.0
+    for (nm, u), arr, (lim, ul) in zip(names, (a, b), limits, strict=True):
+        finite = np.isfinite(arr).all(axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            mag = np.linalg.norm(arr, axis=1) / scale
+        bad = finite & ~(mag <= lim)
+        if not bad.any():
+            continue
+        i = int(np.argmax(bad))
+        per = f" per {dt:g} s interval" if meas == "increment" else ""
+        g = f" = {mag[i] / STANDARD_GRAVITY:.4g} g" if ul == "m s-2" else ""
+        raise LogError(
+            f"{src}: 'imu/{nm}'[{i}] (t = {float(t[i]):.6f} s) = {arr[i].tolist()} {u}{per}: "
+            f"magnitude {mag[i]:.4g} {ul}{g}, beyond the {lim:.4g} {ul} that no aviation IMU "
+            f"reports (docs/log_format.md): expected a real sample (a corrupted record? it is "
+            f"not bridged like a gap: write NaN there to have it bridged, or remove it)"
+        )
+
+
 def _check_imu_magnitudes(f: np.ndarray, w: np.ndarray, dt: float, meas: str, src: str) -> None:
     spe = max(1, int(round(1.0 / dt)))
     nb = f.shape[0] // spe
@@ -401,6 +471,8 @@ def _altimeter(
         raise LogError(f"{src}: 'altimeter/height' has shape {h.shape}: expected {t.shape}")
     if t.size == 0:
         raise LogError(f"{src}: the altimeter has no readings: the INS vertical channel needs it")
+    _check_range(h, *HEIGHT_RANGE, "altimeter/height", "m", src, t, skip_nan=True,
+                 why=" above the WGS84 ellipsoid (NaN = no reading)")  # fmt: skip
     t, (h,) = _drop_duplicates(t, [h], "altimeter/time", src, notes)
     interval = _attr_float(attrs, "sample_interval_s", "altimeter", src)
     if interval is None:
@@ -472,9 +544,27 @@ def _gradiometer(groups, src, t0, dt, n, notes, check) -> tuple[Shots | None, di
             f"{src}: gradiometer s0 {s0.shape}, s1 {s1.shape}, failed {failed.shape}: "
             f"expected the shape of 'gradiometer/time' {t.shape}"
         )
+    if t.size == 0:
+        raise LogError(
+            f"{src}: group '/gradiometer' has no shots: expected at least one (or no "
+            f"'/gradiometer' group for a log without shots)"
+        )
     if not np.isin(failed, (0, 1)).all():
         i = int(np.argmax(~np.isin(failed, (0, 1))))
         raise LogError(f"{src}: 'gradiometer/failed'[{i}] = {float(failed[i])!r}: expected 0 or 1")
+    for nm, sig in (("s0", s0), ("s1", s1)):
+        b = _attr_float(attrs, f"bias_{nm}", g, src, 0.0)
+        valid = (failed == 0) & np.isfinite(sig)
+        bad = valid & ~(np.abs(sig - b) <= MAX_SIGNAL_DEVIATION)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise LogError(
+                f"{src}: 'gradiometer/{nm}'[{i}] (t = {float(t[i]):.6f} s) = {float(sig[i])!r}: "
+                f"|S - bias_{nm}| = {abs(float(sig[i]) - b):.4g}, off the unit ellipse by more "
+                f"than its radius ({int(bad.sum())} of {int(valid.sum())} valid shots are): "
+                f"expected signals normalised by eta N, within {MAX_SIGNAL_DEVIATION:g} of the "
+                f"bias {b:g}; flag a bad shot failed = 1"
+            )
     t, (s0, s1, failed) = _drop_duplicates(t, [s0, s1, failed], "gradiometer/time", src, notes)
     ti = t - t0
     span = n * dt
@@ -541,11 +631,50 @@ def _truth(groups, src, t0) -> LogTruth | None:
     lon = _var(groups, g, "longitude", "rad", src, ndim=1, angle=True)
     h = _var(groups, g, "height", "m", src, ndim=1)
     if not (lat.shape == lon.shape == h.shape == t.shape):
-        raise LogError(f"{src}: truth latitude/longitude/height: expected the shape {t.shape}")
-    _check_times(t, "truth/time", src)
+        raise LogError(
+            f"{src}: truth latitude {lat.shape}, longitude {lon.shape}, height {h.shape}: "
+            f"expected the shape of 'truth/time' {t.shape}"
+        )
+    if t.size == 0:
+        raise LogError(
+            f"{src}: group '/truth' has no epochs: expected at least one (or no '/truth' group "
+            f"for a log without truth)"
+        )
+    dup = _check_times(t, "truth/time", src)
+    if dup.size:
+        i = int(dup[0])
+        raise LogError(
+            f"{src}: 'truth/time'[{i}] = {float(t[i])!r} s repeats [{i - 1}]: expected strictly "
+            f"increasing epochs (one truth record per epoch)"
+        )
+    _check_range(lat, -math.pi / 2, math.pi / 2, "truth/latitude", "rad", src, t,
+                 why=" (degrees must say units = 'degrees_north')")  # fmt: skip
+    _check_range(lon, -2 * math.pi, 2 * math.pi, "truth/longitude", "rad", src, t,
+                 why=" (degrees must say units = 'degrees_east')")  # fmt: skip
+    _check_range(h, *HEIGHT_RANGE, "truth/height", "m", src, t,
+                 why=" above the WGS84 ellipsoid")  # fmt: skip
     ds = groups[g]
     v = _var(groups, g, "velocity", "m s-1", src) if "velocity" in ds else None
     C = _var(groups, g, "C_nb", "1", src) if "C_nb" in ds else None
+    if v is not None:
+        if v.shape != (t.size, 3):
+            raise LogError(
+                f"{src}: 'truth/velocity' has shape {v.shape}: expected ({t.size}, 3) (time, NED)"
+            )
+        _check_speed(v, "truth/velocity", src, t)
+    if C is not None:
+        if C.shape != (t.size, 3, 3):
+            raise LogError(
+                f"{src}: 'truth/C_nb' has shape {C.shape}: expected ({t.size}, 3, 3) "
+                f"(time, row, col)"
+            )
+        bad = ~np.isfinite(C).reshape(t.size, 9).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise LogError(
+                f"{src}: 'truth/C_nb'[{i}] (t = {float(t[i]):.6f} s) = {C[i].tolist()}: "
+                f"expected a finite rotation matrix"
+            )
     return LogTruth(t=t - t0, lla=np.stack([lat, lon, h], axis=-1), v_n=v, C_nb=C)
 
 
