@@ -553,8 +553,13 @@ def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str
     """Copy ``data`` with ``{"section.key": value}`` (or top-level ``"key"``) applied."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
     for key, value in overrides.items():
-        parts = key.split(".")
         where = f"{source}: --set {key}={value!r}"
+        parts = key.split(".") if isinstance(key, str) else []
+        if len(parts) not in (1, 2) or not all(p.strip() for p in parts):
+            raise ScenarioError(
+                f"{where}: key {key!r}: expected 'section.key' or a top-level key "
+                f"(e.g. pf.particles; top-level keys {sorted(TOP_KEYS)})"
+            )
         if len(parts) == 1:
             if parts[0] not in TOP_KEYS:
                 raise ScenarioError(f"{where}: unknown top-level key; expected {sorted(TOP_KEYS)}")

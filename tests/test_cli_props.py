@@ -12,7 +12,7 @@ import io
 import math
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from gravfg import cli, config
@@ -183,14 +183,30 @@ def test_unknown_keys_are_rejected(sec, key):
         config.apply_overrides(BASE, {f"{sec}.{key}": 1}, "x.toml")
 
 
+# keys made of dots and real names, so that '..', 'pf.', '.x', 'a.b.c' are drawn every run
+# (plain text finds them only by chance: '..' once raised ValueError from tuple unpacking)
+dotted_keys = st.lists(
+    st.sampled_from(["", ".", "pf", "particles", "route", "seed", " ", "x"]), max_size=5
+).map("".join)
+override_keys = st.one_of(st.text(max_size=15), dotted_keys, st.integers(), st.none())
+
+
 @SETTINGS
-@given(st.dictionaries(st.text(max_size=15), scalars, max_size=3))
+@given(st.dictionaries(override_keys, scalars, max_size=3))
+@example({"..": 0})
+@example({".": 0})
+@example({"pf.": 0})
+@example({".particles": 0})
+@example({"pf.particles.x": 0})
+@example({"": 0})
+@example({0: 0})
 def test_apply_overrides_arbitrary_keys(overrides):
-    """Any override keys give a dict or a ScenarioError."""
+    """Any override keys (malformed ones too: '..', 'pf.', 'a.b.c', non-strings) give a dict
+    or a ScenarioError naming the source, never another exception."""
     try:
         config.apply_overrides(BASE, overrides, "x.toml")
-    except ScenarioError:
-        pass
+    except ScenarioError as exc:
+        assert str(exc).startswith("x.toml")
 
 
 @SETTINGS

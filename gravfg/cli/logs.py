@@ -32,6 +32,46 @@ def _guard(func):
     return wrapper
 
 
+#: What ``gravfg smooth`` writes into its ``--out`` (and what marks a directory as used).
+SMOOTH_OUTPUTS = ("trajectories.nc", "summary.json", "log_report.json", "flights.nc", "report.md")
+
+
+def _log_paths(out: Path) -> list[Path]:
+    """Every file ``gravfg simulate --out out`` may write (a CSV log writes its tables too)."""
+    if out.suffix.lower() in (".toml", ".json"):
+        stem = out.with_suffix("")
+        return [out] + [Path(f"{stem}.{t}.csv") for t in ("imu", "shots", "altimeter", "truth")]
+    return [out]
+
+
+def _refuse_existing_log(out: Path, overwrite: bool) -> None:
+    """A recorded log is never clobbered: an existing ``--out`` needs ``--overwrite``."""
+    held = [p for p in _log_paths(out) if p.exists() or p.is_symlink()]
+    if held and not overwrite:
+        raise LogError(
+            f"--out {out}: {', '.join(map(str, held))} already exist(s) (a flight log would be "
+            "replaced); choose another --out, or give --overwrite to replace it"
+        )
+
+
+def _refuse_used_dir(out: Path, overwrite: bool) -> None:
+    """``smooth --out`` a directory holding results needs ``--overwrite``; a run's never."""
+    if not out.is_dir():
+        return
+    for marker, what in (("run.json", "gravfg run"), ("sweep.json", "gravfg sweep")):
+        if (out / marker).exists():
+            raise LogError(
+                f"--out {out}: holds the results of a {what} ({out / marker}); smoothing into "
+                "it would replace them: choose another --out"
+            )
+    held = [n for n in SMOOTH_OUTPUTS if (out / n).exists()]
+    if held and not overwrite:
+        raise LogError(
+            f"--out {out}: already holds {', '.join(held)} (the results of an earlier "
+            "smoothing); choose another --out, or give --overwrite to replace them"
+        )
+
+
 def _estimators(text: str | None, default: list[str]) -> list[str]:
 
     from gravfg.estimators import registry
@@ -63,6 +103,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     s = load(args.scenario, ov)
     if args.flight < 0:
         return _fail(f"--flight {args.flight}: expected an integer >= 0")
+    _refuse_existing_log(Path(args.out), args.overwrite)
     db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
     t0 = time.perf_counter()
     truth, data = runner.simulate_flight(s, args.flight, db, gradiometer=True)
@@ -103,6 +144,8 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from gravfg.maps import GravityDatabase
 
     t_start = time.perf_counter()
+    if args.out and not args.check:  # before reading the log: refuse before any work
+        _refuse_used_dir(Path(args.out), args.overwrite)
     base = load(args.scenario) if args.scenario else None
     if args.max_imu_gap < 0:
         return _fail(f"--max-imu-gap {args.max_imu_gap}: expected an integer >= 0")
@@ -173,6 +216,11 @@ def register(sub) -> None:
         help="store interval-mean rates (default) or velocity/angle increments",
     )
     p.add_argument("--no-truth", action="store_true", help="leave the truth out")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out log (without it, an existing file is refused, exit 2)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_simulate)
 
@@ -188,6 +236,12 @@ def register(sub) -> None:
     m.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override an estimator setting")  # fmt: skip
     m.add_argument("--out", help="output directory")
+    m.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier smoothing's outputs in --out (without it they are refused, "
+        "exit 2; a gravfg run or sweep directory is always refused)",
+    )
     m.add_argument(
         "--max-imu-gap",
         type=int,
