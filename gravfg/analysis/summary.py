@@ -16,6 +16,7 @@ def summarise(
     *,
     bound: dict | None = None,
     uses_map: bool = False,
+    requested: int | None = None,
 ) -> dict:
     """``summary.json`` from combined results (read one variable at a time).
 
@@ -33,6 +34,10 @@ def summarise(
     uses_map : bool
         An estimator used the map: ``bound_m`` is always present then (None when no bound
         could be computed), so every run with a map has one schema.
+    requested : int, optional
+        The run asked for flights ``0..requested-1``: ``missing_flights`` lists those the
+        results do not hold (default: none asked beyond those held). ``flight_indices``
+        always lists the flights held, so a summary says exactly what it describes.
 
     Returns
     -------
@@ -40,10 +45,14 @@ def summarise(
     """
     from gravfg.analysis import metrics
 
+    held = [int(i) for i in results["flight"].values]
+    asked = range(requested) if requested is not None else held
     summary: dict = {
         "gravfg_version": __version__,
         "scenario": scenario.name,
         "flights": int(results.sizes["flight"]),
+        "flight_indices": held,
+        "missing_flights": [i for i in asked if i not in set(held)],
         "seed": scenario.seed,
         "duration_s": float(results["time"].values[-1]),
         "estimators": {},

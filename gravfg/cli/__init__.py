@@ -83,8 +83,26 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"in {duration_s:.0f} s; {flights} flights; estimators {','.join(est)} -> {out}"
     )
     t0 = time.perf_counter()
+    done: dict = {}
+
+    def finish(results) -> None:
+        """Write (or keep) summary.json and report.md: called while the run's lock is held."""
+        with results:
+            key = store.outputs_key(results, s, est)
+            summary = store.outputs_up_to_date(out, key, flights)
+            rep = out / "report.md"
+            if summary is not None:  # the outputs are exactly those made from these flights
+                log(f"{out}: up to date (summary.json and report.md describe these flights)")
+            else:
+                (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
+                db = outputs.map_database(s, est)
+                summary, rep = outputs.write_outputs(out, results, s, est, db, requested=flights)
+                _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+                _write_atomic(out / store.OUTPUTS_STAMP, store.outputs_stamp(out, key))
+        done.update(summary=summary, rep=rep)
+
     with _executor(args) as ex:
-        results = montecarlo.run(
+        montecarlo.run(
             s,
             flights,
             est,
@@ -95,28 +113,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             log=log,
             executor=ex,
             overrides=ov,
+            finish=finish,
         )
-    stamp = out / store.OUTPUTS_STAMP
-    with results:
-        key = store.outputs_key(results, s, est)
-        rep = out / "report.md"
-        up_to_date = (
-            key is not None
-            and stamp.exists()
-            and stamp.read_text() == key
-            and rep.exists()
-            and (out / "summary.json").exists()
-        )
-        if up_to_date:  # nothing new since the outputs were written: keep them
-            summary = json.loads((out / "summary.json").read_text())
-            log(f"{out}: up to date (summary.json and report.md describe these flights)")
-        else:
-            stamp.unlink(missing_ok=True)
-            db = outputs.map_database(s, est)
-            summary, rep = outputs.write_outputs(out, results, s, est, db)
-            _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-            if key is not None:
-                _write_atomic(stamp, key)
+    summary, rep = done["summary"], done["rep"]
     log(f"done in {time.perf_counter() - t0:.1f} s: {out / 'summary.json'}, {rep}")
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]
@@ -180,7 +179,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     meta_path = out / "run.json"
     if not meta_path.is_file():
         raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")
-    meta = json.loads(meta_path.read_text())
+    from gravfg.runs.montecarlo import _read_meta
+
+    meta = _read_meta(meta_path)  # a corrupt run.json: refused, with how to recover
     # keys added to the schema since the run take their defaults; retired keys are dropped
     # with a warning
     s = from_dict(meta["scenario"], str(meta_path))
@@ -190,9 +191,21 @@ def cmd_report(args: argparse.Namespace) -> int:
         flights += 1
     if flights == 0:
         raise CliError(f"{out}/flights: no flight files")
-    results = store.combine(out, flights)
-    summary, rep = outputs.write_outputs(out, results, s, est, outputs.map_database(s, est))
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    asked = meta.get("flights")
+    asked = max(asked, flights) if isinstance(asked, int) else flights
+    with store._lock(out):  # no run writes into the directory meanwhile
+        results = store.combine(out, flights)
+        summary, rep = outputs.write_outputs(
+            out, results, s, est, outputs.map_database(s, est), requested=asked
+        )
+        (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
+        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if summary["missing_flights"]:
+        print(
+            f"{out}: flights {summary['missing_flights']} of the {asked} asked for are missing "
+            "(summary.json lists them); run the same command again to compute them",
+            file=sys.stderr,
+        )
     print(f"{out / 'summary.json'}, {rep} ({flights} flights)")
     return 0
 

@@ -77,6 +77,12 @@ def _prepare(
     overrides: dict | None,
     log: Callable[[str], None] | None,
 ) -> _Job:
+    if (out / "sweep.json").exists() or (out / "points").is_dir():
+        raise RunDirError(
+            f"{out}: holds a gravfg sweep ({out / 'sweep.json'}, {out / 'points'}); a run "
+            "would misdescribe it: use another --out (each sweep point is a run directory "
+            f"of its own, in {out / 'points'})"
+        )
     out.mkdir(parents=True, exist_ok=True)
     (out / "flights").mkdir(exist_ok=True)
     lock = _lock(out)
@@ -92,10 +98,7 @@ def _prepare(
         }
         meta_path = out / "run.json"
         if meta_path.exists():
-            try:
-                old = json.loads(meta_path.read_text())
-            except (OSError, ValueError):
-                old = {}
+            old = _read_meta(meta_path)
             diff = [k for k in meta if old.get(k) != meta[k]]
             if diff and not overwrite:
                 raise RunDirError(
@@ -137,6 +140,38 @@ def _prepare(
     except BaseException:
         lock.close()
         raise
+
+
+def _read_meta(meta_path: Path) -> dict:
+    """An earlier run's ``run.json``; a corrupt one is refused with how to recover.
+
+    Never "a different run": the flights beside a corrupt ``run.json`` may be good (each flight
+    file carries its own run key and checksum), so ``--overwrite``, which discards them, is not
+    the remedy; moving ``run.json`` aside is (the next run rewrites it and keeps every flight
+    file of the same scenario, estimators and version).
+    """
+    try:
+        old = json.loads(meta_path.read_text())
+        problem = None
+        if not isinstance(old, dict):
+            problem = f"holds a JSON {type(old).__name__}, expected an object"
+        else:
+            lacking = [k for k in ("gravfg_version", "scenario", "estimators") if k not in old]
+            if lacking:
+                problem = f"lacks the key(s) {', '.join(lacking)}"
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        problem = f"is not readable JSON ({type(exc).__name__}: {exc})"
+    if problem is None:
+        return old
+    out = meta_path.parent
+    raise RunDirError(
+        f"{meta_path}: corrupt: it {problem}. The flight files in {out / 'flights'} are not "
+        "touched and each is checked on its own (run key and checksum). To recover without "
+        f"losing them: move it aside (mv {meta_path} {meta_path}.corrupt) and run the same "
+        "command again: run.json is rebuilt from the scenario given, and every flight file of "
+        "that scenario, estimator set and version is kept (others are set aside as .corrupt). "
+        "Do not use --overwrite here: it would delete the flights"
+    )
 
 
 def route_length_duration(s: Scenario) -> tuple[float, float]:
@@ -201,6 +236,7 @@ def run(
     log: Callable[[str], None] | None = None,
     executor=None,
     overrides: dict | None = None,
+    finish: Callable[[xr.Dataset], object] | None = None,
 ) -> xr.Dataset:
     """Run (or resume) a Monte Carlo and return the combined per-flight results.
 
@@ -227,6 +263,10 @@ def run(
     overrides : dict, optional
         The ``--set`` overrides given, recorded in ``run.json`` (the comparison with an
         earlier run uses the resulting scenario).
+    finish : callable, optional
+        Called with the combined results while the directory's lock is still held: the
+        caller writes its outputs (``summary.json``, ``report.md``) there, so no other run can
+        write into the directory between the flights and the outputs made from them.
 
     Returns
     -------
@@ -252,6 +292,9 @@ def run(
             finally:
                 if own:
                     ex.close()
-        return combine(out, flights, job.checksums)
+        results = combine(out, flights, job.checksums)
+        if finish is not None:
+            finish(results)
+        return results
     finally:
         job.unlock()

@@ -45,7 +45,13 @@ def map_database(scenario: Scenario, estimators: list[str]):
 
 
 def analyse(
-    results: xr.Dataset, scenario: Scenario, estimators: list[str], database=None, truth=None
+    results: xr.Dataset,
+    scenario: Scenario,
+    estimators: list[str],
+    database=None,
+    truth=None,
+    *,
+    requested: int | None = None,
 ) -> tuple[dict, dict | None]:
     """``summary.json`` of combined results and the bound behind its ``bound_m``.
 
@@ -59,6 +65,9 @@ def analyse(
         The navigation map (needed for the bound).
     truth : Truth or LogTruth, optional
         The route flown; default: the scenario's.
+    requested : int, optional
+        Flights ``0..requested-1`` were asked for: those not in ``results`` are listed as
+        ``missing_flights`` (see :func:`gravfg.analysis.summary.summarise`).
 
     Returns
     -------
@@ -74,7 +83,10 @@ def analyse(
             truth = generate(scenario.route, scenario.ins)
         bound = run_bound(scenario, estimators, database, truth)
     uses_map = needs_map(estimators)
-    return summarise(results, scenario, estimators, bound=bound, uses_map=uses_map), bound
+    summary = summarise(
+        results, scenario, estimators, bound=bound, uses_map=uses_map, requested=requested
+    )
+    return summary, bound
 
 
 def write_report(
@@ -133,12 +145,14 @@ def write_outputs(
     estimators: list[str],
     database=None,
     truth=None,
+    *,
+    requested: int | None = None,
 ) -> tuple[dict, Path]:
     """:func:`analyse`, then :func:`write_report`: returns the summary and the report's path.
 
     The caller writes ``summary.json`` (atomically, next to its own stamp).
     """
-    summary, bound = analyse(results, scenario, estimators, database, truth)
+    summary, bound = analyse(results, scenario, estimators, database, truth, requested=requested)
     return summary, write_report(
         out, results, scenario, estimators, summary, bound, database, truth
     )

@@ -48,6 +48,58 @@ def outputs_key(results: xr.Dataset, scenario: Scenario, estimators: list[str]) 
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
+def _file_sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def outputs_stamp(out: str | Path, key: str) -> str:
+    """The text of :data:`OUTPUTS_STAMP` for outputs just written into ``out``.
+
+    The :func:`outputs_key` they were made from and the SHA-256 of ``summary.json`` and
+    ``report.md`` as written, so a later check compares contents, not the files' existence.
+    """
+    out = Path(out)
+    files = {n: _file_sha256(out / n) for n in ("summary.json", "report.md")}
+    return json.dumps({"key": key, "files": files}, sort_keys=True) + "\n"
+
+
+def outputs_up_to_date(out: str | Path, key: str, flights: int) -> dict | None:
+    """The summary of ``out`` when its outputs still describe exactly these flights, else None.
+
+    Up to date means: the stamp names ``key``; ``summary.json`` and ``report.md`` are the
+    very files written with it (their SHA-256 match); ``summary.json`` is a readable JSON
+    object whose ``flights`` and ``flight_indices`` are the run's 0..flights-1 with no
+    ``missing_flights``. Anything else (a garbage or edited summary, a report replaced by
+    another command, an older stamp) means: recompute the outputs.
+    """
+    out = Path(out)
+    try:
+        stamp = json.loads((out / OUTPUTS_STAMP).read_text())
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(stamp, dict) or stamp.get("key") != key:
+        return None
+    files = stamp.get("files")
+    if not isinstance(files, dict):
+        return None
+    for n in ("summary.json", "report.md"):
+        if files.get(n) is None or files.get(n) != _file_sha256(out / n):
+            return None
+    if not isinstance(summary, dict) or not isinstance(summary.get("estimators"), dict):
+        return None
+    if (
+        summary.get("flights") != flights
+        or summary.get("flight_indices") != list(range(flights))
+        or summary.get("missing_flights") != []
+    ):
+        return None
+    return summary
+
+
 def _flight_path(out: Path, i: int) -> Path:
     return out / "flights" / f"flight_{i:04d}.nc"
 

@@ -62,6 +62,11 @@ def run_sweep(
     start, and load the database, once for the whole sweep.
     """
     out = Path(out)
+    if (out / "run.json").exists() or (out / "flights").is_dir():
+        raise store.RunDirError(
+            f"{out}: holds the results of a gravfg run ({out / 'run.json'}, {out / 'flights'}); "
+            "a sweep would replace its report.md: use another --out"
+        )
     keys = list(grid)
     points = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
     for p in points:  # validate every point before computing anything
@@ -71,17 +76,19 @@ def run_sweep(
         s = scenario.with_overrides(p)
         if log:
             log(f"sweep point {n + 1}/{len(points)}: {p}")
-        res = montecarlo.run(
+        point_dir = out / "points" / _label(p)
+        montecarlo.run(
             s,
             flights,
             estimators,
-            out / "points" / _label(p),
+            point_dir,
             workers=workers,
             progress=progress,
             log=log,
             executor=executor,
+            # the point's summary.json is written while its lock is held
+            finish=lambda res, p=p, s=s, d=point_dir: rows.append(_row(p, s, res, estimators, d)),
         )
-        rows.append(_row(p, s, res, estimators, out / "points" / _label(p)))
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, estimators)
@@ -96,7 +103,7 @@ def _row(point: dict, s: Scenario, res, estimators: list[str], point_dir: Path) 
     """
     row: dict = {"point": point, "estimators": {}}
     summary, _ = outputs.analyse(res, s, estimators, outputs.map_database(s, estimators))
-    (point_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    store._write_text_atomic(point_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     with res:
         for e in estimators:
             key = f"{e}_radial_error_m"

@@ -1,0 +1,192 @@
+"""Results are never lost or silently misdescribed (issue 13, item 4).
+
+Each refusal: exit code 2, a message naming the path and what to do, no traceback, and the
+files the user did not ask to change are byte-identical afterwards.
+"""
+
+import hashlib
+import json
+
+from gravfg import cli
+from gravfg.runs import outputs, store
+
+SHORT = ["--set", "route.duration_s=60", "--quiet"]
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _hashes(root):
+    return {str(p.relative_to(root)): _sha(p) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _run(out, *extra):
+    argv = ["run", "liverpool_toulouse", "--estimators", "ins", "--flights", "1"]
+    return cli.main([*argv, "--workers", "1", *SHORT, "--out", str(out), *extra])
+
+
+def _refused(capsys, rc, *names):
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err
+    for n in names:
+        assert str(n) in err, err
+    return err
+
+
+def test_simulate_refuses_an_existing_log(tmp_path, capsys):
+    log = tmp_path / "recorded.nc"
+    log.write_bytes(b"a recorded flight")
+    before = _sha(log)
+    rc = cli.main(["simulate", "liverpool_toulouse", *SHORT, "--out", str(log)])
+    _refused(capsys, rc, log, "--overwrite")
+    assert _sha(log) == before
+    # the CSV variant: an existing table next to a new header is refused too
+    table = tmp_path / "rec.imu.csv"
+    table.write_text("time\n")
+    rc = cli.main(["simulate", "liverpool_toulouse", *SHORT, "--out", str(tmp_path / "rec.toml")])
+    _refused(capsys, rc, table)
+    assert table.read_text() == "time\n" and not (tmp_path / "rec.toml").exists()
+    # an explicit --overwrite replaces it
+    argv = ["simulate", "liverpool_toulouse", *SHORT, "--out", str(log), "--overwrite"]
+    assert cli.main(argv) == 0
+    assert _sha(log) != before
+
+
+def test_smooth_refuses_a_used_directory(tmp_path, capsys):
+    log = tmp_path / "f.nc"
+    assert cli.main(["simulate", "liverpool_toulouse", *SHORT, "--out", str(log)]) == 0
+    out = tmp_path / "smoothed"
+    smooth = ["smooth", str(log), "--estimators", "ins", "--quiet", "--out", str(out)]
+    assert cli.main(smooth) == 0
+    before = _hashes(out)
+    _refused(capsys, cli.main(smooth), out, "--overwrite")
+    assert _hashes(out) == before
+    assert cli.main([*smooth, "--overwrite"]) == 0
+    # a gravfg run directory is never smoothed into, --overwrite or not
+    run = tmp_path / "run"
+    assert _run(run) == 0
+    held = _hashes(run)
+    rc = cli.main(["smooth", str(log), "--estimators", "ins", "--quiet", "--out", str(run),
+                   "--overwrite"])  # fmt: skip
+    _refused(capsys, rc, run / "run.json")
+    assert _hashes(run) == held
+
+
+def test_sweep_refuses_a_run_directory_and_run_a_sweep_directory(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _run(run) == 0
+    held = _hashes(run)
+    sweep = ["sweep", "liverpool_toulouse", "--set", "gradiometer.phase_noise_rad=0.001,0.002"]
+    sweep += ["--fix", "route.duration_s=60", "--flights", "1", "--estimators", "ins"]
+    sweep += ["--workers", "1", "--quiet"]
+    _refused(capsys, cli.main([*sweep, "--out", str(run)]), run / "run.json", "another --out")
+    assert _hashes(run) == held  # report.md not replaced
+    assert _run(run) == 0 and "up to date" not in capsys.readouterr().err
+
+    sw = tmp_path / "sweep"
+    assert cli.main([*sweep, "--out", str(sw)]) == 0
+    held = _hashes(sw)
+    _refused(capsys, _run(sw), sw / "sweep.json", "another --out")
+    _refused(capsys, _run(sw, "--overwrite"), sw / "sweep.json")
+    assert _hashes(sw) == held and not (sw / "run.json").exists()
+
+
+def test_lock_is_held_while_the_outputs_are_written(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    seen = []
+    original = outputs.write_outputs
+
+    def probe(where, *args, **kwargs):
+        try:  # a second run trying the directory now
+            store._lock(where).close()
+            seen.append("free")
+        except store.RunDirError:
+            seen.append("held")
+        return original(where, *args, **kwargs)
+
+    monkeypatch.setattr(outputs, "write_outputs", probe)
+    assert _run(out) == 0
+    assert seen == ["held"]
+    # and summary.json is written while it is held too
+    written = []
+    real = cli._write_atomic
+
+    def probe_write(path, text):
+        try:
+            store._lock(out).close()
+            written.append((path.name, "free"))
+        except store.RunDirError:
+            written.append((path.name, "held"))
+        real(path, text)
+
+    monkeypatch.setattr(cli, "_write_atomic", probe_write)
+    (out / "summary.json").unlink()
+    assert _run(out) == 0
+    assert ("summary.json", "held") in written and all(w == "held" for _, w in written)
+
+
+def test_garbage_summary_is_recomputed_not_trusted(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _run(out) == 0
+    flights = _sha(out / "flights" / "flight_0000.nc")
+    good = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").write_text("{not json")
+    capsys.readouterr()
+    assert _run(out) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert (
+        json.loads((out / "summary.json").read_text())["estimators"].keys()
+        == good["estimators"].keys()
+    )
+    assert _sha(out / "flights" / "flight_0000.nc") == flights
+    # a report replaced by another command is not "up to date" either
+    loud = ["run", "liverpool_toulouse", "--estimators", "ins", "--flights", "1", "--workers"]
+    loud += ["1", "--set", "route.duration_s=60", "--out", str(out)]
+    (out / "report.md").write_text("something else\n")
+    assert cli.main(loud) == 0
+    assert "up to date" not in capsys.readouterr().err
+    assert (out / "report.md").read_text() != "something else\n"
+    # an untouched directory is up to date (nothing rewritten)
+    summary = _sha(out / "summary.json")
+    assert cli.main(loud) == 0
+    assert "up to date" in capsys.readouterr().err and _sha(out / "summary.json") == summary
+
+
+def test_corrupt_run_json_is_reported_as_corrupt_with_a_safe_remedy(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _run(out) == 0
+    meta = out / "run.json"
+    meta.write_text('{"gravfg_version": "0.')  # truncated
+    flight = out / "flights" / "flight_0000.nc"
+    held = _hashes(out / "flights") | {"run.json": _sha(meta)}
+    for extra in ([], ["--overwrite"]):
+        err = _refused(capsys, _run(out, *extra), meta, "corrupt", "mv ")
+        assert "different run" not in err and "or --overwrite" not in err
+        assert _hashes(out / "flights") | {"run.json": _sha(meta)} == held
+    # the advice works: move it aside, run again, the flight is kept (not recomputed)
+    mtime = flight.stat().st_mtime_ns
+    meta.rename(meta.with_name("run.json.corrupt"))
+    assert _run(out) == 0
+    assert flight.stat().st_mtime_ns == mtime and _sha(flight) == held["flight_0000.nc"]
+    # gravfg report says the same of a corrupt run.json
+    meta.write_text("[]")
+    _refused(capsys, cli.main(["report", str(out)]), meta, "corrupt")
+
+
+def test_summary_names_the_flights_held_and_missing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _run(out, "--flights", "3") == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["flights"] == 3 and s["flight_indices"] == [0, 1, 2] and s["missing_flights"] == []
+    (out / "flights" / "flight_0002.nc").unlink()
+    assert cli.main(["report", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["flights"] == 2 and s["flight_indices"] == [0, 1] and s["missing_flights"] == [2]
+    assert "[2]" in capsys.readouterr().err
+    # a run then sees a summary not of its flights: recomputes flight 2 and the outputs
+    assert _run(out, "--flights", "3") == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["flight_indices"] == [0, 1, 2] and s["missing_flights"] == []
