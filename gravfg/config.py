@@ -31,6 +31,15 @@ DEFAULT_SCENARIO = "liverpool_toulouse"
 #: prior (position m, velocity m/s, attitude rad per axis). The one source for the smoother's
 #: initial priors, the bound's initial covariance and a simulated log's ``initial_state``.
 INITIAL_SIGMAS = {"position": 1.0, "velocity": 0.01, "attitude": 1.0e-5}
+#: Fewest PF particles a scenario may ask for: the cloud's 2-D position covariance (every shot)
+#: and the smoother's EM mixtures (up to 3 components) are estimated from it; one particle makes
+#: the covariance singular (numpy LinAlgError after the whole flight), a handful leaves the
+#: mixtures degenerate.
+PF_MIN_PARTICLES = 10
+#: Highest latitude (|deg|) a flown route may reach: the end points' own limit. The NED
+#: mechanisation (truth and INS) divides by cos(lat) and its heading is undefined at the pole; see
+#: :func:`route_max_latitude_deg` and tests/test_preflight.py for the measurements.
+MAX_ROUTE_LATITUDE_DEG = 89.0
 
 
 class ScenarioError(ValueError):
@@ -458,6 +467,32 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [route] start and end points are identical "
             f"({r.start_lat_deg}, {r.start_lon_deg}): expected two distinct points"
         )
+    if not s.montecarlo.estimators:
+        raise ScenarioError(
+            f"{s.source}: [montecarlo] key 'estimators' = []: expected at least one of "
+            f"{list(ESTIMATORS)}"
+        )
+    if s.pf.particles < PF_MIN_PARTICLES:
+        raise ScenarioError(
+            f"{s.source}: [pf] key 'particles' = {s.pf.particles}: expected an integer >= "
+            f"{PF_MIN_PARTICLES} (the cloud's position covariance and the smoother's mixtures "
+            "are estimated from the particles; fewer make them singular)"
+        )
+    flown_m, lat_max, at_m = route_max_latitude_deg(r)
+    if flown_m < 2.0 * r.speed_mps:
+        raise ScenarioError(
+            f"{s.source}: [route] the flown route is {flown_m:.3g} m long (less than 2 s at "
+            f"speed_mps = {r.speed_mps}): expected end points (or duration_s) giving a route "
+            "of at least 2 s"
+        )
+    if abs(lat_max) > MAX_ROUTE_LATITUDE_DEG:
+        raise ScenarioError(
+            f"{s.source}: [route] the geodesic from ({r.start_lat_deg}, {r.start_lon_deg}) to "
+            f"({r.end_lat_deg}, {r.end_lon_deg}) reaches latitude {lat_max:.4f} deg after "
+            f"{at_m / 1e3:.1f} km: expected |latitude| <= {MAX_ROUTE_LATITUDE_DEG} deg all along "
+            "the flown route (the NED mechanisation of the truth and the INS is singular at the "
+            "pole); move an end point, or fly less of the route with 'duration_s'"
+        )
     bad = [e for e in s.montecarlo.estimators if e not in ESTIMATORS]
     if bad:
         raise ScenarioError(
@@ -477,6 +512,38 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [altimeter] key 'rate_hz' = {s.altimeter.rate_hz}: expected the "
             f"INS rate ({s.ins.rate_hz} Hz) to be an integer multiple of it"
         )
+
+
+def route_max_latitude_deg(route: Route) -> tuple[float, float, float]:
+    """The flown geodesic's length (m), its most extreme latitude (deg) and where (m from start).
+
+    The latitude is the one of largest magnitude (signed). The flown part is the whole
+    geodesic, or its first ``duration_s * speed_mps`` metres. The geodesic is sampled every
+    10 km (pyproj.Geod), then around the extreme every 5 m.
+    """
+    from pyproj import Geod
+
+    geod = Geod(ellps="WGS84")
+    r = route
+    az, _, length = geod.inv(r.start_lon_deg, r.start_lat_deg, r.end_lon_deg, r.end_lat_deg)
+    flown = min(length, r.duration_s * r.speed_mps) if r.duration_s > 0 else length
+    if not flown > 0:
+        return float(flown), float(r.start_lat_deg), 0.0
+
+    def lat_at(d: np.ndarray) -> np.ndarray:
+        n = d.size
+        _, lat, _ = geod.fwd(np.full(n, r.start_lon_deg), np.full(n, r.start_lat_deg),
+                             np.full(n, az), d)  # fmt: skip
+        return np.asarray(lat, float)
+
+    step = 10e3
+    d = np.linspace(0.0, flown, max(2, math.ceil(flown / step) + 1))
+    k = int(np.argmax(np.abs(lat_at(d))))
+    lo, hi = d[max(k - 1, 0)], d[min(k + 1, d.size - 1)]
+    fine = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 5.0) + 1))
+    lat = lat_at(fine)
+    j = int(np.argmax(np.abs(lat)))
+    return float(flown), float(lat[j]), float(fine[j])
 
 
 def load(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:

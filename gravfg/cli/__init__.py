@@ -54,6 +54,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
     from gravfg.estimators import registry
     from gravfg.runs import montecarlo, outputs, store
+    from gravfg.runs.preflight import preflight
 
     ov = parse_overrides(args.set)
     if args.seed is not None:
@@ -69,6 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     flights = args.flights if args.flights is not None else s.montecarlo.flights
     if flights <= 0:
         raise CliError(f"--flights {flights}: expected a positive integer")
+    preflight(s, est)  # refuse now what would fail after the first flight
     out = Path(args.out or Path("runs") / s.name)
     quiet = args.quiet
 
@@ -126,6 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of overrides as one resumable job and write the sweep report."""
     from gravfg.estimators import registry
+    from gravfg.runs.preflight import preflight, sweep_points
     from gravfg.runs.sweep import parse_sweep, run_sweep
 
     grid = parse_sweep(args.set or [])
@@ -137,6 +140,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     flights = args.flights if args.flights is not None else s.montecarlo.flights
     if flights <= 0:
         raise CliError(f"--flights {flights}: expected a positive integer")
+    for point in sweep_points(s, grid):  # every point, before the first flight of any
+        preflight(point, est)
     out = Path(args.out or Path("runs") / f"{s.name}_sweep")
 
     def log(msg: str) -> None:
@@ -212,8 +217,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     """Check a scenario file."""
+    from gravfg.runs.preflight import preflight
+
     s = load(args.scenario, parse_overrides(args.set))
-    print(f"{s.source}: OK ({s.name})")
+    preflight(s, list(s.montecarlo.estimators))
+    print(f"{s.source}: OK ({s.name}; estimators {','.join(s.montecarlo.estimators)})")
     return 0
 
 

@@ -1,0 +1,221 @@
+"""Checks before the first flight: a scenario that passes them runs to the end.
+
+``gravfg validate`` promises what ``gravfg run`` and ``gravfg sweep`` do, so all three call
+:func:`preflight` before anything is simulated. The scenario's own checks (ranges, the route's
+geometry, the pole, ``pf.particles``, an empty estimator list) run on every load in
+:mod:`gravfg.config`; the checks here need the estimators and the map:
+
+- the map (``[map] database`` / ``layers``, and ``[map_error] truth_database`` when the world is
+  another grid) must exist and serve every 1 Hz point of the flown route at its height (a layer
+  serves ``height_m +- height_range_m`` only);
+- a map-using estimator's route must not cross the antimeridian (no layer wraps in longitude);
+- the estimated peak memory of one flight must fit in :data:`MEMORY_FRACTION` of the machine's
+  memory.
+
+Every refusal is a :class:`gravfg.config.ScenarioError` naming the key and what would work.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gravfg.config import Scenario, ScenarioError
+from gravfg.estimators.registry import needs_map
+from gravfg.maps import GravityDatabase, MapError
+from gravfg.sim.trajectory import geodesic_states, route_geometry
+
+#: Largest share of the machine's physical memory one flight may be estimated to need.
+MEMORY_FRACTION = 0.8
+#: Peak memory model of one flight, bytes (measured: see :func:`estimate_memory`).
+BASE_BYTES = 2.2 * 2**30
+#: Per IMU sample of the flight: truth, ideal and measured IMU, the INS states (~40 doubles).
+PER_IMU_SAMPLE = 40 * 8
+#: Per particle (PF and the smoothers' own PF): a block of 256 shots of 8-state process noise
+#: drawn at once, plus ~40 working doubles.
+PER_PARTICLE = (256 * 8 + 40) * 8
+#: Per particle and PF cloud kept for the smoothers' mixture priors (lat, lon, h, weight).
+PER_PARTICLE_CLOUD = 4 * 8
+#: Per smoother keyframe (graph, linearisation, marginals): a generous 64 KiB.
+PER_KEYFRAME = 64 * 2**10
+
+
+def preflight(scenario: Scenario, estimators: list[str], database=None) -> None:
+    """Refuse, before any flight, a scenario that could not run to the end.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A loaded (validated) scenario.
+    estimators : list of str
+        The estimators the run will use.
+    database : GravityDatabase, optional
+        The navigation map, if already loaded (default: load the scenario's when needed).
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key at fault and what would work.
+    """
+    src = scenario.source
+    if not estimators:
+        raise ScenarioError(
+            f"{src}: [montecarlo] key 'estimators' is empty: expected at least one estimator"
+        )
+    duration = flown_duration_s(scenario)
+    _check_memory(scenario, estimators, duration)
+    if not needs_map(estimators):
+        return
+    t = np.arange(0.0, math.floor(duration) + 1.0)
+    lla, _, _ = geodesic_states(scenario.route, t)
+    _check_antimeridian(scenario, estimators, t, lla)
+    if database is None:
+        database = _load(scenario, scenario.map, "map")
+    _check_coverage(scenario, database, t, lla, "[map] keys 'database'/'layers'")
+    if scenario.map_error.kind == "truth_database":
+        cfg = scenario.map.__class__(
+            database=scenario.map_error.truth_database,
+            layers=[],
+            disturbance_scale=scenario.map.disturbance_scale,
+        )
+        world = _load(scenario, cfg, "map_error")
+        _check_coverage(scenario, world, t, lla, "[map_error] key 'truth_database'")
+
+
+def sweep_points(scenario: Scenario, grid: dict[str, list]) -> list[Scenario]:
+    """The scenario of every point of a sweep grid (``{"section.key": [v1, v2, ...]}``)."""
+    keys = list(grid)
+    return [
+        scenario.with_overrides(dict(zip(keys, vals, strict=True)))
+        for vals in itertools.product(*grid.values())
+    ]
+
+
+def flown_duration_s(scenario: Scenario) -> float:
+    """Seconds flown: the whole geodesic at ``speed_mps``, or ``duration_s`` if shorter."""
+    r = scenario.route
+    _, length = route_geometry(r)
+    full = math.floor(length / r.speed_mps)
+    return float(min(r.duration_s, full) if r.duration_s > 0 else full)
+
+
+def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float) -> float:
+    """Estimated peak memory of one flight, bytes.
+
+    A fixed part (the interpreter, numba, GTSAM, the embedded map: a peak RSS of 2.2 GiB
+    measured for 500 particles over 120 s), the IMU-rate arrays of the flight, and for the PF
+    and the smoothers (which run their own PF for their priors) the particles: a 256-shot block
+    of process noise (8 states, 16 KiB) per particle, and for the smoothers one cloud per prior
+    interval. An upper bound: 80,000 particles over 480 s peaked at 2.63 GiB (estimate 3.4 GiB);
+    ``pf.particles = 1e10`` would need 150,000 GiB.
+    """
+    s = scenario
+    total = BASE_BYTES + PER_IMU_SAMPLE * duration_s * s.ins.rate_hz
+    pf_like = {"pf", "isam2", "batch"} & set(estimators)
+    if pf_like:
+        total += PER_PARTICLE * s.pf.particles
+    if {"isam2", "batch"} & set(estimators):
+        clouds = duration_s / s.smoother.prior_interval_s + 1
+        total += PER_PARTICLE_CLOUD * s.pf.particles * clouds
+        total += PER_KEYFRAME * (duration_s / s.smoother.keyframe_interval_s + 1)
+    return float(total)
+
+
+def machine_memory() -> float:
+    """Physical memory of this machine, bytes (inf if unknown)."""
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return math.inf
+
+
+def _check_memory(scenario: Scenario, estimators: list[str], duration: float) -> None:
+    need = estimate_memory(scenario, estimators, duration)
+    limit = MEMORY_FRACTION * machine_memory()
+    if need <= limit:
+        return
+    gib = 2.0**30
+    fixed = estimate_memory(scenario.with_overrides({"pf.particles": 10}), estimators, duration)
+    per = (estimate_memory(scenario, estimators, duration) - fixed) / max(
+        scenario.pf.particles - 10, 1
+    )
+    fit = int((limit - fixed) / per) + 10 if per > 0 and limit > fixed else None
+    key = "[pf] key 'particles'" if fit else "[route] key 'duration_s'"
+    hint = (
+        f"expected pf.particles <= {fit:,}"
+        if fit
+        else "expected a shorter flight (route.duration_s) or a lower ins.rate_hz"
+    )
+    raise ScenarioError(
+        f"{scenario.source}: {key}: one flight would need about {need / gib:.1f} GiB "
+        f"(pf.particles = {scenario.pf.particles:,}, {duration:.0f} s at "
+        f"{scenario.ins.rate_hz:g} Hz, estimators {list(estimators)}), more than the limit of "
+        f"{limit / gib:.1f} GiB ({MEMORY_FRACTION:.0%} of this machine's "
+        f"{machine_memory() / gib:.1f} GiB): {hint}"
+    )
+
+
+def _check_antimeridian(scenario: Scenario, estimators, t: np.ndarray, lla: np.ndarray) -> None:
+    lon = lla[:, 1]
+    jump = np.flatnonzero(np.abs(np.diff(lon)) > math.pi)
+    if jump.size:
+        k = int(jump[0])
+        used = sorted(set(estimators) - {"ins"})
+        raise ScenarioError(
+            f"{scenario.source}: [route] the route crosses the antimeridian (lon +-180 deg) "
+            f"after {t[k + 1]:.0f} s, and the estimators {used} read the gravity map, whose "
+            "layers do not wrap in longitude: expected a route that stays on one side of it "
+            "(move an end point, or fly less of it with 'duration_s'), or estimators = ['ins']"
+        )
+
+
+def _load(scenario: Scenario, map_cfg, section: str) -> GravityDatabase:
+    try:
+        return GravityDatabase.from_config(map_cfg, base_dir=Path(scenario.source).parent)
+    except MapError as exc:
+        msg = str(exc)
+        if section != "map":
+            msg = msg.replace("[map] key 'database'", f"[{section}] key 'truth_database'")
+        raise ScenarioError(f"{scenario.source}: {msg}") from None
+
+
+def _check_coverage(scenario: Scenario, db: GravityDatabase, t, lla, keys: str) -> None:
+    r = scenario.route
+    v = db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=True, strict=False)
+    bad = np.flatnonzero(v.layer < 0)
+    if not bad.size:
+        return
+    k = int(bad[0])
+    where = (
+        f"at {t[k]:.0f} s (lat {math.degrees(lla[k, 0]):.4f}, lon "
+        f"{math.degrees(lla[k, 1]):.4f} deg, h {lla[k, 2]:.0f} m)"
+    )
+    horizontal = db.covers(lla[bad, 0], lla[bad, 1])
+    spans = "; ".join(
+        f"{ly.name}: lat {ly.bounds_deg[0]:.2f}..{ly.bounds_deg[1]:.2f}, lon "
+        f"{ly.bounds_deg[2]:.2f}..{ly.bounds_deg[3]:.2f} deg, h "
+        f"{ly.height - ly.height_range:.0f}..{ly.height + ly.height_range:.0f} m"
+        f"{' (land only)' if ly.serve == 'land' else ''}"
+        for ly in db.layers
+    )
+    if horizontal.all():  # inside a layer everywhere, outside its height band somewhere
+        bands = sorted(
+            {(ly.height - ly.height_range, ly.height + ly.height_range) for ly in db.layers}
+        )
+        ok = " or ".join(f"{lo:.0f}..{hi:.0f} m" for lo, hi in bands)
+        raise ScenarioError(
+            f"{scenario.source}: [route] key 'height_m' = {r.height_m}: the map ({keys}) "
+            f"serves only heights {ok} (a layer serves its own height +- height_range_m), "
+            f"first point outside {where}: expected height_m in {ok}, or a map built at this "
+            "height ('gravfg map build --height ...')"
+        )
+    raise ScenarioError(
+        f"{scenario.source}: {keys}: the map does not cover the route, {bad.size} of "
+        f"{t.size} points (1 Hz) outside it, first {where}; it covers {spans}: expected a "
+        "route inside it (or a shorter 'route.duration_s'), or a map that covers the route "
+        "('gravfg map build')"
+    )
