@@ -237,7 +237,8 @@ def test_pole_limit_just_below_is_accepted_and_just_above_refused(tmp_path):
 
 def test_too_short_a_route_is_refused():
     """End points 1e-7 deg apart (1 cm; the identical-point check let it through): a flight of
-    floor(0.01 m / 100 m/s) = 0 s, with no shot to estimate from."""
+    floor(0.01 m / 100 m/s) = 0 s, which ``run`` ended in an IndexError traceback (the truth had
+    one epoch). Two seconds run to the end for every estimator."""
     _refused(
         ["validate", "liverpool_toulouse", "--set", "route.end_lat_deg=53.4075791",
          "--set", "route.end_lon_deg=-2.967853"],
