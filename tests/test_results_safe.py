@@ -72,6 +72,13 @@ def test_smooth_refuses_a_used_directory(tmp_path, capsys):
                    "--overwrite"])  # fmt: skip
     _refused(capsys, rc, run / "run.json")
     assert _hashes(run) == held
+    # nor does a run or a sweep write into a smoothing's directory
+    held = _hashes(out)
+    _refused(capsys, _run(out), out / "log_report.json", "another --out")
+    sweep = ["sweep", "--set", "gradiometer.phase_noise_rad=0.001", "--fix", "route.duration_s=60"]
+    rc = cli.main([*sweep, "--estimators", "ins", "--flights", "1", "--quiet", "--out", str(out)])
+    _refused(capsys, rc, out / "log_report.json")
+    assert _hashes(out) == held
 
 
 def test_sweep_refuses_a_run_directory_and_run_a_sweep_directory(tmp_path, capsys):

@@ -48,6 +48,7 @@ from gravfg.runs.store import (
     _write_text_atomic,
     check_flight,
     combine,
+    refuse_foreign_dir,
 )
 
 
@@ -77,12 +78,7 @@ def _prepare(
     overrides: dict | None,
     log: Callable[[str], None] | None,
 ) -> _Job:
-    if (out / "sweep.json").exists() or (out / "points").is_dir():
-        raise RunDirError(
-            f"{out}: holds a gravfg sweep ({out / 'sweep.json'}, {out / 'points'}); a run "
-            "would misdescribe it: use another --out (each sweep point is a run directory "
-            f"of its own, in {out / 'points'})"
-        )
+    refuse_foreign_dir(out, "run")  # a sweep's or a smoothing's directory
     out.mkdir(parents=True, exist_ok=True)
     (out / "flights").mkdir(exist_ok=True)
     lock = _lock(out)

@@ -100,6 +100,32 @@ def outputs_up_to_date(out: str | Path, key: str, flights: int) -> dict | None:
     return summary
 
 
+def refuse_foreign_dir(out: str | Path, command: str) -> None:
+    """Refuse ``gravfg run`` / ``sweep`` (``command``) an ``--out`` holding other results.
+
+    A run's directory holds ``run.json`` and ``flights/``; a sweep's ``sweep.json`` and
+    ``points/``; a smoothing's ``log_report.json`` and ``trajectories.nc``. Writing one into
+    another would replace its ``summary.json`` / ``report.md`` with a description of other
+    results, so it is a :class:`RunDirError` naming what the directory holds.
+    """
+    out = Path(out)
+    kinds = {
+        "run": ("run.json", "flights"),
+        "sweep": ("sweep.json", "points"),
+        "smooth": ("log_report.json", "trajectories.nc"),
+    }
+    for kind, marks in kinds.items():
+        if kind == command:
+            continue
+        held = [out / m for m in marks if (out / m).exists()]
+        if held:
+            raise RunDirError(
+                f"{out}: holds the results of gravfg {kind} ({', '.join(map(str, held))}); "
+                f"gravfg {command} would replace its summary.json and report.md: use another "
+                "--out"
+            )
+
+
 def _flight_path(out: Path, i: int) -> Path:
     return out / "flights" / f"flight_{i:04d}.nc"
 

@@ -62,11 +62,7 @@ def run_sweep(
     start, and load the database, once for the whole sweep.
     """
     out = Path(out)
-    if (out / "run.json").exists() or (out / "flights").is_dir():
-        raise store.RunDirError(
-            f"{out}: holds the results of a gravfg run ({out / 'run.json'}, {out / 'flights'}); "
-            "a sweep would replace its report.md: use another --out"
-        )
+    store.refuse_foreign_dir(out, "sweep")  # a run's or a smoothing's directory
     keys = list(grid)
     points = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
     for p in points:  # validate every point before computing anything
