@@ -197,3 +197,40 @@ def test_summary_names_the_flights_held_and_missing(tmp_path, capsys):
     assert _run(out, "--flights", "3") == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["flight_indices"] == [0, 1, 2] and s["missing_flights"] == []
+
+
+def test_a_second_process_is_kept_out_while_outputs_are_written(tmp_path, capsys):
+    """Two processes: while the first writes summary.json and report.md, a second run of the
+    same directory is refused (exit 2), and the first's outputs come out complete."""
+    import subprocess
+    import sys
+    import time
+
+    out, marker = tmp_path / "run", tmp_path / "writing"
+    code = f"""
+import pathlib, sys, time
+from gravfg import cli
+from gravfg.runs import outputs
+real = outputs.write_outputs
+def slow(*a, **k):
+    pathlib.Path({str(marker)!r}).touch()
+    time.sleep(4)
+    return real(*a, **k)
+outputs.write_outputs = slow
+sys.exit(cli.main(sys.argv[1:]))
+"""
+    argv = ["run", "liverpool_toulouse", "--estimators", "ins", "--flights", "1"]
+    argv += ["--workers", "1", *SHORT, "--out", str(out)]
+    first = subprocess.Popen([sys.executable, "-c", code, *argv], stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not marker.exists():
+            assert first.poll() is None, first.stderr.read().decode()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        _refused(capsys, cli.main(argv), out, "another gravfg run")
+    finally:
+        rc = first.wait(timeout=120)
+    assert rc == 0, first.stderr.read().decode()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["flight_indices"] == [0] and (out / "report.md").exists()
