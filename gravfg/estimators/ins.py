@@ -23,5 +23,8 @@ def run_ins(scenario: Scenario, data: SensorData, database=None, rng=None) -> Es
     states = np.vstack([data.x0[None], states])
     lla, _, _ = strapdown.unpack(states)
     t = np.arange(states.shape[0], dtype=float)
-    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz if database else None
+    # the INS may drift off a map that covers the route: NaN there, not an error mid-run
+    dgz = None
+    if database:
+        dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], strict=False).dgz_dz
     return Estimate(t=t, lla=lla.copy(), dgz_dz=dgz)

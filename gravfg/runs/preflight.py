@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from gravfg.config import Scenario, ScenarioError
-from gravfg.estimators.registry import needs_map
+from gravfg.estimators.registry import NEEDS_MAP, needs_map
 from gravfg.maps import GravityDatabase, MapError
 from gravfg.sim.trajectory import geodesic_states, route_geometry
 
@@ -164,7 +164,7 @@ def _check_antimeridian(scenario: Scenario, estimators, t: np.ndarray, lla: np.n
     jump = np.flatnonzero(np.abs(np.diff(lon)) > math.pi)
     if jump.size:
         k = int(jump[0])
-        used = sorted(set(estimators) - {"ins"})
+        used = sorted(NEEDS_MAP & set(estimators))
         raise ScenarioError(
             f"{scenario.source}: [route] the route crosses the antimeridian (lon +-180 deg) "
             f"after {t[k + 1]:.0f} s, and the estimators {used} read the gravity map, whose "
