@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -39,9 +40,27 @@ def _executor(args: argparse.Namespace):
     if args.workers is not None and args.workers <= 0:
         raise CliError(f"--workers {args.workers}: expected a positive integer")
     try:
-        return make_executor(kind, args.workers, args.scheduler)
+        ex = make_executor(kind, args.workers, args.scheduler)
+        if args.scheduler:  # fail fast, before the run creates anything in --out
+            ex.connect()
+        return ex
     except (ImportError, ValueError) as exc:
         raise CliError(str(exc)) from None
+
+
+def _out_dir(out: Path, flag: str = "--out") -> Path:
+    """``out`` as an output directory: refused (nothing created) if it cannot be one."""
+    for p in (out, *out.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                what = "is a file" if p == out else f"lies under {p}, which is not a directory"
+                raise CliError(f"{flag} {out}: {what}; give a directory (a new one is created)")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise CliError(
+                    f"{flag} {out}: {p} is not writable; give a directory you can write to"
+                )
+            break
+    return out
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -71,7 +90,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if flights <= 0:
         raise CliError(f"--flights {flights}: expected a positive integer")
     preflight(s, est)  # refuse now what would fail after the first flight
-    out = Path(args.out or Path("runs") / s.name)
+    out = _out_dir(Path(args.out or Path("runs") / s.name))
     quiet = args.quiet
 
     def log(msg: str) -> None:
@@ -142,7 +161,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise CliError(f"--flights {flights}: expected a positive integer")
     for point in sweep_points(s, grid):  # every point, before the first flight of any
         preflight(point, est)
-    out = Path(args.out or Path("runs") / f"{s.name}_sweep")
+    out = _out_dir(Path(args.out or Path("runs") / f"{s.name}_sweep"))
 
     def log(msg: str) -> None:
         if not args.quiet:
@@ -320,6 +339,14 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (ScenarioError, CliError, RunDirError) as exc:
         print(f"gravfg: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the file system refused: a message, not a traceback
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(
+            f"gravfg: error: {exc.strerror or exc}{where}; check that the path exists, is a "
+            "directory where one is expected, and is writable (or choose another --out)",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print(

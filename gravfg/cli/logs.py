@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,26 @@ def _log_paths(out: Path) -> list[Path]:
         stem = out.with_suffix("")
         return [out] + [Path(f"{stem}.{t}.csv") for t in ("imu", "shots", "altimeter", "truth")]
     return [out]
+
+
+def _refuse_unwritable(out: Path, want_dir: bool) -> None:
+    """``--out`` that cannot be written as asked is refused before any work (nothing made)."""
+    if want_dir and out.exists() and not out.is_dir():
+        raise LogError(f"--out {out}: is a file; give a directory (a new one is created)")
+    if not want_dir and out.is_dir():
+        raise LogError(
+            f"--out {out}: is a directory; give a log file name in it, e.g. "
+            f"{out / 'flight.nc'} (netCDF) or {out / 'flight.toml'} (CSV)"
+        )
+    for p in out.parents:
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                raise LogError(f"--out {out}: {p} is not a directory; give a path in a directory")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise LogError(
+                    f"--out {out}: {p} is not writable; give a directory you can write to"
+                )
+            break
 
 
 def _refuse_existing_log(out: Path, overwrite: bool) -> None:
@@ -103,6 +124,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     s = load(args.scenario, ov)
     if args.flight < 0:
         return _fail(f"--flight {args.flight}: expected an integer >= 0")
+    _refuse_unwritable(Path(args.out), want_dir=False)
     _refuse_existing_log(Path(args.out), args.overwrite)
     db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
     t0 = time.perf_counter()
@@ -145,6 +167,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     if args.out and not args.check:  # before reading the log: refuse before any work
+        _refuse_unwritable(Path(args.out), want_dir=True)
         _refuse_used_dir(Path(args.out), args.overwrite)
     base = load(args.scenario) if args.scenario else None
     if args.max_imu_gap < 0:

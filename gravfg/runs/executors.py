@@ -42,6 +42,9 @@ from gravfg.runs.store import write_flight
 
 EXECUTORS = ("process", "dask")
 
+#: Seconds a client waits for a Dask scheduler before giving up (distributed's default: 30).
+CONNECT_TIMEOUT_S = 5.0
+
 #: Seconds between two heartbeats of one running flight.
 HEARTBEAT_S = 0.5
 
@@ -364,12 +367,31 @@ class DaskExecutor:
             self.abort()
         self.close()
 
+    def connect(self, timeout: float = CONNECT_TIMEOUT_S) -> None:
+        """Connect to ``scheduler`` now, failing within ``timeout`` seconds.
+
+        Raises ``ValueError`` naming the address and what to do when the address is malformed
+        or nobody answers there; called before a run creates anything in its ``--out``.
+        """
+        if self._client is not None or not self.scheduler:
+            return
+        from distributed import Client
+
+        try:
+            self._client = Client(self.scheduler, timeout=timeout)
+        except (OSError, ValueError, TypeError) as exc:
+            raise ValueError(
+                f"--scheduler {self.scheduler!r}: cannot connect to a Dask scheduler ({exc}); "
+                "give the address 'dask scheduler' prints (e.g. tcp://host:8786) of a running "
+                "scheduler, or leave --scheduler out to start a local cluster"
+            ) from None
+
     def _ensure(self):
         if self._client is None:
             from distributed import Client, LocalCluster
 
             if self.scheduler:
-                self._client = Client(self.scheduler)
+                self.connect()
             else:
                 self._cluster = LocalCluster(
                     n_workers=self.workers,
