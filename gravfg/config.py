@@ -74,18 +74,24 @@ def _f(default=dataclasses.MISSING, **rule):
     return field(default=default, metadata=meta)
 
 
-# Rule kinds: "pos" > 0, "nonneg" >= 0, "range" lo <= x <= hi, "prob" 0 <= x < 1,
-# "int_pos" integer > 0, "choice" one of choices, "str", "bool", "list_str".
+# Rule kinds: "pos" > 0, "nonneg" >= 0, "range" lo <= x <= hi, "prob" 0 <= x < 1, "lon" in
+# [-180, 360] (> 180 wrapped by -360), "int_pos" integer > 0, "choice" one of choices, "str",
+# "bool", "list_str".
 
 
 @dataclass(frozen=True, kw_only=True)
 class Route:
-    """Geodesic route flown at constant speed and height."""
+    """Geodesic route flown at constant speed and height.
+
+    Longitudes are accepted in [-180, 360] degrees; one above 180 (the 0..360 convention) is
+    wrapped on load to its equivalent in (-180, 0] (e.g. 350 -> -10), so the scenario, its
+    run.json and its reports hold the same value; [-180, 180] is kept as given.
+    """
 
     start_lat_deg: float = _f(kind="range", lo=-89.0, hi=89.0, doc="start latitude, deg")
-    start_lon_deg: float = _f(kind="range", lo=-180.0, hi=180.0, doc="start longitude, deg")
+    start_lon_deg: float = _f(kind="lon", doc="start longitude, deg (-180..360; > 180 is wrapped)")
     end_lat_deg: float = _f(kind="range", lo=-89.0, hi=89.0, doc="end latitude, deg")
-    end_lon_deg: float = _f(kind="range", lo=-180.0, hi=180.0, doc="end longitude, deg")
+    end_lon_deg: float = _f(kind="lon", doc="end longitude, deg (-180..360; > 180 is wrapped)")
     height_m: float = _f(kind="range", lo=-400.0, hi=20000.0, doc="ellipsoidal height, m")
     speed_mps: float = _f(kind="range", lo=1.0, hi=1000.0, doc="ground speed, m/s")
     duration_s: float = _f(0.0, kind="nonneg", doc="fly only the first N s; 0 = whole route")
@@ -363,7 +369,7 @@ def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
     kind = meta["kind"]
     doc = meta.get("doc", "")
     pre = f"{where}: key '{key}' = {value!r}"
-    if kind in ("pos", "nonneg", "range", "prob"):
+    if kind in ("pos", "nonneg", "range", "prob", "lon"):
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ScenarioError(f"{pre}: expected a number ({doc}), got {_type_name(value)}")
         try:
@@ -380,6 +386,14 @@ def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
             raise ScenarioError(f"{pre}: expected a probability in [0, 1) ({doc})")
         if kind == "range" and not meta["lo"] <= value <= meta["hi"]:
             raise ScenarioError(f"{pre}: expected a value in [{meta['lo']}, {meta['hi']}] ({doc})")
+        if kind == "lon":
+            if not -180.0 <= value <= 360.0:
+                raise ScenarioError(
+                    f"{pre}: expected a longitude in [-180, 360] ({doc}), e.g. "
+                    f"{(value + 180.0) % 360.0 - 180.0:g} for the same meridian"
+                )
+            if value > 180.0:
+                value -= 360.0  # 0..360 convention -> (-180, 0]
         return value
     if kind == "int_pos":
         if isinstance(value, bool) or not isinstance(value, int):
@@ -441,6 +455,12 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
     name, seed = data["name"], data["seed"]
     if not isinstance(name, str) or not name.strip():
         raise ScenarioError(f"{source}: key 'name' = {name!r}: expected a non-empty string")
+    if not _plain_file_name(name):
+        raise ScenarioError(
+            f"{source}: key 'name' = {name!r}: expected a plain file name (no '/', '\\', "
+            "'.' or '..', no control characters): the default output directory is "
+            "runs/<name>; give e.g. 'escape', or choose the directory with --out"
+        )
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"{source}: key 'seed' = {seed!r}: expected an integer >= 0")
     desc = data.get("description", "")
@@ -458,6 +478,16 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
     scen = Scenario(name=name, seed=seed, description=desc, source=source, **secs)
     _cross_checks(scen)
     return scen
+
+
+def _plain_file_name(name: str) -> bool:
+    """Whether ``name`` is one path component (``runs/<name>`` stays inside ``runs/``)."""
+    return (
+        name.strip() not in (".", "..")
+        and not any(c in name for c in "/\\")
+        and all(c.isprintable() for c in name)
+        and name == name.strip()
+    )
 
 
 def _cross_checks(s: Scenario) -> None:
@@ -507,6 +537,14 @@ def _cross_checks(s: Scenario) -> None:
             "epochs"
         )
     ratio = s.ins.rate_hz / s.altimeter.rate_hz
+    if abs(ratio - round(ratio)) > 1e-9 and abs(s.ins.rate_hz - round(s.ins.rate_hz)) > 1e-9:
+        # a fractional INS rate is the culprit (the simulated IMU runs a whole number of
+        # samples per 1 Hz epoch), not the altimeter's rate
+        raise ScenarioError(
+            f"{s.source}: [ins] key 'rate_hz' = {s.ins.rate_hz}: expected a whole number of Hz "
+            f"(IMU samples per 1 Hz epoch) that is an integer multiple of the altimeter rate "
+            f"(altimeter.rate_hz = {s.altimeter.rate_hz} Hz), e.g. 100"
+        )
     if abs(ratio - round(ratio)) > 1e-9:
         raise ScenarioError(
             f"{s.source}: [altimeter] key 'rate_hz' = {s.altimeter.rate_hz}: expected the "

@@ -69,6 +69,30 @@ class _Job:
             self.lock = None
 
 
+def _differences(old, new, prefix: str = "") -> list[str]:
+    """``key: held -> asked`` for every leaf of run.json's identity that differs.
+
+    Scenario keys are named as in ``--set`` (``altimeter.noise_m``), the others as in
+    run.json (``estimators``, ``gravfg_version``).
+    """
+    if isinstance(old, dict) and isinstance(new, dict):
+        out: list[str] = []
+        for k in dict.fromkeys([*old, *new]):
+            o, n = old.get(k, _ABSENT), new.get(k, _ABSENT)
+            if o != n:
+                sub = "" if not prefix and k == "scenario" else f"{prefix}{k}."
+                out += _differences(o, n, sub)
+        return out
+
+    def show(v):
+        return "(absent)" if v is _ABSENT else repr(v)
+
+    return [f"{prefix[:-1] or 'scenario'}: {show(old)} -> {show(new)}"]
+
+
+_ABSENT = object()
+
+
 def _prepare(
     scenario: Scenario,
     flights: int,
@@ -97,12 +121,12 @@ def _prepare(
             old = _read_meta(meta_path)
             diff = [k for k in meta if old.get(k) != meta[k]]
             if diff and not overwrite:
+                changes = _differences({k: old.get(k) for k in meta}, meta)
+                shown = "; ".join(changes[:8]) + ("; ..." if len(changes) > 8 else "")
                 raise RunDirError(
-                    f"{out}: holds results of a different run ({', '.join(diff)} differ; see "
-                    f"{meta_path}, holding gravfg {old.get('gravfg_version')!r}, scenario "
-                    f"{(old.get('scenario') or {}).get('name')!r}, estimators "
-                    f"{old.get('estimators')!r}); use another --out, or --overwrite to discard "
-                    "them"
+                    f"{out}: holds results of a different run ({', '.join(diff)} differ, held -> "
+                    f"asked: {shown}; see "
+                    f"{meta_path}); use another --out, or --overwrite to discard them"
                 )
             if diff:
                 if log:

@@ -163,7 +163,8 @@ def check_flight(
     except (TypeError, ValueError):
         held = None
     if held != index:
-        return None, f"holds flight {attrs.get('flight')!r}, expected {index}"
+        shown = attrs.get("flight") if held is None else held  # a plain int, not np.int64(0)
+        return None, f"the file of flight {shown!r}, expected flight {index}"
     if run_key is not None:
         if "run_key" not in attrs:
             return None, "written by an older gravfg (no run_key attribute)"
