@@ -12,7 +12,14 @@ import time
 from pathlib import Path
 
 from gravfg._version import __version__
-from gravfg.config import DEFAULT_SCENARIO, ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg.config import (
+    DEFAULT_SCENARIO,
+    ESTIMATORS,
+    ScenarioError,
+    load,
+    parse_override,
+    parse_overrides,
+)
 from gravfg.runs.store import RunDirError
 
 
@@ -150,8 +157,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from gravfg.runs.preflight import preflight, sweep_points
     from gravfg.runs.sweep import parse_sweep, run_sweep
 
-    grid = parse_sweep(args.set or [])
-    s = load(args.scenario, parse_overrides(args.fix))
+    fixed: dict = {}
+    for item in args.fix or []:
+        key, value = parse_override(item, "--fix")
+        if key in fixed:
+            raise CliError(
+                f"--fix {item!r}: {key} is fixed twice (also --fix {key}={fixed[key]!r}); "
+                "give it once"
+            )
+        fixed[key] = value
+    grid = parse_sweep(args.set or [], fixed)
+    s = load(args.scenario, fixed)
     est = _estimators(args.estimators, s.montecarlo.estimators)
     missing = [e for e in est if e not in registry.available_estimators()]
     if missing:
@@ -282,22 +298,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("sweep", help="run a grid of overrides (one resumable job)")
-    w.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO)
+    w.add_argument(
+        "scenario",
+        nargs="?",
+        default=DEFAULT_SCENARIO,
+        help=f"scenario file or shipped name (default {DEFAULT_SCENARIO})",
+    )
     w.add_argument(
         "--set",
         action="append",
         metavar="SECTION.KEY=V1,V2,...",
-        help="a swept parameter (repeat for a grid)",
+        help="a swept parameter and its values (repeat for a grid over several keys; a key "
+        "may be swept once)",
     )
     w.add_argument(
         "--fix",
         action="append",
         metavar="SECTION.KEY=VALUE",
-        help="a fixed override for every point",
+        help="a fixed override for every point (a key may not be both swept and fixed)",
     )
-    w.add_argument("--flights", type=int)
-    w.add_argument("--estimators")
-    w.add_argument("--out")
+    w.add_argument("--flights", type=int, help="flights per point (default: the scenario's)")
+    w.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")
+    w.add_argument("--out", help="output directory (default runs/<scenario name>_sweep)")
     w.add_argument("--workers", type=int, help="processes (default: all cores)")
     w.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
     _executor_args(w)
@@ -308,8 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=cmd_report)
 
     v = sub.add_parser("validate", help="check a scenario file")
-    v.add_argument("scenario")
-    v.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    v.add_argument("scenario", help="scenario file or shipped name")
+    v.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a value before checking (as gravfg run --set)",
+    )
     v.set_defaults(func=cmd_validate)
 
     try:

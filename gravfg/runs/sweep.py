@@ -19,8 +19,12 @@ from gravfg.report.sweep import write_sweep_report
 from gravfg.runs import montecarlo, outputs, store
 
 
-def parse_sweep(items: list[str]) -> dict[str, list]:
-    """Parse ``section.key=v1,v2,...`` (TOML values, comma separated) into ordered lists."""
+def parse_sweep(items: list[str], fixed: dict | None = None) -> dict[str, list]:
+    """Parse ``section.key=v1,v2,...`` (TOML values, comma separated) into ordered lists.
+
+    A key swept twice, or both swept and in ``fixed`` (the parsed ``--fix`` overrides), is
+    refused: which value wins would be a silent choice.
+    """
     grid: dict[str, list] = {}
     for item in items:
         if "=" not in item:
@@ -32,9 +36,21 @@ def parse_sweep(items: list[str]) -> dict[str, list]:
         parts = [p.strip() for p in raw.split(",")]
         if not parts or any(p == "" for p in parts):
             raise ScenarioError(f"--set {item!r}: empty value in the list")
+        if key in grid:
+            raise ScenarioError(
+                f"--set {item!r}: {key} is swept twice (also --set {key}="
+                f"{','.join(map(str, grid[key]))}); give one --set {key}=v1,v2,... with every "
+                "value"
+            )
         grid[key] = [parse_value(p, f"--set {item!r}") for p in parts]
     if not grid:
         raise ScenarioError("gravfg sweep: give at least one --set section.key=v1,v2,...")
+    for key in fixed or {}:
+        if key in grid:
+            raise ScenarioError(
+                f"--fix {key}={fixed[key]!r}: {key} is also swept (--set {key}="
+                f"{','.join(map(str, grid[key]))}); either sweep it or fix it, not both"
+            )
     return grid
 
 
