@@ -2,11 +2,13 @@
 saying what is wrong and what to do; no traceback; no file made or changed that was not asked
 for."""
 
+import argparse
 import os
+import shutil
 
 import pytest
 
-from gravfg import cli
+from gravfg import cli, config
 
 FAST = ["--set", "route.duration_s=60", "--estimators", "ins", "--flights", "1"]
 FAST += ["--workers", "1", "--quiet"]
@@ -14,11 +16,14 @@ SWEEP = ["sweep", *FAST[2:], "--fix", "route.duration_s=60", "--set", "altimeter
 
 
 def _tree(root):
-    """Every path under ``root`` with its size and modification time."""
+    """Every path under ``root`` with its size and modification time (a run's ``.lock``,
+    rewritten with the pid of whoever holds it, aside)."""
     out = {}
     for dirpath, dirnames, filenames in os.walk(root):
         for n in dirnames + filenames:
             p = os.path.join(dirpath, n)
+            if n == ".lock":
+                continue
             st = os.lstat(p)
             out[os.path.relpath(p, root)] = (st.st_size, st.st_mtime_ns)
     return out
@@ -113,3 +118,74 @@ def test_dask_scheduler_unreachable_or_malformed(capsys, here, address, words):
     argv = ["run", *FAST, "--executor", "dask", "--scheduler", address, "--out", "r"]
     _refused(capsys, here, argv, "--scheduler", address, *words)
     assert not (here / "r").exists()
+
+
+# --- item 7: smaller things ---------------------------------------------------------------
+
+
+def test_fractional_ins_rate_blames_the_ins(capsys, here):
+    """Today: "[altimeter] key 'rate_hz' = 1.0: expected the INS rate (33.3 Hz) ..."."""
+    argv = ["validate", "liverpool_toulouse", "--set", "ins.rate_hz=33.3"]
+    err = _refused(capsys, here, argv, "[ins] key 'rate_hz' = 33.3", "whole number of Hz")
+    assert "[altimeter]" not in err
+
+
+def test_different_run_names_the_keys_that_differ(capsys, here):
+    """Today: "(scenario differ; ...)" without saying which key."""
+    assert cli.main(["run", *FAST, "--out", "r"]) == 0
+    capsys.readouterr()
+    argv = ["run", *FAST, "--set", "altimeter.noise_m=2.0", "--out", "r"]
+    _refused(capsys, here, argv, "altimeter.noise_m: 1.0 -> 2.0", "--overwrite")
+
+
+def test_bad_flight_file_message_is_plain(capsys, here):
+    """A flight file holding another flight: today "... is holds flight np.int64(0), ..."."""
+    assert cli.main(["run", *FAST, "--out", "r"]) == 0
+    shutil.copy(here / "r/flights/flight_0000.nc", here / "r/flights/flight_0001.nc")
+    quiet = [a for a in FAST if a != "--quiet"]
+    assert cli.main(["run", *quiet, "--flights", "2", "--out", "r"]) == 0
+    err = capsys.readouterr().err
+    assert "is the file of flight 0, expected flight 1; recomputing it" in err, err
+    assert "np.int64" not in err and "is holds" not in err
+
+
+def test_longitude_above_180_is_wrapped(capsys, here):
+    """0..360 longitudes are wrapped on load (today refused: "expected a value in [-180, 180]");
+    beyond 360 is refused naming the equivalent."""
+    s = config.load("liverpool_toulouse", {"route.start_lon_deg": 357.032147})
+    assert s.route.start_lon_deg == pytest.approx(-2.967853, abs=1e-9)
+    assert s == config.load("liverpool_toulouse", {"route.start_lon_deg": s.route.start_lon_deg})
+    argv = ["validate", "liverpool_toulouse", "--set", "route.start_lon_deg=400"]
+    _refused(capsys, here, argv, "[-180, 360]", "e.g. 40 ")
+
+
+def test_name_escaping_runs_is_refused(capsys, here, monkeypatch):
+    """Today name = '../../escape' makes the default --out runs/../../escape, outside runs/."""
+    (here / "w").mkdir()
+    monkeypatch.chdir(here / "w")
+    argv = ["run", *FAST, "--set", "name='../../escape'"]
+    _refused(capsys, here, argv, "key 'name' = '../../escape'", "plain file name", "--out")
+    argv = ["validate", "liverpool_toulouse", "--set", "name='..'"]
+    _refused(capsys, here, argv, "plain file name")
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--set", "altimeter.noise_m=3"], ["swept twice", "one --set altimeter.noise_m="]),
+        (["--fix", "altimeter.noise_m=3"], ["also swept", "either sweep it or fix it"]),
+        (["--fix", "seed=3", "--fix", "seed=4"], ["fixed twice", "give it once"]),
+    ],
+)
+def test_sweep_conflicts_are_refused(capsys, here, extra, words):
+    """Today the last --set wins, or --set silently beats --fix (and the sweep runs)."""
+    _refused(capsys, here, [*SWEEP, *extra], *words)
+
+
+@pytest.mark.parametrize("command", ["sweep", "validate"])
+def test_every_option_has_a_help_text(command):
+    """Today sweep's scenario, --flights, --estimators and --out, and validate's scenario and
+    --set, show no help."""
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    bare = [a.dest for a in sub.choices[command]._actions if not a.help]
+    assert bare == []
