@@ -305,9 +305,8 @@ BAD_SCENARIOS = ["adir", "missing.toml", "empty.toml", "binary.toml", "/dev/null
 # cases that print a traceback on today's code: remove a line once fixed. (Found at 9361e54 and
 # fixed by 676507b: --out an existing file / inside a file for run, sweep, simulate, smooth and
 # map figure.)
-XFAIL: dict[str, str] = {
-    "smooth-binary": "issue 13: smooth of a binary non-netCDF file: UnicodeDecodeError traceback",
-}
+# smooth of a binary non-netCDF file (a UnicodeDecodeError traceback) was fixed too.
+XFAIL: dict[str, str] = {}
 
 
 def _case(id_, argv, outs=(), codes=(0, 2)):

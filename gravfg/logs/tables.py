@@ -178,6 +178,11 @@ def _read_header(path: Path) -> dict:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise LogError(f"{path}: no such file: expected a CSV log header (.toml/.json)") from None
+    except UnicodeDecodeError as exc:
+        raise LogError(
+            f"{path}: not a UTF-8 text file ({exc}): expected a CSV log header (.toml/.json) "
+            "or a netCDF log (.nc)"
+        ) from None
     try:
         return json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
