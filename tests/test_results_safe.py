@@ -118,7 +118,7 @@ def test_lock_is_held_while_the_outputs_are_written(tmp_path, monkeypatch, capsy
     assert seen == ["held"]
     # and summary.json is written while it is held too
     written = []
-    real = cli._write_atomic
+    real = store.write_text_atomic
 
     def probe_write(path, text):
         try:
@@ -128,7 +128,7 @@ def test_lock_is_held_while_the_outputs_are_written(tmp_path, monkeypatch, capsy
             written.append((path.name, "held"))
         real(path, text)
 
-    monkeypatch.setattr(cli, "_write_atomic", probe_write)
+    monkeypatch.setattr(store, "write_text_atomic", probe_write)
     (out / "summary.json").unlink()
     assert _run(out) == 0
     assert ("summary.json", "held") in written and all(w == "held" for _, w in written)

@@ -70,12 +70,6 @@ def _out_dir(out: Path, flag: str = "--out") -> Path:
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
     from gravfg.estimators import registry
@@ -125,8 +119,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                 (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
                 db = outputs.map_database(s, est)
                 summary, rep = outputs.write_outputs(out, results, s, est, db, requested=flights)
-                _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-                _write_atomic(out / store.OUTPUTS_STAMP, store.outputs_stamp(out, key))
+                store.write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+                store.write_text_atomic(out / store.OUTPUTS_STAMP, store.outputs_stamp(out, key))
         done.update(summary=summary, rep=rep)
 
     with _executor(args) as ex:
@@ -154,8 +148,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of overrides as one resumable job and write the sweep report."""
     from gravfg.estimators import registry
-    from gravfg.runs.preflight import preflight, sweep_points
-    from gravfg.runs.sweep import parse_sweep, run_sweep
+    from gravfg.runs.preflight import preflight
+    from gravfg.runs.sweep import grid_points, parse_sweep, run_sweep
 
     fixed: dict = {}
     for item in args.fix or []:
@@ -175,8 +169,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     flights = args.flights if args.flights is not None else s.montecarlo.flights
     if flights <= 0:
         raise CliError(f"--flights {flights}: expected a positive integer")
-    for point in sweep_points(s, grid):  # every point, before the first flight of any
-        preflight(point, est)
+    for point in grid_points(grid):  # every point, before the first flight of any
+        preflight(s.with_overrides(point), est)
     out = _out_dir(Path(args.out or Path("runs") / f"{s.name}_sweep"))
 
     def log(msg: str) -> None:
@@ -239,7 +233,7 @@ def cmd_report(args: argparse.Namespace) -> int:
             out, results, s, est, outputs.map_database(s, est), requested=asked
         )
         (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
-        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        store.write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if summary["missing_flights"]:
         print(
             f"{out}: flights {summary['missing_flights']} of the {asked} asked for are missing "

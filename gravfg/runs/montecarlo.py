@@ -25,7 +25,6 @@ or a Dask cluster.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -45,11 +44,12 @@ from gravfg.runs.store import (
     RunDirError,
     _flight_path,
     _lock,
-    _write_text_atomic,
     check_flight,
     combine,
     refuse_foreign_dir,
+    write_text_atomic,
 )
+from gravfg.sim.trajectory import flown_seconds, route_geometry
 
 
 @dataclass
@@ -140,7 +140,7 @@ def _prepare(
             p.unlink(missing_ok=True)
         meta["overrides"] = {k: v for k, v in (overrides or {}).items()}
         meta["flights"] = flights
-        _write_text_atomic(meta_path, json.dumps(meta, indent=1, default=str) + "\n")
+        write_text_atomic(meta_path, json.dumps(meta, indent=1, default=str) + "\n")
         spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
         job = _Job(scenario, flights, list(estimators), out, spec, lock=lock)
         for i in range(flights):
@@ -195,23 +195,8 @@ def _read_meta(meta_path: Path) -> dict:
 
 
 def route_length_duration(s: Scenario) -> tuple[float, float]:
-    """Route length (m) and simulated duration of one flight (s), without building the truth.
-
-    The duration is approximate to the second (the truth generator's own rounding governs);
-    it serves log lines and progress bars.
-    """
-    from pyproj import Geod
-
-    r = s.route
-    _, _, dist = Geod(ellps="WGS84").inv(
-        r.start_lon_deg, r.start_lat_deg, r.end_lon_deg, r.end_lat_deg
-    )
-    full = math.floor(dist / r.speed_mps)
-    return float(dist), float(min(r.duration_s, full) if r.duration_s > 0 else full)
-
-
-def _route_duration(s: Scenario) -> float:
-    return route_length_duration(s)[1]
+    """Route length (m) and simulated duration of one flight (s), without building the truth."""
+    return float(route_geometry(s.route)[1]), float(flown_seconds(s.route))
 
 
 def _execute(job: _Job, executor, progress: bool, log: Callable[[str], None] | None) -> None:
@@ -220,7 +205,7 @@ def _execute(job: _Job, executor, progress: bool, log: Callable[[str], None] | N
     tasks = [Task(job.spec, i, str(_flight_path(job.out, i))) for i in job.todo]
     total = job.flights
     done0 = total - len(tasks)
-    duration = _route_duration(job.scenario) if progress else 0.0
+    duration = float(flown_seconds(job.scenario.route)) if progress else 0.0
     bars = FlightBars(progress, total, done0, ["sensors", *job.estimators], duration)
     t_start = time.perf_counter()
     n = 0

@@ -44,6 +44,15 @@ def map_database(scenario: Scenario, estimators: list[str]):
     return GravityDatabase.from_config(scenario.map, base_dir=Path(scenario.source).parent)
 
 
+def _route_truth(scenario: Scenario, truth):
+    """The route flown: ``truth`` when given (a log's), else the scenario's (cached)."""
+    if truth is not None:
+        return truth
+    from gravfg.sim.trajectory import generate
+
+    return generate(scenario.route, scenario.ins)
+
+
 def analyse(
     results: xr.Dataset,
     scenario: Scenario,
@@ -75,14 +84,10 @@ def analyse(
     bound : dict or None
         :func:`gravfg.analysis.bound.route_bound` of the run, None without a map.
     """
-    bound = None
-    if needs_map(estimators) and database is not None:
-        if truth is None:
-            from gravfg.sim.trajectory import generate
-
-            truth = generate(scenario.route, scenario.ins)
-        bound = run_bound(scenario, estimators, database, truth)
     uses_map = needs_map(estimators)
+    bound = None
+    if uses_map and database is not None:
+        bound = run_bound(scenario, estimators, database, _route_truth(scenario, truth))
     summary = summarise(
         results, scenario, estimators, bound=bound, uses_map=uses_map, requested=requested
     )
@@ -115,11 +120,7 @@ def write_report(
         land = diagnostics.land_along_route(truth.lla)
     figs, profile = [], None
     if database is not None and needs_map(estimators):
-        if truth is None:
-            from gravfg.sim.trajectory import generate
-
-            truth = generate(scenario.route, scenario.ins)
-        profile = information.map_information_profile(truth, database)
+        profile = information.map_information_profile(_route_truth(scenario, truth), database)
         if map_figures:
             from gravfg.report.maps import figure2
 

@@ -17,7 +17,6 @@ Every refusal is a :class:`gravfg.config.ScenarioError` naming the key and what 
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 from pathlib import Path
@@ -27,7 +26,8 @@ import numpy as np
 from gravfg.config import Scenario, ScenarioError
 from gravfg.estimators.registry import NEEDS_MAP, needs_map
 from gravfg.maps import GravityDatabase, MapError
-from gravfg.sim.trajectory import geodesic_states, route_geometry
+from gravfg.sim.maperror import world_map_config
+from gravfg.sim.trajectory import flown_seconds, geodesic_states
 
 #: Largest share of the machine's physical memory one flight may be estimated to need.
 MEMORY_FRACTION = 0.8
@@ -66,41 +66,19 @@ def preflight(scenario: Scenario, estimators: list[str], database=None) -> None:
         raise ScenarioError(
             f"{src}: [montecarlo] key 'estimators' is empty: expected at least one estimator"
         )
-    duration = flown_duration_s(scenario)
+    duration = float(flown_seconds(scenario.route))
     _check_memory(scenario, estimators, duration)
     if not needs_map(estimators):
         return
-    t = np.arange(0.0, math.floor(duration) + 1.0)
+    t = np.arange(0.0, duration + 1.0)
     lla, _, _ = geodesic_states(scenario.route, t)
     _check_antimeridian(scenario, estimators, t, lla)
     if database is None:
         database = _load(scenario, scenario.map, "map")
     _check_coverage(scenario, database, t, lla, "[map] keys 'database'/'layers'")
     if scenario.map_error.kind == "truth_database":
-        cfg = scenario.map.__class__(
-            database=scenario.map_error.truth_database,
-            layers=[],
-            disturbance_scale=scenario.map.disturbance_scale,
-        )
-        world = _load(scenario, cfg, "map_error")
+        world = _load(scenario, world_map_config(scenario), "map_error")
         _check_coverage(scenario, world, t, lla, "[map_error] key 'truth_database'")
-
-
-def sweep_points(scenario: Scenario, grid: dict[str, list]) -> list[Scenario]:
-    """The scenario of every point of a sweep grid (``{"section.key": [v1, v2, ...]}``)."""
-    keys = list(grid)
-    return [
-        scenario.with_overrides(dict(zip(keys, vals, strict=True)))
-        for vals in itertools.product(*grid.values())
-    ]
-
-
-def flown_duration_s(scenario: Scenario) -> float:
-    """Seconds flown: the whole geodesic at ``speed_mps``, or ``duration_s`` if shorter."""
-    r = scenario.route
-    _, length = route_geometry(r)
-    full = math.floor(length / r.speed_mps)
-    return float(min(r.duration_s, full) if r.duration_s > 0 else full)
 
 
 def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float) -> float:
@@ -185,7 +163,7 @@ def _load(scenario: Scenario, map_cfg, section: str) -> GravityDatabase:
 
 def _check_coverage(scenario: Scenario, db: GravityDatabase, t, lla, keys: str) -> None:
     r = scenario.route
-    v = db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=True, strict=False)
+    v = db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False)
     bad = np.flatnonzero(v.layer < 0)
     if not bad.size:
         return

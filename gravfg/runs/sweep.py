@@ -54,6 +54,12 @@ def parse_sweep(items: list[str], fixed: dict | None = None) -> dict[str, list]:
     return grid
 
 
+def grid_points(grid: dict[str, list]) -> list[dict]:
+    """Every point of a sweep grid (``{"section.key": [v1, v2, ...]}``) as overrides."""
+    keys = list(grid)
+    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
+
+
 def _label(point: dict) -> str:
     return "__".join(f"{k}={v}" for k, v in point.items()).replace("/", "_")
 
@@ -79,8 +85,7 @@ def run_sweep(
     """
     out = Path(out)
     store.refuse_foreign_dir(out, "sweep")  # a run's or a smoothing's directory
-    keys = list(grid)
-    points = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
+    points = grid_points(grid)
     for p in points:  # validate every point before computing anything
         scenario.with_overrides(p)
     rows = []
@@ -115,7 +120,7 @@ def _row(point: dict, s: Scenario, res, estimators: list[str], point_dir: Path) 
     """
     row: dict = {"point": point, "estimators": {}}
     summary, _ = outputs.analyse(res, s, estimators, outputs.map_database(s, estimators))
-    store._write_text_atomic(point_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    store.write_text_atomic(point_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     with res:
         for e in estimators:
             key = f"{e}_radial_error_m"

@@ -106,6 +106,15 @@ def random_field(
     return north, east, f
 
 
+def world_map_config(scenario: Scenario):
+    """The ``[map]`` of the world when ``[map_error] kind = "truth_database"``.
+
+    The world's grid with the navigation map's layers and disturbance scale: the two differ
+    only by what the grids hold.
+    """
+    return dataclasses.replace(scenario.map, database=scenario.map_error.truth_database)
+
+
 def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = True):
     """The field the gradiometer measures for ``scenario`` (``nav_db`` itself when exact).
 
@@ -130,9 +139,7 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
     if me.kind == "truth_database":
         from gravfg.maps import GravityDatabase
 
-        # the world's grid with the navigation map's layers and disturbance scale: the two
-        # differ only by what the grids hold
-        cfg = dataclasses.replace(scenario.map, database=me.truth_database)
+        cfg = world_map_config(scenario)
         base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
     field = TruthField(
         base,

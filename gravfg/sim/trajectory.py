@@ -41,6 +41,18 @@ def route_geometry(route: Route) -> tuple[float, float]:
     return math.radians(az), float(length)
 
 
+def flown_seconds(route: Route) -> int:
+    """Whole seconds flown: the geodesic at ``speed_mps``, or ``duration_s`` if shorter.
+
+    The truth's last epoch (:func:`generate`); the runs' log lines, progress bars and preflight
+    checks take it from here without building the truth.
+    """
+    _, length = route_geometry(route)
+    full = length / route.speed_mps
+    duration = full if route.duration_s <= 0 else min(route.duration_s, full)
+    return int(math.floor(duration + 1e-9))
+
+
 def geodesic_states(route: Route, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position, NED velocity and heading on the geodesic at times ``t``.
 
@@ -122,10 +134,7 @@ def generate(route: Route, ins: Ins) -> Truth:
     -------
     Truth
     """
-    _, length = route_geometry(route)
-    full = length / route.speed_mps
-    duration = full if route.duration_s <= 0 else min(route.duration_s, full)
-    n_sec = int(math.floor(duration + 1e-9))
+    n_sec = flown_seconds(route)
     spe = int(round(ins.rate_hz))
     if abs(spe - ins.rate_hz) > 1e-9:
         raise ValueError(f"ins.rate_hz = {ins.rate_hz}: expected an integer rate in Hz")
@@ -147,5 +156,5 @@ def generate(route: Route, ins: Ins) -> Truth:
         omega_ib_b=w,
         dt=dt,
         length_m=route.speed_mps * n_sec,
-        route_length_m=length,
+        route_length_m=route_geometry(route)[1],
     )
