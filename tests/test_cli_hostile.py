@@ -95,6 +95,30 @@ def test_out_read_only_dir(capsys, here):
         ro.chmod(0o700)
 
 
+@pytest.mark.skipif(not os.path.isdir("/sys"), reason="needs Linux's /sys")
+def test_out_where_no_file_can_be_created(capsys, here):
+    """--out in a directory that ``os.access`` calls writable for root but where no file can be
+    created (/sys: a kernel file system): before, the run flew every flight and then failed
+    writing; a probe file now refuses it up front, for root as for anyone."""
+    _refused(capsys, here, ["run", *FAST, "--out", "/sys/gravfg-test-out"], "not writable")
+
+
+def test_run_set_twice_is_refused(capsys, here):
+    """run --set k=1 --set k=2: before, the last silently won."""
+    twice = ["--set", "pf.particles=100", "--set", "pf.particles=200"]
+    _refused(
+        capsys, here, ["validate", "liverpool_toulouse", *twice],
+        "pf.particles", "given twice", "give it once",
+    )  # fmt: skip
+    assert cli.main(["validate", "liverpool_toulouse", "--set", "pf.particles=100",
+                     "--set", "pf.particles=100"]) == 0  # fmt: skip
+
+
+def test_validate_a_directory_says_so(capsys, here):
+    """validate DIR: before, "no such scenario file" for a directory that plainly exists."""
+    _refused(capsys, here, ["validate", str(here)], "is a directory", "scenario .toml")
+
+
 def test_simulate_out_is_a_directory(capsys, here):
     """simulate --out DIR: today IsADirectoryError after the flight, leaving DIR/.DIR.*.tmp."""
     (here / "d").mkdir()

@@ -170,6 +170,20 @@ def test_run_flight_reports_simulated_time(short):
     assert inner and inner == sorted(inner) and max(inner) < 200.0
 
 
+def test_isam2_progress_moves_inside_the_online_solver(short):
+    """The online smoother reports the keyframe time it has reached (every 10 keyframes), so
+    the flight's bar moves instead of freezing for the minute of online smoothing (issue 13
+    item 7); before, ``run_isam2`` took no ``progress`` and the bar sat at the stage start."""
+    from gravfg.maps import default_database
+
+    s = short.with_overrides({"route.duration_s": 120.0})
+    seen = []
+    runner.run_flight(s, 0, ["isam2"], default_database(), progress=lambda *a: seen.append(a))
+    inner = [t for st, t in seen if st == "isam2" and t > 0]
+    assert len(inner) >= 10 and inner == sorted(inner)
+    assert inner[-1] >= 119.0  # the last keyframe, whole seconds
+
+
 def test_progress_bars_and_log_lines(short, tmp_path, capsys):
     """With progress on, the flights bar and a per-flight simulated-time bar are drawn and
     one log line per flight carries its wall times and an ETA; with it off, nothing is drawn

@@ -55,6 +55,21 @@ def _executor(args: argparse.Namespace):
         raise CliError(str(exc)) from None
 
 
+def _can_write_in(directory: Path) -> bool:
+    """Whether a file can be created in ``directory``: a probe, removed at once.
+
+    ``os.access`` is not enough: for root it ignores permission bits, and it does not see
+    every read-only mount or immutable directory; the probe asks the file system itself.
+    """
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=directory, prefix=".gravfg-probe-"):
+            return True
+    except OSError:
+        return False
+
+
 def _out_dir(out: Path, flag: str = "--out") -> Path:
     """``out`` as an output directory: refused (nothing created) if it cannot be one."""
     for p in (out, *out.parents):
@@ -62,7 +77,7 @@ def _out_dir(out: Path, flag: str = "--out") -> Path:
             if not p.is_dir():
                 what = "is a file" if p == out else f"lies under {p}, which is not a directory"
                 raise CliError(f"{flag} {out}: {what}; give a directory (a new one is created)")
-            if not os.access(p, os.W_OK | os.X_OK):
+            if not (os.access(p, os.W_OK | os.X_OK) and _can_write_in(p)):
                 raise CliError(
                     f"{flag} {out}: {p} is not writable; give a directory you can write to"
                 )

@@ -28,6 +28,7 @@ Modules: :mod:`~gravfg.estimators.smoother.imu_model` (navigation model),
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 
@@ -155,6 +156,7 @@ def run_isam2(
     rng: np.random.Generator,
     *,
     inflation: float | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> Estimate:
     """Online fixed-lag iSAM2 smoother (filtered and lag-smoothed trajectories).
 
@@ -162,6 +164,9 @@ def run_isam2(
     ----------
     scenario, data, database, rng, inflation
         As for :func:`run_batch`.
+    progress : callable, optional
+        ``progress(t_s)``: the simulated time the online solver has reached (every 10
+        keyframes), so a progress bar moves while it runs.
 
     Returns
     -------
@@ -174,7 +179,7 @@ def run_isam2(
     pf = _pf_priors(scenario, data, database, rng, inflation)
     try:
         prob = Problem(scenario, data, database, pf)
-        res = solve_online(prob)
+        res = solve_online(prob, progress=progress)
     except SmootherError as exc:
         return _fallback(pf, database, f"isam2: {exc}", _FILTERED)
     t, k = _epochs(prob)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -300,6 +301,7 @@ def solve_online(
     problem: Problem,
     *,
     lag_s: float | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> OnlineResult:
     """Fixed-lag iSAM2 over the flight, one update per keyframe (see the module docstring).
 
@@ -308,6 +310,8 @@ def solve_online(
     problem : Problem
     lag_s : float, optional
         Smoother lag, s (default ``scenario.smoother.lag_s``).
+    progress : callable, optional
+        ``progress(t_s)`` with the keyframe time reached, every 10 keyframes and at the end.
 
     Returns
     -------
@@ -414,6 +418,8 @@ def solve_online(
                     f"without measurements: {exc2}"
                 ) from exc2
         upd[k] = time.perf_counter() - t0
+        if progress is not None and k % 10 == 0:
+            progress(k * kf)
         state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
         bias_est = est.atConstantBias(B(k))
         record(k, est, r_f, R_f, cov_f)
@@ -424,6 +430,8 @@ def solve_online(
     est = smoother.calculateEstimate()
     for k in range(max(0, n - lag_steps + 1), n):
         record(k, est, r_s, R_s, cov_s)
+    if progress is not None:
+        progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
         cov_smoothed=cov_s, update_s=upd, failed=failed,
