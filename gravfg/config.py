@@ -187,6 +187,13 @@ class Altimeter:
 
     rate_hz: float = _f(1.0, kind="range", lo=0.01, hi=100.0, doc="reading rate, Hz")
     noise_m: float = _f(1.0, kind="nonneg", doc="white noise per reading, m (1 sigma)")
+    bias_m: float = _f(
+        0.0, kind="nonneg", doc="per-flight constant bias, m (1 sigma, drawn once per flight)"
+    )
+    markov_sigma_m: float = _f(
+        0.0, kind="nonneg", doc="first-order Gauss-Markov error, m (stationary 1 sigma)"
+    )
+    markov_tau_s: float = _f(300.0, kind="pos", doc="correlation time of the Gauss-Markov error, s")
     loop_time_constant_s: float = _f(
         20.0, kind="pos", doc="time constant of the INS vertical damping loop, s"
     )
@@ -288,12 +295,17 @@ class MapError:
     ``kind``: ``"none"``; ``"random_field"`` adds a Gaussian random field of model error
     (``amplitude_E`` RMS, Gaussian correlation ``correlation_km``, drawn once per scenario seed);
     ``"truth_database"`` lets the gradiometer measure another grid (``truth_database``, e.g. full
-    degree EGM2008 while ``[map] database`` is a degree-1000 grid). The gradiometer's constant
-    bias and scale error apply in every case.
+    degree EGM2008 while ``[map] database`` is a degree-1000 grid); ``"egm2008_error"`` adds
+    EGM2008's own published error, commission and omission, continued to flight height (its
+    statistics follow from the model, not from ``amplitude_E``; :mod:`gravfg.sim.maperror`).
+    The gradiometer's constant bias and scale error apply in every case.
     """
 
     kind: str = _f(
-        "none", kind="choice", choices=("none", "random_field", "truth_database"), doc="model"
+        "none",
+        kind="choice",
+        choices=("none", "random_field", "truth_database", "egm2008_error"),
+        doc="model",
     )
     amplitude_E: float = _f(1.0, kind="nonneg", doc="RMS of the model-error field, E")
     correlation_km: float = _f(10.0, kind="pos", doc="correlation length of the field, km")
@@ -301,6 +313,58 @@ class MapError:
     gradiometer_bias_E: float = _f(0.0, kind="range", lo=-1e4, hi=1e4, doc="constant bias, E")
     gradiometer_scale_ppm: float = _f(
         0.0, kind="range", lo=-1e5, hi=1e5, doc="scale-factor error, ppm"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Alignment:
+    """The initial navigation state: its sigmas, told to every estimator, and whether it errs.
+
+    Every estimator starts from the same initial state ``SensorData.x0`` and is told these
+    sigmas. With ``draw_error = false`` (the paper) ``x0`` is the exact truth and the sigmas
+    only soften the prior; with ``true`` the simulator draws ``x0`` = truth + error from them,
+    independently per axis (position N, E, D; velocity N, E, D; roll, pitch; heading).
+    """
+
+    draw_error: bool = _f(
+        False, kind="bool", doc="start from truth + an error drawn from the sigmas"
+    )
+    position_m: float = _f(1.0, kind="pos", doc="position sigma per axis (N, E, D), m")
+    velocity_mps: float = _f(0.01, kind="pos", doc="velocity sigma per axis (N, E, D), m/s")
+    roll_pitch_urad: float = _f(10.0, kind="pos", doc="roll and pitch sigma, micro-rad")
+    heading_urad: float = _f(10.0, kind="pos", doc="heading sigma, micro-rad")
+
+    @property
+    def sigmas(self) -> dict[str, np.ndarray]:
+        """SI sigmas: ``position`` (m, N E D), ``velocity`` (m/s), ``attitude`` (rad, roll pitch
+        yaw as small rotations of the navigation frame about N, E, D)."""
+        return {
+            "position": np.full(3, self.position_m),
+            "velocity": np.full(3, self.velocity_mps),
+            "attitude": np.array([self.roll_pitch_urad, self.roll_pitch_urad, self.heading_urad])
+            * 1e-6,
+        }
+
+
+@dataclass(frozen=True, kw_only=True)
+class World:
+    """Physics of the simulated world beyond the paper's idealisations (the simulator only).
+
+    ``imu_gravity``: the gravity the accelerometers feel, ``"normal"`` (the paper: WGS84 normal
+    gravity, what every estimator models) or ``"full"`` (normal gravity plus the EGM2008 gravity
+    disturbance vector at the true position). ``attitude``: ``"wings_level"`` (the paper: the
+    lateral Coriolis/transport force is taken by sideslip) or ``"coordinated"`` (the aircraft
+    banks so that the lateral specific force vanishes, as an autopilot flies).
+    """
+
+    imu_gravity: str = _f(
+        "normal", kind="choice", choices=("normal", "full"), doc="gravity the IMU feels"
+    )
+    attitude: str = _f(
+        "wings_level",
+        kind="choice",
+        choices=("wings_level", "coordinated"),
+        doc="attitude the aircraft holds on the geodesic",
     )
 
 
@@ -322,6 +386,8 @@ SECTIONS: dict[str, type] = {
     "pf": Pf,
     "smoother": Smoother,
     "map_error": MapError,
+    "alignment": Alignment,
+    "world": World,
     "montecarlo": MonteCarlo,
 }
 TOP_KEYS = {"name": str, "seed": int, "description": str}
@@ -342,6 +408,8 @@ class Scenario:
     pf: Pf
     smoother: Smoother
     map_error: MapError
+    alignment: Alignment
+    world: World
     montecarlo: MonteCarlo
     description: str = ""
     source: str = "<dict>"
@@ -406,6 +474,10 @@ def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
             raise ScenarioError(f"{pre}: expected a string ({doc}), got {_type_name(value)}")
         if kind == "choice" and value not in meta["choices"]:
             raise ScenarioError(f"{pre}: expected one of {list(meta['choices'])} ({doc})")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{pre}: expected true or false ({doc}), got {_type_name(value)}")
         return value
     if kind == "list_str":
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
@@ -607,6 +679,10 @@ def resolve_path(path: str | Path) -> Path:
     p = Path(path)
     if p.is_file():
         return p
+    if p.is_dir():
+        raise ScenarioError(f"{path}: is a directory; give a scenario .toml file")
+    if p.exists():
+        raise ScenarioError(f"{path}: is not a regular file; give a scenario .toml file")
     shipped = SCENARIO_DIR / f"{p.name.removesuffix('.toml')}.toml"
     if p.parent == Path(".") and shipped.is_file():
         return shipped
@@ -629,10 +705,16 @@ def parse_override(text: str, source: str = "--set") -> tuple[str, Any]:
 
 
 def parse_overrides(items: list[str] | None, source: str = "--set") -> dict[str, Any]:
-    """Parse a list of ``section.key=value`` texts into an override dict (later ones win)."""
+    """Parse a list of ``section.key=value`` texts into an override dict.
+
+    A key given twice with different values is refused (which one was meant is not ours to
+    guess); the same value twice is harmless.
+    """
     out: dict[str, Any] = {}
     for item in items or []:
         k, v = parse_override(item, source)
+        if k in out and out[k] != v:
+            raise ScenarioError(f"{source} {k}: given twice ({out[k]!r}, then {v!r}); give it once")
         out[k] = v
     return out
 
