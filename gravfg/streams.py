@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-STREAMS = ("imu", "altimeter", "gradiometer", "pf", "smoother")
+#: Appending a stream keeps every earlier one unchanged (children are spawned in order).
+STREAMS = ("imu", "altimeter", "gradiometer", "pf", "smoother", "alignment")
 
 
 def flight_streams(seed: int, flight_index: int) -> dict[str, np.random.Generator]:

@@ -91,9 +91,15 @@ class SensorData:
     alt_h : ndarray, shape (m_a,)
         Altimeter readings of ellipsoidal height, m.
     x0 : ndarray, shape (15,)
-        Initial INS state (packed, see :mod:`gravfg.strapdown`): the paper's perfect alignment.
+        Initial INS state (packed, see :mod:`gravfg.strapdown`): the alignment's result, the
+        truth itself in the paper's world, truth + a drawn error with ``[alignment]
+        draw_error``. Every estimator starts from it.
     shots : object or None
         :class:`gravfg.types.Shots` when a gradiometer was simulated.
+    x0_sigma : dict or None
+        The 1-sigma uncertainty of ``x0`` the estimators are told: ``position`` (m, N E D),
+        ``velocity`` (m/s, N E D), ``attitude`` (rad, small rotations about N, E, D), each
+        shape (3,). None: the scenario's ``[alignment]`` sigmas.
     """
 
     dt: float
@@ -103,6 +109,7 @@ class SensorData:
     alt_h: np.ndarray
     x0: np.ndarray
     shots: object | None = None
+    x0_sigma: dict | None = None
 
     @property
     def steps_per_alt(self) -> int:

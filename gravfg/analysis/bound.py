@@ -43,7 +43,6 @@ import numpy as np
 from gravfg import earth
 from gravfg.analysis.error_models import STATES, ins_error_model, linearised_ins_model
 from gravfg.analysis.information import position_information
-from gravfg.config import INITIAL_SIGMAS
 from gravfg.instrument import phase_scale
 from gravfg.sim.sensors import altimeter_times, shot_epochs
 
@@ -237,11 +236,11 @@ def route_bound(
     # vertical scale factor as a vertical one: the smoother's bias prior, the same formula
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
     sig_a, sig_g = ins.level_flight_bias_sigmas(g0)
-    # the paper's perfect alignment, softened (config.INITIAL_SIGMAS, as the smoother's priors)
-    s0 = INITIAL_SIGMAS
-    P0 = np.diag([s0["position"] ** 2] * 3 + [s0["velocity"] ** 2] * 3
-                 + [s0["attitude"] ** 2] * 3 + list(sig_a**2)
-                 + list(sig_g**2))  # fmt: skip
+    # the initial state's sigmas the estimators are told ([alignment]; the paper's perfect
+    # alignment softened to 1 m, 0.01 m/s, 10 micro-rad), as the smoother's priors
+    s0 = scenario.alignment.sigmas
+    P0 = np.diag(np.r_[s0["position"] ** 2, s0["velocity"] ** 2, s0["attitude"] ** 2,
+                       sig_a**2, sig_g**2])  # fmt: skip
     if model == "psi":
         # coefficients along the route (latitude, velocity), one step per 1 s epoch
         F, Q = ins_error_model(

@@ -9,6 +9,17 @@ from gravfg.config import Scenario
 from gravfg.types import Estimate, SensorData
 
 
+def initial_sigmas(scenario: Scenario, data: SensorData) -> dict[str, np.ndarray]:
+    """The 1-sigma uncertainty of ``data.x0`` every estimator is told.
+
+    The data's own (a log's ``initial_state`` sigmas, or the simulator's ``[alignment]``),
+    else the scenario's ``[alignment]`` sigmas: ``position`` (m, N E D), ``velocity`` (m/s,
+    N E D), ``attitude`` (rad, about N, E, D), each shape (3,).
+    """
+    sig = data.x0_sigma if data.x0_sigma is not None else scenario.alignment.sigmas
+    return {k: np.asarray(sig[k], float).reshape(3) for k in ("position", "velocity", "attitude")}
+
+
 def run_ins(scenario: Scenario, data: SensorData, database=None, rng=None) -> Estimate:
     """Unaided INS (vertical channel held by the altimeter)."""
     loop = strapdown.AltimeterLoop(

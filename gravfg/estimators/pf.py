@@ -42,6 +42,7 @@ from numba import njit
 from gravfg import earth, strapdown
 from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
+from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.resampling import effective_sample_size, resample
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
 from gravfg.types import Estimate, SensorData
@@ -109,14 +110,20 @@ class CorrectionModel:
         self.sigma_s = sigma_s(g)
         self.bias = (g.bias_s0, g.bias_s1)
 
-    def initial(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def initial(self, n: int, rng: np.random.Generator, told: dict | None = None) -> np.ndarray:
         """Initial corrections, shape (n, 8).
 
-        Position spread ``initial_sigma_pos_m``; the rest spread by one step of process noise
-        (the paper starts perfectly aligned).
+        Position spread ``initial_sigma_pos_m``, the rest one step of process noise (the
+        paper starts perfectly aligned); each component at least the sigma the PF is told for
+        the initial state (``told``: :func:`gravfg.estimators.ins.initial_sigmas`), so a
+        realistic alignment error (a 1 mrad heading) lies inside the cloud. The paper's told
+        sigmas are all below the PF's own, which it keeps unchanged.
         """
         sig = self.sig.copy()
         sig[POS] = self.scenario.pf.initial_sigma_pos_m
+        if told is not None:
+            floor = np.r_[told["position"][:2], told["velocity"], told["attitude"]]
+            sig = np.maximum(sig, floor)
         return rng.standard_normal((n, N_STATE)) * sig
 
     def predict(self, p: np.ndarray, x: np.ndarray, dt: float, noise: np.ndarray) -> None:
@@ -193,6 +200,7 @@ class BootstrapPF:
         threshold=_DEFAULTS.resample_threshold,
         gain=_DEFAULTS.gain,
         feedback=_DEFAULTS.feedback,
+        told=None,
     ):
         if feedback not in FEEDBACK_PARTS:
             raise ValueError(f"feedback = {feedback!r}: expected one of {list(FEEDBACK_PARTS)}")
@@ -200,7 +208,8 @@ class BootstrapPF:
         self.scheme, self.threshold, self.gain = scheme, threshold, gain
         self.mask = np.zeros(N_STATE)
         self.mask[: FEEDBACK_PARTS[feedback]] = 1.0
-        self.p = model.initial(n, rng)
+        # a model of the plain protocol, initial(n, rng), works when no sigmas are told
+        self.p = model.initial(n, rng) if told is None else model.initial(n, rng, told)
         self.logw = np.full(n, -math.log(n))
 
     @property
@@ -308,8 +317,9 @@ def run_pf_with_clouds(
     cfg = scenario.pf
     model = CorrectionModel(scenario, database)
     pf = BootstrapPF(
-        model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback
-    )
+        model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback,
+        told=initial_sigmas(scenario, data),
+    )  # fmt: skip
     loop = strapdown.AltimeterLoop(
         interval_s=1.0 / scenario.altimeter.rate_hz,
         time_constant_s=scenario.altimeter.loop_time_constant_s,

@@ -58,8 +58,9 @@ def flight_groups(
         Store interval-mean specific force and angular rate, or velocity and angle
         increments.
     initial_sigma : dict, optional
-        ``position``, ``velocity``, ``attitude`` sigmas (NED, m, m/s, rad); default the
-        smoother's prior of a perfect alignment.
+        ``position``, ``velocity``, ``attitude`` sigmas (NED, m, m/s, rad); default the ones
+        the data carry (``data.x0_sigma``: the scenario's ``[alignment]``), else the paper's
+        softened perfect alignment.
     history : str, optional
         Appended to the CF ``history`` attribute.
 
@@ -182,6 +183,8 @@ def flight_groups(
         attrs={"noise_m": float(scenario.altimeter.noise_m), "sample_interval_s": spa * dt},
     )
     x0 = np.asarray(data.x0, float)
+    if initial_sigma is None and data.x0_sigma is not None:
+        initial_sigma = data.x0_sigma
     if initial_sigma is None:
         initial_sigma = {k: np.full(3, float(v)) for k, v in INITIAL_SIGMAS.items()}
     ned = {"ned_axis": ("ned_axis", np.array(["N", "E", "D"]), {"long_name": "NED axis"})}

@@ -283,7 +283,12 @@ def _initial_state(groups: dict, src: str, notes: list[str]) -> tuple[float, np.
     if len(sig) < 3:
         notes.append(
             "initial_state: no complete uncertainty (sigma_position, sigma_velocity, "
-            "sigma_attitude); the estimators use their own initial spreads"
+            "sigma_attitude); the estimators are told the scenario's [alignment] sigmas"
+        )
+    elif not all(np.all(v > 0) for v in sig.values()):
+        notes.append(
+            "initial_state: a zero sigma (a perfectly known state is no prior); the estimators "
+            "are told the scenario's [alignment] sigmas"
         )
     return t0, x0, sig
 
@@ -833,7 +838,11 @@ def parse_groups(
         ) from None
     if seed < 0 or idx < 0:
         raise LogError(f"{src}: seed = {seed}, flight_index = {idx}: expected integers >= 0")
-    data = SensorData(dt=dt, f_ib_b=f, omega_ib_b=w, t_alt=t_alt, alt_h=alt_h, x0=x0, shots=shots)
+    told = sig if len(sig) == 3 and all(np.all(v > 0) for v in sig.values()) else None
+    data = SensorData(
+        dt=dt, f_ib_b=f, omega_ib_b=w, t_alt=t_alt, alt_h=alt_h, x0=x0, shots=shots,
+        x0_sigma=told,
+    )  # fmt: skip
     return FlightLog(
         source=src,
         data=data,

@@ -9,8 +9,10 @@ draws unchanged (sweeps compare like with like).
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from gravfg.config import Scenario
+from gravfg import earth
+from gravfg.config import Alignment, Altimeter, Scenario
 from gravfg.sim.imu import ImuErrors
 from gravfg.streams import flight_streams
 from gravfg.types import SensorData, ShotTruth, Truth
@@ -81,11 +83,10 @@ def simulate_recorded(
     rng = flight_streams(scenario.seed, flight_index)
     errors = ImuErrors.draw(scenario.ins, rng["imu"])
     f, w = errors.measure(truth.f_ib_b, truth.omega_ib_b, rng["imu"])
-    alt_cfg = scenario.altimeter
     t_alt = altimeter_times(scenario, truth.f_ib_b.shape[0], truth.dt)
     # Truth height at reading times: the route is flown at constant height.
     h_true = np.interp(t_alt, truth.t, truth.lla[:, 2])
-    alt_h = h_true + alt_cfg.noise_m * rng["altimeter"].standard_normal(t_alt.size)
+    alt_h = h_true + altimeter_errors(scenario.altimeter, t_alt, rng["altimeter"])
     shots = shot_truth = None
     if gradiometer:
         from gravfg.sim import gradiometer as gradiometer_mod
@@ -105,7 +106,59 @@ def simulate_recorded(
         omega_ib_b=w,
         t_alt=t_alt,
         alt_h=alt_h,
-        x0=truth.initial_state,
+        x0=aligned_state(truth.initial_state, scenario.alignment, rng["alignment"]),
         shots=shots,
+        x0_sigma=scenario.alignment.sigmas,
     )
     return data, shot_truth
+
+
+def altimeter_errors(cfg: Altimeter, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Errors of a barometric altimeter's readings at times ``t``, m.
+
+    White noise ``noise_m`` per reading, plus a per-flight constant bias (``bias_m``, 1 sigma)
+    and a first-order Gauss-Markov error (stationary sigma ``markov_sigma_m``, correlation time
+    ``markov_tau_s``): ``x_{k+1} = phi x_k + sqrt(1 - phi^2) sigma w_k``, ``phi =
+    exp(-dt/tau)``, started from its stationary distribution (an exact discretisation at any
+    reading interval). The white noise is drawn first, so the paper's white-only altimeter
+    (bias and Gauss-Markov zero) draws exactly what it always did; bias and Gauss-Markov come
+    from the same stream after it.
+    """
+    t = np.asarray(t, float)
+    err = cfg.noise_m * rng.standard_normal(t.size)
+    if cfg.bias_m > 0:
+        err += cfg.bias_m * rng.standard_normal()
+    if cfg.markov_sigma_m > 0 and t.size:
+        w = rng.standard_normal(t.size)
+        phi = np.exp(-np.diff(t, prepend=t[0]) / cfg.markov_tau_s)
+        x = np.empty(t.size)
+        x[0] = cfg.markov_sigma_m * w[0]
+        for k in range(1, t.size):
+            x[k] = phi[k] * x[k - 1] + np.sqrt(1.0 - phi[k] ** 2) * cfg.markov_sigma_m * w[k]
+        err += x
+    return err
+
+
+def aligned_state(x0: np.ndarray, cfg: Alignment, rng: np.random.Generator) -> np.ndarray:
+    """The initial INS state the alignment delivers: ``x0`` itself, or ``x0`` + a drawn error.
+
+    With ``cfg.draw_error`` the error is drawn from ``cfg.sigmas``, independently per axis:
+    position (N, E, D, m) moves latitude, longitude and height; velocity (N, E, D) adds to the
+    velocity; the attitude error ``psi`` (rad, about N, E, D: roll, pitch and heading errors
+    for level flight) rotates the navigation frame, ``C_nb_est = exp([psi x]) C_nb``.
+    """
+    x = np.array(x0, float)
+    if not cfg.draw_error:
+        return x
+    sig = cfg.sigmas
+    d_pos = sig["position"] * rng.standard_normal(3)
+    d_vel = sig["velocity"] * rng.standard_normal(3)
+    psi = sig["attitude"] * rng.standard_normal(3)
+    lat, h = x[0], x[2]
+    r_n, r_e = earth.radii(lat)
+    x[0] = lat + d_pos[0] / (r_n + h)
+    x[1] = x[1] + d_pos[1] / ((r_e + h) * np.cos(lat))
+    x[2] = h - d_pos[2]
+    x[3:6] += d_vel
+    x[6:15] = (Rotation.from_rotvec(psi).as_matrix() @ x[6:15].reshape(3, 3)).ravel()
+    return x

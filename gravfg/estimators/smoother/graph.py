@@ -28,11 +28,15 @@ import numpy as np
 from gtsam.symbol_shorthand import B, N, V, X
 
 from gravfg import earth
-from gravfg.config import INITIAL_SIGMAS, Scenario
+from gravfg.config import Scenario
+from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.smoother.imu_model import (
     ImuChain,
     ImuNoise,
+    block_diag,
+    gaussian,
     initial_priors,
+    prior_covariances,
 )
 from gravfg.estimators.smoother.priors import PfPriors
 from gravfg.factors import (
@@ -165,7 +169,9 @@ class Problem:
             self.prior_k = np.zeros(0, dtype=np.int64)
             self.mixtures = []
             self.inflation = 1.0
-        factors, self.values0 = initial_priors(data.x0, self.noise)
+        self.x0 = np.asarray(data.x0, float)
+        self.x0_sigma = initial_sigmas(scenario, data)
+        factors, self.values0 = initial_priors(data.x0, self.noise, self.x0_sigma)
         self.initial_factors = factors
 
     # ------------------------------------------------------------------ batch (NavState) form
@@ -181,10 +187,9 @@ class Problem:
             return self._batch_graph
         g = gtsam.NonlinearFactorGraph()
         st0 = gtsam.NavState(self.values0.atPose3(X(0)), self.values0.atVector(V(0)))
-        s = INITIAL_SIGMAS
-        g.add(gtsam.PriorFactorNavState(N(0), st0, gtsam.noiseModel.Diagonal.Sigmas(
-            np.r_[np.full(3, s["attitude"]), np.full(3, s["position"]),
-                  np.full(3, s["velocity"])])))  # fmt: skip
+        c = prior_covariances(self.x0, self.x0_sigma)
+        g.add(gtsam.PriorFactorNavState(N(0), st0, gaussian(
+            block_diag(c["attitude"], c["position"], c["velocity_body"]))))  # fmt: skip
         self.imu_sqrt_info = np.empty((self.n - 1, 9, 9))
         for k in range(self.n - 1):
             f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.chain.pims[k])

@@ -35,8 +35,12 @@ Noise
     keyframes a tiny random walk (``ACCEL_BIAS_RW``, ``GYRO_BIAS_RW``, about 1 micro-g and
     0.01 micro-rad/s over the whole flight) keeps the chain well posed.
 Initial state
-    The paper starts perfectly aligned: ``data.x0`` with sigmas ``INITIAL_SIGMAS`` (1 m, 0.01
-    m/s, 10 micro-rad).
+    ``data.x0`` with the sigmas the estimators are told
+    (:func:`gravfg.estimators.ins.initial_sigmas`: the paper's 1 m, 0.01 m/s, 10 micro-rad,
+    or the realistic world's alignment). They are given in NED (position, velocity) and as
+    rotations about N, E, D (attitude); GTSAM's Pose3/NavState tangents are in the body frame
+    (``R exp(d)``, ``p + R dp``) and the velocity prior in ECEF, so each covariance is rotated
+    into its frame (``C_bn P C_nb``, ``C_en P C_ne``); isotropic sigmas stay diagonal.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from gravfg import earth
-from gravfg.config import INITIAL_SIGMAS, Ins
+from gravfg.config import Ins
 from gravfg.types import SensorData
 
 OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
@@ -333,14 +337,65 @@ class ImuChain:
         return out
 
 
-def initial_priors(x0: np.ndarray, noise: ImuNoise) -> tuple[list, gtsam.Values]:
-    """Prior factors and values for keyframe 0 from the perfectly aligned ``x0`` (15,)."""
+def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
+    """The initial state's covariances in GTSAM's tangent frames.
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (15,)
+        Packed initial INS state.
+    sigmas : dict
+        ``position`` (m), ``velocity`` (m/s), ``attitude`` (rad), NED / about N, E, D, (3,).
+
+    Returns
+    -------
+    dict
+        3 x 3 covariances: ``attitude`` and ``position`` in the body frame (Pose3 and NavState
+        tangents), ``velocity_body`` (NavState tangent) and ``velocity_e`` (ECEF, the
+        ``V`` prior).
+    """
+    C_nb = np.asarray(x0, float)[6:15].reshape(3, 3)
+    C_en = earth.C_en(x0[0], x0[1])
+
+    def rot(C: np.ndarray, sig) -> np.ndarray:
+        sig = np.asarray(sig, float)
+        if np.all(sig == sig[0]):  # isotropic: the same in every frame, exactly diagonal
+            return np.diag(sig**2)
+        return C @ np.diag(sig**2) @ C.T
+
+    return {
+        "attitude": rot(C_nb.T, sigmas["attitude"]),
+        "position": rot(C_nb.T, sigmas["position"]),
+        "velocity_body": rot(C_nb.T, sigmas["velocity"]),
+        "velocity_e": rot(C_en, sigmas["velocity"]),
+    }
+
+
+def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """A GTSAM noise model of ``cov``: diagonal sigmas when it is diagonal (as before)."""
+    if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
+        return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def block_diag(*blocks: np.ndarray) -> np.ndarray:
+    """Block-diagonal matrix of square blocks."""
+    n = sum(b.shape[0] for b in blocks)
+    out = np.zeros((n, n))
+    i = 0
+    for b in blocks:
+        k = b.shape[0]
+        out[i : i + k, i : i + k] = b
+        i += k
+    return out
+
+
+def initial_priors(x0: np.ndarray, noise: ImuNoise, sigmas: dict) -> tuple[list, gtsam.Values]:
+    """Prior factors and values for keyframe 0 from ``x0`` (15,) and its told ``sigmas``."""
     st = navstate_from_packed(x0)
-    s = INITIAL_SIGMAS
-    pose_noise = gtsam.noiseModel.Diagonal.Sigmas(
-        np.r_[np.full(3, s["attitude"]), np.full(3, s["position"])]
-    )
-    vel_noise = gtsam.noiseModel.Isotropic.Sigma(3, s["velocity"])
+    c = prior_covariances(x0, sigmas)
+    pose_noise = gaussian(block_diag(c["attitude"], c["position"]))
+    vel_noise = gaussian(c["velocity_e"])
     factors = [
         gtsam.PriorFactorPose3(X(0), st.pose(), pose_noise),
         gtsam.PriorFactorVector(V(0), st.velocity(), vel_noise),
