@@ -206,7 +206,7 @@ def test_sweep_conflicts_are_refused(capsys, here, extra, words):
     _refused(capsys, here, [*SWEEP, *extra], *words)
 
 
-@pytest.mark.parametrize("command", ["sweep", "validate"])
+@pytest.mark.parametrize("command", ["sweep", "validate", "sensitivity"])
 def test_every_option_has_a_help_text(command):
     """Today sweep's scenario, --flights, --estimators and --out, and validate's scenario and
     --set, show no help."""

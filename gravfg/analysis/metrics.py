@@ -71,3 +71,36 @@ def mean_std(x: np.ndarray) -> dict[str, float]:
     if v.size == 0:
         return {"mean": float("nan"), "std": float("nan")}
     return {"mean": float(v.mean()), "std": float(v.std())}
+
+
+def fraction_outside(nees_values: np.ndarray, level: float = 0.99, dof: int = 2) -> float:
+    """Fraction of epochs whose error lies outside the estimator's own ``level`` ellipse.
+
+    An epoch is outside when its NEES exceeds the chi-square(``dof``) ``level`` quantile
+    (9.21 for the 2-D horizontal error at 99 %): a consistent estimator has ``1 - level`` of
+    its epochs outside.
+
+    Parameters
+    ----------
+    nees_values : ndarray
+        NEES of every epoch (any shape, e.g. flights x epochs); NaN epochs (no covariance) are
+        ignored.
+    level : float
+        Probability content of the ellipse, in (0, 1).
+    dof : int
+        Degrees of freedom of the NEES (2 for the horizontal position).
+
+    Returns
+    -------
+    float
+        The fraction in [0, 1]; NaN when no epoch has a finite NEES.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level {level!r}: expected a probability in (0, 1)")
+    if dof < 1:
+        raise ValueError(f"dof {dof!r}: expected a positive integer")
+    v = np.asarray(nees_values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan")
+    return float(np.mean(v > stats.chi2.ppf(level, dof)))

@@ -213,12 +213,96 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sensitivity(args: argparse.Namespace) -> int:
+    """Run the paper's scenario with each realistic error source alone, and all of them."""
+    import shlex
+
+    from gravfg.estimators import registry
+    from gravfg.report.sensitivity import table_lines
+    from gravfg.runs.preflight import preflight
+    from gravfg.runs.sensitivity import build_rows, row_scenario, run_sensitivity
+
+    ov = parse_overrides(args.set)
+    realistic = load(args.realistic, ov)
+    baseline = load(args.baseline, ov)
+    # default: the realistic scenario's estimators that estimate a position (the table's)
+    default = [e for e in realistic.montecarlo.estimators if e != "ellipse_fit"]
+    est = _estimators(args.estimators, default or ["ins"])
+    missing = [e for e in est if e not in registry.available_estimators()]
+    if missing:
+        raise CliError(
+            f"--estimators: {missing} not available in this installation "
+            f"(available: {registry.available_estimators()})"
+        )
+    n = args.flights if args.flights is not None else realistic.montecarlo.flights
+    if n <= 0:
+        raise CliError(f"--flights {n}: expected a positive integer")
+    m = n
+    if args.flights_isam2 is not None:
+        if "isam2" not in est:
+            raise CliError(
+                f"--flights-isam2 {args.flights_isam2}: isam2 is not among the estimators "
+                f"({','.join(est)}); add it to --estimators or leave --flights-isam2 out"
+            )
+        if args.flights_isam2 <= 0:
+            raise CliError(f"--flights-isam2 {args.flights_isam2}: expected a positive integer")
+        m = args.flights_isam2
+    flights = {e: (m if e == "isam2" else n) for e in est}
+    rows = build_rows(baseline, realistic)  # an unclassified difference: refused here
+    for r in rows:  # every row, before the first flight of any
+        if r.same_as is None:
+            preflight(row_scenario(baseline, r), est)
+    out = _out_dir(Path(args.out or Path("runs") / f"{realistic.name}_sensitivity"))
+    command = ["gravfg", "sensitivity", args.realistic, "--baseline", args.baseline]
+    command += ["--flights", str(n)]
+    if "isam2" in est:
+        command += ["--flights-isam2", str(m)]
+    command += ["--estimators", ",".join(est)]
+    for item in args.set or []:
+        command += ["--set", item]
+    command += ["--out", str(out)]
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    log(
+        f"{realistic.name} against {baseline.name}: rows "
+        + ", ".join(r.name + (f" (same as {r.same_as})" if r.same_as else "") for r in rows)
+        + f"; flights {flights} -> {out}"
+    )
+    with _executor(args) as ex:  # one pool (or cluster) for every row
+        summary = run_sensitivity(
+            baseline,
+            realistic,
+            flights,
+            out,
+            overrides=ov,
+            command=shlex.join(command),
+            workers=args.workers,
+            progress=None if not args.quiet else False,
+            log=log,
+            executor=ex,
+        )
+    print(f"{out / 'sensitivity.json'}, {out / 'report.md'}", file=sys.stderr)
+    print("\n".join(table_lines(summary)), file=sys.stderr, flush=True)
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
     from gravfg.config import from_dict
     from gravfg.runs import outputs, store
 
     out = Path(args.dir)
+    if (out / "sensitivity.json").is_file():
+        from gravfg.report.sensitivity import table_lines
+        from gravfg.runs.sensitivity import rebuild as rebuild_sensitivity
+
+        summary = rebuild_sensitivity(out)
+        print("\n".join(table_lines(summary)), file=sys.stderr)
+        print(f"{out / 'sensitivity.json'}, {out / 'report.md'}")
+        return 0
     if (out / "sweep.json").is_file():
         from gravfg.runs.sweep import rebuild
 
@@ -334,8 +418,50 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_args(w)
     w.set_defaults(func=cmd_sweep)
 
+    se = sub.add_parser(
+        "sensitivity",
+        help="the damage of each realistic error source: the paper's scenario with each "
+        "source alone, and all of them (resumable)",
+    )
+    se.add_argument(
+        "realistic",
+        nargs="?",
+        default="liverpool_toulouse_realistic",
+        help="the realistic scenario: file or shipped name (default liverpool_toulouse_realistic)",
+    )
+    se.add_argument(
+        "--baseline",
+        default=DEFAULT_SCENARIO,
+        help=f"the paper's scenario the sources are added to (default {DEFAULT_SCENARIO})",
+    )
+    se.add_argument(
+        "--flights", type=int, help="flights per row and estimator (default: the scenario's)"
+    )
+    se.add_argument(
+        "--flights-isam2",
+        type=int,
+        help="flights per row for isam2 (~80 s a flight; default: --flights); needs isam2 "
+        "in --estimators",
+    )
+    se.add_argument(
+        "--estimators",
+        help=f"comma list of {','.join(ESTIMATORS)} (default: the realistic scenario's, "
+        "without ellipse_fit, which estimates no position)",
+    )
+    se.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a value in every row (both scenarios), e.g. route.duration_s=1800",
+    )
+    se.add_argument("--out", help="output directory (default runs/<realistic name>_sensitivity)")
+    se.add_argument("--workers", type=int, help="processes (default: all cores)")
+    se.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    _executor_args(se)
+    se.set_defaults(func=cmd_sensitivity)
+
     rp = sub.add_parser("report", help="rebuild summary.json and report.md of a finished run")
-    rp.add_argument("dir", help="output directory of gravfg run")
+    rp.add_argument("dir", help="output directory of gravfg run, sweep or sensitivity")
     rp.set_defaults(func=cmd_report)
 
     v = sub.add_parser("validate", help="check a scenario file")

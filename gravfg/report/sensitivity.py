@@ -1,0 +1,114 @@
+"""The sensitivity report: rows (error sources) x estimators, drawn from ``sensitivity.json``.
+
+It computes nothing: every number comes from :mod:`gravfg.runs.sensitivity`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def _flights(n) -> str:
+    return f"{n} flight" + ("" if n == 1 else "s")
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def cell_text(cell: dict | None, flights: int | None = None) -> str:
+    """``RMS m / NEES / % outside`` of one cell (``n/a`` where the estimator has no covariance).
+
+    ``flights``: the column's planned flights; a cell holding another number says so.
+    """
+    if cell is None:
+        return "not run yet"
+    frac = cell.get("fraction_outside")
+    text = f"{_num(cell.get('rms_m'), '.1f')} / {_num(cell.get('nees_mean'), '.2f')} / " + (
+        "n/a" if frac is None else f"{100 * frac:.1f} %"
+    )
+    if flights is not None and cell.get("flights") != flights:
+        text += f" ({_flights(cell.get('flights'))})"
+    return text
+
+
+def columns(summary: dict) -> list[str]:
+    """The table's columns: every output with a position (``isam2`` adds ``isam2_filtered``)."""
+    held = [n for r in summary["rows"] for n in r["cells"]]
+    cols = []
+    for e in summary["estimators"]:
+        for n in [e, f"{e}_filtered"] if e == "isam2" else [e]:
+            if e == "ellipse_fit" and n not in held:
+                continue  # no position estimate: nothing to tabulate
+            cols.append(n)
+    return cols
+
+
+def table_lines(summary: dict) -> list[str]:
+    """The markdown table: one line per row of the sensitivity, one column per output."""
+    cols = columns(summary)
+    planned = {n: summary["flights"][n.removesuffix("_filtered")] for n in cols}
+    lines = [
+        "| row | " + " | ".join(f"{n} ({_flights(planned[n])})" for n in cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
+    for r in summary["rows"]:
+        if r.get("same_as"):
+            cells = [f"same as {r['same_as']}"] * len(cols)
+        else:
+            cells = [cell_text(r["cells"].get(n), planned[n]) for n in cols]
+        lines.append(f"| {r['row']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
+    """Write ``DIR/report.md``: the command, the table, what each row and cell means."""
+    out = Path(out)
+    thr = summary["nees_threshold"]
+    pct = 100 * summary["level"]
+    flights = ", ".join(f"{e} {n}" for e, n in summary["flights"].items())
+    lines = [
+        f"# gravfg sensitivity: {summary['realistic']} against {summary['baseline']}",
+        "",
+        "```",
+        summary["command"],
+        "```",
+        "",
+        f"Flights per cell: {flights}"
+        + (" (isam2_filtered: isam2's flights)." if "isam2" in summary["flights"] else "."),
+        "",
+        f"Cells: RMS radial error (m) / mean NEES of the horizontal error / % of epochs "
+        f"outside the estimator's own {pct:g} % ellipse (NEES > {thr:.2f}, the chi-square(2) "
+        f"{pct:g} % quantile; a consistent estimator has {100 - pct:g} % outside). `n/a`: the "
+        "estimator reports no covariance (the unaided INS).",
+        "",
+        *table_lines(summary),
+        "",
+        "Rows: `paper` is the baseline; each source row is the baseline with only that "
+        "source's keys taken from the realistic scenario; `all` is the realistic scenario. "
+        "A row `same as X` has the same scenario as row X and was not run."
+        + (
+            " The ellipse fit estimates no position: it has no column."
+            if "ellipse_fit" in summary["estimators"] and "ellipse_fit" not in columns(summary)
+            else ""
+        ),
+        "",
+        "| row | overrides of the baseline |",
+        "|---|---|",
+    ]
+    for r in summary["rows"]:
+        ov = ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in r["overrides"].items()) or "none"
+        lines.append(f"| {r['row']} | {ov} |")
+    lines += [
+        "",
+        "Sources: " + "; ".join(f"{n} = {m}" for n, m in summary["sources"].items()) + ".",
+    ]
+    if summary.get("overrides"):
+        sets = ", ".join(f"`{k} = {json.dumps(v)}`" for k, v in summary["overrides"].items())
+        lines += ["", f"Every row with `--set` {sets}."]
+    path = out / "report.md"
+    tmp = path.with_name(".report.md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+    return path
