@@ -28,8 +28,8 @@ ESTIMATORS = ("ins", "ellipse_fit", "pf", "isam2", "batch")
 #: The shipped scenario run when none is named (the paper's flight).
 DEFAULT_SCENARIO = "liverpool_toulouse"
 #: Sigmas of the initial navigation state: the paper's perfect alignment, softened to a proper
-#: prior (position m, velocity m/s, attitude rad per axis). The one source for the smoother's
-#: initial priors, the bound's initial covariance and a simulated log's ``initial_state``.
+#: prior (position m, velocity m/s, attitude rad per axis): the defaults of ``[alignment]``,
+#: which the estimators, the bound and a simulated log's ``initial_state`` take their sigmas from.
 INITIAL_SIGMAS = {"position": 1.0, "velocity": 0.01, "attitude": 1.0e-5}
 #: Fewest PF particles a scenario may ask for: the cloud's 2-D position covariance (every shot)
 #: and the smoother's EM mixtures (up to 3 components) are estimated from it; one particle makes
@@ -329,20 +329,32 @@ class Alignment:
     draw_error: bool = _f(
         False, kind="bool", doc="start from truth + an error drawn from the sigmas"
     )
-    position_m: float = _f(1.0, kind="pos", doc="position sigma per axis (N, E, D), m")
-    velocity_mps: float = _f(0.01, kind="pos", doc="velocity sigma per axis (N, E, D), m/s")
-    roll_pitch_urad: float = _f(10.0, kind="pos", doc="roll and pitch sigma, micro-rad")
-    heading_urad: float = _f(10.0, kind="pos", doc="heading sigma, micro-rad")
+    position_m: float = _f(
+        INITIAL_SIGMAS["position"], kind="pos", doc="position sigma per axis (N, E, D), m"
+    )
+    velocity_mps: float = _f(
+        INITIAL_SIGMAS["velocity"], kind="pos", doc="velocity sigma per axis (N, E, D), m/s"
+    )
+    roll_pitch_urad: float = _f(
+        INITIAL_SIGMAS["attitude"] * 1e6, kind="pos", doc="roll and pitch sigma, micro-rad"
+    )
+    heading_urad: float = _f(
+        INITIAL_SIGMAS["attitude"] * 1e6, kind="pos", doc="heading sigma, micro-rad"
+    )
 
     @property
     def sigmas(self) -> dict[str, np.ndarray]:
-        """SI sigmas: ``position`` (m, N E D), ``velocity`` (m/s), ``attitude`` (rad, roll pitch
-        yaw as small rotations of the navigation frame about N, E, D)."""
+        """SI sigmas, each shape (3,).
+
+        ``position`` (m, N E D), ``velocity`` (m/s, N E D), ``attitude`` (rad: roll, pitch and
+        heading errors as small rotations of the navigation frame about N, E, D).
+        """
         return {
             "position": np.full(3, self.position_m),
             "velocity": np.full(3, self.velocity_mps),
+            # / 1e6, not * 1e-6: 10 / 1e6 is exactly the double 1e-5 (the paper's prior)
             "attitude": np.array([self.roll_pitch_urad, self.roll_pitch_urad, self.heading_urad])
-            * 1e-6,
+            / 1e6,
         }
 
 
