@@ -276,3 +276,14 @@ def test_report_draws_isam2_both_outputs_and_partial_cells(tmp_path):
     text = write_sensitivity_report(tmp_path, summary).read_text()
     assert "ellipse fit estimates no position" in text
     assert "`altimeter.bias_m = 1.0`" in text
+
+
+@pytest.mark.parametrize("text", ["not json", "[]", '{"rows": []}'])
+def test_report_refuses_a_corrupt_sensitivity_json(capsys, tmp_path, text):
+    out = tmp_path / "sens"
+    out.mkdir()
+    (out / "sensitivity.json").write_text(text)
+    _refused(
+        capsys, ["report", str(out)], "sensitivity.json: corrupt", "run the gravfg sensitivity"
+    )
+    assert (out / "sensitivity.json").read_text() == text

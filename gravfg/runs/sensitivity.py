@@ -318,7 +318,7 @@ def rebuild(out: str | Path) -> dict:
     A half-finished run is described by the flights it holds: each cell says how many.
     """
     out = Path(out)
-    old = json.loads((out / SUMMARY).read_text())
+    old = _read_summary(out / SUMMARY)
     lock = store._lock(out)
     try:
         for entry in old["rows"]:
@@ -341,3 +341,28 @@ def rebuild(out: str | Path) -> dict:
         return old
     finally:
         lock.close()
+
+
+def _read_summary(path: Path) -> dict:
+    """A sensitivity directory's ``sensitivity.json``; a corrupt one is refused, with the remedy."""
+    problem = None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        problem = f"is not readable JSON ({type(exc).__name__}: {exc})"
+    else:
+        if not isinstance(old, dict):
+            problem = f"holds a JSON {type(old).__name__}, expected an object"
+        else:
+            lacking = [k for k in ("command", "flights", "rows", "estimators") if k not in old]
+            if lacking:
+                problem = f"lacks the key(s) {', '.join(lacking)}"
+            elif not isinstance(old["rows"], list) or not isinstance(old["flights"], dict):
+                problem = "has rows that are not a list or flights that are not an object"
+    if problem is None:
+        return old
+    raise store.RunDirError(
+        f"{path}: corrupt: it {problem}. The flights under {path.parent / 'rows'} are not "
+        "touched: run the gravfg sensitivity command again (the one at the top of report.md, "
+        "or the same options) to rewrite it; no finished flight is recomputed"
+    )
