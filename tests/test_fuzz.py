@@ -367,6 +367,36 @@ CASES = [
         _case(f"sweep-scenario-{b}", ["sweep", b, "--set", "pf.gain=0.05", "--out", "o"], ["o"])
         for b in BAD_SCENARIOS
     ],
+    # sensitivity
+    *[
+        _case(
+            f"sensitivity-out-{n}",
+            [
+                "sensitivity",
+                "--set",
+                "route.duration_s=30",
+                "--estimators",
+                "ins",
+                "--flights",
+                "1",
+                "--workers",
+                "1",
+                "--quiet",
+                "--out",
+                o,
+            ],
+            [o],
+        )  # fmt: skip
+        for n, o in [
+            ("file", "exists.txt"),
+            ("devnull", "/dev/null/x"),
+            ("in-file", "exists.txt/x"),
+        ]
+    ],
+    *[
+        _case(f"sensitivity-scenario-{b}", ["sensitivity", b, "--out", "o"], ["o"])
+        for b in BAD_SCENARIOS
+    ],
     # report
     _case("report-empty-dir", ["report", "emptydir"], ["emptydir"]),
     _case("report-file", ["report", "exists.txt"]),

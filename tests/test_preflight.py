@@ -38,7 +38,9 @@ def _refused(argv: list[str], *needles: str) -> str:
 
 
 def _validate(*sets: str) -> list[str]:
-    argv = ["validate", "liverpool_toulouse", *SHORT, *MAP_ESTIMATORS]
+    # a later route.duration_s replaces SHORT's (a key given twice with two values is refused)
+    short = [] if any(s.startswith("route.duration_s=") for s in sets) else SHORT
+    argv = ["validate", "liverpool_toulouse", *short, *MAP_ESTIMATORS]
     for s in sets:
         argv += ["--set", s]
     return argv

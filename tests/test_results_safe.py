@@ -100,6 +100,22 @@ def test_sweep_refuses_a_run_directory_and_run_a_sweep_directory(tmp_path, capsy
     assert _hashes(sw) == held and not (sw / "run.json").exists()
 
 
+def test_run_and_sweep_refuse_a_sensitivity_directory(tmp_path, capsys):
+    """A sensitivity directory (sensitivity.json, rows/) is not a run's or a sweep's: before,
+    store.refuse_foreign_dir did not know it and run would have written over its report."""
+    sens = tmp_path / "sens"
+    (sens / "rows").mkdir(parents=True)
+    (sens / "sensitivity.json").write_text("{}")
+    (sens / "report.md").write_text("the sensitivity table\n")
+    held = _hashes(sens)
+    _refused(capsys, _run(sens), sens / "sensitivity.json", "another --out")
+    sweep = ["sweep", "liverpool_toulouse", "--set", "gradiometer.phase_noise_rad=0.001,0.002"]
+    sweep += ["--fix", "route.duration_s=60", "--flights", "1", "--estimators", "ins"]
+    sweep += ["--workers", "1", "--quiet", "--out", str(sens)]
+    _refused(capsys, cli.main(sweep), sens / "sensitivity.json")
+    assert _hashes(sens) == held
+
+
 def test_lock_is_held_while_the_outputs_are_written(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     seen = []

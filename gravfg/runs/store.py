@@ -113,6 +113,7 @@ def refuse_foreign_dir(out: str | Path, command: str) -> None:
         "run": ("run.json", "flights"),
         "sweep": ("sweep.json", "points"),
         "smooth": ("log_report.json", "trajectories.nc"),
+        "sensitivity": ("sensitivity.json", "rows"),
     }
     for kind, marks in kinds.items():
         if kind == command:
