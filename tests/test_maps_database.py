@@ -43,7 +43,9 @@ def test_default_database_is_cached_and_serves_the_route():
 def test_embedded_file_is_small():
     from gravfg.maps.database import DEFAULT_FILE
 
-    assert DEFAULT_FILE.stat().st_size < 3e6
+    # 2.15 MB of dg_z/dz and its height derivative, 2.1 MB of the gravity disturbance vector
+    # (three int16 components of 0.01 mGal, zlib + shuffle): 4.24 MB; the budget is 5 MB.
+    assert DEFAULT_FILE.stat().st_size < 4.5e6
 
 
 def test_broadcasting_and_gradient_flag():

@@ -25,7 +25,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="map_command", metavar="COMMAND")
     sub.required = True
 
-    s = sub.add_parser("sample", help="print dg_z/dz at one point as JSON")
+    s = sub.add_parser(
+        "sample", help="print dg_z/dz and the gravity disturbance vector at one point as JSON"
+    )
     s.add_argument("lat_deg", type=float, metavar="LAT_DEG")
     s.add_argument("lon_deg", type=float, metavar="LON_DEG")
     s.add_argument("height_m", type=float, metavar="HEIGHT_M")

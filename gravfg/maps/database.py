@@ -9,6 +9,11 @@ stores the disturbance's height derivative); a layer serves only within its heig
 
 Points that no layer serves raise :class:`OutsideCoverageError` naming the first such point,
 or, with ``strict=False``, come back as NaN with ``layer == -1``.
+
+The gravity disturbance *vector* (``grad T``, NED) is served by
+:meth:`GravityDatabase.gravity_disturbance` from the first layer that carries it (the EGM2008
+grids of ``gravfg map build``; terrain layers do not), carried to the point's height with the
+curl-free relations of a gradient field.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numpy as np
 
 from gravfg.maps.errors import MapError, OutsideCoverageError
 from gravfg.maps.gridio import read_layer
-from gravfg.maps.kernels import layer_kernel
+from gravfg.maps.kernels import layer_kernel, vector_kernel
 from gravfg.maps.layer import GridLayer
 
 DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
@@ -85,6 +90,11 @@ class GravityDatabase:
         self._packed = [
             (ly._geom, ly._fields, ly._normal, ly._rows, ly._land, ly.serve == "land")
             for ly in self.layers
+        ]
+        self._packed_vector = [
+            (i, ly._geom, ly._vfields, ly._rows, ly._land, ly.serve == "land")
+            for i, ly in enumerate(self.layers)
+            if ly.has_vector
         ]
 
     @property
@@ -195,6 +205,76 @@ class GravityDatabase:
             layer=which.reshape(shape),
         )
 
+    def gravity_disturbance(self, lat, lon, h, strict: bool = True) -> np.ndarray:
+        """Gravity disturbance vector ``grad T`` (north, east, down), m s^-2, at points.
+
+        Served by the highest-priority layer that *carries* the vector and serves the point;
+        layers without it (terrain layers, grids built before the vector was stored) are
+        skipped, so over a land layer the vector still comes from the EGM2008 grid below it.
+        From the layer height ``h0`` to ``h`` by a Taylor step in ``z = h0 - h`` (down) with
+        the curl-free relations ``d(dg_N)/dz = d(dg_D)/dx_N + dg_N/(R_N+h0)``,
+        ``d(dg_E)/dz = d(dg_D)/dx_E + dg_E/(R_E+h0)`` (the ``dg/R`` terms: the turning of the
+        local frame) and ``d(dg_D)/dz = T_zz`` (the layer's ``disturbance``, the dg_z/dz
+        disturbance, z down), plus the second-order term from the same relations and
+        ``disturbance_dh`` (:func:`gravfg.maps.kernels.vector_kernel`). The embedded grid is
+        good to 0.01 mGal along Liverpool-Toulouse and 0.08 mGal over the Alps, at 3000 m and
+        at the +-300 m band edges (against GeographicLib). ``disturbance_scale`` multiplies
+        the vector as it does the gradient disturbance.
+
+        Parameters
+        ----------
+        lat, lon : array_like
+            Geodetic latitude and longitude, rad (any broadcastable shapes).
+        h : array_like
+            Ellipsoidal height, m.
+        strict : bool
+            If True (default) a point no vector-carrying layer serves raises
+            :class:`OutsideCoverageError`; if False its three components are NaN.
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
+            The broadcast input shape plus the NED component axis, m s^-2 (1 mGal = 1e-5).
+
+        Raises
+        ------
+        MapError
+            If no layer carries the vector (the message names the files and the command that
+            builds a grid with it).
+        """
+        if not self._packed_vector:
+            raise self._no_vector_error()
+        la, lo, hh, shape = _flatten(lat, lon, h)
+        n = la.size
+        out = np.full((3, n), np.nan)
+        which = np.full(n, -1, dtype=np.int64)
+        for i, geom, vfields, rows, land, land_only in self._packed_vector:
+            vector_kernel(la, lo, hh, geom, vfields, rows, land, land_only, i, out, which)
+        if strict and (which < 0).any():
+            carriers = [self.layers[i] for i, *_ in self._packed_vector]
+            raise self._coverage_error(la, lo, hh, which, carriers, " carrying the vector")
+        if self.disturbance_scale != 1.0:
+            out *= self.disturbance_scale
+        return out.T.reshape(*shape, 3)
+
+    def _no_vector_error(self) -> MapError:
+        files = "; ".join(f"{ly.name} [{ly.source}]" for ly in self.layers)
+        commands = [
+            str(ly.attrs["command"]) for ly in self.layers if str(ly.attrs.get("command", ""))
+            .startswith("gravfg map build")
+        ]  # fmt: skip
+        how = (
+            f"rebuild it with the current gravfg: {commands[0]}"
+            if commands
+            else "build a grid that carries it with: gravfg map build --region S N W E "
+            "--height H --out FILE (S N W E: the route's extent plus a margin, degrees; H: the "
+            "flight height, m; needs pip install 'gravfg[egm2008]')"
+        )
+        return MapError(
+            f"gravity database: no layer carries the gravity disturbance vector (variables "
+            f"dg_north, dg_east, dg_down): {files}; {how}"
+        )
+
     def covers(self, lat, lon) -> np.ndarray:
         """True where at least one layer serves (lat, lon in rad); heights not considered."""
         lat = np.asarray(lat, float)
@@ -204,7 +284,7 @@ class GravityDatabase:
             ok |= ly.serves(lat, lon)
         return ok
 
-    def _coverage_error(self, la, lo, hh, which) -> OutsideCoverageError:
+    def _coverage_error(self, la, lo, hh, which, layers=None, what="") -> OutsideCoverageError:
         bad = which < 0
         k = int(np.argmax(bad))
         where = (
@@ -222,12 +302,26 @@ class GravityDatabase:
             f"{ly.bounds_deg[2]:.3f}..{ly.bounds_deg[3]:.3f} deg, h "
             f"{ly.height - ly.height_range:.0f}..{ly.height + ly.height_range:.0f} m"
             f"{' (land only)' if ly.serve == 'land' else ''} [{ly.source}]"
-            for ly in self.layers
+            for ly in (self.layers if layers is None else layers)
         )
         return OutsideCoverageError(
-            f"gravity database: {int(bad.sum())} point(s) outside every layer, first at "
+            f"gravity database: {int(bad.sum())} point(s) outside every layer{what}, first at "
             f"{where}: expected points inside one of: {spans}"
         )
+
+
+def _flatten(lat, lon, h):
+    """Broadcast lat/lon/h to one shape; return contiguous 1-D float64 copies and that shape."""
+    lat_a = np.asarray(lat, dtype=np.float64)
+    lon_a = np.asarray(lon, dtype=np.float64)
+    h_a = np.asarray(h, dtype=np.float64)
+    if lat_a.shape == lon_a.shape == h_a.shape:
+        shape = lat_a.shape
+    else:
+        shape = np.broadcast_shapes(lat_a.shape, lon_a.shape, h_a.shape)
+        lat_a, lon_a, h_a = (np.broadcast_to(x, shape) for x in (lat_a, lon_a, h_a))
+    flat = [np.ascontiguousarray(x).reshape(-1) for x in (lat_a, lon_a, h_a)]
+    return flat[0], flat[1], flat[2], shape
 
 
 def resolve_layer_path(path: str | Path, base_dir: str | Path | None, key: str) -> Path:

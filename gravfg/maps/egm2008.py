@@ -1,4 +1,4 @@
-"""EGM2008 coefficients and the synthesis of the vertical gravity gradient disturbance.
+"""EGM2008 coefficients; synthesis of the vertical gravity gradient disturbance and the vector.
 
 What is computed
 ----------------
@@ -23,6 +23,18 @@ be wrong by 0.1-0.3 E at mid latitudes (``2 psi H_rphi``), more than the 0.05 E 
 Its derivative along the normal, for serving heights near the grid's height by a first-order
 Taylor step, is ``dT_nn/dh ~ cos psi T_rrr + 2 sin psi d_r H_rphi + sin psi / r d_phi T_rr``
 (terms of relative size psi^2 ~ 1e-5 dropped).
+
+The gravity disturbance *vector* ``delta_g = grad T`` comes from the first derivatives
+``T_r``, ``T_phi'`` and ``T_lam`` of the same series, rotated into the local geodetic frame,
+
+    delta_up    =  cos(psi) T_r + sin(psi) T_phi' / r
+    delta_north = -sin(psi) T_r + cos(psi) T_phi' / r
+    delta_east  =  T_lam / (r cos phi')
+
+and returned as NED (north, east, -up), m s^-2 (:meth:`Synthesizer.vector_points`,
+:meth:`Synthesizer.vector_grid`). ``delta_down`` is the disturbance of the downward gravity
+component (positive: gravity stronger than normal); GeographicLib's ``Gravity -D`` prints
+(east, north, up) of the same vector in mGal.
 
 Numerics
 --------
@@ -374,6 +386,110 @@ def _synth_rows(lats, lons, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref
     return val, der
 
 
+@njit(cache=True)
+def _row_lumped_vector(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
+    """Per-order lumped coefficients of the gravity-disturbance vector on one row.
+
+    ``out`` has shape (m_max + 1, 6): up-cos, up-sin, north-cos, north-sin, east-cos, east-sin,
+    multiplied by GM/r^2, the u^m factor and (east) m / cos(phi'), so that
+    ``delta_up(lam) = sum_m out[m,0] cos m lam + out[m,1] sin m lam`` and likewise north;
+    ``delta_east(lam) = sum_m out[m,4] cos m lam + out[m,5] sin m lam`` (all m s^-2).
+
+    With ``T_r = -GM/r^2 sum (n+1) q^n P (C cos + S sin)``, ``T_phi'/r = GM/r^2 sum q^n dP/dphi'
+    (C cos + S sin)`` and ``T_lam/(r u) = GM/(r^2 u) sum q^n m P (S cos - C sin)`` (q = a/r),
+    rotated by psi into the geodetic up/north directions (module docstring).
+    """
+    r, latc = geocentric(lat, h)
+    psi = lat - latc
+    sp = math.sin(psi)
+    cp = math.cos(psi)
+    t = math.sin(latc)
+    u = math.cos(latc)
+    q = a_ref / r
+    qn = np.empty(n_max + 1)
+    qn[0] = 1.0
+    for n in range(1, n_max + 1):
+        qn[n] = qn[n - 1] * q
+    k2 = gm / (r * r)
+    pmm = _SEED  # Pbar_mm / u^m, scaled
+    fac = 1.0 / _SEED  # u^m / seed
+    for m in range(m_max + 1):
+        if m == 1:
+            pmm = pmm * math.sqrt(3.0)
+        elif m > 1:
+            pmm = pmm * math.sqrt((2.0 * m + 1.0) / (2.0 * m))
+        if m > 0:
+            fac *= u
+        base = offset[m]
+        rc = 0.0  # sum (n+1) q^n P C (radial)
+        rs = 0.0
+        dc = 0.0  # sum q^n dP C (latitude)
+        ds = 0.0
+        pc = 0.0  # sum q^n P C (longitude)
+        ps = 0.0
+        p_prev = 0.0
+        p_cur = pmm
+        for n in range(m, n_max + 1):
+            k = base + n - m
+            if n > m:
+                p_new = ta[k] * t * p_cur - tb[k] * p_prev
+                p_prev = p_cur
+                p_cur = p_new
+            dp = (-n * t * p_cur + tf[k] * p_prev) / u  # d/dphi', scaled like p
+            cc = c[k]
+            ss = s[k]
+            qp = qn[n] * p_cur
+            rp = (n + 1.0) * qp
+            qd = qn[n] * dp
+            rc += cc * rp
+            rs += ss * rp
+            dc += cc * qd
+            ds += ss * qd
+            pc += cc * qp
+            ps += ss * qp
+        kf = k2 * fac
+        t_r_c = -kf * rc  # T_r
+        t_r_s = -kf * rs
+        t_p_c = kf * dc  # T_phi' / r
+        t_p_s = kf * ds
+        out[m, 0] = cp * t_r_c + sp * t_p_c
+        out[m, 1] = cp * t_r_s + sp * t_p_s
+        out[m, 2] = -sp * t_r_c + cp * t_p_c
+        out[m, 3] = -sp * t_r_s + cp * t_p_s
+        ke = kf * m / u  # T_lam / (r cos phi')
+        out[m, 4] = ke * ps
+        out[m, 5] = -ke * pc
+
+
+@njit(cache=True, parallel=True)
+def _synth_rows_vector(lats, lons, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref):
+    """NED gravity disturbance at ``lats[i]`` x ``lons[i, :]``; returns (nrow, nlon, 3)."""
+    nrow = lats.size
+    nlon = lons.shape[1]
+    vec = np.empty((nrow, nlon, 3))
+    for i in prange(nrow):
+        lump = np.empty((m_max + 1, 6))
+        _row_lumped_vector(lats[i], h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, lump)
+        for j in range(nlon):
+            lam = lons[i, j]
+            c1 = math.cos(lam)
+            s1 = math.sin(lam)
+            cm = 1.0
+            sm = 0.0
+            up = 0.0
+            no = 0.0
+            ea = 0.0
+            for m in range(m_max + 1):
+                up += lump[m, 0] * cm + lump[m, 1] * sm
+                no += lump[m, 2] * cm + lump[m, 3] * sm
+                ea += lump[m, 4] * cm + lump[m, 5] * sm
+                cm, sm = cm * c1 - sm * s1, sm * c1 + cm * s1
+            vec[i, j, 0] = no
+            vec[i, j, 1] = ea
+            vec[i, j, 2] = -up
+    return vec
+
+
 class Synthesizer:
     """Evaluate ``T_nn`` and its height derivative from a coefficient set.
 
@@ -439,6 +555,55 @@ class Synthesizer:
         self._check(lat, h)
         v, d = self._run(lat, lon.reshape(-1, 1).copy(), h)
         return v[:, 0], d[:, 0]
+
+    def vector_grid(self, lat: np.ndarray, lon: np.ndarray, h: float) -> np.ndarray:
+        """Gravity disturbance vector ``grad T`` (NED, m s^-2) on the grid ``lat x lon``.
+
+        Parameters
+        ----------
+        lat : ndarray, shape (nlat,)
+            Geodetic latitudes, rad.
+        lon : ndarray, shape (nlon,)
+            Longitudes, rad.
+        h : float
+            Ellipsoidal height, m.
+
+        Returns
+        -------
+        ndarray, shape (nlat, nlon, 3)
+            North, east, down components in the local geodetic frame, m s^-2.
+        """
+        lat = np.ascontiguousarray(lat, dtype=float).ravel()
+        lon = np.ascontiguousarray(lon, dtype=float).ravel()
+        self._check(lat, h)
+        lons = np.ascontiguousarray(np.broadcast_to(lon, (lat.size, lon.size)))
+        return self._run_vector(lat, lons, h)
+
+    def vector_points(self, lat: np.ndarray, lon: np.ndarray, h: float) -> np.ndarray:
+        """Gravity disturbance vector (NED, m s^-2) at scattered points, shape (n, 3).
+
+        Parameters
+        ----------
+        lat, lon : ndarray, shape (n,)
+            Geodetic latitude and longitude, rad.
+        h : float
+            Ellipsoidal height, m.
+        """
+        lat = np.ascontiguousarray(lat, dtype=float).ravel()
+        lon = np.ascontiguousarray(lon, dtype=float).ravel()
+        if lat.shape != lon.shape:
+            raise ValueError(
+                f"arguments 'lat', 'lon': shapes {lat.shape} and {lon.shape}: expected equal"
+            )
+        self._check(lat, h)
+        return self._run_vector(lat, lon.reshape(-1, 1).copy(), h)[:, 0, :]
+
+    def _run_vector(self, lat, lons, h):
+        k = self.coef
+        return _synth_rows_vector(
+            lat, lons, float(h), k.n_max, k.m_max, k.c, k.s, k.offset,
+            self._ta, self._tb, self._tf, k.gm, k.a,
+        )  # fmt: skip
 
     def _run(self, lat, lons, h):
         k = self.coef

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from gravfg.maps.errors import GridFileError
-from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, SERVE_CHOICES, GridLayer
+from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, SERVE_CHOICES, VECTOR_VARS, GridLayer
 from gravfg.maps.spectral import fft_height_derivative
 from gravfg.units import EOTVOS
 
@@ -16,7 +16,14 @@ E_UNITS = {"E": EOTVOS, "Eotvos": EOTVOS, "eotvos": EOTVOS, "s-2": 1.0, "s^-2": 
            "1/s2": 1.0}  # fmt: skip
 E_PER_M_UNITS = {"E m-1": EOTVOS, "E/m": EOTVOS, "E m^-1": EOTVOS, "s-2 m-1": 1.0, "s^-2 m^-1": 1.0,
                  "1/(s^2 m)": 1.0, "s-3": None}  # fmt: skip
+ACCEL_UNITS = {"m s-2": 1.0, "m s^-2": 1.0, "m/s^2": 1.0, "m/s2": 1.0, "mGal": 1e-5,
+               "mgal": 1e-5}  # fmt: skip
 DIM_NAMES = (("lat", "lon"), ("latitude", "longitude"))
+#: Storage of the gravity disturbance vector: int16 counts of 1e-7 m s^-2 (0.01 mGal; rounding
+#: error <= 0.005 mGal, 20x below the 0.1 mGal the grid is tested to, and 1e-8 g, far below any
+#: accelerometer bias), zlib + shuffle. int16 spans +-3276 mGal; a grid beyond it (none on
+#: Earth at flight height) is stored as int32 with the same scale.
+VECTOR_SCALE = 1e-7
 
 
 def write_layer(layer: GridLayer, path: str | Path, attrs: dict | None = None) -> Path:
@@ -24,6 +31,8 @@ def write_layer(layer: GridLayer, path: str | Path, attrs: dict | None = None) -
 
     The disturbance is kept to 1e-3 E and its height derivative to 1e-6 E/m (both far below the
     0.05 E accuracy the layers are tested to), which lets zlib compress the noise-like data.
+    The gravity disturbance vector, if the layer carries it, is packed as int16 counts of
+    :data:`VECTOR_SCALE` (0.01 mGal) with zlib and shuffle.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,6 +43,13 @@ def write_layer(layer: GridLayer, path: str | Path, attrs: dict | None = None) -
         "disturbance_dh": {"zlib": True, "complevel": 9, "shuffle": True,
                            "least_significant_digit": 6},
     }  # fmt: skip
+    if layer.vector is not None:
+        counts = np.max(np.abs(layer.vector)) / VECTOR_SCALE
+        dtype = "int16" if counts < np.iinfo(np.int16).max - 1 else "int32"
+        for key, _ in VECTOR_VARS:
+            enc[key] = {"dtype": dtype, "scale_factor": VECTOR_SCALE, "add_offset": 0.0,
+                        "_FillValue": np.iinfo(dtype).min, "zlib": True, "complevel": 9,
+                        "shuffle": True}  # fmt: skip
     if "land" in ds:
         enc["land"] = {"zlib": True, "complevel": 9}
     ds.to_netcdf(path, encoding=enc, engine="netcdf4")
@@ -163,6 +179,7 @@ def read_layer(
                 )
         else:
             dvals = None
+        vector = _read_vector(ds, src, dims)
         attrs = dict(ds.attrs)
         if "height_m" not in attrs:
             raise GridFileError(
@@ -194,11 +211,13 @@ def read_layer(
         vals = vals[::-1]
         dvals = None if dvals is None else dvals[::-1]
         land = None if land is None else land[::-1]
+        vector = None if vector is None else vector[::-1]
     if lon[1] < lon[0]:
         lon = lon[::-1]
         vals = vals[:, ::-1]
         dvals = None if dvals is None else dvals[:, ::-1]
         land = None if land is None else land[:, ::-1]
+        vector = None if vector is None else vector[:, ::-1]
     if dvals is None:
         dvals = fft_height_derivative(vals, lat, lon, src)
     if serve == "land" and land is None:
@@ -217,4 +236,33 @@ def read_layer(
         land=land,
         source=src,
         attrs=attrs,
+        vector=None if vector is None else np.ascontiguousarray(vector),
     )
+
+
+def _read_vector(ds, src: str, dims: tuple) -> np.ndarray | None:
+    """The gravity disturbance vector (nlat, nlon, 3) NED m s^-2, or None if the file has none."""
+    keys = [k for k, _ in VECTOR_VARS]
+    present = [k for k in keys if k in ds.data_vars]
+    if not present:
+        return None
+    if len(present) != len(keys):
+        raise GridFileError(
+            f"{src}: gravity-disturbance vector incomplete: has {present}, expected all of "
+            f"{keys} or none (rebuild the grid with 'gravfg map build')"
+        )
+    comps = []
+    for k in keys:
+        v = ds[k]
+        if tuple(v.dims) != dims:
+            raise GridFileError(
+                f"{src}: variable '{k}' has dimensions {tuple(v.dims)}: expected {dims}"
+            )
+        fac = _units_factor(src, k, v.attrs.get("units"), ACCEL_UNITS)
+        vals = np.asarray(v.values, dtype=float) * fac
+        if not np.all(np.isfinite(vals)):
+            raise GridFileError(
+                f"{src}: variable '{k}' has NaN/void values: expected a complete grid"
+            )
+        comps.append(vals)
+    return np.stack(comps, axis=-1)

@@ -13,6 +13,12 @@ dimensions ``lat``, ``lon`` (or ``latitude``, ``longitude``), 1-D coordinates in
     Its derivative with respect to ellipsoidal height (up), ``units`` ``E m-1`` or ``s-2 m-1``
     (and spelling variants). If absent it is computed at load time by FFT
     (``harmonica.derivative_upward``, needs the ``terrain`` extra).
+``dg_north``, ``dg_east``, ``dg_down`` (lat, lon), optional, all three or none
+    The gravity disturbance vector ``grad T`` (NED, local geodetic frame) at the layer height;
+    ``units`` ``m s-2`` (or ``mGal``). ``gravfg map build`` writes them as int16 counts of
+    ``scale_factor`` = 1e-7 m s^-2 (0.01 mGal) with zlib and shuffle. Layers without them
+    (older grids, terrain layers) still serve ``dg_z/dz``;
+    ``GravityDatabase.gravity_disturbance`` skips them.
 ``land`` (lat, lon), optional, 0/1
     Land mask on the grid nodes; computed from ``global-land-mask`` at load time if the layer
     serves land only and the variable is absent.
@@ -42,6 +48,8 @@ from gravfg.units import EOTVOS
 
 DEFAULT_HEIGHT_RANGE_M = 300.0
 SERVE_CHOICES = ("everywhere", "land")
+#: The file variables of the gravity disturbance vector, in NED order, with their direction.
+VECTOR_VARS = (("dg_north", "north"), ("dg_east", "east"), ("dg_down", "down"))
 
 
 @dataclass
@@ -68,6 +76,9 @@ class GridLayer:
         File it came from (for messages).
     attrs : dict
         Global attributes of the file (provenance).
+    vector : ndarray, shape (nlat, nlon, 3), or None
+        Gravity disturbance vector (north, east, down), m s^-2, at the layer height; None if
+        the layer does not carry it.
     """
 
     name: str
@@ -81,6 +92,7 @@ class GridLayer:
     land: np.ndarray | None = None
     source: str = "<memory>"
     attrs: dict = field(default_factory=dict)
+    vector: np.ndarray | None = None
 
     def __post_init__(self):
         self.lat = np.ascontiguousarray(self.lat, dtype=float)
@@ -91,6 +103,13 @@ class GridLayer:
             if arr.shape != shape:
                 raise GridFileError(
                     f"{self.source}: variable '{key}' has shape {arr.shape}: expected {shape}"
+                )
+        if self.vector is not None:
+            self.vector = np.ascontiguousarray(self.vector, dtype=float)
+            if self.vector.shape != (*shape, 3):
+                raise GridFileError(
+                    f"{self.source}: gravity-disturbance vector has shape {self.vector.shape}: "
+                    f"expected {(*shape, 3)} (dg_north, dg_east, dg_down)"
                 )
         if self.lat.size < 4 or self.lon.size < 4:
             raise GridFileError(f"{self.source}: grid {shape}: expected at least 4 x 4 nodes")
@@ -109,6 +128,20 @@ class GridLayer:
             - earth.normal_gradient(self.lat, self.height - d)
         ) / (2 * d)
         self._normal = np.ascontiguousarray(np.stack([nh, nh_dh]))
+        # The vector kernel's fields: (nlat, nlon, 5) float32 with dg_north, dg_east, dg_down
+        # (m s^-2), the disturbance T_zz (s^-2) and its height derivative side by side
+        # (float32 keeps |dg| < 3e-3 m s^-2 to 2e-10 m s^-2 = 2e-5 mGal); (1, 1, 5) when the
+        # layer has no vector.
+        if self.vector is not None:
+            self._vfields = np.ascontiguousarray(
+                np.concatenate(
+                    [self.vector, self.disturbance[..., None], self.disturbance_dh[..., None]],
+                    axis=-1,
+                ),
+                dtype=np.float32,
+            )
+        else:
+            self._vfields = np.zeros((1, 1, 5), dtype=np.float32)
         r_n, r_e = earth.radii(self.lat)
         self._rows = np.ascontiguousarray(np.stack([r_n, r_e, np.cos(self.lat)]))
         self._geom = np.array(
@@ -125,6 +158,11 @@ class GridLayer:
             self._land = np.ascontiguousarray(self.land, dtype=np.uint8)
         else:
             self._land = np.ones((1, 1), dtype=np.uint8)
+
+    @property
+    def has_vector(self) -> bool:
+        """True if the layer carries the gravity disturbance vector."""
+        return self.vector is not None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -167,11 +205,17 @@ class GridLayer:
             self._normal,
             self._land,
             self._rows,
+            self._vfields,
         ]
+        if self.vector is not None:
+            arrays.append(self.vector)
         return int(sum(np.asarray(a).nbytes for a in arrays))
 
     def to_dataset(self, attrs: dict | None = None):
-        """The layer as an ``xarray.Dataset`` in the file format (float32, E units)."""
+        """The layer as an ``xarray.Dataset`` in the file format (float32, E units).
+
+        The vector, if any, is float64 in m s-2 (packed by :func:`gravfg.maps.gridio.write_layer`).
+        """
         import xarray as xr
 
         data_vars = {
@@ -188,6 +232,14 @@ class GridLayer:
                  "ellipsoidal height (up)"},
             ),
         }  # fmt: skip
+        if self.vector is not None:
+            for k, (key, what) in enumerate(VECTOR_VARS):
+                data_vars[key] = (
+                    ("lat", "lon"),
+                    self.vector[..., k],
+                    {"units": "m s-2", "long_name": f"{what} component of the gravity "
+                     "disturbance vector grad T (local geodetic NED frame) at height_m"},
+                )  # fmt: skip
         if self.land is not None:
             data_vars["land"] = (("lat", "lon"), self.land.astype(np.uint8),
                                  {"units": "1", "long_name": "land mask (1 = land)"})  # fmt: skip
