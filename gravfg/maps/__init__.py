@@ -10,11 +10,13 @@ Public interface::
     v.d_north, v.d_east                          # s^-2 / m
     v.layer                                      # index into db.layer_names
     db.covers(lat, lon)                          # bool array
+    db.gravity_disturbance(lat, lon, h)          # (..., 3) N, E, D m/s^2: grad T (EGM2008)
 
 The embedded grid (``data/default_egm2008.nc``) holds the EGM2008 (degree 2190) disturbance of
 dg_z/dz and its height derivative at 3000 m, 1 arc-minute, over 42.5-54.5 N, 5.5 W-8.5 E (the
 Liverpool-Toulouse corridor plus a margin, and Provence); it serves 2700-3300 m (first-order
-Taylor step in height, error < 0.03 E).
+Taylor step in height, error < 0.03 E), and the gravity disturbance vector (int16 counts of
+0.01 mGal; within 0.01 mGal of GeographicLib along the route at 2700-3300 m).
 """
 
 from gravfg.maps.database import GravityDatabase, MapValues, default_database, map_dir
