@@ -10,6 +10,7 @@ import sys
 
 MODULES = [
     "bench_ins",
+    "bench_truth",
     "bench_maps",
     "bench_gradiometer",
     "bench_pf",

@@ -43,8 +43,12 @@ def test_imu_matches_continuous_kinematics(paper):
     """f_n = dv/dt - g + (2 w_ie + w_en) x v and w_ib_b = C_bn (w_ie + w_en) + w_nb_b.
 
     Evaluated from the continuous geodesic kinematics (central differences of the analytic
-    velocity and heading) at mid-interval; agreement to 1e-9 m/s^2 (0.0001 micro-g) and
-    1e-12 rad/s (2e-7 deg/h), far below the sensor errors.
+    velocity and heading) at mid-interval; agreement to 1e-8 m/s^2 (0.001 micro-g) and
+    1e-11 rad/s (2e-6 deg/h), far below the sensor errors. The differences are the strapdown's
+    own: it takes gravity and the rates at the start of the interval, so its exact inverse
+    differs from the mid-interval kinematics by (dt/2) d(gamma_D)/dt = 3.7e-9 m/s^2 and
+    (dt/2) d(omega_ie)/dt = 5e-12 rad/s (measured). Absolute tolerances only (numpy's default
+    rtol of 1e-5 would allow 1e-4 m/s^2 on the vertical axis).
     """
     route = paper.route
     truth = trajectory.generate(route, paper.ins)
@@ -62,8 +66,8 @@ def test_imu_matches_continuous_kinematics(paper):
         C_nb = rotations.yaw_to_C_nb(yaw[1])
         f_b = C_nb.T @ f_n
         w_b = C_nb.T @ (w_ie + w_en) + np.array([0, 0, dyaw])
-        assert np.allclose(truth.f_ib_b[k], f_b, atol=1e-9), (truth.f_ib_b[k], f_b)
-        assert np.allclose(truth.omega_ib_b[k], w_b, atol=1e-12), (truth.omega_ib_b[k], w_b)
+        assert np.allclose(truth.f_ib_b[k], f_b, rtol=0, atol=1e-8), (truth.f_ib_b[k], f_b)
+        assert np.allclose(truth.omega_ib_b[k], w_b, rtol=0, atol=1e-11), (truth.omega_ib_b[k], w_b)
 
 
 def test_duration_limit(paper):
