@@ -9,13 +9,52 @@ samples:
   correlation_km`` (power spectrum ``∝ exp(-k^2 L^2 / 2)``), drawn once per scenario seed on a
   regular local grid over the route (spacing L/4) by FFT filtering of white noise, bicubic
   interpolation. EGM2008's commission error in the vertical gradient at a few kilometres'
-  height is of the order of 1 E over 10-20 km wavelengths, which the defaults reproduce.
+  height is of the order of 1 E over 10-20 km wavelengths, which the defaults reproduce
+  (``egm2008_error`` derives the error from published models instead).
 - ``truth_database``: another grid (e.g. full-degree EGM2008 while the estimators use a grid
   truncated at degree 1000: ``gravfg map build --degree 1000``).
+- ``egm2008_error``: navigation map + EGM2008's own published error, its statistics fixed by
+  the model below rather than by ``amplitude_E`` / ``correlation_km``; drawn per flight, from
+  ``(scenario.seed, flight_index)``.
 - in every case a constant gradiometer bias and scale error:
   ``measured = (1 + scale) dgz_dz + bias``.
 
 Only the simulator sees this field; the estimators keep the navigation map.
+
+The ``egm2008_error`` model (full derivation and numbers: ``docs/map_error_model.md``)
+------------------------------------------------------------------------------------
+The world differs from the degree-2190 EGM2008 map by two errors, both given as gravity-anomaly
+degree variances ``c_n`` on the mean sphere ``R = 6371 km`` (spherical approximation):
+
+- *omission*, degrees ``n > 2190``: the Tscherning & Rapp (1974) model 4,
+  ``c_n = A (n - 1) / ((n - 2)(n + B)) s^(n + 2)``, ``A = 425.28 mGal^2``, ``B = 24``,
+  ``s = R_B^2 / R^2 = 0.999617`` (Bjerhammar sphere 1.22 km below ``R``), with ``c_2 =
+  7.5 mGal^2``; its point-anomaly variance ``sum c_n = 1795 mGal^2`` is the published value
+  the model was fitted to (Tscherning & Rapp 1974, OSU Report 208), and the test suite checks
+  it. Summed to ``n = 50,000``; at 3000 m the degrees above 30,000 hold 1e-15 of the variance.
+- *commission*, degrees ``181 <= n <= 2190`` (the band the 5' terrestrial, altimetric and
+  airborne anomalies determine; ITG-GRACE03S below): the error of the coefficients, modelled as
+  the propagated error of uncorrelated 5' anomaly data, i.e. white on the sphere in that band
+  (``c_n ∝ 2n + 1``), scaled to a point-anomaly commission RMS ``sigma_c``. Pavlis et al.
+  (2012, JGR 117 B04406) propagated EGM2008's error into 5' grids of point-anomaly standard
+  deviations (NGA, ``Dg_sig.s2-2159``); over Europe, with dense terrestrial data, they are a few
+  mGal. The default ``sigma_c = 3 mGal`` stands for that level (an assumed round value, not
+  read off the grid: read ``Dg_sig`` along a route to refine it, ``commission_rms_mGal``).
+
+Each degree is turned into the vertical gradient at ``r = R + h``: ``Delta g_n = (n - 1) / R
+T_n`` (the spherical fundamental equation of geodesy) and ``T_zz,n = (n + 1)(n + 2) / r^2
+(R / r)^(n + 1) T_n`` (``T_n`` harmonic outside ``R``), so the gradient degree variance is
+``[(n + 1)(n + 2) R / ((n - 1) r^2)]^2 (R / r)^(2n + 2) c_n``. At 3000 m this gives an RMS of
+11.74 E (omission 11.26 E, commission 3.32 E) and a half-value distance (Moritz's correlation
+length, ``C(d) = C(0) / 2``) of 3.19 km (1/e at 3.73 km); :func:`gradient_error_statistics`.
+
+The field is realised on the local plane of the route (sinusoidal projection, as
+``random_field``) by FFT filtering of white noise with the isotropic power spectrum ``P(k) =
+2 pi R^2 C_n / (n + 1/2)``, ``k = (n + 1/2) / R`` (the flat-earth limit of the Legendre series,
+``P_n(cos psi) ~ J_0((n + 1/2) psi)``; the two covariances differ by less than 1e-7 of
+``C(0)`` out to 50 km), on a grid fine enough that less than 1e-4 of the variance lies at
+wavelengths shorter than 6 cells (650 m at 3000 m height), and interpolated bicubically. The
+field is drawn at the route's mean height and added at every height (a level flight).
 """
 
 from __future__ import annotations
@@ -106,6 +145,349 @@ def random_field(
     return north, east, f
 
 
+# --- kind = "egm2008_error": EGM2008's published error, continued to flight height ----------
+
+#: Radius of the mean sphere of the spherical approximation, m (Tscherning & Rapp 1974).
+R_SPHERE = 6_371_000.0
+#: 1 mGal in m s^-2.
+MGAL = 1e-5
+#: Tscherning & Rapp (1974) model 4: ``A`` in mGal^2, ``B``, ``s = (R_B / R)^2``, and the
+#: degree-2 anomaly variance they adopt, mGal^2.
+TR_A_MGAL2 = 425.28
+TR_B = 24.0
+TR_S = 0.999617
+TR_C2_MGAL2 = 7.5
+#: Point-anomaly variance the model implies (and was fitted to), mGal^2 (ibid.).
+TR_POINT_VARIANCE_MGAL2 = 1795.0
+#: EGM2008's maximum degree (Pavlis et al. 2012): the omission error starts above it.
+EGM2008_MAX_DEGREE = 2190
+#: Lowest degree of the commission band: EGM2008 takes degrees <= 180 mostly from
+#: ITG-GRACE03S, whose error there is negligible at the scale of this model.
+COMMISSION_MIN_DEGREE = 181
+#: Default point-anomaly commission RMS over Europe, mGal (see the module docstring).
+COMMISSION_RMS_MGAL = 3.0
+#: Degree to which the omission is summed (at 3000 m the degrees above 30,000 hold 1e-15 of
+#: the gradient variance).
+OMISSION_MAX_DEGREE = 50_000
+#: SeedSequence spawn key of the per-flight egm2008_error field: ``(key, flight_index)``,
+#: distinct from ``random_field``'s ``(2**31,)`` and from the flights' ``(flight_index, i)``.
+EGM2008_ERROR_SPAWN_KEY = 2**31 + 1
+
+
+@dataclass(frozen=True)
+class ErrorDegreeVariances:
+    """EGM2008's error as gravity-anomaly degree variances on the sphere ``R_SPHERE``.
+
+    Attributes
+    ----------
+    n : ndarray of int, (m,)
+        Degrees 2 .. n_max.
+    commission, omission : ndarray, (m,)
+        Anomaly degree variances, (m s^-2)^2 (zero outside their bands).
+    """
+
+    n: np.ndarray
+    commission: np.ndarray
+    omission: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        """Commission plus omission, (m s^-2)^2."""
+        return self.commission + self.omission
+
+
+def tscherning_rapp_anomaly_variances(n: np.ndarray) -> np.ndarray:
+    """Tscherning & Rapp (1974) model-4 gravity-anomaly degree variances, (m s^-2)^2.
+
+    ``c_n = A (n - 1) / ((n - 2)(n + B)) s^(n + 2)`` for ``n >= 3`` (``A = 425.28 mGal^2``,
+    ``B = 24``, ``s = 0.999617``), ``c_2 = 7.5 mGal^2``; ``n`` may be fractional (the flat-earth
+    spectrum evaluates it between degrees).
+
+    Parameters
+    ----------
+    n : array_like
+        Degrees (>= 2).
+    """
+    n = np.asarray(n, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = TR_A_MGAL2 * (n - 1.0) / ((n - 2.0) * (n + TR_B)) * TR_S ** (n + 2.0)
+    return np.where(n < 2.5, TR_C2_MGAL2, c) * MGAL**2
+
+
+def _commission_shape(n: np.ndarray) -> np.ndarray:
+    """White on the sphere (``2n + 1``) in the commission band, per unit degree."""
+    n = np.asarray(n, float)
+    band = (n >= COMMISSION_MIN_DEGREE - 0.5) & (n < EGM2008_MAX_DEGREE + 0.5)
+    return np.where(band, 2.0 * n + 1.0, 0.0)
+
+
+def _commission_norm() -> float:
+    """Sum of the commission shape over its integer degrees."""
+    n = np.arange(COMMISSION_MIN_DEGREE, EGM2008_MAX_DEGREE + 1, dtype=float)
+    return float(np.sum(2.0 * n + 1.0))
+
+
+def _anomaly_error(n: np.ndarray, commission_rms_mGal: float) -> np.ndarray:
+    """Commission + omission anomaly variance per degree, (m s^-2)^2 (fractional ``n``)."""
+    n = np.asarray(n, float)
+    comm = (commission_rms_mGal * MGAL) ** 2 * _commission_shape(n) / _commission_norm()
+    om = np.where(n >= EGM2008_MAX_DEGREE + 0.5, tscherning_rapp_anomaly_variances(n), 0.0)
+    return comm + om
+
+
+def egm2008_error_degree_variances(
+    n_max: int = OMISSION_MAX_DEGREE, *, commission_rms_mGal: float = COMMISSION_RMS_MGAL
+) -> ErrorDegreeVariances:
+    """EGM2008's commission and omission errors as anomaly degree variances.
+
+    Parameters
+    ----------
+    n_max : int
+        Last degree of the omission sum.
+    commission_rms_mGal : float
+        Point-anomaly RMS of the commission error (degrees 181-2190), mGal.
+
+    Returns
+    -------
+    ErrorDegreeVariances
+        Degrees 2 .. n_max; ``commission.sum()`` is ``commission_rms_mGal^2`` (in SI).
+    """
+    n = np.arange(2, n_max + 1)
+    nf = n.astype(float)
+    comm = (commission_rms_mGal * MGAL) ** 2 * _commission_shape(nf) / _commission_norm()
+    om = np.where(n > EGM2008_MAX_DEGREE, tscherning_rapp_anomaly_variances(nf), 0.0)
+    return ErrorDegreeVariances(n, comm, om)
+
+
+def gradient_degree_factor(n: np.ndarray, height_m: float) -> np.ndarray:
+    """``T_zz,n(R + h) / Delta g_n(R)``: anomaly of degree ``n`` to vertical gradient, m^-1.
+
+    ``Delta g_n = (n - 1) / R T_n`` and ``T_zz,n(r) = (n + 1)(n + 2) / r^2 (R / r)^(n + 1)
+    T_n`` (``T_n`` the degree-n disturbing potential on the sphere ``R``), so the factor is
+    ``(n + 1)(n + 2) R / ((n - 1) r^2) (R / r)^(n + 1)``.
+
+    Parameters
+    ----------
+    n : array_like
+        Degrees (> 1; may be fractional).
+    height_m : float
+        Height above the sphere ``R_SPHERE``, m.
+    """
+    n = np.asarray(n, float)
+    r = R_SPHERE + height_m
+    return (n + 1.0) * (n + 2.0) * R_SPHERE / ((n - 1.0) * r * r) * (R_SPHERE / r) ** (n + 1.0)
+
+
+def gradient_error_degree_variances(
+    height_m: float,
+    n_max: int = OMISSION_MAX_DEGREE,
+    *,
+    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Degree variances of EGM2008's error in the vertical gradient ``T_zz`` at ``height_m``.
+
+    Returns
+    -------
+    n : ndarray of int
+        Degrees 2 .. n_max.
+    variance : ndarray
+        ``gradient_degree_factor(n, h)^2 c_n``, s^-4.
+    """
+    dv = egm2008_error_degree_variances(n_max, commission_rms_mGal=commission_rms_mGal)
+    return dv.n, gradient_degree_factor(dv.n, height_m) ** 2 * dv.total
+
+
+def gradient_error_covariance(
+    distance_m: np.ndarray,
+    height_m: float,
+    *,
+    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
+    spherical: bool = False,
+) -> np.ndarray:
+    """Covariance of the ``T_zz`` error between two points at ``height_m``, s^-4.
+
+    ``C(d) = sum_n C_n P_n(cos(d / R))``; by default its flat-earth form ``sum_n C_n
+    J_0((n + 1/2) d / R)`` (Hilb's asymptotic formula; what the realised field follows).
+
+    Parameters
+    ----------
+    distance_m : array_like
+        Horizontal distances on the sphere ``R_SPHERE``, m.
+    height_m : float
+    commission_rms_mGal : float
+    spherical : bool
+        Use the Legendre series itself (slower; the reference of the flat-earth form).
+    """
+    from scipy.special import j0
+
+    n, var = gradient_error_degree_variances(height_m, commission_rms_mGal=commission_rms_mGal)
+    keep = var > var.max() * 1e-16
+    n, var = n[keep], var[keep]
+    d = np.atleast_1d(np.asarray(distance_m, float))
+    if spherical:  # Legendre recurrence, all distances at once
+        t = np.cos(d / R_SPHERE)
+        p_prev, p = np.ones_like(t), t.copy()
+        out = np.zeros_like(t)
+        first = int(n[0])
+        weights = dict(zip(n.tolist(), var.tolist(), strict=True))
+        for m in range(1, int(n[-1]) + 1):
+            if m >= first and m in weights:
+                out += weights[m] * p
+            p_prev, p = p, ((2 * m + 1) * t * p - m * p_prev) / (m + 1)
+    else:
+        out = np.array([np.sum(var * j0((n + 0.5) * x / R_SPHERE)) for x in d])
+    return out.reshape(np.shape(distance_m))
+
+
+def gradient_error_statistics(
+    height_m: float, *, commission_rms_mGal: float = COMMISSION_RMS_MGAL
+) -> tuple[float, float]:
+    """RMS and correlation length of EGM2008's ``T_zz`` error at ``height_m``.
+
+    Parameters
+    ----------
+    height_m : float
+        Flight height above the sphere ``R_SPHERE``, m.
+    commission_rms_mGal : float
+        Point-anomaly commission RMS, mGal.
+
+    Returns
+    -------
+    rms_E : float
+        ``sqrt(sum_n C_n)``, E.
+    correlation_km : float
+        Half-value distance (Moritz's correlation length): ``C(d) = C(0) / 2``, km.
+    """
+    from scipy.optimize import brentq
+
+    c0 = float(gradient_error_covariance(0.0, height_m, commission_rms_mGal=commission_rms_mGal))
+
+    def half(d: float) -> float:
+        return (
+            float(gradient_error_covariance(d, height_m, commission_rms_mGal=commission_rms_mGal))
+            - 0.5 * c0
+        )
+
+    d = 100.0
+    while half(d) > 0:
+        d *= 2.0
+    return math.sqrt(c0) / EOTVOS, brentq(half, d / 2 if d > 100 else 0.0, d, xtol=1.0) / 1e3
+
+
+def _power_spectrum(k: np.ndarray, height_m: float, commission_rms_mGal: float) -> np.ndarray:
+    """Isotropic 2-D power spectrum of the ``T_zz`` error, s^-4 m^2 (flat-earth limit).
+
+    ``P(k) = 2 pi R^2 C_n / (n + 1/2)`` at ``n = k R - 1/2``: its integral ``int P k dk / 2 pi``
+    over the band of degree n is ``C_n``.
+    """
+    n = k * R_SPHERE - 0.5
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = gradient_degree_factor(n, height_m) ** 2 * _anomaly_error(n, commission_rms_mGal)
+        p = 2.0 * math.pi * R_SPHERE**2 * c / (n + 0.5)
+    return np.where(n > 2.0, np.nan_to_num(p, nan=0.0, posinf=0.0), 0.0)
+
+
+def egm2008_error_spacing(
+    height_m: float, *, commission_rms_mGal: float = COMMISSION_RMS_MGAL
+) -> float:
+    """Grid spacing resolving EGM2008's ``T_zz`` error at ``height_m``, m.
+
+    The largest multiple of 50 m (100 m to 5 km) for which less than 1e-4 of the variance lies
+    at wavelengths shorter than 6 cells (bicubic interpolation of a wave of 6 cells errs by
+    about 1 % in amplitude): 650 m at 3000 m.
+    """
+    n, var = gradient_error_degree_variances(height_m, commission_rms_mGal=commission_rms_mGal)
+    tail = np.cumsum(var[::-1])[::-1] / var.sum()  # variance at degrees >= n
+    n_cut = int(n[np.argmax(tail < 1e-4)])  # wavelength 2 pi R / n_cut = 6 cells
+    dx = 2.0 * math.pi * R_SPHERE / n_cut / 6.0
+    return float(min(5000.0, max(100.0, 50.0 * math.floor(dx / 50.0))))
+
+
+def egm2008_error_field(
+    n_km: float,
+    e_km: float,
+    height_m: float,
+    rng: np.random.Generator,
+    *,
+    spacing_m: float | None = None,
+    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A realisation of EGM2008's ``T_zz`` error at ``height_m`` on a local grid.
+
+    White noise filtered in the Fourier domain by ``sqrt(P(k) / (dx dy))`` (unit-variance cells
+    of area ``dx dy``), so the field's variance is the spectrum's, not renormalised.
+
+    Parameters
+    ----------
+    n_km, e_km : float
+        Extent north and east, km (the grid covers ``[0, extent]``).
+    height_m : float
+        Flight height, m.
+    rng : numpy.random.Generator
+    spacing_m : float, optional
+        Grid spacing, m; default :func:`egm2008_error_spacing`.
+    commission_rms_mGal : float
+
+    Returns
+    -------
+    north_m, east_m : ndarray
+        Grid axes, m.
+    field : ndarray, shape (len(north_m), len(east_m))
+        ``T_zz`` error, s^-2.
+    """
+    from scipy import fft
+
+    dx = spacing_m or egm2008_error_spacing(height_m, commission_rms_mGal=commission_rms_mGal)
+    ny = fft.next_fast_len(int(math.ceil(n_km * 1e3 / dx)) + 1, real=True)
+    nx = fft.next_fast_len(int(math.ceil(e_km * 1e3 / dx)) + 1, real=True)
+    if ny * nx > 40_000_000:
+        raise ValueError(
+            f"egm2008_error_field: a {ny} x {nx} grid at {dx:g} m spacing (height {height_m:g} m,"
+            f" extent {n_km:g} x {e_km:g} km) is too large; expected under 4e7 cells"
+        )
+    white = rng.standard_normal((ny, nx))
+    ky = 2.0 * math.pi * np.fft.fftfreq(ny, d=dx)
+    kx = 2.0 * math.pi * np.fft.rfftfreq(nx, d=dx)
+    k = np.hypot(ky[:, None], kx[None, :])
+    gain = np.sqrt(_power_spectrum(k, height_m, commission_rms_mGal) / (dx * dx))
+    f = fft.irfft2(fft.rfft2(white) * gain, s=(ny, nx))
+    north = np.arange(ny) * dx
+    east = np.arange(nx) * dx
+    return north, east, f
+
+
+#: Margin of the egm2008_error grid around the route, km (the field's correlation length at
+#: 3000 m is 3 km; the FFT's periodic wrap joins points 2 margins apart).
+_EGM2008_MARGIN_KM = 50.0
+#: The last few flights' splines, by (seed, flight, extent, height): a flight asks twice
+#: (its shots, then the reference of its gradient errors).
+_EGM2008_CACHE: dict[tuple, RectBivariateSpline] = {}
+_EGM2008_CACHE_SIZE = 4
+
+
+def _egm2008_error_spline(
+    seed: int, flight_index: int, n_km: float, e_km: float, height_m: float
+) -> RectBivariateSpline:
+    """The bicubic ``egm2008_error`` field of flight ``(seed, flight_index)``, cached.
+
+    The grid starts ``_EGM2008_MARGIN_KM`` south and west of the route's origin.
+    """
+    key = (int(seed), int(flight_index), round(n_km, 3), round(e_km, 3), round(height_m, 3))
+    hit = _EGM2008_CACHE.get(key)
+    if hit is not None:
+        return hit
+    ss = np.random.SeedSequence(entropy=seed, spawn_key=(EGM2008_ERROR_SPAWN_KEY, flight_index))
+    m = _EGM2008_MARGIN_KM
+    north, east, f = egm2008_error_field(
+        n_km + 2 * m, e_km + 2 * m, height_m, np.random.default_rng(ss)
+    )
+    spline = RectBivariateSpline(north - m * 1e3, east - m * 1e3, f, kx=3, ky=3)
+    if len(_EGM2008_CACHE) >= _EGM2008_CACHE_SIZE:
+        _EGM2008_CACHE.pop(next(iter(_EGM2008_CACHE)))
+    _EGM2008_CACHE[key] = spline
+    return spline
+
+
 def world_map_config(scenario: Scenario):
     """The ``[map]`` of the world when ``[map_error] kind = "truth_database"``.
 
@@ -115,7 +497,9 @@ def world_map_config(scenario: Scenario):
     return dataclasses.replace(scenario.map, database=scenario.map_error.truth_database)
 
 
-def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = True):
+def truth_field(
+    scenario: Scenario, nav_db, truth=None, *, instrument: bool = True, flight_index: int = 0
+):
     """The field the gradiometer measures for ``scenario`` (``nav_db`` itself when exact).
 
     Parameters
@@ -130,6 +514,9 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
         Include the gradiometer's own bias and scale factor (what the instrument measures).
         ``False`` gives the true gravity gradient of the world, the reference of every
         gradient error.
+    flight_index : int
+        Monte Carlo index: selects the ``egm2008_error`` realisation (one per ``(seed,
+        flight_index)``); the other kinds ignore it (``random_field`` is one draw per seed).
     """
     me = scenario.map_error
     biased = instrument and (me.gradiometer_bias_E != 0 or me.gradiometer_scale_ppm != 0)
@@ -162,4 +549,19 @@ def truth_field(scenario: Scenario, nav_db, truth=None, *, instrument: bool = Tr
             me.amplitude_E * EOTVOS, me.correlation_km, np.random.default_rng(ss),
         )  # fmt: skip
         field.error = RectBivariateSpline(north - 25e3, east - 25e3, f, kx=3, ky=3)
+    elif me.kind == "egm2008_error":
+        if truth is None:
+            from gravfg.sim.trajectory import generate
+
+            truth = generate(scenario.route, scenario.ins)
+        lat, lon = truth.lla[:, 0], truth.lla[:, 1]
+        field.origin = (float(lat.min()), float(lon.min()))
+        n, e = field._ne(lat, lon)
+        field.error = _egm2008_error_spline(
+            scenario.seed,
+            flight_index,
+            float(n.max()) / 1e3,
+            float(e.max()) / 1e3,
+            float(np.mean(truth.lla[:, 2])),
+        )
     return field
