@@ -38,10 +38,11 @@ def _refused(argv: list[str], *needles: str) -> str:
 
 
 def _validate(*sets: str) -> list[str]:
-    # a later route.duration_s replaces SHORT's (a key given twice with two values is refused)
-    short = [] if any(s.startswith("route.duration_s=") for s in sets) else SHORT
-    argv = ["validate", "liverpool_toulouse", *short, *MAP_ESTIMATORS]
-    for s in sets:
+    # a key in ``sets`` replaces the default's (a key given twice with two values is refused)
+    given = {s.split("=", 1)[0] for s in sets}
+    defaults = [d for d in (SHORT[1], MAP_ESTIMATORS[1]) if d.split("=", 1)[0] not in given]
+    argv = ["validate", "liverpool_toulouse"]
+    for s in (*defaults, *sets):
         argv += ["--set", s]
     return argv
 
@@ -246,3 +247,16 @@ def test_too_short_a_route_is_refused():
          "--set", "route.end_lon_deg=-2.967853"],
         "[route] the flown route is", "at least 2 s",
     )  # fmt: skip
+
+
+def test_felt_gravity_needs_the_vector_along_the_route():
+    """[world] imu_gravity = "full" reads the map's gravity disturbance vector even for an
+    INS-only run: a route leaving the map is refused up front (before, the truth generation
+    failed after the first flight started), naming the key."""
+    argv = _validate(*_set(end_lon_deg=40.0), "route.duration_s=0", "world.imu_gravity=full",
+                     'montecarlo.estimators=["ins"]')  # fmt: skip
+    _refused(
+        argv, "[world] key 'imu_gravity'", "disturbance vector", "world.imu_gravity = 'normal'"
+    )
+    ok = _validate("world.imu_gravity=full", 'montecarlo.estimators=["ins"]')
+    assert _cli(*ok)[0] == 0

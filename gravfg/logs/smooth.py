@@ -265,7 +265,9 @@ def smooth(
         # the true gradient: the field the shots measured (the map itself unless [map_error])
         field = None
         if database is not None:
-            field = truth_field(scen, database, log.truth, instrument=False)
+            field = truth_field(
+                scen, database, log.truth, instrument=False, flight_index=log.flight_index
+            )
         ds = compare(log.truth, est, field, log.flight_index)
         results = one_flight(ds, log.flight_index)
         summary, bound = outputs.analyse(results, scen, estimators, database, log.truth)

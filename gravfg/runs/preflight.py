@@ -8,6 +8,8 @@ geometry, the pole, ``pf.particles``, an empty estimator list) run on every load
 - the map (``[map] database`` / ``layers``, and ``[map_error] truth_database`` when the world is
   another grid) must exist and serve every 1 Hz point of the flown route at its height (a layer
   serves ``height_m +- height_range_m`` only);
+- with ``[world] imu_gravity = "full"`` (any estimators) the world's map must carry the gravity
+  disturbance vector along the whole route;
 - a map-using estimator's route must not cross the antimeridian (no layer wraps in longitude);
 - the estimated peak memory of one flight must fit in :data:`MEMORY_FRACTION` of the machine's
   memory.
@@ -68,10 +70,15 @@ def preflight(scenario: Scenario, estimators: list[str], database=None) -> None:
         )
     duration = float(flown_seconds(scenario.route))
     _check_memory(scenario, estimators, duration)
-    if not needs_map(estimators):
+    felt = scenario.world.imu_gravity == "full"
+    if not (needs_map(estimators) or felt):
         return
     t = np.arange(0.0, duration + 1.0)
     lla, _, _ = geodesic_states(scenario.route, t)
+    if felt:  # the IMU feels the world's map, whatever the estimators read
+        _check_felt_gravity(scenario, database, t, lla)
+    if not needs_map(estimators):
+        return
     _check_antimeridian(scenario, estimators, t, lla)
     if database is None:
         database = _load(scenario, scenario.map, "map")
@@ -148,6 +155,34 @@ def _check_antimeridian(scenario: Scenario, estimators, t: np.ndarray, lla: np.n
             f"after {t[k + 1]:.0f} s, and the estimators {used} read the gravity map, whose "
             "layers do not wrap in longitude: expected a route that stays on one side of it "
             "(move an end point, or fly less of it with 'duration_s'), or estimators = ['ins']"
+        )
+
+
+def _check_felt_gravity(scenario: Scenario, database, t: np.ndarray, lla: np.ndarray) -> None:
+    """Refuse ``[world] imu_gravity = "full"`` unless the world's map serves its vector.
+
+    The vector must come from a layer that carries it, at every 1 Hz point of the route.
+    """
+    from gravfg.sim.world import world_database
+
+    key = "[world] key 'imu_gravity' = 'full'"
+    try:
+        db = world_database(scenario, database)
+        g = db.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False)
+    except MapError as exc:
+        raise ScenarioError(
+            f"{scenario.source}: {key}: the IMU would feel the map's gravity disturbance "
+            f"vector, but {exc}; or set world.imu_gravity = 'normal'"
+        ) from None
+    bad = np.flatnonzero(~np.isfinite(g).all(axis=-1))
+    if bad.size:
+        k = int(bad[0])
+        raise ScenarioError(
+            f"{scenario.source}: {key}: no layer carrying the gravity disturbance vector serves "
+            f"the route at {t[k]:.0f} s (lat {math.degrees(lla[k, 0]):.4f}, lon "
+            f"{math.degrees(lla[k, 1]):.4f} deg, h {lla[k, 2]:.0f} m), {bad.size} of {t.size} "
+            "points (1 Hz): expected a route inside the map (or a shorter 'route.duration_s'), "
+            "a map built over it ('gravfg map build'), or world.imu_gravity = 'normal'"
         )
 
 

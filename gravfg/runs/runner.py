@@ -19,8 +19,8 @@ from gravfg import types
 from gravfg.analysis.evaluation import compare
 from gravfg.config import Scenario
 from gravfg.estimators.registry import check_estimators, needs_map, run_estimators
-from gravfg.sim import trajectory
 from gravfg.sim.sensors import simulate_recorded
+from gravfg.sim.world import world_truth
 from gravfg.types import SensorData
 
 
@@ -50,12 +50,12 @@ def simulate_flight(
     truth : Truth
     data : SensorData
     """
-    truth = trajectory.generate(scenario.route, scenario.ins)
+    truth = world_truth(scenario, database)  # the route flown in the scenario's [world]
     field = database
     if gradiometer and database is not None:
         from gravfg.sim.maperror import truth_field
 
-        field = truth_field(scenario, database, truth)
+        field = truth_field(scenario, database, truth, flight_index=flight_index)
     data, shots = simulate_recorded(
         scenario, truth, flight_index, database=field, gradiometer=gradiometer
     )
@@ -89,21 +89,22 @@ def evaluate_flight(
         As :func:`run_flight`.
     """
     est = run_estimators(scenario, data, estimators, database, seed=seed, flight_index=flight_index)
-    field = true_field(scenario, database, truth)
+    field = true_field(scenario, database, truth, flight_index)
     return compare(truth, est, field, flight_index)
 
 
-def true_field(scenario: Scenario, database, truth):
+def true_field(scenario: Scenario, database, truth, flight_index: int = 0):
     """The world's gravity gradient field along ``truth``: the reference of gradient errors.
 
     The navigation map itself unless ``[map_error]`` makes the world differ from it (then the
-    field the shots were simulated on, without the gradiometer's own bias and scale).
+    field the shots of flight ``flight_index`` were simulated on, without the gradiometer's
+    own bias and scale; ``egm2008_error`` draws one field per flight).
     """
     if database is None:
         return None
     from gravfg.sim.maperror import truth_field
 
-    return truth_field(scenario, database, truth, instrument=False)
+    return truth_field(scenario, database, truth, instrument=False, flight_index=flight_index)
 
 
 def run_flight(
@@ -154,7 +155,7 @@ def run_flight(
     est = run_estimators(
         scenario, data, estimators, database, flight_index=flight_index, progress=progress
     )
-    field = true_field(scenario, database, truth)
+    field = true_field(scenario, database, truth, flight_index)
     ds = compare(truth, est, field, flight_index)
     progress("done", float(truth.t[-1]))
     return ds
