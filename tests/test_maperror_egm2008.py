@@ -1,11 +1,13 @@
 """``[map_error] kind = "egm2008_error"``: EGM2008's published error at flight height.
 
 The spectral model (Tscherning & Rapp 1974 omission, Pavlis et al. 2012 commission level), its
-conversion to the vertical gradient, its flat-earth spectrum, the realised field and its
-seeding per flight; docs/map_error_model.md.
+conversion to the vertical gradient, its flat-earth spectrum, the omission's scaling to the
+navigation map's regional power, the realised field and its seeding per flight;
+docs/map_error_model.md.
 """
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,9 +19,16 @@ from gravfg.units import EOTVOS
 H = 3000.0  # the paper's flight height, m
 
 #: The documented statistics at 3000 m (docs/map_error_model.md): RMS, E; half-value
-#: distance, km. A change of the model must change the doc too.
+#: distance, km. A change of the model must change the doc too. The global model (omission
+#: scale 1):
 RMS_3000_E = 11.742
 HALF_3000_KM = 3.188
+#: The omission scaled to the embedded map's regional power over Liverpool-Toulouse (what
+#: truth_field uses): scale, total RMS, omission RMS, half-value distance.
+ROUTE_SCALE = 0.0501
+ROUTE_RMS_3000_E = 4.166
+ROUTE_OMISSION_3000_E = 2.522
+ROUTE_HALF_3000_KM = 4.440
 
 
 def test_tscherning_rapp_point_anomaly_variance():
@@ -132,15 +141,85 @@ def test_realised_field_statistics():
     assert spline.ev(y, x).std() / EOTVOS == pytest.approx(rms, rel=0.02)
 
 
-def _route_error(scenario, db, truth, flight_index):
-    tf = me.truth_field(scenario, db, truth, flight_index=flight_index, instrument=False)
+class _SyntheticMap:
+    """A map whose ``T_zz`` disturbance is a realisation of ``factor`` x the Tscherning-Rapp
+    signal at ``height_m`` in degrees ``band``, on the sinusoidal plane about ``origin``
+    (a 500 m grid 100 km beyond it south and west, bicubic)."""
+
+    def __init__(self, factor, rng, origin, n_km, e_km, height_m=H, band=(200, 2190)):
+        def spectrum(k):
+            n = k * me.R_SPHERE - 0.5
+            c = me.tscherning_rapp_gradient_variances(np.maximum(n, 3.0), height_m)
+            p = 2.0 * math.pi * me.R_SPHERE**2 * c / (np.maximum(n, 3.0) + 0.5)
+            return np.where((n >= band[0] - 0.5) & (n < band[1] + 0.5), factor * p, 0.0)
+
+        from scipy.interpolate import RectBivariateSpline
+
+        north, east, f = me.realise_isotropic(n_km, e_km, 500.0, spectrum, rng)
+        self.spline = RectBivariateSpline(north - 100e3, east - 100e3, f, kx=3, ky=3)
+        self.origin = origin
+
+    def evaluate(self, lat, lon, h, gradient=False, strict=True):
+        from gravfg import earth
+
+        lat, lon = np.asarray(lat, float), np.asarray(lon, float)
+        r_n, r_e = earth.radii(lat)
+        n = (lat - self.origin[0]) * r_n
+        e = (lon - self.origin[1]) * r_e * np.cos(lat)
+        return SimpleNamespace(disturbance=self.spline.ev(n.ravel(), e.ravel()).reshape(n.shape))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_regional_scale_recovers_a_known_factor(seed):
+    """On a map that is 0.1 x the TR signal (degrees 200-2190, 3000 m) over a 333 x 227 km
+    route box, regional_omission_scale returns 0.1 within 15 %: over six seeds it gave 0.098
+    mean, 0.005 standard deviation (the band 1000-2150 holds some 2000 Fourier modes of the
+    windowed box, a 5 % sampling scatter; 15 % is three of it)."""
+    lat = np.radians(np.linspace(47.0, 50.0, 50))
+    lon = np.radians(np.linspace(0.0, 3.0, 50))
+    db = _SyntheticMap(0.1, np.random.default_rng(seed), (lat.min(), lon.min()), 600.0, 450.0)
+    assert me.regional_omission_scale(db, lat, lon, H) == pytest.approx(0.1, rel=0.15)
+    assert me.REGIONAL_BAND == (1000, 2150)
+
+
+def test_regional_scale_of_the_route(paper, paper_truth):
+    """The embedded EGM2008 map over Liverpool-Toulouse holds 0.050 of TR's T_zz power in
+    degrees 1000-2150 at 3000 m (measured 0.0501; TR's signal below 2190 is 21.4 E RMS there,
+    the map's disturbance 6.4 E), cached per (map, route); scaled, the error at 3000 m has the
+    stated RMS and half-value distance (omission and commission in quadrature)."""
+    from gravfg.maps import default_database
+
+    db = default_database()
+    scale = me.route_omission_scale(db, paper_truth.lla)
+    assert 0.02 < scale < 0.5
+    assert scale == pytest.approx(ROUTE_SCALE, abs=5e-4)
+    assert me.route_omission_scale(db, paper_truth.lla) == scale
+    lat, lon = paper_truth.lla[:, 0], paper_truth.lla[:, 1]
+    assert me.regional_omission_scale(db, lat, lon, H) == pytest.approx(scale, rel=1e-12)
+    rms, corr = me.gradient_error_statistics(H, omission_scale=scale)
+    assert rms == pytest.approx(ROUTE_RMS_3000_E, abs=0.01)
+    assert corr == pytest.approx(ROUTE_HALF_3000_KM, abs=0.01)
+    om, _ = me.gradient_error_statistics(H, commission_rms_mGal=0.0, omission_scale=scale)
+    assert om == pytest.approx(ROUTE_OMISSION_3000_E, abs=0.01)
+    assert om == pytest.approx(11.264 * math.sqrt(scale), rel=1e-3)
+    assert math.hypot(om, 3.315) == pytest.approx(rms, abs=0.01)
+    dv = me.egm2008_error_degree_variances(omission_scale=scale)
+    np.testing.assert_array_equal(dv.commission, me.egm2008_error_degree_variances().commission)
+
+
+def _route_error(scenario, db, truth, flight_index, regional=True):
+    tf = me.truth_field(
+        scenario, db, truth, flight_index=flight_index, instrument=False, regional=regional
+    )
     lla = truth.lla
     return tf.error.ev(*tf._ne(lla[:, 0], lla[:, 1]))
 
 
 def test_reproducible_per_flight(paper, paper_truth):
     """Same (seed, flight) -> the same field (and from the cache, the same object); another
-    flight or another seed -> an independent field (correlation along the route < 0.1)."""
+    flight or another seed -> an independent field (correlation along the route < 0.1, checked
+    on the global model, whose 3 km omission gives some 400 independent samples; the regional
+    one, three fifths commission with 100 km waves, has too few for so tight a bound)."""
     from gravfg.maps import default_database
 
     db = default_database()
@@ -148,8 +227,9 @@ def test_reproducible_per_flight(paper, paper_truth):
     a = _route_error(s, db, paper_truth, 0)
     me._EGM2008_CACHE.clear()
     np.testing.assert_array_equal(a, _route_error(s, db, paper_truth, 0))
-    b = _route_error(s, db, paper_truth, 1)
-    c = _route_error(s.with_overrides({"seed": s.seed + 1}), db, paper_truth, 0)
+    a = _route_error(s, db, paper_truth, 0, regional=False)
+    b = _route_error(s, db, paper_truth, 1, regional=False)
+    c = _route_error(s.with_overrides({"seed": s.seed + 1}), db, paper_truth, 0, regional=False)
     for other in (b, c):
         assert not np.array_equal(a, other)
         assert abs(np.corrcoef(a, other)[0, 1]) < 0.1
@@ -185,7 +265,9 @@ def test_egm2008_error_end_to_end(paper):
     phase differences differ from a map-only world's by phase_scale x the field, to 1e-9 of
     the phase), the IMU does not change, and the error along the 1137 km route has the
     stated RMS within 15 % (about 400 correlation lengths; the commission's 100 km waves
-    make the along-route RMS scatter by some 5 % between flights)."""
+    make the along-route RMS scatter by some 5 % between flights; flights 0-7 gave 0.92-1.09 of
+    it). The stated RMS is the regionally scaled model's (truth_field's default); with
+    ``regional=False`` the field follows the global model."""
     from gravfg.instrument import phase_scale
     from gravfg.maps import default_database
     from gravfg.runs import runner
@@ -203,5 +285,11 @@ def test_egm2008_error_end_to_end(paper):
     err = err - db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
     k = phase_scale(s.gradiometer)
     np.testing.assert_allclose(tb.shots.dphi - ta.shots.dphi, k * err, rtol=0, atol=1e-9)
-    rms, _ = me.gradient_error_statistics(s.route.height_m)
+    scale = me.route_omission_scale(db, tb.lla)
+    rms, _ = me.gradient_error_statistics(s.route.height_m, omission_scale=scale)
+    assert rms == pytest.approx(ROUTE_RMS_3000_E, abs=0.01)
     assert np.sqrt(np.mean(err**2)) / EOTVOS == pytest.approx(rms, rel=0.15)
+    tg = me.truth_field(s, db, tb, instrument=False, regional=False)
+    err_g = tg.error.ev(*tg._ne(lla[:, 0], lla[:, 1]))
+    rms_g, _ = me.gradient_error_statistics(s.route.height_m)
+    assert np.sqrt(np.mean(err_g**2)) / EOTVOS == pytest.approx(rms_g, rel=0.15)
