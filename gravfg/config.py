@@ -310,6 +310,13 @@ class MapError:
     amplitude_E: float = _f(1.0, kind="nonneg", doc="RMS of the model-error field, E")
     correlation_km: float = _f(10.0, kind="pos", doc="correlation length of the field, km")
     truth_database: str = _f("default", kind="str", doc="grid the gradiometer measures")
+    commission_rms_mGal: float = _f(
+        3.0,
+        kind="range",
+        lo=0.0,
+        hi=100.0,
+        doc="egm2008_error: EGM2008's point-anomaly commission error (degrees 181-2190), mGal",
+    )
     gradiometer_bias_E: float = _f(0.0, kind="range", lo=-1e4, hi=1e4, doc="constant bias, E")
     gradiometer_scale_ppm: float = _f(
         0.0, kind="range", lo=-1e5, hi=1e5, doc="scale-factor error, ppm"

@@ -107,3 +107,24 @@ def test_realistic_simulate_then_smooth_equals_run(tmp_path, db, monkeypatch):
     assert names == sorted(v for v in got.data_vars if not v.endswith(("_wall_s", "_ms")))
     for v in names:
         assert np.array_equal(expected[v].values, got[v].values, equal_nan=True), v
+
+
+def test_commission_level_reaches_the_field(db):
+    """[map_error] commission_rms_mGal sets the field's commission part, whose variance scales
+    with the level squared (3.32 E RMS at 3 mGal and 3000 m, so 6.64 E at 6 mGal): along the
+    route, the error variance at 6 mGal minus that at 0 is 6.64^2 E^2. Tolerance 35 %: one route
+    holds few independent samples of the commission's 100 km waves."""
+    from gravfg.sim.maperror import truth_field
+    from gravfg.sim.trajectory import generate
+
+    s0 = config.load("liverpool_toulouse", {"map_error.kind": "egm2008_error",
+                                            "map_error.commission_rms_mGal": 0.0})  # fmt: skip
+    s6 = s0.with_overrides({"map_error.commission_rms_mGal": 6.0})
+    t = generate(s0.route, s0.ins)
+    lat, lon, h = t.lla[:, 0], t.lla[:, 1], t.lla[:, 2]
+    base = db.evaluate(lat, lon, h, gradient=False).dgz_dz
+    var = {}
+    for name, s in (("0", s0), ("6", s6)):
+        f = truth_field(s, db, t, instrument=False, flight_index=3)
+        var[name] = np.var((f.evaluate(lat, lon, h, gradient=False).dgz_dz - base) * 1e9)
+    assert var["6"] - var["0"] == pytest.approx((2 * 3.32) ** 2, rel=0.35)

@@ -89,6 +89,7 @@ import numpy as np
 from scipy.interpolate import RectBivariateSpline
 
 from gravfg import earth
+from gravfg.config import MapError as MapErrorConfig
 from gravfg.config import Scenario
 from gravfg.units import EOTVOS
 
@@ -185,8 +186,9 @@ EGM2008_MAX_DEGREE = 2190
 #: Lowest degree of the commission band: EGM2008 takes degrees <= 180 mostly from
 #: ITG-GRACE03S, whose error there is negligible at the scale of this model.
 COMMISSION_MIN_DEGREE = 181
-#: Default point-anomaly commission RMS over Europe, mGal (see the module docstring).
-COMMISSION_RMS_MGAL = 3.0
+#: Default point-anomaly commission RMS over Europe, mGal (see the module docstring): the
+#: scenario schema's default of ``[map_error] commission_rms_mGal``, defined there once.
+COMMISSION_RMS_MGAL = MapErrorConfig().commission_rms_mGal
 #: Degree to which the omission is summed (at 3000 m the degrees above 30,000 hold 1e-15 of
 #: the gradient variance).
 OMISSION_MAX_DEGREE = 50_000
@@ -741,6 +743,7 @@ def _egm2008_error_spline(
     e_km: float,
     height_m: float,
     omission_scale: float = 1.0,
+    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
 ) -> RectBivariateSpline:
     """The bicubic ``egm2008_error`` field of flight ``(seed, flight_index)``, cached.
 
@@ -748,7 +751,7 @@ def _egm2008_error_spline(
     """
     key = (
         int(seed), int(flight_index), round(n_km, 3), round(e_km, 3), round(height_m, 3),
-        float(omission_scale),
+        float(omission_scale), float(commission_rms_mGal),
     )  # fmt: skip
     hit = _EGM2008_CACHE.get(key)
     if hit is not None:
@@ -757,7 +760,7 @@ def _egm2008_error_spline(
     m = _EGM2008_MARGIN_KM
     north, east, f = egm2008_error_field(
         n_km + 2 * m, e_km + 2 * m, height_m, np.random.default_rng(ss),
-        omission_scale=omission_scale,
+        omission_scale=omission_scale, commission_rms_mGal=commission_rms_mGal,
     )  # fmt: skip
     spline = RectBivariateSpline(north - m * 1e3, east - m * 1e3, f, kx=3, ky=3)
     if len(_EGM2008_CACHE) >= _EGM2008_CACHE_SIZE:
@@ -883,5 +886,6 @@ def truth_field(
             float(e.max()) / 1e3,
             float(np.mean(truth.lla[:, 2])),
             route_omission_scale(nav_db, truth.lla) if regional else 1.0,
+            me.commission_rms_mGal,
         )
     return field
