@@ -250,3 +250,23 @@ sys.exit(cli.main(sys.argv[1:]))
     assert rc == 0, first.stderr.read().decode()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["flight_indices"] == [0] and (out / "report.md").exists()
+
+
+def test_run_json_written_before_a_key_existed_resumes(tmp_path, capsys):
+    """A run.json without a key the schema gained later (e.g. map_error.commission_rms_mGal)
+    holds that key's default, the behaviour before it existed: the run resumes (no flight
+    recomputed) instead of being "a different run"; asking for another value is still one."""
+    import json
+
+    out = tmp_path / "run"
+    assert _run(out) == 0
+    meta = json.loads((out / "run.json").read_text())
+    del meta["scenario"]["map_error"]["commission_rms_mGal"]
+    del meta["scenario"]["world"]
+    (out / "run.json").write_text(json.dumps(meta))
+    flights = {p.name: p.stat().st_mtime_ns for p in (out / "flights").iterdir()}
+    capsys.readouterr()
+    assert _run(out) == 0, capsys.readouterr().err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "flights").iterdir()} == flights
+    rc = _run(out, "--set", "map_error.commission_rms_mGal=5")
+    _refused(capsys, rc, "map_error.commission_rms_mGal: 3.0 -> 5.0", "different run")

@@ -93,6 +93,25 @@ def _differences(old, new, prefix: str = "") -> list[str]:
 _ABSENT = object()
 
 
+def _with_defaults(held: dict) -> dict:
+    """A held run.json scenario with the schema's defaults filled in, as it loads today.
+
+    A key added to the schema after the run was written is absent from its run.json; every new
+    key's default is the behaviour from before the key existed, so the held run is that
+    default, not "a different run" (retired keys are dropped as on any load). A held scenario
+    that no longer loads is compared as it is (and so differs).
+    """
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", config.RetiredKeyWarning)
+            s = config.from_dict(held, "run.json")
+    except config.ScenarioError:
+        return held
+    return replace(s, montecarlo=config.MonteCarlo()).to_dict()
+
+
 def _prepare(
     scenario: Scenario,
     flights: int,
@@ -119,6 +138,8 @@ def _prepare(
         meta_path = out / "run.json"
         if meta_path.exists():
             old = _read_meta(meta_path)
+            if isinstance(old.get("scenario"), dict):
+                old = {**old, "scenario": _with_defaults(old["scenario"])}
             diff = [k for k in meta if old.get(k) != meta[k]]
             if diff and not overwrite:
                 changes = _differences({k: old.get(k) for k in meta}, meta)
