@@ -314,6 +314,22 @@ def _case(id_, argv, outs=(), codes=(0, 2)):
     return pytest.param(argv, list(outs), codes, id=id_, marks=marks)
 
 
+SWEEP_ARGS = [SCEN, "--set", "pf.gain=0.05", "--fix", "route.duration_s=30"]
+SENSITIVITY_ARGS = ["--set", "route.duration_s=30"]
+FAST_RUN = ["--estimators", "ins", "--flights", "1", "--workers", "1", "--quiet"]
+
+
+BAD_OUTS = [("file", "exists.txt"), ("devnull", "/dev/null/x"), ("in-file", "exists.txt/x")]
+
+
+def _bad_outs(command: str, args: list[str]) -> list:
+    """``command args --out`` an existing file, a path under /dev/null, a path inside a file."""
+    return [
+        _case(f"{command}-out-{n}", [command, *args, *FAST_RUN, "--out", o], [o])
+        for n, o in BAD_OUTS
+    ]
+
+
 CASES = [
     # run
     _case("run-out-file", ["run", SCEN, *SHORT, *RUN_ARGS, "--out", "exists.txt"], ["exists.txt"]),
@@ -335,64 +351,13 @@ CASES = [
         for b in BAD_SCENARIOS
     ],
     # sweep
-    *[
-        _case(
-            f"sweep-out-{n}",
-            [
-                "sweep",
-                SCEN,
-                "--set",
-                "pf.gain=0.05",
-                "--fix",
-                "route.duration_s=30",
-                "--estimators",
-                "ins",
-                "--flights",
-                "1",
-                "--workers",
-                "1",
-                "--quiet",
-                "--out",
-                o,
-            ],
-            [o],
-        )  # fmt: skip
-        for n, o in [
-            ("file", "exists.txt"),
-            ("devnull", "/dev/null/x"),
-            ("in-file", "exists.txt/x"),
-        ]
-    ],
+    *_bad_outs("sweep", SWEEP_ARGS),
     *[
         _case(f"sweep-scenario-{b}", ["sweep", b, "--set", "pf.gain=0.05", "--out", "o"], ["o"])
         for b in BAD_SCENARIOS
     ],
     # sensitivity
-    *[
-        _case(
-            f"sensitivity-out-{n}",
-            [
-                "sensitivity",
-                "--set",
-                "route.duration_s=30",
-                "--estimators",
-                "ins",
-                "--flights",
-                "1",
-                "--workers",
-                "1",
-                "--quiet",
-                "--out",
-                o,
-            ],
-            [o],
-        )  # fmt: skip
-        for n, o in [
-            ("file", "exists.txt"),
-            ("devnull", "/dev/null/x"),
-            ("in-file", "exists.txt/x"),
-        ]
-    ],
+    *_bad_outs("sensitivity", SENSITIVITY_ARGS),
     *[
         _case(f"sensitivity-scenario-{b}", ["sensitivity", b, "--out", "o"], ["o"])
         for b in BAD_SCENARIOS

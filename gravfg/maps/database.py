@@ -171,17 +171,7 @@ class GravityDatabase:
         -------
         MapValues
         """
-        lat_a = np.asarray(lat, dtype=np.float64)
-        lon_a = np.asarray(lon, dtype=np.float64)
-        h_a = np.asarray(h, dtype=np.float64)
-        if lat_a.shape == lon_a.shape == h_a.shape:
-            shape = lat_a.shape
-        else:
-            shape = np.broadcast_shapes(lat_a.shape, lon_a.shape, h_a.shape)
-            lat_a, lon_a, h_a = (np.broadcast_to(x, shape) for x in (lat_a, lon_a, h_a))
-        la = np.ascontiguousarray(lat_a).reshape(-1)
-        lo = np.ascontiguousarray(lon_a).reshape(-1)
-        hh = np.ascontiguousarray(h_a).reshape(-1)
+        la, lo, hh, shape = _flatten(lat, lon, h)
         n = la.size
         out = np.full((4, n), np.nan)
         which = np.full(n, -1, dtype=np.int64)
