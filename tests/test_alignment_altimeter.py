@@ -94,9 +94,7 @@ def test_alignment_error_statistics():
     np.testing.assert_allclose(d_n.std(axis=0), 3.0, rtol=0.04)
     np.testing.assert_allclose((xs[:, 3:6] - x0[3:6]).std(axis=0), 0.05, rtol=0.04)
     C0 = x0[6:15].reshape(3, 3)
-    psi = np.stack(
-        [Rotation.from_matrix(x[6:15].reshape(3, 3) @ C0.T).as_rotvec() for x in xs]
-    )
+    psi = np.stack([Rotation.from_matrix(x[6:15].reshape(3, 3) @ C0.T).as_rotvec() for x in xs])
     np.testing.assert_allclose(psi.std(axis=0), [30e-6, 30e-6, 1150e-6], rtol=0.04)
     C = xs[:, 6:15].reshape(-1, 3, 3)
     assert np.abs(C @ C.transpose(0, 2, 1) - np.eye(3)).max() < 1e-12  # still rotations
@@ -132,3 +130,27 @@ def test_pf_cloud_covers_a_told_heading_error():
     assert p[:, ATT][:, 2].std() == pytest.approx(1150e-6, rel=0.03)
     paper = model.initial(50, np.random.default_rng(0), s.alignment.sigmas)
     np.testing.assert_array_equal(paper, model.initial(50, np.random.default_rng(0)))
+
+
+@pytest.mark.parametrize(
+    "key, value, words",
+    [
+        ("alignment.draw_error", 1, "expected true or false"),
+        ("alignment.heading_urad", 0.0, "expected a value > 0"),
+        ("altimeter.markov_tau_s", 0.0, "expected a value > 0"),
+        ("altimeter.bias_m", -1.0, "expected a value >= 0"),
+        ("world.imu_gravity", "egm", "expected one of ['normal', 'full']"),
+        ("world.attitude", "banked", "expected one of ['wings_level', 'coordinated']"),
+        ("map_error.commission_rms_mGal", -1.0, "expected a value in [0.0, 100.0]"),
+    ],
+)
+def test_new_keys_are_validated(key, value, words):
+    """Every key of the realistic world is checked like the others: a ScenarioError naming the
+    section, the key, the value and what was expected."""
+    from gravfg.config import ScenarioError
+
+    sec, k = key.split(".")
+    with pytest.raises(ScenarioError) as exc:
+        load("liverpool_toulouse", {key: value})
+    msg = str(exc.value)
+    assert f"[{sec}]" in msg and f"'{k}'" in msg and words in msg, msg
