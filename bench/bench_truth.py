@@ -55,10 +55,41 @@ def run(quick: bool = False) -> list[dict]:
         t_real.append(median_time(realistic, 1))
     trajectory.generate.cache_clear()
     m_today, m_real = float(np.median(t_today)), float(np.median(t_real))
-    return [
+    rows = [
         row("truth + ideal IMU, full flight, wings level, normal gravity", m_today, "s"),
         row("truth + ideal IMU, full flight, coordinated, full gravity", m_real, "s"),
         row("truth, realistic / today's world", m_real / m_today, "x", 1.2),
+    ]
+    return rows + _whole_simulation(reps)
+
+
+def _whole_simulation(reps: int) -> list[dict]:
+    """A whole flight's simulation, truth and every sensor, paper vs realistic scenario.
+
+    ``runner.simulate_flight`` of the paper's scenario against ``liverpool_toulouse_realistic``
+    (alignment error, barometric errors, the EGM2008 error field of the flight, the coordinated
+    full-gravity truth); a new flight index each repetition, so no flight's field is cached (the
+    once-per-process regional set-up of the map error is warmed, as in a Monte Carlo worker).
+    """
+    from gravfg.runs import runner
+
+    db = default_database()
+    paper = config.load("liverpool_toulouse")
+    real = config.load("liverpool_toulouse_realistic")
+    runner.simulate_flight(paper, 100, db)
+    runner.simulate_flight(real, 100, db)
+    t_p, t_r = [], []
+    for k in range(reps):
+        trajectory.generate.cache_clear()
+        t_p.append(median_time(lambda k=k: runner.simulate_flight(paper, k, db), 1))
+        trajectory.generate.cache_clear()
+        t_r.append(median_time(lambda k=k: runner.simulate_flight(real, k, db), 1))
+    trajectory.generate.cache_clear()
+    m_p, m_r = float(np.median(t_p)), float(np.median(t_r))
+    return [
+        row("simulate_flight, full flight, paper's world", m_p, "s"),
+        row("simulate_flight, full flight, realistic world", m_r, "s"),
+        row("simulation, realistic / paper's world", m_r / m_p, "x", 1.2),
     ]
 
 
