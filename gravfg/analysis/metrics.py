@@ -1,4 +1,4 @@
-"""Error metrics: pooled radial-error statistics, NEES and its consistency band, mean and std.
+"""Error metrics: pooled radial-error statistics, NEES, its consistency band and calibration.
 
 Only this module (and the runner that calls it) compares estimates with the truth.
 """
@@ -73,12 +73,35 @@ def mean_std(x: np.ndarray) -> dict[str, float]:
     return {"mean": float(v.mean()), "std": float(v.std())}
 
 
+#: Nominal probability contents of the ellipses a calibration curve checks.
+COVERAGE_LEVELS: tuple[float, ...] = (0.5, 0.68, 0.9, 0.95, 0.99, 0.999)
+
+
+def _finite_nees(nees_values: np.ndarray, dof: int) -> np.ndarray:
+    """The finite NEES values (NaN epochs have no covariance); checks ``dof``."""
+    if dof < 1:
+        raise ValueError(f"dof {dof!r}: expected a positive integer")
+    v = np.asarray(nees_values, float)
+    return v[np.isfinite(v)]
+
+
+def _inside(v: np.ndarray, level: float, dof: int) -> np.ndarray:
+    """The one definition of "inside the estimator's own ``level`` ellipse".
+
+    An epoch is inside when its NEES does not exceed the chi-square(``dof``) ``level``
+    quantile (9.21 for the 2-D horizontal error at 99 %).
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level {level!r}: expected a probability in (0, 1)")
+    return v <= stats.chi2.ppf(level, dof)
+
+
 def fraction_outside(nees_values: np.ndarray, level: float = 0.99, dof: int = 2) -> float:
     """Fraction of epochs whose error lies outside the estimator's own ``level`` ellipse.
 
     An epoch is outside when its NEES exceeds the chi-square(``dof``) ``level`` quantile
     (9.21 for the 2-D horizontal error at 99 %): a consistent estimator has ``1 - level`` of
-    its epochs outside.
+    its epochs outside. It is ``1 - coverage(nees_values, (level,), dof)[level]``.
 
     Parameters
     ----------
@@ -95,12 +118,41 @@ def fraction_outside(nees_values: np.ndarray, level: float = 0.99, dof: int = 2)
     float
         The fraction in [0, 1]; NaN when no epoch has a finite NEES.
     """
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level {level!r}: expected a probability in (0, 1)")
-    if dof < 1:
-        raise ValueError(f"dof {dof!r}: expected a positive integer")
-    v = np.asarray(nees_values, float)
-    v = v[np.isfinite(v)]
+    v = _finite_nees(nees_values, dof)
+    inside = _inside(v, level, dof)
     if v.size == 0:
         return float("nan")
-    return float(np.mean(v > stats.chi2.ppf(level, dof)))
+    return float(np.mean(~inside))
+
+
+def coverage(
+    nees_values: np.ndarray, levels: tuple[float, ...] = COVERAGE_LEVELS, dof: int = 2
+) -> dict[float, float]:
+    """Calibration curve: observed fraction of epochs inside the estimator's own ellipses.
+
+    For each nominal ``level`` the fraction of epochs whose NEES is at most the
+    chi-square(``dof``) ``level`` quantile; a consistent estimator's observed coverage equals
+    the nominal level (within sampling error), an overconfident one's lies below it.
+
+    Parameters
+    ----------
+    nees_values : ndarray
+        NEES of every epoch (any shape, e.g. flights x epochs); NaN epochs (no covariance) are
+        ignored.
+    levels : tuple of float
+        Nominal probability contents of the ellipses, each in (0, 1).
+    dof : int
+        Degrees of freedom of the NEES (2 for the horizontal position).
+
+    Returns
+    -------
+    dict
+        ``{level: observed fraction in [0, 1]}`` in the order of ``levels``; NaN fractions when
+        no epoch has a finite NEES.
+    """
+    v = _finite_nees(nees_values, dof)
+    out: dict[float, float] = {}
+    for level in levels:
+        inside = _inside(v, float(level), dof)
+        out[float(level)] = float(np.mean(inside)) if v.size else float("nan")
+    return out

@@ -42,6 +42,12 @@ def summarise(
     Returns
     -------
     dict
+        Each estimator with a covariance (``<e>_nees`` in ``results``) has, beside its
+        ``nees_mean``, its calibration against its own ellipses, pooled over every epoch of
+        every flight: ``fraction_outside_99`` (epochs outside its 99 % ellipse; 0.01 for a
+        consistent estimator) and ``coverage``, the observed fraction inside its ellipse at
+        each nominal level of :data:`gravfg.analysis.metrics.COVERAGE_LEVELS`, keyed by the
+        level as a string (``"0.5"``, ..., ``"0.999"``).
     """
     from gravfg.analysis import metrics
 
@@ -68,7 +74,12 @@ def summarise(
                 "wall_s_per_flight": float(np.mean(wall)),
             }
             if f"{e}_nees" in results:
-                entry["nees_mean"] = float(np.nanmean(results[f"{e}_nees"].values))
+                n = results[f"{e}_nees"].values
+                entry["nees_mean"] = float(np.nanmean(n))
+                entry["fraction_outside_99"] = metrics.fraction_outside(n, 0.99, 2)
+                entry["coverage"] = {
+                    f"{level:g}": frac for level, frac in metrics.coverage(n, dof=2).items()
+                }
             summary["estimators"][e] = entry
         if e != "ins" and e in estimators and f"{e}_dgz_error_E" in results:
             grad[e] = metrics.mean_std(results[f"{e}_dgz_error_E"].values)

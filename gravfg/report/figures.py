@@ -170,6 +170,55 @@ def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path 
     return path
 
 
+def calibration_figure(summary: dict, path: Path) -> Path | None:
+    """Observed against nominal coverage of each estimator's own ellipses (a calibration curve).
+
+    Draws the ``coverage`` of every estimator entry of ``summary`` that has one (those with a
+    covariance); the diagonal is a consistent estimator, below it an overconfident one (its
+    ellipses too small), above it an underconfident one. Both axes are log-odds, so 0.99 and
+    0.999 are as far apart as 0.5 and 0.9. None when no estimator has a coverage.
+    """
+    est = {e: v["coverage"] for e, v in summary["estimators"].items() if v.get("coverage")}
+    if not est:
+        return None
+    fig, ax = plt.subplots(figsize=(5.8, 5.2))
+    levels = sorted({float(k) for c in est.values() for k in c})
+    lo, hi = min(levels) / 2, 1 - (1 - max(levels)) / 2  # the axes' ends, past the levels
+    seen = [v for c in est.values() for v in c.values() if v is not None and np.isfinite(v)]
+    y_lo = max(min([lo, *seen]) / 2, 1e-3)  # an overconfident curve dips below the diagonal
+    ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="consistent")
+    for e, cov in est.items():
+        nominal = np.array([float(k) for k in cov])
+        observed = np.array([np.nan if v is None else v for v in cov.values()], float)
+        order = np.argsort(nominal)
+        ax.plot(
+            nominal[order],
+            np.clip(observed[order], y_lo, hi),  # an observed 0 or 1 is drawn at the edge
+            marker="o",
+            ms=4,
+            lw=1.2,
+            color=COLORS.get(e),
+            label=LABELS.get(e, e),
+        )
+    for scale in (ax.set_xscale, ax.set_yscale):
+        scale("logit", nonpositive="clip")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(y_lo, hi)
+    y_ticks = [v for v in (0.001, 0.01, 0.1) if v > y_lo] + levels
+    ax.set_xticks(levels, [f"{v:g}" for v in levels], fontsize=8)
+    ax.set_yticks(y_ticks, [f"{v:g}" for v in y_ticks], fontsize=8)
+    ax.minorticks_off()
+    ax.set_xlabel("nominal coverage of the estimator's own ellipse")
+    ax.set_ylabel("observed fraction of epochs inside")
+    ax.set_title("Calibration of the horizontal covariance (2 dof)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> list[Path]:
     """Draw the paper's Figures 1 and 2 for flight 0.
 

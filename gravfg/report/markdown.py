@@ -8,6 +8,7 @@ import matplotlib
 
 from gravfg.report.figures import (
     LABELS,
+    calibration_figure,
     envelope_figure,
     gradient_figures,
     nees_figure,
@@ -33,6 +34,43 @@ def _fmt(x: float) -> str:
     return "n/a" if x is None or not np.isfinite(x) else f"{x:,.1f}"
 
 
+def _pct(x: float | None, fmt: str = ".1f") -> str:
+    """A fraction as a percentage; blank without one (no covariance), n/a when not finite."""
+    if x is None:
+        return ""
+    return "n/a" if not np.isfinite(x) else f"{100 * x:{fmt}} %"
+
+
+def _calibration(summary: dict, figure: Path | None, out: Path) -> list[str]:
+    """The calibration section: observed coverage per nominal level and its figure."""
+    cal = {e: v["coverage"] for e, v in summary["estimators"].items() if v.get("coverage")}
+    if not cal:
+        return []
+    levels = sorted({k for c in cal.values() for k in c}, key=float)
+    lines = [
+        "## Calibration of the covariances",
+        "",
+        "Observed fraction of epochs (every epoch of every flight) inside the estimator's own "
+        "ellipse of each nominal probability content (NEES at most the chi-square(2) quantile "
+        "of the level). A consistent estimator's observed coverage is the nominal level; below "
+        "it the ellipses are too small (overconfident), above it too large (the figure draws an "
+        "observed 0 % or 100 % at its edge; the table has the values).",
+        "",
+    ]
+    if figure is not None:
+        lines += [f"![calibration: observed vs nominal coverage]({figure.relative_to(out)})", ""]
+    lines += [
+        "| estimator | " + " | ".join(f"{100 * float(k):g} %" for k in levels) + " |",
+        "|---|" + "---|" * len(levels),
+    ]
+    for e, c in cal.items():
+        lines.append(
+            f"| {LABELS.get(e, e)} | " + " | ".join(_pct(c.get(k), ".2f") for k in levels) + " |"
+        )
+    lines.append("")
+    return lines
+
+
 def write_report(
     out: Path,
     results: xr.Dataset,
@@ -52,7 +90,9 @@ def write_report(
     ``map_figures`` (files inside ``out``) are appended (the paper's Figure 2); ``bound`` and
     ``profile`` add the PCRB and the map-information profile to the radial-error figure;
     ``fit_lag`` (:func:`gravfg.analysis.diagnostics.ellipse_fit_lag`) adds the ellipse fit's lag
-    regression. Everything shown was computed before (:mod:`gravfg.runs.outputs`).
+    regression; the estimators table shows each covariance's ``fraction_outside_99`` and a
+    calibration section its ``coverage`` (table and ``figures/calibration.png``). Everything
+    shown was computed before (:mod:`gravfg.runs.outputs`).
     """
     out = Path(out)
     figs = out / "figures"
@@ -105,8 +145,8 @@ def write_report(
         lines += [f"![error and 3 sigma]({p.relative_to(out)})", ""]
     lines += [
         "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
-        "| NEES mean | wall s/flight |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| NEES mean | outside 99 % (expected 1 %) | wall s/flight |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e, entry in summary["estimators"].items():
         r = entry["radial_error_m"]
@@ -114,7 +154,9 @@ def write_report(
         lines.append(
             f"| {LABELS.get(e, e)} | {_fmt(r['mean'])} | {_fmt(r['rms'])} | {_fmt(r['median'])} "
             f"| {_fmt(r['p95'])} | {_fmt(r['max'])} | {_fmt(r['final_mean'])} "
-            f"| {'' if nees is None else f'{nees:.2f}'} | {entry['wall_s_per_flight']:.2f} |"
+            f"| {'' if nees is None else f'{nees:.2f}'} "
+            f"| {_pct(entry.get('fraction_outside_99'), '.2f')} "
+            f"| {entry['wall_s_per_flight']:.2f} |"
         )
     lines.append("")
     if summary.get("bound_m"):
@@ -140,6 +182,7 @@ def write_report(
             f"here {_fmt(ins_final)} m at the last epoch.",
             "",
         ]
+    lines += _calibration(summary, calibration_figure(summary, figs / "calibration.png"), out)
     if summary.get("gradient_error_E"):
         for p in gradient_figures(results, estimators, figs):
             lines += [f"![{p.stem}]({p.relative_to(out)})", ""]

@@ -109,7 +109,9 @@ def write_report(
     """Write ``report.md`` with its figures into ``out`` from an :func:`analyse`d run.
 
     The land track, the map's information profile and the paper's Figure 2 are computed here
-    when a map is in use (``map_figures=False`` leaves Figure 2 out); the report draws them.
+    when a map is in use (``map_figures=False`` leaves Figure 2 out); the report draws them,
+    beside the figures of the results and of ``summary`` (``figures/radial_error.png``, ...,
+    ``figures/calibration.png``: each covariance's observed against nominal coverage).
     """
     from gravfg.report.markdown import write_report as draw
 
