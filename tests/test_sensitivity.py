@@ -156,6 +156,8 @@ def test_end_to_end_resume_and_report(pair, tmp_path, capsys):
     assert "| alignment | same as paper | same as paper |" in rep
     assert " / n/a / n/a" in rep and " %" in rep
     assert "| row | ins (2 flights) | pf (2 flights) |" in err  # the table on stderr
+    assert "![sensitivity](figures/sensitivity.png)" in rep  # the figure, drawn from the json
+    assert (out / "figures" / "sensitivity.png").stat().st_size > 10_000
 
     flights = sorted((out / "rows").glob("*/*/flights/flight_*.nc"))
     assert len(flights) == 4 * 2 * 2

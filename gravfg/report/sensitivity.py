@@ -62,6 +62,70 @@ def table_lines(summary: dict) -> list[str]:
     return lines
 
 
+def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
+    """Draw RMS and mean NEES per row and estimator (log scales), from ``summary`` alone.
+
+    Left: each estimator's RMS radial error, the unaided INS's as the reference line of each
+    row; right: its mean NEES, with 2 (consistent, 2 dof) marked. Rows "same as" another are
+    drawn with that row's values. None when no row has a value to draw.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = columns(summary)
+    rows = summary["rows"]
+    by_name = {r["row"]: r for r in rows}
+
+    def value(r, c, key):
+        src = by_name.get(r["same_as"], r) if r.get("same_as") else r
+        cell = (src.get("cells") or {}).get(c)
+        v = None if cell is None else cell.get(key)
+        return float("nan") if v is None else float(v)
+
+    names = [r["row"] for r in rows]
+    y = list(range(len(rows)))
+    fig, (ax_r, ax_n) = plt.subplots(1, 2, figsize=(11, 0.55 * len(rows) + 1.8), sharey=True)
+    drawn = False
+    width = 0.8 / max(len(cols), 1)
+    for j, c in enumerate(cols):
+        off = [k - 0.4 + width * (j + 0.5) for k in y]
+        rms = [value(r, c, "rms_m") for r in rows]
+        nees = [value(r, c, "nees_mean") for r in rows]
+        if any(v == v for v in rms):
+            ax_r.barh(off, rms, height=width, label=c)
+            drawn = True
+        if c != "ins" and any(v == v for v in nees):
+            ax_n.barh(off, nees, height=width, label=c, color=f"C{j}")
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax_r.set_xscale("log")
+    ax_r.set_xlabel("RMS radial error, m")
+    ax_r.set_yticks(y, names)
+    ax_r.invert_yaxis()
+    ax_r.grid(True, axis="x", which="both", alpha=0.3)
+    ax_n.set_xscale("log")
+    ax_n.axvline(2.0, color="k", ls="--", lw=1, label="consistent (2)")
+    ax_n.set_xlabel("mean NEES (2 dof)")
+    handles, labels = ax_r.get_legend_handles_labels()
+    h_n, l_n = ax_n.get_legend_handles_labels()
+    handles.append(h_n[0])  # the "consistent" line
+    labels.append(l_n[0])
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    ax_n.grid(True, axis="x", which="both", alpha=0.3)
+    fig.suptitle(
+        f"{summary['realistic']}: each error source alone, and all (vs {summary['baseline']})"
+    )
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
     """Write ``DIR/report.md``: the command, the table, what each row and cell means."""
     out = Path(out)
@@ -85,6 +149,11 @@ def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
         "",
         *table_lines(summary),
         "",
+        *(
+            ["![sensitivity](figures/sensitivity.png)", ""]
+            if sensitivity_figure(summary, out / "figures" / "sensitivity.png")
+            else []
+        ),
         "Rows: `paper` is the baseline; each source row is the baseline with only that "
         "source's keys taken from the realistic scenario; `all` is the realistic scenario. "
         "A row `same as X` has the same scenario as row X and was not run."
