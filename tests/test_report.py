@@ -26,3 +26,15 @@ def test_a_cut_flight_is_not_compared_with_the_papers_three_hours(tmp_path):
     whole = config.load("liverpool_toulouse")  # the same numbers, labelled as the whole flight
     text = _report(tmp_path / "whole", whole, results)
     assert "after 3 h" in text and "Flown here" not in text
+
+
+def test_the_realistic_world_is_not_compared_with_the_paper(tmp_path):
+    """liverpool_toulouse_realistic flies the paper's route in another world: its full-flight
+    report used to set its numbers beside the paper's (the name began with the paper's); and a
+    description without a final stop ran into the next sentence."""
+    s = config.load("liverpool_toulouse", {"route.duration_s": 60.0})
+    results = stack_flights([runner.run_flight(s, 0, ["ins"])])
+    real = config.load("liverpool_toulouse_realistic")
+    text = _report(tmp_path / "real", real, results)
+    assert "after 3 h" not in text
+    assert real.description.rstrip(".") + "." in text

@@ -99,11 +99,15 @@ def write_report(
     figs.mkdir(parents=True, exist_ok=True)
     cut = scenario.route.duration_s > 0
     # the paper's numbers describe its whole 3-hour flight, nothing shorter or elsewhere
-    paper = not cut and scenario.name.startswith("liverpool_toulouse")
+    # (the paper's scenario itself: liverpool_toulouse_realistic flies its route in another world)
+    paper = not cut and scenario.name == "liverpool_toulouse"
+    desc = scenario.description.strip()
+    if desc and desc[-1] not in ".!?":
+        desc += "."
     lines = [
         f"# gravfg report: {scenario.name}",
         "",
-        f"{scenario.description}"
+        f"{desc}"
         + (
             f" Flown here: the first {summary['duration_s']:.0f} s of the route "
             "(`route.duration_s`), so the paper's full-flight figures are not compared."
