@@ -128,3 +128,22 @@ def test_commission_level_reaches_the_field(db):
         f = truth_field(s, db, t, instrument=False, flight_index=3)
         var[name] = np.var((f.evaluate(lat, lon, h, gradient=False).dgz_dz - base) * 1e9)
     assert var["6"] - var["0"] == pytest.approx((2 * 3.32) ** 2, rel=0.35)
+
+
+def test_map_error_interpolation_against_a_cubic_spline():
+    """The per-flight field is read by Catmull-Rom (no global fit): against scipy's bicubic
+    spline of the same grid it differs by under 0.01 E RMS and 0.05 E at most on a ~4 E field
+    (the gradiometer's own noise is ~1 E per shot), returns the nodes exactly, and NaN off it."""
+    from scipy.interpolate import RectBivariateSpline
+
+    from gravfg.sim.maperror import CatmullRomGrid, egm2008_error_field
+
+    n, e, f = egm2008_error_field(200, 200, 3000.0, np.random.default_rng(0), omission_scale=0.05)
+    cr, sp = CatmullRomGrid(n, e, f), RectBivariateSpline(n, e, f, kx=3, ky=3)
+    rng = np.random.default_rng(1)
+    pn, pe = rng.uniform(n[5], n[-5], 20000), rng.uniform(e[5], e[-5], 20000)
+    d = (cr.ev(pn, pe) - sp.ev(pn, pe)) * 1e9
+    assert np.sqrt(np.mean(d**2)) < 0.01 and np.abs(d).max() < 0.05
+    k = np.arange(10, 20)
+    np.testing.assert_array_equal(cr.ev(n[k], e[k]), f[k, k])
+    assert np.isnan(cr.ev(np.array([n[0] - 1e3]), np.array([e[10]])))[0]

@@ -99,7 +99,7 @@ class TruthField:
     """Navigation map plus model error, bias and scale; ``evaluate`` like a database."""
 
     base: object
-    error: RectBivariateSpline | None = None
+    error: RectBivariateSpline | CatmullRomGrid | None = None
     origin: tuple[float, float] = (0.0, 0.0)
     bias: float = 0.0
     scale: float = 0.0
@@ -730,9 +730,55 @@ def regional_omission_scale(
 #: Margin of the egm2008_error grid around the route, km (the field's correlation length at
 #: 3000 m is 3 km; the FFT's periodic wrap joins points 2 margins apart).
 _EGM2008_MARGIN_KM = 50.0
+
+
 #: The last few flights' splines, by (seed, flight, extent, height): a flight asks twice
 #: (its shots, then the reference of its gradient errors).
-_EGM2008_CACHE: dict[tuple, RectBivariateSpline] = {}
+class CatmullRomGrid:
+    """Bicubic (Catmull-Rom) interpolation of a regular grid, with a spline's ``ev``.
+
+    Local and interpolating: no fit over the whole grid, so a per-flight field of 1.4 M nodes
+    costs nothing to set up (a ``RectBivariateSpline`` fit took 0.09 s a flight, 60 % of the
+    map error's cost). Against the spline it differs by 0.0025 E RMS and 0.01 E at most on a
+    4.2 E field at 700 m spacing, and it returns the nodes exactly
+    (tests/test_realistic_world.py); points outside the grid are NaN.
+    """
+
+    def __init__(self, north_m: np.ndarray, east_m: np.ndarray, values: np.ndarray):
+        self.n0, self.dn = float(north_m[0]), float(north_m[1] - north_m[0])
+        self.e0, self.de = float(east_m[0]), float(east_m[1] - east_m[0])
+        self.values = np.ascontiguousarray(values, float)
+
+    def ev(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
+        """Values at ``(north, east)`` (m), shape of the inputs."""
+        fy = (np.asarray(north, float) - self.n0) / self.dn
+        fx = (np.asarray(east, float) - self.e0) / self.de
+        ny, nx = self.values.shape
+        ok = (fy >= 1.0) & (fy <= ny - 2) & (fx >= 1.0) & (fx <= nx - 2)
+        iy = np.clip(np.floor(fy).astype(np.int64), 1, ny - 3)
+        ix = np.clip(np.floor(fx).astype(np.int64), 1, nx - 3)
+        wy = _catmull_rom_weights(fy - iy)
+        wx = _catmull_rom_weights(fx - ix)
+        out = np.zeros(np.shape(fy))
+        for a in range(4):
+            for b in range(4):
+                out += wy[a] * wx[b] * self.values[np.clip(iy - 1 + a, 0, ny - 1),
+                                                    np.clip(ix - 1 + b, 0, nx - 1)]  # fmt: skip
+        return np.where(ok, out, np.nan)
+
+
+def _catmull_rom_weights(t: np.ndarray) -> tuple[np.ndarray, ...]:
+    t2 = t * t
+    t3 = t2 * t
+    return (
+        0.5 * (-t3 + 2.0 * t2 - t),
+        0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+        0.5 * (-3.0 * t3 + 4.0 * t2 + t),
+        0.5 * (t3 - t2),
+    )
+
+
+_EGM2008_CACHE: dict[tuple, CatmullRomGrid] = {}
 _EGM2008_CACHE_SIZE = 4
 
 
@@ -744,7 +790,7 @@ def _egm2008_error_spline(
     height_m: float,
     omission_scale: float = 1.0,
     commission_rms_mGal: float = COMMISSION_RMS_MGAL,
-) -> RectBivariateSpline:
+) -> CatmullRomGrid:
     """The bicubic ``egm2008_error`` field of flight ``(seed, flight_index)``, cached.
 
     The grid starts ``_EGM2008_MARGIN_KM`` south and west of the route's origin.
@@ -762,7 +808,7 @@ def _egm2008_error_spline(
         n_km + 2 * m, e_km + 2 * m, height_m, np.random.default_rng(ss),
         omission_scale=omission_scale, commission_rms_mGal=commission_rms_mGal,
     )  # fmt: skip
-    spline = RectBivariateSpline(north - m * 1e3, east - m * 1e3, f, kx=3, ky=3)
+    spline = CatmullRomGrid(north - m * 1e3, east - m * 1e3, f)
     if len(_EGM2008_CACHE) >= _EGM2008_CACHE_SIZE:
         _EGM2008_CACHE.pop(next(iter(_EGM2008_CACHE)))
     _EGM2008_CACHE[key] = spline
