@@ -732,7 +732,7 @@ def regional_omission_scale(
 _EGM2008_MARGIN_KM = 50.0
 
 
-#: The last few flights' splines, by (seed, flight, extent, height): a flight asks twice
+#: The last few flights' fields, by (seed, flight, extent, height): a flight asks twice
 #: (its shots, then the reference of its gradient errors).
 class CatmullRomGrid:
     """Bicubic (Catmull-Rom) interpolation of a regular grid, with a spline's ``ev``.
