@@ -270,3 +270,37 @@ def test_run_json_written_before_a_key_existed_resumes(tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in (out / "flights").iterdir()} == flights
     rc = _run(out, "--set", "map_error.commission_rms_mGal=5")
     _refused(capsys, rc, "map_error.commission_rms_mGal: 3.0 -> 5.0", "different run")
+
+
+def test_flights_written_before_a_key_existed_are_kept(tmp_path, capsys):
+    """The flight files of a run carry its run key (a digest of the full scenario): when the
+    schema gains a key at its default, the same run's key changes. run.json records the key
+    its flights were written with, so a resumed run keeps them (before: every flight was
+    "from a different run" and recomputed); a flight of another run is still refused."""
+    import json
+
+    import xarray as xr
+
+    out = tmp_path / "run"
+    assert _run(out) == 0
+    meta = json.loads((out / "run.json").read_text())
+    old_key = "0" * 64  # as if written by the gravfg before the key existed
+    del meta["scenario"]["map_error"]["commission_rms_mGal"]
+    meta["run_key"] = old_key
+    (out / "run.json").write_text(json.dumps(meta))
+    f = out / "flights" / "flight_0000.nc"
+    with xr.open_dataset(f) as ds:
+        ds = ds.load()
+    ds.attrs["run_key"] = old_key
+    from gravfg.runs.store import flight_checksum
+
+    ds.attrs["checksum"] = flight_checksum(ds)
+    ds.to_netcdf(f)
+    mtime = f.stat().st_mtime_ns
+    capsys.readouterr()
+    assert _run(out) == 0
+    err = capsys.readouterr().err
+    assert "recomputing" not in err and f.stat().st_mtime_ns == mtime, err
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["accepted_run_keys"] == [old_key] and meta["run_key"] != old_key
+    assert _run(out) == 0 and f.stat().st_mtime_ns == mtime  # and again, from the new run.json

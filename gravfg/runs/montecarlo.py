@@ -136,11 +136,18 @@ def _prepare(
             "estimators": list(estimators),
         }
         meta_path = out / "run.json"
+        spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
+        accepted = {spec.run_key}
         if meta_path.exists():
             old = _read_meta(meta_path)
             if isinstance(old.get("scenario"), dict):
                 old = {**old, "scenario": _with_defaults(old["scenario"])}
             diff = [k for k in meta if old.get(k) != meta[k]]
+            if not diff:
+                # the same run, perhaps written before the schema gained a key at its default:
+                # its flights carry the run key it had then (recorded in run.json since)
+                accepted |= {k for k in (old.get("run_key"), *old.get("accepted_run_keys", ()))
+                             if isinstance(k, str)}  # fmt: skip
             if diff and not overwrite:
                 changes = _differences({k: old.get(k) for k in meta}, meta)
                 shown = "; ".join(changes[:8]) + ("; ..." if len(changes) > 8 else "")
@@ -161,15 +168,16 @@ def _prepare(
             p.unlink(missing_ok=True)
         meta["overrides"] = {k: v for k, v in (overrides or {}).items()}
         meta["flights"] = flights
+        meta["run_key"] = spec.run_key
+        meta["accepted_run_keys"] = sorted(accepted - {spec.run_key})
         write_text_atomic(meta_path, json.dumps(meta, indent=1, default=str) + "\n")
-        spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
         job = _Job(scenario, flights, list(estimators), out, spec, lock=lock)
         for i in range(flights):
             p = _flight_path(out, i)
             if not p.exists():
                 job.todo.append(i)
                 continue
-            checksum, problem = check_flight(p, i, estimators, spec.run_key)
+            checksum, problem = check_flight(p, i, estimators, accepted)
             if problem is None:
                 job.checksums[i] = checksum
                 continue

@@ -136,14 +136,16 @@ def _open(path: Path) -> xr.Dataset:
 
 
 def check_flight(
-    path: Path, index: int, estimators: list[str], run_key: str | None = None
+    path: Path, index: int, estimators: list[str], run_key=None
 ) -> tuple[str | None, str | None]:
     """Check one flight file (of the run identified by ``run_key``, if given).
 
     A good file holds the flight ``index``, a result of every estimator, a ``checksum``
     attribute matching its contents and, when ``run_key`` is given, that ``run_key``
-    attribute. A file lacking either attribute (written by an older gravfg) is bad: its run
-    cannot be told, so it is recomputed like any other bad file.
+    attribute (``run_key`` may be a collection of keys that all identify the same run: the
+    keys of the same scenario before and after the schema gained a key at its default). A
+    file lacking either attribute (written by an older gravfg) is bad: its run cannot be
+    told, so it is recomputed like any other bad file.
 
     Returns
     -------
@@ -169,7 +171,8 @@ def check_flight(
     if run_key is not None:
         if "run_key" not in attrs:
             return None, "written by an older gravfg (no run_key attribute)"
-        if attrs["run_key"] != run_key:
+        keys = {run_key} if isinstance(run_key, str) else set(run_key)
+        if attrs["run_key"] not in keys:
             return None, "from a different run (scenario, estimators or gravfg version)"
     for e in estimators:
         w = attrs.get(f"{e}_wall_s")
