@@ -1,6 +1,7 @@
 """Bad logs: each defect is a clear error or a reported, documented handling."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -144,6 +145,18 @@ def test_nan_time_stamp_is_refused(g):
     g["altimeter"] = g["altimeter"].assign_coords(time=("time", t, {"units": "s"}))
     with pytest.raises(LogError, match=r"'altimeter/time'\[3\] = nan"):
         _parse(g)
+
+
+def test_altimeter_time_beyond_any_imu_sample_is_refused(g):
+    """A last reading stamped 1e300 s (increasing, finite): before, its offset in IMU intervals
+    overflowed int64 with a RuntimeWarning (the fuzz suite found it) before being refused."""
+    t = g["altimeter"]["time"].values.copy()
+    t[-1] = 1e300
+    g["altimeter"] = g["altimeter"].assign_coords(time=("time", t, {"units": "s"}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(LogError, match=r"'altimeter/time'\[\d+\] = 1e\+300 s is .* IMU"):
+            _parse(g)
 
 
 # ------------------------------------------------------------------ units

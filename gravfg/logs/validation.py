@@ -490,6 +490,13 @@ def _altimeter(
             f"intervals ({dt} s)"
         )
     kf = (t - t0) / dt
+    far = ~(np.abs(kf) < 2.0**62)  # beyond int64 (or NaN): no IMU sample could match it
+    if far.any():
+        i = int(np.argmax(far))
+        raise LogError(
+            f"{src}: 'altimeter/time'[{i}] = {float(t[i])!r} s is {float(kf[i]):.3g} IMU "
+            f"intervals from initial_state/time = {t0!r} s: expected readings within the record"
+        )
     k = np.rint(kf).astype(np.int64)
     off = (np.abs(kf - k) > JITTER) | (k % spa != 0)
     if off.any():
