@@ -159,6 +159,18 @@ def test_altimeter_time_beyond_any_imu_sample_is_refused(g):
             _parse(g)
 
 
+def test_imu_time_beyond_int64_is_refused(g):
+    """An IMU stamp of 1e300 s: before, an int64 cast overflowed (RuntimeWarning, found by the
+    fuzz suite in CI) before the log was refused; now it is refused by name."""
+    t = g["imu"]["time"].values.copy()
+    t[-1] = 1e300
+    _imu_time(g, t)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        with pytest.raises(LogError, match=r"'imu/time'\[\d+\] = 1e\+300 s"):
+            _parse(g)
+
+
 # ------------------------------------------------------------------ units
 
 

@@ -332,6 +332,13 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
     _check_imu_samples(t, a, b, names, dt, meas, src)
     t, (a, b) = _drop_duplicates(t, [a, b], "imu/time", src, notes)
     kf = (t - t0) / dt - 1.0
+    far = ~(np.abs(kf) < 2.0**62)  # beyond int64 (or NaN): off any sample grid
+    if far.any():
+        i = int(np.argmax(far))
+        raise LogError(
+            f"{src}: 'imu/time'[{i}] = {float(t[i])!r} s is {float(kf[i]):.3g} IMU intervals "
+            f"from initial_state/time = {t0!r} s: expected samples within the record"
+        )
     k = np.rint(kf).astype(np.int64)
     off = np.abs(kf - k)
     if (off > JITTER).any():
