@@ -260,3 +260,11 @@ def test_felt_gravity_needs_the_vector_along_the_route():
     )
     ok = _validate("world.imu_gravity=full", 'montecarlo.estimators=["ins"]')
     assert _cli(*ok)[0] == 0
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in config.SCENARIO_DIR.glob("*.toml")))
+def test_every_shipped_scenario_validates_from_a_clone(name):
+    """Every shipped scenario, the realistic one included (its felt gravity needs the embedded
+    grid's disturbance vector), passes validate with its own estimators on a fresh clone."""
+    code, err = _cli("validate", name)
+    assert code == 0, err
