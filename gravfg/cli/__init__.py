@@ -28,15 +28,34 @@ class CliError(Exception):
 
 
 def _estimators(text: str | None, default: list[str]) -> list[str]:
+    """``--estimators`` (or ``default``): known names, all available in this installation."""
+    from gravfg.estimators import registry
+
     if text is None:
-        return list(default)
-    names = [e.strip() for e in text.split(",") if e.strip()]
-    bad = [e for e in names if e not in ESTIMATORS]
-    if not names or bad:
+        names = list(default)
+    else:
+        names = [e.strip() for e in text.split(",") if e.strip()]
+        bad = [e for e in names if e not in ESTIMATORS]
+        if not names or bad:
+            raise CliError(
+                f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+            )
+        names = [e for e in ESTIMATORS if e in names]
+    missing = [e for e in names if e not in registry.available_estimators()]
+    if missing:
         raise CliError(
-            f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+            f"--estimators: {missing} not available in this installation "
+            f"(available: {registry.available_estimators()})"
         )
-    return [e for e in ESTIMATORS if e in names]
+    return names
+
+
+def _flights(value: int | None, default: int, flag: str = "--flights") -> int:
+    """``--flights`` (or the scenario's ``default``), a positive integer."""
+    n = default if value is None else value
+    if n <= 0:
+        raise CliError(f"{flag} {n}: expected a positive integer")
+    return n
 
 
 def _executor(args: argparse.Namespace):
@@ -87,7 +106,6 @@ def _out_dir(out: Path, flag: str = "--out") -> Path:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run a Monte Carlo and write summary.json, flights.nc and report.md."""
-    from gravfg.estimators import registry
     from gravfg.runs import montecarlo, outputs, store
     from gravfg.runs.preflight import preflight
 
@@ -96,15 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         ov["seed"] = args.seed
     s = load(args.scenario, ov)
     est = _estimators(args.estimators, s.montecarlo.estimators)
-    missing = [e for e in est if e not in registry.available_estimators()]
-    if missing:
-        raise CliError(
-            f"--estimators: {missing} not available in this installation "
-            f"(available: {registry.available_estimators()})"
-        )
-    flights = args.flights if args.flights is not None else s.montecarlo.flights
-    if flights <= 0:
-        raise CliError(f"--flights {flights}: expected a positive integer")
+    flights = _flights(args.flights, s.montecarlo.flights)
     preflight(s, est)  # refuse now what would fail after the first flight
     out = _out_dir(Path(args.out or Path("runs") / s.name))
     quiet = args.quiet
@@ -162,7 +172,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of overrides as one resumable job and write the sweep report."""
-    from gravfg.estimators import registry
     from gravfg.runs.preflight import preflight
     from gravfg.runs.sweep import grid_points, parse_sweep, run_sweep
 
@@ -178,12 +187,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grid = parse_sweep(args.set or [], fixed)
     s = load(args.scenario, fixed)
     est = _estimators(args.estimators, s.montecarlo.estimators)
-    missing = [e for e in est if e not in registry.available_estimators()]
-    if missing:
-        raise CliError(f"--estimators: {missing} not available")
-    flights = args.flights if args.flights is not None else s.montecarlo.flights
-    if flights <= 0:
-        raise CliError(f"--flights {flights}: expected a positive integer")
+    flights = _flights(args.flights, s.montecarlo.flights)
     for point in grid_points(grid):  # every point, before the first flight of any
         preflight(s.with_overrides(point), est)
     out = _out_dir(Path(args.out or Path("runs") / f"{s.name}_sweep"))
@@ -217,7 +221,6 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     """Run the paper's scenario with each realistic error source alone, and all of them."""
     import shlex
 
-    from gravfg.estimators import registry
     from gravfg.report.sensitivity import table_lines
     from gravfg.runs.preflight import preflight
     from gravfg.runs.sensitivity import build_rows, row_scenario, run_sensitivity
@@ -228,15 +231,7 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     # default: the realistic scenario's estimators that estimate a position (the table's)
     default = [e for e in realistic.montecarlo.estimators if e != "ellipse_fit"]
     est = _estimators(args.estimators, default or ["ins"])
-    missing = [e for e in est if e not in registry.available_estimators()]
-    if missing:
-        raise CliError(
-            f"--estimators: {missing} not available in this installation "
-            f"(available: {registry.available_estimators()})"
-        )
-    n = args.flights if args.flights is not None else realistic.montecarlo.flights
-    if n <= 0:
-        raise CliError(f"--flights {n}: expected a positive integer")
+    n = _flights(args.flights, realistic.montecarlo.flights)
     m = n
     if args.flights_isam2 is not None:
         if "isam2" not in est:
@@ -244,9 +239,7 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
                 f"--flights-isam2 {args.flights_isam2}: isam2 is not among the estimators "
                 f"({','.join(est)}); add it to --estimators or leave --flights-isam2 out"
             )
-        if args.flights_isam2 <= 0:
-            raise CliError(f"--flights-isam2 {args.flights_isam2}: expected a positive integer")
-        m = args.flights_isam2
+        m = _flights(args.flights_isam2, n, "--flights-isam2")
     flights = {e: (m if e == "isam2" else n) for e in est}
     rows = build_rows(baseline, realistic)  # an unclassified difference: refused here
     for r in rows:  # every row, before the first flight of any
