@@ -6,6 +6,7 @@ import numpy as np
 import xarray as xr
 
 from gravfg._version import __version__
+from gravfg.analysis import metrics
 from gravfg.config import Scenario
 
 
@@ -49,8 +50,6 @@ def summarise(
         each nominal level of :data:`gravfg.analysis.metrics.COVERAGE_LEVELS`, keyed by the
         level as a string (``"0.5"``, ..., ``"0.999"``).
     """
-    from gravfg.analysis import metrics
-
     held = [int(i) for i in results["flight"].values]
     asked = range(requested) if requested is not None else held
     summary: dict = {
@@ -67,19 +66,10 @@ def summarise(
     # the online smoother's causal estimate appears as "<name>_filtered" (same wall time)
     names = [x for e in estimators for x in (e, f"{e}_filtered")]
     for e in names:
-        if f"{e}_radial_error_m" in results:  # position estimators (not ellipse_fit)
+        entry = estimator_statistics(results, e)
+        if entry is not None:  # position estimators (not ellipse_fit)
             wall = results[f"{e.removesuffix('_filtered')}_wall_s"].values
-            entry: dict = {
-                "radial_error_m": metrics.pooled_stats(results[f"{e}_radial_error_m"].values),
-                "wall_s_per_flight": float(np.mean(wall)),
-            }
-            if f"{e}_nees" in results:
-                n = results[f"{e}_nees"].values
-                entry["nees_mean"] = float(np.nanmean(n))
-                entry["fraction_outside_99"] = metrics.fraction_outside(n, 0.99, 2)
-                entry["coverage"] = {
-                    f"{level:g}": frac for level, frac in metrics.coverage(n, dof=2).items()
-                }
+            entry["wall_s_per_flight"] = float(np.mean(wall))
             summary["estimators"][e] = entry
         if e != "ins" and e in estimators and f"{e}_dgz_error_E" in results:
             grad[e] = metrics.mean_std(results[f"{e}_dgz_error_E"].values)
@@ -90,6 +80,26 @@ def summarise(
     elif uses_map:
         summary["bound_m"] = None
     return summary
+
+
+def estimator_statistics(results: xr.Dataset, name: str) -> dict | None:
+    """One output's error statistics over every epoch of every flight, or None without one.
+
+    ``radial_error_m`` (:func:`gravfg.analysis.metrics.pooled_stats`), and where the output has
+    a covariance ``nees_mean``, ``fraction_outside_99`` and ``coverage`` (its calibration).
+    The one definition of these figures: the summary and the sensitivity table use it.
+    """
+    if f"{name}_radial_error_m" not in results:
+        return None
+    entry: dict = {"radial_error_m": metrics.pooled_stats(results[f"{name}_radial_error_m"].values)}
+    if f"{name}_nees" in results:
+        n = results[f"{name}_nees"].values
+        entry["nees_mean"] = float(np.nanmean(n))
+        entry["fraction_outside_99"] = metrics.fraction_outside(n, 0.99, 2)
+        entry["coverage"] = {
+            f"{level:g}": frac for level, frac in metrics.coverage(n, dof=2).items()
+        }
+    return entry
 
 
 def _add_bound(summary: dict, bound: dict) -> None:

@@ -18,7 +18,7 @@ flights of two rows share the draws of every source they have in common.
 
 Per row and estimator (``isam2`` also ``isam2_filtered``) ``DIR/sensitivity.json`` holds the
 RMS radial error, the mean NEES and the fraction of epochs outside the estimator's own 99 %
-ellipse (:func:`gravfg.analysis.metrics.fraction_outside`); the report
+ellipse (:func:`gravfg.analysis.summary.estimator_statistics`); the report
 (:mod:`gravfg.report.sensitivity`) draws them.
 """
 
@@ -31,11 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from scipy import stats
 
 from gravfg._version import __version__
-from gravfg.analysis import metrics
+from gravfg.analysis.summary import estimator_statistics
 from gravfg.config import Scenario, ScenarioError
 from gravfg.report.sensitivity import write_sensitivity_report
 from gravfg.runs import montecarlo, store
@@ -165,42 +164,27 @@ def outputs_of(estimator: str) -> list[str]:
     return [estimator, f"{estimator}_filtered"] if estimator == "isam2" else [estimator]
 
 
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
+def cell(results, name: str) -> dict | None:
+    """One cell: RMS radial error, mean NEES and fraction outside the 99 % ellipse.
 
-
-def cell(results, name: str, level: float = LEVEL) -> dict | None:
-    """One cell: RMS radial error, mean NEES and fraction outside the ``level`` ellipse.
-
-    Parameters
-    ----------
-    results : xarray.Dataset
-        Combined flights of one row and estimator.
-    name : str
-        The output (``pf``, ``isam2_filtered``, ...).
-    level : float
-
-    Returns
-    -------
-    dict or None
-        ``flights``, ``rms_m``, ``nees_mean`` and ``fraction_outside`` (None where the estimator
-        reports no covariance, e.g. the INS); None when the output has no position (the ellipse
-        fit).
+    From :func:`gravfg.analysis.summary.estimator_statistics` (the summary's own figures):
+    ``flights``, ``rms_m``, ``nees_mean`` and ``fraction_outside`` (None where the estimator
+    reports no covariance, e.g. the INS); None when the output has no position (the ellipse
+    fit).
     """
-    if f"{name}_radial_error_m" not in results:
+    st = estimator_statistics(results, name)
+    if st is None:
         return None
-    entry: dict = {
+
+    def finite(v) -> float | None:
+        return None if v is None or not math.isfinite(v) else float(v)
+
+    return {
         "flights": int(results.sizes["flight"]),
-        "rms_m": _finite(metrics.pooled_stats(results[f"{name}_radial_error_m"].values)["rms"]),
-        "nees_mean": None,
-        "fraction_outside": None,
+        "rms_m": finite(st["radial_error_m"]["rms"]),
+        "nees_mean": finite(st.get("nees_mean")),
+        "fraction_outside": finite(st.get("fraction_outside_99")),
     }
-    if f"{name}_nees" in results:
-        n = results[f"{name}_nees"].values
-        if np.isfinite(n).any():
-            entry["nees_mean"] = _finite(np.nanmean(n))
-            entry["fraction_outside"] = _finite(metrics.fraction_outside(n, level, 2))
-    return entry
 
 
 def _cells(results, estimator: str) -> dict[str, dict]:
