@@ -40,6 +40,8 @@ PF_MIN_PARTICLES = 10
 #: mechanisation (truth and INS) divides by cos(lat) and its heading is undefined at the pole; see
 #: :func:`route_max_latitude_deg` and tests/test_preflight.py for the measurements.
 MAX_ROUTE_LATITUDE_DEG = 89.0
+#: The attitudes the simulated aircraft can hold on the geodesic (``[world] attitude``).
+ATTITUDES = ("wings_level", "coordinated")
 
 
 class ScenarioError(ValueError):
@@ -382,7 +384,7 @@ class World:
     attitude: str = _f(
         "wings_level",
         kind="choice",
-        choices=("wings_level", "coordinated"),
+        choices=ATTITUDES,
         doc="attitude the aircraft holds on the geodesic",
     )
 

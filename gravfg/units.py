@@ -8,3 +8,4 @@ from __future__ import annotations
 
 EOTVOS = 1e-9  #: 1 E in s^-2
 MICRO_G = 9.80665e-6  #: 1 micro-g in m/s^2
+MGAL = 1e-5  #: 1 mGal in m/s^2

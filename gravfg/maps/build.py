@@ -10,16 +10,18 @@ from pathlib import Path
 import numpy as np
 
 from gravfg._version import __version__
-from gravfg.maps.egm2008 import Synthesizer, default_coefficient_path, read_egm_cof
+from gravfg.maps.egm2008 import (
+    EGM2008_MAX_DEGREE,
+    Synthesizer,
+    default_coefficient_path,
+    read_egm_cof,
+)
 from gravfg.maps.errors import MapError
 from gravfg.maps.gridio import write_layer
 from gravfg.maps.layer import DEFAULT_HEIGHT_RANGE_M, GridLayer
-from gravfg.units import EOTVOS
+from gravfg.units import EOTVOS, MGAL
 
 DEFAULT_HEIGHT = 3000.0
-MGAL = 1e-5  #: m s^-2
-#: EGM2008's full degree and order: a grid cannot be synthesised beyond it.
-EGM2008_DEGREE = 2190
 #: Heights a grid may be built at, m: from below the lowest land (the Dead Sea shore, -430 m)
 #: to far above any aircraft; the series converges everywhere above the Earth's masses.
 HEIGHT_LIMITS_M = (-1000.0, 100_000.0)
@@ -33,10 +35,10 @@ def check_build_arguments(height: float, degree: int | None, height_range: float
             f"argument '--height' = {height}: expected a finite ellipsoidal height in "
             f"[{lo:g}, {hi:g}] m (the flight height of the grid)"
         )
-    if degree is not None and not 2 <= degree <= EGM2008_DEGREE:
+    if degree is not None and not 2 <= degree <= EGM2008_MAX_DEGREE:
         raise MapError(
-            f"argument '--degree' = {degree}: expected an integer in [2, {EGM2008_DEGREE}] "
-            f"(EGM2008 is complete to degree and order {EGM2008_DEGREE}; omit it for all of it)"
+            f"argument '--degree' = {degree}: expected an integer in [2, {EGM2008_MAX_DEGREE}] "
+            f"(EGM2008 is complete to degree and order {EGM2008_MAX_DEGREE}; omit it for all of it)"
         )
     if not (math.isfinite(height_range) and height_range > 0):
         raise MapError(

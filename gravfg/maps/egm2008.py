@@ -64,6 +64,8 @@ from gravfg.maps.errors import CoefficientFileError
 #: EGM2008 defining constants (the model file's header; GeographicLib's egm2008.egm).
 EGM2008_GM = 3.986004415e14
 EGM2008_A = 6378136.3
+#: Degree and order to which EGM2008 is complete (the model's published maximum).
+EGM2008_MAX_DEGREE = 2190
 #: Highest |geocentric latitude| (rad) where the scaled recursion is safe at order 2159.
 MAX_LAT = math.radians(57.0)
 _SEED = 1e-280

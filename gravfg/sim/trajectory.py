@@ -44,14 +44,12 @@ from numba import njit
 from pyproj import Geod
 
 from gravfg import earth
-from gravfg.config import Ins, Route
+from gravfg.config import ATTITUDES, Ins, Route
 from gravfg.earth.rotations import _matmul_into, _rodrigues_into, _so3_log, yaw_to_C_nb
 from gravfg.strapdown import gravity_and_rates
 from gravfg.types import Truth
 
 _GEOD = Geod(ellps="WGS84")
-
-ATTITUDES = ("wings_level", "coordinated")
 
 #: The gravity disturbance of the world: ``disturbance(lat_rad, lon_rad, h_m)`` with arrays of
 #: shape (n,) returns delta_g in NED, shape (n, 3), m/s^2
