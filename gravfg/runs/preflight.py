@@ -163,7 +163,7 @@ def _check_felt_gravity(scenario: Scenario, database, t: np.ndarray, lla: np.nda
 
     The vector must come from a layer that carries it, at every 1 Hz point of the route.
     """
-    from gravfg.sim.world import world_database
+    from gravfg.sim.maperror import world_database
 
     key = "[world] key 'imu_gravity' = 'full'"
     try:

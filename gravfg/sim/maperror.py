@@ -91,7 +91,8 @@ from scipy.interpolate import RectBivariateSpline
 from gravfg import earth
 from gravfg.config import MapError as MapErrorConfig
 from gravfg.config import Scenario
-from gravfg.units import EOTVOS
+from gravfg.maps.egm2008 import EGM2008_MAX_DEGREE  # the omission error starts above it
+from gravfg.units import EOTVOS, MGAL
 
 
 @dataclass
@@ -171,8 +172,6 @@ def random_field(
 
 #: Radius of the mean sphere of the spherical approximation, m (Tscherning & Rapp 1974).
 R_SPHERE = 6_371_000.0
-#: 1 mGal in m s^-2.
-MGAL = 1e-5
 #: Tscherning & Rapp (1974) model 4: ``A`` in mGal^2, ``B``, ``s = (R_B / R)^2``, and the
 #: degree-2 anomaly variance they adopt, mGal^2.
 TR_A_MGAL2 = 425.28
@@ -181,8 +180,6 @@ TR_S = 0.999617
 TR_C2_MGAL2 = 7.5
 #: Point-anomaly variance the model implies (and was fitted to), mGal^2 (ibid.).
 TR_POINT_VARIANCE_MGAL2 = 1795.0
-#: EGM2008's maximum degree (Pavlis et al. 2012): the omission error starts above it.
-EGM2008_MAX_DEGREE = 2190
 #: Lowest degree of the commission band: EGM2008 takes degrees <= 180 mostly from
 #: ITG-GRACE03S, whose error there is negligible at the scale of this model.
 COMMISSION_MIN_DEGREE = 181
@@ -192,6 +189,8 @@ COMMISSION_RMS_MGAL = MapErrorConfig().commission_rms_mGal
 #: Degree to which the omission is summed (at 3000 m the degrees above 30,000 hold 1e-15 of
 #: the gradient variance).
 OMISSION_MAX_DEGREE = 50_000
+#: SeedSequence spawn key of the ``random_field`` kind's one draw per scenario seed.
+RANDOM_FIELD_SPAWN_KEY = 2**31
 #: SeedSequence spawn key of the per-flight egm2008_error field: ``(key, flight_index)``,
 #: distinct from ``random_field``'s ``(2**31,)`` and from the flights' ``(flight_index, i)``.
 EGM2008_ERROR_SPAWN_KEY = 2**31 + 1
@@ -563,7 +562,7 @@ def realise_isotropic(
 
 
 #: Degree band in which :func:`regional_omission_scale` compares the navigation map's regional
-#: ``T_zz`` power with the Tscherning-Rapp model's (docs/map_error_model.md: below ~2050 the
+#: ``T_zz`` power with the Tscherning-Rapp model's (docs/map_error_model.md: below ~2150 the
 #: embedded grid's spectrum is unbiased by its sharp degree-2190 cut smeared by the window).
 REGIONAL_BAND = (1000, 2150)
 #: Grid spacing, m, and margin around the route, km, of the regional spectrum's sample grid.
@@ -629,7 +628,7 @@ def regional_spectrum(
     Parameters
     ----------
     database : object
-        Anything with ``evaluate(lat, lon, h, gradient=False, strict=True).disturbance``
+        Anything with ``evaluate(lat, lon, h, gradient=False, strict=False).disturbance``
         (s^-2), e.g. :class:`gravfg.maps.GravityDatabase`.
     lat_rad, lon_rad : array_like
         Points of the route, rad (their bounding box is analysed).
@@ -708,7 +707,7 @@ def regional_omission_scale(
     height_m : float
         Height at which both are compared, m (the route's mean height).
     n_band : (int, int)
-        First and last degree of the band (inclusive): ``REGIONAL_BAND``, (1000, 2000).
+        First and last degree of the band (inclusive): ``REGIONAL_BAND``, (1000, 2150).
     spacing_m, margin_km : float
         As :func:`regional_spectrum`.
 
@@ -732,8 +731,6 @@ def regional_omission_scale(
 _EGM2008_MARGIN_KM = 50.0
 
 
-#: The last few flights' fields, by (seed, flight, extent, height): a flight asks twice
-#: (its shots, then the reference of its gradient errors).
 class CatmullRomGrid:
     """Bicubic (Catmull-Rom) interpolation of a regular grid, with a spline's ``ev``.
 
@@ -762,8 +759,7 @@ class CatmullRomGrid:
         out = np.zeros(np.shape(fy))
         for a in range(4):
             for b in range(4):
-                out += wy[a] * wx[b] * self.values[np.clip(iy - 1 + a, 0, ny - 1),
-                                                    np.clip(ix - 1 + b, 0, nx - 1)]  # fmt: skip
+                out += wy[a] * wx[b] * self.values[iy - 1 + a, ix - 1 + b]
         return np.where(ok, out, np.nan)
 
 
@@ -778,6 +774,8 @@ def _catmull_rom_weights(t: np.ndarray) -> tuple[np.ndarray, ...]:
     )
 
 
+#: The last few flights' fields, by (seed, flight, extent, height): a flight asks twice
+#: (its shots, then the reference of its gradient errors).
 _EGM2008_CACHE: dict[tuple, CatmullRomGrid] = {}
 _EGM2008_CACHE_SIZE = 4
 
@@ -855,6 +853,30 @@ def world_map_config(scenario: Scenario):
     return dataclasses.replace(scenario.map, database=scenario.map_error.truth_database)
 
 
+_WORLD_DATABASES: dict[str, object] = {}
+
+
+def world_database(scenario: Scenario, nav_db=None):
+    """The grid the world's gravity comes from (cached per configuration).
+
+    ``[map_error] kind = "truth_database"``: that grid, with the navigation map's layers and
+    scale; otherwise the navigation map (``nav_db``, or the scenario's ``[map]`` when None).
+    """
+    from gravfg.maps import GravityDatabase
+
+    if scenario.map_error.kind != "truth_database" and nav_db is not None:
+        return nav_db
+    other = scenario.map_error.kind == "truth_database"
+    cfg = world_map_config(scenario) if other else scenario.map
+    base = Path(scenario.source).parent
+    key = repr((cfg, str(base)))
+    if key not in _WORLD_DATABASES:
+        if len(_WORLD_DATABASES) >= 4:
+            _WORLD_DATABASES.clear()
+        _WORLD_DATABASES[key] = GravityDatabase.from_config(cfg, base_dir=base)
+    return _WORLD_DATABASES[key]
+
+
 def truth_field(
     scenario: Scenario,
     nav_db,
@@ -892,39 +914,31 @@ def truth_field(
         return nav_db
     base = nav_db
     if me.kind == "truth_database":
-        from gravfg.maps import GravityDatabase
-
-        cfg = world_map_config(scenario)
-        base = GravityDatabase.from_config(cfg, base_dir=Path(scenario.source).parent)
+        base = world_database(scenario, nav_db)  # loaded once per configuration, not per flight
     field = TruthField(
         base,
         bias=me.gradiometer_bias_E * EOTVOS if instrument else 0.0,
         scale=me.gradiometer_scale_ppm * 1e-6 if instrument else 0.0,
     )
-    if me.kind == "random_field" and me.amplitude_E > 0:
-        if truth is None:
-            from gravfg.sim.trajectory import generate
+    if not ((me.kind == "random_field" and me.amplitude_E > 0) or me.kind == "egm2008_error"):
+        return field
+    # a model-error field over the route, on its sinusoidal-projection plane
+    if truth is None:
+        from gravfg.sim.trajectory import generate
 
-            truth = generate(scenario.route, scenario.ins)
-        lat, lon = truth.lla[:, 0], truth.lla[:, 1]
-        lo_lat, lo_lon = float(lat.min()), float(lon.min())
-        field.origin = (lo_lat, lo_lon)
-        n, e = field._ne(lat, lon)
+        truth = generate(scenario.route, scenario.ins)
+    lat, lon = truth.lla[:, 0], truth.lla[:, 1]
+    field.origin = (float(lat.min()), float(lon.min()))
+    n, e = field._ne(lat, lon)
+    if me.kind == "random_field":
         # the world's model error is one draw per scenario seed, shared by every flight
-        ss = np.random.SeedSequence(entropy=scenario.seed, spawn_key=(2**31,))
+        ss = np.random.SeedSequence(entropy=scenario.seed, spawn_key=(RANDOM_FIELD_SPAWN_KEY,))
         north, east, f = random_field(
             float(n.max()) / 1e3 + 50, float(e.max()) / 1e3 + 50,
             me.amplitude_E * EOTVOS, me.correlation_km, np.random.default_rng(ss),
         )  # fmt: skip
         field.error = RectBivariateSpline(north - 25e3, east - 25e3, f, kx=3, ky=3)
-    elif me.kind == "egm2008_error":
-        if truth is None:
-            from gravfg.sim.trajectory import generate
-
-            truth = generate(scenario.route, scenario.ins)
-        lat, lon = truth.lla[:, 0], truth.lla[:, 1]
-        field.origin = (float(lat.min()), float(lon.min()))
-        n, e = field._ne(lat, lon)
+    else:
         field.error = _egm2008_error_spline(
             scenario.seed,
             flight_index,

@@ -9,43 +9,13 @@ see any of it; they keep normal gravity.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from pathlib import Path
-
-import numpy as np
-
 from gravfg.config import Scenario
 from gravfg.sim import trajectory
-from gravfg.sim.maperror import world_map_config
+from gravfg.sim.maperror import world_database
 from gravfg.types import Truth
 
-_WORLD_DATABASES: dict[str, object] = {}
 
-
-def world_database(scenario: Scenario, nav_db=None):
-    """The grid the world's gravity comes from (cached per configuration).
-
-    ``[map_error] kind = "truth_database"``: that grid, with the navigation map's layers and
-    scale; otherwise the navigation map (``nav_db``, or the scenario's ``[map]`` when None).
-    """
-    from gravfg.maps import GravityDatabase
-
-    if scenario.map_error.kind != "truth_database" and nav_db is not None:
-        return nav_db
-    other = scenario.map_error.kind == "truth_database"
-    cfg = world_map_config(scenario) if other else scenario.map
-    base = Path(scenario.source).parent
-    key = repr((cfg, str(base)))
-    if key not in _WORLD_DATABASES:
-        if len(_WORLD_DATABASES) >= 4:
-            _WORLD_DATABASES.clear()
-        _WORLD_DATABASES[key] = GravityDatabase.from_config(cfg, base_dir=base)
-    return _WORLD_DATABASES[key]
-
-
-def felt_disturbance(
-    scenario: Scenario, nav_db=None
-) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None:
+def felt_disturbance(scenario: Scenario, nav_db=None) -> trajectory.Disturbance | None:
     """The gravity disturbance the IMU feels (NED, m/s^2, of lat, lon rad and h m), or None."""
     if scenario.world.imu_gravity != "full":
         return None
