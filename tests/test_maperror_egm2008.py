@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from scipy.special import eval_legendre
 
+from gravfg.maps import accuracy
 from gravfg.sim import maperror as me
-from gravfg.units import EOTVOS
+from gravfg.units import EOTVOS, MGAL
 
 H = 3000.0  # the paper's flight height, m
 
@@ -36,22 +37,22 @@ def test_tscherning_rapp_point_anomaly_variance():
     point free-air anomaly variance C0 = 1795 mGal^2 it was fitted to (Tscherning & Rapp
     1974, OSU Report 208); its Bjerhammar sphere lies R (1 - sqrt(s)) = 1.22 km below R."""
     n = np.arange(2, 400_001)
-    c0 = me.tscherning_rapp_anomaly_variances(n).sum() / me.MGAL**2
-    assert c0 == pytest.approx(me.TR_POINT_VARIANCE_MGAL2, rel=1e-3)
-    assert me.R_SPHERE * (1 - math.sqrt(me.TR_S)) == pytest.approx(1220.0, abs=5.0)
+    c0 = accuracy.tscherning_rapp_anomaly_variances(n).sum() / MGAL**2
+    assert c0 == pytest.approx(accuracy.TR_POINT_VARIANCE_MGAL2, rel=1e-3)
+    assert accuracy.R_SPHERE * (1 - math.sqrt(accuracy.TR_S)) == pytest.approx(1220.0, abs=5.0)
     # degree 3 by hand: 425.28 * 2 / (1 * 27) * 0.999617^5
-    c3 = me.tscherning_rapp_anomaly_variances(np.array([3]))[0] / me.MGAL**2
+    c3 = accuracy.tscherning_rapp_anomaly_variances(np.array([3]))[0] / MGAL**2
     assert c3 == pytest.approx(425.28 * 2 / 27 * 0.999617**5, rel=1e-12)
 
 
 def test_degree_variances_bands():
     """Commission in 181..2190 summing to its stated RMS^2; omission above 2190 only."""
-    dv = me.egm2008_error_degree_variances(commission_rms_mGal=3.0)
-    assert dv.commission.sum() == pytest.approx((3.0 * me.MGAL) ** 2, rel=1e-12)
+    dv = accuracy.egm2008_error_degree_variances(commission_rms_mGal=3.0)
+    assert dv.commission.sum() == pytest.approx((3.0 * MGAL) ** 2, rel=1e-12)
     assert np.all(dv.commission[(dv.n < 181) | (dv.n > 2190)] == 0)
     assert np.all(dv.omission[dv.n <= 2190] == 0) and np.all(dv.omission[dv.n > 2190] > 0)
     # EGM2008's anomaly omission under this model: ~11 mGal RMS
-    assert math.sqrt(dv.omission.sum()) / me.MGAL == pytest.approx(11.05, abs=0.05)
+    assert math.sqrt(dv.omission.sum()) / MGAL == pytest.approx(11.05, abs=0.05)
 
 
 def _point_mass_tzz(r, b, psi):
@@ -71,12 +72,12 @@ def test_gradient_factor_against_point_mass(psi_km):
     its anomaly degrees times gradient_degree_factor, summed, equal the closed-form second
     radial derivative at 3000 m to 1e-9 (the series' rounding; terms beyond n = 12000 are
     below 1e-17 of the sum)."""
-    R, b, r = me.R_SPHERE, me.R_SPHERE - 20e3, me.R_SPHERE + H
+    R, b, r = accuracy.R_SPHERE, accuracy.R_SPHERE - 20e3, accuracy.R_SPHERE + H
     psi = psi_km * 1e3 / R
     n = np.arange(2, 12_001)
     t_n = (b / R) ** n / R * eval_legendre(n, math.cos(psi))
     dg_n = (n - 1) / R * t_n
-    series = np.sum(me.gradient_degree_factor(n, H) * dg_n)
+    series = np.sum(accuracy.gradient_degree_factor(n, H) * dg_n)
     exact = _point_mass_tzz(r, b, psi)
     scale = abs(_point_mass_tzz(r, b, 0.0))
     assert series == pytest.approx(exact, abs=1e-9 * scale)
@@ -86,27 +87,27 @@ def test_flat_spectrum_carries_the_degree_variances():
     """int P(k) k dk / 2 pi over all k equals sum_n C_n (1e-4: the trapezoid rule on a 0.05-
     degree mesh), and the flat-earth covariance sum C_n J0((n + 1/2) d/R) equals the Legendre
     series to 1e-6 of C(0) at 1-20 km (the O(psi^2) error of Hilb's formula)."""
-    n, var = me.gradient_error_degree_variances(H)
+    n, var = accuracy.gradient_error_degree_variances(H)
     nn = np.arange(2.5, 40_000, 0.05)
-    k = (nn + 0.5) / me.R_SPHERE
-    p = me._power_spectrum(k, H, me.COMMISSION_RMS_MGAL)
+    k = (nn + 0.5) / accuracy.R_SPHERE
+    p = me._power_spectrum(k, H, accuracy.COMMISSION_RMS_MGAL)
     assert np.trapezoid(p * k / (2 * math.pi), k) == pytest.approx(var.sum(), rel=1e-4)
     d = np.array([1e3, 3e3, 5e3, 20e3])
-    flat = me.gradient_error_covariance(d, H)
-    sph = me.gradient_error_covariance(d, H, spherical=True)
+    flat = accuracy.gradient_error_covariance(d, H)
+    sph = accuracy.gradient_error_covariance(d, H, spherical=True)
     np.testing.assert_allclose(flat, sph, rtol=0, atol=1e-6 * var.sum())
 
 
 def test_statistics_at_flight_height():
     """RMS 11.74 E (omission 11.26 E, commission 3.32 E, in quadrature) and half-value
     distance 3.19 km at 3000 m; both shrink / grow with height as upward continuation says."""
-    rms, corr = me.gradient_error_statistics(H)
+    rms, corr = accuracy.gradient_error_statistics(H)
     assert rms == pytest.approx(RMS_3000_E, abs=0.01)
     assert corr == pytest.approx(HALF_3000_KM, abs=0.01)
-    om, _ = me.gradient_error_statistics(H, commission_rms_mGal=0.0)
+    om, _ = accuracy.gradient_error_statistics(H, commission_rms_mGal=0.0)
     assert om == pytest.approx(11.264, abs=0.01)
     assert math.hypot(om, 3.315) == pytest.approx(rms, abs=0.01)
-    rms_hi, corr_hi = me.gradient_error_statistics(6000.0)
+    rms_hi, corr_hi = accuracy.gradient_error_statistics(6000.0)
     assert rms_hi < rms and corr_hi > corr
     assert me.egm2008_error_spacing(H) == 650.0
 
@@ -127,7 +128,7 @@ def test_realised_field_statistics():
     distance within 3 % (about 1e5 independent cells of the 3 km field; the commission's longer
     waves, a tenth of the variance, add about 0.5 %), on the grid and bicubically interpolated
     at random points between the nodes."""
-    rms, corr = me.gradient_error_statistics(H)
+    rms, corr = accuracy.gradient_error_statistics(H)
     north, east, f = me.egm2008_error_field(1000.0, 1000.0, H, np.random.default_rng(7))
     step = north[1] - north[0]
     assert step == me.egm2008_error_spacing(H)
@@ -148,9 +149,9 @@ class _SyntheticMap:
 
     def __init__(self, factor, rng, origin, n_km, e_km, height_m=H, band=(200, 2190)):
         def spectrum(k):
-            n = k * me.R_SPHERE - 0.5
-            c = me.tscherning_rapp_gradient_variances(np.maximum(n, 3.0), height_m)
-            p = 2.0 * math.pi * me.R_SPHERE**2 * c / (np.maximum(n, 3.0) + 0.5)
+            n = k * accuracy.R_SPHERE - 0.5
+            c = accuracy.tscherning_rapp_gradient_variances(np.maximum(n, 3.0), height_m)
+            p = 2.0 * math.pi * accuracy.R_SPHERE**2 * c / (np.maximum(n, 3.0) + 0.5)
             return np.where((n >= band[0] - 0.5) & (n < band[1] + 0.5), factor * p, 0.0)
 
         from scipy.interpolate import RectBivariateSpline
@@ -178,8 +179,8 @@ def test_regional_scale_recovers_a_known_factor(seed):
     lat = np.radians(np.linspace(47.0, 50.0, 50))
     lon = np.radians(np.linspace(0.0, 3.0, 50))
     db = _SyntheticMap(0.1, np.random.default_rng(seed), (lat.min(), lon.min()), 600.0, 450.0)
-    assert me.regional_omission_scale(db, lat, lon, H) == pytest.approx(0.1, rel=0.15)
-    assert me.REGIONAL_BAND == (1000, 2150)
+    assert accuracy.regional_omission_scale(db, lat, lon, H) == pytest.approx(0.1, rel=0.15)
+    assert accuracy.REGIONAL_BAND == (1000, 2150)
 
 
 def test_regional_scale_of_the_route(paper, paper_truth):
@@ -190,21 +191,23 @@ def test_regional_scale_of_the_route(paper, paper_truth):
     from gravfg.maps import default_database
 
     db = default_database()
-    scale = me.route_omission_scale(db, paper_truth.lla)
+    scale = accuracy.route_omission_scale(db, paper_truth.lla)
     assert 0.02 < scale < 0.5
     assert scale == pytest.approx(ROUTE_SCALE, abs=5e-4)
-    assert me.route_omission_scale(db, paper_truth.lla) == scale
+    assert accuracy.route_omission_scale(db, paper_truth.lla) == scale
     lat, lon = paper_truth.lla[:, 0], paper_truth.lla[:, 1]
-    assert me.regional_omission_scale(db, lat, lon, H) == pytest.approx(scale, rel=1e-12)
-    rms, corr = me.gradient_error_statistics(H, omission_scale=scale)
+    assert accuracy.regional_omission_scale(db, lat, lon, H) == pytest.approx(scale, rel=1e-12)
+    rms, corr = accuracy.gradient_error_statistics(H, omission_scale=scale)
     assert rms == pytest.approx(ROUTE_RMS_3000_E, abs=0.01)
     assert corr == pytest.approx(ROUTE_HALF_3000_KM, abs=0.01)
-    om, _ = me.gradient_error_statistics(H, commission_rms_mGal=0.0, omission_scale=scale)
+    om, _ = accuracy.gradient_error_statistics(H, commission_rms_mGal=0.0, omission_scale=scale)
     assert om == pytest.approx(ROUTE_OMISSION_3000_E, abs=0.01)
     assert om == pytest.approx(11.264 * math.sqrt(scale), rel=1e-3)
     assert math.hypot(om, 3.315) == pytest.approx(rms, abs=0.01)
-    dv = me.egm2008_error_degree_variances(omission_scale=scale)
-    np.testing.assert_array_equal(dv.commission, me.egm2008_error_degree_variances().commission)
+    dv = accuracy.egm2008_error_degree_variances(omission_scale=scale)
+    np.testing.assert_array_equal(
+        dv.commission, accuracy.egm2008_error_degree_variances().commission
+    )
 
 
 def _route_error(scenario, db, truth, flight_index, regional=True):
@@ -285,11 +288,11 @@ def test_egm2008_error_end_to_end(paper):
     err = err - db.evaluate(lla[:, 0], lla[:, 1], lla[:, 2]).dgz_dz
     k = phase_scale(s.gradiometer)
     np.testing.assert_allclose(tb.shots.dphi - ta.shots.dphi, k * err, rtol=0, atol=1e-9)
-    scale = me.route_omission_scale(db, tb.lla)
-    rms, _ = me.gradient_error_statistics(s.route.height_m, omission_scale=scale)
+    scale = accuracy.route_omission_scale(db, tb.lla)
+    rms, _ = accuracy.gradient_error_statistics(s.route.height_m, omission_scale=scale)
     assert rms == pytest.approx(ROUTE_RMS_3000_E, abs=0.01)
     assert np.sqrt(np.mean(err**2)) / EOTVOS == pytest.approx(rms, rel=0.15)
     tg = me.truth_field(s, db, tb, instrument=False, regional=False)
     err_g = tg.error.ev(*tg._ne(lla[:, 0], lla[:, 1]))
-    rms_g, _ = me.gradient_error_statistics(s.route.height_m)
+    rms_g, _ = accuracy.gradient_error_statistics(s.route.height_m)
     assert np.sqrt(np.mean(err_g**2)) / EOTVOS == pytest.approx(rms_g, rel=0.15)

@@ -89,10 +89,35 @@ import numpy as np
 from scipy.interpolate import RectBivariateSpline
 
 from gravfg import earth
-from gravfg.config import MapError as MapErrorConfig
 from gravfg.config import Scenario
-from gravfg.maps.egm2008 import EGM2008_MAX_DEGREE  # the omission error starts above it
-from gravfg.units import EOTVOS, MGAL
+
+# the error model's statistics live with the maps (the estimators read them too); this module
+# realises them
+from gravfg.maps.accuracy import (  # noqa: F401 (re-exported)
+    COMMISSION_MIN_DEGREE,
+    COMMISSION_RMS_MGAL,
+    OMISSION_MAX_DEGREE,
+    R_SPHERE,
+    REGIONAL_BAND,
+    TR_A_MGAL2,
+    TR_B,
+    TR_C2_MGAL2,
+    TR_POINT_VARIANCE_MGAL2,
+    TR_S,
+    ErrorDegreeVariances,
+    _anomaly_error,
+    egm2008_error_degree_variances,
+    gradient_degree_factor,
+    gradient_error_covariance,
+    gradient_error_degree_variances,
+    gradient_error_statistics,
+    regional_omission_scale,
+    regional_spectrum,
+    route_omission_scale,
+    tscherning_rapp_anomaly_variances,
+    tscherning_rapp_gradient_variances,
+)
+from gravfg.units import EOTVOS
 
 
 @dataclass
@@ -170,261 +195,11 @@ def random_field(
 
 # --- kind = "egm2008_error": EGM2008's published error, continued to flight height ----------
 
-#: Radius of the mean sphere of the spherical approximation, m (Tscherning & Rapp 1974).
-R_SPHERE = 6_371_000.0
-#: Tscherning & Rapp (1974) model 4: ``A`` in mGal^2, ``B``, ``s = (R_B / R)^2``, and the
-#: degree-2 anomaly variance they adopt, mGal^2.
-TR_A_MGAL2 = 425.28
-TR_B = 24.0
-TR_S = 0.999617
-TR_C2_MGAL2 = 7.5
-#: Point-anomaly variance the model implies (and was fitted to), mGal^2 (ibid.).
-TR_POINT_VARIANCE_MGAL2 = 1795.0
-#: Lowest degree of the commission band: EGM2008 takes degrees <= 180 mostly from
-#: ITG-GRACE03S, whose error there is negligible at the scale of this model.
-COMMISSION_MIN_DEGREE = 181
-#: Default point-anomaly commission RMS over Europe, mGal (see the module docstring): the
-#: scenario schema's default of ``[map_error] commission_rms_mGal``, defined there once.
-COMMISSION_RMS_MGAL = MapErrorConfig().commission_rms_mGal
-#: Degree to which the omission is summed (at 3000 m the degrees above 30,000 hold 1e-15 of
-#: the gradient variance).
-OMISSION_MAX_DEGREE = 50_000
 #: SeedSequence spawn key of the ``random_field`` kind's one draw per scenario seed.
 RANDOM_FIELD_SPAWN_KEY = 2**31
 #: SeedSequence spawn key of the per-flight egm2008_error field: ``(key, flight_index)``,
 #: distinct from ``random_field``'s ``(2**31,)`` and from the flights' ``(flight_index, i)``.
 EGM2008_ERROR_SPAWN_KEY = 2**31 + 1
-
-
-@dataclass(frozen=True)
-class ErrorDegreeVariances:
-    """EGM2008's error as gravity-anomaly degree variances on the sphere ``R_SPHERE``.
-
-    Attributes
-    ----------
-    n : ndarray of int, (m,)
-        Degrees 2 .. n_max.
-    commission, omission : ndarray, (m,)
-        Anomaly degree variances, (m s^-2)^2 (zero outside their bands).
-    """
-
-    n: np.ndarray
-    commission: np.ndarray
-    omission: np.ndarray
-
-    @property
-    def total(self) -> np.ndarray:
-        """Commission plus omission, (m s^-2)^2."""
-        return self.commission + self.omission
-
-
-def tscherning_rapp_anomaly_variances(n: np.ndarray) -> np.ndarray:
-    """Tscherning & Rapp (1974) model-4 gravity-anomaly degree variances, (m s^-2)^2.
-
-    ``c_n = A (n - 1) / ((n - 2)(n + B)) s^(n + 2)`` for ``n >= 3`` (``A = 425.28 mGal^2``,
-    ``B = 24``, ``s = 0.999617``), ``c_2 = 7.5 mGal^2``; ``n`` may be fractional (the flat-earth
-    spectrum evaluates it between degrees).
-
-    Parameters
-    ----------
-    n : array_like
-        Degrees (>= 2).
-    """
-    n = np.asarray(n, float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c = TR_A_MGAL2 * (n - 1.0) / ((n - 2.0) * (n + TR_B)) * TR_S ** (n + 2.0)
-    return np.where(n < 2.5, TR_C2_MGAL2, c) * MGAL**2
-
-
-def _commission_shape(n: np.ndarray) -> np.ndarray:
-    """White on the sphere (``2n + 1``) in the commission band, per unit degree."""
-    n = np.asarray(n, float)
-    band = (n >= COMMISSION_MIN_DEGREE - 0.5) & (n < EGM2008_MAX_DEGREE + 0.5)
-    return np.where(band, 2.0 * n + 1.0, 0.0)
-
-
-def _commission_norm() -> float:
-    """Sum of the commission shape over its integer degrees."""
-    n = np.arange(COMMISSION_MIN_DEGREE, EGM2008_MAX_DEGREE + 1, dtype=float)
-    return float(np.sum(2.0 * n + 1.0))
-
-
-def _anomaly_error(
-    n: np.ndarray, commission_rms_mGal: float, omission_scale: float = 1.0
-) -> np.ndarray:
-    """Commission + omission anomaly variance per degree, (m s^-2)^2 (fractional ``n``)."""
-    n = np.asarray(n, float)
-    comm = (commission_rms_mGal * MGAL) ** 2 * _commission_shape(n) / _commission_norm()
-    om = np.where(n >= EGM2008_MAX_DEGREE + 0.5, tscherning_rapp_anomaly_variances(n), 0.0)
-    return comm + omission_scale * om
-
-
-def egm2008_error_degree_variances(
-    n_max: int = OMISSION_MAX_DEGREE,
-    *,
-    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
-    omission_scale: float = 1.0,
-) -> ErrorDegreeVariances:
-    """EGM2008's commission and omission errors as anomaly degree variances.
-
-    Parameters
-    ----------
-    n_max : int
-        Last degree of the omission sum.
-    commission_rms_mGal : float
-        Point-anomaly RMS of the commission error (degrees 181-2190), mGal.
-    omission_scale : float
-        Factor on the Tscherning-Rapp omission variances: 1 is the global model,
-        :func:`regional_omission_scale` the route's (what ``truth_field`` uses).
-
-    Returns
-    -------
-    ErrorDegreeVariances
-        Degrees 2 .. n_max; ``commission.sum()`` is ``commission_rms_mGal^2`` (in SI).
-    """
-    n = np.arange(2, n_max + 1)
-    nf = n.astype(float)
-    comm = (commission_rms_mGal * MGAL) ** 2 * _commission_shape(nf) / _commission_norm()
-    om = np.where(n > EGM2008_MAX_DEGREE, tscherning_rapp_anomaly_variances(nf), 0.0)
-    return ErrorDegreeVariances(n, comm, omission_scale * om)
-
-
-def gradient_degree_factor(n: np.ndarray, height_m: float) -> np.ndarray:
-    """``T_zz,n(R + h) / Delta g_n(R)``: anomaly of degree ``n`` to vertical gradient, m^-1.
-
-    ``Delta g_n = (n - 1) / R T_n`` and ``T_zz,n(r) = (n + 1)(n + 2) / r^2 (R / r)^(n + 1)
-    T_n`` (``T_n`` the degree-n disturbing potential on the sphere ``R``), so the factor is
-    ``(n + 1)(n + 2) R / ((n - 1) r^2) (R / r)^(n + 1)``.
-
-    Parameters
-    ----------
-    n : array_like
-        Degrees (> 1; may be fractional).
-    height_m : float
-        Height above the sphere ``R_SPHERE``, m.
-    """
-    n = np.asarray(n, float)
-    r = R_SPHERE + height_m
-    return (n + 1.0) * (n + 2.0) * R_SPHERE / ((n - 1.0) * r * r) * (R_SPHERE / r) ** (n + 1.0)
-
-
-def gradient_error_degree_variances(
-    height_m: float,
-    n_max: int = OMISSION_MAX_DEGREE,
-    *,
-    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
-    omission_scale: float = 1.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Degree variances of EGM2008's error in the vertical gradient ``T_zz`` at ``height_m``.
-
-    Parameters
-    ----------
-    height_m : float
-        Height above the sphere ``R_SPHERE``, m.
-    n_max : int
-        Last degree of the omission sum.
-    commission_rms_mGal : float
-        Point-anomaly commission RMS, mGal.
-    omission_scale : float
-        Factor on the omission variances (1: the global model).
-
-    Returns
-    -------
-    n : ndarray of int
-        Degrees 2 .. n_max.
-    variance : ndarray
-        ``gradient_degree_factor(n, h)^2 c_n``, s^-4.
-    """
-    dv = egm2008_error_degree_variances(
-        n_max, commission_rms_mGal=commission_rms_mGal, omission_scale=omission_scale
-    )
-    return dv.n, gradient_degree_factor(dv.n, height_m) ** 2 * dv.total
-
-
-def gradient_error_covariance(
-    distance_m: np.ndarray,
-    height_m: float,
-    *,
-    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
-    spherical: bool = False,
-    omission_scale: float = 1.0,
-) -> np.ndarray:
-    """Covariance of the ``T_zz`` error between two points at ``height_m``, s^-4.
-
-    ``C(d) = sum_n C_n P_n(cos(d / R))``; by default its flat-earth form ``sum_n C_n
-    J_0((n + 1/2) d / R)`` (Hilb's asymptotic formula; what the realised field follows).
-
-    Parameters
-    ----------
-    distance_m : array_like
-        Horizontal distances on the sphere ``R_SPHERE``, m.
-    height_m : float
-    commission_rms_mGal : float
-    spherical : bool
-        Use the Legendre series itself (slower; the reference of the flat-earth form).
-    omission_scale : float
-        Factor on the omission variances (1: the global model).
-    """
-    from scipy.special import j0
-
-    n, var = gradient_error_degree_variances(
-        height_m, commission_rms_mGal=commission_rms_mGal, omission_scale=omission_scale
-    )
-    keep = var > var.max() * 1e-16
-    n, var = n[keep], var[keep]
-    d = np.atleast_1d(np.asarray(distance_m, float))
-    if spherical:  # Legendre recurrence, all distances at once
-        t = np.cos(d / R_SPHERE)
-        p_prev, p = np.ones_like(t), t.copy()
-        out = np.zeros_like(t)
-        first = int(n[0])
-        weights = dict(zip(n.tolist(), var.tolist(), strict=True))
-        for m in range(1, int(n[-1]) + 1):
-            if m >= first and m in weights:
-                out += weights[m] * p
-            p_prev, p = p, ((2 * m + 1) * t * p - m * p_prev) / (m + 1)
-    else:
-        out = np.array([np.sum(var * j0((n + 0.5) * x / R_SPHERE)) for x in d])
-    return out.reshape(np.shape(distance_m))
-
-
-def gradient_error_statistics(
-    height_m: float,
-    *,
-    commission_rms_mGal: float = COMMISSION_RMS_MGAL,
-    omission_scale: float = 1.0,
-) -> tuple[float, float]:
-    """RMS and correlation length of EGM2008's ``T_zz`` error at ``height_m``.
-
-    Parameters
-    ----------
-    height_m : float
-        Flight height above the sphere ``R_SPHERE``, m.
-    commission_rms_mGal : float
-        Point-anomaly commission RMS, mGal.
-    omission_scale : float
-        Factor on the omission variances (1: the global model; :func:`regional_omission_scale`
-        for a route's).
-
-    Returns
-    -------
-    rms_E : float
-        ``sqrt(sum_n C_n)``, E.
-    correlation_km : float
-        Half-value distance (Moritz's correlation length): ``C(d) = C(0) / 2``, km.
-    """
-    from scipy.optimize import brentq
-
-    kw = {"commission_rms_mGal": commission_rms_mGal, "omission_scale": omission_scale}
-    c0 = float(gradient_error_covariance(0.0, height_m, **kw))
-
-    def half(d: float) -> float:
-        return float(gradient_error_covariance(d, height_m, **kw)) - 0.5 * c0
-
-    d = 100.0
-    while half(d) > 0:
-        d *= 2.0
-    return math.sqrt(c0) / EOTVOS, brentq(half, d / 2 if d > 100 else 0.0, d, xtol=1.0) / 1e3
 
 
 def _power_spectrum(
@@ -561,171 +336,6 @@ def realise_isotropic(
     return north, east, f
 
 
-#: Degree band in which :func:`regional_omission_scale` compares the navigation map's regional
-#: ``T_zz`` power with the Tscherning-Rapp model's (docs/map_error_model.md: below ~2150 the
-#: embedded grid's spectrum is unbiased by its sharp degree-2190 cut smeared by the window).
-REGIONAL_BAND = (1000, 2150)
-#: Grid spacing, m, and margin around the route, km, of the regional spectrum's sample grid.
-_REGIONAL_SPACING_M = 1000.0
-_REGIONAL_MARGIN_KM = 20.0
-#: Least extent of that grid each way, km: a box of L km resolves degrees in steps of 2 pi R /
-#: L (200 km: 200 degrees), so a short route is analysed over a larger box around it.
-_REGIONAL_MIN_EXTENT_KM = 200.0
-
-
-def _regional_grid(lat_rad, lon_rad, margin_km: float, spacing_m: float):
-    """A local metric grid over the bounding box of the points, plus margin.
-
-    Sinusoidal projection about the box's south-west corner (as :class:`TruthField`), north
-    scaled by the meridian radius at the box's mean latitude; each side at least
-    ``_REGIONAL_MIN_EXTENT_KM`` (the margin grows for short routes).
-
-    Returns
-    -------
-    lat, lon : ndarray, (ny, nx)
-        Geodetic coordinates of the grid's nodes, rad.
-    """
-    lat = np.asarray(lat_rad, float).ravel()
-    lon = np.asarray(lon_rad, float).ravel()
-    lat0, lon0 = float(lat.min()), float(lon.min())
-    r_n, r_e = earth.radii(lat)
-    north = (lat - lat0) * r_n
-    east = (lon - lon0) * r_e * np.cos(lat)
-    least = _REGIONAL_MIN_EXTENT_KM * 1e3
-    ext_n, ext_e = float(np.ptp(north)), float(np.ptp(east))
-    m_n = max(margin_km * 1e3, 0.5 * (least - ext_n))
-    m_e = max(margin_km * 1e3, 0.5 * (least - ext_e))
-    ny = int(math.ceil((ext_n + 2 * m_n) / spacing_m)) + 1
-    nx = int(math.ceil((ext_e + 2 * m_e) / spacing_m)) + 1
-    gn = north.min() - m_n + spacing_m * np.arange(ny)
-    ge = east.min() - m_e + spacing_m * np.arange(nx)
-    rn_mid = float(earth.radii(0.5 * (lat.min() + lat.max()))[0])
-    glat = lat0 + gn / rn_mid
-    _, re_row = earth.radii(glat)
-    glon = lon0 + ge[None, :] / (re_row * np.cos(glat))[:, None]
-    return np.broadcast_to(glat[:, None], glon.shape), glon
-
-
-def regional_spectrum(
-    database,
-    lat_rad,
-    lon_rad,
-    height_m: float,
-    *,
-    spacing_m: float = _REGIONAL_SPACING_M,
-    margin_km: float = _REGIONAL_MARGIN_KM,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The regional ``T_zz`` degree variances of a map, from a windowed 2-D FFT.
-
-    The map's ``disturbance`` is sampled on a local metric grid (spacing ``spacing_m``) over
-    the bounding box of the points plus ``margin_km``; its mean and best-fitting plane are
-    removed, a separable Hann window applied, and the periodogram divided by the window's
-    mean square (so that it sums to the variance) is binned by degree, ``n = round(k R -
-    1/2)``, the flat-earth ring of degree ``n`` being ``k = (n + 1/2) / R``. Nodes the map does
-    not serve (a box reaching past its coverage) are left out: zero weight in the window and
-    in its mean square.
-
-    Parameters
-    ----------
-    database : object
-        Anything with ``evaluate(lat, lon, h, gradient=False, strict=False).disturbance``
-        (s^-2), e.g. :class:`gravfg.maps.GravityDatabase`.
-    lat_rad, lon_rad : array_like
-        Points of the route, rad (their bounding box is analysed).
-    height_m : float
-        Height of the samples, m.
-    spacing_m, margin_km : float
-        Grid spacing, m, and margin around the box, km.
-
-    Returns
-    -------
-    n : ndarray of int
-        Degrees 0 .. n_max (the grid's Nyquist degree).
-    variance : ndarray
-        The field's variance in each degree's ring, s^-4 (``sum`` = the detrended, window-
-        corrected variance).
-    """
-    glat, glon = _regional_grid(lat_rad, lon_rad, margin_km, spacing_m)
-    ny, nx = glat.shape
-    hh = np.full(glat.shape, float(height_m))
-    v = database.evaluate(glat, glon, hh, gradient=False, strict=False)
-    f = np.asarray(v.disturbance, float).reshape(ny, nx)
-    ok = np.isfinite(f)
-    if ok.sum() < 0.5 * f.size:
-        raise ValueError("regional_spectrum: the map serves under half of the route's box")
-    y, x = np.mgrid[0:ny, 0:nx].astype(float)
-    a = np.column_stack([np.ones(f.size), y.ravel(), x.ravel()])
-    coef, *_ = np.linalg.lstsq(a[ok.ravel()], f[ok], rcond=None)
-    f = np.where(ok, f - (a @ coef).reshape(ny, nx), 0.0)
-    w = np.outer(np.hanning(ny), np.hanning(nx)) * ok
-    spec = np.abs(np.fft.fft2(f * w)) ** 2 / (f.size**2 * float(np.mean(w**2)))
-    ky = 2.0 * math.pi * np.fft.fftfreq(ny, d=spacing_m)
-    kx = 2.0 * math.pi * np.fft.fftfreq(nx, d=spacing_m)
-    deg = np.rint(np.hypot(ky[:, None], kx[None, :]) * R_SPHERE - 0.5).astype(int)
-    deg = np.maximum(deg, 0).ravel()
-    var = np.bincount(deg, weights=spec.ravel())
-    return np.arange(var.size), var
-
-
-def tscherning_rapp_gradient_variances(n: np.ndarray, height_m: float) -> np.ndarray:
-    """The Tscherning & Rapp (1974) model-4 *signal* in ``T_zz`` at ``height_m``, s^-4.
-
-    ``gradient_degree_factor(n, h)^2 c_n`` (global average, unscaled).
-
-    Parameters
-    ----------
-    n : array_like
-        Degrees (>= 2).
-    height_m : float
-    """
-    return gradient_degree_factor(n, height_m) ** 2 * tscherning_rapp_anomaly_variances(n)
-
-
-def regional_omission_scale(
-    database,
-    lat_rad,
-    lon_rad,
-    height_m: float,
-    n_band: tuple[int, int] = REGIONAL_BAND,
-    *,
-    spacing_m: float = _REGIONAL_SPACING_M,
-    margin_km: float = _REGIONAL_MARGIN_KM,
-) -> float:
-    """Ratio of a map's regional ``T_zz`` power to Tscherning-Rapp's, in a degree band.
-
-    ``sum_{n in band} C_n(map) / sum_{n in band} F_n(h)^2 c_n(TR)``, the map's degree
-    variances from :func:`regional_spectrum` over the route's bounding box: the factor that
-    scales the global model to the region's power just below the map's top degree, keeping the
-    model's shape above it.
-
-    Parameters
-    ----------
-    database : object
-        The navigation map (``evaluate(lat, lon, h, gradient=False).disturbance``, s^-2).
-    lat_rad, lon_rad : array_like
-        The route's points, rad.
-    height_m : float
-        Height at which both are compared, m (the route's mean height).
-    n_band : (int, int)
-        First and last degree of the band (inclusive): ``REGIONAL_BAND``, (1000, 2150).
-    spacing_m, margin_km : float
-        As :func:`regional_spectrum`.
-
-    Returns
-    -------
-    float
-        The scale of the omission degree variances (1: the global model).
-    """
-    n, var = regional_spectrum(
-        database, lat_rad, lon_rad, height_m, spacing_m=spacing_m, margin_km=margin_km
-    )
-    lo, hi = int(n_band[0]), int(n_band[1])
-    if hi >= n.size:
-        raise ValueError(f"regional_omission_scale: band top {hi} above the grid's degree {n[-1]}")
-    model = tscherning_rapp_gradient_variances(np.arange(lo, hi + 1), height_m).sum()
-    return float(var[lo : hi + 1].sum() / model)
-
-
 #: Margin of the egm2008_error grid around the route, km (the field's correlation length at
 #: 3000 m is 3 km; the FFT's periodic wrap joins points 2 margins apart).
 _EGM2008_MARGIN_KM = 50.0
@@ -811,37 +421,6 @@ def _egm2008_error_spline(
         _EGM2008_CACHE.pop(next(iter(_EGM2008_CACHE)))
     _EGM2008_CACHE[key] = spline
     return spline
-
-
-#: The routes' regional omission scales: ``(id(database), route box, height) -> (database,
-#: scale)`` (the database is held so that its id cannot be reused while cached).
-_SCALE_CACHE: dict[tuple, tuple[object, float]] = {}
-_SCALE_CACHE_SIZE = 4
-
-
-def route_omission_scale(database, lla: np.ndarray) -> float:
-    """:func:`regional_omission_scale` of ``database`` over a route, cached per (map, route).
-
-    Parameters
-    ----------
-    database : object
-        The navigation map.
-    lla : ndarray, (m, 3)
-        The route's latitude, longitude (rad) and height (m); the scale is taken at the mean
-        height over the bounding box of the points.
-    """
-    lat, lon = lla[:, 0], lla[:, 1]
-    h = float(np.mean(lla[:, 2]))
-    box = tuple(round(float(x), 7) for x in (lat.min(), lat.max(), lon.min(), lon.max()))
-    key = (id(database), box, round(h, 3))
-    hit = _SCALE_CACHE.get(key)
-    if hit is not None and hit[0] is database:
-        return hit[1]
-    scale = regional_omission_scale(database, lat, lon, h)
-    if len(_SCALE_CACHE) >= _SCALE_CACHE_SIZE:
-        _SCALE_CACHE.pop(next(iter(_SCALE_CACHE)))
-    _SCALE_CACHE[key] = (database, scale)
-    return scale
 
 
 def world_map_config(scenario: Scenario):
