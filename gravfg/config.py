@@ -81,6 +81,11 @@ def _f(default=dataclasses.MISSING, **rule):
 # "bool", "list_str".
 
 
+#: How an estimator treats the map's stated error (gravfg.maps.accuracy): not at all (the
+#: paper), as white noise added to every shot, or as a first-order Gauss-Markov state.
+MAP_ERROR_MODELS = ("ignore", "white", "markov")
+
+
 @dataclass(frozen=True, kw_only=True)
 class Route:
     """Geodesic route flown at constant speed and height.
@@ -237,6 +242,13 @@ class MapConfig:
     disturbance_scale: float = _f(
         1.0, kind="pos", doc="multiplies every layer's disturbance (sensitivity studies)"
     )
+    commission_rms_mGal: float = _f(
+        3.0,
+        kind="range",
+        lo=0.0,
+        hi=100.0,
+        doc="the map's stated point-anomaly commission error, mGal (gravfg.maps.accuracy)",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -269,6 +281,12 @@ class Pf:
         choices=("position", "position_velocity", "all"),
         doc="parts of the mean correction fed back into the INS",
     )
+    map_error: str = _f(
+        "ignore",
+        kind="choice",
+        choices=MAP_ERROR_MODELS,
+        doc="the map's stated error in the likelihood: ignore (the paper), white, markov",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -287,6 +305,44 @@ class Smoother:
         kind="choice",
         choices=("signal", "isotropic"),
         doc="shot noise of the smoother's factors: the signal model's, or the PF's sigma_S",
+    )
+    altimeter_error: str = _f(
+        "ignore",
+        kind="choice",
+        choices=("ignore", "states"),
+        doc="[altimeter] bias and Gauss-Markov error as graph states, or ignored (the paper)",
+    )
+    map_error: str = _f(
+        "ignore",
+        kind="choice",
+        choices=MAP_ERROR_MODELS,
+        doc="the map's stated error: ignore (the paper), white noise per shot, markov state",
+    )
+    gravity_disturbance: str = _f(
+        "ignore",
+        kind="choice",
+        choices=("ignore", "process_noise"),
+        doc="the felt gravity disturbance: ignored (the paper) or accelerometer-bias walk",
+    )
+    disturbance_distance_km: float = _f(
+        100.0, kind="pos", doc="process_noise: correlation distance of the disturbance, km"
+    )
+    priors: str = _f(
+        "inflated",
+        kind="choice",
+        choices=("inflated", "multimodal", "none"),
+        doc="PF priors: every K s inflated, only where the cloud is multi-modal, or none",
+    )
+    robust: str = _f(
+        "none",
+        kind="choice",
+        choices=("none", "huber", "cauchy"),
+        doc="m-estimator on the gradiometer factors",
+    )
+    robust_k: float = _f(3.0, kind="pos", doc="m-estimator threshold, in sigmas")
+    integrity_window_s: float = _f(60.0, kind="pos", doc="integrity monitor: residual window, s")
+    integrity_alpha: float = _f(
+        1.0e-3, kind="range", lo=1e-9, hi=0.5, doc="integrity monitor: false-alarm probability"
     )
 
 
