@@ -156,3 +156,72 @@ def coverage(
         inside = _inside(v, float(level), dof)
         out[float(level)] = float(np.mean(inside)) if v.size else float("nan")
     return out
+
+
+def windowed_rms(
+    err: np.ndarray, t: np.ndarray, window_s: float = 600.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RMS error over flights in consecutive time windows, with its Monte Carlo standard error.
+
+    The windows are ``[t[0] + k window_s, t[0] + (k + 1) window_s)``, the first starting at the
+    first epoch and the last possibly shorter (every epoch is in one window). Within a window,
+    each flight's mean square ``m_i`` (over its finite epochs there) gives the RMS
+    ``sqrt(mean_i m_i)``: the RMS over flights and epochs (flights equally weighted), and its
+    standard error over flights by the delta method,
+    ``se = std(m_i, ddof=1) / sqrt(F) / (2 RMS)`` (``F`` the flights with a finite ``m_i``).
+
+    Parameters
+    ----------
+    err : ndarray, shape (flights, epochs)
+        Radial error, m (NaN epochs are ignored).
+    t : ndarray, shape (epochs,)
+        Epoch times, s, increasing.
+    window_s : float
+        Window length, s (> 0).
+
+    Returns
+    -------
+    t_start : ndarray, shape (windows,)
+        Start of each window, s.
+    rms : ndarray, shape (windows,)
+        RMS error, m; NaN where no flight has a finite epoch in the window.
+    se : ndarray, shape (windows,)
+        Its standard error, m; NaN with fewer than two such flights (0 when the RMS is 0).
+
+    Raises
+    ------
+    ValueError
+        ``err`` not 2-D, ``t`` not finite, increasing and of ``err``'s epochs, ``window_s`` not
+        a positive length.
+    """
+    e = np.asarray(err, dtype=float)
+    tt = np.asarray(t, dtype=float)
+    if e.ndim != 2:
+        raise ValueError(f"err: expected shape (flights, epochs), got {e.shape}")
+    if tt.shape != (e.shape[1],):
+        raise ValueError(f"t: expected shape ({e.shape[1]},) (err's epochs), got {tt.shape}")
+    if tt.size and not (np.all(np.isfinite(tt)) and np.all(np.diff(tt) > 0)):
+        raise ValueError("t: expected finite, strictly increasing epoch times, s")
+    window_s = float(window_s)
+    if not (np.isfinite(window_s) and window_s > 0.0):
+        raise ValueError(f"window_s: expected a positive finite length, s; got {window_s!r}")
+    if tt.size == 0:
+        return np.empty(0), np.empty(0), np.empty(0)
+    k = np.floor((tt - tt[0]) / window_s).astype(np.int64)
+    n_win = int(k[-1]) + 1
+    t_start = tt[0] + window_s * np.arange(n_win)
+    rms, se = np.full(n_win, np.nan), np.full(n_win, np.nan)
+    for j in range(n_win):  # a few windows a flight; each reduction is vectorised
+        sq = e[:, k == j] ** 2
+        if sq.shape[1] == 0:
+            continue
+        ok = np.isfinite(sq)
+        n = ok.sum(axis=1)
+        m = np.where(ok, sq, 0.0).sum(axis=1)[n > 0] / n[n > 0]  # per-flight mean squares
+        if m.size == 0:
+            continue
+        rms[j] = np.sqrt(m.mean())
+        if m.size >= 2:
+            sd = np.std(m, ddof=1)
+            se[j] = 0.0 if rms[j] == 0.0 else sd / np.sqrt(m.size) / (2.0 * rms[j])
+    return t_start, rms, se

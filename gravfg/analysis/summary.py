@@ -9,6 +9,11 @@ from gravfg._version import __version__
 from gravfg.analysis import metrics
 from gravfg.config import Scenario
 
+#: The windows of the fleet's "do no harm" test (issue 15): every 600 s of the flight.
+DO_NO_HARM_WINDOW_S = 600.0
+#: Its tolerance, in combined Monte Carlo standard errors of the two RMS.
+DO_NO_HARM_K = 2.0
+
 
 def summarise(
     results: xr.Dataset,
@@ -48,7 +53,10 @@ def summarise(
         every flight: ``fraction_outside_99`` (epochs outside its 99 % ellipse; 0.01 for a
         consistent estimator) and ``coverage``, the observed fraction inside its ellipse at
         each nominal level of :data:`gravfg.analysis.metrics.COVERAGE_LEVELS`, keyed by the
-        level as a string (``"0.5"``, ..., ``"0.999"``).
+        level as a string (``"0.5"``, ..., ``"0.999"``). An estimator with an integrity
+        monitor (``<e>_integrity_flag``) has ``integrity_flagged_fraction``; every position
+        output but the INS's, when the INS is in ``results``, has ``do_no_harm`` and
+        ``do_no_harm_ok`` (:func:`do_no_harm`).
     """
     held = [int(i) for i in results["flight"].values]
     asked = range(requested) if requested is not None else held
@@ -71,6 +79,8 @@ def summarise(
             wall = results[f"{e.removesuffix('_filtered')}_wall_s"].values
             entry["wall_s_per_flight"] = float(np.mean(wall))
             summary["estimators"][e] = entry
+            if e != "ins":
+                entry.update(do_no_harm(results, e) or {})
         if e != "ins" and e in estimators and f"{e}_dgz_error_E" in results:
             grad[e] = metrics.mean_std(results[f"{e}_dgz_error_E"].values)
     if grad:
@@ -85,8 +95,11 @@ def summarise(
 def estimator_statistics(results: xr.Dataset, name: str) -> dict | None:
     """One output's error statistics over every epoch of every flight, or None without one.
 
-    ``radial_error_m`` (:func:`gravfg.analysis.metrics.pooled_stats`), and where the output has
-    a covariance ``nees_mean``, ``fraction_outside_99`` and ``coverage`` (its calibration).
+    ``radial_error_m`` (:func:`gravfg.analysis.metrics.pooled_stats`), where the output has
+    a covariance ``nees_mean``, ``fraction_outside_99`` and ``coverage`` (its calibration), and
+    where it ran the integrity monitor (``<name>_integrity_flag``,
+    :mod:`gravfg.estimators.integrity`) ``integrity_flagged_fraction``, the fraction of its
+    epochs (every epoch of every flight with a flag) flagged.
     The one definition of these figures: the summary and the sensitivity table use it.
     """
     if f"{name}_radial_error_m" not in results:
@@ -99,7 +112,70 @@ def estimator_statistics(results: xr.Dataset, name: str) -> dict | None:
         entry["coverage"] = {
             f"{level:g}": frac for level, frac in metrics.coverage(n, dof=2).items()
         }
+    if f"{name}_integrity_flag" in results:
+        f = np.asarray(results[f"{name}_integrity_flag"].values, float)
+        entry["integrity_flagged_fraction"] = (
+            float(np.nanmean(f)) if np.isfinite(f).any() else float("nan")
+        )
     return entry
+
+
+def do_no_harm(
+    results: xr.Dataset, name: str, *, window_s: float = DO_NO_HARM_WINDOW_S
+) -> dict | None:
+    """The fleet's "do no harm" test of one output against the unaided INS (issue 15).
+
+    In every ``window_s`` window of the flight, the first included (and a shorter last one),
+    the output's RMS radial error over the flights and the window's epochs must be at most the
+    INS's over the same flights and window, within the Monte Carlo standard error
+    (:func:`gravfg.analysis.metrics.windowed_rms`):
+    ``ok = rms <= ins_rms + 2 sqrt(se^2 + ins_se^2)``. Two combined standard errors: the two
+    RMS are estimated from a finite fleet, and a smoother exactly as good as the INS in a
+    window (e.g. the first minutes, where neither has drifted) would otherwise fail half the
+    time; at 2 standard errors a tie fails about 2.3 % of the windows (one-sided, normal),
+    while a real excess of a few standard errors is caught. The two errors are treated as
+    independent, which overstates the tolerance a little when they are positively correlated
+    over the flights (they share each flight's IMU). With fewer than two flights the standard
+    errors are NaN and the comparison is of the RMS alone.
+
+    Parameters
+    ----------
+    results : xarray.Dataset
+        Combined flights (``flight``, ``time``) with ``ins_radial_error_m`` and
+        ``<name>_radial_error_m``.
+    name : str
+        The output (not ``"ins"``).
+    window_s : float
+        Window length, s.
+
+    Returns
+    -------
+    dict or None
+        ``do_no_harm``: one ``{t0_s, rms_m, se_m, ins_rms_m, ins_se_m, ok}`` per window, and
+        ``do_no_harm_ok`` (every window ok); None without both radial errors.
+    """
+    if name == "ins" or "ins_radial_error_m" not in results:
+        return None
+    if f"{name}_radial_error_m" not in results:
+        return None
+    t = results["time"].values
+    t0, rms, se = metrics.windowed_rms(results[f"{name}_radial_error_m"].values, t, window_s)
+    _, ins_rms, ins_se = metrics.windowed_rms(results["ins_radial_error_m"].values, t, window_s)
+    tol = DO_NO_HARM_K * np.sqrt(se**2 + ins_se**2)
+    tol = np.where(np.isfinite(tol), tol, 0.0)
+    ok = rms <= ins_rms + tol  # False where either RMS is NaN (nothing to compare)
+    windows = [
+        {
+            "t0_s": float(t0[j]),
+            "rms_m": float(rms[j]),
+            "se_m": float(se[j]),
+            "ins_rms_m": float(ins_rms[j]),
+            "ins_se_m": float(ins_se[j]),
+            "ok": bool(ok[j]),
+        }
+        for j in range(t0.size)
+    ]
+    return {"do_no_harm": windows, "do_no_harm_ok": bool(np.all(ok))}
 
 
 def _add_bound(summary: dict, bound: dict) -> None:
