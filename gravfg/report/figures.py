@@ -219,6 +219,51 @@ def calibration_figure(summary: dict, path: Path) -> Path | None:
     return path
 
 
+def do_no_harm_figure(summary: dict, path: Path) -> Path | None:
+    """The fleet's "do no harm" test: RMS radial error per window against the unaided INS's.
+
+    Draws, per 600 s window (:func:`gravfg.analysis.summary.do_no_harm`), the INS's RMS and each
+    other estimator's with bars of 2 standard errors; a cross marks a window whose RMS exceeds
+    the INS's by more than the tolerance. None when no estimator entry has ``do_no_harm``.
+    """
+    est = {e: v["do_no_harm"] for e, v in summary["estimators"].items() if v.get("do_no_harm")}
+    if not est:
+        return None
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    first = next(iter(est.values()))
+    t0 = np.array([w["t0_s"] for w in first])
+    width = np.diff(t0).min() if t0.size > 1 else summary.get("duration_s", 600.0)
+    t_h = (t0 + width / 2) / 3600.0  # each window drawn at its middle
+
+    def _bars(windows, rms_key, se_key, color, label, shift):
+        rms = np.array([w[rms_key] for w in windows], float)
+        se = np.array([w[se_key] for w in windows], float)
+        x = t_h + shift * width / 3600.0
+        ax.errorbar(x, rms, yerr=2 * np.nan_to_num(se), fmt="o-", ms=3, lw=1.0, capsize=2,
+                    color=color, label=label)  # fmt: skip
+        return x, rms
+
+    _bars(first, "ins_rms_m", "ins_se_m", COLORS["ins"], LABELS["ins"], 0.0)
+    for k, (e, windows) in enumerate(est.items()):
+        x, rms = _bars(windows, "rms_m", "se_m", COLORS.get(e), LABELS.get(e, e), 0.06 * (k + 1))
+        bad = np.array([not w["ok"] for w in windows])
+        if bad.any():
+            ax.plot(x[bad], rms[bad], "x", color="k", ms=9, mew=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("window (middle, h since departure)")
+    ax.set_ylabel("RMS radial error over flights (m)")
+    ax.set_title(
+        f"Do no harm: RMS per {width:.0f} s window, {summary['flights']} flights "
+        "(bars: 2 standard errors; x: above the INS)"
+    )
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> list[Path]:
     """Draw the paper's Figures 1 and 2 for flight 0.
 

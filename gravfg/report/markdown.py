@@ -9,6 +9,7 @@ import matplotlib
 from gravfg.report.figures import (
     LABELS,
     calibration_figure,
+    do_no_harm_figure,
     envelope_figure,
     gradient_figures,
     nees_figure,
@@ -71,6 +72,75 @@ def _calibration(summary: dict, figure: Path | None, out: Path) -> list[str]:
     return lines
 
 
+def _integrity(summary: dict) -> list[str]:
+    """The integrity monitor's flagged fraction per estimator that ran it (none: nothing)."""
+    flagged = {
+        e: v["integrity_flagged_fraction"]
+        for e, v in summary["estimators"].items()
+        if "integrity_flagged_fraction" in v
+    }
+    if not flagged:
+        return []
+    lines = [
+        "## Integrity monitor",
+        "",
+        "Fraction of epochs (every epoch of every flight) whose window of whitened gradiometer "
+        "residuals failed the chi-square test (`gravfg.estimators.integrity`). Under the "
+        "estimator's own model it is at most the test's false-alarm probability (less on "
+        "post-fit residuals); flags come in runs, as neighbouring epochs share residuals.",
+        "",
+        "| estimator | flagged epochs |",
+        "|---|---|",
+    ]
+    lines += [f"| {LABELS.get(e, e)} | {_pct(f, '.2f')} |" for e, f in flagged.items()]
+    lines.append("")
+    return lines
+
+
+def _do_no_harm(summary: dict, figure: Path | None, out: Path) -> list[str]:
+    """The fleet's "do no harm" table: per window, the INS's RMS and every other estimator's."""
+    if "ins" not in summary["estimators"]:
+        return []
+    est = {e: v["do_no_harm"] for e, v in summary["estimators"].items() if v.get("do_no_harm")}
+    if not est:
+        return []
+    first = next(iter(est.values()))
+    t0 = [w["t0_s"] for w in first]
+    ends = [*t0[1:], summary["duration_s"]]
+    verdict = ", ".join(
+        f"{LABELS.get(e, e)} {'yes' if summary['estimators'][e]['do_no_harm_ok'] else '**no**'}"
+        for e in est
+    )
+    lines = [
+        "## Do no harm",
+        "",
+        "RMS radial error over the flights and the epochs of each window of the flight (the first "
+        "included), against the unaided INS's over the same flights and window. A window passes "
+        "when the estimator's RMS is at most the INS's plus 2 combined Monte Carlo standard "
+        "errors (`gravfg.analysis.summary.do_no_harm`); ✗ marks one that does not. "
+        f"Every window passes: {verdict}.",
+        "",
+    ]
+    if figure is not None:
+        lines += [f"![do no harm: RMS per window]({figure.relative_to(out)})", ""]
+    lines += [
+        "| window (s) | unaided INS RMS (m) | "
+        + " | ".join(f"{LABELS.get(e, e)} RMS (m)" for e in est)
+        + " |",
+        "|---|---|" + "---|" * len(est),
+    ]
+    for j, w in enumerate(first):
+        cells = []
+        for windows in est.values():
+            x = windows[j]
+            cells.append(_fmt(x["rms_m"]) + ("" if x["ok"] else " ✗"))
+        lines.append(
+            f"| {t0[j]:.0f}-{ends[j]:.0f} | {_fmt(w['ins_rms_m'])} | " + " | ".join(cells) + " |"
+        )
+    lines.append("")
+    return lines
+
+
 def write_report(
     out: Path,
     results: xr.Dataset,
@@ -91,7 +161,9 @@ def write_report(
     ``profile`` add the PCRB and the map-information profile to the radial-error figure;
     ``fit_lag`` (:func:`gravfg.analysis.diagnostics.ellipse_fit_lag`) adds the ellipse fit's lag
     regression; the estimators table shows each covariance's ``fraction_outside_99`` and a
-    calibration section its ``coverage`` (table and ``figures/calibration.png``). Everything
+    calibration section its ``coverage`` (table and ``figures/calibration.png``); an integrity
+    section each ``integrity_flagged_fraction`` and, with the INS, a "do no harm" section each
+    estimator's ``do_no_harm`` windows (table and ``figures/do_no_harm.png``). Everything
     shown was computed before (:mod:`gravfg.runs.outputs`).
     """
     out = Path(out)
@@ -187,6 +259,10 @@ def write_report(
             "",
         ]
     lines += _calibration(summary, calibration_figure(summary, figs / "calibration.png"), out)
+    lines += _integrity(summary)
+    if "ins" in summary["estimators"]:
+        dnh = do_no_harm_figure(summary, figs / "do_no_harm.png")
+        lines += _do_no_harm(summary, dnh, out)
     if summary.get("gradient_error_E"):
         for p in gradient_figures(results, estimators, figs):
             lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
