@@ -16,7 +16,7 @@ INS solution plus its correction. Every shot:
 3. **reweight** -- the database gives dg_z/dz at every candidate position, hence a candidate
    ellipse; the weight is multiplied by ``exp(-d^2 / (2 sigma_S^2))`` with ``d`` the exact
    point-to-ellipse distance of the measured pair and ``sigma_S = sqrt(1/N + sigma_phi^2)``;
-   failed shots leave the weights unchanged;
+   failed shots leave the weights unchanged (the map's own error: ``pf.map_error``, below);
 4. **resample** by the named scheme when ``N_eff < threshold * Np``;
 5. **correct** -- the weighted-mean correction times the fixed gain alpha is applied to the INS
    and subtracted from every particle (re-centring), so candidates are unchanged by it. By
@@ -25,6 +25,55 @@ INS solution plus its correction. Every shot:
    and feeding their weighted mean back tilts the INS by a random walk (measured on the first
    paper's full route, flight 0: RMS 44.7 km with ``feedback = "all"`` against 0.70 km; the
    slow tier checks > 10 km and > 10 x).
+
+The map's own error (``pf.map_error``)
+-------------------------------------
+Under ``[map_error] kind = "egm2008_error"`` the gradiometer measures the map plus EGM2008's
+own error, which the map states (:func:`gravfg.maps.accuracy.stated_gradient_error`): at
+3000 m about 4-6 E RMS in dg_z/dz with a 4 km half-value distance, against a shot that resolves
+about 5 E. The statement is taken once per flight along the INS route dead-reckoned from
+``data.x0`` (:func:`route_map_error`; never the truth). Its first-order Gauss-Markov form has
+distance constant ``D = d_half / ln 2`` (about 5.3 km), so time constant ``tau = D / v`` at
+the INS ground speed (53 s at 100 m/s) and one-shot correlation ``phi = exp(-v dt / D)``.
+
+- ``"ignore"`` (default, the paper's): the likelihood above, bit for bit (no extra draw).
+- ``"white"``: a map error ``dm`` moves ``dphi`` by ``k_phase dm`` and ``d`` by about
+  ``d_signed_d_dphi k_phase dm``, so each particle's ``var(d) = sigma_S^2 + N_c
+  (d_signed_d_dphi k_phase sigma_map)^2``, with the normaliser ``-log(var) / 2`` kept (it
+  differs between particles). ``N_c = (1 + phi) / (1 - phi)`` (about ``2 tau / dt``, 106 for
+  the realistic route) is the *equivalent white* inflation: white noise of that variance has
+  the correlated error's spectral density at zero frequency, so a window much longer than
+  ``tau`` carries the same information under both; plain white noise at ``sigma_map`` would
+  count the ``~N_c`` shots that share one map error as independent.
+- ``"markov"``: each particle carries a ninth column ``MAP``, its map offset ``m`` (s^-2),
+  initial spread ``sigma_map``, propagated per shot as ``m <- phi m + sqrt(1 - phi^2)
+  sigma_map w`` (the way MagNav.jl's filters carry a FOGM map-error state); the likelihood
+  uses ``dg_z/dz(candidate) + m``. Resampling carries it with its particle; it is never fed
+  back to the INS; ``Estimate.extra["map_offset_E"]`` is its weighted mean.
+
+Measured on the realistic scenario shortened to 1800 s (``pf.map_error`` the only change, the
+same sensor data for the three; RMS radial error and mean NEES (2 dof, 2 when consistent)
+pooled over every epoch; wall time per flight on a shared 2-core machine):
+
+=========  ======================  ======================  ============
+option     3 flights (0-2)         10 flights (0-9)        s per flight
+=========  ======================  ======================  ============
+ignore     RMS 2123 m, NEES 31.8   RMS 1904 m, NEES 20.1   0.4 - 1.3
+white      RMS  764 m, NEES 0.24   RMS  739 m, NEES 0.25   0.5 - 1.5
+markov     RMS 1186 m, NEES 2.75   RMS 1177 m, NEES 1.68   0.5 - 1.5
+=========  ======================  ======================  ============
+
+The unaided INS on the same ten flights: RMS 707 m. "white"'s inflation, varied on the ten
+flights: ``N_c`` = 1 (plain white) RMS 1763 m, NEES 9.8; 10: 1387 m, 2.5; ``tau / dt``: 904
+m, 0.45; ``2 tau / dt`` (the one kept): 739 m, 0.25. Over 30 minutes the shots do not yet beat
+the INS in this world: "white" helps by not being misled by the map (it leans on the INS),
+not by matching better; the full route, where the INS drifts by kilometres, is not measured
+here. "white" has the lowest error of the three on every one of the ten flights and is
+conservative; "markov" is the nearest to consistent but spends particles on the ninth
+dimension (its offset diffuses by ``sigma_map sqrt(1 - phi^2)``, about 1 E a shot) and errs
+more; "ignore" is overconfident by an order of magnitude. Cost: a few per cent (the
+dead-reckoned route and the statement, under 0.1 s, and one more noise column under
+"markov"). Recommended for the realistic scenario: "white".
 
 The model (correction dynamics and likelihood) is kept apart from the algorithm (weights,
 resampling, gain) as in nchopin/particles. The filter reads only the sensor data and the
@@ -45,10 +94,16 @@ from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.resampling import effective_sample_size, resample
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+from gravfg.maps.accuracy import GradientErrorModel, stated_gradient_error
 from gravfg.types import Estimate, SensorData
+from gravfg.units import EOTVOS
 
 N_STATE = 8
 POS, VEL, ATT = slice(0, 2), slice(2, 5), slice(5, 8)
+#: Column of the map-offset state (s^-2) under ``pf.map_error = "markov"`` (then 9 columns).
+MAP = 8
+#: Spacing of the dead-reckoned route from which the map's stated error is taken, s.
+ROUTE_SPACING_S = 60.0
 #: Number of leading correction components fed back into the INS, per ``pf.feedback``.
 FEEDBACK_PARTS = {"position": 2, "position_velocity": 5, "all": 8}
 _DEFAULTS = Pf()  # the schema's [pf] defaults: the one source of the class's defaults
@@ -85,6 +140,57 @@ def _predict(p, C_nb, dt, noise, sig):
             p[i, k] += sig[k] * noise[i, k]
 
 
+def dead_reckoned_route(scenario: Scenario, data: SensorData) -> np.ndarray:
+    """The unaided INS route from ``data.x0``, every ``ROUTE_SPACING_S`` s, shape (m, 3).
+
+    What the filter knows of where it will fly before any shot: the estimator's own
+    information (the sensor data), never the truth.
+    """
+    loop = strapdown.AltimeterLoop(
+        interval_s=1.0 / scenario.altimeter.rate_hz,
+        time_constant_s=scenario.altimeter.loop_time_constant_s,
+    )
+    x = data.x0.copy()
+    spe = max(1, int(round(ROUTE_SPACING_S / data.dt / data.steps_per_alt))) * data.steps_per_alt
+    n = (data.f_ib_b.shape[0] // spe) * spe
+    states = strapdown.propagate(
+        x, data.f_ib_b[:n], data.omega_ib_b[:n], data.dt, data.alt_h, data.steps_per_alt, loop, spe
+    )
+    states = np.vstack([data.x0[None], states])
+    return np.ascontiguousarray(states[:, 0:3])
+
+
+def route_map_error(scenario: Scenario, data: SensorData, database) -> GradientErrorModel:
+    """The navigation map's stated ``dg_z/dz`` error along the dead-reckoned route.
+
+    :func:`gravfg.maps.accuracy.stated_gradient_error` of ``database`` over
+    :func:`dead_reckoned_route`, with the scenario's ``[map] commission_rms_mGal``; once per
+    flight (the statistics vary over hundreds of kilometres, the INS drifts by a few).
+    """
+    return stated_gradient_error(
+        database,
+        dead_reckoned_route(scenario, data),
+        commission_rms_mGal=scenario.map.commission_rms_mGal,
+    )
+
+
+def markov_phi(distance_m: float | np.ndarray, markov_distance_m: float) -> float | np.ndarray:
+    """One-step correlation ``exp(-s / D)`` of the map error over a flown distance ``s``, m."""
+    return np.exp(-np.asarray(distance_m, float) / markov_distance_m)
+
+
+def white_inflation(phi: float) -> float:
+    """``(1 + phi) / (1 - phi)``: the equivalent-white variance factor of a Gauss-Markov error.
+
+    A first-order Gauss-Markov sequence of variance ``sigma^2`` and lag-1 correlation ``phi``
+    has the zero-frequency spectral density of white noise of variance ``sigma^2 (1 + phi) /
+    (1 - phi)`` (about ``2 tau / dt``): the mean of ``n >> tau / dt`` samples has the same
+    variance under both, so white shots at that variance carry the information of the
+    correlated ones over any window much longer than ``tau``, not ``N_c`` times it.
+    """
+    return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
+
+
 @dataclass
 class CorrectionModel:
     """State-space model of the corrections: dynamics and gradiometer likelihood.
@@ -92,13 +198,21 @@ class CorrectionModel:
     Parameters
     ----------
     scenario : Scenario
-        Supplies the PF process noise and the gradiometer constants.
+        Supplies the PF process noise, the gradiometer constants and ``pf.map_error``.
     database : GravityDatabase
         The navigation map.
+    map_model : GradientErrorModel, optional
+        The map's stated error (:func:`route_map_error`); required unless ``pf.map_error`` is
+        ``"ignore"``.
+
+    Under ``"markov"`` each particle carries a ninth column, ``MAP``: the map's
+    offset ``m`` (s^-2), first-order Gauss-Markov in flown distance (constant
+    ``map_model.markov_distance_m``), stationary spread ``map_model.sigma``.
     """
 
     scenario: Scenario
     database: object
+    map_model: GradientErrorModel | None = None
 
     def __post_init__(self) -> None:
         pf = self.scenario.pf
@@ -109,9 +223,16 @@ class CorrectionModel:
         self.k_phase = phase_scale(g)
         self.sigma_s = sigma_s(g)
         self.bias = (g.bias_s0, g.bias_s1)
+        self.map_error = pf.map_error
+        if self.map_error != "ignore" and self.map_model is None:
+            raise ValueError(
+                f"pf.map_error = {self.map_error!r} needs the map's stated error (map_model)"
+            )
+        self.n_state = N_STATE + (self.map_error == "markov")
+        self.shot_interval_s = 1.0 / g.rate_hz
 
     def initial(self, n: int, rng: np.random.Generator, told: dict | None = None) -> np.ndarray:
-        """Initial corrections, shape (n, 8).
+        """Initial corrections, shape (n, ``n_state``).
 
         Position spread ``initial_sigma_pos_m``, the rest one step of process noise (the
         paper starts perfectly aligned); each component at least the sigma the PF is told for
@@ -124,11 +245,27 @@ class CorrectionModel:
         if told is not None:
             floor = np.r_[told["position"][:2], told["velocity"], told["attitude"]]
             sig = np.maximum(sig, floor)
-        return rng.standard_normal((n, N_STATE)) * sig
+        p = rng.standard_normal((n, N_STATE)) * sig
+        if self.n_state > N_STATE:  # the map offset, drawn after: the rest as under "ignore"
+            m = rng.standard_normal(n) * self.map_model.sigma
+            p = np.column_stack([p, m])
+        return p
+
+    def phi(self, x: np.ndarray, dt: float) -> float:
+        """Map-error correlation over one step: ``exp(-v dt / D)``, ``v`` the INS ground speed."""
+        return float(markov_phi(math.hypot(x[3], x[4]) * dt, self.map_model.markov_distance_m))
 
     def predict(self, p: np.ndarray, x: np.ndarray, dt: float, noise: np.ndarray) -> None:
-        """Propagate corrections ``p`` (in place) over ``dt`` given the INS state ``x``."""
+        """Propagate corrections ``p`` (in place) over ``dt`` given the INS state ``x``.
+
+        ``noise`` has ``n_state`` columns; under ``"markov"`` its last drives the map offset,
+        ``m <- phi m + sqrt(1 - phi^2) sigma_map w``.
+        """
         _predict(p, x[6:15].reshape(3, 3), dt, noise, self.sig)
+        if self.n_state > N_STATE:
+            phi = self.phi(x, dt)
+            p[:, MAP] *= phi
+            p[:, MAP] += math.sqrt(1.0 - phi * phi) * self.map_model.sigma * noise[:, MAP]
 
     def candidates(self, p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latitude and longitude (rad) of each particle's candidate position."""
@@ -136,12 +273,37 @@ class CorrectionModel:
         r_n, r_e = earth.radii_kernel(lat)
         return lat + p[:, 0] / (r_n + h), lon + p[:, 1] / ((r_e + h) * math.cos(lat))
 
+    def white_variance(self, d_signed_d_dphi: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Per-particle variance of ``d`` under ``"white"``, normalised signal units squared.
+
+        ``sigma_S^2 + N_c (d_signed_d_dphi k_phase sigma_map)^2``: a map error ``dm`` moves
+        ``dphi`` by ``k_phase dm`` and ``d`` by ``d_signed_d_dphi k_phase dm`` to first order,
+        and ``N_c`` (:func:`white_inflation` of the correlation over the nominal shot interval
+        at the INS ground speed) spreads the information of the correlated error's ``N_c``
+        shots over each of them.
+        """
+        phi = self.phi(x, self.shot_interval_s)
+        var_map = white_inflation(phi) * (self.k_phase * self.map_model.sigma) ** 2
+        return self.sigma_s**2 + d_signed_d_dphi**2 * var_map
+
     def loglik(self, p: np.ndarray, x: np.ndarray, s0: float, s1: float) -> np.ndarray:
-        """Log-likelihood of a shot ``(s0, s1)`` for each particle (-inf off the map)."""
+        """Log-likelihood of a shot ``(s0, s1)`` for each particle (-inf off the map).
+
+        ``"ignore"``: ``-d^2 / (2 sigma_S^2)``; ``"white"``: ``-d^2 / (2 var) - log(var /
+        sigma_S^2) / 2`` with :meth:`white_variance` (it differs between particles, so the
+        normaliser stays); ``"markov"``: the first with each particle's ``dg_z/dz + m``.
+        """
         lat, lon = self.candidates(p, x)
         dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
-        d = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1]).distance
-        ll = -0.5 * (d / self.sigma_s) ** 2
+        if self.map_error == "markov":
+            dgz = dgz + p[:, MAP]
+        ed = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1])
+        d = ed.distance
+        if self.map_error == "white":
+            var = self.white_variance(ed.d_signed_d_dphi, x)
+            ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
+        else:
+            ll = -0.5 * (d / self.sigma_s) ** 2
         return np.where(np.isfinite(ll), ll, -np.inf)
 
 
@@ -206,7 +368,8 @@ class BootstrapPF:
             raise ValueError(f"feedback = {feedback!r}: expected one of {list(FEEDBACK_PARTS)}")
         self.model, self.n, self.rng = model, n, rng
         self.scheme, self.threshold, self.gain = scheme, threshold, gain
-        self.mask = np.zeros(N_STATE)
+        # the map offset (markov) is never fed back: it is not a correction of the INS
+        self.mask = np.zeros(getattr(model, "n_state", N_STATE))
         self.mask[: FEEDBACK_PARTS[feedback]] = 1.0
         # a model of the plain protocol, initial(n, rng), works when no sigmas are told
         self.p = model.initial(n, rng) if told is None else model.initial(n, rng, told)
@@ -272,19 +435,30 @@ class Cloud:
 
 
 def run_pf(
-    scenario: Scenario, data: SensorData, database, rng: np.random.Generator, progress=None
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    progress=None,
+    *,
+    map_model: GradientErrorModel | None = None,
 ) -> Estimate:
     """Run the paper's PF-corrected INS over one flight.
 
     ``progress(t_s)``, if given, is called with the simulated time reached (every 60 shots).
+    ``map_model`` as for :func:`run_pf_with_clouds`.
 
     Returns
     -------
     Estimate
         1 Hz corrected INS positions, the particle cloud's position covariance, the database
-        gradient at the estimate, and diagnostics ``n_eff`` and ``resampled``.
+        gradient at the estimate, and diagnostics ``n_eff`` and ``resampled`` (and under
+        ``pf.map_error = "markov"`` the weighted mean map offset ``map_offset_E``).
     """
-    return run_pf_with_clouds(scenario, data, database, rng, progress=progress)[0]
+    est, _ = run_pf_with_clouds(
+        scenario, data, database, rng, progress=progress, map_model=map_model
+    )
+    return est
 
 
 def run_pf_with_clouds(
@@ -294,6 +468,8 @@ def run_pf_with_clouds(
     rng: np.random.Generator,
     every_s: float | None = None,
     progress=None,
+    *,
+    map_model: GradientErrorModel | None = None,
 ) -> tuple[Estimate, list[Cloud]]:
     """Run the PF and also return its cloud every ``every_s`` seconds of flight.
 
@@ -305,6 +481,10 @@ def run_pf_with_clouds(
         Cloud spacing, s (default: no clouds).
     progress : callable, optional
         ``progress(t_s)`` with the simulated time reached, every 60 shots.
+    map_model : GradientErrorModel, optional
+        The map's stated error for ``pf.map_error`` ``"white"`` or ``"markov"``; by default
+        :func:`route_map_error` (the map's statement along the dead-reckoned route). Unused
+        under ``"ignore"``.
 
     Returns
     -------
@@ -315,7 +495,9 @@ def run_pf_with_clouds(
     if data.shots is None:
         raise ValueError("run_pf: the sensor data hold no gradiometer shots")
     cfg = scenario.pf
-    model = CorrectionModel(scenario, database)
+    if cfg.map_error != "ignore" and map_model is None:
+        map_model = route_map_error(scenario, data, database)
+    model = CorrectionModel(scenario, database, map_model if cfg.map_error != "ignore" else None)
     pf = BootstrapPF(
         model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback,
         told=initial_sigmas(scenario, data),
@@ -342,6 +524,10 @@ def run_pf_with_clouds(
     n_eff = np.empty(m + 1)
     n_eff[0] = cfg.particles
     resampled = np.zeros(m + 1)
+    markov = model.n_state > N_STATE
+    offset = np.zeros(m + 1) if markov else None
+    if markov:
+        offset[0] = pf.weights @ pf.p[:, MAP]
     clouds: list[Cloud] = []
     every_k = None if not every_s else int(round(every_s / data.dt))
     block = 256  # shots per block of pre-drawn process noise
@@ -350,7 +536,7 @@ def run_pf_with_clouds(
         if progress is not None and j % 60 == 0:
             progress(float(t_shot[j]))
         if j % block == 0:
-            noise = rng.standard_normal((min(block, m - j), cfg.particles, N_STATE))
+            noise = rng.standard_normal((min(block, m - j), cfg.particles, model.n_state))
         k1 = k_shot[j]
         strapdown.propagate(
             x,
@@ -367,6 +553,8 @@ def run_pf_with_clouds(
         cov[j + 1] = pf.position_covariance()
         n_eff[j + 1] = st.n_eff
         resampled[j + 1] = st.resampled
+        if markov:
+            offset[j + 1] = pf.weights @ pf.p[:, MAP]
         if every_k and k1 % every_k == 0:
             lat, lon = model.candidates(pf.p, x)
             lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
@@ -375,11 +563,8 @@ def run_pf_with_clouds(
     lla = out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
-    est = Estimate(
-        t=t,
-        lla=lla.copy(),
-        cov_ne=cov,
-        dgz_dz=dgz,
-        extra={"n_eff": n_eff, "resampled": resampled},
-    )
+    extra = {"n_eff": n_eff, "resampled": resampled}
+    if markov:
+        extra["map_offset_E"] = offset / EOTVOS
+    est = Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)
     return est, clouds
