@@ -50,7 +50,12 @@ def _check_noise(noise_model, dim: int, name: str = "noise_model"):
 
 
 def altimeter_factor(
-    pose_key: int, h_meas: float, sigma_m: float, noise_model=None
+    pose_key: int,
+    h_meas: float,
+    sigma_m: float,
+    noise_model=None,
+    error_key: int | None = None,
+    error_row: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
     """Altimeter factor on a Pose3 in the ECEF navigation frame.
 
@@ -64,6 +69,12 @@ def altimeter_factor(
         Its standard deviation, m (> 0); used for the default isotropic noise model.
     noise_model : gtsam.noiseModel.Base, optional
         Replaces the default ``Isotropic.Sigma(1, sigma_m)`` (e.g. a robust model); dim 1.
+    error_key : int, optional
+        Key of a vector of error states (``gtsam`` Vector) of which ``error_row @ e`` (m) is
+        the altimeter's own error (bias, Gauss-Markov): the error becomes
+        ``h(t) + error_row @ e - h_meas``, Jacobian ``error_row`` on that key.
+    error_row : array_like, shape (d,), optional
+        With ``error_key``.
 
     Returns
     -------
@@ -77,20 +88,31 @@ def altimeter_factor(
         noise_model = gtsam.noiseModel.Isotropic.Sigma(1, sig)
     else:
         _check_noise(noise_model, 1)
+    keys = [key]
+    row = None
+    if error_key is not None:
+        keys.append(_check_key(error_key))
+        row = np.atleast_1d(np.asarray(error_row, dtype=np.float64))
+        if row.ndim != 1 or not np.all(np.isfinite(row)):
+            raise ValueError(f"error_row = {error_row!r}: expected a finite vector")
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
         t = pose.translation()
         lat, lon, h = geodetic_scalar(*t.tolist())
+        if row is not None:
+            h += float(row @ values.atVector(this.keys()[1]))
         if H is not None:
             cl = math.cos(lat)
             u = np.array([cl * math.cos(lon), cl * math.sin(lon), math.sin(lat)])
             j = np.zeros((1, 6))
             j[0, 3:] = u @ pose.rotation().matrix()
             H[0] = j
+            if row is not None:
+                H[1] = row[None, :].copy()
         return np.array([h - hm])
 
-    return gtsam.CustomFactor(noise_model, [key], error)
+    return gtsam.CustomFactor(noise_model, keys, error)
 
 
 def altimeter_residuals(r_e: np.ndarray, h_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

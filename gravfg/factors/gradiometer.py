@@ -170,6 +170,8 @@ def gradiometer_factor(
     offset_b: np.ndarray | None = None,
     noise_model=None,
     strict: bool = False,
+    error_key: int | None = None,
+    error_row: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
     """Gradiometer-ellipse likelihood factor on one Pose3 (ECEF navigation frame).
 
@@ -191,6 +193,12 @@ def gradiometer_factor(
     strict : bool
         If True, a shot position outside the database raises ``OutsideCoverageError`` from the
         callback; if False (default) the factor then gives error 0 and a zero Jacobian.
+    error_key : int, optional
+        Key of a vector of error states (``gtsam`` Vector) of which ``error_row @ e`` (s^-2)
+        is added to the map's ``dgz_dz``: the map-error state. Jacobian ``d_signed/d_dphi
+        k_phase error_row``.
+    error_row : array_like, shape (d,), optional
+        With ``error_key``.
 
     Returns
     -------
@@ -220,6 +228,13 @@ def gradiometer_factor(
     k_phase, b0, b1 = model.k_phase, model.bias0, model.bias1
     evaluate = database.evaluate
     strict = bool(strict)
+    keys = [key]
+    row = None
+    if error_key is not None:
+        keys.append(_check_key(error_key))
+        row = np.atleast_1d(np.asarray(error_row, dtype=np.float64))
+        if row.ndim != 1 or not np.all(np.isfinite(row)):
+            raise ValueError(f"error_row = {error_row!r}: expected a finite vector")
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
@@ -234,7 +249,11 @@ def gradiometer_factor(
         if not math.isfinite(dgz):  # outside coverage (strict=False)
             if H is not None:
                 H[0] = np.zeros((1, 6))
+                if row is not None:
+                    H[1] = np.zeros((1, row.size))
             return np.zeros(1)
+        if row is not None:
+            dgz += float(row @ values.atVector(this.keys()[1]))
         ed = instrument.ellipse_distance(m0, m1, np.array([k_phase * dgz]), b0, b1)
         if H is not None:
             n_e, e_e, _ = local_basis_scalar(lat, lon)
@@ -252,9 +271,11 @@ def gradiometer_factor(
                 j[0, 1] = off[2] * b[0] - off[0] * b[2]
                 j[0, 2] = off[0] * b[1] - off[1] * b[0]
             H[0] = j
+            if row is not None:
+                H[1] = (float(ed.d_signed_d_dphi[0]) * k_phase * row)[None, :]
         return np.array([float(ed.signed[0])])
 
-    return gtsam.CustomFactor(noise_model, [key], error)
+    return gtsam.CustomFactor(noise_model, keys, error)
 
 
 def gradiometer_residuals(
@@ -264,7 +285,10 @@ def gradiometer_residuals(
     model: ShotModel,
     database,
     strict: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
+    *,
+    dgz_offset: np.ndarray | None = None,
+    with_offset_jacobian: bool = False,
+):
     """Batched gradiometer residuals and their ECEF Jacobians (unwhitened), for offline solves.
 
     Same model as :func:`gradiometer_factor` (vertical derivative of ``dgz_dz`` neglected).
@@ -281,6 +305,11 @@ def gradiometer_residuals(
     strict : bool
         If True, positions outside the database raise ``OutsideCoverageError``; if False
         (default) their residual and Jacobian rows are 0.
+    dgz_offset : array_like, shape (m,), optional
+        Added to the map's ``dgz_dz`` at each shot, s^-2: the map-error state's estimate of
+        what the map misses (default none).
+    with_offset_jacobian : bool
+        Also return ``d res / d dgz_offset`` (s^2), ``d_signed/d_dphi * k_phase``.
 
     Returns
     -------
@@ -288,6 +317,8 @@ def gradiometer_residuals(
         Signed distances, normalised signal units (divide by ``model.sigma_s`` to whiten).
     jac : ndarray, shape (m, 3)
         ``d res / d r_e``, per m.
+    jac_offset : ndarray, shape (m,)
+        Only with ``with_offset_jacobian``: ``d res / d dgz_offset`` (0 outside coverage).
     """
     r = _check_r("r_e", r_e)
     if r.ndim != 2:
@@ -309,6 +340,11 @@ def gradiometer_residuals(
     mv = database.evaluate(lat, lon, lla[:, 2], gradient=True, strict=bool(strict))
     dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
     ok = np.isfinite(dgz)
+    if dgz_offset is not None:
+        off = np.asarray(dgz_offset, dtype=np.float64)
+        if off.shape != (m,) or not np.all(np.isfinite(off)):
+            raise ValueError(f"dgz_offset: expected {m} finite values (s^-2), got {off.shape}")
+        dgz = dgz + off
     dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
     ed = instrument.ellipse_distance(sig[0], sig[1], dphi, model.bias0, model.bias1)
     n_e, e_e, _ = _basis(lat, lon)
@@ -318,4 +354,6 @@ def gradiometer_residuals(
     jac = (c * dn)[:, None] * n_e + (c * de)[:, None] * e_e
     res = np.where(ok, np.asarray(ed.signed), 0.0)
     jac[~ok] = 0.0
+    if with_offset_jacobian:
+        return res, jac, np.where(ok, c, 0.0)
     return res, jac

@@ -20,22 +20,30 @@ solver and the residual costs; the online solver wraps the same models in the cu
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, N, V, X
+from gtsam.symbol_shorthand import B, E, N, V, X
 
 from gravfg import earth
 from gravfg.config import Scenario
 from gravfg.estimators.ins import initial_sigmas
+from gravfg.estimators.smoother.error_states import (
+    ErrorStates,
+    build_error_states,
+    disturbance_bias_walk,
+    white_map_variance,
+)
 from gravfg.estimators.smoother.imu_model import (
     ImuChain,
     ImuNoise,
     block_diag,
     gaussian,
     initial_priors,
+    packed_to_ecef,
     prior_covariances,
 )
 from gravfg.estimators.smoother.priors import PfPriors
@@ -135,7 +143,19 @@ class Problem:
         self.kf = float(keyframe_interval_s or scenario.smoother.keyframe_interval_s)
         g0 = float(earth.normal_gravity(float(data.x0[0]), float(data.x0[2])))
         self.noise = ImuNoise.from_config(scenario.ins, g0)
+        sm = scenario.smoother
+        # the estimator's own route estimate (the PF's, else the start): the map's statistics
+        route = np.asarray(data.x0, float)[None, :3]
+        if priors is not None:
+            route = np.asarray(priors.estimate.lla, float)[::30]
+        if sm.gravity_disturbance == "process_noise":
+            walk = disturbance_bias_walk(scenario, database, route, data.x0)
+            rw = np.hypot(np.broadcast_to(self.noise.accel_bias_rw, (3,)), walk)
+            self.noise = dataclasses.replace(self.noise, accel_bias_rw=rw)
         self.chain = ImuChain(data, self.noise, self.kf, n_keyframes)
+        self.errors: ErrorStates = build_error_states(scenario, data.x0, database, route, self.kf)
+        self.robust = sm.robust
+        self.robust_k = float(sm.robust_k)
         n = self.chain.n
         self.n = n
         self.model = ShotModel.from_config(scenario.gradiometer)
@@ -155,6 +175,8 @@ class Problem:
             self.shot_sig = shot_sigma(self.s0, self.s1, dphi0, self.model)
         else:
             self.shot_sig = np.full(self.s0.size, self.model.sigma_s)
+        if sm.map_error == "white" and self.s0.size and self.errors.map_model is not None:
+            self.shot_sig = np.sqrt(self.shot_sig**2 + self._white_map_variance(priors))
         # missing altimeter readings (NaN, as a log may hold) add no factor
         have = np.isfinite(np.asarray(data.alt_h, float))
         self.alt = _tie(np.asarray(data.t_alt, float)[have], data, self.kf, n)
@@ -162,6 +184,7 @@ class Problem:
         self.priors = priors
         if priors is not None:
             keep = [i for i, k in enumerate(priors.prior_index) if k < n]
+            keep = [i for i in keep if _prior_wanted(sm.priors, priors.mixtures[i])]
             self.prior_k = np.array([priors.prior_index[i] for i in keep], dtype=np.int64)
             self.mixtures = [priors.mixtures[i] for i in keep]
             self.inflation = priors.inflation
@@ -173,6 +196,61 @@ class Problem:
         self.x0_sigma = initial_sigmas(scenario, data)
         factors, self.values0 = initial_priors(data.x0, self.noise, self.x0_sigma)
         self.initial_factors = factors
+
+    def _white_map_variance(self, priors: PfPriors | None) -> np.ndarray:
+        """``white`` map error: each shot's added variance at the PF's (else the INS) position."""
+        x = priors.x_key if priors is not None else None
+        if x is None or x.shape[0] < self.n:
+            vals = self.initial_values()
+            r = np.array([vals.atPose3(X(k)).translation() for k in range(self.n)])
+        else:
+            r = packed_to_ecef(np.asarray(x, float)[: self.n])[0]
+        p = r[self.shots.k]
+        _, _, c = gradiometer_residuals(
+            p, self.s0, self.s1, self.model, self.database, with_offset_jacobian=True
+        )
+        shot_dt = float(np.median(np.diff(self.shots.t))) if self.shots.t.size > 1 else self.kf
+        return white_map_variance(self.errors, c, shot_dt)
+
+    @property
+    def n_errors(self) -> int:
+        """Dimension of the error state ``E(k)`` (0: the paper's graph, no E keys)."""
+        return self.errors.dim
+
+    def error_values(self, values: gtsam.Values) -> np.ndarray:
+        """The error states ``E(k)`` of ``values``, shape (n, d) (d = 0: empty)."""
+        d = self.n_errors
+        if d == 0:
+            return np.zeros((self.n, 0))
+        return np.array([values.atVector(E(k)) for k in range(self.n)]).reshape(self.n, d)
+
+    def error_factors(self, k: int) -> list:
+        """The error chain's factors added with keyframe ``k``: the prior at 0, else a between."""
+        if self.n_errors == 0:
+            return []
+        if k == 0:
+            return [self.errors.prior_factor(E(0))]
+        return [self.errors.between_factor(E(k - 1), E(k))]
+
+    def robust_weight(self, res: np.ndarray) -> np.ndarray:
+        """IRLS weights of whitened gradiometer residuals under ``smoother.robust``."""
+        k = self.robust_k
+        a = np.abs(res)
+        if self.robust == "huber":
+            return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+        if self.robust == "cauchy":
+            return 1.0 / (1.0 + (a / k) ** 2)
+        return np.ones_like(a)
+
+    def robust_cost(self, res: np.ndarray) -> float:
+        """Total loss of whitened gradiometer residuals (``sum res^2 / 2`` without a kernel)."""
+        k = self.robust_k
+        a = np.abs(res)
+        if self.robust == "huber":
+            return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
+        if self.robust == "cauchy":
+            return float(np.sum(0.5 * k * k * np.log1p((a / k) ** 2)))
+        return 0.5 * float(np.sum(a * a))
 
     # ------------------------------------------------------------------ batch (NavState) form
     def batch_graph(self) -> gtsam.NonlinearFactorGraph:
@@ -197,6 +275,9 @@ class Problem:
             self.imu_sqrt_info[k] = f.noiseModel().R()
             g.add(self.chain.bias_factor(k))
         g.add(self.initial_factors[2])  # bias prior
+        for k in range(self.n):
+            for f in self.error_factors(k):
+                g.add(f)
         self._batch_graph = g
         return g
 
@@ -236,14 +317,15 @@ class Problem:
         """
         g = self.batch_graph()
         lin = g.linearize(values)
-        r, R, v = arrays
+        r, R, v = arrays[:3]
+        e = arrays[3] if len(arrays) > 3 else self.error_values(values)
         C_i, C_j = self.imu_gravity_coupling(r, R)
         out = gtsam.GaussianFactorGraph()
         unit9 = gtsam.noiseModel.Unit.Create(9)
         for i in range(lin.size()):
             f = lin.at(i)
             k = (i - 1) // 2
-            if i % 2 == 1 and 0 <= k < self.n - 1:
+            if i % 2 == 1 and i < 2 * self.n - 1:
                 A, b = f.jacobian()
                 A[:, 3:6] += C_i[k]
                 A[:, 12:15] += C_j[k]
@@ -251,22 +333,33 @@ class Problem:
                                          b, unit9)  # fmt: skip
             out.push_back(f)
         unit = {d: gtsam.noiseModel.Unit.Create(d) for d in (1, 3)}
-        for _, ks, res, jp, jv in self.measurement_terms(r, R, v):
+        for kind, ks, res, jp, jv, je in self.measurement_terms(r, R, v, e):
             d = res.shape[1]
+            if kind == "shot" and self.robust != "none":  # IRLS: rows scaled by sqrt(w)
+                w = np.sqrt(self.robust_weight(res[:, 0]))
+                res, jp = res * w[:, None], jp * w[:, None, None]
+                jv = jv * w[:, None, None]
+                je = None if je is None else je * w[:, None, None]
             for i, k in enumerate(ks):
                 A = np.zeros((d, 9))
                 A[:, :6] = jp[i]
                 if jv is not None:
                     A[:, 6:] = jv[i] @ R[k]  # NavState velocity perturbation is body-frame
-                out.push_back(gtsam.JacobianFactor(N(k), A, -res[i], unit[d]))
+                if je is None:
+                    out.push_back(gtsam.JacobianFactor(N(k), A, -res[i], unit[d]))
+                else:
+                    out.push_back(gtsam.JacobianFactor(N(k), A, E(k), je[i], -res[i], unit[d]))
         return out
 
     def nav_values(self, values: gtsam.Values) -> gtsam.Values:
-        """Pose3/velocity/bias values to NavState/bias values."""
+        """Pose3/velocity/bias (and error-state) values to NavState/bias (error) values."""
         out = gtsam.Values()
+        d = self.n_errors
         for k in range(self.n):
             out.insert(N(k), gtsam.NavState(values.atPose3(X(k)), values.atVector(V(k))))
             out.insert(B(k), values.atConstantBias(B(k)))
+            if d:
+                out.insert(E(k), values.atVector(E(k)) if values.exists(E(k)) else np.zeros(d))
         return out
 
     # ------------------------------------------------------------------ measurement terms
@@ -280,31 +373,48 @@ class Problem:
             p += v[k] * tau + np.einsum("mij,mj->mi", R[k], m.offset_b) + 0.5 * g * tau**2
         return p
 
-    def measurement_terms(self, r, R, v, *, with_jacobians: bool = True):
+    def measurement_terms(self, r, R, v, e=None, *, with_jacobians: bool = True):
         """Whitened residuals and Jacobians of all altimeter, shot and prior terms.
 
         Parameters
         ----------
         r, R, v : ndarray
             Keyframe ECEF positions (n, 3), rotations C_eb (n, 3, 3), velocities (n, 3).
+        e : ndarray, shape (n, d), optional
+            Error states (default zero; ignored when the graph has none).
 
         Returns
         -------
         list of tuple
-            ``(kind, k, res (m, d), J_pose (m, d, 6) or None, J_vel (m, d, 3) or None)`` for
-            kinds ``"alt"``, ``"shot"``, ``"prior"``.
+            ``(kind, k, res (m, d), J_pose (m, d, 6) or None, J_vel (m, d, 3) or None,
+            J_err (m, d, n_errors) or None)`` for kinds ``"alt"``, ``"shot"``, ``"prior"``.
         """
         out = []
+        ne = self.n_errors
+        if ne and e is None:
+            e = np.zeros((self.n, ne))
         for kind, m in (("alt", self.alt), ("shot", self.shots)):
             if m.t.size == 0:
                 continue
             p = self.predicted_positions(m, r, R, v)
+            je = None
             if kind == "alt":
                 res, jac = altimeter_residuals(p, self.alt_h)
+                if ne and self.errors.alt_row.any():
+                    res = res + e[m.k] @ self.errors.alt_row
+                    je = np.broadcast_to(self.errors.alt_row / self.alt_sigma, (res.size, ne))
                 res, jac = res / self.alt_sigma, jac / self.alt_sigma
             else:
-                res, jac = gradiometer_residuals(p, self.s0, self.s1, self.model, self.database)
+                off = None
+                if ne and self.errors.map_row.any():
+                    off = e[m.k] @ self.errors.map_row
+                res, jac, c = gradiometer_residuals(
+                    p, self.s0, self.s1, self.model, self.database, dgz_offset=off,
+                    with_offset_jacobian=True,
+                )  # fmt: skip
                 sig = self.shot_sig[: res.size]
+                if off is not None:
+                    je = (c / sig)[:, None] * self.errors.map_row[None, :]
                 res, jac = res / sig, jac / sig[:, None]
             if not np.all(np.isfinite(res)):
                 bad = int(np.flatnonzero(~np.isfinite(res))[0])
@@ -316,7 +426,11 @@ class Problem:
             if with_jacobians:
                 jp = position_to_pose_jacobian(jac, R[m.k], m.offset_b)[:, None, :]
                 jv = (jac * m.tau[:, None])[:, None, :]
-            out.append((kind, m.k, res[:, None], jp, jv))
+                if je is not None:
+                    je = np.ascontiguousarray(je)[:, None, :]
+            else:
+                je = None
+            out.append((kind, m.k, res[:, None], jp, jv, je))
         if self.mixtures:
             res = np.empty((len(self.mixtures), 3))
             jp = np.empty((len(self.mixtures), 3, 6)) if with_jacobians else None
@@ -325,7 +439,7 @@ class Problem:
                 res[i] = e[0]
                 if with_jacobians:
                     jp[i] = position_to_pose_jacobian(j, R[k][None])[0]
-            out.append(("prior", self.prior_k, res, jp, None))
+            out.append(("prior", self.prior_k, res, jp, None, None))
         return out
 
     def initial_values(self, x_key: np.ndarray | None = None) -> gtsam.Values:
@@ -333,8 +447,6 @@ class Problem:
 
         Without ``x_key`` the IMU chain is dead-reckoned from ``data.x0``.
         """
-        from gravfg.estimators.smoother.imu_model import packed_to_ecef
-
         vals = gtsam.Values()
         zero = gtsam.imuBias.ConstantBias()
         if x_key is None:
@@ -345,6 +457,8 @@ class Problem:
                 vals.insert(X(k), st.pose())
                 vals.insert(V(k), st.velocity())
                 vals.insert(B(k), zero)
+                if self.n_errors:
+                    vals.insert(E(k), np.zeros(self.n_errors))
             return vals
         x_key = np.asarray(x_key, float)
         if x_key.shape[0] < self.n:
@@ -354,7 +468,39 @@ class Problem:
             vals.insert(X(k), gtsam.Pose3(gtsam.Rot3(_orthonormal(C[k])), r[k]))
             vals.insert(V(k), v[k])
             vals.insert(B(k), zero)
+            if self.n_errors:
+                vals.insert(E(k), np.zeros(self.n_errors))
         return vals
+
+
+#: ``smoother.priors = "multimodal"``: a PF prior enters only when its mixture has at least two
+#: components holding this weight each (the cloud is ambiguous between modes) ...
+MULTIMODAL_MIN_WEIGHT = 0.05
+#: ... and means more than this many sigmas apart (Mahalanobis, summed covariances).
+MULTIMODAL_SEPARATION = 3.0
+
+
+def _prior_wanted(scheme: str, mixture) -> bool:
+    """Whether a PF prior enters the graph under ``smoother.priors``.
+
+    ``inflated``: every prior (the paper's design, covariances inflated). ``multimodal``: only
+    where the cloud is multi-modal, where the graph alone could settle in the wrong mode; a
+    unimodal cloud's information is that of shots the graph already holds (plus the PF's own
+    process noise), so adding it would count those shots twice. ``none``: no priors.
+    """
+    if scheme == "none":
+        return False
+    if scheme == "multimodal":
+        w = np.asarray(mixture.weights, float)
+        mu, cov = np.asarray(mixture.means_ne, float), np.asarray(mixture.covs, float)
+        big = np.flatnonzero(w >= MULTIMODAL_MIN_WEIGHT)
+        for i in big:  # two weighty components more than 3 sigma apart: separate modes
+            for j in big[big > i]:
+                d = mu[i] - mu[j]
+                if d @ np.linalg.solve(cov[i] + cov[j], d) > MULTIMODAL_SEPARATION**2:
+                    return True
+        return False
+    return True
 
 
 def _orthonormal(C: np.ndarray) -> np.ndarray:

@@ -79,8 +79,10 @@ class ImuNoise:
     accel_bias_sigma, gyro_bias_sigma : float or ndarray, shape (3,)
         Prior sigma of each body-axis bias component (m/s^2, rad/s), scale factor and
         misalignment folded in; a float means the same sigma on every axis.
-    accel_bias_rw, gyro_bias_rw : float
-        Bias random walk between keyframes, per sqrt(s).
+    accel_bias_rw, gyro_bias_rw : float or ndarray, shape (3,)
+        Bias random walk between keyframes, per sqrt(s) (per body axis when an array: the
+        accelerometer's grows by the unmodelled gravity disturbance, see
+        :mod:`~gravfg.estimators.smoother.error_states`).
     integration_sigma : float
         Position-integration noise of the preintegration, m/s/sqrt(s).
     """
@@ -89,8 +91,8 @@ class ImuNoise:
     gyro_density: float
     accel_bias_sigma: np.ndarray
     gyro_bias_sigma: np.ndarray
-    accel_bias_rw: float = ACCEL_BIAS_RW
-    gyro_bias_rw: float = GYRO_BIAS_RW
+    accel_bias_rw: float | np.ndarray = ACCEL_BIAS_RW
+    gyro_bias_rw: float | np.ndarray = GYRO_BIAS_RW
     integration_sigma: float = INTEGRATION_SIGMA
 
     def __post_init__(self) -> None:
@@ -126,7 +128,10 @@ class ImuNoise:
         """Random-walk noise of a bias between keyframes ``dt`` seconds apart."""
         s = math.sqrt(dt)
         return gtsam.noiseModel.Diagonal.Sigmas(
-            np.r_[np.full(3, self.accel_bias_rw * s), np.full(3, self.gyro_bias_rw * s)]
+            np.r_[
+                np.broadcast_to(np.asarray(self.accel_bias_rw, float) * s, (3,)),
+                np.broadcast_to(np.asarray(self.gyro_bias_rw, float) * s, (3,)),
+            ]
         )
 
 

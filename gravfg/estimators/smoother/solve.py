@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, N, V, X
+from gtsam.symbol_shorthand import B, E, N, V, X
 
 from gravfg.estimators.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
 from gravfg.factors import altimeter_factor, gradiometer_factor, max_mixture_factor
@@ -64,6 +64,8 @@ class BatchResult:
         Final estimate.
     r, R, v : ndarray
         Keyframe ECEF positions (n, 3), C_eb (n, 3, 3), velocities (n, 3).
+    e : ndarray, shape (n, d)
+        Error states (``Problem.errors``; d = 0 without them).
     cov_ne : ndarray, shape (n, 2, 2)
         North/east marginal covariance, m^2.
     iterations : int
@@ -78,6 +80,7 @@ class BatchResult:
     r: np.ndarray
     R: np.ndarray
     v: np.ndarray
+    e: np.ndarray
     cov_ne: np.ndarray
     iterations: int
     cost: list
@@ -85,8 +88,8 @@ class BatchResult:
     timings: dict = field(default_factory=dict)
 
 
-def time_ordering(n: int) -> gtsam.Ordering:
-    """Elimination order N(0), B(0), N(1), B(1), ... (time order).
+def time_ordering(n: int, n_errors: int = 0) -> gtsam.Ordering:
+    """Elimination order N(0), B(0), [E(0)], N(1), B(1), ... (time order).
 
     The graph is a chain, so the conditionals of keyframe k depend only on keyframe k + 1 (no
     fill-in beyond the next keyframe).
@@ -95,23 +98,25 @@ def time_ordering(n: int) -> gtsam.Ordering:
     for k in range(n):
         o.push_back(N(k))
         o.push_back(B(k))
+        if n_errors:
+            o.push_back(E(k))
     return o
 
 
-def _eliminate(lin: gtsam.GaussianFactorGraph, n: int, what: str) -> gtsam.GaussianBayesNet:
+def _eliminate(
+    lin: gtsam.GaussianFactorGraph, n: int, what: str, n_errors: int = 0
+) -> gtsam.GaussianBayesNet:
     try:
-        return lin.eliminateSequential(time_ordering(n), gtsam.EliminateQR)
+        return lin.eliminateSequential(time_ordering(n, n_errors), gtsam.EliminateQR)
     except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException and friends
         raise SmootherError(f"{what}: elimination failed: {exc}") from exc
 
 
-_BLOCK = {ord("n"): (0, 9), ord("b"): (9, 6)}
-
-
-def chain_marginals(bn: gtsam.GaussianBayesNet, n: int) -> np.ndarray:
+def chain_marginals(bn: gtsam.GaussianBayesNet, n: int, n_errors: int = 0) -> np.ndarray:
     """Pose marginal covariances of every keyframe from a time-ordered QR Bayes net.
 
-    The conditionals of keyframe k (N, B: 15 dims ``z_k``) form ``R z_k + S z_{k+1} = d``
+    The conditionals of keyframe k (N, B and the error states E: ``15 + n_errors`` dims
+    ``z_k``) form ``R z_k + S z_{k+1} = d``
     with unit noise, so ``Sigma_k = R^-1 R^-T + G Sigma_{k+1} G^T`` with ``G = R^-1 S``: one
     backward pass of 15 x 15 products (``GaussianBayesTree.marginalCovariance`` eliminates
     with Cholesky, which fails on navigation-grade IMU noise, and costs ~1.5 ms per key).
@@ -121,31 +126,37 @@ def chain_marginals(bn: gtsam.GaussianBayesNet, n: int) -> np.ndarray:
     ndarray, shape (n, 6, 6)
         Covariances of [rotation, position (body frame)], the Pose3 tangent layout.
     """
-    if bn.size() != 2 * n:
+    blocks = {ord("n"): (0, 9), ord("b"): (9, 6)}
+    per = 2
+    if n_errors:
+        blocks[ord("e")] = (15, n_errors)
+        per = 3
+    S = 15 + n_errors
+    if bn.size() != per * n:
         raise SmootherError(f"marginals: Bayes net of {bn.size()} conditionals for {n} keyframes")
-    A = np.zeros((n, 15, 30))
+    A = np.zeros((n, S, 2 * S))
     for k in range(n):
-        for c in (2 * k, 2 * k + 1):
+        for c in range(per * k, per * k + per):
             cond = bn.at(c)
             Aw, _ = cond.jacobian()
             keys = cond.keys()
-            r0, dr = _BLOCK[gtsam.Symbol(keys[0]).chr()]
+            r0, dr = blocks[gtsam.Symbol(keys[0]).chr()]
             col = 0
             for key in keys:
                 sy = gtsam.Symbol(key)
-                off, d = _BLOCK[sy.chr()]
+                off, d = blocks[sy.chr()]
                 idx = sy.index()
                 if idx == k + 1:
-                    off += 15
+                    off += S
                 elif idx != k:
                     raise SmootherError(f"marginals: conditional of keyframe {k} on {sy.string()}")
                 A[k, r0 : r0 + dr, off : off + d] = Aw[:, col : col + d]
                 col += d
     # R is upper triangular (N before B); inv() of a triangular matrix is exact to rounding,
     # and batching it over keyframes is 20x faster than one solve per keyframe
-    Rinv = np.linalg.inv(A[:, :, :15])
+    Rinv = np.linalg.inv(A[:, :, :S])
     own = Rinv @ np.swapaxes(Rinv, 1, 2)
-    G = Rinv @ A[:, :, 15:]
+    G = Rinv @ A[:, :, S:]
     out = np.empty((n, 6, 6))
     sig = own[n - 1]
     out[n - 1] = sig[:6, :6]
@@ -159,10 +170,18 @@ def _max_translation_step(delta: gtsam.VectorValues, n: int) -> float:
     return max(float(np.linalg.norm(delta.at(N(k))[3:6])) for k in range(n))
 
 
+def _arrays(problem: Problem, values: gtsam.Values):
+    """Keyframe positions, rotations, velocities and error states of NavState values."""
+    return (*nav_arrays(values, problem.n), problem.error_values(values))
+
+
 def _cost(problem: Problem, values: gtsam.Values, arrays) -> float:
     c = problem.batch_graph().error(values)
-    for _, _, res, _, _ in problem.measurement_terms(*arrays, with_jacobians=False):
-        c += 0.5 * float(np.sum(res * res))
+    for kind, _, res, _, _, _ in problem.measurement_terms(*arrays, with_jacobians=False):
+        if kind == "shot":
+            c += problem.robust_cost(res[:, 0])
+        else:
+            c += 0.5 * float(np.sum(res * res))
     return c
 
 
@@ -196,7 +215,8 @@ def solve_batch(
     n = problem.n
     tm = {"linearize": 0.0, "eliminate": 0.0, "cost": 0.0, "marginals": 0.0}
     values = problem.nav_values(values)
-    arrays = nav_arrays(values, n)
+    arrays = _arrays(problem, values)
+    ne = problem.n_errors
     problem.chain.anchor(arrays[0])
     t0 = time.perf_counter()
     cost = _cost(problem, values, arrays)
@@ -209,7 +229,7 @@ def solve_batch(
         lin = problem.batch_linear_graph(values, arrays)
         tm["linearize"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        delta = _eliminate(lin, n, f"batch Gauss-Newton iteration {it}").optimize()
+        delta = _eliminate(lin, n, f"batch Gauss-Newton iteration {it}", ne).optimize()
         tm["eliminate"] += time.perf_counter() - t0
         step = _max_translation_step(delta, n)
         if not math.isfinite(step) or step > DIVERGED_M:
@@ -221,7 +241,7 @@ def solve_batch(
         alpha = 1.0
         for _ in range(MAX_HALVINGS + 1):
             cand = values.retract(delta.scale(alpha) if alpha != 1.0 else delta)
-            cand_arrays = nav_arrays(cand, n)
+            cand_arrays = _arrays(problem, cand)
             problem.chain.anchor(cand_arrays[0])
             new_cost = _cost(problem, cand, cand_arrays)
             if new_cost <= cost * (1.0 + 1e-12):
@@ -241,14 +261,15 @@ def solve_batch(
     cov = np.full((n, 2, 2), np.nan)
     if covariances:
         t0 = time.perf_counter()
-        bn = _eliminate(problem.batch_linear_graph(values, arrays), n, "batch marginals")
-        cov = horizontal_cov_ne(chain_marginals(bn, n), arrays[0], arrays[1])
+        bn = _eliminate(problem.batch_linear_graph(values, arrays), n, "batch marginals", ne)
+        cov = horizontal_cov_ne(chain_marginals(bn, n, ne), arrays[0], arrays[1])
         tm["marginals"] = time.perf_counter() - t0
     return BatchResult(
         values=values,
         r=arrays[0],
         R=arrays[1],
         v=arrays[2],
+        e=arrays[3],
         cov_ne=cov,
         iterations=it,
         cost=costs,
@@ -274,6 +295,8 @@ class OnlineResult:
         Wall time of each update, s.
     failed : ndarray of bool, shape (n,)
         Keyframes whose update failed and were filled by dead reckoning from the last estimate.
+    e_filtered : ndarray, shape (n, d)
+        Error states right after each keyframe's update (d = 0 without them).
     """
 
     r_filtered: np.ndarray
@@ -284,6 +307,7 @@ class OnlineResult:
     cov_smoothed: np.ndarray
     update_s: np.ndarray
     failed: np.ndarray
+    e_filtered: np.ndarray | None = None
 
 
 def isam2_params() -> gtsam.ISAM2Params:
@@ -348,17 +372,36 @@ def solve_online(
     upd = np.zeros(n)
     failed = np.zeros(n, bool)
     bias_est = gtsam.imuBias.ConstantBias()
+    errs = problem.errors
+    ne = errs.dim
+    e_f = np.full((n, ne), np.nan)
+    e_est = np.zeros(ne)
+    alt_kw = map_kw = {}
+    if ne and errs.alt_row.any():
+        alt_kw = {"error_row": errs.alt_row}
+    if ne and errs.map_row.any():
+        map_kw = {"error_row": errs.map_row}
+    kernel = None
+    if problem.robust == "huber":
+        kernel = gtsam.noiseModel.mEstimator.Huber.Create(problem.robust_k)
+    elif problem.robust == "cauchy":
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(problem.robust_k)
+
+    def shot_noise(sig: float) -> gtsam.noiseModel.Base:
+        base = gtsam.noiseModel.Isotropic.Sigma(1, sig)
+        return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
 
     def measurement_factors(k: int, graph: gtsam.NonlinearFactorGraph) -> None:
         if k in alt_at:
-            graph.add(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise))
+            graph.add(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
+                                       error_key=E(k) if alt_kw else None, **alt_kw))  # fmt: skip
         if k in shot_at:
             j = shot_at[k]
             graph.add(
                 gradiometer_factor(
                     X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model,
-                    problem.database,
-                    noise_model=gtsam.noiseModel.Isotropic.Sigma(1, float(problem.shot_sig[j])),
+                    problem.database, noise_model=shot_noise(float(problem.shot_sig[j])),
+                    error_key=E(k) if map_kw else None, **map_kw,
                 )
             )  # fmt: skip
         if k in prior_at:
@@ -383,7 +426,11 @@ def solve_online(
         if k == 0:
             for f in problem.initial_factors:
                 graph.add(f)
+            for f in problem.error_factors(0):
+                graph.add(f)
             vals = gtsam.Values(problem.values0)
+            if ne:
+                vals.insert(E(0), np.zeros(ne))
             state = gtsam.NavState(problem.values0.atPose3(X(0)), problem.values0.atVector(V(0)))
         else:
             mid = state.position() + 0.5 * kf * state.velocity()
@@ -391,11 +438,15 @@ def solve_online(
             pred = chain.pims[k - 1].predict(state, bias_est)
             graph.add(chain.factor(k - 1))
             graph.add(chain.bias_factor(k - 1))
+            for f in problem.error_factors(k):
+                graph.add(f)
             vals.insert(X(k), pred.pose())
             vals.insert(V(k), pred.velocity())
             vals.insert(B(k), bias_est)
+            if ne:
+                vals.insert(E(k), errs.phi * e_est)
         measurement_factors(k, graph)
-        for key in (X(k), V(k), B(k)):
+        for key in (X(k), V(k), B(k)) + ((E(k),) if ne else ()):
             stamps[key] = float(k * kf)
         t0 = time.perf_counter()
         try:
@@ -409,6 +460,8 @@ def solve_online(
             graph = gtsam.NonlinearFactorGraph()
             graph.add(chain.factor(k - 1))
             graph.add(chain.bias_factor(k - 1))
+            for f in problem.error_factors(k):
+                graph.add(f)
             try:
                 smoother.update(graph, vals, stamps)
                 est = smoother.calculateEstimate()
@@ -422,6 +475,9 @@ def solve_online(
             progress(k * kf)
         state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
         bias_est = est.atConstantBias(B(k))
+        if ne:
+            e_est = est.atVector(E(k))
+            e_f[k] = e_est
         record(k, est, r_f, R_f, cov_f)
         old = k - lag_steps + 1
         if old >= 0:
@@ -434,7 +490,7 @@ def solve_online(
         progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
-        cov_smoothed=cov_s, update_s=upd, failed=failed,
+        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f,
     )  # fmt: skip
 
 

@@ -1,0 +1,216 @@
+"""The smoother's model of the errors its sensors and its map declare: extra graph states.
+
+A smoother that believes an exact map and a white-noise altimeter is confidently wrong in a
+world that has neither (docs/architecture.md: the realistic world). Each error the scenario
+declares, and the smoother is asked to model (``[smoother]``), becomes part of one vector
+state ``E(k)`` per keyframe (units chosen for conditioning):
+
+``alt_bias`` (m)
+    The altimeter's per-flight constant bias: prior ``[altimeter] bias_m``, a random constant
+    (a 1 mm per sqrt(s) wander keeps the chain's between-factors invertible: 0.1 m over a
+    three-hour flight).
+``alt_markov`` (m)
+    The altimeter's first-order Gauss-Markov error: prior ``markov_sigma_m``, transition
+    ``phi = exp(-dt / tau)``, process sigma ``sigma sqrt(1 - phi^2)`` (exact discretisation).
+``map`` (E)
+    The map's error in ``dg_z/dz`` at the shot, as the map states it
+    (:func:`gravfg.maps.accuracy.stated_gradient_error`): first-order Gauss-Markov with the
+    map's RMS and the distance constant ``D`` of the same half-value distance, in time
+    ``tau = D / v`` (v the initial ground speed). A Gauss-Markov process is what an
+    ``exp(-d / D)`` covariance along a straight track is; the stated covariance is closer to
+    Gaussian (``J_0`` sums), so the state is slightly rougher than the world (checked in the
+    tests by its half-value time).
+
+Measurements see them linearly: the altimeter reads ``h + alt_bias + alt_markov``; a shot's
+phase difference is ``k_phase (dgz_dz_map(p) + map)``. The states' prior and between-factors
+are linear Gaussian (``PriorFactorVector``, and ``LinearContainerFactor`` around zero: exact
+for a vector space, and no Python callback in the online solver).
+
+``map_error = "white"`` is the simpler alternative the issue asks to measure against: no
+state, each shot's variance increased by ``N_c (c sigma_map)^2`` with ``c = d_signed/d_dphi
+k_phase`` at the PF's position and ``N_c = 2 tau / dt`` the number of shots over which the
+error is correlated (the integral of a Gauss-Markov correlation, both sides), so that
+``N_c`` shots carry the information of one independent map sample, not of ``N_c``.
+
+``gravity_disturbance = "process_noise"``: the gravity disturbance the accelerometers feel and
+normal gravity does not model, as an accelerometer-bias random walk of PSD ``2 sigma^2 /
+tau`` per axis (the driving noise of a Gauss-Markov process of RMS ``sigma`` and time constant
+``tau = disturbance_distance_km / v``), ``sigma`` the map's own disturbance vector's RMS along
+the PF's route (horizontal components pooled for the body x and y axes, down for z). It is a
+statistic of the map, not the world's realisation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from gravfg.config import Scenario
+from gravfg.maps.accuracy import GradientErrorModel, stated_gradient_error
+from gravfg.units import EOTVOS
+
+#: Wander of the random-constant altimeter bias, m per sqrt(s) (keeps the chain invertible).
+BIAS_WANDER_M_RTS = 1.0e-3
+
+
+@dataclass(frozen=True)
+class ErrorStates:
+    """The error states of one flight's graph.
+
+    Attributes
+    ----------
+    names : tuple of str
+        Components of ``E(k)``, a subset of ``("alt_bias", "alt_markov", "map")`` in that order.
+    sigma0 : ndarray, shape (d,)
+        Prior standard deviations (m, m, E).
+    phi : ndarray, shape (d,)
+        Transition over one keyframe interval.
+    q : ndarray, shape (d,)
+        Process standard deviation over one keyframe interval.
+    alt_row : ndarray, shape (d,)
+        Altimeter error ``alt_row @ e``, m.
+    map_row : ndarray, shape (d,)
+        Map offset ``map_row @ e``, s^-2.
+    map_model : GradientErrorModel or None
+        The map's stated error (when modelled, white or markov).
+    map_tau_s : float
+        Its Gauss-Markov time constant along the track, s (nan when not modelled).
+    """
+
+    names: tuple
+    sigma0: np.ndarray
+    phi: np.ndarray
+    q: np.ndarray
+    alt_row: np.ndarray
+    map_row: np.ndarray
+    map_model: GradientErrorModel | None = None
+    map_tau_s: float = math.nan
+
+    @property
+    def dim(self) -> int:
+        """Dimension of ``E(k)`` (0: no error states, the paper's graph)."""
+        return len(self.names)
+
+    def prior_factor(self, key: int) -> gtsam.NonlinearFactor:
+        """Prior of ``E(0)``: zero mean, ``sigma0``."""
+        return gtsam.PriorFactorVector(
+            key, np.zeros(self.dim), gtsam.noiseModel.Diagonal.Sigmas(self.sigma0)
+        )
+
+    def between_factor(self, key0: int, key1: int) -> gtsam.NonlinearFactor:
+        """``E(k+1) = phi E(k) + w``, ``w ~ N(0, diag(q^2))``: linear, exact around zero."""
+        d = self.dim
+        jf = gtsam.JacobianFactor(
+            key0, -np.diag(self.phi), key1, np.eye(d), np.zeros(d),
+            gtsam.noiseModel.Diagonal.Sigmas(self.q),
+        )  # fmt: skip
+        at = gtsam.Values()
+        at.insert(key0, np.zeros(d))
+        at.insert(key1, np.zeros(d))
+        return gtsam.LinearContainerFactor(jf, at)
+
+
+def _speed(x0: np.ndarray) -> float:
+    v = float(np.linalg.norm(np.asarray(x0, float)[3:5]))
+    return max(v, 1.0)
+
+
+def map_error_model(scenario: Scenario, database, route_lla: np.ndarray) -> GradientErrorModel:
+    """The map's stated gradient error along the estimator's own route estimate."""
+    return stated_gradient_error(
+        database, route_lla, commission_rms_mGal=scenario.map.commission_rms_mGal
+    )
+
+
+def build_error_states(
+    scenario: Scenario, x0: np.ndarray, database, route_lla: np.ndarray, kf: float
+) -> ErrorStates:
+    """The error states ``scenario`` asks the smoother to model.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    x0 : ndarray
+        The packed initial state (its ground speed sets the map error's time constant).
+    database : GravityDatabase
+        The navigation map.
+    route_lla : ndarray, (m, 3)
+        The estimator's estimate of its route (the PF's), for the map's regional statistics.
+    kf : float
+        Keyframe interval, s.
+    """
+    sm, alt = scenario.smoother, scenario.altimeter
+    names, s0, phi, q = [], [], [], []
+    if sm.altimeter_error == "states":
+        if alt.bias_m > 0:
+            names.append("alt_bias")
+            s0.append(alt.bias_m)
+            phi.append(1.0)
+            q.append(BIAS_WANDER_M_RTS * math.sqrt(kf))
+        if alt.markov_sigma_m > 0:
+            p = math.exp(-kf / alt.markov_tau_s)
+            names.append("alt_markov")
+            s0.append(alt.markov_sigma_m)
+            phi.append(p)
+            q.append(alt.markov_sigma_m * math.sqrt(1.0 - p * p))
+    model, tau = None, math.nan
+    if sm.map_error != "ignore":
+        model = map_error_model(scenario, database, route_lla)
+        tau = model.markov_distance_m / _speed(x0)
+        if sm.map_error == "markov" and model.rms_E > 0:
+            p = math.exp(-kf / tau)
+            names.append("map")
+            s0.append(model.rms_E)
+            phi.append(p)
+            q.append(model.rms_E * math.sqrt(1.0 - p * p))
+    d = len(names)
+    alt_row = np.array([1.0 if n.startswith("alt_") else 0.0 for n in names])
+    map_row = np.array([EOTVOS if n == "map" else 0.0 for n in names])
+    return ErrorStates(
+        names=tuple(names),
+        sigma0=np.array(s0, float).reshape(d),
+        phi=np.array(phi, float).reshape(d),
+        q=np.array(q, float).reshape(d),
+        alt_row=alt_row,
+        map_row=map_row,
+        map_model=model,
+        map_tau_s=tau,
+    )
+
+
+def white_map_variance(states: ErrorStates, c: np.ndarray, shot_dt: float) -> np.ndarray:
+    """Per-shot variance the ``white`` alternative adds: ``N_c (c sigma_map)^2``.
+
+    Parameters
+    ----------
+    states : ErrorStates
+        Must carry a ``map_model``.
+    c : ndarray, shape (m,)
+        ``d res / d dgz`` of each shot (s^2), at the PF's position.
+    shot_dt : float
+        Shot interval, s.
+    """
+    n_c = max(1.0, 2.0 * states.map_tau_s / shot_dt)
+    return n_c * (np.asarray(c, float) * states.map_model.sigma) ** 2
+
+
+def disturbance_bias_walk(
+    scenario: Scenario, database, route_lla: np.ndarray, x0: np.ndarray
+) -> np.ndarray:
+    """Accelerometer-bias random walk standing for the unmodelled gravity disturbance.
+
+    ``sqrt(2 sigma^2 / tau)`` per body axis, m/s^2/sqrt(s) (see the module docstring).
+    """
+    lla = np.asarray(route_lla, float)
+    dg = np.asarray(database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2]), float)
+    dg = dg[np.all(np.isfinite(dg), axis=1)]
+    if dg.size == 0:
+        raise ValueError("gravity_disturbance = 'process_noise': the map serves no vector here")
+    rms = np.sqrt(np.mean(dg**2, axis=0))
+    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
+    sig = np.array([horiz, horiz, rms[2]])
+    tau = scenario.smoother.disturbance_distance_km * 1e3 / _speed(x0)
+    return np.sqrt(2.0 * sig**2 / tau)
