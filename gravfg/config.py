@@ -249,6 +249,14 @@ class MapConfig:
         hi=100.0,
         doc="the map's stated point-anomaly commission error, mGal (gravfg.maps.accuracy)",
     )
+    stated_rms_E: float = _f(
+        0.0,
+        kind="nonneg",
+        doc="the map's stated gradient error RMS, E (0: EGM2008's model for the grid's degree)",
+    )
+    stated_half_value_km: float = _f(
+        10.0, kind="pos", doc="with stated_rms_E: its half-value distance, km"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -89,6 +89,19 @@ def test_fixed_lag_bound_equals_truncated_batch_inverse(lag):
         bound.pcrb_fixed_lag(F, Q, P0, infos, -1)
 
 
+@pytest.mark.parametrize("lag", [0, 1, 4, 30])
+def test_fixed_lag_block_equals_the_full_recursion(lag):
+    """The horizontal-block fixed-lag pass (products of gains, 2 rows carried) equals the
+    leading 2 x 2 block of the full RTS recursion (1e-9 relative: round-off)."""
+    F, Q, P0, _, _, infos = _linear_problem(2, n=5, m=25)
+    Pf = bound.pcrb_filter(F, Q, P0, infos)
+    gains = bound._rts_gains(F, Q, Pf)
+    full = bound._fixed_lag(Pf, *gains, lag)
+    np.testing.assert_allclose(
+        bound._fixed_lag_block(Pf, *gains, lag), full[:, :2, :2], rtol=1e-9, atol=1e-12
+    )
+
+
 def test_singular_process_noise():
     """Random-constant states (singular Q) are handled; a constant observed m times with unit
     information has variance 1 / (1/P0 + m)."""

@@ -167,3 +167,63 @@ def test_chain_marginals_with_error_states_equal_the_dense_inverse(realistic):
         ref = full[k * S : k * S + 6, k * S : k * S + 6]
         scale = np.sqrt(np.outer(np.diag(ref), np.diag(ref)))  # correlations to 1e-6
         np.testing.assert_allclose(cov[k] / scale, ref / scale, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["huber", "cauchy"])
+def test_batch_robust_kernel_is_gtsams(kind, realistic):
+    """The batch solver's IRLS weights and loss are GTSAM's own m-estimators' (the online
+    solver uses those directly), so both solvers minimise the same robust cost."""
+    from gravfg.estimators.smoother import Problem
+    from gravfg.runs import runner
+
+    s = realistic.with_overrides({"route.duration_s": 20.0, "smoother.robust": kind,
+                                  "smoother.robust_k": 2.5})  # fmt: skip
+    db = default_database()
+    _, data = runner.simulate_flight(s, 0, db)
+    prob = Problem(s, data, db)
+    est = getattr(gtsam.noiseModel.mEstimator, kind.capitalize()).Create(2.5)
+    x = np.linspace(-12.0, 12.0, 97)
+    np.testing.assert_allclose(prob.robust_weight(x), [est.weight(v) for v in x], rtol=1e-12)
+    assert prob.robust_cost(x) == pytest.approx(sum(est.loss(v) for v in x), rel=1e-12)
+
+
+def test_priors_enter_only_where_the_cloud_is_multimodal():
+    """multimodal: two weighty components more than 3 sigma apart; a unimodal cloud split
+    into overlapping components, or a negligible second mode, gives no prior."""
+    from gravfg.estimators.smoother.graph import _prior_wanted
+    from gravfg.factors import GaussianMixture2D
+
+    cov = np.array([np.eye(2) * 100.0**2] * 2)
+    o = np.array([0.8, 0.0, 3000.0])
+    apart = GaussianMixture2D(
+        weights=[0.6, 0.4], means_ne=[[0, 0], [0, 1000.0]], covs=cov, origin_lla=o
+    )
+    close = GaussianMixture2D(
+        weights=[0.6, 0.4], means_ne=[[0, 0], [0, 300.0]], covs=cov, origin_lla=o
+    )
+    faint = GaussianMixture2D(
+        weights=[0.99, 0.01], means_ne=[[0, 0], [0, 5000.0]], covs=cov, origin_lla=o
+    )
+    assert _prior_wanted("multimodal", apart)
+    assert not _prior_wanted("multimodal", close)  # 300 m / (141 m) = 2.1 sigma
+    assert not _prior_wanted("multimodal", faint)
+    assert all(_prior_wanted("inflated", m) for m in (apart, close, faint))
+    assert not any(_prior_wanted("none", m) for m in (apart, close, faint))
+
+
+def test_disturbance_walk_is_the_gauss_markov_driving_noise(realistic):
+    """sqrt(2 sigma^2 / tau) per axis, sigma the map's disturbance RMS along the route (the
+    horizontal components pooled), tau = 100 km / 100 m/s."""
+    from gravfg.estimators.smoother.error_states import disturbance_bias_walk
+    from gravfg.sim.trajectory import generate
+
+    db = default_database()
+    lla = generate(realistic.route, realistic.ins).lla[::60]
+    x0 = np.r_[lla[0], 100.0, 0.0, 0.0]
+    w = disturbance_bias_walk(realistic, db, lla, x0)
+    dg = db.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2])
+    rms = np.sqrt(np.mean(dg**2, axis=0))
+    tau = 1000.0
+    assert w[2] == pytest.approx(math.sqrt(2 * rms[2] ** 2 / tau))
+    assert w[0] == w[1] == pytest.approx(math.sqrt((rms[0] ** 2 + rms[1] ** 2) / tau))
+    assert 5e-6 < w[0] < 2e-5  # 15-25 mGal over 1000 s: 100x the 1e-7 bias walk alone

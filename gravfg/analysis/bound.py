@@ -41,10 +41,18 @@ from __future__ import annotations
 import numpy as np
 
 from gravfg import earth
-from gravfg.analysis.error_models import STATES, ins_error_model, linearised_ins_model
+from gravfg.analysis.error_models import (
+    STATES,
+    WorldErrorModel,
+    augment_world,
+    ins_error_model,
+    linearised_ins_model,
+    world_error_model,
+)
 from gravfg.analysis.information import position_information
 from gravfg.instrument import phase_scale
 from gravfg.sim.sensors import altimeter_times, shot_epochs
+from gravfg.units import EOTVOS
 
 
 def pcrb_filter(F: np.ndarray, Q: np.ndarray, P0: np.ndarray, infos: np.ndarray) -> np.ndarray:
@@ -135,6 +143,28 @@ def _fixed_lag(Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray, lag: int) -> np.nd
     return 0.5 * (S + np.swapaxes(S, 1, 2))
 
 
+def _fixed_lag_block(
+    Pf: np.ndarray, Pp: np.ndarray, C: np.ndarray, lag: int, rows: int = 2
+) -> np.ndarray:
+    """The leading ``rows x rows`` block of :func:`_fixed_lag`, at ``2 rows n^2`` a step.
+
+    Unrolling the RTS recursion, ``P(k | k + L) = Pf_k + sum_j A_kj (Pf_{j+1} - Pp_j) A_kj^T``
+    over ``j = k .. min(k + L, m) - 1`` with ``A_kj = C_k C_{k+1} ... C_j``: only the first
+    ``rows`` rows of ``A_kj`` are carried (``2 n^3`` a step for the full matrix). Equal to the
+    full recursion's block up to round-off (tested).
+    """
+    m = Pf.shape[0] - 1
+    out = Pf[:, :rows, :rows].copy()
+    D = Pf[1:] - Pp  # D[j] = Pf_{j+1} - Pp_j
+    R = C[:, :rows, :].copy()  # R[k] = A_kk[:rows] = C_k[:rows]
+    for i in range(min(lag, m)):
+        Ri = R[: m - i]
+        out[: m - i] += Ri @ D[i:m] @ np.swapaxes(Ri, 1, 2)
+        if i + 1 < min(lag, m):  # A_{k, k+i+1} = A_{k, k+i} C_{k+i+1}, for k < m - i - 1
+            R[: m - i - 1] = R[: m - i - 1] @ C[i + 1 : m]
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
 def _check_lag(lag) -> int:
     if int(lag) != lag or lag < 0:
         raise ValueError(f"pcrb_fixed_lag: lag = {lag!r}: expected a whole number of steps >= 0")
@@ -169,6 +199,8 @@ def route_bound(
     valid: np.ndarray | None = None,
     model: str = "psi",
     lag_s: float | None = None,
+    world: bool | WorldErrorModel = True,
+    disturbance_distance_km: float = 100.0,
 ) -> dict:
     """Filtering and smoothing bounds of the horizontal position along a flight.
 
@@ -193,6 +225,17 @@ def route_bound(
     lag_s : float, optional
         Also the fixed-lag smoothing bound for this lag (the online smoother's
         ``smoother.lag_s``), rounded to whole epochs.
+    world : bool or WorldErrorModel
+        True (default): the errors of the scenario's declared world become error states
+        (:func:`gravfg.analysis.error_models.world_error_model`: the altimeter's bias and
+        Gauss-Markov error, the map's Gauss-Markov error, the felt gravity disturbance as a
+        Gauss-Markov acceleration per axis), so that the bound is the bound of *that* world;
+        the paper's world declares none and gives today's bound bit for bit. False: the ideal
+        world's bound (exact map, white altimeter, normal gravity) whatever the scenario
+        declares. A :class:`WorldErrorModel` is used as given.
+    disturbance_distance_km : float
+        Correlation distance of the felt disturbance's Gauss-Markov model, km (with ``world``
+        True).
 
     Returns
     -------
@@ -200,7 +243,13 @@ def route_bound(
         ``t`` (m+1,), ``filter_sigma_m`` and ``smoother_sigma_m`` (m+1,): the square root of the
         trace of the horizontal-position bound; ``filter_rms_m`` and ``smoother_rms_m``:
         route-averaged RMS (the ``bound_m`` of summary.json); with ``lag_s`` also
-        ``fixed_lag_sigma_m``, ``fixed_lag_rms_m`` and ``lag_s`` (the lag used, s).
+        ``fixed_lag_sigma_m``, ``fixed_lag_rms_m`` and ``lag_s`` (the lag used, s); ``world``:
+        the :class:`WorldErrorModel` used (None for the ideal bound).
+
+    Each altimeter reading measures ``height + bias + Gauss-Markov`` (``H = [-1 on dD, 1, 1]``:
+    ``dD`` is down), each shot ``k (dg_z/dz(p) + m)`` with ``m`` the map error in E, so its
+    information is ``i(dphi) k^2 h h^T`` over (north, east, m) with ``h = [grad_N, grad_E,
+    1 E]``.
     """
     ins = scenario.ins
     g = scenario.gradiometer
@@ -218,20 +267,38 @@ def route_bound(
                 f"route_bound: valid has shape {valid.shape}: expected ({at.size},), one entry "
                 f"per shot of the {m * dt:.0f} s route at {g.rate_hz:g} Hz"
             )
+    if world is True:
+        world = world_error_model(scenario, truth, database, disturbance_distance_km)
+    elif world is False:
+        world = None
+    extra = world.states if world is not None else ()
+    n0 = len(STATES)
+    n = n0 + len(extra)
+    idx = {name: n0 + j for j, name in enumerate(extra)}
     v = database.evaluate(lla[at, 0], lla[at, 1], lla[at, 2], gradient=True)
     grad = np.stack([v.d_north, v.d_east], axis=-1)
+    if "map_E" in idx:  # d(dg_z/dz)/d(north, east, map error in E)
+        grad = np.column_stack([grad, np.full(at.size, EOTVOS)])
+    cols = [0, 1] + ([idx["map_E"]] if "map_E" in idx else [])
     dphi = phase_scale(g) * v.dgz_dz
-    n = len(STATES)
     infos = np.zeros((m, n, n))  # infos[k]: the measurements at epoch k + 1
     shot = position_information(grad, dphi, g, valid)
     if valid is None:
         shot = shot * (1.0 - g.failure_probability)
-    infos[at - 1, :2, :2] = shot
+    infos[np.ix_(at - 1, cols, cols)] = shot
     # the altimeter measures the height: each reading's 1/sigma^2 at the epoch ending its step
     spe = int(round(ins.rate_hz))  # IMU samples per second: the readings' grid
     t_alt = altimeter_times(scenario, int(round(m * dt * spe)), 1.0 / spe)
     k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
-    infos[:, 2, 2] += np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
+    w_alt = np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
+    infos[:, 2, 2] += w_alt
+    # with its bias and Gauss-Markov error: each reading measures -dD + b + a (H = [-1, 1, 1])
+    a_cols = [idx[s] for s in ("alt_bias", "alt_markov") if s in idx]
+    for i in a_cols:
+        infos[:, 2, i] -= w_alt
+        infos[:, i, 2] -= w_alt
+        for j in a_cols:
+            infos[:, i, j] += w_alt
     # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
     # vertical scale factor as a vertical one: the smoother's bias prior, the same formula
     g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
@@ -252,6 +319,15 @@ def route_bound(
         )
     else:
         F, Q = linearised_ins_model(scenario, truth)
+    if extra:
+        if F.ndim == 2:
+            F, Q = np.broadcast_to(F, (m,) + F.shape), np.broadcast_to(Q, (m,) + Q.shape)
+        if truth.v_n is not None:
+            speed = np.hypot(truth.v_n[:-1, 0], truth.v_n[:-1, 1])
+        else:
+            speed = np.full(m, float(scenario.route.speed_mps))
+        to_ned = None if model == "psi" else truth.C_nb[:-1]
+        F, Q, P0 = augment_world(F, Q, P0, world, dt, speed, to_ned)
     Pf = pcrb_filter(F, Q, P0, infos)
     gains = _rts_gains(F, Q, Pf)
     Ps = _smoothed(Pf, *gains)
@@ -263,10 +339,13 @@ def route_bound(
         "smoother_sigma_m": ss,
         "filter_rms_m": float(np.sqrt(np.mean(sf**2))),
         "smoother_rms_m": float(np.sqrt(np.mean(ss**2))),
+        "world": world,
     }
     if lag_s is not None:
         lag = _check_lag(int(round(float(lag_s) / dt)))
-        Pl = _fixed_lag(Pf, *gains, lag)
+        # the horizontal block alone when the world adds states (2 n^2 a step, not 2 n^3); the
+        # ideal world keeps the full recursion, so that its bound stays bit for bit today's
+        Pl = _fixed_lag_block(Pf, *gains, lag) if extra else _fixed_lag(Pf, *gains, lag)
         sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
         out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
                    lag_s=lag * dt)  # fmt: skip

@@ -41,12 +41,14 @@ def isotropic_shot_information(dphi: float, sigma: float, n_phase: int = 720) ->
 def position_information(
     grad_ne: np.ndarray, dphi: np.ndarray, cfg, valid: np.ndarray | None = None
 ) -> np.ndarray:
-    """Per-shot Fisher information about the horizontal position.
+    """Per-shot Fisher information about the horizontal position (and further states).
 
     Parameters
     ----------
-    grad_ne : ndarray, shape (m, 2)
-        Map gradient of dg_z/dz at the true positions, s^-2 per metre (north, east).
+    grad_ne : ndarray, shape (m, 2) or (m, d)
+        Map gradient of dg_z/dz at the true positions, s^-2 per metre (north, east); further
+        columns are the derivatives of the measured dg_z/dz with respect to further states
+        (the bound's map error: 1 E = 1e-9 s^-2 per E).
     dphi : ndarray, shape (m,)
         True phase differences, rad.
     cfg : gravfg.config.Gradiometer
@@ -55,8 +57,8 @@ def position_information(
 
     Returns
     -------
-    ndarray, shape (m, 2, 2)
-        m^-2.
+    ndarray, shape (m, d, d)
+        m^-2 for the position block.
     """
     k = phase_scale(cfg)
     # E_u depends on dphi only through the ellipse's shape; dphi varies by < 1e-4 rad along a

@@ -94,7 +94,7 @@ from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.resampling import effective_sample_size, resample
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
-from gravfg.maps.accuracy import GradientErrorModel, stated_gradient_error
+from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.types import Estimate, SensorData
 from gravfg.units import EOTVOS
 
@@ -163,15 +163,11 @@ def dead_reckoned_route(scenario: Scenario, data: SensorData) -> np.ndarray:
 def route_map_error(scenario: Scenario, data: SensorData, database) -> GradientErrorModel:
     """The navigation map's stated ``dg_z/dz`` error along the dead-reckoned route.
 
-    :func:`gravfg.maps.accuracy.stated_gradient_error` of ``database`` over
-    :func:`dead_reckoned_route`, with the scenario's ``[map] commission_rms_mGal``; once per
+    :func:`gravfg.maps.accuracy.stated_error` of ``database`` over
+    :func:`dead_reckoned_route`, as the scenario's ``[map]`` states it; once per
     flight (the statistics vary over hundreds of kilometres, the INS drifts by a few).
     """
-    return stated_gradient_error(
-        database,
-        dead_reckoned_route(scenario, data),
-        commission_rms_mGal=scenario.map.commission_rms_mGal,
-    )
+    return stated_error(scenario.map, database, dead_reckoned_route(scenario, data))
 
 
 def markov_phi(distance_m: float | np.ndarray, markov_distance_m: float) -> float | np.ndarray:

@@ -612,3 +612,21 @@ def stated_gradient_error(
         h, commission_rms_mGal=commission_rms_mGal, omission_scale=scale, top_degree=top
     )
     return GradientErrorModel(rms_E=rms, half_value_km=half, top_degree=top, omission_scale=scale)
+
+
+def stated_error(map_cfg, database, lla: np.ndarray) -> GradientErrorModel:
+    """The error the scenario's map states along a route: what every estimator is told.
+
+    ``map_cfg`` is the scenario's ``[map]`` (:class:`gravfg.config.MapConfig`): with
+    ``stated_rms_E > 0`` the map states that RMS and ``stated_half_value_km`` (design studies:
+    "a map of this accuracy"); otherwise EGM2008's model for the grid's degree,
+    :func:`stated_gradient_error` with ``commission_rms_mGal``.
+    """
+    if map_cfg.stated_rms_E > 0:
+        return GradientErrorModel(
+            rms_E=float(map_cfg.stated_rms_E),
+            half_value_km=float(map_cfg.stated_half_value_km),
+            top_degree=map_top_degree(database),
+            omission_scale=math.nan,
+        )
+    return stated_gradient_error(database, lla, commission_rms_mGal=map_cfg.commission_rms_mGal)

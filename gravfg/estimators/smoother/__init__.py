@@ -34,6 +34,7 @@ import numpy as np
 
 from gravfg import earth
 from gravfg.config import Scenario
+from gravfg.estimators.integrity import integrity_test
 from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
 from gravfg.estimators.smoother.priors import PfPriors, pf_priors
 from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
@@ -78,12 +79,36 @@ def _dgz(database, lla: np.ndarray) -> np.ndarray:
     return database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
 
 
+def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.ndarray]:
+    """The integrity monitor on the altimeter and gradiometer residuals at an estimate.
+
+    Whitened by their modelled sigmas (the shots' including the ``white`` map variance), so
+    N(0, 1) under the smoother's model; ``integrity_flag`` (0/1) and ``integrity_stat`` per
+    epoch (:func:`gravfg.estimators.integrity.integrity_test`, window and false-alarm rate
+    from ``[smoother]``). Keyframes the estimate does not hold (NaN) give no residual.
+    """
+    sm = prob.scenario.smoother
+    ok = np.isfinite(r).all(axis=1)
+    r, R = np.where(ok[:, None], r, 0.0), np.where(ok[:, None, None], R, np.eye(3))
+    times, res = [], []
+    v = np.zeros_like(r) if v is None else np.where(ok[:, None], v, 0.0)
+    for kind, _, rr, *_ in prob.measurement_terms(r, R, v, e, with_jacobians=False):
+        if kind in ("alt", "shot"):
+            m = prob.alt if kind == "alt" else prob.shots
+            keep = ok[m.k] & np.isfinite(rr[:, 0])
+            times.append(m.t[keep])
+            res.append(rr[keep, 0])
+    it = integrity_test(t, np.concatenate(times), np.concatenate(res),
+                        window_s=sm.integrity_window_s, alpha=sm.integrity_alpha)  # fmt: skip
+    return {"integrity_flag": it.flag, "integrity_stat": it.statistic}
+
+
 def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
     warnings.warn(f"smoother failed, falling back to the PF solution: {why}", stacklevel=3)
     e = pf.estimate
     t = np.asarray(e.t, float)
     extra = {"fallback": np.ones(t.size)}
-    for key in extra_keys:
+    for key in (*extra_keys, "integrity_flag", "integrity_stat"):
         extra[key] = np.full(t.size, np.nan)
     if "filtered_lat" in extra:
         extra["filtered_lat"] = e.lla[:, 0].copy()
@@ -140,6 +165,7 @@ def run_batch(
     lla = earth.ecef_to_lla(r)
     cov = res.cov_ne[m.k]
     extra = {"fallback": np.zeros(t.size), "iterations": np.full(t.size, float(res.iterations))}
+    extra.update(_integrity(prob, t, res.r, res.R, res.e, res.v))
     if not np.all(np.isfinite(cov)):
         extra["fallback"][~np.isfinite(cov).all(axis=(1, 2))] = 1.0
     return Estimate(t=t, lla=lla, cov_ne=cov, dgz_dz=_dgz(database, lla), extra=extra)
@@ -197,5 +223,7 @@ def run_isam2(
         "update_ms": res.update_s[k] * 1e3,
         "fallback": res.failed[k].astype(float),
     }
+    # the causal monitor: each keyframe's residuals at its own filtered estimate
+    extra.update(_integrity(prob, t, res.r_filtered, res.R_filtered, res.e_filtered))
     return Estimate(t=t, lla=lla, cov_ne=res.cov_smoothed[k], dgz_dz=_dgz(database, lla),
                     extra=extra)  # fmt: skip

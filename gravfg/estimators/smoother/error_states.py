@@ -14,7 +14,7 @@ state ``E(k)`` per keyframe (units chosen for conditioning):
     ``phi = exp(-dt / tau)``, process sigma ``sigma sqrt(1 - phi^2)`` (exact discretisation).
 ``map`` (E)
     The map's error in ``dg_z/dz`` at the shot, as the map states it
-    (:func:`gravfg.maps.accuracy.stated_gradient_error`): first-order Gauss-Markov with the
+    (:func:`gravfg.maps.accuracy.stated_error`): first-order Gauss-Markov with the
     map's RMS and the distance constant ``D`` of the same half-value distance, in time
     ``tau = D / v`` (v the initial ground speed). A Gauss-Markov process is what an
     ``exp(-d / D)`` covariance along a straight track is; the stated covariance is closer to
@@ -49,7 +49,7 @@ import gtsam
 import numpy as np
 
 from gravfg.config import Scenario
-from gravfg.maps.accuracy import GradientErrorModel, stated_gradient_error
+from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.units import EOTVOS
 
 #: Wander of the random-constant altimeter bias, m per sqrt(s) (keeps the chain invertible).
@@ -119,10 +119,11 @@ def _speed(x0: np.ndarray) -> float:
 
 
 def map_error_model(scenario: Scenario, database, route_lla: np.ndarray) -> GradientErrorModel:
-    """The map's stated gradient error along the estimator's own route estimate."""
-    return stated_gradient_error(
-        database, route_lla, commission_rms_mGal=scenario.map.commission_rms_mGal
-    )
+    """The map's stated gradient error along the estimator's own route estimate.
+
+    :func:`gravfg.maps.accuracy.stated_error` of the scenario's ``[map]``.
+    """
+    return stated_error(scenario.map, database, route_lla)
 
 
 def build_error_states(
