@@ -17,6 +17,7 @@ MODULES = [
     "bench_factors",
     "bench_bound",
     "bench_smoother",
+    "bench_error_states",
     "bench_isam2_profile",
     "bench_logs",
     "bench_montecarlo",

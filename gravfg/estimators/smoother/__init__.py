@@ -31,6 +31,7 @@ import warnings
 from collections.abc import Callable
 
 import numpy as np
+from scipy import stats
 
 from gravfg import earth
 from gravfg.config import Scenario
@@ -85,7 +86,10 @@ def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.nd
     Whitened by their modelled sigmas (the shots' including the ``white`` map variance), so
     N(0, 1) under the smoother's model; ``integrity_flag`` (0/1) and ``integrity_stat`` per
     epoch (:func:`gravfg.estimators.integrity.integrity_test`, window and false-alarm rate
-    from ``[smoother]``). Keyframes the estimate does not hold (NaN) give no residual.
+    from ``[smoother]``). Keyframes the estimate does not hold (NaN) give no residual. With
+    error states an epoch is flagged too when a state exceeds its prior's two-sided
+    ``alpha / d`` quantile (Bonferroni over the d states): the states absorb a fault that the
+    residuals then no longer show, but not without leaving their prior.
     """
     sm = prob.scenario.smoother
     ok = np.isfinite(r).all(axis=1)
@@ -100,7 +104,15 @@ def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.nd
             res.append(rr[keep, 0])
     it = integrity_test(t, np.concatenate(times), np.concatenate(res),
                         window_s=sm.integrity_window_s, alpha=sm.integrity_alpha)  # fmt: skip
-    return {"integrity_flag": it.flag, "integrity_stat": it.statistic}
+    flag = it.flag
+    if prob.n_errors:
+        # a fault the error states absorb (a 30 E map bias held by the map-error state) leaves
+        # white residuals: test the states themselves against their priors as well
+        k = np.minimum(np.rint(t / prob.kf).astype(np.int64), prob.n - 1)
+        z = np.nanmax(np.abs(np.asarray(e, float)[k]) / prob.errors.sigma0, axis=1)
+        crit = float(stats.norm.isf(0.5 * sm.integrity_alpha / prob.n_errors))
+        flag = np.maximum(flag, (z > crit).astype(float))
+    return {"integrity_flag": flag, "integrity_stat": it.statistic}
 
 
 def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
