@@ -289,3 +289,108 @@ def test_report_refuses_a_corrupt_sensitivity_json(capsys, tmp_path, text):
         capsys, ["report", str(out)], "sensitivity.json: corrupt", "run the gravfg sensitivity"
     )
     assert (out / "sensitivity.json").read_text() == text
+
+
+# The estimators' model of the errors (issue 15): a second dimension, before / after.
+MODELLED = {**REALISTIC, "pf.map_error": "white", "smoother.map_error": "markov"}
+
+
+def test_model_keys_are_the_second_dimension_not_rows(tmp_path):
+    base = config.load(_write(tmp_path, "b", {}))
+    real = config.load(_write(tmp_path, "r", MODELLED))
+    rows = {r.name: r for r in sensitivity.build_rows(base, real)}  # not refused
+    for r in rows.values():  # no row carries an estimator setting: each is the "before" world
+        assert not any(k.startswith(("pf.", "smoother.")) for k in r.overrides)
+    assert rows["all"].overrides == REALISTIC
+    model = sensitivity.model_overrides(base, real)
+    assert model == {"pf.map_error": "white", "smoother.map_error": "markov"}
+    after = sensitivity.row_scenario(base, rows["map"], model)
+    assert after.pf.map_error == "white" and after.map_error.kind == "random_field"
+    assert sensitivity.row_scenario(base, rows["map"]).pf.map_error == "ignore"
+    assert sensitivity.parse_models(None, True) == ["before", "after"]
+    assert sensitivity.parse_models(None, False) == ["before"]
+    assert sensitivity.parse_models("after,before", True) == ["before", "after"]
+    assert sensitivity.parse_models("after", True) == ["after"]
+    for text, differ, words in (
+        ("after", False, "agree"),
+        ("before,later", True, "'later'"),
+        ("before,before", True, "twice"),
+    ):
+        with pytest.raises(ScenarioError, match=words):
+            sensitivity.parse_models(text, differ)
+    # a difference outside the sources and the model keys is still refused, by name
+    stray = config.load(_write(tmp_path, "s", {**MODELLED, "smoother.lag_s": 30.0}))
+    with pytest.raises(ScenarioError, match=r"smoother\.lag_s: 60\.0 -> 30\.0") as exc:
+        sensitivity.build_rows(base, stray)
+    assert "pf.map_error" not in str(exc.value).split("model keys")[0]
+
+
+def test_before_after_end_to_end_reuses_an_old_before_directory(tmp_path, capsys):
+    base = _write(tmp_path, "base", {})
+    real = _write(tmp_path, "real", {"map_error.kind": "random_field", "pf.map_error": "white"})
+    out = tmp_path / "sens"
+    argv = _argv((base, real), out)
+    argv[argv.index("2")] = "1"  # one flight a cell
+    # a directory of the layout without models: "before" alone, its json without the models
+    assert cli.main([*argv, "--models", "before"]) == 0
+    old = json.loads((out / "sensitivity.json").read_text())
+    for k in ("models", "model_overrides", "model_keys", "model_blind"):
+        old.pop(k)
+    for r in old["rows"]:
+        assert "cells_after" not in r
+    (out / "sensitivity.json").write_text(json.dumps(old))
+    assert cli.main(["report", str(out)]) == 0  # an old json is still read
+    assert not (out / "after").exists()
+    before = sorted((out / "rows").glob("*/*/flights/flight_*.nc"))
+    assert len(before) == 2 * 2  # rows paper and map (all is the same as map), ins and pf
+    mtimes = [f.stat().st_mtime_ns for f in before]
+
+    assert cli.main(argv) == 0  # default: both models, the estimators' settings differ
+    capsys.readouterr()
+    assert [f.stat().st_mtime_ns for f in before] == mtimes  # "before" reused, not recomputed
+    assert sorted((out / "rows").glob("*/*/flights/flight_*.nc")) == before
+    after = sorted((out / "after").glob("*/*/flights/flight_*.nc"))
+    assert [f.relative_to(out / "after").parts[:2] for f in after] == [
+        ("map", "pf"),
+        ("paper", "pf"),
+    ]  # the INS reads no model key: before only
+    meta = json.loads((out / "after" / "map" / "pf" / "run.json").read_text())
+    assert meta["scenario"]["pf"]["map_error"] == "white"
+    assert meta["scenario"]["map_error"]["kind"] == "random_field"
+    s = json.loads((out / "sensitivity.json").read_text())
+    assert s["models"] == ["before", "after"]
+    assert s["model_overrides"] == {"pf.map_error": "white"}
+    ran = {r["row"]: r for r in s["rows"] if r["same_as"] is None}
+    assert list(ran) == ["paper", "map"]
+    for r in ran.values():
+        assert set(r["cells"]) == {"ins", "pf"} and set(r["cells_after"]) == {"pf"}
+        assert r["cells_after"]["pf"]["flights"] == 1
+    # the old cells are the old measurement's
+    assert {r["row"]: r["cells"] for r in s["rows"]} == {
+        r["row"]: r["cells"] for r in json.loads(json.dumps(old))["rows"]
+    }
+    # the world's map error, modelled as white noise, changes the PF's result
+    assert ran["map"]["cells_after"]["pf"] != ran["map"]["cells"]["pf"]
+    rep = (out / "report.md").read_text()
+    assert "| row | ins (1 flight) | pf before (1 flight) | pf after (1 flight) |" in rep
+    assert '`pf.map_error = "white"`' in rep
+    assert "| all | same as map | same as map | same as map |" in rep
+    assert (out / "figures" / "sensitivity.png").stat().st_size > 10_000
+
+    everything = sorted(out.glob("*/*/*/flights/flight_*.nc"))
+    stamps = [f.stat().st_mtime_ns for f in everything]
+    assert cli.main(argv) == 0  # resume both: nothing recomputed
+    (out / "report.md").unlink()
+    assert cli.main(["report", str(out)]) == 0
+    assert [f.stat().st_mtime_ns for f in everything] == stamps
+    assert json.loads((out / "sensitivity.json").read_text())["rows"] == s["rows"]
+    assert (out / "report.md").read_text() == rep
+
+    # "after" when the estimators agree is refused, naming why
+    capsys.readouterr()
+    _refused(capsys, [*_argv(pair_of(tmp_path), tmp_path / "n"), "--models", "after"], "agree")
+    _refused(capsys, [*argv, "--models", "now"], "--models", "'now'")
+
+
+def pair_of(tmp_path):
+    return _write(tmp_path, "b2", {}), _write(tmp_path, "r2", REALISTIC)

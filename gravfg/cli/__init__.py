@@ -223,7 +223,13 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
 
     from gravfg.report.sensitivity import table_lines
     from gravfg.runs.preflight import preflight
-    from gravfg.runs.sensitivity import build_rows, row_scenario, run_sensitivity
+    from gravfg.runs.sensitivity import (
+        build_rows,
+        model_overrides,
+        parse_models,
+        row_scenario,
+        run_sensitivity,
+    )
 
     ov = parse_overrides(args.set)
     realistic = load(args.realistic, ov)
@@ -242,15 +248,19 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
         m = _flights(args.flights_isam2, n, "--flights-isam2")
     flights = {e: (m if e == "isam2" else n) for e in est}
     rows = build_rows(baseline, realistic)  # an unclassified difference: refused here
-    for r in rows:  # every row, before the first flight of any
+    model = model_overrides(baseline, realistic)
+    models = parse_models(args.models, bool(model))
+    for r in rows:  # every row and model, before the first flight of any
         if r.same_as is None:
-            preflight(row_scenario(baseline, r), est)
+            for m in models:
+                preflight(row_scenario(baseline, r, model if m == "after" else None), est)
     out = _out_dir(Path(args.out or Path("runs") / f"{realistic.name}_sensitivity"))
     command = ["gravfg", "sensitivity", args.realistic, "--baseline", args.baseline]
     command += ["--flights", str(n)]
     if "isam2" in est:
         command += ["--flights-isam2", str(m)]
     command += ["--estimators", ",".join(est)]
+    command += ["--models", ",".join(models)]
     for item in args.set or []:
         command += ["--set", item]
     command += ["--out", str(out)]
@@ -262,6 +272,8 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     log(
         f"{realistic.name} against {baseline.name}: rows "
         + ", ".join(r.name + (f" (same as {r.same_as})" if r.same_as else "") for r in rows)
+        + f"; models {', '.join(models)}"
+        + (f" (after: {model})" if "after" in models else "")
         + f"; flights {flights} -> {out}"
     )
     with _executor(args) as ex:  # one pool (or cluster) for every row
@@ -276,6 +288,7 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
             progress=None if not args.quiet else False,
             log=log,
             executor=ex,
+            models=models,
         )
     print(f"{out / 'sensitivity.json'}, {out / 'report.md'}", file=sys.stderr)
     print("\n".join(table_lines(summary)), file=sys.stderr, flush=True)
@@ -415,6 +428,12 @@ def build_parser() -> argparse.ArgumentParser:
         "sensitivity",
         help="the damage of each realistic error source: the paper's scenario with each "
         "source alone, and all of them (resumable)",
+        description="Fly the baseline with each of the realistic scenario's world error sources "
+        "alone, and all of them, each row with the baseline's estimator settings ('before', "
+        "in DIR/rows/<row>/<estimator>) and the realistic scenario's ('after', in "
+        "DIR/after/<row>/<estimator>; the PF's and smoothers' model of the errors, "
+        "gravfg.runs.sensitivity.MODEL). Any other difference is refused. Resumable: no "
+        "finished flight is recomputed.",
     )
     se.add_argument(
         "realistic",
@@ -446,6 +465,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="SECTION.KEY=VALUE",
         help="override a value in every row (both scenarios), e.g. route.duration_s=1800",
+    )
+    se.add_argument(
+        "--models",
+        metavar="before,after",
+        help="which estimator settings to fly every row with: before (the baseline's), after "
+        "(the realistic scenario's), or both side by side (default: both when they differ, "
+        "else before)",
     )
     se.add_argument("--out", help="output directory (default runs/<realistic name>_sensitivity)")
     se.add_argument("--workers", type=int, help="processes (default: all cores)")

@@ -1,6 +1,10 @@
 """The sensitivity report: rows (error sources) x estimators, drawn from ``sensitivity.json``.
 
-It computes nothing: every number comes from :mod:`gravfg.runs.sensitivity`.
+It computes nothing: every number comes from :mod:`gravfg.runs.sensitivity`. With both models
+(``before``: the baseline's estimator settings; ``after``: the realistic scenario's, issue 15)
+each estimator has a ``before`` and an ``after`` column side by side, and the figure draws
+``before`` hollow and ``after`` filled; an estimator that reads no model key (the INS) has one
+column. A directory with ``before`` alone draws exactly the table and figure without models.
 """
 
 from __future__ import annotations
@@ -45,19 +49,55 @@ def columns(summary: dict) -> list[str]:
     return cols
 
 
+def models(summary: dict) -> list[str]:
+    """The models a summary holds (``["before"]`` for a directory without models)."""
+    return list(summary.get("models") or ["before"])
+
+
+def _cells_key(model: str) -> str:
+    return "cells" if model == "before" else f"cells_{model}"
+
+
+def model_columns(summary: dict) -> list[tuple[str, str]]:
+    """``(output, model)`` per table column: each output's models side by side.
+
+    An output of an estimator in ``summary["model_blind"]`` (the INS) has its ``before``
+    column only.
+    """
+    ms = models(summary)
+    blind = set(summary.get("model_blind") or [])
+    return [
+        (c, m)
+        for c in columns(summary)
+        for m in ms
+        if m == "before" or c.removesuffix("_filtered") not in blind or len(ms) == 1
+    ]
+
+
 def table_lines(summary: dict) -> list[str]:
-    """The markdown table: one line per row of the sensitivity, one column per output."""
-    cols = columns(summary)
-    planned = {n: summary["flights"][n.removesuffix("_filtered")] for n in cols}
+    """The markdown table: one line per row of the sensitivity, one column per output and model.
+
+    With one model the header names the outputs alone (``pf (2 flights)``); with both, each
+    output's ``before`` and ``after`` side by side (``pf before (2 flights)``).
+    """
+    cols = model_columns(summary)
+    both = len(models(summary)) > 1
+    blind = set(summary.get("model_blind") or [])
+    planned = {n: summary["flights"][n.removesuffix("_filtered")] for n, _ in cols}
+
+    def head(n: str, m: str) -> str:
+        tag = f" {m}" if both and n.removesuffix("_filtered") not in blind else ""
+        return f"{n}{tag} ({_flights(planned[n])})"
+
     lines = [
-        "| row | " + " | ".join(f"{n} ({_flights(planned[n])})" for n in cols) + " |",
+        "| row | " + " | ".join(head(n, m) for n, m in cols) + " |",
         "|---|" + "---|" * len(cols),
     ]
     for r in summary["rows"]:
         if r.get("same_as"):
             cells = [f"same as {r['same_as']}"] * len(cols)
         else:
-            cells = [cell_text(r["cells"].get(n), planned[n]) for n in cols]
+            cells = [cell_text((r.get(_cells_key(m)) or {}).get(n), planned[n]) for n, m in cols]
         lines.append(f"| {r['row']} | " + " | ".join(cells) + " |")
     return lines
 
@@ -66,8 +106,9 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     """Draw RMS and mean NEES per row and estimator (log scales), from ``summary`` alone.
 
     Left: each estimator's RMS radial error, the unaided INS's as the reference line of each
-    row; right: its mean NEES, with 2 (consistent, 2 dof) marked. Rows "same as" another are
-    drawn with that row's values. None when no row has a value to draw.
+    row; right: its mean NEES, with 2 (consistent, 2 dof) marked. With one model, bars; with
+    both, markers: ``before`` hollow, ``after`` filled, joined per row. Rows "same as" another
+    are drawn with that row's values. None when no row has a value to draw.
     """
     import matplotlib
 
@@ -78,9 +119,9 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     rows = summary["rows"]
     by_name = {r["row"]: r for r in rows}
 
-    def value(r, c, key):
+    def value(r, c, key, model="before"):
         src = by_name.get(r["same_as"], r) if r.get("same_as") else r
-        cell = (src.get("cells") or {}).get(c)
+        cell = (src.get(_cells_key(model)) or {}).get(c)
         v = None if cell is None else cell.get(key)
         return float("nan") if v is None else float(v)
 
@@ -89,15 +130,43 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     fig, (ax_r, ax_n) = plt.subplots(1, 2, figsize=(11, 0.55 * len(rows) + 1.8), sharey=True)
     drawn = False
     width = 0.8 / max(len(cols), 1)
+    both = len(models(summary)) > 1
+    blind = set(summary.get("model_blind") or [])
     for j, c in enumerate(cols):
         off = [k - 0.4 + width * (j + 0.5) for k in y]
-        rms = [value(r, c, "rms_m") for r in rows]
-        nees = [value(r, c, "nees_mean") for r in rows]
-        if any(v == v for v in rms):
-            ax_r.barh(off, rms, height=width, label=c)
-            drawn = True
-        if c != "ins" and any(v == v for v in nees):
-            ax_n.barh(off, nees, height=width, label=c, color=f"C{j}")
+        if not both:
+            rms = [value(r, c, "rms_m") for r in rows]
+            nees = [value(r, c, "nees_mean") for r in rows]
+            if any(v == v for v in rms):
+                ax_r.barh(off, rms, height=width, label=c)
+                drawn = True
+            if c != "ins" and any(v == v for v in nees):
+                ax_n.barh(off, nees, height=width, label=c, color=f"C{j}")
+            continue
+        # both models: before hollow, after filled, joined by a line per row
+        for m in models(summary):
+            if m == "after" and c.removesuffix("_filtered") in blind:
+                continue
+            rms = [value(r, c, "rms_m", m) for r in rows]
+            nees = [value(r, c, "nees_mean", m) for r in rows]
+            style = {
+                "marker": "o",
+                "ls": "none",
+                "color": f"C{j}",
+                "markerfacecolor": "none" if m == "before" else f"C{j}",
+                "label": f"{c} {m}" if c.removesuffix("_filtered") not in blind else c,
+            }
+            if any(v == v for v in rms):
+                ax_r.plot(rms, off, **style)
+                drawn = True
+            if c != "ins" and any(v == v for v in nees):
+                ax_n.plot(nees, off, **style)
+        if c.removesuffix("_filtered") not in blind:
+            for k, r in enumerate(rows):
+                for ax, key in ((ax_r, "rms_m"), (ax_n, "nees_mean")):
+                    xs = [value(r, c, key, m) for m in ("before", "after")]
+                    if all(v == v for v in xs):
+                        ax.plot(xs, [off[k]] * 2, color=f"C{j}", lw=0.8, alpha=0.6)
     if not drawn:
         plt.close(fig)
         return None
@@ -111,14 +180,17 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     ax_n.set_xlabel("mean NEES (2 dof)")
     handles, labels = ax_r.get_legend_handles_labels()
     h_n, l_n = ax_n.get_legend_handles_labels()
-    handles.append(h_n[0])  # the "consistent" line
-    labels.append(l_n[0])
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    k = l_n.index("consistent (2)")
+    handles.append(h_n[k])  # the "consistent" line
+    labels.append(l_n[k])
+    ncol = len(labels) if len(labels) <= 6 else (len(labels) + 1) // 2
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     ax_n.grid(True, axis="x", which="both", alpha=0.3)
     fig.suptitle(
         f"{summary['realistic']}: each error source alone, and all (vs {summary['baseline']})"
+        + ("\nhollow: estimators before (baseline's settings), filled: after" if both else "")
     )
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.tight_layout(rect=(0, 0.06 if ncol == len(labels) else 0.1, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -147,6 +219,29 @@ def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
         f"{pct:g} % quantile; a consistent estimator has {100 - pct:g} % outside). `n/a`: the "
         "estimator reports no covariance (the unaided INS).",
         "",
+        *(
+            [
+                "Models: `before` flies each row with the baseline's estimator settings; "
+                "`after` the same world with the realistic scenario's ("
+                + (
+                    ", ".join(
+                        f"`{k} = {json.dumps(v)}`"
+                        for k, v in (summary.get("model_overrides") or {}).items()
+                    )
+                    or "none"
+                )
+                + ")."
+                + (
+                    f" {', '.join(summary['model_blind'])} reads none of these settings: "
+                    "flown before only."
+                    if summary.get("model_blind")
+                    else ""
+                ),
+                "",
+            ]
+            if len(models(summary)) > 1
+            else []
+        ),
         *table_lines(summary),
         "",
         *(

@@ -1,14 +1,26 @@
 """The damage of each realistic error source: one resumable Monte Carlo per source, on record.
 
 ``gravfg sensitivity REALISTIC --baseline SCENARIO`` compares two scenarios that differ only in
-error sources. The rows are ``paper`` (the baseline), one row per source of :data:`SOURCES`
-(the baseline plus only that source's keys as the realistic scenario has them) and ``all`` (the
-realistic scenario). A row is the baseline with overrides: the difference between the two
-scenarios restricted to the source's keys. A source whose keys do not differ is "same as
-paper" and is not run; any difference outside every source is refused, naming the keys (the
-rows would not isolate the sources otherwise).
+error sources of the world and in the estimators' model of them. The rows are ``paper`` (the
+baseline), one row per source of :data:`SOURCES` (the baseline plus only that source's keys as
+the realistic scenario has them) and ``all`` (the realistic world). A row is the baseline with
+overrides: the difference between the two scenarios restricted to the source's keys. A source
+whose keys do not differ is "same as paper" and is not run; any difference outside every source
+and outside :data:`MODEL` is refused, naming the keys (the rows would not isolate the sources
+otherwise).
+
+The keys of :data:`MODEL` (the PF's and smoothers' model of the world's errors, and what the
+map states about its own accuracy: issue 15) are a second dimension, the *models*
+(:data:`MODELS`): every row is flown ``before`` (the baseline's estimator settings: the row's
+world exactly as above) and ``after`` (the same world, the realistic scenario's estimator
+settings, :func:`model_overrides`). ``--models before,after`` chooses; the default is both when
+the two scenarios' estimator settings differ and ``before`` alone when they agree (``after``
+would repeat it).
 
 Each (row, estimator) is an ordinary Monte Carlo run in ``DIR/rows/<row>/<estimator>/``
+(``before``) and ``DIR/after/<row>/<estimator>/`` (``after``; not for the estimators of
+:data:`MODEL_BLIND`, the INS, which read no model key); the ``before`` directories are those of
+the layout without models, so an earlier measurement resumes without recomputing a flight
 (:func:`gravfg.runs.montecarlo.run`: atomic flight files, resumable, refused when it holds
 another scenario). One directory per estimator, because every estimator has its own random
 stream (:mod:`gravfg.streams`): an estimator's flights do not depend on which others ran, so
@@ -18,8 +30,9 @@ flights of two rows share the draws of every source they have in common.
 
 Per row and estimator (``isam2`` also ``isam2_filtered``) ``DIR/sensitivity.json`` holds the
 RMS radial error, the mean NEES and the fraction of epochs outside the estimator's own 99 %
-ellipse (:func:`gravfg.analysis.summary.estimator_statistics`); the report
-(:mod:`gravfg.report.sensitivity`) draws them.
+ellipse (:func:`gravfg.analysis.summary.estimator_statistics`): ``cells`` for ``before``,
+``cells_after`` for ``after`` (with ``models`` and ``model_overrides`` at the top); the report
+(:mod:`gravfg.report.sensitivity`) draws them side by side.
 """
 
 from __future__ import annotations
@@ -48,6 +61,34 @@ SOURCES: dict[str, tuple[str, ...]] = {
     "map": ("map_error",),
     "attitude": ("world.attitude",),
 }
+
+#: The estimators' model of the world's errors (issue 15): keys that may differ between the two
+#: scenarios without being a world error source. They are not rows but the second dimension of
+#: the table (:data:`MODELS`): ``before`` flies each row with the baseline's values, ``after``
+#: with the realistic scenario's. Specific keys, not whole sections: any other ``[pf]`` or
+#: ``[smoother]`` difference (particles, lag, ...) is still refused.
+MODEL: tuple[str, ...] = (
+    "pf.map_error",
+    "smoother.altimeter_error",
+    "smoother.map_error",
+    "smoother.gravity_disturbance",
+    "smoother.disturbance_distance_km",
+    "smoother.priors",
+    "smoother.robust",
+    "smoother.robust_k",
+    "smoother.integrity_window_s",
+    "smoother.integrity_alpha",
+    "map.stated_rms_E",
+    "map.stated_half_value_km",
+    "map.commission_rms_mGal",
+)
+
+#: The models a row may be flown with: the baseline's estimator settings, the realistic one's.
+MODELS: tuple[str, ...] = ("before", "after")
+
+#: Estimators that read none of the :data:`MODEL` keys: flown ``before`` only (their ``after``
+#: would repeat it flight for flight); the report shows their one column.
+MODEL_BLIND: tuple[str, ...] = ("ins",)
 
 #: Keys that may differ between the two scenarios without being an error source: what the
 #: scenario is called and the ``[montecarlo]`` defaults (flights and estimators are given on
@@ -119,21 +160,26 @@ def build_rows(
     Raises
     ------
     ScenarioError
-        The scenarios differ outside every source (each such key is named with both values),
-        or a row's overrides give an invalid scenario.
+        The scenarios differ outside every source and outside :data:`MODEL` (each such key is
+        named with both values), or a row's overrides give an invalid scenario.
+
+    Notes
+    -----
+    The rows' overrides never hold a :data:`MODEL` key: a row is the ``before`` world; the
+    ``after`` model adds :func:`model_overrides` to it (:func:`row_scenario`).
     """
     sources = SOURCES if sources is None else sources
-    diff = scenario_diff(baseline, realistic)
+    diff = {k: v for k, v in scenario_diff(baseline, realistic).items() if not _member(k, MODEL)}
     a = _flat(baseline.to_dict())
     stray = [k for k in diff if not any(_member(k, m) for m in sources.values())]
     if stray:
         shown = "; ".join(f"{k}: {a.get(k)!r} -> {diff[k]!r}" for k in stray)
         raise ScenarioError(
             f"{realistic.source} differs from {baseline.source} outside every error source "
-            f"({shown}); the rows would not isolate the sources: make these keys equal in "
-            f"both scenarios (or --set them) (sources: "
+            f"and the estimators' model ({shown}); the rows would not isolate the sources: "
+            f"make these keys equal in both scenarios (or --set them) (sources: "
             + ", ".join(f"{n} = {list(m)}" for n, m in sources.items())
-            + ")"
+            + f"; model keys: {', '.join(MODEL)})"
         )
     rows = [Row("paper")]
     for name, members in [*sources.items(), ("all", ("",))]:
@@ -146,17 +192,76 @@ def build_rows(
     return rows
 
 
-def row_scenario(baseline: Scenario, row: Row) -> Scenario:
-    """The scenario a row flies: the baseline with the row's overrides."""
+def model_overrides(baseline: Scenario, realistic: Scenario) -> dict[str, Any]:
+    """The ``after`` estimators' settings: the :data:`MODEL` keys that differ, realistic values.
+
+    ``{}`` when the two scenarios' estimators agree (then only ``before`` is flown).
+    """
+    diff = scenario_diff(baseline, realistic)
+    return {k: v for k, v in diff.items() if _member(k, MODEL)}
+
+
+def parse_models(text: str | None, differ: bool) -> list[str]:
+    """The models to fly from ``--models`` (comma list of :data:`MODELS`).
+
+    Parameters
+    ----------
+    text : str or None
+        The option's value; None: both when the estimator settings differ, else ``before``.
+    differ : bool
+        Whether the two scenarios' :data:`MODEL` keys differ.
+
+    Raises
+    ------
+    ScenarioError
+        An unknown or repeated model, an empty list, or ``after`` while the estimator settings
+        agree (it would repeat ``before``).
+    """
+    if text is None:
+        return list(MODELS) if differ else ["before"]
+    names = [n.strip() for n in text.split(",")]
+    bad = [n for n in names if n not in MODELS]
+    if bad or not names:
+        raise ScenarioError(
+            f"--models {text!r}: unknown model(s) {', '.join(map(repr, bad))}; "
+            f"give a comma list of {', '.join(MODELS)}"
+        )
+    if len(set(names)) != len(names):
+        raise ScenarioError(f"--models {text!r}: a model is given twice")
+    if "after" in names and not differ:
+        raise ScenarioError(
+            f"--models {text!r}: the two scenarios' estimator settings agree (keys "
+            f"{', '.join(MODEL)}), so 'after' would repeat 'before'; use --models before"
+        )
+    return [m for m in MODELS if m in names]  # the table's order
+
+
+def row_scenario(baseline: Scenario, row: Row, model: dict[str, Any] | None = None) -> Scenario:
+    """The scenario a row flies: the baseline with the row's overrides.
+
+    ``model``: the ``after`` estimators' settings (:func:`model_overrides`); None or ``{}``
+    gives the ``before`` scenario.
+    """
     try:
-        return baseline.with_overrides(row.overrides)
+        return baseline.with_overrides({**row.overrides, **(model or {})})
     except ScenarioError as exc:
         raise ScenarioError(f"sensitivity row {row.name!r}: {exc}") from None
 
 
-def row_dir(out: str | Path, row: str, estimator: str) -> Path:
-    """The Monte Carlo directory of one row and estimator."""
-    return Path(out) / "rows" / row / estimator
+def row_dir(out: str | Path, row: str, estimator: str, model: str = "before") -> Path:
+    """The Monte Carlo directory of one row, estimator and model.
+
+    ``before``: ``DIR/rows/<row>/<estimator>`` (the layout without models, so an earlier
+    measurement resumes); ``after``: ``DIR/after/<row>/<estimator>``.
+    """
+    if model not in MODELS:
+        raise ValueError(f"model {model!r}: expected one of {MODELS}")
+    return Path(out) / ("rows" if model == "before" else "after") / row / estimator
+
+
+def cells_key(model: str) -> str:
+    """The key of a row entry of ``sensitivity.json`` holding a model's cells."""
+    return "cells" if model == "before" else f"cells_{model}"
 
 
 def outputs_of(estimator: str) -> list[str]:
@@ -200,6 +305,8 @@ def _plan(
     flights: dict[str, int],
     overrides: dict,
     command: str,
+    models: list[str],
+    model: dict,
 ) -> dict:
     return {
         "gravfg_version": __version__,
@@ -209,13 +316,23 @@ def _plan(
         # the baseline as flown (--set applied): `gravfg report` rebuilds the rows from it
         "baseline_scenario": baseline.to_dict(),
         "sources": {n: list(m) for n, m in SOURCES.items()},
+        "model_keys": list(MODEL),
+        "model_blind": [e for e in flights if e in MODEL_BLIND],
+        "models": list(models),
+        # what "after" adds to every row (the realistic scenario's estimator settings)
+        "model_overrides": dict(model),
         "overrides": dict(overrides),
         "estimators": list(flights),
         "flights": dict(flights),
         "level": LEVEL,
         "nees_threshold": float(stats.chi2.ppf(LEVEL, 2)),
         "rows": [
-            {"row": r.name, "overrides": r.overrides, "same_as": r.same_as, "cells": {}}
+            {
+                "row": r.name,
+                "overrides": r.overrides,
+                "same_as": r.same_as,
+                **{cells_key(m): {} for m in models},
+            }
             for r in rows
         ],
     }
@@ -238,8 +355,9 @@ def run_sensitivity(
     progress: bool | None = None,
     log: Callable[[str], None] | None = None,
     executor=None,
+    models: list[str] | None = None,
 ) -> dict:
-    """Run (or resume) every row and estimator; returns and writes ``DIR/sensitivity.json``.
+    """Run (or resume) every row, model and estimator; returns and writes ``sensitivity.json``.
 
     Parameters
     ----------
@@ -255,6 +373,9 @@ def run_sensitivity(
         The command line, written at the top of the report.
     workers, progress, log, executor
         As :func:`gravfg.runs.montecarlo.run`; one ``executor`` serves every row.
+    models : list of str, optional
+        Of :data:`MODELS` (:func:`parse_models`); default both when the scenarios' estimator
+        settings differ, else ``before``.
 
     Returns
     -------
@@ -263,34 +384,46 @@ def run_sensitivity(
     """
     out = Path(out)
     rows = build_rows(baseline, realistic)
+    model = model_overrides(baseline, realistic)
+    models = parse_models(None if models is None else ",".join(models), bool(model))
+    for r in rows:  # refuse an invalid "after" row before any flight
+        if r.same_as is None and "after" in models:
+            row_scenario(baseline, r, model)
     store.refuse_foreign_dir(out, "sensitivity")  # a run's, a sweep's or a smoothing's
     out.mkdir(parents=True, exist_ok=True)
     lock = store._lock(out)
     try:
         for p in out.glob(".*.tmp"):  # a killed run's (we hold the lock)
             p.unlink(missing_ok=True)
-        summary = _plan(baseline, realistic, rows, flights, overrides or {}, command)
+        summary = _plan(baseline, realistic, rows, flights, overrides or {}, command, models, model)
         _write(out, summary)  # the plan first: `gravfg report` works on a half-finished run
         todo = [r for r in rows if r.same_as is None]
         for n, r in enumerate(todo):
-            s = row_scenario(baseline, r)
             entry = next(e for e in summary["rows"] if e["row"] == r.name)
-            for est, k in flights.items():
-                if log:
-                    log(f"sensitivity row {n + 1}/{len(todo)} {r.name} ({r.overrides}): {est}")
-                res = montecarlo.run(
-                    s,
-                    k,
-                    [est],
-                    row_dir(out, r.name, est),
-                    workers=workers,
-                    progress=progress,
-                    log=log,
-                    executor=executor,
-                    overrides=r.overrides,
-                )
-                entry["cells"].update(_cells(res, est))
-            _write(out, summary)
+            for m in models:
+                ov = {**r.overrides, **(model if m == "after" else {})}
+                s = row_scenario(baseline, r, model if m == "after" else None)
+                for est, k in flights.items():
+                    if m == "after" and est in MODEL_BLIND:
+                        continue
+                    if log:
+                        log(
+                            f"sensitivity row {n + 1}/{len(todo)} {r.name} ({r.overrides}), "
+                            f"{m}: {est}"
+                        )
+                    res = montecarlo.run(
+                        s,
+                        k,
+                        [est],
+                        row_dir(out, r.name, est, m),
+                        workers=workers,
+                        progress=progress,
+                        log=log,
+                        executor=executor,
+                        overrides=ov,
+                    )
+                    entry[cells_key(m)].update(_cells(res, est))
+                _write(out, summary)
         return summary
     finally:
         lock.close()
@@ -305,22 +438,27 @@ def rebuild(out: str | Path) -> dict:
     old = _read_summary(out / SUMMARY)
     lock = store._lock(out)
     try:
+        models = [m for m in old.get("models", ["before"]) if m in MODELS] or ["before"]
         for entry in old["rows"]:
-            entry["cells"] = {}
+            for m in models:
+                entry[cells_key(m)] = {}
             if entry.get("same_as"):
                 continue
-            for est in old["flights"]:
-                d = row_dir(out, entry["row"], est)
-                held = 0
-                while store._flight_path(d, held).is_file():
-                    held += 1
-                if held == 0:
-                    continue
-                row_lock = store._lock(d)
-                try:
-                    entry["cells"].update(_cells(store.combine(d, held), est))
-                finally:
-                    row_lock.close()
+            for m in models:
+                for est in old["flights"]:
+                    if m == "after" and est in MODEL_BLIND:
+                        continue
+                    d = row_dir(out, entry["row"], est, m)
+                    held = 0
+                    while store._flight_path(d, held).is_file():
+                        held += 1
+                    if held == 0:
+                        continue
+                    row_lock = store._lock(d)
+                    try:
+                        entry[cells_key(m)].update(_cells(store.combine(d, held), est))
+                    finally:
+                        row_lock.close()
         _write(out, old)
         return old
     finally:
@@ -346,7 +484,8 @@ def _read_summary(path: Path) -> dict:
     if problem is None:
         return old
     raise store.RunDirError(
-        f"{path}: corrupt: it {problem}. The flights under {path.parent / 'rows'} are not "
+        f"{path}: corrupt: it {problem}. The flights under {path.parent / 'rows'} (and "
+        f"{path.parent / 'after'}) are not "
         "touched: run the gravfg sensitivity command again (the one at the top of report.md, "
         "or the same options) to rewrite it; no finished flight is recomputed"
     )
