@@ -185,6 +185,10 @@ def _add_bound(summary: dict, bound: dict) -> None:
     if lag:
         summary["bound_m"]["fixed_lag"] = bound["fixed_lag_rms_m"]
         summary["bound_m"]["fixed_lag_s"] = bound["lag_s"]
+    world = bound.get("world")
+    if world is not None and hasattr(world, "as_dict"):
+        # the error states the bound holds (the world's declared errors; empty: the paper's)
+        summary["bound_m"]["world"] = world.as_dict()
     for name, entry in summary["estimators"].items():
         rms = entry["radial_error_m"]["rms"]
         entry["rms_over_filtering_bound"] = rms / bound["filter_rms_m"]
