@@ -186,7 +186,7 @@ def _add_bound(summary: dict, bound: dict) -> None:
         summary["bound_m"]["fixed_lag"] = bound["fixed_lag_rms_m"]
         summary["bound_m"]["fixed_lag_s"] = bound["lag_s"]
     world = bound.get("world")
-    if world is not None and hasattr(world, "as_dict"):
+    if world is not None and getattr(world, "states", ()):
         # the error states the bound holds (the world's declared errors; empty: the paper's)
         summary["bound_m"]["world"] = world.as_dict()
     for name, entry in summary["estimators"].items():
