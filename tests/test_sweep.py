@@ -8,7 +8,7 @@ import pytest
 from gravfg import cli
 from gravfg.analysis import metrics
 from gravfg.config import ScenarioError
-from gravfg.runs.sweep import parse_sweep
+from gravfg.runs.sweep import grid_labels, grid_points, parse_sweep
 
 
 def test_parse_sweep():
@@ -22,6 +22,100 @@ def test_parse_sweep():
     for bad in (["pf.particles"], ["pf.particles=1,,2"], ["particles=1,2"], []):
         with pytest.raises(ScenarioError):
             parse_sweep(bad)
+
+
+PAIRED = "map_error.amplitude_E+map.stated_rms_E"
+
+
+def test_parse_paired_keys_sets_both_at_each_point():
+    from gravfg import config
+
+    g = parse_sweep([f"{PAIRED}=0.25,1,4", "pf.particles=20,30"], {"map_error.kind": "x"})
+    assert g == {PAIRED: [0.25, 1, 4], "pf.particles": [20, 30]}
+    pts = grid_points(g)
+    assert len(pts) == 6
+    assert pts[0] == {"map_error.amplitude_E": 0.25, "map.stated_rms_E": 0.25, "pf.particles": 20}
+    labels = grid_labels(g)
+    assert labels[0] == {"map_error.amplitude_E": 0.25, "pf.particles": 20}
+    s0 = config.load("liverpool_toulouse", {"map_error.kind": "random_field"})
+    for p, lab in zip(pts, labels, strict=True):  # the scenario of each point has both keys
+        s = s0.with_overrides(p)
+        a = lab["map_error.amplitude_E"]
+        assert s.map_error.amplitude_E == a and s.map.stated_rms_E == a
+        assert s.pf.particles == lab["pf.particles"]
+    # unpaired: the labels are the points (the directories of earlier sweeps stay valid)
+    g = parse_sweep(["pf.particles=20,30"])
+    assert grid_labels(g) == grid_points(g) == [{"pf.particles": 20}, {"pf.particles": 30}]
+
+
+@pytest.mark.parametrize(
+    "items, fixed, words",
+    [
+        ([f"{PAIRED}=1,2", "map.stated_rms_E=1,2"], {}, ["map.stated_rms_E is swept twice"]),
+        (["map.stated_rms_E=1,2", f"{PAIRED}=1,2"], {}, ["map.stated_rms_E is swept twice"]),
+        ([f"{PAIRED}=1,2", "pf.gain+map_error.amplitude_E=1"], {}, ["amplitude_E", "twice"]),
+        (["map.stated_rms_E+map.stated_rms_E=1,2"], {}, ["paired with itself"]),
+        ([f"{PAIRED}=1,2"], {"map.stated_rms_E": 1.0}, ["--fix map.stated_rms_E", "also swept"]),
+        (["map.stated_rms_E+=1,2"], {}, ["not section.key"]),
+        (["map.stated_rms_E+rms=1,2"], {}, ["'rms' is not section.key"]),
+    ],
+)
+def test_paired_keys_refused(items, fixed, words):
+    with pytest.raises(ScenarioError) as exc:
+        parse_sweep(items, fixed)
+    for w in words:
+        assert w in str(exc.value), (w, str(exc.value))
+
+
+def test_paired_sweep_end_to_end(tmp_path, capsys):
+    out = tmp_path / "sw"
+    argv = [
+        "sweep",
+        "--set",
+        f"{PAIRED}=0.5,4",
+        "--fix",
+        "map_error.kind=random_field",
+        "--fix",
+        "route.duration_s=60",
+        "--fix",
+        "pf.particles=20",
+        "--fix",
+        "pf.map_error=white",
+        "--flights",
+        "1",
+        "--estimators",
+        "ins,pf",
+        "--workers",
+        "1",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
+    assert cli.main(argv) == 0
+    s = json.loads((out / "sweep.json").read_text())
+    assert s["grid"] == {PAIRED: [0.5, 4]}
+    assert [p["point"] for p in s["points"]] == [
+        {"map_error.amplitude_E": 0.5},
+        {"map_error.amplitude_E": 4},
+    ]
+    assert s["points"][1]["overrides"] == {"map_error.amplitude_E": 4, "map.stated_rms_E": 4}
+    for v in (0.5, 4):  # each point's run flew both keys at the point's value
+        meta = json.loads((out / "points" / f"map_error.amplitude_E={v}" / "run.json").read_text())
+        assert meta["scenario"]["map_error"]["amplitude_E"] == v
+        assert meta["scenario"]["map"]["stated_rms_E"] == v
+    assert (out / "figures" / "sweep_map_error_amplitude_E.png").exists()
+    rep = (out / "report.md").read_text()
+    assert "| estimator | points below the INS |" in rep
+    assert f"every key of `{PAIRED}`" in rep
+    f = out / "points" / "map_error.amplitude_E=4" / "flights" / "flight_0000.nc"
+    mtime = f.stat().st_mtime_ns
+    assert cli.main(argv) == 0  # resume
+    assert f.stat().st_mtime_ns == mtime
+    capsys.readouterr()
+    bad = [*argv[:3], "--set", "map.stated_rms_E=1", *argv[3:]]
+    assert cli.main(bad) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gravfg: error:") and "map.stated_rms_E is swept twice" in err
 
 
 def test_sweep_runs_resumes_and_shares_draws(tmp_path, capsys):

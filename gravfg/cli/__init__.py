@@ -396,7 +396,15 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_args(r)
     r.set_defaults(func=cmd_run)
 
-    w = sub.add_parser("sweep", help="run a grid of overrides (one resumable job)")
+    w = sub.add_parser(
+        "sweep",
+        help="run a grid of overrides (one resumable job)",
+        description="Run the Cartesian product of the --set lists, each point an ordinary "
+        "resumable Monte Carlo run in DIR/points/<label>. Paired keys, joined by '+', take the "
+        "same value at each point and are labelled by the first key, e.g. the design chart "
+        "of map accuracy: --set map_error.amplitude_E+map.stated_rms_E=0.25,0.5,1,2,4 "
+        "--fix map_error.kind=random_field.",
+    )
     w.add_argument(
         "scenario",
         nargs="?",
@@ -406,15 +414,17 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument(
         "--set",
         action="append",
-        metavar="SECTION.KEY=V1,V2,...",
+        metavar="SECTION.KEY[+SECTION.KEY...]=V1,V2,...",
         help="a swept parameter and its values (repeat for a grid over several keys; a key "
-        "may be swept once)",
+        "may be swept once); keys joined by '+' are paired: each takes the same value at "
+        "every point, labelled by the first key",
     )
     w.add_argument(
         "--fix",
         action="append",
         metavar="SECTION.KEY=VALUE",
-        help="a fixed override for every point (a key may not be both swept and fixed)",
+        help="a fixed override for every point (a key may not be both swept, alone or "
+        "paired, and fixed)",
     )
     w.add_argument("--flights", type=int, help="flights per point (default: the scenario's)")
     w.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")

@@ -107,7 +107,8 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
 
     Left: each estimator's RMS radial error, the unaided INS's as the reference line of each
     row; right: its mean NEES, with 2 (consistent, 2 dof) marked. With one model, bars; with
-    both, markers: ``before`` hollow, ``after`` filled, joined per row. Rows "same as" another
+    both, markers: ``before`` hollow, ``after`` filled, joined per row (crosses for an estimator
+    that reads no model key, the INS). Rows "same as" another
     are drawn with that row's values. None when no row has a value to draw.
     """
     import matplotlib
@@ -149,12 +150,13 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
                 continue
             rms = [value(r, c, "rms_m", m) for r in rows]
             nees = [value(r, c, "nees_mean", m) for r in rows]
+            one = c.removesuffix("_filtered") in blind  # one model only: its own marker
             style = {
-                "marker": "o",
+                "marker": "x" if one else "o",
                 "ls": "none",
                 "color": f"C{j}",
                 "markerfacecolor": "none" if m == "before" else f"C{j}",
-                "label": f"{c} {m}" if c.removesuffix("_filtered") not in blind else c,
+                "label": c if one else f"{c} {m}",
             }
             if any(v == v for v in rms):
                 ax_r.plot(rms, off, **style)

@@ -1,4 +1,10 @@
-"""The sweep figures (route-averaged error against the swept value) and the sweep report."""
+"""The sweep figures (route-averaged error against the swept value) and the sweep report.
+
+A paired axis (``a.x+b.y``, :mod:`gravfg.runs.sweep`) is drawn and tabulated under its first
+key's name, the x label naming the keys set with it. With the INS among the estimators, the
+report states for each other estimator the swept values at which its mean route-averaged error
+is below the INS's (issue 15's design chart: the map accuracy at which the advantage returns).
+"""
 
 from __future__ import annotations
 
@@ -15,9 +21,18 @@ pass  # noqa: E402
 from gravfg.report.figures import COLORS, LABELS  # noqa: E402  # noqa: E402
 
 
+def _name(axis: str) -> str:
+    return axis.split("+")[0]
+
+
 def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> Path:
-    """Route-averaged radial error vs one swept parameter, error bars 1 sigma over flights."""
-    grid = summary["grid"]
+    """Route-averaged radial error vs one swept parameter, error bars 1 sigma over flights.
+
+    ``key``: an axis of ``summary["grid"]``; a paired axis (``a.x+b.y``) is drawn against its
+    first key, as the points are labelled.
+    """
+    axis, key = key, _name(key)
+    grid = {_name(a): v for a, v in summary["grid"].items()}
     others = [k for k in grid if k != key]
     fig, ax = plt.subplots(figsize=(7, 4.2))
     combos = list(itertools.product(*(grid[k] for k in others))) or [()]
@@ -56,7 +71,8 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
     xs_all = [v for v in grid[key] if isinstance(v, int | float)]
     if xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 50:
         ax.set_xscale("log")
-    ax.set_xlabel(key)
+    paired = axis.split("+")[1:]
+    ax.set_xlabel(key + (f" (= {', '.join(paired)})" if paired else ""))
     ax.set_ylabel("route-averaged radial error (km)")
     ax.set_title(f"{summary['flights']} flights per point, error bars 1 sigma over flights")
     ax.grid(alpha=0.3)
@@ -65,6 +81,38 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def below_ins(summary: dict, estimator: str) -> list[dict]:
+    """The points at which ``estimator``'s mean route-averaged error is below the INS's."""
+    return [
+        r["point"]
+        for r in summary["points"]
+        if estimator in r["estimators"]
+        and "ins" in r["estimators"]
+        and r["estimators"][estimator]["mean"] < r["estimators"]["ins"]["mean"]
+    ]
+
+
+def advantage_lines(summary: dict, estimators: list[str]) -> list[str]:
+    """Markdown: per estimator, where its mean is below the unaided INS's (none without it)."""
+    others = [e for e in estimators if e != "ins"]
+    if "ins" not in estimators or not others:
+        return []
+    lines = [
+        "Below the unaided INS (mean route-averaged radial error):",
+        "",
+        "| estimator | points below the INS |",
+        "|---|---|",
+    ]
+    for e in others:
+        pts = below_ins(summary, e)
+        if len(summary["grid"]) == 1:
+            text = ", ".join(str(next(iter(p.values()))) for p in pts)
+        else:
+            text = "; ".join(str(p) for p in pts)
+        lines.append(f"| {LABELS.get(e, e)} | {text or 'none'} |")
+    return [*lines, ""]
 
 
 def write_sweep_report(out: Path, summary: dict, estimators: list[str]) -> Path:
@@ -77,10 +125,14 @@ def write_sweep_report(out: Path, summary: dict, estimators: list[str]) -> Path:
         f"{summary['flights']} flights per point; grid {summary['grid']}",
         "",
     ]
-    for key in summary["grid"]:
-        p = sweep_figure(summary, key, estimators, figs / f"sweep_{key.replace('.', '_')}.png")
+    for axis in summary["grid"]:
+        key = _name(axis)
+        p = sweep_figure(summary, axis, estimators, figs / f"sweep_{key.replace('.', '_')}.png")
         lines += [f"![{key}]({p.relative_to(out)})", ""]
+        if "+" in axis:
+            lines += [f"`{key}`: every key of `{axis}` takes the point's value.", ""]
     est = [e for e in estimators if any(e in r["estimators"] for r in summary["points"])]
+    lines += advantage_lines(summary, est)
     lines += [
         "| point | " + " | ".join(f"{LABELS.get(e, e)} mean ± std (m)" for e in est) + " |",
         "|---|" + "---|" * len(est),

@@ -1,9 +1,22 @@
-"""Parameter sweeps as one resumable job (the paper's Figures 4 and 5).
+"""Parameter sweeps as one resumable job (the paper's Figures 4 and 5, issue 15's design chart).
 
 A sweep is the Cartesian product of ``--set section.key=v1,v2,...`` lists. Each point is an
 ordinary Monte Carlo run in ``DIR/points/<label>/`` (so it resumes like ``gravfg run``), with the
 same seed and flight indices at every point: the flights' truth, IMU and altimeter draws are
 shared across points (they come from their own random streams, see :mod:`gravfg.sim.sensors`).
+
+Paired keys: ``--set a.x+b.y=v1,v2,...`` (keys joined by :data:`PAIR`) is one axis of the grid
+along which every key of the pair takes the same value at each point, e.g. the world's map
+error and what the map states about itself, swept together (issue 15's design chart)::
+
+    gravfg sweep liverpool_toulouse_realistic \
+        --set map_error.amplitude_E+map.stated_rms_E=0.25,0.5,1,2,4 \
+        --fix map_error.kind=random_field
+
+A point's label (its directory), its ``point`` in ``sweep.json`` and the figures name the axis
+by its first key (``map_error.amplitude_E=0.25``); its ``overrides`` hold every key. A key may
+be on one axis only, and not also in ``--fix``. Unpaired sweeps keep their labels (``a.x=v``),
+so their directories resume.
 """
 
 from __future__ import annotations
@@ -18,46 +31,111 @@ from gravfg.config import Scenario, ScenarioError, parse_value
 from gravfg.report.sweep import write_sweep_report
 from gravfg.runs import montecarlo, outputs, store
 
+#: Joins the keys of a paired axis: ``--set a.x+b.y=v1,v2`` sets both to each value.
+PAIR = "+"
+
+
+def axis_keys(axis: str) -> list[str]:
+    """The scenario keys of a grid axis: ``"a.x+b.y"`` -> ``["a.x", "b.y"]``."""
+    return axis.split(PAIR)
+
+
+def axis_name(axis: str) -> str:
+    """The name of a grid axis in labels and figures: its first key."""
+    return axis_keys(axis)[0]
+
 
 def parse_sweep(items: list[str], fixed: dict | None = None) -> dict[str, list]:
     """Parse ``section.key=v1,v2,...`` (TOML values, comma separated) into ordered lists.
 
-    A key swept twice, or both swept and in ``fixed`` (the parsed ``--fix`` overrides), is
-    refused: which value wins would be a silent choice.
+    Parameters
+    ----------
+    items : list of str
+        The ``--set`` options. ``a.x+b.y=v1,v2`` is a paired axis: both keys take each value.
+    fixed : dict, optional
+        The parsed ``--fix`` overrides.
+
+    Returns
+    -------
+    dict
+        Axis (``"section.key"`` or ``"a.x+b.y"``) -> values, in the order given.
+
+    Raises
+    ------
+    ScenarioError
+        A malformed item; a key swept twice (alone or in a pair: on two axes, or twice in one
+        pair); a key both swept and in ``fixed``: which value wins would be a silent choice.
     """
     grid: dict[str, list] = {}
+    owner: dict[str, str] = {}  # scenario key -> the axis it is on
     for item in items:
         if "=" not in item:
             raise ScenarioError(f"--set {item!r}: expected section.key=v1,v2,...")
-        key, raw = item.split("=", 1)
-        key = key.strip()
-        if len(key.split(".")) != 2 or not all(key.split(".")):
-            raise ScenarioError(f"--set {item!r}: expected section.key=v1,v2,...")
+        axis, raw = item.split("=", 1)
+        keys = [k.strip() for k in axis.split(PAIR)]
+        for key in keys:
+            if len(key.split(".")) != 2 or not all(key.split(".")):
+                raise ScenarioError(
+                    f"--set {item!r}: expected section.key=v1,v2,... (or paired keys "
+                    f"section.key{PAIR}section.key=v1,v2,...); {key!r} is not section.key"
+                )
+        axis = PAIR.join(keys)
         parts = [p.strip() for p in raw.split(",")]
         if not parts or any(p == "" for p in parts):
             raise ScenarioError(f"--set {item!r}: empty value in the list")
-        if key in grid:
-            raise ScenarioError(
-                f"--set {item!r}: {key} is swept twice (also --set {key}="
-                f"{','.join(map(str, grid[key]))}); give one --set {key}=v1,v2,... with every "
-                "value"
-            )
-        grid[key] = [parse_value(p, f"--set {item!r}") for p in parts]
+        for n, key in enumerate(keys):
+            if key in keys[:n]:
+                raise ScenarioError(
+                    f"--set {item!r}: {key} is paired with itself; give each key of a pair once"
+                )
+            if key in owner:
+                other = owner[key]
+                again = f"--set {other}={','.join(map(str, grid[other]))}"
+                if key == other:
+                    raise ScenarioError(
+                        f"--set {item!r}: {key} is swept twice (also {again}); give one "
+                        f"--set {key}=v1,v2,... with every value"
+                    )
+                raise ScenarioError(
+                    f"--set {item!r}: {key} is swept twice: here and in {again}; a key may be "
+                    f"on one axis only (paired with '{PAIR}' or alone)"
+                )
+        values = [parse_value(p, f"--set {item!r}") for p in parts]
+        grid[axis] = values
+        owner.update(dict.fromkeys(keys, axis))
     if not grid:
         raise ScenarioError("gravfg sweep: give at least one --set section.key=v1,v2,...")
     for key in fixed or {}:
-        if key in grid:
+        if key in owner:
+            axis = owner[key]
             raise ScenarioError(
-                f"--fix {key}={fixed[key]!r}: {key} is also swept (--set {key}="
-                f"{','.join(map(str, grid[key]))}); either sweep it or fix it, not both"
+                f"--fix {key}={fixed[key]!r}: {key} is also swept (--set {axis}="
+                f"{','.join(map(str, grid[axis]))}); either sweep it or fix it, not both"
             )
     return grid
 
 
 def grid_points(grid: dict[str, list]) -> list[dict]:
-    """Every point of a sweep grid (``{"section.key": [v1, v2, ...]}``) as overrides."""
-    keys = list(grid)
-    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
+    """Every point of a sweep grid as the overrides it flies, every key of a pair set.
+
+    ``{"a.x+b.y": [1, 2], "c.z": [3]}`` -> ``[{"a.x": 1, "b.y": 1, "c.z": 3}, ...]``.
+    """
+    out = []
+    for vals in itertools.product(*grid.values()):
+        point: dict = {}
+        for axis, v in zip(grid, vals, strict=True):
+            point.update(dict.fromkeys(axis_keys(axis), v))
+        out.append(point)
+    return out
+
+
+def grid_labels(grid: dict[str, list]) -> list[dict]:
+    """Every point of a sweep grid by its axes' names (:func:`axis_name`), as labelled.
+
+    The same order as :func:`grid_points`; for an unpaired grid the two are equal.
+    """
+    names = [axis_name(a) for a in grid]
+    return [dict(zip(names, vals, strict=True)) for vals in itertools.product(*grid.values())]
 
 
 def _label(point: dict) -> str:
@@ -86,14 +164,15 @@ def run_sweep(
     out = Path(out)
     store.refuse_foreign_dir(out, "sweep")  # a run's or a smoothing's directory
     points = grid_points(grid)
+    labels = grid_labels(grid)
     for p in points:  # validate every point before computing anything
         scenario.with_overrides(p)
     rows = []
-    for n, p in enumerate(points):
+    for n, (p, lab) in enumerate(zip(points, labels, strict=True)):
         s = scenario.with_overrides(p)
         if log:
             log(f"sweep point {n + 1}/{len(points)}: {p}")
-        point_dir = out / "points" / _label(p)
+        point_dir = out / "points" / _label(lab)
         montecarlo.run(
             s,
             flights,
@@ -104,7 +183,9 @@ def run_sweep(
             log=log,
             executor=executor,
             # the point's summary.json is written while its lock is held
-            finish=lambda res, p=p, s=s, d=point_dir: rows.append(_row(p, s, res, estimators, d)),
+            finish=lambda res, p=p, lab=lab, s=s, d=point_dir: rows.append(
+                _row(lab, s, res, estimators, d, p)
+            ),
         )
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -112,13 +193,23 @@ def run_sweep(
     return summary
 
 
-def _row(point: dict, s: Scenario, res, estimators: list[str], point_dir: Path) -> dict:
+def _row(
+    point: dict,
+    s: Scenario,
+    res,
+    estimators: list[str],
+    point_dir: Path,
+    overrides: dict | None = None,
+) -> dict:
     """One point's entry of sweep.json from its combined results.
 
-    Writes the point's own ``summary.json`` (the schema of ``gravfg run``, bound included);
-    the row carries its ``bound_m``.
+    ``point``: by the axes' names (the label); ``overrides``: every key flown, recorded when
+    it differs (a paired axis). Writes the point's own ``summary.json`` (the schema of
+    ``gravfg run``, bound included); the row carries its ``bound_m``.
     """
     row: dict = {"point": point, "estimators": {}}
+    if overrides is not None and overrides != point:
+        row["overrides"] = overrides
     summary, _ = outputs.analyse(res, s, estimators, outputs.map_database(s, estimators))
     store.write_text_atomic(point_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     with res:
@@ -150,7 +241,7 @@ def rebuild(out: str | Path) -> dict:
         s = from_dict(meta["scenario"], str(d / "run.json"))
         est = list(meta["estimators"])
         res = store.combine(d, old["flights"])
-        rows.append(_row(r["point"], s, res, est, d))
+        rows.append(_row(r["point"], s, res, est, d, r.get("overrides")))
     summary = {**old, "points": rows}
     (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, est)
