@@ -164,13 +164,16 @@ def do_no_harm(
     tol = DO_NO_HARM_K * np.sqrt(se**2 + ins_se**2)
     tol = np.where(np.isfinite(tol), tol, 0.0)
     ok = rms <= ins_rms + tol  # False where either RMS is NaN (nothing to compare)
+    def num(x: float) -> float | None:  # JSON null, not NaN, where there is no figure
+        return float(x) if np.isfinite(x) else None
+
     windows = [
         {
             "t0_s": float(t0[j]),
-            "rms_m": float(rms[j]),
-            "se_m": float(se[j]),
-            "ins_rms_m": float(ins_rms[j]),
-            "ins_se_m": float(ins_se[j]),
+            "rms_m": num(rms[j]),
+            "se_m": num(se[j]),
+            "ins_rms_m": num(ins_rms[j]),
+            "ins_se_m": num(ins_se[j]),
             "ok": bool(ok[j]),
         }
         for j in range(t0.size)
