@@ -1,0 +1,90 @@
+"""Slow tier: the estimators of issue 15 in the realistic world (``python -m pytest -m slow``).
+
+Four 1800 s flights of ``liverpool_toulouse_realistic`` (alignment error, barometric altimeter
+with bias and Gauss-Markov error, full gravity felt by the IMU, EGM2008's own error in the
+map, coordinated flight), the estimators with the scenario's models, against the same flights
+with the paper's models. Measured on this machine (flights 0-3; README and the issue note for
+20 full flights): batch 489 m, mean NEES 1.85, iSAM2 lag-smoothed NEES 1.45, unaided INS
+491 m; with the paper's models the batch NEES was 138 on flights 0-1. Runtime ~3 min.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gravfg import config
+from gravfg.analysis.bound import route_bound
+from gravfg.maps import default_database
+from gravfg.runs.runner import run_flight
+from gravfg.sim.trajectory import generate
+
+pytestmark = pytest.mark.slow
+
+FLIGHTS = 4
+PAPER_MODELS = {
+    "smoother.altimeter_error": "ignore",
+    "smoother.map_error": "ignore",
+    "smoother.gravity_disturbance": "ignore",
+    "smoother.priors": "inflated",
+    "pf.map_error": "ignore",
+}
+
+
+@pytest.fixture(scope="module")
+def realistic():
+    return config.load("liverpool_toulouse_realistic", {"route.duration_s": 1800.0})
+
+
+@pytest.fixture(scope="module")
+def flights(realistic):
+    db = default_database()
+    out = [run_flight(realistic, f, ["ins", "pf", "batch"], db) for f in range(FLIGHTS)]
+    out += [run_flight(realistic, f, ["isam2"], db) for f in range(2)]
+    return out
+
+
+def _pooled(flights, name, what):
+    v = np.concatenate(
+        [ds[f"{name}_{what}"].values[1:] for ds in flights if f"{name}_{what}" in ds]
+    )
+    return v
+
+
+def _rms(flights, name):
+    return float(np.sqrt(np.nanmean(_pooled(flights, name, "radial_error_m") ** 2)))
+
+
+def test_the_smoothers_are_consistent_in_the_realistic_world(flights):
+    """Mean NEES (2 dof) within [1, 4] (the issue's target band is [1.4, 2.8] over 20 full
+    flights; four 1800 s flights of strongly correlated epochs scatter it by about a factor
+    of two), at most 3 % of epochs outside the estimator's own 99 % ellipse, and no flagged
+    epoch on a flight without faults beyond the monitor's false-alarm level."""
+    for name in ("batch", "isam2", "isam2_filtered"):
+        n = _pooled(flights, name, "nees")
+        assert 1.0 <= np.nanmean(n) <= 4.0, name
+        assert np.nanmean(n > 9.21) <= 0.03, name
+    for name in ("batch", "isam2"):
+        assert np.nanmean(_pooled(flights, name, "integrity_flag")) <= 0.01
+
+
+def test_the_batch_smoother_does_no_harm_and_nears_its_bound(flights, realistic):
+    """RMS over the four flights at most 1.15 x the unaided INS's (measured 1.00: on 1800 s
+    the realistic map adds little to an aligned INS) and within 1.3 x the smoothing bound
+    that follows the world (477 m on this route)."""
+    ins, batch = _rms(flights, "ins"), _rms(flights, "batch")
+    assert batch <= 1.15 * ins
+    db = default_database()
+    truth = generate(realistic.route, realistic.ins)
+    bound = route_bound(realistic, truth, db)
+    assert bound["smoother_rms_m"] > 300.0  # the world's bound, not the paper's (142 m)
+    assert batch <= 1.3 * bound["smoother_rms_m"]
+
+
+def test_the_papers_models_are_confidently_wrong_there(realistic):
+    """The same two flights with the paper's models: mean batch NEES above 10 (measured 138),
+    the failure this issue is about, so the test above is not passed by an easy world."""
+    s = realistic.with_overrides(PAPER_MODELS)
+    db = default_database()
+    ds = [run_flight(s, f, ["batch"], db) for f in range(2)]
+    assert np.nanmean(_pooled(ds, "batch", "nees")) > 10.0
