@@ -164,6 +164,7 @@ def do_no_harm(
     tol = DO_NO_HARM_K * np.sqrt(se**2 + ins_se**2)
     tol = np.where(np.isfinite(tol), tol, 0.0)
     ok = rms <= ins_rms + tol  # False where either RMS is NaN (nothing to compare)
+
     def num(x: float) -> float | None:  # JSON null, not NaN, where there is no figure
         return float(x) if np.isfinite(x) else None
 

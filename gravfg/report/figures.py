@@ -232,7 +232,7 @@ def do_no_harm_figure(summary: dict, path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(9, 4.5))
     first = next(iter(est.values()))
     t0 = np.array([w["t0_s"] for w in first])
-    width = np.diff(t0).min() if t0.size > 1 else summary.get("duration_s", 600.0)
+    width = np.diff(t0).min() if t0.size > 1 else float(summary["duration_s"])
     t_h = (t0 + width / 2) / 3600.0  # each window drawn at its middle
 
     def _bars(windows, rms_key, se_key, color, label, shift):

@@ -85,13 +85,16 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
 
 def below_ins(summary: dict, estimator: str) -> list[dict]:
     """The points at which ``estimator``'s mean route-averaged error is below the INS's."""
-    return [
-        r["point"]
-        for r in summary["points"]
-        if estimator in r["estimators"]
-        and "ins" in r["estimators"]
-        and r["estimators"][estimator]["mean"] < r["estimators"]["ins"]["mean"]
-    ]
+    out = []
+    for r in summary["points"]:
+        est = r["estimators"]
+        if estimator in est and _INS in est and est[estimator]["mean"] < est[_INS]["mean"]:
+            out.append(r["point"])
+    return out
+
+
+#: The unaided INS's entry, the reference of the advantage table.
+_INS = "ins"
 
 
 def advantage_lines(summary: dict, estimators: list[str]) -> list[str]:
