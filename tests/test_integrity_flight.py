@@ -17,8 +17,8 @@ def test_a_gradiometer_fault_is_flagged(bias_E, flagged):
     stated 4.2 E, a fault no model holds) the map-error state absorbs it and the residuals
     look white, but the state leaves its prior: more than 80 % of the epochs are flagged, the
     first within the first minute."""
-    s = config.load("liverpool_toulouse_realistic",
-                    {"route.duration_s": 600.0, "map_error.gradiometer_bias_E": bias_E})  # fmt: skip
+    over = {"route.duration_s": 600.0, "map_error.gradiometer_bias_E": bias_E}
+    s = config.load("liverpool_toulouse_realistic", over)
     ds = runner.run_flight(s, 0, ["batch"], default_database())
     f = ds["batch_integrity_flag"].values
     assert flagged[0] <= np.nanmean(f) <= flagged[1]

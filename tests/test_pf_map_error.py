@@ -9,34 +9,13 @@ from gravfg.earth.geodesy import horizontal_error_ne
 from gravfg.estimators import pf
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
 from gravfg.maps.accuracy import GradientErrorModel
-from gravfg.maps.database import MapValues
 from gravfg.sim import trajectory
 from gravfg.sim.imu import ERROR_FREE_OVERRIDES
 from gravfg.sim.sensors import simulate
 from gravfg.units import EOTVOS
 
-
-class PlaneMap:
-    """Analytic map: dg_z/dz = g0 + a (north metres from lat0) + b (east metres from lon0)
-    (as in tests/test_pf.py)."""
-
-    def __init__(self, lat0, lon0, a=2e-12, b=-1e-12, g0=3.08e-6):
-        self.lat0, self.lon0, self.a, self.b, self.g0 = lat0, lon0, a, b, g0
-        self.layer_names = ["plane"]
-
-    def evaluate(self, lat, lon, h, gradient=True, strict=True):
-        lat, lon = np.asarray(lat, float), np.asarray(lon, float)
-        n = (lat - self.lat0) * 6.37e6
-        e = (lon - self.lon0) * 6.37e6 * math.cos(self.lat0)
-        dist = self.a * n + self.b * e
-        z = np.zeros_like(dist)
-        return MapValues(
-            self.g0 + dist,
-            dist,
-            z + self.a if gradient else None,
-            z + self.b if gradient else None,
-            z.astype(np.int64),
-        )
+# the analytic plane map of the PF's tests
+from tests.test_pf import PlaneMap  # noqa: E402
 
 
 def _map_model(rms_E=5.0, half_value_km=4.4):

@@ -49,6 +49,16 @@ def _check_noise(noise_model, dim: int, name: str = "noise_model"):
     return noise_model
 
 
+def _error_keys(key: int, error_key, error_row) -> tuple[list[int], np.ndarray | None]:
+    """The factor's keys and the row of the error-state vector it reads (None without)."""
+    if error_key is None:
+        return [key], None
+    row = np.atleast_1d(np.asarray(error_row, dtype=np.float64))
+    if row.ndim != 1 or not np.all(np.isfinite(row)):
+        raise ValueError(f"error_row = {error_row!r}: expected a finite vector")
+    return [key, _check_key(error_key)], row
+
+
 def altimeter_factor(
     pose_key: int,
     h_meas: float,
@@ -88,13 +98,7 @@ def altimeter_factor(
         noise_model = gtsam.noiseModel.Isotropic.Sigma(1, sig)
     else:
         _check_noise(noise_model, 1)
-    keys = [key]
-    row = None
-    if error_key is not None:
-        keys.append(_check_key(error_key))
-        row = np.atleast_1d(np.asarray(error_row, dtype=np.float64))
-        if row.ndim != 1 or not np.all(np.isfinite(row)):
-            raise ValueError(f"error_row = {error_row!r}: expected a finite vector")
+    keys, row = _error_keys(key, error_key, error_row)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])

@@ -43,7 +43,13 @@ import gtsam
 import numpy as np
 
 from gravfg import instrument
-from gravfg.factors.altimeter import _check_finite, _check_key, _check_noise, _check_sigma
+from gravfg.factors.altimeter import (
+    _check_finite,
+    _check_key,
+    _check_noise,
+    _check_sigma,
+    _error_keys,
+)
 from gravfg.factors.geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
 
 
@@ -228,13 +234,7 @@ def gradiometer_factor(
     k_phase, b0, b1 = model.k_phase, model.bias0, model.bias1
     evaluate = database.evaluate
     strict = bool(strict)
-    keys = [key]
-    row = None
-    if error_key is not None:
-        keys.append(_check_key(error_key))
-        row = np.atleast_1d(np.asarray(error_row, dtype=np.float64))
-        if row.ndim != 1 or not np.all(np.isfinite(row)):
-            raise ValueError(f"error_row = {error_row!r}: expected a finite vector")
+    keys, row = _error_keys(key, error_key, error_row)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         pose = values.atPose3(this.keys()[0])
