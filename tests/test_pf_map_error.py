@@ -13,9 +13,7 @@ from gravfg.sim import trajectory
 from gravfg.sim.imu import ERROR_FREE_OVERRIDES
 from gravfg.sim.sensors import simulate
 from gravfg.units import EOTVOS
-
-# the analytic plane map of the PF's tests
-from tests.test_pf import PlaneMap  # noqa: E402
+from tests.test_pf import PlaneMap  # the PF tests' analytic plane map
 
 
 def _map_model(rms_E=5.0, half_value_km=4.4):
