@@ -82,8 +82,9 @@ def _f(default=dataclasses.MISSING, **rule):
 
 
 #: How an estimator treats the map's stated error (gravfg.maps.accuracy): not at all (the
-#: paper), as white noise added to every shot, or as a first-order Gauss-Markov state.
-MAP_ERROR_MODELS = ("ignore", "white", "markov")
+#: paper), as white noise added to every shot, as a first-order Gauss-Markov state, or as a
+#: second-order one (smoothers only; the PF treats markov2 as markov).
+MAP_ERROR_MODELS = ("ignore", "white", "markov", "markov2")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -227,3 +227,19 @@ def test_disturbance_walk_is_the_gauss_markov_driving_noise(realistic):
     assert w[2] == pytest.approx(math.sqrt(2 * rms[2] ** 2 / tau))
     assert w[0] == w[1] == pytest.approx(math.sqrt((rms[0] ** 2 + rms[1] ** 2) / tau))
     assert 5e-6 < w[0] < 2e-5  # 15-25 mGal over 1000 s: 100x the 1e-7 bias walk alone
+
+
+def test_second_order_markov_matches_its_correlation():
+    """The discretised critically damped process: stationary (P = Phi P Phi^T + Q), its
+    correlation after n steps (Phi^n P)[0, 0] is sigma^2 (1 + beta t) exp(-beta t), half of
+    sigma^2 at the stated half-value time."""
+    from gravfg.estimators.smoother.error_states import SECOND_ORDER_HALF, second_order_markov
+
+    Phi, Q, P = second_order_markov(4.2, 44.0, 1.0)
+    np.testing.assert_allclose(Phi @ P @ Phi.T + Q, P, rtol=1e-12, atol=1e-15)
+    beta = SECOND_ORDER_HALF / 44.0
+    for n in (1, 10, 44, 200):
+        c = (np.linalg.matrix_power(Phi, n) @ P)[0, 0]
+        assert c == pytest.approx(4.2**2 * (1 + beta * n) * math.exp(-beta * n), rel=1e-9)
+    assert (np.linalg.matrix_power(Phi, 44) @ P)[0, 0] == pytest.approx(0.5 * 4.2**2, rel=1e-9)
+    assert np.all(np.linalg.eigvalsh(Q) > 0)

@@ -219,7 +219,8 @@ class CorrectionModel:
         self.k_phase = phase_scale(g)
         self.sigma_s = sigma_s(g)
         self.bias = (g.bias_s0, g.bias_s1)
-        self.map_error = pf.map_error
+        # the smoothers' second-order map state has no particle counterpart: markov here
+        self.map_error = "markov" if pf.map_error == "markov2" else pf.map_error
         if self.map_error != "ignore" and self.map_model is None:
             raise ValueError(
                 f"pf.map_error = {self.map_error!r} needs the map's stated error (map_model)"

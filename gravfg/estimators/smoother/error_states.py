@@ -66,10 +66,10 @@ class ErrorStates:
         Components of ``E(k)``, a subset of ``("alt_bias", "alt_markov", "map")`` in that order.
     sigma0 : ndarray, shape (d,)
         Prior standard deviations (m, m, E).
-    phi : ndarray, shape (d,)
-        Transition over one keyframe interval.
-    q : ndarray, shape (d,)
-        Process standard deviation over one keyframe interval.
+    transition : ndarray, shape (d, d)
+        ``E(k+1) = transition @ E(k) + w`` over one keyframe interval.
+    process_cov : ndarray, shape (d, d)
+        Covariance of ``w`` (block-diagonal: one block per error).
     alt_row : ndarray, shape (d,)
         Altimeter error ``alt_row @ e``, m.
     map_row : ndarray, shape (d,)
@@ -82,12 +82,22 @@ class ErrorStates:
 
     names: tuple
     sigma0: np.ndarray
-    phi: np.ndarray
-    q: np.ndarray
+    transition: np.ndarray
+    process_cov: np.ndarray
     alt_row: np.ndarray
     map_row: np.ndarray
     map_model: GradientErrorModel | None = None
     map_tau_s: float = math.nan
+
+    @property
+    def phi(self) -> np.ndarray:
+        """Diagonal of the transition (the first-order chains' ``exp(-dt / tau)``)."""
+        return np.diag(self.transition).copy()
+
+    @property
+    def q(self) -> np.ndarray:
+        """Process standard deviation of each component over one interval."""
+        return np.sqrt(np.diag(self.process_cov))
 
     @property
     def dim(self) -> int:
@@ -101,12 +111,12 @@ class ErrorStates:
         )
 
     def between_factor(self, key0: int, key1: int) -> gtsam.NonlinearFactor:
-        """``E(k+1) = phi E(k) + w``, ``w ~ N(0, diag(q^2))``: linear, exact around zero."""
+        """``E(k+1) = transition E(k) + w``, ``w ~ N(0, process_cov)``: linear, exact around 0."""
         d = self.dim
+        W = np.linalg.inv(np.linalg.cholesky(self.process_cov))  # whitening: W Q W^T = I
         jf = gtsam.JacobianFactor(
-            key0, -np.diag(self.phi), key1, np.eye(d), np.zeros(d),
-            gtsam.noiseModel.Diagonal.Sigmas(self.q),
-        )  # fmt: skip
+            key0, -W @ self.transition, key1, W, np.zeros(d), gtsam.noiseModel.Unit.Create(d)
+        )
         at = gtsam.Values()
         at.insert(key0, np.zeros(d))
         at.insert(key1, np.zeros(d))
@@ -144,42 +154,82 @@ def build_error_states(
         Keyframe interval, s.
     """
     sm, alt = scenario.smoother, scenario.altimeter
-    names, s0, phi, q = [], [], [], []
+    names, s0, blocks = [], [], []  # blocks: (transition, process covariance) per error
+
+    def first_order(name: str, sigma: float, p: float, q2: float) -> None:
+        names.append(name)
+        s0.append(sigma)
+        blocks.append((np.array([[p]]), np.array([[q2]])))
+
     if sm.altimeter_error == "states":
         if alt.bias_m > 0:
-            names.append("alt_bias")
-            s0.append(alt.bias_m)
-            phi.append(1.0)
-            q.append(BIAS_WANDER_M_RTS * math.sqrt(kf))
+            first_order("alt_bias", alt.bias_m, 1.0, BIAS_WANDER_M_RTS**2 * kf)
         if alt.markov_sigma_m > 0:
             p = math.exp(-kf / alt.markov_tau_s)
-            names.append("alt_markov")
-            s0.append(alt.markov_sigma_m)
-            phi.append(p)
-            q.append(alt.markov_sigma_m * math.sqrt(1.0 - p * p))
+            first_order("alt_markov", alt.markov_sigma_m, p, alt.markov_sigma_m**2 * (1 - p * p))
     model, tau = None, math.nan
     if sm.map_error != "ignore":
         model = map_error_model(scenario, database, route_lla)
         tau = model.markov_distance_m / _speed(x0)
         if sm.map_error == "markov" and model.rms_E > 0:
             p = math.exp(-kf / tau)
-            names.append("map")
-            s0.append(model.rms_E)
-            phi.append(p)
-            q.append(model.rms_E * math.sqrt(1.0 - p * p))
+            first_order("map", model.rms_E, p, model.rms_E**2 * (1 - p * p))
+        elif sm.map_error == "markov2" and model.rms_E > 0:
+            t_half = model.half_value_km * 1e3 / _speed(x0)
+            Phi, Q, P = second_order_markov(model.rms_E, t_half, kf)
+            names += ["map", "map_rate"]
+            s0 += list(np.sqrt(np.diag(P)))
+            blocks.append((Phi, Q))
+            tau = t_half
     d = len(names)
+    T, Qd = np.zeros((d, d)), np.zeros((d, d))
+    i = 0
+    for Phi, Q in blocks:
+        m = Phi.shape[0]
+        T[i : i + m, i : i + m], Qd[i : i + m, i : i + m] = Phi, Q
+        i += m
     alt_row = np.array([1.0 if n.startswith("alt_") else 0.0 for n in names])
     map_row = np.array([EOTVOS if n == "map" else 0.0 for n in names])
     return ErrorStates(
         names=tuple(names),
         sigma0=np.array(s0, float).reshape(d),
-        phi=np.array(phi, float).reshape(d),
-        q=np.array(q, float).reshape(d),
+        transition=T,
+        process_cov=Qd,
         alt_row=alt_row,
         map_row=map_row,
         map_model=model,
         map_tau_s=tau,
     )
+
+
+#: ``(1 + x) exp(-x) = 1/2``: the half-value of a critically damped second-order Gauss-Markov
+#: correlation at ``beta |t| = x``.
+SECOND_ORDER_HALF = 1.678346990016661
+
+
+def second_order_markov(
+    sigma: float, t_half_s: float, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A critically damped second-order Gauss-Markov process of value and rate, discretised.
+
+    Correlation ``sigma^2 (1 + beta |t|) exp(-beta |t|)``, smooth at the origin like the map
+    error's (a sum of Bessel functions), with ``beta`` giving the stated half-value time.
+    Continuous model ``d/dt [m, m'] = [[0, 1], [-beta^2, -2 beta]] [m, m'] + [0, w]``;
+    stationary covariance ``diag(sigma^2, beta^2 sigma^2)``; exact discretisation ``Phi =
+    expm(A dt)``, ``Q = P - Phi P Phi^T``.
+
+    Returns
+    -------
+    Phi, Q, P : ndarray, shape (2, 2)
+    """
+    from scipy.linalg import expm
+
+    beta = SECOND_ORDER_HALF / t_half_s
+    A = np.array([[0.0, 1.0], [-(beta**2), -2.0 * beta]])
+    P = np.diag([sigma**2, (beta * sigma) ** 2])
+    Phi = expm(A * dt)
+    Q = P - Phi @ P @ Phi.T
+    return Phi, 0.5 * (Q + Q.T), P
 
 
 def white_map_variance(states: ErrorStates, c: np.ndarray, shot_dt: float) -> np.ndarray:

@@ -444,7 +444,7 @@ def solve_online(
             vals.insert(V(k), pred.velocity())
             vals.insert(B(k), bias_est)
             if ne:
-                vals.insert(E(k), errs.phi * e_est)
+                vals.insert(E(k), errs.transition @ e_est)
         measurement_factors(k, graph)
         for key in (X(k), V(k), B(k)) + ((E(k),) if ne else ()):
             stamps[key] = float(k * kf)
