@@ -120,3 +120,32 @@ def test_bad_inputs_name_the_argument(kwargs, name):
             window_s=args["window_s"],
             alpha=args["alpha"],
         )
+
+
+def test_offset_test_is_calibrated_and_sees_a_common_offset():
+    """Under the model (shot noise plus a Gauss-Markov map error of the stated sigma and tau)
+    the window-offset test flags about alpha of the epochs (tolerance: 5 standard errors of a
+    binomial with one independent test per window); a common offset of 8 map sigmas is
+    flagged at almost every epoch after its first window."""
+    from gravfg.estimators.integrity import markov_mean_variance_factor, offset_test
+
+    rng = np.random.default_rng(3)
+    n, tau, sig_m, alpha, win = 40_000, 64.0, 4e-9, 1e-2, 60.0
+    t = np.arange(n, dtype=float)
+    phi = np.exp(-1.0 / tau)
+    m = np.empty(n)
+    m[0] = rng.normal(0, sig_m)
+    for i in range(1, n):
+        m[i] = phi * m[i - 1] + np.sqrt(1 - phi**2) * sig_m * rng.standard_normal()
+    c = rng.uniform(0.5, 1.5, n) * 1e5
+    s = np.full(n, 1e-3)
+    r = c * m + s * rng.standard_normal(n)
+    res = offset_test(t, t, r, c, s, map_sigma=sig_m, map_tau_s=tau, window_s=win, alpha=alpha)
+    frac = res.flag[100:].mean()
+    se = np.sqrt(alpha * (1 - alpha) * win / n)
+    assert abs(frac - alpha) < 5 * se
+    bad = offset_test(t, t, r + c * 8 * sig_m, c, s, map_sigma=sig_m, map_tau_s=tau,
+                      window_s=win, alpha=alpha)  # fmt: skip
+    assert bad.flag[100:].mean() > 0.99
+    assert markov_mean_variance_factor(1e-9, tau) == 1.0
+    assert markov_mean_variance_factor(1e6, 1.0) == pytest.approx(2e-6, rel=1e-3)

@@ -16,7 +16,8 @@ def test_a_gradiometer_fault_is_flagged(bias_E, flagged):
     epoch (alpha = 1e-3 per epoch); with a 30 E bias in every shot (7 sigma of the map's
     stated 4.2 E, a fault no model holds) the map-error state absorbs it and the residuals
     look white, but the state leaves its prior: more than 80 % of the epochs are flagged, the
-    first within the first minute."""
+    first within the first minute (the map-error state, or with the white map model the window
+    offset test, sees what the residuals alone do not)."""
     over = {"route.duration_s": 600.0, "map_error.gradiometer_bias_E": bias_E}
     s = config.load("liverpool_toulouse_realistic", over)
     ds = runner.run_flight(s, 0, ["batch"], default_database())

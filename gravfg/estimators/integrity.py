@@ -129,3 +129,83 @@ def integrity_test(
     flag = np.zeros(te.shape)
     flag[some] = (statistic[some] > threshold[some]).astype(float)
     return IntegrityResult(flag=flag, statistic=statistic, dof=dof, threshold=threshold)
+
+
+def markov_mean_variance_factor(duration_s: float, tau_s: float) -> float:
+    """Variance of the mean of a unit first-order Gauss-Markov process over ``duration_s``.
+
+    ``g(x) = 2 / x - 2 (1 - exp(-x)) / x^2`` with ``x = duration / tau`` (1 for a short
+    window, ``2 tau / duration`` for a long one).
+    """
+    x = float(duration_s) / float(tau_s)
+    if x < 1e-6:
+        return 1.0
+    return 2.0 / x - 2.0 * (1.0 - np.exp(-x)) / (x * x)
+
+
+def offset_test(
+    t_epochs: np.ndarray,
+    t_meas: np.ndarray,
+    residual: np.ndarray,
+    slope: np.ndarray,
+    sigma: np.ndarray,
+    *,
+    map_sigma: float = 0.0,
+    map_tau_s: float = 1.0,
+    window_s: float = 60.0,
+    alpha: float = 1e-3,
+) -> IntegrityResult:
+    """Test for a common offset of the map in a trailing window: the fault white noise hides.
+
+    A smoother that takes the map's correlated error as white noise over its correlation
+    (``map_error = "white"``) whitens each shot by far more than that shot's own spread, so a
+    chi-square of its whitened residuals cannot see a fault below ``sqrt(N_c)`` map sigmas. A
+    fault common to the window is what the map error is *not* under the model: in each window
+    the weighted least-squares offset ``m = sum(c r / s^2) / sum(c^2 / s^2)`` (``r`` the raw
+    residual, ``c = d r / d dgz`` its slope, ``s`` the shot's own noise) has variance
+    ``1 / sum(c^2 / s^2)`` (noise) plus ``map_sigma^2 g(window / tau)``
+    (:func:`markov_mean_variance_factor`: the map error's own mean over the window), and the
+    epoch is flagged when ``|m|`` exceeds the two-sided ``alpha`` quantile of that.
+
+    Parameters
+    ----------
+    t_epochs, t_meas : ndarray
+        As :func:`integrity_test`.
+    residual, slope, sigma : ndarray, shape (n,)
+        Each shot's raw residual, its derivative by the map value (s^2), its own noise sigma.
+    map_sigma : float
+        The map's stated error, s^-2 (0: an exact map).
+    map_tau_s : float
+        Its correlation time along the track, s.
+    window_s, alpha : float
+        As :func:`integrity_test`.
+
+    Returns
+    -------
+    IntegrityResult
+        ``statistic`` is ``z^2`` of the offset (``dof`` the shots in the window, ``threshold``
+        the squared two-sided quantile).
+    """
+    te = _vector(t_epochs, "t_epochs")
+    tm = _vector(t_meas, "t_meas")
+    r, c, s = _vector(residual, "residual"), _vector(slope, "slope"), _vector(sigma, "sigma")
+    if not (r.shape == c.shape == s.shape == tm.shape):
+        raise ValueError("residual, slope, sigma: expected the shape of t_meas")
+    if np.any(s <= 0):
+        raise ValueError("sigma: expected standard deviations > 0")
+    order = np.argsort(tm, kind="stable")
+    ts = tm[order]
+    ca = np.concatenate([[0.0], np.cumsum((c * r / s**2)[order])])
+    cb = np.concatenate([[0.0], np.cumsum((c * c / s**2)[order])])
+    hi = np.searchsorted(ts, te, side="right")
+    lo = np.searchsorted(ts, te - float(window_s), side="right")
+    dof = (hi - lo).astype(np.int64)
+    a, b = ca[hi] - ca[lo], cb[hi] - cb[lo]
+    some = (dof > 0) & (b > 0)
+    var_map = float(map_sigma) ** 2 * markov_mean_variance_factor(window_s, map_tau_s)
+    z2 = np.zeros(te.shape)
+    z2[some] = (a[some] / b[some]) ** 2 / (1.0 / b[some] + var_map)
+    thr = float(stats.norm.isf(0.5 * float(alpha))) ** 2
+    threshold = np.where(some, thr, np.nan)
+    flag = np.where(some & (z2 > thr), 1.0, 0.0)
+    return IntegrityResult(flag=flag, statistic=z2, dof=dof, threshold=threshold)

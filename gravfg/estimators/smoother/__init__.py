@@ -35,10 +35,11 @@ from scipy import stats
 
 from gravfg import earth
 from gravfg.config import Scenario
-from gravfg.estimators.integrity import integrity_test
+from gravfg.estimators.integrity import integrity_test, offset_test
 from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
 from gravfg.estimators.smoother.priors import PfPriors, pf_priors
 from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
+from gravfg.factors import gradiometer_residuals
 from gravfg.types import Estimate, SensorData
 
 __all__ = [
@@ -105,6 +106,9 @@ def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.nd
     it = integrity_test(t, np.concatenate(times), np.concatenate(res),
                         window_s=sm.integrity_window_s, alpha=sm.integrity_alpha)  # fmt: skip
     flag = it.flag
+    off = _offset_test(prob, t, r, R, v, e, ok)
+    if off is not None:
+        flag = np.maximum(flag, off.flag)
     if prob.n_errors:
         # a fault the error states absorb (a 30 E map bias held by the map-error state) leaves
         # white residuals: test the states themselves against their priors as well
@@ -113,6 +117,36 @@ def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.nd
         crit = float(stats.norm.isf(0.5 * sm.integrity_alpha / prob.n_errors))
         flag = np.maximum(flag, (z > crit).astype(float))
     return {"integrity_flag": flag, "integrity_stat": it.statistic}
+
+
+def _offset_test(prob: Problem, t, r, R, v, e, ok):
+    """The window-offset test (:func:`gravfg.estimators.integrity.offset_test`) of the shots.
+
+    Against the map's stated error when it is taken as white noise (``map_error = "white"``),
+    against an exact map when it is ignored; not with a map-error state (the state test sees
+    what the state absorbs). None without shots.
+    """
+    sm = prob.scenario.smoother
+    if prob.shots.t.size == 0 or sm.map_error in ("markov", "markov2"):
+        return None
+    m = prob.shots
+    keep = ok[m.k]
+    if not keep.any():
+        return None
+    p = prob.predicted_positions(m, r, R, v)
+    off = None
+    if prob.n_errors and prob.errors.map_row.any():
+        off = np.asarray(e, float)[m.k] @ prob.errors.map_row
+    res, _, c = gradiometer_residuals(p, prob.s0, prob.s1, prob.model, prob.database,
+                                      dgz_offset=off, with_offset_jacobian=True)  # fmt: skip
+    mm = prob.errors.map_model
+    white = sm.map_error == "white" and mm is not None
+    return offset_test(
+        t, m.t[keep], res[keep], c[keep], prob.shot_noise_sig[: res.size][keep],
+        map_sigma=mm.sigma if white else 0.0,
+        map_tau_s=prob.errors.map_tau_s if white else 1.0,
+        window_s=sm.integrity_window_s, alpha=sm.integrity_alpha,
+    )  # fmt: skip
 
 
 def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:

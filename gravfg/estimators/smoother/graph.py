@@ -175,6 +175,7 @@ class Problem:
             self.shot_sig = shot_sigma(self.s0, self.s1, dphi0, self.model)
         else:
             self.shot_sig = np.full(self.s0.size, self.model.sigma_s)
+        self.shot_noise_sig = self.shot_sig.copy()  # the shot's own noise (integrity monitor)
         if sm.map_error == "white" and self.s0.size and self.errors.map_model is not None:
             self.shot_sig = np.sqrt(self.shot_sig**2 + self._white_map_variance(priors))
         # missing altimeter readings (NaN, as a log may hold) add no factor
