@@ -169,3 +169,18 @@ def test_the_report_shows_the_table_and_the_flagged_fraction(synthetic, tmp_path
     no_ins = summarise(results, scen, ["pf"])
     text = write_report(tmp_path / "no_ins", results, no_ins, scen, ["pf"]).read_text()
     assert "## Do no harm" not in text
+
+
+def test_covariance_fraction_says_how_many_epochs_the_nees_rests_on():
+    """An estimator whose covariance failed at three epochs in four reports NEES over the rest,
+    and covariance_fraction = 0.25 says so (the online smoother's marginals failed this way)."""
+    from gravfg.analysis.summary import estimator_statistics
+
+    rng = np.random.default_rng(2)
+    ds = _dataset(rng)
+    nees = rng.chisquare(2, ds["batch_radial_error_m"].shape)
+    nees[:, ds["time"].values % 4 != 0] = np.nan
+    ds["batch_nees"] = (("flight", "time"), nees)
+    e = estimator_statistics(ds, "batch")
+    assert e["covariance_fraction"] == pytest.approx(0.25, abs=1e-3)
+    assert e["nees_mean"] == pytest.approx(2.0, rel=0.1)

@@ -108,6 +108,10 @@ def estimator_statistics(results: xr.Dataset, name: str) -> dict | None:
     if f"{name}_nees" in results:
         n = results[f"{name}_nees"].values
         entry["nees_mean"] = float(np.nanmean(n))
+        # the epochs the figures above rest on: an estimator whose covariance failed at most
+        # epochs (NaN) has a NEES of the few that remain, which must not read as the flight's
+        err = results[f"{name}_radial_error_m"].values
+        entry["covariance_fraction"] = float(np.isfinite(n).sum() / max(np.isfinite(err).sum(), 1))
         entry["fraction_outside_99"] = metrics.fraction_outside(n, 0.99, 2)
         entry["coverage"] = {
             f"{level:g}": frac for level, frac in metrics.coverage(n, dof=2).items()
