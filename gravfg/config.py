@@ -82,9 +82,9 @@ def _f(default=dataclasses.MISSING, **rule):
 
 
 #: How an estimator treats the map's stated error (gravfg.maps.accuracy): not at all (the
-#: paper), as white noise added to every shot, as a first-order Gauss-Markov state, or as a
-#: second-order one (smoothers only; the PF treats markov2 as markov).
-MAP_ERROR_MODELS = ("ignore", "white", "markov", "markov2")
+#: paper), as white noise added to every shot, or as a first-order Gauss-Markov state; the
+#: smoothers also as a second-order one (``markov2``).
+MAP_ERROR_MODELS = ("ignore", "white", "markov")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -324,7 +324,7 @@ class Smoother:
     map_error: str = _f(
         "ignore",
         kind="choice",
-        choices=MAP_ERROR_MODELS,
+        choices=(*MAP_ERROR_MODELS, "markov2"),
         doc="the map's stated error: ignore (the paper), white noise per shot, markov state",
     )
     gravity_disturbance: str = _f(

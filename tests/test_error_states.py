@@ -128,9 +128,12 @@ def test_states_follow_the_declared_errors(realistic):
     assert 60.0 < es.map_tau_s < 68.0
     np.testing.assert_array_equal(es.alt_row, [1, 1, 0])
     np.testing.assert_array_equal(es.map_row, [0, 0, EOTVOS])
-    # the white alternative: N_c = 2 tau / dt shots share one map sample's information
+    # the white alternative: N_c = (1 + phi) / (1 - phi), phi = exp(-dt / tau), about 2 tau / dt
+    # shots share one map sample's information (exactly the PF's factor)
     w = white_map_variance(es, np.array([1e5]), 1.0)
-    assert w[0] == pytest.approx(2 * es.map_tau_s * (1e5 * es.map_model.sigma) ** 2)
+    phi = math.exp(-1.0 / es.map_tau_s)
+    assert w[0] == pytest.approx((1 + phi) / (1 - phi) * (1e5 * es.map_model.sigma) ** 2)
+    assert w[0] == pytest.approx(2 * es.map_tau_s * (1e5 * es.map_model.sigma) ** 2, rel=1e-3)
 
 
 def test_the_papers_scenario_has_no_error_states():

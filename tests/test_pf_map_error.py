@@ -62,7 +62,7 @@ def test_white_variance_matches_monte_carlo(paper, paper_truth):
     dphi0 = k * 3.08e-6
     rng = np.random.default_rng(11)
     n = 40_000
-    inflation = pf.white_inflation(model.phi(x, model.shot_interval_s))
+    inflation = sig_map.white_inflation(math.hypot(x[3], x[4]) * model.shot_interval_s)
     for u in (0.3, 1.2, 2.5, 4.0):
         der = ellipse_distance(math.sin(u), math.sin(u - dphi0), dphi0).d_signed_d_dphi
         # the shot: on the world's ellipse (map + dm), plus isotropic noise sigma_S

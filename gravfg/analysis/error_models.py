@@ -249,7 +249,9 @@ class WorldErrorModel:
     @property
     def map_error_markov_distance_m(self) -> float:
         """Distance constant ``D = d_half / ln 2`` of the map error's Gauss-Markov model, m."""
-        return self.map_error_half_value_km * 1e3 / math.log(2.0)
+        from gravfg.maps.accuracy import markov_distance_m
+
+        return markov_distance_m(self.map_error_half_value_km)
 
     @property
     def states(self) -> tuple[str, ...]:
@@ -296,9 +298,7 @@ def _band_statistics(height_m: float, scale: float, lo: int, hi: int) -> tuple[f
     The omission above ``lo`` minus the omission above ``hi`` (Tscherning-Rapp, scaled by
     ``scale``, no commission): what a grid cut at ``hi`` holds that one cut at ``lo`` lacks.
     """
-    from scipy.optimize import brentq
-
-    from gravfg.maps.accuracy import gradient_error_covariance
+    from gravfg.maps.accuracy import gradient_error_covariance, half_value_distance
 
     def cov(d: float) -> float:
         kw = {"commission_rms_mGal": 0.0, "omission_scale": scale}
@@ -307,12 +307,7 @@ def _band_statistics(height_m: float, scale: float, lo: int, hi: int) -> tuple[f
             - gradient_error_covariance(d, height_m, top_degree=hi, **kw)
         )
 
-    c0 = cov(0.0)
-    d = 100.0
-    while cov(d) > 0.5 * c0:
-        d *= 2.0
-    half = brentq(lambda x: cov(x) - 0.5 * c0, d / 2 if d > 100 else 0.0, d, xtol=1.0)
-    return math.sqrt(max(c0, 0.0)) / EOTVOS, half / 1e3
+    return math.sqrt(max(cov(0.0), 0.0)) / EOTVOS, half_value_distance(cov) / 1e3
 
 
 def _map_error_statistics(scenario, truth, database) -> tuple[float, float]:
@@ -335,8 +330,7 @@ def _map_error_statistics(scenario, truth, database) -> tuple[float, float]:
         from gravfg.sim.maperror import world_database
 
         top = accuracy.map_top_degree(database)
-        band = (top // 2, int(0.95 * top))
-        scale = accuracy.route_omission_scale(database, truth.lla, band)
+        scale = accuracy.route_omission_scale(database, truth.lla, accuracy.regional_band(top))
         top_world = accuracy.map_top_degree(world_database(scenario, database))
         if top_world > top:  # the world holds degrees top+1 .. top_world the map lacks
             return _band_statistics(h, scale, top, top_world)

@@ -170,23 +170,6 @@ def route_map_error(scenario: Scenario, data: SensorData, database) -> GradientE
     return stated_error(scenario.map, database, dead_reckoned_route(scenario, data))
 
 
-def markov_phi(distance_m: float | np.ndarray, markov_distance_m: float) -> float | np.ndarray:
-    """One-step correlation ``exp(-s / D)`` of the map error over a flown distance ``s``, m."""
-    return np.exp(-np.asarray(distance_m, float) / markov_distance_m)
-
-
-def white_inflation(phi: float) -> float:
-    """``(1 + phi) / (1 - phi)``: the equivalent-white variance factor of a Gauss-Markov error.
-
-    A first-order Gauss-Markov sequence of variance ``sigma^2`` and lag-1 correlation ``phi``
-    has the zero-frequency spectral density of white noise of variance ``sigma^2 (1 + phi) /
-    (1 - phi)`` (about ``2 tau / dt``): the mean of ``n >> tau / dt`` samples has the same
-    variance under both, so white shots at that variance carry the information of the
-    correlated ones over any window much longer than ``tau``, not ``N_c`` times it.
-    """
-    return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
-
-
 @dataclass
 class CorrectionModel:
     """State-space model of the corrections: dynamics and gradiometer likelihood.
@@ -219,8 +202,7 @@ class CorrectionModel:
         self.k_phase = phase_scale(g)
         self.sigma_s = sigma_s(g)
         self.bias = (g.bias_s0, g.bias_s1)
-        # the smoothers' second-order map state has no particle counterpart: markov here
-        self.map_error = "markov" if pf.map_error == "markov2" else pf.map_error
+        self.map_error = pf.map_error
         if self.map_error != "ignore" and self.map_model is None:
             raise ValueError(
                 f"pf.map_error = {self.map_error!r} needs the map's stated error (map_model)"
@@ -250,7 +232,7 @@ class CorrectionModel:
 
     def phi(self, x: np.ndarray, dt: float) -> float:
         """Map-error correlation over one step: ``exp(-v dt / D)``, ``v`` the INS ground speed."""
-        return float(markov_phi(math.hypot(x[3], x[4]) * dt, self.map_model.markov_distance_m))
+        return float(self.map_model.step_correlation(math.hypot(x[3], x[4]) * dt))
 
     def predict(self, p: np.ndarray, x: np.ndarray, dt: float, noise: np.ndarray) -> None:
         """Propagate corrections ``p`` (in place) over ``dt`` given the INS state ``x``.
@@ -275,12 +257,12 @@ class CorrectionModel:
 
         ``sigma_S^2 + N_c (d_signed_d_dphi k_phase sigma_map)^2``: a map error ``dm`` moves
         ``dphi`` by ``k_phase dm`` and ``d`` by ``d_signed_d_dphi k_phase dm`` to first order,
-        and ``N_c`` (:func:`white_inflation` of the correlation over the nominal shot interval
+        and ``N_c`` (:meth:`GradientErrorModel.white_inflation` over the nominal shot interval
         at the INS ground speed) spreads the information of the correlated error's ``N_c``
         shots over each of them.
         """
-        phi = self.phi(x, self.shot_interval_s)
-        var_map = white_inflation(phi) * (self.k_phase * self.map_model.sigma) ** 2
+        n_c = self.map_model.white_inflation(math.hypot(x[3], x[4]) * self.shot_interval_s)
+        var_map = n_c * (self.k_phase * self.map_model.sigma) ** 2
         return self.sigma_s**2 + d_signed_d_dphi**2 * var_map
 
     def loglik(self, p: np.ndarray, x: np.ndarray, s0: float, s1: float) -> np.ndarray:

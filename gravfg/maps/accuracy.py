@@ -300,22 +300,44 @@ def gradient_error_statistics(
     correlation_km : float
         Half-value distance (Moritz's correlation length): ``C(d) = C(0) / 2``, km.
     """
-    from scipy.optimize import brentq
-
     kw = {
         "commission_rms_mGal": commission_rms_mGal,
         "omission_scale": omission_scale,
         "top_degree": top_degree,
     }
-    c0 = float(gradient_error_covariance(0.0, height_m, **kw))
+
+    def cov(d: float) -> float:
+        return float(gradient_error_covariance(d, height_m, **kw))
+
+    return math.sqrt(cov(0.0)) / EOTVOS, half_value_distance(cov) / 1e3
+
+
+def half_value_distance(cov) -> float:
+    """Distance at which a decreasing covariance ``cov(d)`` (d in m) falls to ``cov(0) / 2``, m.
+
+    Doubling brackets from 100 m, then Brent's method to 1 m.
+    """
+    from scipy.optimize import brentq
+
+    c0 = float(cov(0.0))
 
     def half(d: float) -> float:
-        return float(gradient_error_covariance(d, height_m, **kw)) - 0.5 * c0
+        return float(cov(d)) - 0.5 * c0
 
     d = 100.0
     while half(d) > 0:
         d *= 2.0
-    return math.sqrt(c0) / EOTVOS, brentq(half, d / 2 if d > 100 else 0.0, d, xtol=1.0) / 1e3
+    return brentq(half, d / 2 if d > 100 else 0.0, d, xtol=1.0)
+
+
+def regional_band(top_degree: int) -> tuple[int, int]:
+    """Degrees in which a map cut at ``top_degree`` has a whole regional spectrum to scale by.
+
+    :data:`REGIONAL_BAND` for EGM2008's full degree; ``(N // 2, 0.95 N)`` for a grid cut at
+    ``N`` (below the window's smearing of its sharp cut).
+    """
+    top = int(top_degree)
+    return REGIONAL_BAND if top >= EGM2008_MAX_DEGREE else (top // 2, int(0.95 * top))
 
 
 #: Degree band in which :func:`regional_omission_scale` compares the navigation map's regional
@@ -551,16 +573,37 @@ class GradientErrorModel:
     def markov_distance_m(self) -> float:
         """Distance constant ``D`` of the first-order Gauss-Markov approximation, m.
 
-        ``exp(-d / D)`` with the same half-value distance: ``D = d_half / ln 2``. Along a
-        track flown at speed ``v`` the error is a Gauss-Markov process of time constant
+        ``exp(-d / D)`` with the same half-value distance (:func:`markov_distance_m`). Along
+        a track flown at speed ``v`` the error is a Gauss-Markov process of time constant
         ``D / v``.
         """
-        return self.half_value_km * 1e3 / math.log(2.0)
+        return markov_distance_m(self.half_value_km)
+
+    def step_correlation(self, distance_m: float | np.ndarray) -> float | np.ndarray:
+        """Correlation ``exp(-s / D)`` of the error between points ``s`` metres apart."""
+        return np.exp(-np.asarray(distance_m, float) / self.markov_distance_m)
+
+    def white_inflation(self, distance_m: float) -> float:
+        """Equivalent-white variance factor ``(1 + phi) / (1 - phi)`` for shots ``s`` apart.
+
+        A first-order Gauss-Markov sequence of variance ``sigma^2`` and lag-1 correlation
+        ``phi`` has the zero-frequency spectral density of white noise of variance
+        ``sigma^2 (1 + phi) / (1 - phi)`` (about ``2 tau / dt``): the mean of many more samples
+        than ``tau / dt`` has the same variance under both, so white shots at that variance
+        carry the information of the correlated ones over any window much longer than ``tau``.
+        """
+        phi = float(self.step_correlation(distance_m))
+        return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
 
     @property
     def sigma(self) -> float:
         """Standard deviation of the error, s^-2."""
         return self.rms_E * EOTVOS
+
+
+def markov_distance_m(half_value_km: float) -> float:
+    """``D = d_half / ln 2``: the ``exp(-d / D)`` of the same half-value distance, m."""
+    return float(half_value_km) * 1e3 / math.log(2.0)
 
 
 def map_top_degree(database) -> int:
@@ -606,8 +649,7 @@ def stated_gradient_error(
     h = float(np.mean(lla[:, 2]))
     scale = 1.0
     if regional:
-        band = REGIONAL_BAND if top >= EGM2008_MAX_DEGREE else (top // 2, int(0.95 * top))
-        scale = route_omission_scale(database, lla, band)
+        scale = route_omission_scale(database, lla, regional_band(top))
     rms, half = gradient_error_statistics(
         h, commission_rms_mGal=commission_rms_mGal, omission_scale=scale, top_degree=top
     )

@@ -39,7 +39,6 @@ from gravfg.estimators.integrity import integrity_test, offset_test
 from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
 from gravfg.estimators.smoother.priors import PfPriors, pf_priors
 from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
-from gravfg.factors import gradiometer_residuals
 from gravfg.types import Estimate, SensorData
 
 __all__ = [
@@ -81,13 +80,14 @@ def _dgz(database, lla: np.ndarray) -> np.ndarray:
     return database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
 
 
-def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.ndarray]:
+def _integrity(prob: Problem, t, k, r, R, e, v=None) -> dict[str, np.ndarray]:
     """The integrity monitor on the altimeter and gradiometer residuals at an estimate.
 
     Whitened by their modelled sigmas (the shots' including the ``white`` map variance), so
-    N(0, 1) under the smoother's model; ``integrity_flag`` (0/1) and ``integrity_stat`` per
-    epoch (:func:`gravfg.estimators.integrity.integrity_test`, window and false-alarm rate
-    from ``[smoother]``). Keyframes the estimate does not hold (NaN) give no residual. With
+    N(0, 1) under the smoother's model (``t``, ``k``: the 1 Hz epochs and their keyframes,
+    :func:`_epochs`); ``integrity_flag`` (0/1) and ``integrity_stat`` per epoch
+    (:func:`gravfg.estimators.integrity.integrity_test`, window and false-alarm rate from
+    ``[smoother]``). Keyframes the estimate does not hold (NaN) give no residual. With
     error states an epoch is flagged too when a state exceeds its prior's two-sided
     ``alpha / d`` quantile (Bonferroni over the d states): the states absorb a fault that the
     residuals then no longer show, but not without leaving their prior.
@@ -112,7 +112,6 @@ def _integrity(prob: Problem, t: np.ndarray, r, R, e, v=None) -> dict[str, np.nd
     if prob.n_errors:
         # a fault the error states absorb (a 30 E map bias held by the map-error state) leaves
         # white residuals: test the states themselves against their priors as well
-        k = np.minimum(np.rint(t / prob.kf).astype(np.int64), prob.n - 1)
         z = np.nanmax(np.abs(np.asarray(e, float)[k]) / prob.errors.sigma0, axis=1)
         crit = float(stats.norm.isf(0.5 * sm.integrity_alpha / prob.n_errors))
         flag = np.maximum(flag, (z > crit).astype(float))
@@ -133,12 +132,7 @@ def _offset_test(prob: Problem, t, r, R, v, e, ok):
     keep = ok[m.k]
     if not keep.any():
         return None
-    p = prob.predicted_positions(m, r, R, v)
-    off = None
-    if prob.n_errors and prob.errors.map_row.any():
-        off = np.asarray(e, float)[m.k] @ prob.errors.map_row
-    res, _, c = gradiometer_residuals(p, prob.s0, prob.s1, prob.model, prob.database,
-                                      dgz_offset=off, with_offset_jacobian=True)  # fmt: skip
+    res, _, c = prob.shot_residuals(prob.predicted_positions(m, r, R, v), e)
     mm = prob.errors.map_model
     white = sm.map_error == "white" and mm is not None
     return offset_test(
@@ -211,7 +205,7 @@ def run_batch(
     lla = earth.ecef_to_lla(r)
     cov = res.cov_ne[m.k]
     extra = {"fallback": np.zeros(t.size), "iterations": np.full(t.size, float(res.iterations))}
-    extra.update(_integrity(prob, t, res.r, res.R, res.e, res.v))
+    extra.update(_integrity(prob, t, k, res.r, res.R, res.e, res.v))
     if not np.all(np.isfinite(cov)):
         extra["fallback"][~np.isfinite(cov).all(axis=(1, 2))] = 1.0
     return Estimate(t=t, lla=lla, cov_ne=cov, dgz_dz=_dgz(database, lla), extra=extra)
@@ -270,6 +264,6 @@ def run_isam2(
         "fallback": res.failed[k].astype(float),
     }
     # the causal monitor: each keyframe's residuals at its own filtered estimate
-    extra.update(_integrity(prob, t, res.r_filtered, res.R_filtered, res.e_filtered))
+    extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered))
     return Estimate(t=t, lla=lla, cov_ne=res.cov_smoothed[k], dgz_dz=_dgz(database, lla),
                     extra=extra)  # fmt: skip

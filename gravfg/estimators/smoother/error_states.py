@@ -18,8 +18,11 @@ state ``E(k)`` per keyframe (units chosen for conditioning):
     map's RMS and the distance constant ``D`` of the same half-value distance, in time
     ``tau = D / v`` (v the initial ground speed). A Gauss-Markov process is what an
     ``exp(-d / D)`` covariance along a straight track is; the stated covariance is closer to
-    Gaussian (``J_0`` sums), so the state is slightly rougher than the world (checked in the
-    tests by its half-value time).
+    Gaussian (``J_0`` sums), so the state is rougher than the world.
+``map``, ``map_rate`` (E, E/s; ``map_error = "markov2"``)
+    The same error as a critically damped second-order Gauss-Markov process of the same RMS
+    and half-value time (:func:`second_order_markov`): smooth at the origin like the stated
+    covariance.
 
 Measurements see them linearly: the altimeter reads ``h + alt_bias + alt_markov``; a shot's
 phase difference is ``k_phase (dgz_dz_map(p) + map)``. The states' prior and between-factors
@@ -28,9 +31,11 @@ for a vector space, and no Python callback in the online solver).
 
 ``map_error = "white"`` is the simpler alternative the issue asks to measure against: no
 state, each shot's variance increased by ``N_c (c sigma_map)^2`` with ``c = d_signed/d_dphi
-k_phase`` at the PF's position and ``N_c = 2 tau / dt`` the number of shots over which the
-error is correlated (the integral of a Gauss-Markov correlation, both sides), so that
-``N_c`` shots carry the information of one independent map sample, not of ``N_c``.
+k_phase`` at the PF's position and ``N_c = (1 + phi) / (1 - phi)`` (about ``2 tau / dt``,
+:meth:`gravfg.maps.accuracy.GradientErrorModel.white_inflation`, the PF's factor too), so
+that the shots over which the error is correlated carry the information of one independent
+map sample, not of each. It is what the realistic scenario uses (measured against the states
+in docs/architecture.md).
 
 ``gravity_disturbance = "process_noise"``: the gravity disturbance the accelerometers feel and
 normal gravity does not model, as an accelerometer-bias random walk of PSD ``2 sigma^2 /
@@ -42,6 +47,7 @@ statistic of the map, not the world's realisation.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -63,9 +69,10 @@ class ErrorStates:
     Attributes
     ----------
     names : tuple of str
-        Components of ``E(k)``, a subset of ``("alt_bias", "alt_markov", "map")`` in that order.
+        Components of ``E(k)``, a subset of ``("alt_bias", "alt_markov", "map", "map_rate")``
+        in that order.
     sigma0 : ndarray, shape (d,)
-        Prior standard deviations (m, m, E).
+        Prior standard deviations (m, m, E, E/s).
     transition : ndarray, shape (d, d)
         ``E(k+1) = transition @ E(k) + w`` over one keyframe interval.
     process_cov : ndarray, shape (d, d)
@@ -77,7 +84,8 @@ class ErrorStates:
     map_model : GradientErrorModel or None
         The map's stated error (when modelled, white or markov).
     map_tau_s : float
-        Its Gauss-Markov time constant along the track, s (nan when not modelled).
+        Its first-order Gauss-Markov time constant along the track, ``D / v``, s (nan when
+        not modelled).
     """
 
     names: tuple
@@ -110,13 +118,17 @@ class ErrorStates:
             key, np.zeros(self.dim), gtsam.noiseModel.Diagonal.Sigmas(self.sigma0)
         )
 
+    @functools.cached_property
+    def _whitened_transition(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(-W transition, W)`` with ``W Q W^T = I``: the between-factor's blocks, once."""
+        W = np.linalg.inv(np.linalg.cholesky(self.process_cov))
+        return -W @ self.transition, W
+
     def between_factor(self, key0: int, key1: int) -> gtsam.NonlinearFactor:
         """``E(k+1) = transition E(k) + w``, ``w ~ N(0, process_cov)``: linear, exact around 0."""
         d = self.dim
-        W = np.linalg.inv(np.linalg.cholesky(self.process_cov))  # whitening: W Q W^T = I
-        jf = gtsam.JacobianFactor(
-            key0, -W @ self.transition, key1, W, np.zeros(d), gtsam.noiseModel.Unit.Create(d)
-        )
+        A0, A1 = self._whitened_transition
+        jf = gtsam.JacobianFactor(key0, A0, key1, A1, np.zeros(d), gtsam.noiseModel.Unit.Create(d))
         at = gtsam.Values()
         at.insert(key0, np.zeros(d))
         at.insert(key1, np.zeros(d))
@@ -126,14 +138,6 @@ class ErrorStates:
 def _speed(x0: np.ndarray) -> float:
     v = float(np.linalg.norm(np.asarray(x0, float)[3:5]))
     return max(v, 1.0)
-
-
-def map_error_model(scenario: Scenario, database, route_lla: np.ndarray) -> GradientErrorModel:
-    """The map's stated gradient error along the estimator's own route estimate.
-
-    :func:`gravfg.maps.accuracy.stated_error` of the scenario's ``[map]``.
-    """
-    return stated_error(scenario.map, database, route_lla)
 
 
 def build_error_states(
@@ -169,7 +173,7 @@ def build_error_states(
             first_order("alt_markov", alt.markov_sigma_m, p, alt.markov_sigma_m**2 * (1 - p * p))
     model, tau = None, math.nan
     if sm.map_error != "ignore":
-        model = map_error_model(scenario, database, route_lla)
+        model = stated_error(scenario.map, database, route_lla)
         tau = model.markov_distance_m / _speed(x0)
         if sm.map_error == "markov" and model.rms_E > 0:
             p = math.exp(-kf / tau)
@@ -180,7 +184,6 @@ def build_error_states(
             names += ["map", "map_rate"]
             s0 += list(np.sqrt(np.diag(P)))
             blocks.append((Phi, Q))
-            tau = t_half
     d = len(names)
     T, Qd = np.zeros((d, d)), np.zeros((d, d))
     i = 0
@@ -235,6 +238,9 @@ def second_order_markov(
 def white_map_variance(states: ErrorStates, c: np.ndarray, shot_dt: float) -> np.ndarray:
     """Per-shot variance the ``white`` alternative adds: ``N_c (c sigma_map)^2``.
 
+    ``N_c = (1 + phi) / (1 - phi)``, ``phi = exp(-dt / tau)``
+    (:meth:`gravfg.maps.accuracy.GradientErrorModel.white_inflation`, the PF's too).
+
     Parameters
     ----------
     states : ErrorStates
@@ -244,7 +250,9 @@ def white_map_variance(states: ErrorStates, c: np.ndarray, shot_dt: float) -> np
     shot_dt : float
         Shot interval, s.
     """
-    n_c = max(1.0, 2.0 * states.map_tau_s / shot_dt)
+    mm = states.map_model
+    # shots v dt apart, v = D / tau: the correlation between shots is exp(-dt / tau)
+    n_c = mm.white_inflation(mm.markov_distance_m * shot_dt / states.map_tau_s)
     return n_c * (np.asarray(c, float) * states.map_model.sigma) ** 2
 
 

@@ -406,15 +406,9 @@ class Problem:
                     je = np.broadcast_to(self.errors.alt_row / self.alt_sigma, (res.size, ne))
                 res, jac = res / self.alt_sigma, jac / self.alt_sigma
             else:
-                off = None
-                if ne and self.errors.map_row.any():
-                    off = e[m.k] @ self.errors.map_row
-                res, jac, c = gradiometer_residuals(
-                    p, self.s0, self.s1, self.model, self.database, dgz_offset=off,
-                    with_offset_jacobian=True,
-                )  # fmt: skip
+                res, jac, c = self.shot_residuals(p, e)
                 sig = self.shot_sig[: res.size]
-                if off is not None:
+                if ne and self.errors.map_row.any():
                     je = (c / sig)[:, None] * self.errors.map_row[None, :]
                 res, jac = res / sig, jac / sig[:, None]
             if not np.all(np.isfinite(res)):
@@ -436,12 +430,26 @@ class Problem:
             res = np.empty((len(self.mixtures), 3))
             jp = np.empty((len(self.mixtures), 3, 6)) if with_jacobians else None
             for i, (k, mix) in enumerate(zip(self.prior_k, self.mixtures, strict=True)):
-                e, j, _ = max_mixture_residuals(r[k][None], mix, self.inflation)
-                res[i] = e[0]
+                err, j, _ = max_mixture_residuals(r[k][None], mix, self.inflation)
+                res[i] = err[0]
                 if with_jacobians:
                     jp[i] = position_to_pose_jacobian(j, R[k][None])[0]
             out.append(("prior", self.prior_k, res, jp, None, None))
         return out
+
+    def shot_residuals(self, p: np.ndarray, e: np.ndarray | None = None):
+        """Unwhitened shot residuals at the shot positions ``p``, the map offset of ``e`` added.
+
+        Returns
+        -------
+        res, jac, c
+            :func:`gravfg.factors.gradiometer_residuals` with its offset Jacobian.
+        """
+        off = None
+        if self.n_errors and self.errors.map_row.any() and e is not None:
+            off = np.asarray(e, float)[self.shots.k] @ self.errors.map_row
+        return gradiometer_residuals(p, self.s0, self.s1, self.model, self.database,
+                                     dgz_offset=off, with_offset_jacobian=True)  # fmt: skip
 
     def initial_values(self, x_key: np.ndarray | None = None) -> gtsam.Values:
         """Initial values: the given packed states per keyframe (e.g. the PF), or the INS.

@@ -376,11 +376,9 @@ def solve_online(
     ne = errs.dim
     e_f = np.full((n, ne), np.nan)
     e_est = np.zeros(ne)
-    alt_kw = map_kw = {}
-    if ne and errs.alt_row.any():
-        alt_kw = {"error_row": errs.alt_row}
-    if ne and errs.map_row.any():
-        map_kw = {"error_row": errs.map_row}
+    # the rows of E(k) the altimeter and the shots read (None: they read no error state)
+    alt_row = errs.alt_row if ne and errs.alt_row.any() else None
+    map_row = errs.map_row if ne and errs.map_row.any() else None
     kernel = None
     if problem.robust == "huber":
         kernel = gtsam.noiseModel.mEstimator.Huber.Create(problem.robust_k)
@@ -394,14 +392,15 @@ def solve_online(
     def measurement_factors(k: int, graph: gtsam.NonlinearFactorGraph) -> None:
         if k in alt_at:
             graph.add(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
-                                       error_key=E(k) if alt_kw else None, **alt_kw))  # fmt: skip
+                                       error_key=None if alt_row is None else E(k),
+                                       error_row=alt_row))  # fmt: skip
         if k in shot_at:
             j = shot_at[k]
             graph.add(
                 gradiometer_factor(
                     X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model,
                     problem.database, noise_model=shot_noise(float(problem.shot_sig[j])),
-                    error_key=E(k) if map_kw else None, **map_kw,
+                    error_key=None if map_row is None else E(k), error_row=map_row,
                 )
             )  # fmt: skip
         if k in prior_at:
