@@ -349,6 +349,18 @@ class Smoother:
         doc="m-estimator on the gradiometer factors",
     )
     robust_k: float = _f(3.0, kind="pos", doc="m-estimator threshold, in sigmas")
+    online_priors: str = _f(
+        "inflated",
+        kind="choice",
+        choices=("inflated", "multimodal", "none"),
+        doc="PF priors of the online smoother (as priors)",
+    )
+    online_linearisation: str = _f(
+        "local",
+        kind="choice",
+        choices=("local", "statistical"),
+        doc="online smoother's map slope: local, or fitted over the predicted uncertainty",
+    )
     integrity_window_s: float = _f(60.0, kind="pos", doc="integrity monitor: residual window, s")
     integrity_alpha: float = _f(
         1.0e-3, kind="range", lo=1e-9, hi=0.5, doc="integrity monitor: false-alarm probability"

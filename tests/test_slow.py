@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import warnings
 
-import gtsam
 import numpy as np
 import pytest
 
@@ -21,7 +20,7 @@ from gravfg.analysis import metrics
 from gravfg.analysis.bound import route_bound
 from gravfg.earth import horizontal_error_ne
 from gravfg.estimators.registry import run_estimators
-from gravfg.estimators.smoother import pf_priors, run_batch
+from gravfg.estimators.smoother import pf_priors, run_batch, solve
 from gravfg.maps import default_database
 from gravfg.runs.runner import simulate_flight
 from gravfg.sim.trajectory import generate
@@ -292,29 +291,19 @@ def test_isam2_sparse_keyframes_fall_back_to_pf_flagged(short_flight, db):
     np.testing.assert_array_equal(est.extra["filtered_lon"], pf.lla[:, 1])
 
 
-class _FlakySmoother:
-    """Wraps gtsam.IncrementalFixedLagSmoother; raises on the first attempt at chosen
+class _FlakySmoother(solve.SlidingWindow):
+    """The online solver's window; its update raises on the first attempt at chosen
     keyframes (as GTSAM's IndeterminantLinearSystemException does, a RuntimeError)."""
 
     fail_at: set = set()
     log: dict = {}
 
-    def __init__(self, *args):
-        self._s = _REAL_SMOOTHER(*args)
-
-    def update(self, graph, values, stamps):
-        k = int(round(max(dict(stamps).values()))) if len(dict(stamps)) else -1
+    def add(self, k, factors, values):
         self.log.setdefault("updates", []).append(k)
         if k in self.fail_at and k not in self.log.setdefault("failed", []):
             self.log["failed"].append(k)
             raise RuntimeError(f"injected failure at keyframe {k}")
-        return self._s.update(graph, values, stamps)
-
-    def __getattr__(self, name):
-        return getattr(self._s, name)
-
-
-_REAL_SMOOTHER = gtsam.IncrementalFixedLagSmoother
+        return super().add(k, factors, values)
 
 
 @pytest.mark.slow
@@ -329,7 +318,7 @@ def test_isam2_failed_update_is_flagged_and_recovered(short_flight, db, monkeypa
     """
     s, truth, data, normal = short_flight
     _FlakySmoother.fail_at, _FlakySmoother.log = {100, 250}, {}
-    monkeypatch.setattr(gtsam, "IncrementalFixedLagSmoother", _FlakySmoother)
+    monkeypatch.setattr(solve, "SlidingWindow", _FlakySmoother)
     est = run_estimators(s, data, ["isam2"], db, flight_index=0)["isam2"][0]
     monkeypatch.undo()
     # the wrapper was on the solver's path (else this test could not fail)
@@ -348,7 +337,7 @@ def test_isam2_first_update_failure_falls_back_to_pf(short_flight, db, monkeypat
     caught by run_isam2, the whole flight is the PF's, flagged, with a warning."""
     s, _, data, _ = short_flight
     _FlakySmoother.fail_at, _FlakySmoother.log = {0}, {}
-    monkeypatch.setattr(gtsam, "IncrementalFixedLagSmoother", _FlakySmoother)
+    monkeypatch.setattr(solve, "SlidingWindow", _FlakySmoother)
     with pytest.warns(UserWarning, match="first update failed"):
         est = run_estimators(s, data, ["isam2"], db, flight_index=0)["isam2"][0]
     monkeypatch.undo()

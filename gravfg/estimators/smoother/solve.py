@@ -16,14 +16,16 @@ Offline (:func:`solve_batch`)
     Cholesky, which fails here); the Pose3 translation block is body-frame and is rotated to
     NED.
 Online (:func:`solve_online`)
-    ``gtsam.IncrementalFixedLagSmoother`` (iSAM2 inside, QR factorisation) with lag
-    ``smoother.lag_s``, updated once per keyframe as the data arrive: the new IMU and bias
-    factors, that keyframe's altimeter and gradiometer custom factors and, every K s, the PF's
-    max-mixture prior. Custom factors leave the window with their keyframes (marginalised), so
-    every update calls only the few Python callbacks of the window. The *filtered* estimate of a
-    keyframe is the one right after the update that added it; its *smoothed* estimate is the one
-    just before it leaves the window (a fixed-lag smoother with lag ``lag_s``), or the final
-    one for the last ``lag_s`` seconds.
+    iSAM2 (QR factorisation) over a sliding window of keyframes (:class:`SlidingWindow`),
+    updated once per keyframe as the data arrive: the new IMU and bias factors, that keyframe's
+    altimeter and gradiometer custom factors and, every K s, the PF's max-mixture prior.
+    Keyframes older than ``smoother.lag_s`` are marginalised by us, in batches, with QR
+    (``gtsam.IncrementalFixedLagSmoother``'s own marginalisation corrupted the marginals and
+    the estimate once error states were in the window: docs/architecture.md), so custom
+    factors leave the window with their keyframes and every update calls only the few Python
+    callbacks of the window. The *filtered* estimate of a keyframe is the one right after the
+    update that added it; its *smoothed* estimate is the one when it is ``lag_s`` old (a
+    fixed-lag smoother with lag ``lag_s``), or the final one for the last ``lag_s`` seconds.
 Failures
     Indeterminate systems, non-finite residuals and divergence raise :class:`SmootherError` inside
     the solvers; the public entry points (:mod:`gravfg.estimators.smoother`) catch it and fall
@@ -45,8 +47,15 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, E, N, V, X
 
+from gravfg import earth
 from gravfg.estimators.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
-from gravfg.factors import altimeter_factor, gradiometer_factor, max_mixture_factor
+from gravfg.estimators.smoother.linearisation import SmoothedMap
+from gravfg.factors import (
+    altimeter_factor,
+    gradiometer_factor,
+    gradiometer_residuals,
+    max_mixture_factor,
+)
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
 MAX_HALVINGS = 6  #: step halvings per iteration before giving up on a descent step
@@ -351,7 +360,6 @@ def solve_online(
     n = problem.n
     kf = problem.kf
     chain = problem.chain
-    smoother = gtsam.IncrementalFixedLagSmoother(lag, isam2_params())
     alt_noise = problem.alt_sigma
     # measurements per keyframe (tau = 0 only: the online solver needs shots at keyframes)
     if not (problem.alt.at_keyframe and problem.shots.at_keyframe):
@@ -363,6 +371,9 @@ def solve_online(
     shot_at = {int(k): i for i, k in enumerate(problem.shots.k)}
     prior_at = {int(k): i for i, k in enumerate(problem.prior_k)}
     lag_steps = int(math.ceil(lag / kf))
+    errs = problem.errors
+    ne = errs.dim
+    window = SlidingWindow(isam2_params(), max(1, int(math.ceil(WINDOW_SLACK * lag_steps))))
     r_f = np.full((n, 3), np.nan)
     R_f = np.full((n, 3, 3), np.nan)
     cov_f = np.full((n, 2, 2), np.nan)
@@ -372,8 +383,6 @@ def solve_online(
     upd = np.zeros(n)
     failed = np.zeros(n, bool)
     bias_est = gtsam.imuBias.ConstantBias()
-    errs = problem.errors
-    ne = errs.dim
     e_f = np.full((n, ne), np.nan)
     e_est = np.zeros(ne)
     # the rows of E(k) the altimeter and the shots read (None: they read no error state)
@@ -389,44 +398,56 @@ def solve_online(
         base = gtsam.noiseModel.Isotropic.Sigma(1, sig)
         return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
 
-    def measurement_factors(k: int, graph: gtsam.NonlinearFactorGraph) -> None:
+    statistical = sc.smoother.online_linearisation == "statistical"
+
+    def shot_map(k: int, p_e: np.ndarray):
+        """The map the shot at keyframe k reads, and the variance its linearisation adds."""
+        if not statistical or k == 0 or not np.all(np.isfinite(cov_f[k - 1])):
+            return problem.database, 0.0
+        # the predicted north/east covariance of keyframe k: the last filtered one (1 s older)
+        smap = SmoothedMap(problem.database, cov_f[k - 1])
+        lat, lon, h = earth.ecef_to_lla_scalar(*p_e.tolist())
+        omega = smap.residual_variance(lat, lon, h)
+        if omega <= 0.0:
+            return smap, 0.0
+        j = shot_at[k]
+        _, _, c = gradiometer_residuals(p_e[None], problem.s0[j : j + 1], problem.s1[j : j + 1],
+                                        problem.model, problem.database,
+                                        with_offset_jacobian=True)  # fmt: skip
+        return smap, float(c[0] ** 2 * omega)
+
+    def measurement_factors(k: int, p_e: np.ndarray) -> list:
+        out = []
         if k in alt_at:
-            graph.add(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
-                                       error_key=None if alt_row is None else E(k),
-                                       error_row=alt_row))  # fmt: skip
+            out.append(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
+                                        error_key=None if alt_row is None else E(k),
+                                        error_row=alt_row))  # fmt: skip
         if k in shot_at:
             j = shot_at[k]
-            graph.add(
+            smap, var = shot_map(k, p_e)
+            out.append(
                 gradiometer_factor(
-                    X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model,
-                    problem.database, noise_model=shot_noise(float(problem.shot_sig[j])),
+                    X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model, smap,
+                    noise_model=shot_noise(math.sqrt(float(problem.shot_sig[j]) ** 2 + var)),
                     error_key=None if map_row is None else E(k), error_row=map_row,
                 )
             )  # fmt: skip
         if k in prior_at:
-            j = prior_at[k]
-            graph.add(max_mixture_factor(X(k), problem.mixtures[j], problem.inflation))
+            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], problem.inflation))
+        return out
 
     def record(k: int, est: gtsam.Values, target_r, target_R, target_cov) -> None:
         p = est.atPose3(X(k))
         target_r[k] = p.translation()
         target_R[k] = p.rotation().matrix()
-        try:
-            c = smoother.marginalCovariance(X(k))
-        except RuntimeError:
-            c = np.full((6, 6), np.nan)
+        c = window.marginal_covariance(X(k))
         target_cov[k] = horizontal_cov_ne(c[None], target_r[k][None], target_R[k][None])[0]
 
     state = None
     for k in range(n):
-        graph = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
-        stamps = {}
         if k == 0:
-            for f in problem.initial_factors:
-                graph.add(f)
-            for f in problem.error_factors(0):
-                graph.add(f)
+            motion = list(problem.initial_factors) + problem.error_factors(0)
             vals = gtsam.Values(problem.values0)
             if ne:
                 vals.insert(E(0), np.zeros(ne))
@@ -435,40 +456,28 @@ def solve_online(
             mid = state.position() + 0.5 * kf * state.velocity()
             chain.params[k - 1].n_gravity = _gravitation(mid)
             pred = chain.pims[k - 1].predict(state, bias_est)
-            graph.add(chain.factor(k - 1))
-            graph.add(chain.bias_factor(k - 1))
-            for f in problem.error_factors(k):
-                graph.add(f)
+            motion = [chain.factor(k - 1), chain.bias_factor(k - 1), *problem.error_factors(k)]
             vals.insert(X(k), pred.pose())
             vals.insert(V(k), pred.velocity())
             vals.insert(B(k), bias_est)
             if ne:
                 vals.insert(E(k), errs.transition @ e_est)
-        measurement_factors(k, graph)
-        for key in (X(k), V(k), B(k)) + ((E(k),) if ne else ()):
-            stamps[key] = float(k * kf)
         t0 = time.perf_counter()
         try:
-            smoother.update(graph, vals, stamps)
-            est = smoother.calculateEstimate()
+            window.add(k, motion + measurement_factors(k, vals.atPose3(X(k)).translation()), vals)
         except RuntimeError as exc:
             if k == 0:
                 raise SmootherError(f"online solver: first update failed: {exc}") from exc
             # keep the prediction, drop this keyframe's measurements: retry with IMU only
             failed[k] = True
-            graph = gtsam.NonlinearFactorGraph()
-            graph.add(chain.factor(k - 1))
-            graph.add(chain.bias_factor(k - 1))
-            for f in problem.error_factors(k):
-                graph.add(f)
             try:
-                smoother.update(graph, vals, stamps)
-                est = smoother.calculateEstimate()
+                window.add(k, motion, vals)
             except RuntimeError as exc2:
                 raise SmootherError(
                     f"online solver: update at keyframe {k} (t = {k * kf} s) failed even "
                     f"without measurements: {exc2}"
                 ) from exc2
+        est = window.estimate()
         upd[k] = time.perf_counter() - t0
         if progress is not None and k % 10 == 0:
             progress(k * kf)
@@ -480,9 +489,12 @@ def solve_online(
         record(k, est, r_f, R_f, cov_f)
         old = k - lag_steps + 1
         if old >= 0:
-            # the oldest keyframe leaves the window at the next update: its smoothed value
+            # the oldest keyframe of a lag_s window: its smoothed value
             record(old, est, r_s, R_s, cov_s)
-    est = smoother.calculateEstimate()
+            t0 = time.perf_counter()
+            window.slide(old, est)
+            upd[k] += time.perf_counter() - t0
+    est = window.estimate()
     for k in range(max(0, n - lag_steps + 1), n):
         record(k, est, r_s, R_s, cov_s)
     if progress is not None:
@@ -493,7 +505,121 @@ def solve_online(
     )  # fmt: skip
 
 
-def _gravitation(r: np.ndarray) -> np.ndarray:
-    from gravfg import earth
+#: The window may grow by this fraction of its length before its oldest keyframes are
+#: marginalised, in one batch (a marginalisation's cost is then spread over that many updates).
+WINDOW_SLACK = 1.0
 
+
+class SlidingWindow:
+    """iSAM2 over a sliding window of keyframes, marginalised by us (QR), not by GTSAM.
+
+    ``gtsam.IncrementalFixedLagSmoother`` marginalises keys out of the middle of Bayes-tree
+    cliques; with a second chain of states at every keyframe (the error states) its marginal
+    covariances went wrong by orders of magnitude, then threw, once keys began to leave the
+    window, and its estimate was no better than the INS (docs/architecture.md, GTSAM as
+    measured here). Here iSAM2 never marginalises. The window grows by one keyframe per
+    :meth:`add`; :meth:`slide` moves its start to keyframe ``c`` once that drops at least
+    ``slack`` keyframes: every factor touching a keyframe before ``c`` is linearised at the
+    current estimate, those keyframes' variables are eliminated with QR in time order, and the
+    remaining factor on keyframe ``c`` (the old keyframes' information at that linearisation
+    point, what a fixed-lag smoother's marginal factor is) starts a new iSAM2 with the
+    window's own nonlinear factors. Exact for linear-Gaussian models (tested against a Kalman
+    filter).
+
+    Keys must be ``gtsam.Symbol`` s whose index is their keyframe; Pose3 under ``x``,
+    ``imuBias.ConstantBias`` under ``b``, vectors under any other letter.
+
+    Parameters
+    ----------
+    params : gtsam.ISAM2Params
+    slack : int
+        Keyframes dropped at least per marginalisation.
+    """
+
+    def __init__(self, params: gtsam.ISAM2Params, slack: int) -> None:
+        if int(slack) < 1:
+            raise ValueError(f"slack = {slack!r}: expected at least one keyframe")
+        self.params = params
+        self.slack = int(slack)
+        self.isam = gtsam.ISAM2(params)
+        self.start = 0  #: first keyframe in the window
+        self.last = -1  #: last keyframe added
+        self.prior: list = []  #: the marginal of the keyframes before ``start`` (linear)
+        self.keys: dict[int, list] = {}  #: keyframe -> its variables
+        self.factors: dict[int, list] = {}  #: keyframe -> [(factor, oldest keyframe touched)]
+        self.marginalisations = 0
+
+    def add(self, k: int, factors: list, values: gtsam.Values) -> None:
+        """Update with keyframe ``k``: its variables and the factors that arrive with it.
+
+        The factors may touch keyframes ``start .. k``.
+        """
+        graph = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            graph.add(f)
+        self.isam.update(graph, values)
+        self.keys[k] = list(values.keys())
+        self.factors[k] = [(f, _oldest(f)) for f in factors]
+        self.last = k
+
+    def estimate(self) -> gtsam.Values:
+        """The current estimate of the window's variables."""
+        return self.isam.calculateEstimate()
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        """Marginal covariance of ``key`` in the window (NaN when iSAM2 cannot give it)."""
+        try:
+            return self.isam.marginalCovariance(key)
+        except RuntimeError:
+            return np.full((6, 6), np.nan)
+
+    def slide(self, c: int, est: gtsam.Values) -> None:
+        """Marginalise the keyframes before ``c`` (if that drops at least ``slack``).
+
+        ``est``: the current estimate (:meth:`estimate`), the linearisation point of the
+        marginal.
+        """
+        if c - self.start < self.slack:
+            return
+        if c > self.last:
+            raise ValueError(f"slide to keyframe {c}: the window ends at {self.last}")
+        old, keep = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+        for f in self.prior:
+            old.add(f)
+        for k in range(self.start, self.last + 1):
+            for f, k0 in self.factors[k]:
+                (old if k0 < c else keep).add(f)
+        order = gtsam.Ordering()
+        for k in range(self.start, c):
+            for key in self.keys[k]:
+                order.push_back(key)
+        try:
+            _, rest = old.linearize(est).eliminatePartialSequential(order, gtsam.EliminateQR)
+        except RuntimeError as exc:
+            raise SmootherError(
+                f"online solver: marginalising the keyframes before {c}: {exc}"
+            ) from exc
+        self.prior = [gtsam.LinearContainerFactor(rest.at(i), est) for i in range(rest.size())
+                      if rest.at(i) is not None]  # fmt: skip
+        for f in self.prior:
+            keep.add(f)
+        values = gtsam.Values(est)
+        for k in range(self.start, c):
+            for key in self.keys.pop(k):
+                values.erase(key)
+            del self.factors[k]
+        # what stays are the factors touching keyframes from c on only
+        self.factors = {k: [(f, k0) for f, k0 in fs if k0 >= c] for k, fs in self.factors.items()}
+        self.isam = gtsam.ISAM2(self.params)
+        self.isam.update(keep, values)
+        self.start = c
+        self.marginalisations += 1
+
+
+def _oldest(f) -> int:
+    """The oldest keyframe a factor touches (its keys' Symbol indices)."""
+    return min(gtsam.Symbol(key).index() for key in f.keys())
+
+
+def _gravitation(r: np.ndarray) -> np.ndarray:
     return earth.gravitation_e(np.asarray(r, float))

@@ -1,0 +1,119 @@
+"""Statistical linearisation of the map for the online smoother (``online_linearisation``).
+
+A gradiometer factor linearised at a point uses the map's local gradient. When the position
+is uncertain by a sizeable fraction of the map's correlation length (in the realistic world
+the online smoother's sigma reaches 2 km against a 4.4 km half-value distance), that slope
+says little about the map over the region the aircraft may be in, and a filter that trusts it
+locks onto wrong slopes: measured, an online smoother 9.4 km off against the INS's 3.3 km
+with NEES 22 (docs/architecture.md).
+
+Statistical linearisation (Gelb 1974, Applied Optimal Estimation, sec. 6.2; SITAN's
+stochastic linearisation of terrain, Hostetler & Andreas 1983, IEEE Trans. Automatic Control
+28(3); the posterior-linearisation filters of García-Fernández et al. 2015, IEEE Trans.
+Signal Processing 63(11)) replaces the map ``g(p)`` near a horizontal position ``p`` by its
+best linear fit over the position's distribution ``N(p, Sigma)``::
+
+    g(p + d) ~ gbar(p) + gradbar(p) . d + e,   gbar = E[g(p + d)],  gradbar = E[grad g(p + d)],
+    var(e) = Omega = Var[g(p + d)] - gradbar^T Sigma gradbar   (the part the fit leaves)
+
+(``gradbar`` is the fit's slope: for a Gaussian ``d``, ``Cov[g, d] Sigma^-1 = E[grad g]``,
+Stein's lemma). The factor then evaluates the Gaussian-smoothed map ``gbar`` and its slope
+around its current estimate, and its noise gains ``c^2 Omega`` (``c = d res / d g``).
+``Sigma`` is fixed when the factor is made: the keyframe's predicted north/east covariance.
+The expectations are a 3 x 3 Gauss-Hermite product rule along Sigma's principal axes
+(exact for polynomials of degree 5 in each axis). As ``Sigma -> 0`` it is the local
+linearisation. The batch smoother keeps the local one: it relinearises the whole flight from
+the PF's solution and is consistent without it (README).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gravfg.earth.geodesy import radii_kernel
+
+#: 3-point Gauss-Hermite nodes and weights for N(0, 1) (probabilists').
+_NODES = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
+_WEIGHTS = np.array([1.0, 4.0, 1.0]) / 6.0
+
+
+@dataclass(frozen=True)
+class SmoothedValues:
+    """What the gradiometer factor reads from a map (the fields of ``MapValues`` it uses)."""
+
+    dgz_dz: np.ndarray
+    d_north: np.ndarray | None
+    d_east: np.ndarray | None
+
+
+def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """North/east offsets (9, 2), m, and weights (9,) of the product rule for ``cov_ne``."""
+    C = np.asarray(cov_ne, float)
+    if C.shape != (2, 2) or not np.all(np.isfinite(C)):
+        raise ValueError(f"cov_ne = {cov_ne!r}: expected a finite 2 x 2 covariance, m^2")
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    if w.min() < -1e-9 * max(1.0, w.max()):
+        raise ValueError(f"cov_ne = {cov_ne!r}: not positive semi-definite")
+    L = V * np.sqrt(np.maximum(w, 0.0))
+    a, b = np.meshgrid(_NODES, _NODES, indexing="ij")
+    z = np.stack([a.ravel(), b.ravel()])  # (2, 9)
+    wt = np.outer(_WEIGHTS, _WEIGHTS).ravel()
+    return (L @ z).T, wt
+
+
+class SmoothedMap:
+    """The map seen through a horizontal position uncertainty ``cov_ne``.
+
+    ``gbar`` and its slope at any point (:meth:`evaluate`), and the fit's residual variance
+    ``Omega`` there (:meth:`residual_variance`).
+
+    Drop-in for the ``database`` of :func:`gravfg.factors.gradiometer_factor`
+    (``evaluate(lat, lon, h, gradient, strict)`` on scalars).
+
+    Parameters
+    ----------
+    database : GravityDatabase
+    cov_ne : array_like, shape (2, 2)
+        North/east position covariance, m^2.
+    """
+
+    def __init__(self, database, cov_ne) -> None:
+        self.database = database
+        self.offsets, self.weights = _offsets(cov_ne)
+        self.cov_ne = np.asarray(cov_ne, float)
+
+    def _points(self, lat: float, lon: float, h: float):
+        r_n, r_e = radii_kernel(lat)
+        dn, de = self.offsets[:, 0], self.offsets[:, 1]
+        la = lat + dn / (r_n + h)
+        lo = lon + de / ((r_e + h) * np.cos(lat))
+        return la, lo, np.full(la.size, h)
+
+    def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = False) -> SmoothedValues:
+        """Smoothed ``dgz_dz`` (s^-2) and slope (s^-2/m) at one point (NaN outside coverage)."""
+        mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
+                                    gradient=gradient, strict=strict)  # fmt: skip
+        w = self.weights
+        g = float(w @ mv.dgz_dz)
+        if not gradient:
+            return SmoothedValues(np.asarray(g), None, None)
+        return SmoothedValues(np.asarray(g), np.asarray(float(w @ mv.d_north)),
+                              np.asarray(float(w @ mv.d_east)))  # fmt: skip
+
+    def residual_variance(self, lat: float, lon: float, h: float) -> float:
+        """``Omega``: the part of ``g``'s variance the linear fit leaves, s^-4.
+
+        0 outside coverage.
+        """
+        mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
+                                    gradient=True, strict=False)  # fmt: skip
+        g = np.asarray(mv.dgz_dz, float)
+        if not np.all(np.isfinite(g)):
+            return 0.0
+        w = self.weights
+        mean = float(w @ g)
+        var = float(w @ (g - mean) ** 2)
+        slope = np.array([w @ mv.d_north, w @ mv.d_east])
+        return max(var - float(slope @ self.cov_ne @ slope), 0.0)

@@ -1,0 +1,84 @@
+"""Statistical linearisation of the map (online_linearisation = "statistical").
+
+Reference: a quadratic field ``g(d) = a + b . d + d^T A d / 2`` in local north/east metres, for
+which the Gaussian expectations are analytic: ``E[g] = a + tr(A Sigma) / 2``,
+``E[grad g] = b``, and the variance the linear fit leaves, ``tr((A Sigma)^2) / 2``. The
+3 x 3 Gauss-Hermite rule is exact for it (degree 4 per axis), so the tolerances are rounding
+(relative 1e-9). And with no uncertainty the smoothed map is the map itself.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gravfg.earth.geodesy import radii_kernel
+from gravfg.estimators.smoother.linearisation import SmoothedMap
+from gravfg.maps import default_database
+
+LAT0, LON0, H0 = np.radians(47.0), np.radians(1.0), 3000.0
+A0 = 3.1e-6  # s^-2
+B = np.array([2.0e-10, -1.0e-10])  # s^-2 / m (0.2 and 0.1 E/km)
+A = np.array([[3.0e-14, 1.0e-14], [1.0e-14, -2.0e-14]])  # s^-2 / m^2
+SIGMA = np.array([[4.0e6, 1.5e6], [1.5e6, 2.25e6]])  # (2 km, 1.5 km), correlated
+
+
+class _Quadratic:
+    """A field quadratic in local north/east displacement from (LAT0, LON0)."""
+
+    def __init__(self, curvature=A):
+        self.A = curvature
+
+    def evaluate(self, lat, lon, h, gradient=True, strict=False):
+        r_n, r_e = radii_kernel(LAT0)
+        d = np.stack([(np.asarray(lat) - LAT0) * (r_n + H0),
+                      (np.asarray(lon) - LON0) * (r_e + H0) * np.cos(LAT0)], axis=-1)  # fmt: skip
+        g = A0 + d @ B + 0.5 * np.einsum("...i,ij,...j->...", d, self.A, d)
+        grad = B + d @ self.A
+        return SimpleNamespace(dgz_dz=g, d_north=grad[..., 0], d_east=grad[..., 1])
+
+
+def test_smoothed_quadratic_field_is_analytic():
+    m = SmoothedMap(_Quadratic(), SIGMA)
+    v = m.evaluate(LAT0, LON0, H0)
+    assert float(v.dgz_dz) == pytest.approx(A0 + 0.5 * np.trace(A @ SIGMA), rel=1e-9)
+    np.testing.assert_allclose([float(v.d_north), float(v.d_east)], B, rtol=1e-9)
+    omega = m.residual_variance(LAT0, LON0, H0)
+    AS = A @ SIGMA
+    assert omega == pytest.approx(0.5 * np.trace(AS @ AS), rel=1e-9)
+    # the linear fit explains a linear field entirely (rounding: 1e-9 of its variance)
+    lin = SmoothedMap(_Quadratic(np.zeros((2, 2))), SIGMA)
+    assert abs(lin.residual_variance(LAT0, LON0, H0)) <= 1e-9 * float(B @ SIGMA @ B)
+
+
+def test_no_uncertainty_is_the_local_map():
+    db = default_database()
+    lat, lon, h = np.radians(50.0), np.radians(-1.0), 3000.0
+    mv = db.evaluate(lat, lon, h, gradient=True, strict=False)
+    sv = SmoothedMap(db, np.zeros((2, 2))).evaluate(lat, lon, h)
+    for f in ("dgz_dz", "d_north", "d_east"):
+        assert float(getattr(sv, f)) == pytest.approx(float(getattr(mv, f)), rel=1e-12)
+    assert SmoothedMap(db, np.zeros((2, 2))).residual_variance(lat, lon, h) <= 1e-40  # rounding
+
+
+def test_a_larger_uncertainty_smooths_the_real_map():
+    """Over a 2 km sigma the slope the smoothed map offers is gentler than the local
+    slopes along a track, and its residual variance is positive (E^2 scale)."""
+    db = default_database()
+    lat = np.radians(50.0) + np.linspace(0, 0.01, 40)
+    lon = np.full(lat.size, np.radians(-1.0))
+    local = db.evaluate(lat, lon, np.full(lat.size, 3000.0), gradient=True, strict=False)
+    m = SmoothedMap(db, np.diag([4.0e6, 4.0e6]))
+    sm = np.array([float(m.evaluate(a, b, 3000.0).d_north) for a, b in zip(lat, lon, strict=True)])
+    assert np.std(sm) < np.std(local.d_north)
+    om = np.array([m.residual_variance(a, b, 3000.0) for a, b in zip(lat, lon, strict=True)])
+    assert np.all(om >= 0.0) and np.median(om) > (0.1e-9) ** 2
+
+
+@pytest.mark.parametrize("bad", [np.ones((3, 3)), np.array([[1.0, 0.0], [0.0, np.nan]]),
+                                 np.array([[-4.0, 0.0], [0.0, 1.0]])])  # fmt: skip
+def test_bad_covariance_is_refused(bad):
+    with pytest.raises(ValueError, match="cov_ne"):
+        SmoothedMap(default_database(), bad)
