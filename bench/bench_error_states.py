@@ -25,6 +25,8 @@ PAPER_MODELS = {
     "smoother.map_error": "ignore",
     "smoother.gravity_disturbance": "ignore",
     "smoother.priors": "inflated",
+    "smoother.online_priors": "inflated",
+    "smoother.online_linearisation": "local",
 }
 TARGET = 1.3
 

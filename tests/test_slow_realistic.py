@@ -3,9 +3,10 @@
 Four 1800 s flights of ``liverpool_toulouse_realistic`` (alignment error, barometric altimeter
 with bias and Gauss-Markov error, full gravity felt by the IMU, EGM2008's own error in the
 map, coordinated flight), the estimators with the scenario's models, against the same flights
-with the paper's models (README: 20 full flights). The online smoother is not checked here:
-its marginal covariances fail with the altimeter's error states (README, issue 17). Runtime
-~2 min.
+with the paper's models (README: 20 full flights). The online smoother is checked for what
+its sliding window fixed (a valid marginal covariance at every epoch with the error states
+in the window, and consistency on these flights), not for its long-flight accuracy, which
+misses the issue's targets (README). Runtime ~4 min.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ PAPER_MODELS = {
     "smoother.map_error": "ignore",
     "smoother.gravity_disturbance": "ignore",
     "smoother.priors": "inflated",
+    "smoother.online_priors": "inflated",
+    "smoother.online_linearisation": "local",
     "pf.map_error": "ignore",
 }
 
@@ -39,7 +42,7 @@ def realistic():
 @pytest.fixture(scope="module")
 def flights(realistic):
     db = default_database()
-    return [run_flight(realistic, f, ["ins", "pf", "batch"], db) for f in range(FLIGHTS)]
+    return [run_flight(realistic, f, ["ins", "pf", "batch", "isam2"], db) for f in range(FLIGHTS)]
 
 
 def _pooled(flights, name, what):
@@ -77,6 +80,20 @@ def test_the_batch_smoother_does_no_harm_and_nears_its_bound(flights, realistic)
     bound = route_bound(realistic, truth, db)
     assert bound["smoother_rms_m"] > 300.0  # the world's bound, not the paper's (142 m)
     assert batch <= 1.3 * bound["smoother_rms_m"]
+
+
+@pytest.mark.parametrize("name", ["isam2", "isam2_filtered"])
+def test_the_online_smoother_has_valid_consistent_marginals_there(flights, name):
+    """With the altimeter's error states in the window, GTSAM's fixed-lag smoother gave a
+    marginal at < 1 % of a full flight's epochs (wrong by orders of magnitude before it threw);
+    the sliding window gives one at every epoch. Mean NEES within [1, 4] and at most 5 % of
+    epochs outside the 99 % ellipse on these short flights (correlated epochs: the band is
+    wide), and RMS at most 1.15 x the INS's (on 1800 s the map adds little to an aligned INS)."""
+    n = _pooled(flights, name, "nees")
+    assert np.isfinite(n).mean() > 0.99
+    assert 1.0 <= np.nanmean(n) <= 4.0
+    assert np.nanmean(n > 9.21) <= 0.05
+    assert _rms(flights, name) <= 1.15 * _rms(flights, "ins")
 
 
 def test_the_papers_models_are_confidently_wrong_there(realistic):

@@ -149,3 +149,17 @@ def test_missing_altimeter_readings_add_no_factor():
     est = run_batch(s, data, db, streams.flight_streams(s.seed, 0)["smoother"])
     assert np.all(est.extra["fallback"] == 0)
     assert np.all(np.isfinite(est.lla))
+
+
+def test_statistical_linearisation_reaches_the_online_factors(short):
+    """online_linearisation = "statistical" changes the online solution (the option is wired),
+    and with the paper's tens-of-metres sigmas over a map whose features span kilometres it is
+    the local linearisation to within 1 m (a 20 m blur changes dg_z/dz by micro-Eotvos)."""
+    s, db, _, data, pri = short
+    local = solve.solve_online(Problem(s, data, db, pri))
+    sv = s.with_overrides({"smoother.online_linearisation": "statistical"})
+    stat = solve.solve_online(Problem(sv, data, db, pri))
+    d = np.linalg.norm(stat.r_filtered - local.r_filtered, axis=1)
+    assert d.max() > 0.0
+    assert d.max() < 1.0, d.max()
+    assert np.isfinite(stat.cov_filtered).all()

@@ -6,9 +6,9 @@ preintegration in ECEF, solved online (fixed-lag iSAM2) and offline (batch Gauss
 Entry points (the runner's estimator signature, :func:`gravfg.runs.runner.run_flight`):
 
 :func:`run_isam2`
-    Online: ``gtsam.IncrementalFixedLagSmoother`` (QR) updated every keyframe. ``lla`` and
-    ``cov_ne`` are the lag-smoothed trajectory (each keyframe's estimate when it leaves the
-    ``smoother.lag_s`` window); the causal *filtered* trajectory (estimate right after each
+    Online: iSAM2 (QR) over a sliding window, updated every keyframe. ``lla`` and
+    ``cov_ne`` are the lag-smoothed trajectory (each keyframe's estimate when it is
+    ``smoother.lag_s`` old); the causal *filtered* trajectory (estimate right after each
     update) is in ``extra["filtered_lat"]``, ``extra["filtered_lon"]`` (rad) and its covariance
     in ``extra["filtered_cov_nn"|"filtered_cov_ne"|"filtered_cov_ee"]`` (m^2).
 :func:`run_batch`
@@ -244,7 +244,7 @@ def run_isam2(
     """
     pf = _pf_priors(scenario, data, database, rng, inflation)
     try:
-        prob = Problem(scenario, data, database, pf)
+        prob = Problem(scenario, data, database, pf, prior_scheme=scenario.smoother.online_priors)
         res = solve_online(prob, progress=progress)
     except SmootherError as exc:
         return _fallback(pf, database, f"isam2: {exc}", _FILTERED)
