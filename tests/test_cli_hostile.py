@@ -142,6 +142,12 @@ def test_dask_scheduler_unreachable_or_malformed(capsys, here, address, words):
     argv = ["run", *FAST, "--executor", "dask", "--scheduler", address, "--out", "r"]
     _refused(capsys, here, argv, "--scheduler", address, *words)
     assert not (here / "r").exists()
+    # and no half-made client is left as the process's default (xarray's netCDF locks follow
+    # it: a later run in this process tried to reach the bad address)
+    from distributed import default_client
+
+    with pytest.raises(ValueError, match="No clients found"):
+        default_client()
 
 
 # --- item 7: smaller things ---------------------------------------------------------------

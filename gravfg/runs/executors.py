@@ -378,7 +378,10 @@ class DaskExecutor:
         from distributed import Client
 
         try:
-            self._client = Client(self.scheduler, timeout=timeout)
+            # not the process's default client: a failed connection must leave nothing
+            # behind (xarray's netCDF locks follow the default client: a half-made one made
+            # later writes in this process try to reach the bad address)
+            self._client = Client(self.scheduler, timeout=timeout, set_as_default=False)
         except (OSError, ValueError, TypeError) as exc:
             raise ValueError(
                 f"--scheduler {self.scheduler!r}: cannot connect to a Dask scheduler ({exc}); "
@@ -399,7 +402,7 @@ class DaskExecutor:
                     processes=True,
                     dashboard_address=None,
                 )
-                self._client = Client(self._cluster)
+                self._client = Client(self._cluster, set_as_default=False)
         return self._client
 
     def run(self, tasks: Iterable[Task], on_progress: OnProgress | None = None) -> Iterator[Done]:
