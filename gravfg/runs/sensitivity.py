@@ -74,6 +74,8 @@ MODEL: tuple[str, ...] = (
     "smoother.gravity_disturbance",
     "smoother.disturbance_distance_km",
     "smoother.priors",
+    "smoother.online_priors",
+    "smoother.online_linearisation",
     "smoother.robust",
     "smoother.robust_k",
     "smoother.integrity_window_s",
