@@ -61,6 +61,11 @@ def _assert_same(res, ref, flights=None):
         np.testing.assert_array_equal(res[k].values, a, err_msg=k)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_sigkill_and_resume(short, tmp_path):
     psutil = pytest.importorskip("psutil")
     flights = 12
@@ -70,7 +75,10 @@ def test_sigkill_and_resume(short, tmp_path):
     cmd += ["--set", "route.duration_s=300", "--out", str(out)]
 
     def start_and_stop(n_files: int, sig: int) -> subprocess.Popen:
-        proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE)
+        # the child starts with SIGINT at its default (a disposition ignored in this process
+        # would be inherited and make Ctrl-C a no-op: seen as a clean-clone CI run exiting 0)
+        proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE,
+                                preexec_fn=_default_sigint)  # fmt: skip
         try:
             deadline = time.monotonic() + 120
             while len(list((out / "flights").glob("flight_*.nc"))) < n_files:
@@ -89,7 +97,12 @@ def test_sigkill_and_resume(short, tmp_path):
 
     # Ctrl-C: the run stops its workers, says how to resume, exits 130
     p = start_and_stop(1, signal.SIGINT)
-    assert p.returncode == 130 and b"run again to resume" in p.stderr.read()
+    err = p.stderr.read()
+    n_now = len(list((out / "flights").glob("flight_*.nc")))
+    assert p.returncode == 130 and b"run again to resume" in err, (
+        f"exit {p.returncode} with {n_now} of {flights} flight files; "
+        f"stderr: {err.decode()[-2000:]}"
+    )
     p.stderr.close()
     n_int = len(list((out / "flights").glob("flight_*.nc")))
     # SIGKILL of the gravfg process alone: its orphaned workers notice and exit
