@@ -244,7 +244,9 @@ def run_isam2(
     """
     pf = _pf_priors(scenario, data, database, rng, inflation)
     try:
-        prob = Problem(scenario, data, database, pf, prior_scheme=scenario.smoother.online_priors)
+        # the online smoother's own prior scheme, through the one validated setting
+        online = scenario.with_overrides({"smoother.priors": scenario.smoother.online_priors})
+        prob = Problem(online, data, database, pf)
         res = solve_online(prob, progress=progress)
     except SmootherError as exc:
         return _fallback(pf, database, f"isam2: {exc}", _FILTERED)

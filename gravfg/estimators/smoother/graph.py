@@ -123,9 +123,6 @@ class Problem:
         Use only the first keyframes (default: the whole flight).
     keyframe_interval_s : float, optional
         Override ``scenario.smoother.keyframe_interval_s``.
-    prior_scheme : str, optional
-        Which PF priors enter (``"inflated"``, ``"multimodal"``, ``"none"``); default
-        ``scenario.smoother.priors`` (the online solver passes ``smoother.online_priors``).
     """
 
     def __init__(
@@ -137,7 +134,6 @@ class Problem:
         *,
         n_keyframes: int | None = None,
         keyframe_interval_s: float | None = None,
-        prior_scheme: str | None = None,
     ) -> None:
         if data.shots is None:
             raise SmootherError("the sensor data hold no gradiometer shots")
@@ -189,8 +185,7 @@ class Problem:
         self.priors = priors
         if priors is not None:
             keep = [i for i, k in enumerate(priors.prior_index) if k < n]
-            scheme = sm.priors if prior_scheme is None else prior_scheme
-            keep = [i for i in keep if _prior_wanted(scheme, priors.mixtures[i])]
+            keep = [i for i in keep if _prior_wanted(sm.priors, priors.mixtures[i])]
             self.prior_k = np.array([priors.prior_index[i] for i in keep], dtype=np.int64)
             self.mixtures = [priors.mixtures[i] for i in keep]
             self.inflation = priors.inflation
