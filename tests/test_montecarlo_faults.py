@@ -61,11 +61,6 @@ def _assert_same(res, ref, flights=None):
         np.testing.assert_array_equal(res[k].values, a, err_msg=k)
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def test_sigkill_and_resume(short, tmp_path):
     psutil = pytest.importorskip("psutil")
     flights = 12
@@ -75,10 +70,7 @@ def test_sigkill_and_resume(short, tmp_path):
     cmd += ["--set", "route.duration_s=300", "--out", str(out)]
 
     def start_and_stop(n_files: int, sig: int) -> subprocess.Popen:
-        # the child starts with SIGINT at its default (a disposition ignored in this process
-        # would be inherited and make Ctrl-C a no-op: seen as a clean-clone CI run exiting 0)
-        proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE,
-                                preexec_fn=_default_sigint)  # fmt: skip
+        proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE)
         try:
             deadline = time.monotonic() + 120
             while len(list((out / "flights").glob("flight_*.nc"))) < n_files:
