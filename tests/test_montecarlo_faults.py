@@ -61,11 +61,21 @@ def _assert_same(res, ref, flights=None):
         np.testing.assert_array_equal(res[k].values, a, err_msg=k)
 
 
+_WITH_CTRL_C = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from gravfg.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
 def test_sigkill_and_resume(short, tmp_path):
     psutil = pytest.importorskip("psutil")
     flights = 12
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "gravfg.cli", "run", "liverpool_toulouse", "--estimators"]
+    # A shell without job control starts background commands with SIGINT ignored, and Python
+    # then keeps ignoring it (CI runners do this): the child restores Ctrl-C itself, after
+    # exec, as an interactive terminal would have it. Without this the run ignores the SIGINT,
+    # finishes every flight and exits 0.
+    cmd = [sys.executable, "-c", _WITH_CTRL_C, "run", "liverpool_toulouse", "--estimators"]
     cmd += [",".join(EST), "--flights", str(flights), "--workers", "2", "--quiet"]
     cmd += ["--set", "route.duration_s=300", "--out", str(out)]
 
