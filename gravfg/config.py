@@ -284,6 +284,20 @@ class Pf:
     sigma_vel_mps: float = _f(0.05, kind="nonneg", doc="process noise, velocity, m/s per shot")
     sigma_att_deg: float = _f(0.005, kind="nonneg", doc="process noise, attitude, deg per shot")
     initial_sigma_pos_m: float = _f(25.0, kind="nonneg", doc="initial particle spread, m")
+    adaptive: bool = _f(
+        False, kind="bool", doc="KLD-sampling particle count (Fox 2003); particles = its floor"
+    )
+    particles_max: int = _f(20000, kind="int_pos", doc="most particles under adaptive")
+    kld_bin_m: float = _f(500.0, kind="pos", doc="KLD bin size in north and east, m")
+    kld_epsilon: float = _f(
+        0.05, kind="range", lo=1e-4, hi=1.0, doc="KLD bound on the sampling error"
+    )
+    kld_quantile: float = _f(
+        0.99, kind="range", lo=0.5, hi=0.9999, doc="probability the KLD bound holds"
+    )
+    mode_diagnostics_s: float = _f(
+        0.0, kind="nonneg", doc="fit the cloud's modes every N s for diagnostics; 0 = never"
+    )
     feedback: str = _f(
         "position_velocity",
         kind="choice",
@@ -409,7 +423,9 @@ class Alignment:
     Every estimator starts from the same initial state ``SensorData.x0`` and is told these
     sigmas. With ``draw_error = false`` (the paper) ``x0`` is the exact truth and the sigmas
     only soften the prior; with ``true`` the simulator draws ``x0`` = truth + error from them,
-    independently per axis (position N, E, D; velocity N, E, D; roll, pitch; heading).
+    independently per axis (position N, E, D; velocity N, E, D; roll, pitch; heading). A cold
+    start (an aircraft that lost GNSS long ago) has kilometres of horizontal error but the
+    barometric height of any aircraft: ``height_m`` sets the down axis apart.
     """
 
     draw_error: bool = _f(
@@ -417,6 +433,9 @@ class Alignment:
     )
     position_m: float = _f(
         INITIAL_SIGMAS["position"], kind="pos", doc="position sigma per axis (N, E, D), m"
+    )
+    height_m: float = _f(
+        0.0, kind="nonneg", doc="height (D) sigma, m; 0 = position_m (a cold start: small)"
     )
     velocity_mps: float = _f(
         INITIAL_SIGMAS["velocity"], kind="pos", doc="velocity sigma per axis (N, E, D), m/s"
@@ -436,7 +455,9 @@ class Alignment:
         heading errors as small rotations of the navigation frame about N, E, D).
         """
         return {
-            "position": np.full(3, self.position_m),
+            "position": np.array(
+                [self.position_m, self.position_m, self.height_m or self.position_m]
+            ),
             "velocity": np.full(3, self.velocity_mps),
             # / 1e6, not * 1e-6: 10 / 1e6 is exactly the double 1e-5 (the paper's prior)
             "attitude": np.array([self.roll_pitch_urad, self.roll_pitch_urad, self.heading_urad])
@@ -671,6 +692,11 @@ def _cross_checks(s: Scenario) -> None:
         raise ScenarioError(
             f"{s.source}: [montecarlo] key 'estimators' = []: expected at least one of "
             f"{list(ESTIMATORS)}"
+        )
+    if s.pf.adaptive and s.pf.particles_max < s.pf.particles:
+        raise ScenarioError(
+            f"{s.source}: [pf] key 'particles_max' = {s.pf.particles_max}: expected at least "
+            f"'particles' = {s.pf.particles} (the adaptive PF's floor)"
         )
     if s.pf.particles < PF_MIN_PARTICLES:
         raise ScenarioError(

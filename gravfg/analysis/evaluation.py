@@ -72,7 +72,33 @@ def compare(
             v = np.full(t.size, np.nan)
             v[idx] = val
             ds[f"{name}_{key}"] = ("time", v)
+        if est.lla is not None and all(k in x for k in MODE_KEYS):
+            ds[f"{name}_in_true_mode"] = ("time", _in_true_mode(ds, name, x, idx, t.size))
     return ds
+
+
+#: The estimators' report of the mode their estimate sits in (gravfg.estimators.modes).
+MODE_KEYS = ("mode_north_m", "mode_east_m", "mode_cov_nn", "mode_cov_ne", "mode_cov_ee")
+#: The truth is "in" a mode inside its 99 % ellipse (2 dof).
+IN_MODE_CHI2 = 9.2103
+
+
+def _in_true_mode(ds: xr.Dataset, name: str, x: dict, idx, m: int) -> np.ndarray:
+    """1 where the truth lies inside the estimate's mode's 99 % ellipse, 0 outside, else NaN.
+
+    The mode is the mixture component the estimate sits in, given as its mean's offset from
+    the estimate; the truth's offset from the estimate is minus the estimate's error.
+    """
+    out = np.full(m, np.nan)
+    err = np.column_stack([ds[f"{name}_north_error_m"].values, ds[f"{name}_east_error_m"].values])
+    d = -err[idx] - np.column_stack([x["mode_north_m"], x["mode_east_m"]])
+    a, b, c = (np.asarray(x[k], float) for k in MODE_KEYS[2:])
+    det = a * c - b * b
+    ok = np.isfinite(d).all(axis=1) & np.isfinite(det) & (det > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m2 = (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / det
+    out[np.asarray(idx)[ok]] = (m2[ok] <= IN_MODE_CHI2).astype(float)
+    return out
 
 
 def _position_errors(ds, name, t, idx, lla, cov_ne, lla_true) -> None:

@@ -91,8 +91,9 @@ from numba import njit
 from gravfg import earth, strapdown
 from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
+from gravfg.estimators import modes
 from gravfg.estimators.ins import initial_sigmas
-from gravfg.estimators.resampling import effective_sample_size, resample
+from gravfg.estimators.resampling import effective_sample_size, kld_count, resample
 from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
 from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.types import Estimate, SensorData
@@ -298,6 +299,43 @@ def apply_correction(x: np.ndarray, dx: np.ndarray) -> None:
     x[6:15] = (rotations._rodrigues(eps) @ C).ravel()
 
 
+@dataclass(frozen=True)
+class KldRule:
+    """The adaptive particle count: Fox's KLD-sampling over north/east position bins.
+
+    Attributes
+    ----------
+    n_min, n_max : int
+        Fewest particles (the converged cloud: the paper's 500) and most (the first, ambiguous
+        shots of a cold start).
+    bin_m : float
+        Bin size in north and east, m. Fox bins the whole state; only the position is binned
+        here, because the position is what the map makes multi-modal (velocity and attitude
+        corrections are carried, not measured).
+    epsilon, quantile : float
+        Fox's bound on the Kullback-Leibler error of the sample and its probability.
+    """
+
+    n_min: int
+    n_max: int
+    bin_m: float = _DEFAULTS.kld_bin_m
+    epsilon: float = _DEFAULTS.kld_epsilon
+    quantile: float = _DEFAULTS.kld_quantile
+
+    @classmethod
+    def from_config(cls, pf: Pf) -> KldRule | None:
+        """The scenario's rule, or None for the paper's fixed count."""
+        if not pf.adaptive:
+            return None
+        return cls(pf.particles, pf.particles_max, pf.kld_bin_m, pf.kld_epsilon, pf.kld_quantile)
+
+    def count(self, w: np.ndarray, p: np.ndarray, rng: np.random.Generator) -> int:
+        """Particles for the next generation of the weighted cloud ``(w, p)``."""
+        ij = np.floor(p[:, POS] / self.bin_m).astype(np.int64)
+        bins = ij[:, 0] * 4_000_003 + ij[:, 1]  # distinct for |index| < 2e6 (1000 km bins)
+        return kld_count(w, bins, rng, self.n_min, self.n_max, self.epsilon, self.quantile)
+
+
 @dataclass
 class PfStep:
     """Diagnostics of one filter step."""
@@ -326,6 +364,9 @@ class BootstrapPF:
         Parts of the weighted-mean correction fed back into the INS: ``"position"``,
         ``"position_velocity"`` or ``"all"`` (attitude too, which drifts: see the module
         docstring).
+    kld : KldRule, optional
+        Adapt the particle count at every resampling (start with ``kld.n_max``; ``n`` is
+        then ignored); default the fixed count ``n``.
 
     The defaults of ``scheme``, ``threshold``, ``gain`` and ``feedback`` are the scenario
     schema's (:class:`gravfg.config.Pf`: ``resampling``, ``resample_threshold``, ``gain``,
@@ -342,9 +383,13 @@ class BootstrapPF:
         gain=_DEFAULTS.gain,
         feedback=_DEFAULTS.feedback,
         told=None,
+        kld: KldRule | None = None,
     ):
         if feedback not in FEEDBACK_PARTS:
             raise ValueError(f"feedback = {feedback!r}: expected one of {list(FEEDBACK_PARTS)}")
+        self.kld = kld
+        if kld is not None:
+            n = kld.n_max
         self.model, self.n, self.rng = model, n, rng
         self.scheme, self.threshold, self.gain = scheme, threshold, gain
         # the map offset (markov) is never fed back: it is not a correction of the INS
@@ -374,7 +419,9 @@ class BootstrapPF:
         n_eff = effective_sample_size(w)
         resampled = n_eff < self.threshold * self.n
         if resampled:
-            self.p = self.p[resample(w, self.rng, self.scheme)]
+            if self.kld is not None:
+                self.n = self.kld.count(w, self.p, self.rng)
+            self.p = self.p[resample(w, self.rng, self.scheme, self.n)]
             self.logw = np.full(self.n, -math.log(self.n))
             w = np.full(self.n, 1.0 / self.n)
         else:
@@ -477,9 +524,11 @@ def run_pf_with_clouds(
     if cfg.map_error != "ignore" and map_model is None:
         map_model = route_map_error(scenario, data, database)
     model = CorrectionModel(scenario, database, map_model if cfg.map_error != "ignore" else None)
+    kld = KldRule.from_config(cfg)
+    diag_rng = modes.diagnostics_rng(rng) if cfg.mode_diagnostics_s > 0 else None
     pf = BootstrapPF(
         model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback,
-        told=initial_sigmas(scenario, data),
+        told=initial_sigmas(scenario, data), kld=kld,
     )  # fmt: skip
     loop = strapdown.AltimeterLoop(
         interval_s=1.0 / scenario.altimeter.rate_hz,
@@ -501,8 +550,13 @@ def run_pf_with_clouds(
     cov = np.empty((m + 1, 2, 2))
     cov[0] = pf.position_covariance()
     n_eff = np.empty(m + 1)
-    n_eff[0] = cfg.particles
+    n_eff[0] = pf.n
+    n_particles = np.empty(m + 1)
+    n_particles[0] = pf.n
     resampled = np.zeros(m + 1)
+    diag = modes.ModeLog(m + 1) if diag_rng is not None else None
+    diag_k = None if diag is None else int(round(cfg.mode_diagnostics_s / data.dt))
+    k_mix = scenario.smoother.mixture_components
     markov = model.n_state > N_STATE
     offset = np.zeros(m + 1) if markov else None
     if markov:
@@ -514,7 +568,9 @@ def run_pf_with_clouds(
     for j in range(m):
         if progress is not None and j % 60 == 0:
             progress(float(t_shot[j]))
-        if j % block == 0:
+        if kld is not None:  # the count changes: draw this shot's noise alone
+            noise = rng.standard_normal((1, pf.n, model.n_state))
+        elif j % block == 0:
             noise = rng.standard_normal((min(block, m - j), cfg.particles, model.n_state))
         k1 = k_shot[j]
         strapdown.propagate(
@@ -527,22 +583,32 @@ def run_pf_with_clouds(
             loop,
         )
         shot = None if shots.failed[j] else (float(shots.s0[j]), float(shots.s1[j]))
-        st = pf.step(x, (k1 - k0) * data.dt, shot, noise[j % block])
+        st = pf.step(x, (k1 - k0) * data.dt, shot, noise[0 if kld is not None else j % block])
         out[j + 1] = x
         cov[j + 1] = pf.position_covariance()
         n_eff[j + 1] = st.n_eff
+        n_particles[j + 1] = pf.n
         resampled[j + 1] = st.resampled
         if markov:
             offset[j + 1] = pf.weights @ pf.p[:, MAP]
-        if every_k and k1 % every_k == 0:
+        want_cloud = every_k and k1 % every_k == 0
+        want_diag = diag is not None and k1 % diag_k == 0
+        if want_cloud or want_diag:
             lat, lon = model.candidates(pf.p, x)
             lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
+        if want_cloud:
             clouds.append(Cloud(t=k1 * data.dt, lla=lla_c, weights=pf.weights, x_ins=x.copy()))
+        if want_diag:
+            diag.record(j + 1, modes.cloud_modes(lla_c, pf.weights, x[:3], diag_rng, k_mix))
         k0 = k1
     lla = out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
     extra = {"n_eff": n_eff, "resampled": resampled}
+    if kld is not None:
+        extra["n_particles"] = n_particles
+    if diag is not None:
+        extra.update(diag.extras())
     if markov:
         extra["map_offset_E"] = offset / EOTVOS
     est = Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)

@@ -10,6 +10,8 @@ import inspect
 import time
 from collections.abc import Callable
 
+from threadpoolctl import threadpool_limits
+
 from gravfg.config import ESTIMATORS, Scenario
 from gravfg.estimators.ellipse_fit import run_ellipse_fit
 from gravfg.estimators.ins import run_ins
@@ -95,6 +97,16 @@ def run_estimators(
         ``name -> (Estimate, wall-clock seconds)``, in the order run.
     """
     check_estimators(estimators, database)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(scenario, data, estimators, database, seed, flight_index, progress)
+
+
+def _run(scenario, data, estimators, database, seed, flight_index, progress):
+    # One BLAS thread: the estimators' products are small (a 20,000-particle cloud's weighted
+    # mean, 15 x 15 covariances), where OpenBLAS's threads cost more than they save; with a
+    # worker per core they also oversubscribe the machine, and spin. Measured: a cold-start
+    # PF flight (1200 s, 20,000 particles) 33.3 s with the default threads beside another job,
+    # 7.7 s with one.
     reg = _registry()
     rngs = flight_streams(scenario.seed if seed is None else seed, flight_index)
     out: dict[str, tuple[Estimate, float]] = {}

@@ -1,0 +1,239 @@
+"""Cold start (issue 16): the initial error's setting, the adaptive PF, the mode diagnostics.
+
+Purpose of each test:
+
+- KLD sampling: Fox's count against the exact chi-square quantile (scipy), the sequential
+  count on clouds of known occupancy, resampling to another size without bias;
+- the adaptive PF starts with its most particles and comes down to its floor once the cloud
+  has converged (a Gaussian position likelihood, where convergence is certain);
+- ``[alignment] height_m``: the down axis apart from the horizontal ones, in the sigmas told
+  and in the errors drawn;
+- the mode diagnostics: the component an estimate sits in, and whether the truth is in it;
+- the shipped ``cold_start`` scenario flies (shortened) with the adaptive PF's diagnostics.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from gravfg import config, earth
+from gravfg.analysis.evaluation import compare
+from gravfg.estimators import modes, pf, resampling
+from gravfg.factors import GaussianMixture2D
+from gravfg.sim.sensors import aligned_state
+from gravfg.types import Estimate
+
+
+@pytest.mark.parametrize("k", [2, 10, 100, 1000, 10000])
+def test_kld_size_matches_the_chi_square_quantile(k):
+    """Fox's Wilson-Hilferty form against ``chi2.ppf(q, k - 1) / (2 eps)``.
+
+    Wilson-Hilferty is within 0.5 % of the exact quantile from 10 bins up (1 particle in 200);
+    at 2 bins (1 dof) it is 6 % off, an error of 4 particles of a 66-particle count.
+    """
+    eps, q = 0.05, 0.99
+    exact = chi2.ppf(q, k - 1) / (2 * eps)
+    got = float(resampling.kld_size(k, eps, q))
+    tol = 0.07 if k < 10 else 0.005
+    assert abs(got - exact) <= tol * exact + 1.0
+
+
+def test_kld_count_follows_the_occupied_bins():
+    """All bins equally likely: the count is Fox's count for those bins, within its range."""
+    rng = np.random.default_rng(1)
+    n = 20000
+    w = np.full(n, 1.0 / n)
+    for n_bins in (1, 50, 200, 500):
+        bins = rng.integers(0, n_bins, n)
+        got = resampling.kld_count(w, bins, rng, 500, n, 0.05, 0.99)
+        want = max(500, float(resampling.kld_size(n_bins, 0.05, 0.99)))
+        assert got == pytest.approx(want, rel=0.02), n_bins
+    bins = np.arange(n)  # every particle its own bin: more than the most allowed
+    assert resampling.kld_count(w, bins, rng, 500, n, 0.05, 0.99) == n
+    # the weights decide which bins are drawn: one heavy particle, one bin
+    w1 = np.zeros(n)
+    w1[7] = 1.0
+    assert resampling.kld_count(w1, np.arange(n), rng, 500, n, 0.05, 0.99) == 500
+
+
+@pytest.mark.parametrize("scheme", sorted(resampling.SCHEMES))
+def test_resampling_to_another_size_is_unbiased(scheme):
+    """``size = m``: mean copies of particle i equal ``m w_i`` (within 5 standard errors)."""
+    rng = np.random.default_rng(4)
+    w = rng.random(40) ** 2
+    w /= w.sum()
+    m, reps = 97, 3000
+    counts = np.zeros(40)
+    for _ in range(reps):
+        idx = resampling.resample(w, rng, scheme, m)
+        assert idx.size == m
+        counts += np.bincount(idx, minlength=40)
+    se = np.sqrt(m * w * (1 - w) / reps) + 1e-3
+    assert np.all(np.abs(counts / reps - m * w) < 5 * se)
+    with pytest.raises(ValueError, match="size"):
+        resampling.resample(w, rng, scheme, 0)
+
+
+class _GaussianFix:
+    """A model whose shots are direct north/east fixes of the truth (sigma 4 km each).
+
+    The particles are corrections ``dX`` of the INS (8 columns, as the PF's); the truth's
+    correction is ``(dN, dE) = (3000, -2000)`` m, so the cloud must move there and shrink
+    (after n shots to about 4 km / sqrt(n): 230 m after 300).
+    """
+
+    n_state = pf.N_STATE
+
+    def __init__(self, spread_m: float):
+        self.spread = spread_m
+
+    def initial(self, n, rng, told=None):
+        p = np.zeros((n, pf.N_STATE))
+        p[:, :2] = rng.standard_normal((n, 2)) * self.spread
+        return p
+
+    def predict(self, p, x, dt, noise):
+        p[:, :2] += 20.0 * noise[:, :2]
+
+    def loglik(self, p, x, s0, s1):
+        d = p[:, :2] + _ins_offset_ne(x) - np.array([3000.0, -2000.0])
+        return -0.5 * np.sum(d * d, axis=1) / 4000.0**2
+
+
+def _ins_offset_ne(x):
+    """North and east of the packed INS state ``x`` from its start (50 N, 1 E), m."""
+    lat0 = math.radians(50.0)
+    r_n, r_e = earth.radii(lat0)
+    return np.array(
+        [(x[0] - lat0) * (r_n + x[2]), (x[1] - math.radians(1.0)) * (r_e + x[2]) * math.cos(lat0)]
+    )
+
+
+def _packed_state():
+    x = np.zeros(15)
+    x[0], x[1], x[2] = math.radians(50.0), math.radians(1.0), 3000.0
+    x[3] = 100.0
+    x[6:15] = np.eye(3).ravel()
+    return x
+
+
+def test_adaptive_pf_comes_down_to_its_floor():
+    """20,000 particles on a 10 km cloud; a few hundred shots later the paper's 500."""
+    rng = np.random.default_rng(2)
+    kld = pf.KldRule(n_min=500, n_max=20000, bin_m=500.0, epsilon=0.05, quantile=0.99)
+    filt = pf.BootstrapPF(_GaussianFix(10_000.0), 500, rng, gain=0.05, kld=kld)
+    assert filt.n == 20000 and filt.p.shape == (20000, pf.N_STATE)
+    x = _packed_state()
+    counts = []
+    for _ in range(300):
+        filt.step(x, 1.0, (0.0, 0.0), rng.standard_normal((filt.n, pf.N_STATE)))
+        counts.append(filt.n)
+        assert filt.p.shape[0] == filt.n == filt.weights.size
+    assert max(counts[:3]) > 5000  # the broad cloud keeps many particles
+    assert counts[-1] == 500
+    # the converged cloud is where the fixes put it (the INS absorbed the fed-back mean)
+    est = _ins_offset_ne(x) + filt.weights @ filt.p[:, :2]
+    np.testing.assert_allclose(est, [3000.0, -2000.0], atol=800.0)  # 3.5 posterior sigmas
+
+
+def test_fixed_pf_is_unchanged_by_the_adaptive_code():
+    """Without a rule the count stays, and ``size = n`` resampling is the paper's draw."""
+    w = np.random.default_rng(0).random(64)
+    w /= w.sum()
+    for scheme in resampling.SCHEMES:
+        a = resampling.resample(w, np.random.default_rng(9), scheme)
+        b = resampling.resample(w, np.random.default_rng(9), scheme, 64)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_height_sigma_apart_from_the_horizontal():
+    s = config.load("cold_start")
+    sig = s.alignment.sigmas["position"]
+    np.testing.assert_array_equal(sig, [10_000.0, 10_000.0, 3.0])
+    # 0 keeps the old meaning: every axis at position_m
+    paper = config.load("liverpool_toulouse")
+    assert paper.alignment.height_m == 0.0
+    np.testing.assert_array_equal(paper.alignment.sigmas["position"], [1.0, 1.0, 1.0])
+    x0 = _packed_state()
+    rng = np.random.default_rng(3)
+    d = np.array([aligned_state(x0, s.alignment, rng)[:3] - x0[:3] for _ in range(2000)])
+    r_n, r_e = earth.radii(x0[0])
+    north = d[:, 0] * (r_n + x0[2])
+    east = d[:, 1] * (r_e + x0[2]) * math.cos(x0[0])
+    # 2000 draws: a sample sigma within 5 % (3.2 standard errors) of the stated one
+    assert np.std(north) == pytest.approx(10_000.0, rel=0.05)
+    assert np.std(east) == pytest.approx(10_000.0, rel=0.05)
+    assert np.std(d[:, 2]) == pytest.approx(3.0, rel=0.05)
+    with pytest.raises(config.ScenarioError, match="particles_max"):
+        s.with_overrides({"pf.particles_max": 100})
+
+
+def _two_modes(origin):
+    return GaussianMixture2D(
+        weights=np.array([0.7, 0.3]),
+        means_ne=np.array([[0.0, 0.0], [0.0, 6000.0]]),
+        covs=np.array([np.diag([300.0**2, 300.0**2]), np.diag([400.0**2, 200.0**2])]),
+        origin_lla=origin,
+    )
+
+
+def test_mode_summary_names_the_component_the_estimate_is_in():
+    origin = np.array([math.radians(45.0), math.radians(2.0), 3000.0])
+    mix = _two_modes(origin)
+    est = earth.ecef_to_lla(mix.to_ecef(np.array([[100.0, 5800.0]]))[0])
+    s = modes.summarise(mix, est)
+    assert s.n_modes == 2 and s.lead_weight == pytest.approx(0.7)
+    # the estimate sits in the light, eastern mode: its mean is 200 m east, 100 m south
+    np.testing.assert_allclose(s.offset_ne, [-100.0, 200.0], atol=1.0)
+    np.testing.assert_allclose(s.cov_ne, np.diag([400.0**2, 200.0**2]))
+
+
+def test_in_true_mode_from_the_evaluation():
+    """The truth 1 km from the estimate's mode (sigma 300 m): outside; 300 m: inside."""
+    origin = np.array([math.radians(45.0), math.radians(2.0), 3000.0])
+    mix = _two_modes(origin)
+    t = np.arange(3.0)
+    est_ne = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    true_ne = np.array([[300.0, 0.0], [1000.0, 0.0], [0.0, 6000.0]])
+
+    def lla(ne):
+        return earth.ecef_to_lla(mix.to_ecef(ne))
+
+    est_lla = lla(est_ne)
+    log = modes.ModeLog(3)
+    for i in range(3):
+        log.record(i, modes.summarise(mix, est_lla[i]))
+
+    class _Truth:
+        pass
+
+    truth = _Truth()
+    truth.t, truth.lla = t, lla(true_ne)
+    est = Estimate(t=t, lla=est_lla, cov_ne=None, dgz_dz=None, extra=log.extras())
+    ds = compare(truth, {"pf": (est, 0.0)})
+    np.testing.assert_array_equal(ds["pf_in_true_mode"].values, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(ds["pf_n_modes"].values, [2.0, 2.0, 2.0])
+
+
+def test_cold_start_flies_with_the_adaptive_pf():
+    """Shortened to 120 s: the PF starts with 20,000 particles and reports its modes."""
+    from gravfg.maps import default_database
+    from gravfg.runs.runner import run_flight
+
+    s = config.load("cold_start").with_overrides(
+        {"route.duration_s": 120.0, "pf.particles_max": 5000}
+    )
+    ds = run_flight(s, 0, ["ins", "pf"], default_database())
+    n = ds["pf_n_particles"].values
+    assert n[0] == 5000 and np.all((n >= 500) & (n <= 5000))
+    k = ds["pf_n_modes"].values
+    at = np.flatnonzero(np.isfinite(k))
+    np.testing.assert_array_equal(ds.time.values[at], [30.0, 60.0, 90.0, 120.0])
+    assert np.all((k[at] >= 1) & (k[at] <= s.smoother.mixture_components))
+    w = ds["pf_lead_mode_weight"].values[at]
+    assert np.all((w > 0) & (w <= 1))
+    assert set(np.unique(ds["pf_in_true_mode"].values[at])) <= {0.0, 1.0}
+    # the INS starts kilometres off: the 10 km per-axis alignment error is drawn
+    assert ds["ins_radial_error_m"].values[0] > 1000.0
