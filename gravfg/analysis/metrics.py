@@ -225,3 +225,208 @@ def windowed_rms(
             sd = np.std(m, ddof=1)
             se[j] = 0.0 if rms[j] == 0.0 else sd / np.sqrt(m.size) / (2.0 * rms[j])
     return t_start, rms, se
+
+
+#: Convergence radius of a cold start (issue 16): a flight has converged when its radial error
+#: falls below this and stays below it to the end, m.
+CONVERGED_M = 1000.0
+#: The wrong-mode fraction counts the epochs from this long after the first epoch on, s: the
+#: time a cold start is given to settle into a mode.
+WRONG_MODE_AFTER_S = 600.0
+#: An estimate is in a wrong mode when its radial error exceeds this many bound sigmas.
+WRONG_MODE_K = 3.0
+#: The wrong-mode threshold without a per-epoch bound (no map), m.
+WRONG_MODE_FIXED_M = 3000.0
+
+
+def _check_times(t: np.ndarray, epochs: int) -> np.ndarray:
+    """``t`` as float, checked: shape (epochs,), finite, strictly increasing."""
+    tt = np.asarray(t, dtype=float)
+    if tt.shape != (epochs,):
+        raise ValueError(f"t: expected shape ({epochs},) (err's epochs), got {tt.shape}")
+    if tt.size and not (np.all(np.isfinite(tt)) and np.all(np.diff(tt) > 0)):
+        raise ValueError("t: expected finite, strictly increasing epoch times, s")
+    return tt
+
+
+def _check_threshold(threshold: float, name: str = "threshold") -> float:
+    value = float(threshold)
+    if not (np.isfinite(value) and value > 0.0):
+        raise ValueError(f"{name}: expected a positive finite distance, m; got {threshold!r}")
+    return value
+
+
+def converged(
+    t: np.ndarray, err: np.ndarray, threshold: float = CONVERGED_M
+) -> tuple[bool, float | None]:
+    """Whether one flight converged, and when: its error falls below ``threshold`` for good.
+
+    Only finite epochs count (a NaN epoch, without an estimate, neither breaks nor makes
+    convergence). The flight has converged when its last finite error is below ``threshold``;
+    it converged at the first finite epoch after the last one at or above ``threshold`` (the
+    first finite epoch when there is none), i.e. the first epoch from which the error stays
+    below ``threshold`` to the end of the flight.
+
+    Parameters
+    ----------
+    t : ndarray, shape (epochs,)
+        Epoch times, s, finite and strictly increasing.
+    err : ndarray, shape (epochs,)
+        Radial error, m (NaN: no estimate at that epoch).
+    threshold : float
+        Convergence radius, m (> 0).
+
+    Returns
+    -------
+    converged : bool
+        False too when no epoch has a finite error.
+    t_converge : float or None
+        The time of the epoch it converged at (on ``t``'s clock), s; None when not converged.
+
+    Raises
+    ------
+    ValueError
+        ``err`` not 1-D, ``t`` not finite, increasing and of ``err``'s length, ``threshold``
+        not a positive distance.
+    """
+    e = np.asarray(err, dtype=float)
+    if e.ndim != 1:
+        raise ValueError(f"err: expected shape (epochs,), got {e.shape}")
+    tt = _check_times(t, e.size)
+    threshold = _check_threshold(threshold)
+    finite = np.flatnonzero(np.isfinite(e))
+    if finite.size == 0 or not e[finite[-1]] < threshold:
+        return False, None
+    above = finite[e[finite] >= threshold]
+    # the first finite epoch after the last one outside (the first finite epoch if none is)
+    k = finite[0] if above.size == 0 else finite[finite > above[-1]][0]
+    return True, float(tt[k])
+
+
+def convergence(
+    t: np.ndarray, err: np.ndarray, threshold: float = CONVERGED_M
+) -> dict[str, float | None]:
+    """Convergence over a fleet: the fraction of flights that converged and how long it took.
+
+    Each flight as :func:`converged`; its time to converge is measured from the first epoch
+    ``t[0]`` (the departure), so a flight inside ``threshold`` from its first finite epoch to
+    the end took 0 s (when that epoch is the first).
+
+    Parameters
+    ----------
+    t : ndarray, shape (epochs,)
+        Epoch times, s, finite and strictly increasing.
+    err : ndarray, shape (flights, epochs)
+        Radial error, m (NaN epochs are ignored; a flight with none finite did not converge).
+    threshold : float
+        Convergence radius, m (> 0).
+
+    Returns
+    -------
+    dict
+        ``converged_fraction`` (of all the flights, in [0, 1]), ``time_to_converge_s`` (the
+        median over the converged flights, s) and ``time_to_converge_p90_s`` (their 90th
+        percentile, linear interpolation), both None when no flight converged; with no flight
+        at all every value is None.
+
+    Raises
+    ------
+    ValueError
+        ``err`` not 2-D, ``t`` or ``threshold`` as in :func:`converged`.
+    """
+    e = np.asarray(err, dtype=float)
+    if e.ndim != 2:
+        raise ValueError(f"err: expected shape (flights, epochs), got {e.shape}")
+    tt = _check_times(t, e.shape[1])
+    _check_threshold(threshold)
+    none: dict[str, float | None] = {
+        "converged_fraction": None,
+        "time_to_converge_s": None,
+        "time_to_converge_p90_s": None,
+    }
+    if e.shape[0] == 0:
+        return none
+    times = [tc for ok, tc in (converged(tt, row, threshold) for row in e) if ok]
+    out = {**none, "converged_fraction": len(times) / e.shape[0]}
+    if times:
+        since = np.asarray(times) - tt[0]
+        out["time_to_converge_s"] = float(np.median(since))
+        out["time_to_converge_p90_s"] = float(np.percentile(since, 90))
+    return out
+
+
+def wrong_mode_fraction(
+    t: np.ndarray,
+    err: np.ndarray,
+    threshold_m: float | np.ndarray,
+    in_true_mode: np.ndarray | None = None,
+    *,
+    after_s: float = WRONG_MODE_AFTER_S,
+) -> float | None:
+    """Fraction of epochs after the first ``after_s`` with the estimate in a wrong mode.
+
+    An epoch is in a wrong mode when its radial error exceeds ``threshold_m`` (e.g. 3 sigma of
+    the bound at that epoch: farther from the truth than the estimator's own uncertainty could
+    explain) and, where ``in_true_mode`` is known (finite), the estimator's leading mode is not
+    the true one (``in_true_mode == 0``); where ``in_true_mode`` is NaN (unknown) the distance
+    alone decides. The fraction is over the epochs at ``t >= t[0] + after_s`` with a finite
+    error and a finite threshold, pooled over every flight.
+
+    Parameters
+    ----------
+    t : ndarray, shape (epochs,)
+        Epoch times, s, finite and strictly increasing.
+    err : ndarray, shape (flights, epochs)
+        Radial error, m (NaN epochs are left out).
+    threshold_m : float or ndarray
+        The distance beyond which an estimate is in another mode, m: a scalar, or per epoch
+        (epochs,) or per flight and epoch (flights, epochs); NaN epochs are left out.
+    in_true_mode : ndarray, shape (flights, epochs), optional
+        1 where the estimator's leading mode holds the truth, 0 where not, NaN where unknown.
+    after_s : float
+        The first epochs left out, s (>= 0).
+
+    Returns
+    -------
+    float or None
+        The fraction in [0, 1]; None when no epoch qualifies (e.g. a flight no longer than
+        ``after_s``).
+
+    Raises
+    ------
+    ValueError
+        ``err`` not 2-D, ``t`` not as in :func:`converged`, ``threshold_m`` or ``in_true_mode``
+        of another shape or with values that are not distances / 0, 1 or NaN, ``after_s``
+        negative.
+    """
+    e = np.asarray(err, dtype=float)
+    if e.ndim != 2:
+        raise ValueError(f"err: expected shape (flights, epochs), got {e.shape}")
+    tt = _check_times(t, e.shape[1])
+    after_s = float(after_s)
+    if not (np.isfinite(after_s) and after_s >= 0.0):
+        raise ValueError(f"after_s: expected a non-negative finite time, s; got {after_s!r}")
+    thr = np.asarray(threshold_m, dtype=float)
+    if thr.shape not in ((), (e.shape[1],), e.shape):
+        raise ValueError(
+            f"threshold_m: expected a scalar or shape ({e.shape[1]},) or {e.shape}, got {thr.shape}"
+        )
+    if np.any(thr[np.isfinite(thr)] <= 0.0) or np.any(np.isinf(thr)):
+        raise ValueError("threshold_m: expected positive finite distances, m (NaN: unknown)")
+    thr = np.broadcast_to(thr, e.shape)
+    if in_true_mode is not None:
+        mode = np.asarray(in_true_mode, dtype=float)
+        if mode.shape != e.shape:
+            raise ValueError(f"in_true_mode: expected shape {e.shape}, got {mode.shape}")
+        known = mode[np.isfinite(mode)]
+        if not np.all((known == 0.0) | (known == 1.0)):
+            raise ValueError("in_true_mode: expected 1 (true mode), 0 (another) or NaN")
+    late = (tt >= tt[0] + after_s)[None, :] if tt.size else np.zeros((1, 0), bool)
+    use = late & np.isfinite(e) & np.isfinite(thr)
+    if not use.any():
+        return None
+    with np.errstate(invalid="ignore"):
+        wrong = e > thr
+    if in_true_mode is not None:
+        wrong &= ~(mode == 1.0)  # known true mode: not wrong; 0 or unknown: the distance
+    return float(wrong[use].mean())

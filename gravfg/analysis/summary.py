@@ -14,6 +14,13 @@ DO_NO_HARM_WINDOW_S = 600.0
 #: Its tolerance, in combined Monte Carlo standard errors of the two RMS.
 DO_NO_HARM_K = 2.0
 
+#: The bound whose 3 sigma is a position output's wrong-mode threshold
+#: (:func:`convergence_statistics`): the smoothing bound for the batch smoother (it sees the
+#: whole flight), the fixed-lag bound for the online smoother's lag-smoothed output, the
+#: filtering bound for every causal output (the PF, the multi-modal PF, iSAM2's filtered
+#: estimate) and any name not listed here.
+WRONG_MODE_BOUND = {"batch": "smoother", "isam2": "fixed_lag"}
+
 
 def summarise(
     results: xr.Dataset,
@@ -56,7 +63,10 @@ def summarise(
         level as a string (``"0.5"``, ..., ``"0.999"``). An estimator with an integrity
         monitor (``<e>_integrity_flag``) has ``integrity_flagged_fraction``; every position
         output but the INS's, when the INS is in ``results``, has ``do_no_harm`` and
-        ``do_no_harm_ok`` (:func:`do_no_harm`).
+        ``do_no_harm_ok`` (:func:`do_no_harm`). Every position output has the convergence
+        figures of a cold start (issue 16, :func:`convergence_statistics`):
+        ``converged_fraction``, ``time_to_converge_s``, ``time_to_converge_p90_s`` and, but
+        the INS's, ``wrong_mode_fraction`` with its ``wrong_mode_threshold``.
     """
     held = [int(i) for i in results["flight"].values]
     asked = range(requested) if requested is not None else held
@@ -81,6 +91,7 @@ def summarise(
             summary["estimators"][e] = entry
             if e != "ins":
                 entry.update(do_no_harm(results, e) or {})
+            entry.update(convergence_statistics(results, e, bound))
         if e != "ins" and e in estimators and f"{e}_dgz_error_E" in results:
             grad[e] = metrics.mean_std(results[f"{e}_dgz_error_E"].values)
     if grad:
@@ -184,6 +195,89 @@ def do_no_harm(
         for j in range(t0.size)
     ]
     return {"do_no_harm": windows, "do_no_harm_ok": bool(np.all(ok))}
+
+
+def convergence_statistics(results: xr.Dataset, name: str, bound: dict | None = None) -> dict:
+    """A position output's convergence from a cold start (issue 16), over its flights.
+
+    ``converged_fraction``, ``time_to_converge_s`` and ``time_to_converge_p90_s``
+    (:func:`gravfg.analysis.metrics.convergence` at
+    :data:`~gravfg.analysis.metrics.CONVERGED_M`, 1 km; times since the first epoch, None when
+    no flight converged), and, for every output but the unaided INS's (which has no mode to
+    choose), ``wrong_mode_fraction``: the fraction of the epochs from
+    :data:`~gravfg.analysis.metrics.WRONG_MODE_AFTER_S` (600 s) on, pooled over the flights,
+    whose radial error exceeds 3 radial sigmas of the bound at that epoch and, where
+    ``results`` has ``<name>_in_true_mode`` and it is known (not NaN), whose leading mode is
+    not the true one (:func:`gravfg.analysis.metrics.wrong_mode_fraction`). The bound's
+    radial sigma is ``route_bound``'s per-epoch ``*_sigma_m`` (the square root of the trace of
+    the horizontal bound), interpolated onto the results' epochs: the smoothing bound for
+    ``batch``, the fixed-lag bound for ``isam2`` (the filtering bound when the run has none),
+    the filtering bound for the causal outputs (``pf``, ``mpf``, ``isam2_filtered``) and any
+    other name (:data:`WRONG_MODE_BOUND`). Without a bound (no map, or a truth without
+    velocity) the threshold is a fixed 3 km
+    (:data:`~gravfg.analysis.metrics.WRONG_MODE_FIXED_M`). ``wrong_mode_threshold`` says which
+    (``"3 sigma of the filtering bound"``, ``"3 sigma of the smoothing bound"``, ``"3 sigma of
+    the fixed-lag bound"`` or ``"3 km (no bound)"``). Both wrong-mode keys are left out when no
+    epoch qualifies (a flight no longer than 600 s).
+
+    Parameters
+    ----------
+    results : xarray.Dataset
+        Combined flights (``flight``, ``time``) with ``<name>_radial_error_m``.
+    name : str
+        The output.
+    bound : dict, optional
+        :func:`gravfg.analysis.bound.route_bound` of the run (``t``, ``filter_sigma_m``,
+        ``smoother_sigma_m``, optionally ``fixed_lag_sigma_m``).
+
+    Returns
+    -------
+    dict
+        The keys above (empty without ``<name>_radial_error_m``).
+
+    Raises
+    ------
+    ValueError
+        A bound without the per-epoch arrays it needs.
+    """
+    key = f"{name}_radial_error_m"
+    if key not in results:
+        return {}
+    err = np.asarray(results[key].transpose("flight", "time").values, dtype=float)
+    t = np.asarray(results["time"].values, dtype=float)
+    out: dict = dict(metrics.convergence(t, err, metrics.CONVERGED_M))
+    if name == "ins":
+        return out
+    if bound is not None:
+        kind = WRONG_MODE_BOUND.get(name, "filter")
+        if kind == "fixed_lag" and "fixed_lag_sigma_m" not in bound:
+            kind = "filter"
+        sigma_key = f"{kind}_sigma_m"
+        if "t" not in bound or sigma_key not in bound:
+            raise ValueError(
+                f"bound: expected the per-epoch arrays 't' and {sigma_key!r} of route_bound, "
+                f"got keys {sorted(bound)}"
+            )
+        tb = np.asarray(bound["t"], dtype=float)
+        sb = np.asarray(bound[sigma_key], dtype=float)
+        # NaN outside the bound's epochs: no threshold there, so those epochs are left out
+        threshold = metrics.WRONG_MODE_K * np.interp(t, tb, sb, left=np.nan, right=np.nan)
+        label = {"filter": "filtering", "smoother": "smoothing", "fixed_lag": "fixed-lag"}[kind]
+        label = f"{metrics.WRONG_MODE_K:g} sigma of the {label} bound"
+    else:
+        threshold = metrics.WRONG_MODE_FIXED_M
+        label = f"{metrics.WRONG_MODE_FIXED_M / 1e3:g} km (no bound)"
+    mode_key = f"{name}_in_true_mode"
+    mode = (
+        np.asarray(results[mode_key].transpose("flight", "time").values, dtype=float)
+        if mode_key in results
+        else None
+    )
+    frac = metrics.wrong_mode_fraction(t, err, threshold, mode)
+    if frac is not None:
+        out["wrong_mode_fraction"] = frac
+        out["wrong_mode_threshold"] = label
+    return out
 
 
 def _add_bound(summary: dict, bound: dict) -> None:
