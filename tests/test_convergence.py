@@ -253,3 +253,72 @@ def test_short_flights_have_no_wrong_mode_fraction(scenario):
     assert "wrong_mode_fraction" not in s and "wrong_mode_threshold" not in s
     assert s["converged_fraction"] == 0.5  # the diverging flight had not diverged yet
     assert convergence_statistics(results, "ellipse_fit") == {}
+
+
+# --- the report ---------------------------------------------------------------------------
+
+NEW_KEYS = (
+    "converged_fraction",
+    "time_to_converge_s",
+    "time_to_converge_p90_s",
+    "wrong_mode_fraction",
+    "wrong_mode_threshold",
+)
+
+
+def _height_px(path) -> int:
+    import matplotlib.image
+
+    return matplotlib.image.imread(path).shape[0]
+
+
+def test_the_report_shows_convergence_after_a_cold_start(scenario, tmp_path):
+    from gravfg.report.markdown import convergence_shown, write_report
+
+    results = _results()
+    est = ["ins", "pf", "isam2", "batch"]
+    summary = summarise(results, scenario, est)
+    assert convergence_shown(summary)
+    text = write_report(tmp_path, results, summary, scenario, est).read_text()
+    assert "## Convergence" in text and "figures/convergence.png" in text
+    fig = tmp_path / "figures" / "convergence.png"
+    assert fig.stat().st_size > 10_000
+    assert _height_px(fig) == 744  # two panels: isam2 has a mode count
+    lines = text.splitlines()
+    assert any(x.startswith("| estimator | converged | time to converge") for x in lines)
+    pf = next(x for x in lines if x.startswith("| particle filter (paper) | 25 %"))
+    assert "| 300 | 300 |" in pf and "| 3 km (no bound) |" in pf
+    frac = summary["estimators"]["pf"]["wrong_mode_fraction"]
+    assert f"| {100 * frac:.1f} % |" in pf
+    ins = next(x for x in lines if x.startswith("| unaided INS | 0 %"))
+    assert "| - | - |" in ins  # never converged: no times
+    # without any mode count: one panel
+    plain = results.drop_vars("isam2_n_modes")
+    write_report(tmp_path / "plain", plain, summary, scenario, est)
+    assert _height_px(tmp_path / "plain" / "figures" / "convergence.png") == 540
+
+
+def test_the_report_leaves_convergence_out_when_nothing_had_to_converge(scenario, tmp_path):
+    """Every aided estimator within 1 km from the first epoch to the end (the paper's runs):
+    no section, though the INS drifts away; nor for a summary from before the figures."""
+    from gravfg.report.markdown import convergence_shown, write_report
+
+    results = _results()
+    good = np.full(results["pf_radial_error_m"].shape, 300.0)
+    for e in ("pf", "batch", "isam2", "isam2_filtered"):
+        results[f"{e}_radial_error_m"][:] = good
+    est = ["ins", "pf", "isam2", "batch"]
+    summary = summarise(results, scenario, est)
+    assert summary["estimators"]["ins"]["converged_fraction"] == 0.0
+    assert not convergence_shown(summary)
+    text = write_report(tmp_path / "warm", results, summary, scenario, est).read_text()
+    assert "## Convergence" not in text
+    assert not (tmp_path / "warm" / "figures" / "convergence.png").exists()
+    # an old summary (written before the convergence keys) of a cold-start run
+    old = summarise(_results(), scenario, est)
+    for entry in old["estimators"].values():
+        for k in NEW_KEYS:
+            entry.pop(k, None)
+    assert not convergence_shown(old)
+    text = write_report(tmp_path / "old", _results(), old, scenario, est).read_text()
+    assert "## Convergence" not in text and "## Do no harm" in text

@@ -264,6 +264,71 @@ def do_no_harm_figure(summary: dict, path: Path) -> Path | None:
     return path
 
 
+def convergence_figure(results: xr.Dataset, summary: dict, path: Path) -> Path | None:
+    """Convergence from a cold start: radial error against time, and the mode count below.
+
+    Upper panel: for each estimator entry of ``summary`` with a ``converged_fraction`` (and its
+    ``<name>_radial_error_m`` in ``results``), the median radial error over the flights with a
+    band from the 10th to the 90th percentile, on a log scale, and the 1 km convergence radius
+    (:data:`gravfg.analysis.metrics.CONVERGED_M`). Lower panel, sharing the time axis, only
+    when some of them have ``<name>_n_modes`` in ``results`` (the number of mixture
+    components of the estimator's cloud or prior at each epoch, NaN where unknown): its mean
+    over the flights. None when no estimator has the convergence figures.
+    """
+    import warnings
+
+    from gravfg.analysis.metrics import CONVERGED_M
+
+    est = [
+        e
+        for e, v in summary["estimators"].items()
+        if "converged_fraction" in v and f"{e}_radial_error_m" in results
+    ]
+    if not est:
+        return None
+    modes = [e for e in est if f"{e}_n_modes" in results]
+    if modes:
+        fig, (ax, ax2) = plt.subplots(
+            2, 1, figsize=(9, 6.2), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
+        )
+    else:
+        fig, ax = plt.subplots(figsize=(9, 4.5))
+    t_min = results["time"].values / 60.0
+    n = results.sizes["flight"]
+    with warnings.catch_warnings():  # epochs where no flight has an estimate: NaN, not drawn
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for e in est:
+            err = results[f"{e}_radial_error_m"].transpose("flight", "time").values
+            err = np.where(err > 0, err, np.nan)  # a log axis: an exact 0 is not drawn
+            c = COLORS.get(e)
+            ax.plot(t_min, np.nanmedian(err, axis=0), color=c, lw=1.3, label=LABELS.get(e, e))
+            if n > 1:
+                lo, hi = np.nanpercentile(err, [10, 90], axis=0)
+                ax.fill_between(t_min, lo, hi, color=c, alpha=0.15, lw=0)
+        ax.axhline(CONVERGED_M, color="k", ls="--", lw=0.9, label=f"{CONVERGED_M / 1e3:g} km")
+        if modes:
+            for e in modes:
+                m = results[f"{e}_n_modes"].transpose("flight", "time").values
+                ax2.plot(t_min, np.nanmean(m, axis=0), color=COLORS.get(e), lw=1.0,
+                         label=LABELS.get(e, e))  # fmt: skip
+    ax.set_yscale("log")
+    ax.set_ylabel("radial position error (m)")
+    ax.set_title(f"Convergence: median radial error over {n} flights (band: 10-90 %)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    if modes:
+        ax2.set_ylabel("modes (mean)")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="upper right")
+        ax2.set_xlabel("time since departure (min)")
+    else:
+        ax.set_xlabel("time since departure (min)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def gradient_figures(results: xr.Dataset, estimators: list[str], out: Path) -> list[Path]:
     """Draw the paper's Figures 1 and 2 for flight 0.
 

@@ -9,6 +9,7 @@ import matplotlib
 from gravfg.report.figures import (
     LABELS,
     calibration_figure,
+    convergence_figure,
     do_no_harm_figure,
     envelope_figure,
     gradient_figures,
@@ -141,6 +142,72 @@ def _do_no_harm(summary: dict, figure: Path | None, out: Path) -> list[str]:
     return lines
 
 
+def convergence_shown(summary: dict) -> bool:
+    """Whether the report has a Convergence section: the flights had something to converge from.
+
+    Shown when some estimator entry has the convergence figures (summaries written before them
+    have none: no section) and some aided estimator (any but the unaided INS, which cannot
+    converge and is only the baseline) either did not converge on every flight
+    (``converged_fraction < 1``) or needed time to on at least a tenth of the flights that did
+    (``time_to_converge_p90_s > 0``: its error was at least 1 km after the first epoch, as after
+    a cold start). A run whose aided estimators stay within 1 km from the first epoch to the end
+    of every flight, the paper's, has nothing to show here.
+    """
+    for e, v in summary["estimators"].items():
+        if e == "ins" or "converged_fraction" not in v:
+            continue
+        frac, p90 = v.get("converged_fraction"), v.get("time_to_converge_p90_s")
+        if (frac is not None and frac < 1.0) or (p90 is not None and p90 > 0.0):
+            return True
+    return False
+
+
+def _seconds(x: float | None) -> str:
+    """A time in s; a dash where there is none (no flight converged)."""
+    return "-" if x is None or not np.isfinite(x) else f"{x:,.0f}"
+
+
+def _convergence(summary: dict, figure: Path | None, out: Path) -> list[str]:
+    """The Convergence section: per estimator, how many flights converged, when, wrong modes."""
+    est = {e: v for e, v in summary["estimators"].items() if "converged_fraction" in v}
+    if not est or not convergence_shown(summary):
+        return []
+    thresholds = sorted(
+        {v["wrong_mode_threshold"] for v in est.values() if v.get("wrong_mode_threshold")}
+    )
+    lines = [
+        "## Convergence",
+        "",
+        "A flight has converged when its radial error falls below 1 km and stays below it to "
+        "the end of the flight (over its epochs with an estimate); the time to converge is that "
+        "of the first epoch from which it stays below, since departure, over the flights that "
+        "converged. The wrong-mode fraction counts the epochs from 600 s on, over every flight, "
+        "whose error exceeds the threshold (3 radial sigmas of the bound of the estimator's kind: "
+        "filtering, fixed-lag or smoothing; 3 km without a bound) and whose leading mode, where "
+        "the estimator reports it, is not the true one "
+        "(`gravfg.analysis.summary.convergence_statistics`)."
+        + (f" Thresholds here: {'; '.join(thresholds)}." if thresholds else ""),
+        "",
+    ]
+    if figure is not None:
+        lines += [f"![convergence: radial error and modes vs time]({figure.relative_to(out)})", ""]
+    lines += [
+        "| estimator | converged | time to converge, median (s) | p90 (s) | wrong mode "
+        "| wrong-mode threshold |",
+        "|---|---|---|---|---|---|",
+    ]
+    for e, v in est.items():
+        lines.append(
+            f"| {LABELS.get(e, e)} | {_pct(v['converged_fraction'], '.0f') or 'n/a'} "
+            f"| {_seconds(v.get('time_to_converge_s'))} "
+            f"| {_seconds(v.get('time_to_converge_p90_s'))} "
+            f"| {_pct(v.get('wrong_mode_fraction'), '.1f')} "
+            f"| {v.get('wrong_mode_threshold', '')} |"
+        )
+    lines.append("")
+    return lines
+
+
 def write_report(
     out: Path,
     results: xr.Dataset,
@@ -163,7 +230,9 @@ def write_report(
     regression; the estimators table shows each covariance's ``fraction_outside_99`` and a
     calibration section its ``coverage`` (table and ``figures/calibration.png``); an integrity
     section each ``integrity_flagged_fraction`` and, with the INS, a "do no harm" section each
-    estimator's ``do_no_harm`` windows (table and ``figures/do_no_harm.png``). Everything
+    estimator's ``do_no_harm`` windows (table and ``figures/do_no_harm.png``); a convergence
+    section, when :func:`convergence_shown`, each estimator's convergence figures (table and
+    ``figures/convergence.png``). Everything
     shown was computed before (:mod:`gravfg.runs.outputs`).
     """
     out = Path(out)
@@ -263,6 +332,9 @@ def write_report(
     if "ins" in summary["estimators"]:
         dnh = do_no_harm_figure(summary, figs / "do_no_harm.png")
         lines += _do_no_harm(summary, dnh, out)
+    if convergence_shown(summary):
+        conv = convergence_figure(results, summary, figs / "convergence.png")
+        lines += _convergence(summary, conv, out)
     if summary.get("gradient_error_E"):
         for p in gradient_figures(results, estimators, figs):
             lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
