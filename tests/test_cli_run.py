@@ -97,6 +97,15 @@ def test_report_rebuilds_from_flight_files(tmp_path):
     assert json.loads((out / "summary.json").read_text()) == before
     assert (out / "report.md").exists()
     assert cli.main(["report", str(tmp_path / "nothing")]) == 2
+    # a summary.json from before the convergence figures (issue 16): rebuilt with them
+    assert before["estimators"]["ins"]["converged_fraction"] == 1.0  # 600 s of INS drift
+    old = json.loads(json.dumps(before))
+    for entry in old["estimators"].values():
+        for k in ("converged_fraction", "time_to_converge_s", "time_to_converge_p90_s"):
+            entry.pop(k)
+    (out / "summary.json").write_text(json.dumps(old))
+    assert cli.main(["report", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text()) == before
 
 
 def test_summary_has_bound_and_multiples(tmp_path):
