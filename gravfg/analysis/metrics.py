@@ -1,4 +1,6 @@
-"""Error metrics: pooled radial-error statistics, NEES, its consistency band and calibration.
+"""Error metrics: pooled radial error, NEES and its band, calibration, convergence.
+
+Convergence from a cold start: converged flights, time to converge, wrong-mode epochs.
 
 Only this module (and the runner that calls it) compares estimates with the truth.
 """
