@@ -1,7 +1,9 @@
 """The paper's PF: one update (500 particles) and one full flight.
 
 Targets (issue 4): one PF update (map lookups, ellipse distances, weights, resampling)
-<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall.
+<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall. Issue 16: one update at
+20,000 particles (a cold start's cloud) <= 2 ms median, with and without drawing its process
+noise (8 normals a particle, which the filter draws every shot).
 """
 
 from __future__ import annotations
@@ -18,23 +20,25 @@ from gravfg.sim import trajectory
 from gravfg.sim.sensors import simulate
 
 
-def _update_timings(repeats: int = 3000) -> np.ndarray:
+def _update_timings(
+    repeats: int = 3000, particles: int | None = None, with_noise: bool = False
+) -> np.ndarray:
     s = config.load("liverpool_toulouse")
     db = default_database()
     tr = trajectory.generate(s.route, s.ins)
     data = simulate(s, tr.__class__(**{**tr.__dict__}), 0, database=db, gradiometer=True)
     model = pf.CorrectionModel(s, db)
     rng = np.random.default_rng(0)
-    filt = pf.BootstrapPF(
-        model, s.pf.particles, rng, s.pf.resampling, 0.5, s.pf.gain, s.pf.feedback
-    )
+    n = particles or s.pf.particles
+    filt = pf.BootstrapPF(model, n, rng, s.pf.resampling, 0.5, s.pf.gain, s.pf.feedback)
     x = data.x0.copy()
-    noise = rng.standard_normal((repeats, s.pf.particles, pf.N_STATE))
     ts = np.empty(repeats)
+    block = None if with_noise else rng.standard_normal((20, n, pf.N_STATE))
     for j in range(repeats):
         shot = (float(data.shots.s0[j]), float(data.shots.s1[j]))
         t0 = time.perf_counter()
-        filt.step(x, 1.0, shot, noise[j])
+        noise = rng.standard_normal((n, pf.N_STATE)) if with_noise else block[j % block.shape[0]]
+        filt.step(x, 1.0, shot, noise)
         ts[j] = time.perf_counter() - t0
     return ts[100:]
 
@@ -49,6 +53,20 @@ def run(quick: bool = False) -> list[dict]:
             target=150.0,
         )
     ]
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):  # as the estimators run
+        for noise in (False, True):
+            ts = _update_timings(300 if quick else 1000, 20000, with_noise=noise)
+            rows.append(
+                dict(
+                    name="PF update, 20,000 particles"
+                    + (" + drawing its process noise" if noise else ""),
+                    median=float(np.median(ts)) * 1e3,
+                    unit="ms",
+                    target=2.0,
+                )
+            )
     s = config.load("liverpool_toulouse")
     db = default_database()
     run_flight(s.with_overrides({"route.duration_s": 60.0}), 0, ["pf"], db)  # compile

@@ -356,6 +356,12 @@ class Smoother:
         choices=("inflated", "multimodal", "none"),
         doc="PF priors: every K s inflated, only where the cloud is multi-modal, or none",
     )
+    prior_form: str = _f(
+        "mixture",
+        kind="choice",
+        choices=("mixture", "gaussian"),
+        doc="each PF prior as its max-mixture, or one Gaussian of the same cloud (ablation)",
+    )
     robust: str = _f(
         "none",
         kind="choice",

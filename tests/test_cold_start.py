@@ -237,3 +237,115 @@ def test_cold_start_flies_with_the_adaptive_pf():
     assert set(np.unique(ds["pf_in_true_mode"].values[at])) <= {0.0, 1.0}
     # the INS starts kilometres off: the 10 km per-axis alignment error is drawn
     assert ds["ins_radial_error_m"].values[0] > 1000.0
+
+
+# --------------------------------------------------------------------- the smoothers' modes
+WRONG_EAST_M = 4000.0
+
+
+@pytest.fixture(scope="module")
+def two_modes():
+    """A 600 s paper flight told a 10 km initial sigma, with priors whose wrong mode wins first.
+
+    The test builds the priors from the truth (the estimators never see it): every 60 s a
+    prior with sigma 300 m; at 60, 120 and 180 s two modes, the wrong one 4 km east of the
+    truth with weight 0.8; from 240 s the true one alone. The initial trajectory follows the
+    wrong mode for the first 200 s, as a PF that first chose it would hand over, and the INS
+    starts there (its initial error is the wrong mode's 4 km).
+    """
+    from gravfg.estimators.smoother import pf_priors
+    from gravfg.maps import default_database
+    from gravfg.sim import sensors, trajectory
+    from gravfg.strapdown import pack
+
+    s = config.load("liverpool_toulouse").with_overrides(
+        {"route.duration_s": 600.0, "alignment.position_m": 10_000.0, "alignment.height_m": 1.0}
+    )
+    db = default_database()
+    truth = trajectory.generate(s.route, s.ins)
+    data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)
+    pri = pf_priors(s, data, db, np.random.default_rng(0))
+    x_key = np.array(
+        [pack(truth.lla[k], truth.v_n[k], truth.C_nb[k]) for k in range(pri.t_key.size)]
+    )
+    lat = truth.lla[:, 0]
+    r_e = earth.radii(lat)[1] + truth.lla[:, 2]
+    shift = WRONG_EAST_M / (r_e * np.cos(lat))
+    x_key[:200, 1] += shift[:200]
+    mixtures = []
+    for k in pri.prior_index:
+        origin = truth.lla[k]
+        cov = np.diag([300.0**2, 300.0**2])
+        if k <= 180:
+            mix = GaussianMixture2D(
+                weights=np.array([0.8, 0.2]), means_ne=np.array([[0.0, WRONG_EAST_M], [0.0, 0.0]]),
+                covs=np.array([cov, cov]), origin_lla=origin,
+            )  # fmt: skip
+        else:
+            mix = GaussianMixture2D(np.ones(1), np.zeros((1, 2)), cov[None], origin)
+        mixtures.append(mix)
+    import dataclasses
+
+    pri = dataclasses.replace(pri, x_key=x_key, mixtures=mixtures, inflation=1.0)
+    data = dataclasses.replace(data, x0=x_key[0].copy())  # the INS enters in the wrong mode
+    return s, db, truth, data, pri
+
+
+def test_batch_recovers_from_a_wrong_first_mode(two_modes):
+    """Max-mixture priors: the batch solution leaves the wrong mode it was started in.
+
+    Every keyframe ends within 150 m of the truth (the shots and the priors at 300 m; the
+    wrong mode is 4 km away), and the component selected at 60-180 s is the true one.
+    """
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.smoother import Problem, solve_batch
+
+    s, db, truth, data, pri = two_modes
+    s_mix = s.with_overrides({"smoother.priors": "inflated"})
+    res = solve_batch(
+        Problem(s_mix, data, db, pri), Problem(s_mix, data, db, pri).initial_values(pri.x_key)
+    )
+    err = horizontal_error_ne(earth.ecef_to_lla(res.r), truth.lla[: res.r.shape[0]])
+    assert np.max(np.hypot(err[:, 0], err[:, 1])) < 150.0
+    for k, mix in zip(pri.prior_index, pri.mixtures, strict=True):
+        if mix.k == 2:
+            ne = mix.to_ne(res.r[k][None])
+            assert np.argmax(mix.component_scores(ne)[0]) == 1, k
+    # the single-Gaussian ablation of the same priors: 1.6 km wide at 3.2 km east, it pulls the
+    # early keyframes east, but the shots and the later priors outweigh it here
+    s_gauss = s_mix.with_overrides({"smoother.prior_form": "gaussian"})
+    prob = Problem(s_gauss, data, db, pri)
+    assert all(m.k == 1 for m in prob.mixtures)
+    res_g = solve_batch(prob, prob.initial_values(pri.x_key))
+    err_g = horizontal_error_ne(earth.ecef_to_lla(res_g.r), truth.lla[: res_g.r.shape[0]])
+    assert np.mean(err_g[60:181, 1]) > np.mean(err[60:181, 1]) + 20.0
+
+
+def test_moment_matched_prior_keeps_the_mean_and_covariance():
+    """The ablation's Gaussian: the mixture's mean and total covariance (law of total variance)."""
+    origin = np.array([math.radians(45.0), math.radians(2.0), 3000.0])
+    mix = _two_modes(origin)
+    g = mix.moment_matched()
+    assert g.k == 1
+    np.testing.assert_allclose(g.means_ne[0], [0.0, 0.3 * 6000.0])
+    var_e = 0.7 * 300.0**2 + 0.3 * 200.0**2 + 0.7 * 0.3 * 6000.0**2
+    np.testing.assert_allclose(g.covs[0], np.diag([0.7 * 300.0**2 + 0.3 * 400.0**2, var_e]))
+
+
+def test_online_smoother_recovers_from_a_wrong_first_mode(two_modes):
+    """The online smoother follows the priors' wrong mode at first and leaves it for the true.
+
+    It starts in the wrong mode (the INS enters 4 km east), so the max-mixture selects the
+    wrong component at 60-180 s; once the true mode alone is offered (240 s) its filtered
+    estimate must be back: within 300 m of the truth over the last 300 s.
+    """
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.smoother import Problem, solve_online
+
+    s, db, truth, data, pri = two_modes
+    s_mix = s.with_overrides({"smoother.priors": "inflated"})
+    res = solve_online(Problem(s_mix, data, db, pri))
+    n = res.r_filtered.shape[0]
+    err = horizontal_error_ne(earth.ecef_to_lla(res.r_filtered), truth.lla[:n])
+    radial = np.hypot(err[:, 0], err[:, 1])
+    assert np.max(radial[300:]) < 300.0

@@ -446,17 +446,18 @@ class Cloud:
     ----------
     t : float
         Epoch time, s.
-    lla : ndarray, shape (n, 3)
-        Candidate positions (INS solution plus each particle's correction), rad, rad, m.
-    weights : ndarray, shape (n,)
-        Normalised weights.
+    lla : ndarray, shape (n, 3), or None
+        Candidate positions (INS solution plus each particle's correction), rad, rad, m
+        (None at the epochs where only the state was asked for: ``full_every_s``).
+    weights : ndarray, shape (n,), or None
+        Normalised weights (None with ``lla``).
     x_ins : ndarray, shape (15,)
         The corrected INS state at ``t`` (packed, see :mod:`gravfg.strapdown`).
     """
 
     t: float
-    lla: np.ndarray
-    weights: np.ndarray
+    lla: np.ndarray | None
+    weights: np.ndarray | None
     x_ins: np.ndarray
 
 
@@ -496,6 +497,7 @@ def run_pf_with_clouds(
     progress=None,
     *,
     map_model: GradientErrorModel | None = None,
+    full_every_s: float | None = None,
 ) -> tuple[Estimate, list[Cloud]]:
     """Run the PF and also return its cloud every ``every_s`` seconds of flight.
 
@@ -511,6 +513,10 @@ def run_pf_with_clouds(
         The map's stated error for ``pf.map_error`` ``"white"`` or ``"markov"``; by default
         :func:`route_map_error` (the map's statement along the dead-reckoned route). Unused
         under ``"ignore"``.
+    full_every_s : float, optional
+        Keep the particles only at multiples of this (a multiple of ``every_s``), the INS
+        state alone at the other clouds (default: the particles at every cloud). A 20,000
+        particle cloud is 640 kB; the smoother needs it once a minute, the state every second.
 
     Returns
     -------
@@ -563,6 +569,7 @@ def run_pf_with_clouds(
         offset[0] = pf.weights @ pf.p[:, MAP]
     clouds: list[Cloud] = []
     every_k = None if not every_s else int(round(every_s / data.dt))
+    full_k = every_k if not full_every_s else int(round(full_every_s / data.dt))
     block = 256  # shots per block of pre-drawn process noise
     k0 = 0
     for j in range(m):
@@ -593,11 +600,14 @@ def run_pf_with_clouds(
             offset[j + 1] = pf.weights @ pf.p[:, MAP]
         want_cloud = every_k and k1 % every_k == 0
         want_diag = diag is not None and k1 % diag_k == 0
-        if want_cloud or want_diag:
+        full = want_cloud and k1 % full_k == 0
+        if full or want_diag:
             lat, lon = model.candidates(pf.p, x)
             lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
-        if want_cloud:
+        if want_cloud and full:
             clouds.append(Cloud(t=k1 * data.dt, lla=lla_c, weights=pf.weights, x_ins=x.copy()))
+        elif want_cloud:
+            clouds.append(Cloud(t=k1 * data.dt, lla=None, weights=None, x_ins=x.copy()))
         if want_diag:
             diag.record(j + 1, modes.cloud_modes(lla_c, pf.weights, x[:3], diag_rng, k_mix))
         k0 = k1

@@ -104,6 +104,21 @@ class GaussianMixture2D:
         """Number of components."""
         return int(self.weights.shape[0])
 
+    def moment_matched(self) -> GaussianMixture2D:
+        """The single Gaussian with this mixture's mean and covariance (same plane).
+
+        ``mu = sum w_k mu_k``, ``P = sum w_k (P_k + (mu_k - mu)(mu_k - mu)^T)``: the ablation
+        of a multi-modal prior (``smoother.prior_form = "gaussian"``).
+        """
+        w = self.weights
+        mu = w @ self.means_ne
+        d = self.means_ne - mu
+        cov = np.einsum("k,kij->ij", w, self.covs + d[:, :, None] * d[:, None, :])
+        return GaussianMixture2D(
+            weights=np.ones(1), means_ne=mu[None], covs=0.5 * (cov + cov.T)[None],
+            origin_lla=self.origin_lla,
+        )  # fmt: skip
+
     # ------------------------------------------------------------------ geometry
     def to_ne(self, r_e: np.ndarray) -> np.ndarray:
         """Tangent-plane (north, east), m, ``(..., 2)`` of ECEF points ``(..., 3)``."""

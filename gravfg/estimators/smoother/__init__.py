@@ -35,6 +35,7 @@ from scipy import stats
 
 from gravfg import earth
 from gravfg.config import Scenario
+from gravfg.estimators import modes
 from gravfg.estimators.integrity import integrity_test, offset_test
 from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
 from gravfg.estimators.smoother.priors import PfPriors, pf_priors
@@ -206,9 +207,26 @@ def run_batch(
     cov = res.cov_ne[m.k]
     extra = {"fallback": np.zeros(t.size), "iterations": np.full(t.size, float(res.iterations))}
     extra.update(_integrity(prob, t, k, res.r, res.R, res.e, res.v))
+    extra.update(_modes(scenario, pf, prob.kf, t, lla))
     if not np.all(np.isfinite(cov)):
         extra["fallback"][~np.isfinite(cov).all(axis=(1, 2))] = 1.0
     return Estimate(t=t, lla=lla, cov_ne=cov, dgz_dz=_dgz(database, lla), extra=extra)
+
+
+def _modes(scenario: Scenario, pf: PfPriors, kf: float, t: np.ndarray, lla: np.ndarray) -> dict:
+    """The PF priors' modes seen from the smoother's estimate, at each prior's epoch.
+
+    Every prior the PF offered (whether or not ``smoother.priors`` let it in), when the
+    scenario asks for mode diagnostics (``pf.mode_diagnostics_s > 0``); else nothing.
+    """
+    if scenario.pf.mode_diagnostics_s <= 0:
+        return {}
+    log = modes.ModeLog(t.size)
+    for k, mix in zip(pf.prior_index, pf.mixtures, strict=True):
+        i = int(np.searchsorted(t, k * kf - 1e-9))
+        if i < t.size and abs(t[i] - k * kf) < 1e-6:
+            log.record(i, modes.summarise(mix, lla[i]))
+    return log.extras()
 
 
 _FILTERED = ("filtered_lat", "filtered_lon", "filtered_cov_nn", "filtered_cov_ne",
@@ -267,5 +285,6 @@ def run_isam2(
     }
     # the causal monitor: each keyframe's residuals at its own filtered estimate
     extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered))
+    extra.update(_modes(scenario, pf, prob.kf, t, lla))
     return Estimate(t=t, lla=lla, cov_ne=res.cov_smoothed[k], dgz_dz=_dgz(database, lla),
                     extra=extra)  # fmt: skip

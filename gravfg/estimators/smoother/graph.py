@@ -40,7 +40,6 @@ from gravfg.estimators.smoother.error_states import (
 from gravfg.estimators.smoother.imu_model import (
     ImuChain,
     ImuNoise,
-    block_diag,
     gaussian,
     initial_priors,
     packed_to_ecef,
@@ -188,6 +187,8 @@ class Problem:
             keep = [i for i in keep if _prior_wanted(sm.priors, priors.mixtures[i])]
             self.prior_k = np.array([priors.prior_index[i] for i in keep], dtype=np.int64)
             self.mixtures = [priors.mixtures[i] for i in keep]
+            if sm.prior_form == "gaussian":  # the ablation: the same priors, one Gaussian each
+                self.mixtures = [m.moment_matched() for m in self.mixtures]
             self.inflation = priors.inflation
         else:
             self.prior_k = np.zeros(0, dtype=np.int64)
@@ -267,8 +268,7 @@ class Problem:
         g = gtsam.NonlinearFactorGraph()
         st0 = gtsam.NavState(self.values0.atPose3(X(0)), self.values0.atVector(V(0)))
         c = prior_covariances(self.x0, self.x0_sigma)
-        g.add(gtsam.PriorFactorNavState(N(0), st0, gaussian(
-            block_diag(c["attitude"], c["position"], c["velocity_body"]))))  # fmt: skip
+        g.add(gtsam.PriorFactorNavState(N(0), st0, gaussian(c["navstate"])))
         self.imu_sqrt_info = np.empty((self.n - 1, 9, 9))
         for k in range(self.n - 1):
             f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.chain.pims[k])

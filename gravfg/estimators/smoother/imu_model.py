@@ -357,9 +357,25 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
     dict
         3 x 3 covariances: ``attitude`` and ``position`` in the body frame (Pose3 and NavState
         tangents), ``velocity_body`` (NavState tangent) and ``velocity_e`` (ECEF, the
-        ``V`` prior).
+        ``V`` prior), each for the told sigmas alone; and the joint priors the smoother uses,
+        ``pose`` (6 x 6, Pose3 tangent) and ``navstate`` (9 x 9, NavState tangent), with the
+        coupling of the position error into the attitude and velocity below, and
+        ``velocity_e_coupled`` (the ``V`` prior's marginal with it).
+
+    Notes
+    -----
+    The told attitude and velocity errors are local-level ones (an INS levels against gravity
+    and measures its velocity over the ground). A position error moves the local level: the
+    navigation frame at the INS's position is rotated from the one at the truth by
+    ``theta_n = (dE / (R_E + h), -dN / (R_N + h), -dE tan(lat) / (R_E + h))``, so the ECEF
+    attitude is off by ``theta`` and the ECEF velocity by ``C_en (theta x v_n)`` even where the
+    local-level ones are exact. At the paper's 1 m this is 1.6e-7 rad, nothing; at a cold
+    start's 10 km it is 1.6 mrad, 30 times the told tilt, and a prior that ignores it holds the
+    smoother to a 16 mm/s^2 horizontal gravity error (measured: 700 m of drift in 600 s
+    after a 4 km start error, tests/test_cold_start.py).
     """
-    C_nb = np.asarray(x0, float)[6:15].reshape(3, 3)
+    x0 = np.asarray(x0, float)
+    C_nb = x0[6:15].reshape(3, 3)
     C_en = earth.C_en(x0[0], x0[1])
 
     def rot(C: np.ndarray, sig) -> np.ndarray:
@@ -368,12 +384,34 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
             return np.diag(sig**2)
         return C @ np.diag(sig**2) @ C.T
 
-    return {
+    c = {
         "attitude": rot(C_nb.T, sigmas["attitude"]),
         "position": rot(C_nb.T, sigmas["position"]),
         "velocity_body": rot(C_nb.T, sigmas["velocity"]),
         "velocity_e": rot(C_en, sigmas["velocity"]),
     }
+    lat, h = float(x0[0]), float(x0[2])
+    r_n, r_e = (float(r) for r in earth.radii(lat))
+    j_n = np.array(  # theta_n per NED position error (d theta / d p_n)
+        [[0.0, 1.0 / (r_e + h), 0.0], [-1.0 / (r_n + h), 0.0, 0.0],
+         [0.0, -math.tan(lat) / (r_e + h), 0.0]]
+    )  # fmt: skip
+    v_n = x0[3:6]
+    skew_v = np.array([[0.0, -v_n[2], v_n[1]], [v_n[2], 0.0, -v_n[0]], [-v_n[1], v_n[0], 0.0]])
+    j_att = C_nb.T @ j_n @ C_nb  # body attitude error per body position error
+    j_vel = -C_nb.T @ skew_v @ j_n @ C_nb  # body velocity error per body position error
+    p = c["position"]
+    # [attitude, position, velocity] = M [psi, dp, dv] with psi, dp, dv independent
+    m = np.eye(9)
+    m[0:3, 3:6] = j_att
+    m[6:9, 3:6] = j_vel
+    told = block_diag(c["attitude"], p, c["velocity_body"])
+    nav = m @ told @ m.T
+    c["navstate"] = 0.5 * (nav + nav.T)
+    c["pose"] = c["navstate"][:6, :6].copy()
+    j_ve = C_en @ C_nb @ j_vel
+    c["velocity_e_coupled"] = c["velocity_e"] + j_ve @ p @ j_ve.T
+    return c
 
 
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
@@ -399,8 +437,8 @@ def initial_priors(x0: np.ndarray, noise: ImuNoise, sigmas: dict) -> tuple[list,
     """Prior factors and values for keyframe 0 from ``x0`` (15,) and its told ``sigmas``."""
     st = navstate_from_packed(x0)
     c = prior_covariances(x0, sigmas)
-    pose_noise = gaussian(block_diag(c["attitude"], c["position"]))
-    vel_noise = gaussian(c["velocity_e"])
+    pose_noise = gaussian(c["pose"])
+    vel_noise = gaussian(c["velocity_e_coupled"])
     factors = [
         gtsam.PriorFactorPose3(X(0), st.pose(), pose_noise),
         gtsam.PriorFactorVector(V(0), st.velocity(), vel_noise),

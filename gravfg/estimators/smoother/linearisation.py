@@ -20,8 +20,15 @@ best linear fit over the position's distribution ``N(p, Sigma)``::
 Stein's lemma). The factor then evaluates the Gaussian-smoothed map ``gbar`` and its slope
 around its current estimate, and its noise gains ``c^2 Omega`` (``c = d res / d g``).
 ``Sigma`` is fixed when the factor is made: the keyframe's predicted north/east covariance.
-The expectations are a 3 x 3 Gauss-Hermite product rule along Sigma's principal axes
-(exact for polynomials of degree 5 in each axis). As ``Sigma -> 0`` it is the local
+The expectations are a 5 x 5 Gauss-Hermite product rule along Sigma's principal axes
+(exact for polynomials of degree 9 in each axis). The slope is computed as the regression
+``Cov[g, d] Sigma^-1`` on the same nodes (statistical linear regression, as sigma-point
+filters do), not as the mean of the local gradients: the two agree when the rule is exact,
+but only the regression keeps ``Omega >= 0`` when it is not. That is the case of a cold
+start, where ``Sigma`` (10 km) spans several correlation lengths: on 3 x 3 nodes the mean
+gradient overstated the slope, ``Omega`` was clipped to 0, and each shot moved the online
+smoother by 2-3 km (measured on a 14.6 km start; the estimate swung out to 38 km). Along an
+axis narrower than 1 m the local gradient is used. As ``Sigma -> 0`` it is the local
 linearisation. The batch smoother keeps the local one: it relinearises the whole flight from
 the PF's solution and is consistent without it (README).
 """
@@ -34,9 +41,11 @@ import numpy as np
 
 from gravfg.earth.geodesy import radii_kernel
 
-#: 3-point Gauss-Hermite nodes and weights for N(0, 1) (probabilists').
-_NODES = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
-_WEIGHTS = np.array([1.0, 4.0, 1.0]) / 6.0
+#: 5-point Gauss-Hermite nodes and weights for N(0, 1) (probabilists').
+_NODES, _WEIGHTS = np.polynomial.hermite_e.hermegauss(5)
+_WEIGHTS = _WEIGHTS / _WEIGHTS.sum()
+#: Below this standard deviation (m) along a principal axis, the local gradient is the slope.
+_NARROW_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -48,8 +57,12 @@ class SmoothedValues:
     d_east: np.ndarray | None
 
 
-def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """North/east offsets (9, 2), m, and weights (9,) of the product rule for ``cov_ne``."""
+def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The product rule for ``cov_ne``.
+
+    Returns the north/east offsets (25, 2), m, their weights (25,), the standard nodes
+    (25, 2) and the principal axes (2, 2: columns, unit vectors times their sigmas, m).
+    """
     C = np.asarray(cov_ne, float)
     if C.shape != (2, 2) or not np.all(np.isfinite(C)):
         raise ValueError(f"cov_ne = {cov_ne!r}: expected a finite 2 x 2 covariance, m^2")
@@ -58,9 +71,9 @@ def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"cov_ne = {cov_ne!r}: not positive semi-definite")
     L = V * np.sqrt(np.maximum(w, 0.0))
     a, b = np.meshgrid(_NODES, _NODES, indexing="ij")
-    z = np.stack([a.ravel(), b.ravel()])  # (2, 9)
+    z = np.stack([a.ravel(), b.ravel()])  # (2, 25)
     wt = np.outer(_WEIGHTS, _WEIGHTS).ravel()
-    return (L @ z).T, wt
+    return (L @ z).T, wt, z.T, L
 
 
 class SmoothedMap:
@@ -81,8 +94,27 @@ class SmoothedMap:
 
     def __init__(self, database, cov_ne) -> None:
         self.database = database
-        self.offsets, self.weights = _offsets(cov_ne)
+        self.offsets, self.weights, self._z, self._axes = _offsets(cov_ne)
+        self._sig = np.linalg.norm(self._axes, axis=0)  # sigma along each principal axis, m
         self.cov_ne = np.asarray(cov_ne, float)
+
+    def _fit(self, mv) -> tuple[float, np.ndarray, float]:
+        """Mean, slope (N, E; s^-2/m) and residual variance of the fit on the nodes."""
+        w = self.weights
+        g = np.asarray(mv.dgz_dz, float)
+        mean = float(w @ g)
+        var = float(w @ (g - mean) ** 2)
+        beta = (w * (g - mean)) @ self._z  # Cov[g, z] along each principal axis, s^-2
+        mean_grad = np.array([w @ mv.d_north, w @ mv.d_east])
+        slope = np.zeros(2)
+        explained = 0.0
+        for j in range(2):
+            sig = self._sig[j]
+            unit = self._axes[:, j] / sig if sig > 0.0 else np.eye(2)[j]
+            along = beta[j] / sig if sig > _NARROW_M else float(unit @ mean_grad)
+            slope += along * unit
+            explained += beta[j] ** 2 if sig > _NARROW_M else (sig * along) ** 2
+        return mean, slope, max(var - explained, 0.0)
 
     def _points(self, lat: float, lon: float, h: float):
         r_n, r_e = radii_kernel(lat)
@@ -94,13 +126,11 @@ class SmoothedMap:
     def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = False) -> SmoothedValues:
         """Smoothed ``dgz_dz`` (s^-2) and slope (s^-2/m) at one point (NaN outside coverage)."""
         mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
-                                    gradient=gradient, strict=strict)  # fmt: skip
-        w = self.weights
-        g = float(w @ mv.dgz_dz)
+                                    gradient=True, strict=strict)  # fmt: skip
+        g, slope, _ = self._fit(mv)
         if not gradient:
             return SmoothedValues(np.asarray(g), None, None)
-        return SmoothedValues(np.asarray(g), np.asarray(float(w @ mv.d_north)),
-                              np.asarray(float(w @ mv.d_east)))  # fmt: skip
+        return SmoothedValues(np.asarray(g), np.asarray(slope[0]), np.asarray(slope[1]))
 
     def residual_variance(self, lat: float, lon: float, h: float) -> float:
         """``Omega``: the part of ``g``'s variance the linear fit leaves, s^-4.
@@ -109,11 +139,6 @@ class SmoothedMap:
         """
         mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
                                     gradient=True, strict=False)  # fmt: skip
-        g = np.asarray(mv.dgz_dz, float)
-        if not np.all(np.isfinite(g)):
+        if not np.all(np.isfinite(np.asarray(mv.dgz_dz, float))):
             return 0.0
-        w = self.weights
-        mean = float(w @ g)
-        var = float(w @ (g - mean) ** 2)
-        slope = np.array([w @ mv.d_north, w @ mv.d_east])
-        return max(var - float(slope @ self.cov_ne @ slope), 0.0)
+        return self._fit(mv)[2]

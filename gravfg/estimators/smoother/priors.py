@@ -78,6 +78,28 @@ def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.
     return a, b
 
 
+#: The last PF run and what it was run on (strong references: no id can be reused while
+#: cached). The online and batch smoothers of one flight run the same PF (the same copied
+#: generator), which a cold start's 20,000 particles make the largest part of their cost.
+_LAST_RUN: list = []
+
+
+def _pf_run(scenario, data, database, rng, kf: float, K: float):
+    """The PF's estimate and clouds for the smoother, computed once per flight and prior setup.
+
+    Returns the estimate, the clouds (the state every ``kf``, the particles every ``K``) and
+    the mixture fits' generator, each call a fresh copy of the same derived stream.
+    """
+    key = (repr(rng.bit_generator.state), float(kf), float(K))
+    pf_rng, mix_rng = split_rng(rng)
+    for sc, d, db, k, run in _LAST_RUN:
+        if sc is scenario and d is data and db is database and k == key:
+            return (*run, mix_rng)
+    run = run_pf_with_clouds(scenario, data, database, pf_rng, every_s=kf, full_every_s=K)
+    _LAST_RUN[:] = [(scenario, data, database, key, run)]
+    return (*run, mix_rng)
+
+
 def pf_priors(
     scenario: Scenario,
     data: SensorData,
@@ -130,8 +152,7 @@ def pf_priors(
             f"smoother.keyframe_interval_s = {kf}: expected a positive multiple of the shot "
             f"interval {shot_dt} s"
         )
-    pf_rng, mix_rng = split_rng(rng)
-    est, clouds = run_pf_with_clouds(scenario, data, database, pf_rng, every_s=kf)
+    est, clouds, mix_rng = _pf_run(scenario, data, database, rng, kf, K)
     n_max = data.f_ib_b.shape[0] // int(round(kf / data.dt)) + 1
     n = n_max if n_keyframes is None else min(int(n_keyframes), n_max)
     t_key = np.arange(n) * kf

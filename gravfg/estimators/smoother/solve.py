@@ -399,13 +399,18 @@ def solve_online(
         return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
 
     statistical = sc.smoother.online_linearisation == "statistical"
+    # keyframe 0's predicted covariance is its prior's: the horizontal sigmas it is told (a
+    # cold start's 10 km; a local slope there moved the first estimate by 7 km)
+    cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
+    shot_dt = float(np.median(np.diff(problem.shots.t))) if problem.shots.t.size > 1 else kf
 
-    def shot_map(k: int, p_e: np.ndarray):
+    def shot_map(k: int, p_e: np.ndarray, speed: float):
         """The map the shot at keyframe k reads, and the variance its linearisation adds."""
-        if not statistical or k == 0 or not np.all(np.isfinite(cov_f[k - 1])):
+        pred = cov0 if k == 0 else cov_f[k - 1]
+        if not statistical or not np.all(np.isfinite(pred)):
             return problem.database, 0.0
         # the predicted north/east covariance of keyframe k: the last filtered one (1 s older)
-        smap = SmoothedMap(problem.database, cov_f[k - 1])
+        smap = SmoothedMap(problem.database, pred)
         lat, lon, h = earth.ecef_to_lla_scalar(*p_e.tolist())
         omega = smap.residual_variance(lat, lon, h)
         if omega <= 0.0:
@@ -414,9 +419,13 @@ def solve_online(
         _, _, c = gradiometer_residuals(p_e[None], problem.s0[j : j + 1], problem.s1[j : j + 1],
                                         problem.model, problem.database,
                                         with_offset_jacobian=True)  # fmt: skip
-        return smap, float(c[0] ** 2 * omega)
+        # the fit's error is nearly the same for the shots of one correlation distance: as
+        # white noise it carries the correlated error's information only inflated by the
+        # shots that share it (the equivalent-white factor of the PF's map error)
+        phi = math.exp(-speed * shot_dt / LINEARISATION_DISTANCE_M)
+        return smap, float(c[0] ** 2 * omega) * (1.0 + phi) / (1.0 - phi)
 
-    def measurement_factors(k: int, p_e: np.ndarray) -> list:
+    def measurement_factors(k: int, p_e: np.ndarray, speed: float) -> list:
         out = []
         if k in alt_at:
             out.append(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
@@ -424,7 +433,7 @@ def solve_online(
                                         error_row=alt_row))  # fmt: skip
         if k in shot_at:
             j = shot_at[k]
-            smap, var = shot_map(k, p_e)
+            smap, var = shot_map(k, p_e, speed)
             out.append(
                 gradiometer_factor(
                     X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model, smap,
@@ -464,7 +473,9 @@ def solve_online(
                 vals.insert(E(k), errs.transition @ e_est)
         t0 = time.perf_counter()
         try:
-            window.add(k, motion + measurement_factors(k, vals.atPose3(X(k)).translation()), vals)
+            speed = float(np.linalg.norm(vals.atVector(V(k))))
+            window.add(k, motion + measurement_factors(k, vals.atPose3(X(k)).translation(), speed),
+                       vals)  # fmt: skip
         except RuntimeError as exc:
             if k == 0:
                 raise SmootherError(f"online solver: first update failed: {exc}") from exc
@@ -492,7 +503,7 @@ def solve_online(
             # the oldest keyframe of a lag_s window: its smoothed value
             record(old, est, r_s, R_s, cov_s)
             t0 = time.perf_counter()
-            window.slide(old, est)
+            window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
             upd[k] += time.perf_counter() - t0
     est = window.estimate()
     for k in range(max(0, n - lag_steps + 1), n):
@@ -503,6 +514,15 @@ def solve_online(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
         cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f,
     )  # fmt: skip
+
+
+#: Distance over which the statistically linearised map's fit error decorrelates, m: the
+#: Gauss-Markov distance of the gradient field at flight height, taken as that of EGM2008's
+#: stated error at 3000 m (4 km half-value distance / ln 2 = 5.8 km, gravfg/maps/accuracy.py),
+#: whose short wavelengths dominate both. 100 m/s and 1 shot/s: each shot's Omega counts
+#: (1 + phi) / (1 - phi) = 115 times (a cold start's 10 km sigma: 22 km of information per
+#: shot without it, and 600 shots held the online smoother 13 km off with a 2 km sigma).
+LINEARISATION_DISTANCE_M = 5800.0
 
 
 #: The window may grow by this fraction of its length before its oldest keyframes are
@@ -573,16 +593,21 @@ class SlidingWindow:
         except RuntimeError:
             return np.full((6, 6), np.nan)
 
-    def slide(self, c: int, est: gtsam.Values) -> None:
+    def slide(
+        self, c: int, est: gtsam.Values, before: Callable[[int, int], None] | None = None
+    ) -> None:
         """Marginalise the keyframes before ``c`` (if that drops at least ``slack``).
 
         ``est``: the current estimate (:meth:`estimate`), the linearisation point of the
-        marginal.
+        marginal. ``before(start, last)``, if given, is called first (when the window does
+        slide): the factors may be updated in place there (the IMU factors' gravity).
         """
         if c - self.start < self.slack:
             return
         if c > self.last:
             raise ValueError(f"slide to keyframe {c}: the window ends at {self.last}")
+        if before is not None:
+            before(self.start, self.last)
         old, keep = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
         for f in self.prior:
             old.add(f)
@@ -619,6 +644,20 @@ class SlidingWindow:
 def _oldest(f) -> int:
     """The oldest keyframe a factor touches (its keys' Symbol indices)."""
     return min(gtsam.Symbol(key).index() for key in f.keys())
+
+
+def _reanchor(chain, est: gtsam.Values, first: int, last: int) -> None:
+    """Gravity of the window's IMU intervals at the current estimate's midpoints.
+
+    Each interval's gravity was taken at the position predicted when it was added; a cold
+    start's estimate then moves by kilometres, and a gravity vector fixed 10 km away tilts by
+    1.6 mrad: a 16 mm/s^2 horizontal force the smoother would fit as motion (measured: a
+    Schuler-like swing to 39 km on a 10 km start). The window is rebuilt on the new gravity.
+    """
+    r = np.full((chain.n, 3), np.nan)
+    for j in range(first, last + 1):
+        r[j] = est.atPose3(X(j)).translation()
+    chain.anchor(r, only=slice(first, last))
 
 
 def _gravitation(r: np.ndarray) -> np.ndarray:
