@@ -381,6 +381,14 @@ class Smoother:
         choices=("local", "statistical"),
         doc="online smoother's map slope: local, or fitted over the predicted uncertainty",
     )
+    online_shot_gate_m: float = _f(
+        0.0,
+        kind="nonneg",
+        doc="online smoother: shots only below this predicted sigma, m (PF priors alone above)",
+    )
+    online_restart: bool = _f(
+        False, kind="bool", doc="online smoother: restart from the PF when its prior rejects it"
+    )
     integrity_window_s: float = _f(60.0, kind="pos", doc="integrity monitor: residual window, s")
     integrity_alpha: float = _f(
         1.0e-3, kind="range", lo=1e-9, hi=0.5, doc="integrity monitor: false-alarm probability"

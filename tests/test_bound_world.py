@@ -52,7 +52,20 @@ def _ins_prior(s, tr):
     s0 = s.alignment.sigmas
     P0 = np.diag(np.r_[s0["position"] ** 2, s0["velocity"] ** 2, s0["attitude"] ** 2,
                        sig_a**2, sig_g**2])  # fmt: skip
-    return F, Q, P0
+    # the told attitude is a local-level one: psi = phi - theta(dp), theta the rotation of the
+    # navigation frame a position error makes (north: -dN / R_N about east; east: dE / R_E
+    # about north and -dE tan(lat) / R_E about down), here by finite differences of C_en
+    lat, lon, h = (float(v) for v in lla[0])
+    r_n, r_e = (float(r) for r in earth.radii(lat))
+    T = np.zeros((3, 3))
+    for j, (dlat, dlon) in enumerate(
+        [(1.0 / (r_n + h), 0.0), (0.0, 1.0 / ((r_e + h) * math.cos(lat)))]
+    ):
+        d = earth.C_en(lat, lon).T @ earth.C_en(lat + dlat, lon + dlon)
+        T[:, j] = [d[2, 1], d[0, 2], d[1, 0]]  # small rotation vector of d, per metre
+    M = np.eye(15)
+    M[6:9, 0:3] = -T
+    return F, Q, M @ P0 @ M.T
 
 
 def test_paper_world_is_the_ideal_bound_bit_for_bit(paper, short, db):

@@ -309,7 +309,11 @@ def convergence_figure(results: xr.Dataset, summary: dict, path: Path) -> Path |
         if modes:
             for e in modes:
                 m = results[f"{e}_n_modes"].transpose("flight", "time").values
-                ax2.plot(t_min, np.nanmean(m, axis=0), color=COLORS.get(e), lw=1.0,
+                # the modes are fitted every so often (NaN between): a step through those epochs
+                have = np.isfinite(m).any(axis=0)
+                mean = np.full(have.size, np.nan)
+                mean[have] = np.nanmean(m[:, have], axis=0)
+                ax2.step(t_min[have], mean[have], where="post", color=COLORS.get(e), lw=1.0,
                          label=LABELS.get(e, e))  # fmt: skip
     ax.set_yscale("log")
     ax.set_ylabel("radial position error (m)")

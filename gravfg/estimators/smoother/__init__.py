@@ -283,6 +283,10 @@ def run_isam2(
         "update_ms": res.update_s[k] * 1e3,
         "fallback": res.failed[k].astype(float),
     }
+    if scenario.smoother.online_shot_gate_m > 0:
+        extra["shots_gated"] = res.gated[k].astype(float)
+    if scenario.smoother.online_restart:
+        extra["restarted"] = res.restarted[k].astype(float)
     # the causal monitor: each keyframe's residuals at its own filtered estimate
     extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered))
     extra.update(_modes(scenario, pf, prob.kf, t, lla))

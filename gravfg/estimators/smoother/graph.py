@@ -40,7 +40,6 @@ from gravfg.estimators.smoother.error_states import (
 from gravfg.estimators.smoother.imu_model import (
     ImuChain,
     ImuNoise,
-    gaussian,
     initial_priors,
     packed_to_ecef,
     prior_covariances,
@@ -268,7 +267,8 @@ class Problem:
         g = gtsam.NonlinearFactorGraph()
         st0 = gtsam.NavState(self.values0.atPose3(X(0)), self.values0.atVector(V(0)))
         c = prior_covariances(self.x0, self.x0_sigma)
-        g.add(gtsam.PriorFactorNavState(N(0), st0, gaussian(c["navstate"])))
+        w0 = gtsam.noiseModel.Gaussian.SqrtInformation(c["navstate_sqrt_info"])
+        g.add(gtsam.PriorFactorNavState(N(0), st0, w0))
         self.imu_sqrt_info = np.empty((self.n - 1, 9, 9))
         for k in range(self.n - 1):
             f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.chain.pims[k])

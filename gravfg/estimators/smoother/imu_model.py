@@ -409,6 +409,13 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
     nav = m @ told @ m.T
     c["navstate"] = 0.5 * (nav + nav.T)
     c["pose"] = c["navstate"][:6, :6].copy()
+    # The same priors as square-root information, W = L^-1 M^-1 (told = L L^T, M^-1 = 2 I - M:
+    # its off-diagonal part maps the position only): a 10 km position and a 50 micro-rad
+    # level make the coupled covariance's condition number 1e16, which QR then cannot
+    # eliminate (an empty RuntimeError after 27 s of a cold start); W stays well conditioned.
+    m_inv = 2.0 * np.eye(9) - m
+    c["navstate_sqrt_info"] = np.linalg.inv(np.linalg.cholesky(told)) @ m_inv
+    c["pose_sqrt_info"] = np.linalg.inv(np.linalg.cholesky(told[:6, :6])) @ m_inv[:6, :6]
     j_ve = C_en @ C_nb @ j_vel
     c["velocity_e_coupled"] = c["velocity_e"] + j_ve @ p @ j_ve.T
     return c
@@ -433,19 +440,21 @@ def block_diag(*blocks: np.ndarray) -> np.ndarray:
     return out
 
 
-def initial_priors(x0: np.ndarray, noise: ImuNoise, sigmas: dict) -> tuple[list, gtsam.Values]:
-    """Prior factors and values for keyframe 0 from ``x0`` (15,) and its told ``sigmas``."""
+def initial_priors(
+    x0: np.ndarray, noise: ImuNoise, sigmas: dict, k: int = 0
+) -> tuple[list, gtsam.Values]:
+    """Prior factors and values for keyframe ``k`` (default 0) from ``x0`` (15,) and ``sigmas``."""
     st = navstate_from_packed(x0)
     c = prior_covariances(x0, sigmas)
-    pose_noise = gaussian(c["pose"])
+    pose_noise = gtsam.noiseModel.Gaussian.SqrtInformation(c["pose_sqrt_info"])
     vel_noise = gaussian(c["velocity_e_coupled"])
     factors = [
-        gtsam.PriorFactorPose3(X(0), st.pose(), pose_noise),
-        gtsam.PriorFactorVector(V(0), st.velocity(), vel_noise),
-        gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), noise.bias_prior()),
+        gtsam.PriorFactorPose3(X(k), st.pose(), pose_noise),
+        gtsam.PriorFactorVector(V(k), st.velocity(), vel_noise),
+        gtsam.PriorFactorConstantBias(B(k), gtsam.imuBias.ConstantBias(), noise.bias_prior()),
     ]
     vals = gtsam.Values()
-    vals.insert(X(0), st.pose())
-    vals.insert(V(0), st.velocity())
-    vals.insert(B(0), gtsam.imuBias.ConstantBias())
+    vals.insert(X(k), st.pose())
+    vals.insert(V(k), st.velocity())
+    vals.insert(B(k), gtsam.imuBias.ConstantBias())
     return factors, vals

@@ -49,6 +49,7 @@ from gtsam.symbol_shorthand import B, E, N, V, X
 
 from gravfg import earth
 from gravfg.estimators.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
+from gravfg.estimators.smoother.imu_model import initial_priors
 from gravfg.estimators.smoother.linearisation import SmoothedMap
 from gravfg.factors import (
     altimeter_factor,
@@ -306,6 +307,10 @@ class OnlineResult:
         Keyframes whose update failed and were filled by dead reckoning from the last estimate.
     e_filtered : ndarray, shape (n, d)
         Error states right after each keyframe's update (d = 0 without them).
+    gated : ndarray of bool, shape (n,)
+        Keyframes whose shot was held out by ``smoother.online_shot_gate_m``.
+    restarted : ndarray of bool, shape (n,)
+        Keyframes where the window restarted from the PF (its prior rejected the estimate).
     """
 
     r_filtered: np.ndarray
@@ -317,6 +322,8 @@ class OnlineResult:
     update_s: np.ndarray
     failed: np.ndarray
     e_filtered: np.ndarray | None = None
+    gated: np.ndarray | None = None
+    restarted: np.ndarray | None = None
 
 
 def isam2_params() -> gtsam.ISAM2Params:
@@ -403,6 +410,20 @@ def solve_online(
     # cold start's 10 km; a local slope there moved the first estimate by 7 km)
     cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
     shot_dt = float(np.median(np.diff(problem.shots.t))) if problem.shots.t.size > 1 else kf
+    # Shots held out while the predicted horizontal sigma exceeds the gate (a cold start): a
+    # shot cannot be linearised over kilometres of several map modes, so until the PF (which
+    # holds those modes) has decided, its priors are the graph's only position information,
+    # and enter at their own covariance: no shot of theirs is in the graph twice.
+    gate = float(sc.smoother.online_shot_gate_m)
+    gated = np.zeros(n, bool)
+
+    def held_out(k: int) -> bool:
+        if gate <= 0.0:
+            return False
+        pred = cov0 if k == 0 else cov_f[k - 1]
+        if not np.all(np.isfinite(pred)):
+            return False
+        return float(np.linalg.eigvalsh(pred)[-1]) > gate * gate
 
     def shot_map(k: int, p_e: np.ndarray, speed: float):
         """The map the shot at keyframe k reads, and the variance its linearisation adds."""
@@ -425,13 +446,46 @@ def solve_online(
         phi = math.exp(-speed * shot_dt / LINEARISATION_DISTANCE_M)
         return smap, float(c[0] ** 2 * omega) * (1.0 + phi) / (1.0 - phi)
 
+    restarted = np.zeros(n, bool)
+
+    def rejects(k: int, p_e: np.ndarray) -> bool:
+        """Whether the PF's prior at k rejects the predicted position (see RESTART_CHI2)."""
+        if not sc.smoother.online_restart or k == 0 or k not in prior_at:
+            return False
+        if not np.all(np.isfinite(cov_f[k - 1])):
+            return False
+        mix = problem.mixtures[prior_at[k]]
+        d = mix.means_ne - mix.to_ne(p_e[None])[0]
+        s_ = mix.covs + cov_f[k - 1][None]
+        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
+        return bool(m2.min() > RESTART_CHI2)
+
+    def restart_factors(k: int, vals: gtsam.Values) -> list:
+        """Keyframe k's priors from the PF's state: the window starts again there."""
+        mix = problem.mixtures[prior_at[k]].moment_matched()
+        x_pf = np.asarray(problem.priors.x_key[k], float)
+        sig = dict(problem.x0_sigma)
+        sig["position"] = np.r_[np.sqrt(np.diag(mix.covs[0])), sig["position"][2]]
+        factors, v0 = initial_priors(x_pf, problem.noise, sig, k)
+        for key in (X(k), V(k)):
+            vals.erase(key)
+        vals.insert(X(k), v0.atPose3(X(k)))
+        vals.insert(V(k), v0.atVector(V(k)))
+        out = factors[:2]
+        out.append(gtsam.PriorFactorConstantBias(B(k), vals.atConstantBias(B(k)),
+                                                 problem.noise.bias_prior()))  # fmt: skip
+        if ne:
+            out.append(problem.errors.prior_factor(E(k)))
+        return out
+
     def measurement_factors(k: int, p_e: np.ndarray, speed: float) -> list:
         out = []
+        gated[k] = held_out(k)
         if k in alt_at:
             out.append(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
                                         error_key=None if alt_row is None else E(k),
                                         error_row=alt_row))  # fmt: skip
-        if k in shot_at:
+        if k in shot_at and not gated[k]:
             j = shot_at[k]
             smap, var = shot_map(k, p_e, speed)
             out.append(
@@ -441,8 +495,9 @@ def solve_online(
                     error_key=None if map_row is None else E(k), error_row=map_row,
                 )
             )  # fmt: skip
-        if k in prior_at:
-            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], problem.inflation))
+        if k in prior_at and not restarted[k]:  # a restart's priors are this PF prior
+            infl = 1.0 if gated[k] else problem.inflation
+            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], infl))
         return out
 
     def record(k: int, est: gtsam.Values, target_r, target_R, target_cov) -> None:
@@ -472,6 +527,14 @@ def solve_online(
             if ne:
                 vals.insert(E(k), errs.transition @ e_est)
         t0 = time.perf_counter()
+        if rejects(k, vals.atPose3(X(k)).translation()):
+            # the PF's prior rejects the estimate: a wrong mode the window cannot leave
+            est = window.estimate()
+            for j in range(max(0, k - lag_steps + 1), k):
+                record(j, est, r_s, R_s, cov_s)
+            window.restart(k)
+            restarted[k] = True
+            motion = restart_factors(k, vals)
         try:
             speed = float(np.linalg.norm(vals.atVector(V(k))))
             window.add(k, motion + measurement_factors(k, vals.atPose3(X(k)).translation(), speed),
@@ -499,20 +562,21 @@ def solve_online(
             e_f[k] = e_est
         record(k, est, r_f, R_f, cov_f)
         old = k - lag_steps + 1
-        if old >= 0:
+        if old >= window.start:  # (a restart recorded the keyframes before it)
             # the oldest keyframe of a lag_s window: its smoothed value
             record(old, est, r_s, R_s, cov_s)
             t0 = time.perf_counter()
             window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
             upd[k] += time.perf_counter() - t0
     est = window.estimate()
-    for k in range(max(0, n - lag_steps + 1), n):
+    for k in range(max(window.start, n - lag_steps + 1), n):
         record(k, est, r_s, R_s, cov_s)
     if progress is not None:
         progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
-        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f,
+        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, gated=gated,
+        restarted=restarted,
     )  # fmt: skip
 
 
@@ -523,6 +587,13 @@ def solve_online(
 #: (1 + phi) / (1 - phi) = 115 times (a cold start's 10 km sigma: 22 km of information per
 #: shot without it, and 600 shots held the online smoother 13 km off with a 2 km sigma).
 LINEARISATION_DISTANCE_M = 5800.0
+#: Under ``smoother.online_restart`` (cold start), a PF prior whose every component is farther
+#: than this (squared Mahalanobis, the prior's and the prediction's covariances summed;
+#: chi-square 2 dof at 1e-5) from the predicted position restarts the window from the PF's
+#: state: the online
+#: smoother sits in a mode the PF has left, and its own shots hold it there (measured: 18-31
+#: km off for 30 minutes on flight 2 of cold_start_paper while the PF was back within 1 km).
+RESTART_CHI2 = 23.03
 
 
 #: The window may grow by this fraction of its length before its oldest keyframes are
@@ -581,6 +652,15 @@ class SlidingWindow:
         self.keys[k] = list(values.keys())
         self.factors[k] = [(f, _oldest(f)) for f in factors]
         self.last = k
+
+    def restart(self, k: int) -> None:
+        """Forget the window: a new iSAM2 whose first keyframe will be ``k``."""
+        self.isam = gtsam.ISAM2(self.params)
+        self.start = k
+        self.last = k - 1
+        self.prior = []
+        self.keys = {}
+        self.factors = {}
 
     def estimate(self) -> gtsam.Values:
         """The current estimate of the window's variables."""
