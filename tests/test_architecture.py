@@ -26,6 +26,7 @@ RANKS = {
     "gravfg.earth": 1,
     "gravfg.config": 1,
     "gravfg.strapdown": 2,
+    "gravfg.ins_errors": 2,
     "gravfg.instrument": 2,
     "gravfg.maps": 2,
     "gravfg.logs.schema": 3,
