@@ -92,8 +92,8 @@ from gravfg import earth, strapdown
 from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
+from gravfg.estimators.likelihood import ShotLikelihood, candidate_positions
 from gravfg.estimators.resampling import effective_sample_size, resample
-from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
 from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.types import Estimate, SensorData
 from gravfg.units import EOTVOS
@@ -198,17 +198,15 @@ class CorrectionModel:
         self.sig = np.array(
             [pf.sigma_pos_m] * 2 + [pf.sigma_vel_mps] * 3 + [math.radians(pf.sigma_att_deg)] * 3
         )
-        g = self.scenario.gradiometer
-        self.k_phase = phase_scale(g)
-        self.sigma_s = sigma_s(g)
-        self.bias = (g.bias_s0, g.bias_s1)
+        self.shot = ShotLikelihood(
+            self.scenario.gradiometer, self.database, pf.map_error, self.map_model
+        )
+        self.k_phase = self.shot.k_phase
+        self.sigma_s = self.shot.sigma_s
+        self.bias = self.shot.bias
         self.map_error = pf.map_error
-        if self.map_error != "ignore" and self.map_model is None:
-            raise ValueError(
-                f"pf.map_error = {self.map_error!r} needs the map's stated error (map_model)"
-            )
         self.n_state = N_STATE + (self.map_error == "markov")
-        self.shot_interval_s = 1.0 / g.rate_hz
+        self.shot_interval_s = self.shot.shot_interval_s
 
     def initial(self, n: int, rng: np.random.Generator, told: dict | None = None) -> np.ndarray:
         """Initial corrections, shape (n, ``n_state``).
@@ -248,9 +246,7 @@ class CorrectionModel:
 
     def candidates(self, p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latitude and longitude (rad) of each particle's candidate position."""
-        lat, lon, h = x[0], x[1], x[2]
-        r_n, r_e = earth.radii_kernel(lat)
-        return lat + p[:, 0] / (r_n + h), lon + p[:, 1] / ((r_e + h) * math.cos(lat))
+        return candidate_positions(p, x)
 
     def white_variance(self, d_signed_d_dphi: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Per-particle variance of ``d`` under ``"white"``, normalised signal units squared.
@@ -261,9 +257,7 @@ class CorrectionModel:
         at the INS ground speed) spreads the information of the correlated error's ``N_c``
         shots over each of them.
         """
-        n_c = self.map_model.white_inflation(math.hypot(x[3], x[4]) * self.shot_interval_s)
-        var_map = n_c * (self.k_phase * self.map_model.sigma) ** 2
-        return self.sigma_s**2 + d_signed_d_dphi**2 * var_map
+        return self.shot.white_variance(d_signed_d_dphi, x)
 
     def loglik(self, p: np.ndarray, x: np.ndarray, s0: float, s1: float) -> np.ndarray:
         """Log-likelihood of a shot ``(s0, s1)`` for each particle (-inf off the map).
@@ -272,18 +266,8 @@ class CorrectionModel:
         sigma_S^2) / 2`` with :meth:`white_variance` (it differs between particles, so the
         normaliser stays); ``"markov"``: the first with each particle's ``dg_z/dz + m``.
         """
-        lat, lon = self.candidates(p, x)
-        dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
-        if self.map_error == "markov":
-            dgz = dgz + p[:, MAP]
-        ed = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1])
-        d = ed.distance
-        if self.map_error == "white":
-            var = self.white_variance(ed.d_signed_d_dphi, x)
-            ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
-        else:
-            ll = -0.5 * (d / self.sigma_s) ** 2
-        return np.where(np.isfinite(ll), ll, -np.inf)
+        offset = p[:, MAP] if self.map_error == "markov" else None
+        return self.shot.loglik(p, x, s0, s1, offset)
 
 
 def apply_correction(x: np.ndarray, dx: np.ndarray) -> None:

@@ -1,0 +1,125 @@
+"""The gradiometer shot's likelihood at candidate horizontal positions (PF and MPF).
+
+One shot ``(s0, s1)`` against the map at each candidate position: the database gives
+``dg_z/dz`` there, hence a candidate ellipse; the log-likelihood is ``-d^2 / (2 sigma_S^2)``
+with ``d`` the exact point-to-ellipse distance (:func:`gravfg.instrument.ellipse_distance`)
+and ``sigma_S = sqrt(1/N + sigma_phi^2)`` (paper, section 4). The map's own error may widen
+it (``map_error = "white"``) or be a per-candidate offset (``"markov"``, the PF's ninth
+column); the formulas are in :mod:`gravfg.estimators.pf`, whose behaviour this module keeps
+bit for bit. Candidates are corrections ``(dN, dE)`` (m) added to a running INS solution.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gravfg import earth
+from gravfg.config import MAP_ERROR_MODELS, Gradiometer
+from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+from gravfg.maps.accuracy import GradientErrorModel
+
+
+def candidate_positions(ne: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Latitude and longitude (rad) of the INS state ``x`` moved by ``ne[:, 0:2]`` (m N, E).
+
+    Parameters
+    ----------
+    ne : ndarray, shape (n, >= 2)
+        North and east corrections in the first two columns, m.
+    x : ndarray, shape (15,)
+        Packed INS state (:mod:`gravfg.strapdown`).
+    """
+    lat, lon, h = x[0], x[1], x[2]
+    r_n, r_e = earth.radii_kernel(lat)
+    return lat + ne[:, 0] / (r_n + h), lon + ne[:, 1] / ((r_e + h) * math.cos(lat))
+
+
+@dataclass
+class ShotLikelihood:
+    """Log-likelihood of one gradiometer shot at candidate positions.
+
+    Parameters
+    ----------
+    gradiometer : Gradiometer
+        The instrument's constants (phase scale, ``sigma_S``, signal biases, shot rate).
+    database : GravityDatabase
+        The navigation map (anything with ``evaluate(lat, lon, h, gradient, strict)``).
+    map_error : str
+        ``"ignore"``, ``"white"`` or ``"markov"`` (:data:`gravfg.config.MAP_ERROR_MODELS`).
+    map_model : GradientErrorModel, optional
+        The map's stated error; required unless ``map_error`` is ``"ignore"``.
+    """
+
+    gradiometer: Gradiometer
+    database: object
+    map_error: str = "ignore"
+    map_model: GradientErrorModel | None = None
+
+    def __post_init__(self) -> None:
+        g = self.gradiometer
+        if self.map_error not in MAP_ERROR_MODELS:
+            raise ValueError(
+                f"map_error = {self.map_error!r}: expected one of {list(MAP_ERROR_MODELS)}"
+            )
+        self.k_phase = phase_scale(g)
+        self.sigma_s = sigma_s(g)
+        self.bias = (g.bias_s0, g.bias_s1)
+        self.shot_interval_s = 1.0 / g.rate_hz
+        if self.map_error != "ignore" and self.map_model is None:
+            raise ValueError(
+                f"pf.map_error = {self.map_error!r} needs the map's stated error (map_model)"
+            )
+
+    def white_variance(self, d_signed_d_dphi: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Per-candidate variance of ``d`` under ``"white"``, normalised signal units squared.
+
+        ``sigma_S^2 + N_c (d_signed_d_dphi k_phase sigma_map)^2``, ``N_c`` the map model's
+        equivalent-white inflation over the nominal shot interval at the INS ground speed.
+        """
+        n_c = self.map_model.white_inflation(math.hypot(x[3], x[4]) * self.shot_interval_s)
+        var_map = n_c * (self.k_phase * self.map_model.sigma) ** 2
+        return self.sigma_s**2 + d_signed_d_dphi**2 * var_map
+
+    def loglik(
+        self,
+        ne: np.ndarray,
+        x: np.ndarray,
+        s0: float,
+        s1: float,
+        offset: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Log-likelihood of the shot ``(s0, s1)`` for each candidate (-inf off the map).
+
+        Parameters
+        ----------
+        ne : ndarray, shape (n, >= 2)
+            Candidate corrections, north and east (m), in the first two columns.
+        x : ndarray, shape (15,)
+            Packed INS state the corrections apply to.
+        s0, s1 : float
+            The shot's normalised signals.
+        offset : ndarray, shape (n,), optional
+            Each candidate's map offset in ``dg_z/dz`` (s^-2), under ``"markov"``.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            ``"ignore"`` (and ``"markov"`` with its offset): ``-d^2 / (2 sigma_S^2)``;
+            ``"white"``: ``-d^2 / (2 var) - log(var / sigma_S^2) / 2`` with
+            :meth:`white_variance` (it differs between candidates, so the normaliser stays).
+        """
+        lat, lon = candidate_positions(ne, x)
+        dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
+        if offset is not None:
+            dgz = dgz + offset
+        ed = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1])
+        d = ed.distance
+        if self.map_error == "white":
+            var = self.white_variance(ed.d_signed_d_dphi, x)
+            ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
+        else:
+            ll = -0.5 * (d / self.sigma_s) ** 2
+        return np.where(np.isfinite(ll), ll, -np.inf)
