@@ -24,7 +24,7 @@ import numpy as np
 from gravfg import units
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-ESTIMATORS = ("ins", "ellipse_fit", "pf", "isam2", "batch")
+ESTIMATORS = ("ins", "ellipse_fit", "pf", "mpf", "isam2", "batch")
 #: The shipped scenario run when none is named (the paper's flight).
 DEFAULT_SCENARIO = "liverpool_toulouse"
 #: Sigmas of the initial navigation state: the paper's perfect alignment, softened to a proper
@@ -298,6 +298,49 @@ class Pf:
     )
 
 
+#: The map-error models the MPF's likelihood offers (a Gauss-Markov map state would make the
+#: shot's measurement of it nonlinear: not a linear state of the Kalman part).
+MPF_MAP_ERROR_MODELS = ("ignore", "white")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Mpf:
+    """The marginalised (Rao-Blackwellised) particle filter (gravfg.estimators.mpf).
+
+    Particles over the horizontal position error; one Kalman filter, shared by every particle,
+    over the rest of the 15-state psi-angle INS error (velocity, attitude, biases, the vertical
+    channel with the altimeter as its measurement). The initial particle spread is the told
+    position sigma, at least ``pf.initial_sigma_pos_m``.
+    """
+
+    particles: int = _f(500, kind="int_pos", doc="Np, particles over the north/east error")
+    resample_threshold: float = _f(0.5, kind="range", lo=0.0, hi=1.0, doc="N_eff/Np trigger")
+    resampling: str = _f(
+        "systematic",
+        kind="choice",
+        choices=("systematic", "stratified", "multinomial", "residual"),
+        doc="resampling scheme",
+    )
+    sigma_pos_m: float = _f(
+        5.0,
+        kind="nonneg",
+        doc="position jitter, m per shot: a random walk of the particles' north and east "
+        "error, part of the model (so the cloud does not collapse)",
+    )
+    map_error: str = _f(
+        "ignore",
+        kind="choice",
+        choices=MPF_MAP_ERROR_MODELS,
+        doc="the map's stated error in the likelihood: ignore (the paper), white (as the PF)",
+    )
+    feedback: str = _f(
+        "position_velocity",
+        kind="choice",
+        choices=("position_velocity", "all"),
+        doc="parts of the mean error fed back into the INS every shot (all: attitude too)",
+    )
+
+
 @dataclass(frozen=True, kw_only=True)
 class Smoother:
     """GTSAM factor-graph smoother."""
@@ -482,6 +525,7 @@ SECTIONS: dict[str, type] = {
     "map": MapConfig,
     "ellipse_fit": EllipseFit,
     "pf": Pf,
+    "mpf": Mpf,
     "smoother": Smoother,
     "map_error": MapError,
     "alignment": Alignment,
@@ -504,6 +548,7 @@ class Scenario:
     map: MapConfig
     ellipse_fit: EllipseFit
     pf: Pf
+    mpf: Mpf
     smoother: Smoother
     map_error: MapError
     alignment: Alignment
@@ -677,6 +722,12 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [pf] key 'particles' = {s.pf.particles}: expected an integer >= "
             f"{PF_MIN_PARTICLES} (the cloud's position covariance and the smoother's mixtures "
             "are estimated from the particles; fewer make them singular)"
+        )
+    if s.mpf.particles < PF_MIN_PARTICLES:
+        raise ScenarioError(
+            f"{s.source}: [mpf] key 'particles' = {s.mpf.particles}: expected an integer >= "
+            f"{PF_MIN_PARTICLES} (the cloud's position covariance is estimated from the "
+            "particles; fewer make it singular)"
         )
     flown_m, lat_max, at_m = route_max_latitude_deg(r)
     if flown_m < 2.0 * r.speed_mps:

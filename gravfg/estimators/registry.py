@@ -26,6 +26,12 @@ def _registry() -> dict[str, Callable[..., Estimate]]:
     except ImportError:
         pass
     try:
+        from gravfg.estimators.mpf import run_mpf
+
+        reg["mpf"] = run_mpf
+    except ImportError:
+        pass
+    try:
         from gravfg.estimators.smoother import run_batch, run_isam2
 
         reg["isam2"] = run_isam2
@@ -43,7 +49,7 @@ def available_estimators() -> list[str]:
 
 #: Estimators that read the gradiometer: their shots are simulated on, and matched against, the
 #: gravity map, so each needs a database. Every estimator but the unaided INS.
-NEEDS_MAP = frozenset({"ellipse_fit", "pf", "isam2", "batch"})
+NEEDS_MAP = frozenset({"ellipse_fit", "pf", "mpf", "isam2", "batch"})
 
 
 def needs_map(estimators) -> bool:

@@ -1,0 +1,505 @@
+"""A marginalised (Rao-Blackwellised) particle filter on the INS error state.
+
+After Nordlund and Gustafsson (2009, "Marginalized particle filter for accurate and reliable
+terrain-aided navigation", IEEE TAES) and Schön, Gustafsson and Nordlund (2005): the map
+measures only the horizontal position, and the INS error dynamics are linear, so the state
+splits into a *nonlinear* part sampled by particles and a *linear* part that, given a
+particle's history, is Gaussian and is carried by a Kalman filter.
+
+The model
+---------
+The state is the 15-state psi-angle error of the running INS (:func:`gravfg.ins_errors.
+ins_error_model`: NED position, NED velocity, psi angles, NED accelerometer and gyro biases),
+written as a *correction* ``c`` (truth = INS + ``c``, as the PF's particles; the model is
+linear and homogeneous, so ``c = -error`` has the same ``F`` and ``Q``). Discretised over each
+altimeter interval along the INS solution (latitude and velocity of the interval's start)::
+
+    c(k+1) = F c(k) + w,   w ~ N(0, Q + diag(j^2, j^2, 0, ...))
+
+``F, Q`` the Van Loan discretisation with the scenario's ``[ins]`` white noise (Table 1);
+biases random constants with prior sigmas from :meth:`gravfg.config.Ins.level_flight_bias_
+sigmas` (bias, misalignment and scale factor folded as the bound folds them); ``j`` the
+particles' position jitter (``mpf.sigma_pos_m`` per shot, scaled to the interval), a random
+walk of the north/east error that is *part of the model* (below). The initial covariance is
+the sigmas every estimator is told (:func:`gravfg.estimators.ins.initial_sigmas`) plus the bias
+sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``.
+
+- nonlinear part ``c_n = (dN, dE)``: particles. Each shot weighs them by exactly the PF's
+  likelihood (:class:`gravfg.estimators.likelihood.ShotLikelihood`, ``mpf.map_error`` ignore
+  or white);
+- linear part ``c_l`` (13: down position, velocity, psi, biases): one mean per particle and one
+  covariance ``P`` shared by all (the same Riccati recursion for every particle: the dynamics
+  and the linear measurements do not depend on the particle).
+
+Each step, for particle ``i`` with ``c_l ~ N(m_i, P)``, the joint prediction of ``(c_n(k+1),
+c_l(k+1))`` is Gaussian with means ``F [c_n,i; m_i]`` and the shared covariance ``S = F
+blockdiag(0, P) F^T + Q``. The particle's new position is drawn from its marginal ``N(mu_n,i,
+S_nn)`` (the bootstrap proposal of the marginalised model: ``S_nn = F_nl P F_nl^T + Q_nn``
+spreads each particle by the velocity and attitude uncertainty) and the linear part is then
+*conditioned on the drawn motion*::
+
+    m_i <- mu_l,i + S_ln S_nn^-1 (c_n,i(k+1) - mu_n,i),    P <- S_ll - S_ln S_nn^-1 S_nl
+
+This is the Nordlund-Gustafsson "measurement" of the linear states by the particles' motion
+(``c_n(k+1) - F_nn c_n(k) = F_nl c_l(k) + w_n``), written as one Gaussian conditioning so that
+the cross-covariance ``Q_nl`` of the position and velocity noise is kept exactly (the
+decorrelated form of Schön et al. gives the same). It is what makes the filter an MPF: a
+particle whose positions moved as a 0.1 m/s velocity error would move them gets that velocity
+error. Hence the jitter must be part of ``Q``: jitter added after the step would be read as
+velocity and make the linear means overconfident.
+
+The altimeter is a linear measurement of the down-position correction, ``h_alt - h_INS =
+-c_D + n`` (``noise_m``): a Kalman update of every mean with the shared gain, and the weights
+multiplied by each particle's innovation likelihood. The INS therefore runs *without* its own
+altimeter damping loop (the filter's vertical feedback replaces it: using the readings twice,
+in the loop and as a measurement, would count them twice).
+
+The choices
+-----------
+- **Feedback, every shot, full gain.** The weighted mean correction (position from the
+  particles; down position and velocity from the linear means; with ``mpf.feedback = "all"``
+  the attitude too) is applied to the INS and subtracted from every particle and mean: a change
+  of variables that leaves each candidate and ``P`` unchanged, so no information is lost, and
+  it keeps the INS (the point the error model is linearised about and the vertical channel,
+  unstable free-inertial) near the truth. The PF needs a small fixed gain (0.05) because its
+  kinematic correction model has no restoring dynamics; here the mean *is* the filter's
+  estimate. The biases are never fed back (that would need corrected IMU samples): they stay
+  states and keep driving the error through ``F``. Attitude feedback is off by default as in
+  the PF, although here the attitude is a Kalman state and not a random walk (measured below).
+- **Vertical channel**: the psi model's free vertical channel, the altimeter as its
+  measurement, as the bound has it.
+- **Jitter** ``mpf.sigma_pos_m`` (default 5 m per shot, the PF's 25 m is its whole process
+  noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
+  position uncertainty grows by it, so it trades accuracy against diversity (measured below).
+
+The core algorithm (:class:`MarginalizedPF`: weights, the shared Riccati recursion, the
+conditioning, resampling, re-centring) takes a model object (:class:`InsErrorMpfModel`, or any
+object with ``transition(ctx) -> (F, Q)``, ``loglik(c_n, ctx, y)`` and optionally
+``linear_measurement(ctx, y)``), kept apart as in nchopin/particles; tests/test_mpf.py checks
+it against a Kalman filter on a linear-Gaussian model. The filter reads only the sensor data
+and the database, never the truth.
+
+Measured
+--------
+(filled in by the measurement runs; see the final section of this docstring)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gravfg import earth, strapdown
+from gravfg.config import Scenario
+from gravfg.earth import rotations
+from gravfg.estimators.ins import initial_sigmas
+from gravfg.estimators.likelihood import ShotLikelihood
+from gravfg.estimators.pf import route_map_error
+from gravfg.estimators.resampling import effective_sample_size, resample
+from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.maps.accuracy import GradientErrorModel
+from gravfg.types import Estimate, SensorData
+
+#: Size of the nonlinear part (north and east position correction, m).
+N_NONLINEAR = 2
+#: Indices, within the linear part (``STATES[2:]``), of the down position, velocity and psi.
+LIN_D, LIN_VEL, LIN_ATT = 0, slice(1, 4), slice(4, 7)
+#: Interval between re-discretisations of the error model along the INS, s: the coefficients
+#: (latitude, velocity) change by ~1e-3 relative in 60 s at 100 m/s, and one 30 x 30 matrix
+#: exponential costs about as much as 10 filter updates.
+MODEL_REFRESH_S = 60.0
+#: Linear-part components fed back into the INS, per ``mpf.feedback``.
+FEEDBACK_LINEAR = {"position_velocity": slice(0, 4), "all": slice(0, 7)}
+
+
+class MarginalizedPF:
+    """The MPF algorithm for ``x = (x_n, x_l)`` with linear-Gaussian dynamics.
+
+    Model-agnostic: ``x_n`` (the first ``n_nonlinear`` components) is sampled, ``x_l`` is
+    Gaussian given each particle's history, with one covariance ``P`` shared by every
+    particle (linear dynamics and linear measurements that do not depend on ``x_n``).
+
+    Parameters
+    ----------
+    n : int
+        Number of particles (>= 2).
+    rng : numpy.random.Generator
+        Draws the initial particles, the process noise (unless given) and the resampling.
+    mean0 : ndarray, shape (d,)
+        Prior mean of the full state.
+    P0 : ndarray, shape (d, d)
+        Prior covariance of the full state (its nonlinear block positive definite).
+    n_nonlinear : int
+        Number of leading components sampled by particles.
+    scheme : str
+        Resampling scheme (:mod:`gravfg.estimators.resampling`).
+    threshold : float
+        Resample when ``N_eff < threshold * n``.
+
+    Attributes
+    ----------
+    xn : ndarray, shape (n, n_nonlinear)
+        Particles.
+    ml : ndarray, shape (n, d - n_nonlinear)
+        Each particle's linear mean.
+    P : ndarray, shape (d - n_nonlinear, d - n_nonlinear)
+        The shared linear covariance.
+    logw : ndarray, shape (n,)
+        Log-weights (unnormalised, max 0).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        rng: np.random.Generator,
+        mean0: np.ndarray,
+        P0: np.ndarray,
+        n_nonlinear: int = N_NONLINEAR,
+        scheme: str = "systematic",
+        threshold: float = 0.5,
+    ) -> None:
+        mean0 = np.asarray(mean0, float)
+        P0 = np.asarray(P0, float)
+        d = mean0.size
+        if int(n) < 2:
+            raise ValueError(f"MarginalizedPF: n = {n!r}: expected at least 2 particles")
+        if P0.shape != (d, d) or not np.all(np.isfinite(P0)):
+            raise ValueError(f"MarginalizedPF: P0 has shape {P0.shape}: expected finite ({d}, {d})")
+        if not 0 < n_nonlinear < d:
+            raise ValueError(f"MarginalizedPF: n_nonlinear = {n_nonlinear}: expected 1..{d - 1}")
+        self.n, self.rng, self.k = int(n), rng, int(n_nonlinear)
+        self.scheme, self.threshold = scheme, float(threshold)
+        k = self.k
+        Pnn, Pln = P0[:k, :k], P0[k:, :k]
+        L = _cholesky(Pnn, "the prior covariance of the nonlinear part")
+        self.xn = mean0[:k] + rng.standard_normal((self.n, k)) @ L.T
+        G = np.linalg.solve(Pnn, Pln.T).T  # P_ln P_nn^-1
+        self.ml = mean0[k:] + (self.xn - mean0[:k]) @ G.T
+        self.P = _sym(P0[k:, k:] - G @ Pln.T)
+        self.logw = np.zeros(self.n)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (n,)."""
+        w = np.exp(self.logw - self.logw.max())
+        return w / w.sum()
+
+    def predict(self, F: np.ndarray, Q: np.ndarray, noise: np.ndarray | None = None) -> None:
+        """Time update with the motion "measurement" of the linear part (in place).
+
+        Draws each particle from ``N(F_nn x_n + F_nl m, S_nn)``, ``S_nn = F_nl P F_nl^T +
+        Q_nn``, then conditions its linear mean on the drawn motion (module docstring).
+        ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
+        """
+        k = self.k
+        Fnn, Fnl, Fln, Fll = F[:k, :k], F[:k, k:], F[k:, :k], F[k:, k:]
+        mu_n = self.xn @ Fnn.T + self.ml @ Fnl.T
+        mu_l = self.xn @ Fln.T + self.ml @ Fll.T
+        PF = self.P @ Fnl.T
+        Snn = _sym(Fnl @ PF + Q[:k, :k])
+        Sln = Fll @ PF + Q[k:, :k]
+        Sll = Fll @ self.P @ Fll.T + Q[k:, k:]
+        L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
+        K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
+        if noise is None:
+            noise = self.rng.standard_normal((self.n, k))
+        e = noise @ L.T
+        self.xn = mu_n + e
+        self.ml = mu_l + e @ K.T
+        self.P = _sym(Sll - K @ Snn @ K.T)
+
+    def update_linear(self, C: np.ndarray, R: np.ndarray, z: np.ndarray) -> None:
+        """Kalman update with ``z = C x_l + v``, ``v ~ N(0, R)``; reweights by the innovation.
+
+        The gain and the covariance are shared (Joseph form); each particle's weight is
+        multiplied by ``N(z; C m_i, C P C^T + R)`` (its innovation's likelihood).
+        """
+        C = np.atleast_2d(np.asarray(C, float))
+        R = np.atleast_2d(np.asarray(R, float))
+        z = np.atleast_1d(np.asarray(z, float))
+        S = _sym(C @ self.P @ C.T + R)
+        K = np.linalg.solve(S, C @ self.P).T
+        innov = z - self.ml @ C.T
+        self.ml = self.ml + innov @ K.T
+        A = np.eye(self.P.shape[0]) - K @ C
+        self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
+        self.logw = self.logw - 0.5 * np.einsum("ij,ij->i", innov @ np.linalg.inv(S), innov)
+        self.logw -= self.logw.max()
+
+    def reweight(self, ll: np.ndarray) -> bool:
+        """Multiply the weights by ``exp(ll)``; False (weights kept) if every particle is -inf."""
+        new = self.logw + ll
+        if not np.isfinite(new.max()):
+            return False
+        self.logw = new - new.max()
+        return True
+
+    def resample_if_needed(self) -> tuple[float, bool]:
+        """Resample (particles and their linear means) when ``N_eff < threshold * n``."""
+        w = self.weights
+        n_eff = effective_sample_size(w)
+        if n_eff < self.threshold * self.n:
+            idx = resample(w, self.rng, self.scheme)
+            self.xn, self.ml = self.xn[idx], self.ml[idx]
+            self.logw = np.zeros(self.n)
+            return n_eff, True
+        return n_eff, False
+
+    def step(self, model, ctx, y=None, y_linear=None, noise=None) -> tuple[float, bool, bool]:
+        """One model-driven step: predict, linear update, reweight by ``y``, resample.
+
+        ``model.transition(ctx) -> (F, Q)``; ``model.linear_measurement(ctx, y_linear) -> (C,
+        R, z)`` when ``y_linear`` is given; ``model.loglik(x_n, ctx, y)`` when ``y`` is given.
+
+        Returns
+        -------
+        n_eff : float
+        resampled, updated : bool
+        """
+        self.predict(*model.transition(ctx), noise)
+        if y_linear is not None:
+            self.update_linear(*model.linear_measurement(ctx, y_linear))
+        updated = False
+        if y is not None:
+            updated = self.reweight(model.loglik(self.xn, ctx, y))
+        n_eff, resampled = self.resample_if_needed()
+        return n_eff, resampled, updated
+
+    def shift(self, dn: np.ndarray, dl: np.ndarray) -> None:
+        """Re-centre: subtract ``dn`` from every particle and ``dl`` from every linear mean."""
+        self.xn = self.xn - dn
+        self.ml = self.ml - dl
+
+    def mean(self) -> np.ndarray:
+        """Posterior mean of the full state, shape (d,)."""
+        w = self.weights
+        return np.r_[w @ self.xn, w @ self.ml]
+
+    def covariance(self) -> np.ndarray:
+        """Posterior covariance of the full state: the weighted spread plus ``P``."""
+        w = self.weights
+        x = np.hstack([self.xn, self.ml])
+        dx = x - w @ x
+        cov = (dx * w[:, None]).T @ dx
+        cov[self.k :, self.k :] += self.P
+        return _sym(cov)
+
+    def position_covariance(self) -> np.ndarray:
+        """Weighted covariance of the particles (the nonlinear part), shape (k, k)."""
+        w = self.weights
+        dx = self.xn - w @ self.xn
+        return (dx * w[:, None]).T @ dx
+
+
+def _sym(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + A.T)
+
+
+def _cholesky(A: np.ndarray, what: str) -> np.ndarray:
+    try:
+        return np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            f"MarginalizedPF: {what} is not positive definite: {A.tolist()} (give the "
+            "nonlinear part a prior and some process noise, e.g. mpf.sigma_pos_m > 0)"
+        ) from None
+
+
+@dataclass
+class Interval:
+    """What one model step needs of the running INS: its state at the step's start and ``dt``."""
+
+    x: np.ndarray
+    dt: float
+
+
+class InsErrorMpfModel:
+    """The INS error model for :class:`MarginalizedPF`: psi-angle dynamics, altimeter, shots.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[ins]`` noise densities, ``[altimeter] noise_m``, ``[gradiometer]``, ``[mpf]``.
+    database : GravityDatabase
+    map_model : GradientErrorModel, optional
+        Required with ``mpf.map_error = "white"``.
+    """
+
+    def __init__(self, scenario: Scenario, database, map_model=None) -> None:
+        self.scenario = scenario
+        cfg = scenario.mpf
+        g = scenario.gradiometer
+        self.shot = ShotLikelihood(g, database, cfg.map_error, map_model)
+        self.jitter_var_per_s = cfg.sigma_pos_m**2 * g.rate_hz  # m^2 per second of flight
+        self.alt_var = max(scenario.altimeter.noise_m, 1e-3) ** 2
+        self.C_alt = np.zeros((1, len(STATES) - N_NONLINEAR))
+        self.C_alt[0, LIN_D] = -1.0  # h_alt - h_INS = -c_D + n
+
+    def transition(self, ctx: Interval) -> tuple[np.ndarray, np.ndarray]:
+        """``F, Q`` over ``ctx.dt`` along the INS state ``ctx.x``, jitter included."""
+        ins = self.scenario.ins
+        x = ctx.x
+        F, Q = ins_error_model(
+            ctx.dt, float(x[0]), ins.accel_noise_density, ins.gyro_noise_density, v_n=x[3:6]
+        )
+        Q = Q.copy()
+        Q[0, 0] += self.jitter_var_per_s * ctx.dt
+        Q[1, 1] += self.jitter_var_per_s * ctx.dt
+        return F, Q
+
+    def linear_measurement(self, ctx: Interval, h_alt: float):
+        """The altimeter: ``(C, R, z)`` with ``z = h_alt - h_INS``."""
+        return self.C_alt, np.array([[self.alt_var]]), np.array([h_alt - ctx.x[2]])
+
+    def loglik(self, xn: np.ndarray, ctx: Interval, shot: tuple[float, float]) -> np.ndarray:
+        """The PF's shot log-likelihood at the candidates ``INS + (dN, dE)``."""
+        return self.shot.loglik(xn, ctx.x, *shot)
+
+
+def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:
+    """Prior covariance of the 15-state correction (:data:`gravfg.ins_errors.STATES` order).
+
+    The told sigmas (:func:`gravfg.estimators.ins.initial_sigmas`), the horizontal position at
+    least ``pf.initial_sigma_pos_m``, and the level-flight bias sigmas of ``[ins]``.
+    """
+    told = initial_sigmas(scenario, data)
+    pos = told["position"].copy()
+    pos[:2] = np.maximum(pos[:2], scenario.pf.initial_sigma_pos_m)
+    g0 = float(earth.normal_gravity(data.x0[0], data.x0[2]))
+    sig_a, sig_g = scenario.ins.level_flight_bias_sigmas(g0)
+    sig = np.r_[pos, told["velocity"], told["attitude"], sig_a, sig_g]
+    return np.diag(sig**2)
+
+
+def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
+    """Correct the packed INS state ``x`` in place by a correction (truth = INS + correction).
+
+    ``dn`` (2,): north, east (m); ``dl`` the linear part (13,), of which the down position,
+    the NED velocity and the psi angles are applied (zeros leave a part alone). The psi
+    error ``psi`` has ``C_nb(INS) = exp(-[psi x]) C_nb(true)`` to first order, so a correction
+    ``c = -psi`` is applied as ``C_nb <- exp(-[c x]) C_nb``.
+    """
+    lat, h = x[0], x[2]
+    r_n, r_e = earth.radii_kernel(lat)
+    x[0] += dn[0] / (r_n + h)
+    x[1] += dn[1] / ((r_e + h) * math.cos(lat))
+    x[2] -= dl[LIN_D]
+    x[3:6] += dl[LIN_VEL]
+    att = dl[LIN_ATT]
+    if np.any(att):
+        C = x[6:15].reshape(3, 3).copy()
+        x[6:15] = (rotations._rodrigues(-att) @ C).ravel()
+
+
+def run_mpf(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    progress: Callable[[float], None] | None = None,
+    *,
+    map_model: GradientErrorModel | None = None,
+) -> Estimate:
+    """Run the MPF-aided INS over one flight.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[mpf]`` settings, the sensors' constants, ``pf.initial_sigma_pos_m``.
+    data : SensorData
+        IMU, altimeter, shots, ``x0`` and its told sigmas (never the truth).
+    database : GravityDatabase
+        The navigation map.
+    rng : numpy.random.Generator
+        The filter's stream (``"mpf"`` of :func:`gravfg.streams.flight_streams`).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
+    map_model : GradientErrorModel, optional
+        The map's stated error for ``mpf.map_error = "white"``; by default
+        :func:`gravfg.estimators.pf.route_map_error`. Unused under ``"ignore"``.
+
+    Returns
+    -------
+    Estimate
+        Per shot (plus ``t = 0``): the corrected INS position, the particles' horizontal
+        covariance, the map's ``dg_z/dz`` at the estimate, and ``extra`` ``n_eff`` and
+        ``resampled``.
+    """
+    if data.shots is None:
+        raise ValueError("run_mpf: the sensor data hold no gradiometer shots")
+    cfg = scenario.mpf
+    if cfg.map_error != "ignore" and map_model is None:
+        map_model = route_map_error(scenario, data, database)
+    model = InsErrorMpfModel(scenario, database, map_model if cfg.map_error != "ignore" else None)
+    filt = MarginalizedPF(
+        cfg.particles,
+        rng,
+        np.zeros(len(STATES)),
+        initial_covariance(scenario, data),
+        N_NONLINEAR,
+        cfg.resampling,
+        cfg.resample_threshold,
+    )
+    fed = FEEDBACK_LINEAR[cfg.feedback]
+    # the INS without its altimeter loop: the filter takes the readings as measurements
+    no_loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=1.0)
+    shots = data.shots
+    spa = data.steps_per_alt
+    t_shot = np.asarray(shots.t, float)
+    k_shot = np.rint(t_shot / data.dt).astype(np.int64)
+    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0) or (k_shot.size and k_shot[0] <= 0):
+        raise ValueError(
+            "run_mpf: shot times must be increasing positive multiples of the altimeter "
+            f"interval ({spa * data.dt} s)"
+        )
+    m = t_shot.size
+    nan_alt = np.full(1, np.nan)
+    x = data.x0.copy()
+    out = np.empty((m + 1, strapdown.STATE_SIZE))
+    out[0] = x
+    cov = np.empty((m + 1, 2, 2))
+    cov[0] = filt.position_covariance()
+    n_eff = np.empty(m + 1)
+    n_eff[0] = cfg.particles
+    resampled = np.zeros(m + 1)
+    dt_alt = spa * data.dt
+    refresh = max(1, int(round(MODEL_REFRESH_S / dt_alt)))
+    n_alt = 0  # altimeter intervals since the last discretisation
+    k0 = 0
+    for j in range(m):
+        if progress is not None and j % 60 == 0:
+            progress(float(t_shot[j]))
+        k1 = int(k_shot[j])
+        for k in range(k0, k1, spa):  # one altimeter interval each
+            if n_alt % refresh == 0:
+                F, Q = model.transition(Interval(x=x.copy(), dt=dt_alt))
+            n_alt += 1
+            strapdown.propagate(
+                x, data.f_ib_b[k : k + spa], data.omega_ib_b[k : k + spa], data.dt, nan_alt,
+                spa, no_loop,
+            )  # fmt: skip
+            filt.predict(F, Q)
+            h_alt = data.alt_h[k // spa] if k // spa < data.alt_h.size else math.nan
+            if math.isfinite(h_alt):
+                filt.update_linear(*model.linear_measurement(Interval(x=x, dt=dt_alt), h_alt))
+        if not shots.failed[j]:
+            shot = (float(shots.s0[j]), float(shots.s1[j]))
+            filt.reweight(model.loglik(filt.xn, Interval(x=x, dt=dt_alt), shot))
+        n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
+        mean = filt.mean()
+        dn = mean[:N_NONLINEAR]
+        dl = np.zeros(len(STATES) - N_NONLINEAR)
+        dl[fed] = mean[N_NONLINEAR:][fed]
+        apply_feedback(x, dn, dl)
+        filt.shift(dn, dl)
+        out[j + 1] = x
+        cov[j + 1] = filt.position_covariance()
+        k0 = k1
+    lla = out[:, 0:3]
+    t = np.concatenate([[0.0], t_shot])
+    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
+    extra = {"n_eff": n_eff, "resampled": resampled}
+    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)

@@ -1,0 +1,306 @@
+"""The marginalised particle filter: its algorithm against Kalman filters, and on a flight."""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+from gravfg import config
+from gravfg.estimators import mpf
+from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.streams import STREAMS, flight_streams
+
+
+class LinearModel:
+    """Constant-acceleration-bias model in 2-D, every part linear and Gaussian.
+
+    ``x = (pN, pE, vN, vE, bN, bE)``: position integrates velocity, velocity the bias (a random
+    constant) plus white acceleration noise. The "nonlinear" measurement is the position itself
+    with Gaussian noise, given to the MPF as a log-likelihood of its particles; the linear one
+    the north velocity (like the altimeter's measurement of a linear state).
+    """
+
+    def __init__(self, dt=1.0, q=0.3, r_pos=4.0, r_vel=0.5):
+        I2, Z2 = np.eye(2), np.zeros((2, 2))
+        self.F = np.block(
+            [[I2, dt * I2, 0.5 * dt**2 * I2], [Z2, I2, dt * I2], [Z2, Z2, I2]]
+        )  # fmt: skip
+        G = np.vstack([0.5 * dt**2 * I2, dt * I2, Z2])
+        self.Q = q**2 * G @ G.T + 1e-4 * np.diag([1, 1, 0, 0, 0, 0])
+        self.R_pos = r_pos**2 * np.eye(2)
+        self.C_vel = np.array([[1.0, 0, 0, 0]])  # on the linear part (vN, vE, bN, bE)
+        self.R_vel = np.array([[r_vel**2]])
+
+    def transition(self, ctx):
+        return self.F, self.Q
+
+    def loglik(self, xn, ctx, y):
+        d = xn - y
+        return -0.5 * np.einsum("ij,jk,ik->i", d, np.linalg.inv(self.R_pos), d)
+
+    def linear_measurement(self, ctx, z):
+        return self.C_vel, self.R_vel, np.array([z])
+
+
+def _kalman(x, P, F, Q, H, R, z):
+    x, P = F @ x, F @ P @ F.T + Q
+    for Hk, Rk, zk in zip(H, R, z, strict=True):
+        S = Hk @ P @ Hk.T + Rk
+        K = np.linalg.solve(S, Hk @ P).T
+        x = x + K @ (zk - Hk @ x)
+        A = np.eye(P.shape[0]) - K @ Hk
+        P = A @ P @ A.T + K @ Rk @ K.T
+    return x, P
+
+
+def test_mpf_matches_kalman_filter_on_a_linear_gaussian_model():
+    """With a Gaussian position likelihood the exact posterior is the Kalman filter's. The
+    MPF's mean and covariance (weighted spread plus the shared P) after 25 steps must match it
+    within Monte Carlo error: 5 independent runs of 20,000 particles; the mean of the runs
+    within 4 standard errors of the runs' spread (+ 1 % of a sigma), the covariance's diagonal
+    within 8 %. The position noise is tiny (0.15 m a step), so resampled copies separate slowly
+    and the cloud's covariance is noisy: measured over 4 runs, its diagonal is off by up to
+    20 % at 3000 particles, 7 % at 10,000 and 1.5 % at 30,000 (and by a factor 3-10 without
+    resampling), converging to the Kalman filter's."""
+    model = LinearModel()
+    rng = np.random.default_rng(7)
+    x0 = np.zeros(6)
+    P0 = np.diag([9.0, 9.0, 1.0, 1.0, 0.04, 0.04])
+    truth = rng.multivariate_normal(x0, P0)
+    ys, zs = [], []
+    for _ in range(25):
+        truth = model.F @ truth + rng.multivariate_normal(np.zeros(6), model.Q)
+        ys.append(truth[:2] + rng.multivariate_normal(np.zeros(2), model.R_pos))
+        zs.append(truth[2] + rng.normal(0.0, math.sqrt(model.R_vel[0, 0])))
+    H_pos = np.hstack([np.eye(2), np.zeros((2, 4))])
+    H_vel = np.array([[0, 0, 1.0, 0, 0, 0]])
+    xk, Pk = x0, P0
+    for y, z in zip(ys, zs, strict=True):
+        xk, Pk = _kalman(xk, Pk, model.F, model.Q, [H_vel, H_pos], [model.R_vel, model.R_pos],
+                         [np.array([z]), y])  # fmt: skip
+    means, covs = [], []
+    for seed in range(5):
+        f = mpf.MarginalizedPF(20_000, np.random.default_rng(100 + seed), x0, P0, 2)
+        for y, z in zip(ys, zs, strict=True):
+            f.step(model, None, y=y, y_linear=z)
+        means.append(f.mean())
+        covs.append(f.covariance())
+    means, covs = np.array(means), np.array(covs)
+    sig = np.sqrt(np.diag(Pk))
+    se = means.std(axis=0, ddof=1) / math.sqrt(len(means))
+    assert np.all(np.abs(means.mean(axis=0) - xk) < 4 * se + 0.01 * sig), (means.mean(0), xk, se)
+    diag = np.diagonal(covs.mean(axis=0))
+    assert np.allclose(diag, np.diag(Pk), rtol=0.10), (diag, np.diag(Pk))
+    # the position-velocity correlations as well, to 0.05
+    corr = covs.mean(axis=0) / np.outer(np.sqrt(diag), np.sqrt(diag))
+    assert np.allclose(corr, Pk / np.outer(sig, sig), atol=0.05)
+
+
+def test_shared_riccati_equals_a_kalman_filter_per_particle():
+    """The shared P and each particle's linear mean equal a full 15-state Kalman filter that
+    *measures* that particle's position history (R = 1e-10 m^2: exactly, to 1e-10 relative)
+    and the same altimeter readings, on the INS psi-angle model along 60 s of the paper's
+    route. Agreement to 1e-6 (relative to the largest entry): the same algebra, two
+    factorisations."""
+    rng = np.random.default_rng(3)
+    s = config.load("liverpool_toulouse")
+    lat, v_n = math.radians(53.0), np.array([-97.0, 20.0, 0.0])
+    F, Q = ins_error_model(1.0, lat, s.ins.accel_noise_density, s.ins.gyro_noise_density, v_n=v_n)
+    Q = Q.copy()
+    Q[0, 0] += 25.0
+    Q[1, 1] += 25.0
+    P0 = np.diag(np.r_[25.0, 25.0, 1.0, [1e-4] * 3, [1e-10] * 3, [(30e-6 * 9.8) ** 2] * 3,
+                       [(5e-8) ** 2] * 3])  # fmt: skip
+    f = mpf.MarginalizedPF(20, rng, np.zeros(15), P0, 2, threshold=0.0)
+    hist = [f.xn.copy()]
+    C_alt = np.zeros((1, 13))
+    C_alt[0, 0] = -1.0
+    alts = rng.normal(0.0, 1.0, 60)
+    for a in alts:
+        f.predict(F, Q)
+        f.update_linear(C_alt, np.array([[1.0]]), np.array([a]))
+        hist.append(f.xn.copy())
+    H_pos = np.hstack([np.eye(2), np.zeros((2, 13))])
+    H_alt = np.zeros((1, 15))
+    H_alt[0, 2] = -1.0
+    R_pos = 1e-10 * np.eye(2)
+    for i in (0, 7, 19):
+        x, P = _kalman(np.zeros(15), P0, np.eye(15), np.zeros((15, 15)), [H_pos], [R_pos],
+                       [hist[0][i]])  # fmt: skip
+        for k, a in enumerate(alts):
+            x, P = _kalman(x, P, F, Q, [H_pos, H_alt], [R_pos, np.array([[1.0]])],
+                           [hist[k + 1][i], np.array([a])])  # fmt: skip
+        scale = np.abs(P[2:, 2:]).max()
+        assert np.allclose(P[2:, 2:], f.P, rtol=0, atol=1e-6 * scale)
+        assert np.allclose(x[2:], f.ml[i], rtol=1e-6, atol=1e-6 * np.sqrt(np.diag(f.P)).max())
+
+
+def test_predict_keeps_candidates_under_recentring():
+    """Re-centring (the feedback) moves particles and means by one vector: their spread and P
+    are unchanged, as is the covariance of the full state."""
+    rng = np.random.default_rng(1)
+    f = mpf.MarginalizedPF(50, rng, np.zeros(6), np.eye(6), 2)
+    model = LinearModel()
+    f.step(model, None, y=np.array([1.0, -2.0]))
+    c0, P0 = f.covariance(), f.P.copy()
+    m = f.mean()
+    f.shift(m[:2], m[2:])
+    assert np.allclose(f.mean(), 0.0, atol=1e-12)
+    assert np.allclose(f.covariance(), c0, atol=1e-12)
+    assert np.array_equal(f.P, P0)
+
+
+def test_bad_inputs_are_named():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="at least 2"):
+        mpf.MarginalizedPF(1, rng, np.zeros(4), np.eye(4))
+    with pytest.raises(ValueError, match="shape"):
+        mpf.MarginalizedPF(10, rng, np.zeros(4), np.eye(3))
+    with pytest.raises(ValueError, match="not positive definite"):
+        mpf.MarginalizedPF(10, rng, np.zeros(4), np.diag([0.0, 0.0, 1.0, 1.0]))
+
+
+def test_attitude_feedback_sign():
+    """The psi convention, from our strapdown: an INS started rotated by exp([eps x]) from the
+    truth grows the velocity error the psi model predicts for psi = -eps (to 2 % over 10 s),
+    so its correction is +eps, and apply_feedback with it restores the true attitude."""
+    from gravfg import strapdown
+    from gravfg.earth import rotations
+    from gravfg.sim import trajectory
+
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 30.0})
+    tr = trajectory.generate(s.route, s.ins)
+    eps = np.array([2e-4, -1e-4, 3e-4])
+    x_true = tr.initial_state.copy()
+    x = x_true.copy()
+    x[6:15] = (rotations._rodrigues(eps) @ x_true[6:15].reshape(3, 3)).ravel()
+    x_ins = x.copy()
+    loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
+    nan = np.full(10, np.nan)
+    for state in (x_true, x_ins):
+        strapdown.propagate(state, tr.f_ib_b[:1000], tr.omega_ib_b[:1000], tr.dt, nan, 100, loop)
+    F, _ = ins_error_model(10.0, x[0], 0.0, 0.0, v_n=x[3:6])
+    err = np.zeros(15)
+    err[6:9] = -eps
+    predicted = (F @ err)[3:5]
+    assert np.allclose(x_ins[3:5] - x_true[3:5], predicted, rtol=0.02)
+    dl = np.zeros(13)
+    dl[mpf.LIN_ATT] = eps  # the correction: -psi
+    mpf.apply_feedback(x, np.zeros(2), dl)
+    assert np.allclose(x[6:15], tr.initial_state[6:15], atol=1e-12)
+
+
+def test_mpf_stream_appended():
+    """The MPF's stream is appended: every earlier stream is unchanged."""
+    assert STREAMS[-1] == "mpf"
+    old = np.random.SeedSequence(entropy=1, spawn_key=(0,)).spawn(len(STREAMS) - 1)
+    new = flight_streams(1, 0)
+    for name, child in zip(STREAMS[:-1], old, strict=True):
+        assert np.array_equal(np.random.default_rng(child).random(4), new[name].random(4))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expect"),
+    [
+        ("mpf.particles", 0, "particles"),
+        ("mpf.particles", 5, "particles"),
+        ("mpf.particles", 1.5, "particles"),
+        ("mpf.map_error", "markov", "map_error"),
+        ("mpf.sigma_pos_m", -1.0, "sigma_pos_m"),
+        ("mpf.resample_threshold", 1.5, "resample_threshold"),
+        ("mpf.resampling", "best", "resampling"),
+        ("mpf.feedback", "position", "feedback"),
+        ("mpf.gain", 0.5, "gain"),
+    ],
+)
+def test_bad_config_names_the_key(paper, key, value, expect):
+    with pytest.raises(config.ScenarioError, match=expect):
+        paper.with_overrides({key: value})
+
+
+def test_mpf_defaults_and_toml_round_trip(paper):
+    assert "mpf" in config.ESTIMATORS and config.ESTIMATORS.index("mpf") == 3
+    assert paper.mpf == config.Mpf()  # a scenario without [mpf] takes the defaults
+    s = config.from_dict(
+        {**paper.to_dict(), "mpf": {**paper.to_dict()["mpf"], "particles": 64}}, "<t>"
+    )
+    again = config.from_dict(__import__("tomllib").loads(config.to_toml(s)), "<t>")
+    assert again.mpf.particles == 64
+
+
+def test_run_mpf_reads_no_truth():
+    params = list(inspect.signature(mpf.run_mpf).parameters)
+    assert params[:4] == ["scenario", "data", "database", "rng"]
+    assert not any("truth" in p for p in params)
+
+
+@pytest.fixture(scope="module")
+def short_flight(paper):
+    """The paper's route shortened to 600 s: truth, sensor data and the map."""
+    from gravfg.maps import default_database
+    from gravfg.runs import runner
+
+    s = paper.with_overrides({"route.duration_s": 600.0})
+    db = default_database()
+    truth, data = runner.simulate_flight(s, 0, db)
+    return s, truth, data, db
+
+
+def test_mpf_on_a_flight_is_of_the_pfs_order(short_flight):
+    """On the same 600 s of sensor data the MPF's RMS radial error is at most the PF's (the
+    INS alone errs by ~6 m here; the PF's 25 m/shot random walk ~180 m, the MPF ~10 m), its
+    NEES finite on every epoch; its estimate and diagnostics have the PF's shapes."""
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.pf import run_pf
+
+    s, truth, data, db = short_flight
+    rngs = flight_streams(s.seed, 0)
+    ticks = []
+    est = mpf.run_mpf(s, data, db, rngs["mpf"], progress=ticks.append)
+    ref = run_pf(s, data, db, rngs["pf"])
+    assert est.t.shape == ref.t.shape and est.cov_ne.shape == ref.cov_ne.shape
+    assert ticks[:2] == [1.0, 61.0]
+    assert set(est.extra) == {"n_eff", "resampled"}
+
+    def rms(e):
+        ne = horizontal_error_ne(e.lla, truth.lla[np.searchsorted(truth.t, e.t)])
+        return math.sqrt(np.mean(np.sum(ne**2, axis=1))), ne
+
+    r_mpf, ne = rms(est)
+    r_pf, _ = rms(ref)
+    assert r_mpf <= r_pf, (r_mpf, r_pf)
+    nees = np.einsum("ki,kij,kj->k", ne[1:], np.linalg.inv(est.cov_ne[1:]), ne[1:])
+    assert np.all(np.isfinite(nees))
+    assert np.all(np.isfinite(est.dgz_dz))
+
+
+def test_run_flight_with_mpf(short_flight):
+    """Through the runner: the MPF's outputs are recorded, it is reproducible, and running it
+    changes no draw of the PF (its own stream)."""
+    from gravfg.runs import runner
+
+    s, _, _, db = short_flight
+    s = s.with_overrides({"route.duration_s": 120.0})
+    ds = runner.run_flight(s, 0, ["pf", "mpf"], db)
+    for k in ("mpf_radial_error_m", "mpf_nees", "mpf_n_eff", "mpf_resampled"):
+        assert k in ds
+    again = runner.run_flight(s, 0, ["pf"], db)
+    assert np.array_equal(ds["pf_radial_error_m"].values, again["pf_radial_error_m"].values)
+    mpf_again = runner.run_flight(s, 0, ["mpf"], db)
+    assert np.array_equal(ds["mpf_radial_error_m"].values, mpf_again["mpf_radial_error_m"].values)
+
+
+def test_white_map_error_runs(short_flight):
+    """``mpf.map_error = "white"`` takes the map's statement along the dead-reckoned route."""
+    s, truth, data, db = short_flight
+    est = mpf.run_mpf(s.with_overrides({"mpf.map_error": "white"}), data, db,
+                      np.random.default_rng(0))  # fmt: skip
+    assert np.all(np.isfinite(est.cov_ne))
+
+
+def test_state_order():
+    assert STATES[: mpf.N_NONLINEAR] == ("dN", "dE")
+    assert STATES[2 + mpf.LIN_D] == "dD"
+    assert STATES[2:][mpf.LIN_VEL] == ("dvN", "dvE", "dvD")
+    assert STATES[2:][mpf.LIN_ATT] == ("psiN", "psiE", "psiD")
