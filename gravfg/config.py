@@ -333,6 +333,12 @@ class Mpf:
         choices=MPF_MAP_ERROR_MODELS,
         doc="the map's stated error in the likelihood: ignore (the paper), white (as the PF)",
     )
+    shot_noise: str = _f(
+        "isotropic",
+        kind="choice",
+        choices=("isotropic", "signal"),
+        doc="shot noise of the likelihood: the PF's isotropic sigma_S, or the signal model's",
+    )
     feedback: str = _f(
         "position_velocity",
         kind="choice",

@@ -127,6 +127,41 @@ def sigma_s(cfg: Gradiometer) -> float:
     return math.sqrt(1.0 / cfg.atom_number + cfg.phase_noise_rad**2)
 
 
+def signal_normal_variance(u, dphi, atom_number: float, phase_noise: float) -> np.ndarray:
+    """Variance of a shot's distance to its ellipse under the signal model's own noise.
+
+    Atom-number noise multiplies each normalised signal (variance ``sin^2 / N``), phase noise
+    enters interferometer 1 (``sigma_phi^2 cos^2``); projected on the ellipse's normal at the
+    nearest point ``u``::
+
+        var = (c1^2 s0^2 / N + c0^2 (s1^2 / N + sigma_phi^2 c1^2)) / (c0^2 + c1^2)
+
+    with ``c0 = cos u``, ``c1 = cos(u - dphi)``, ``s0 = sin u``, ``s1 = sin(u - dphi)``:
+    0.28 to 1 times ``1/N`` at dphi = 0.576 rad, of which the isotropic ``sigma_S^2`` is the
+    upper envelope. The smoother's ``shot_noise = "signal"`` and the MPF's use it.
+
+    Parameters
+    ----------
+    u : array_like
+        Nearest-point parameter (:attr:`EllipseDistance.phi`), rad.
+    dphi : array_like
+        Phase difference(s) of the ellipse(s), rad (broadcast with ``u``).
+    atom_number : float
+        Mean atom number N.
+    phase_noise : float
+        sigma_phi, rad.
+
+    Returns
+    -------
+    ndarray
+        Normalised signal units squared.
+    """
+    c0, c1 = np.cos(u), np.cos(u - dphi)
+    a0, a1 = np.sin(u), np.sin(u - dphi)
+    n = atom_number
+    return (c1**2 * a0**2 / n + c0**2 * (a1**2 / n + phase_noise**2 * c1**2)) / (c0**2 + c1**2)
+
+
 # --------------------------------------------------------------------------------------------
 # Point-to-ellipse distance
 # --------------------------------------------------------------------------------------------

@@ -211,6 +211,7 @@ def test_mpf_stream_appended():
         ("mpf.resample_threshold", 1.5, "resample_threshold"),
         ("mpf.resampling", "best", "resampling"),
         ("mpf.feedback", "position", "feedback"),
+        ("mpf.shot_noise", "loud", "shot_noise"),
         ("mpf.gain", 0.5, "gain"),
     ],
 )
@@ -304,3 +305,52 @@ def test_state_order():
     assert STATES[2 + mpf.LIN_D] == "dD"
     assert STATES[2:][mpf.LIN_VEL] == ("dvN", "dvE", "dvD")
     assert STATES[2:][mpf.LIN_ATT] == ("psiN", "psiE", "psiD")
+
+
+def test_preflight_counts_the_mpfs_particles(paper):
+    """A flight whose MPF particles cannot fit in memory is refused before it starts, naming
+    [mpf] particles (the PF's 500 are not the culprit)."""
+    from gravfg.runs import preflight
+
+    s = paper.with_overrides({"mpf.particles": 10**10, "route.duration_s": 600.0})
+    with pytest.raises(config.ScenarioError, match=r"\[mpf\] key 'particles'.*mpf.particles <="):
+        preflight._check_memory(s, ["ins", "pf", "mpf"], 600.0)
+    preflight._check_memory(paper, ["ins", "pf", "mpf"], 600.0)  # the defaults fit
+
+
+def test_signal_shot_noise_is_the_smoothers(paper):
+    """``shot_noise = "signal"``: each candidate's log-likelihood is ``-d^2 / (2 var) -
+    log(var / sigma_S^2) / 2`` with var the smoother factor's own per-shot sigma squared
+    (gravfg.factors.shot_sigma, an independent caller of the same formula), to 1e-12;
+    "isotropic" is the PF's ``-d^2 / (2 sigma_S^2)``."""
+    from gravfg import earth
+    from gravfg.estimators.likelihood import ShotLikelihood
+    from gravfg.factors import ShotModel, shot_sigma
+    from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+
+    g = paper.gradiometer
+    x = np.zeros(15)
+    x[0], x[1], x[2] = math.radians(52.0), math.radians(-2.0), 3000.0
+    rng = np.random.default_rng(2)
+    ne = rng.normal(0.0, 500.0, (200, 2))
+
+    class Plane:
+        def evaluate(self, lat, lon, h, gradient=False, strict=False):
+            from gravfg.maps.database import MapValues
+
+            n = (np.asarray(lat) - x[0]) * 6.37e6
+            return MapValues(3.07e-6 + 2e-11 * n, None, None, None, None)
+
+    db = Plane()
+    s0, s1 = 0.3, math.sin(math.asin(0.3) - phase_scale(g) * 3.07e-6) + 0.002
+    got = ShotLikelihood(g, db, shot_noise="signal").loglik(ne, x, s0, s1)
+    iso = ShotLikelihood(g, db).loglik(ne, x, s0, s1)
+    r_n, _ = earth.radii(x[0])
+    lat = x[0] + ne[:, 0] / (float(r_n) + x[2])  # the candidates' latitudes
+    dphi = phase_scale(g) * db.evaluate(lat, None, None).dgz_dz
+    d = ellipse_distance(s0, s1, dphi).distance
+    var = shot_sigma(np.full(200, s0), np.full(200, s1), dphi, ShotModel.from_config(g)) ** 2
+    assert np.allclose(got, -0.5 * d**2 / var - 0.5 * np.log(var / sigma_s(g) ** 2), atol=1e-9)
+    assert np.allclose(iso, -0.5 * (d / sigma_s(g)) ** 2, atol=1e-9)
+    with pytest.raises(ValueError, match="shot_noise"):
+        ShotLikelihood(g, db, shot_noise="loud")

@@ -18,8 +18,14 @@ import numpy as np
 
 from gravfg import earth
 from gravfg.config import MAP_ERROR_MODELS, Gradiometer
-from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+from gravfg.instrument import ellipse_distance, phase_scale, sigma_s, signal_normal_variance
 from gravfg.maps.accuracy import GradientErrorModel
+
+#: The shot noise models: the paper's isotropic ``sigma_S`` (the PF's) or the signal model's
+#: own noise normal to the ellipse (:func:`gravfg.instrument.signal_normal_variance`).
+SHOT_NOISE_MODELS = ("isotropic", "signal")
+#: Floor of the signal model's sigma, as a fraction of ``sigma_S`` (the smoother's factor's).
+SIGNAL_FLOOR = 0.05
 
 
 def candidate_positions(ne: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,18 +57,29 @@ class ShotLikelihood:
         ``"ignore"``, ``"white"`` or ``"markov"`` (:data:`gravfg.config.MAP_ERROR_MODELS`).
     map_model : GradientErrorModel, optional
         The map's stated error; required unless ``map_error`` is ``"ignore"``.
+    shot_noise : str
+        ``"isotropic"`` (the paper's and the PF's ``sigma_S``) or ``"signal"``: each
+        candidate's variance the signal model's normal variance at its nearest point
+        (:func:`gravfg.instrument.signal_normal_variance`, floored at ``SIGNAL_FLOOR
+        sigma_S``), with the normaliser ``-log(var / sigma_S^2) / 2`` (it differs between
+        candidates). Not with ``"markov"``.
     """
 
     gradiometer: Gradiometer
     database: object
     map_error: str = "ignore"
     map_model: GradientErrorModel | None = None
+    shot_noise: str = "isotropic"
 
     def __post_init__(self) -> None:
         g = self.gradiometer
         if self.map_error not in MAP_ERROR_MODELS:
             raise ValueError(
                 f"map_error = {self.map_error!r}: expected one of {list(MAP_ERROR_MODELS)}"
+            )
+        if self.shot_noise not in SHOT_NOISE_MODELS:
+            raise ValueError(
+                f"shot_noise = {self.shot_noise!r}: expected one of {list(SHOT_NOISE_MODELS)}"
             )
         self.k_phase = phase_scale(g)
         self.sigma_s = sigma_s(g)
@@ -109,15 +126,27 @@ class ShotLikelihood:
         ndarray, shape (n,)
             ``"ignore"`` (and ``"markov"`` with its offset): ``-d^2 / (2 sigma_S^2)``;
             ``"white"``: ``-d^2 / (2 var) - log(var / sigma_S^2) / 2`` with
-            :meth:`white_variance` (it differs between candidates, so the normaliser stays).
+            :meth:`white_variance` (it differs between candidates, so the normaliser stays);
+            ``shot_noise = "signal"``: the same with the signal model's variance (plus the
+            white map term).
         """
         lat, lon = candidate_positions(ne, x)
         dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
         if offset is not None:
             dgz = dgz + offset
-        ed = ellipse_distance(s0, s1, self.k_phase * dgz, self.bias[0], self.bias[1])
+        dphi = self.k_phase * dgz
+        ed = ellipse_distance(s0, s1, dphi, self.bias[0], self.bias[1])
         d = ed.distance
-        if self.map_error == "white":
+        if self.shot_noise == "signal":
+            g = self.gradiometer
+            var = np.maximum(
+                signal_normal_variance(ed.phi, dphi, g.atom_number, g.phase_noise_rad),
+                (SIGNAL_FLOOR * self.sigma_s) ** 2,
+            )
+            if self.map_error == "white":
+                var = var + (self.white_variance(ed.d_signed_d_dphi, x) - self.sigma_s**2)
+            ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
+        elif self.map_error == "white":
             var = self.white_variance(ed.d_signed_d_dphi, x)
             ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
         else:

@@ -332,7 +332,7 @@ class InsErrorMpfModel:
         self.scenario = scenario
         cfg = scenario.mpf
         g = scenario.gradiometer
-        self.shot = ShotLikelihood(g, database, cfg.map_error, map_model)
+        self.shot = ShotLikelihood(g, database, cfg.map_error, map_model, cfg.shot_noise)
         self.jitter_var_per_s = cfg.sigma_pos_m**2 * g.rate_hz  # m^2 per second of flight
         self.alt_var = max(scenario.altimeter.noise_m, 1e-3) ** 2
         self.C_alt = np.zeros((1, len(STATES) - N_NONLINEAR))

@@ -145,10 +145,7 @@ def shot_sigma(s0, s1, dphi, model: ShotModel, floor: float = 0.05) -> np.ndarra
     ed = instrument.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
     u = np.asarray(ed.phi, dtype=np.float64)
     d = np.broadcast_to(np.asarray(dphi, dtype=np.float64), u.shape)
-    c0, c1 = np.cos(u), np.cos(u - d)
-    a0, a1 = np.sin(u), np.sin(u - d)
-    n = model.atom_number
-    var = (c1**2 * a0**2 / n + c0**2 * (a1**2 / n + model.phase_noise**2 * c1**2)) / (c0**2 + c1**2)
+    var = instrument.signal_normal_variance(u, d, model.atom_number, model.phase_noise)
     return np.sqrt(np.maximum(var, (floor * model.sigma_s) ** 2))
 
 

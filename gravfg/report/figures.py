@@ -15,6 +15,7 @@ LABELS = {
     "ins": "unaided INS",
     "ellipse_fit": "ellipse fit",
     "pf": "particle filter (paper)",
+    "mpf": "marginalised PF",
     "isam2": "iSAM2 (smoothed)",
     "isam2_filtered": "iSAM2 (filtered)",
     "batch": "batch smoother",
@@ -23,6 +24,7 @@ COLORS = {
     "ins": "tab:red",
     "ellipse_fit": "tab:orange",
     "pf": "tab:green",
+    "mpf": "tab:olive",
     "isam2": "tab:blue",
     "isam2_filtered": "tab:cyan",
     "batch": "tab:purple",
@@ -110,7 +112,8 @@ def radial_error_figure(
 
 def envelope_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path | None:
     """North and east error of flight 0 against the +-3 sigma the smoothers report."""
-    est = [e for e in estimators if f"{e}_sigma_north_m" in results and e != "pf"]
+    # the smoothers' envelopes; the particle filters' clouds are not drawn
+    est = [e for e in estimators if f"{e}_sigma_north_m" in results and e not in ("pf", "mpf")]
     if not est:
         return None
     d = results.isel(flight=0)

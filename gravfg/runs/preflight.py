@@ -40,6 +40,9 @@ PER_IMU_SAMPLE = 40 * 8
 #: Per particle (PF and the smoothers' own PF): a block of 256 shots of 8-state process noise
 #: drawn at once, plus ~40 working doubles.
 PER_PARTICLE = (256 * 8 + 40) * 8
+#: Per MPF particle: its 2 position and 13 linear-mean doubles and their working copies in
+#: one update (~32 arrays of 15 doubles).
+PER_MPF_PARTICLE = 32 * 15 * 8
 #: Per particle and PF cloud kept for the smoothers' mixture priors (lat, lon, h, weight).
 PER_PARTICLE_CLOUD = 4 * 8
 #: Per smoother keyframe (graph, linearisation, marginals): a generous 64 KiB.
@@ -103,6 +106,8 @@ def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float
     pf_like = {"pf", "isam2", "batch"} & set(estimators)
     if pf_like:
         total += PER_PARTICLE * s.pf.particles
+    if "mpf" in estimators:
+        total += PER_MPF_PARTICLE * s.mpf.particles
     if {"isam2", "batch"} & set(estimators):
         clouds = duration_s / s.smoother.prior_interval_s + 1
         total += PER_PARTICLE_CLOUD * s.pf.particles * clouds
@@ -124,20 +129,28 @@ def _check_memory(scenario: Scenario, estimators: list[str], duration: float) ->
     if need <= limit:
         return
     gib = 2.0**30
-    fixed = estimate_memory(scenario.with_overrides({"pf.particles": 10}), estimators, duration)
-    per = (estimate_memory(scenario, estimators, duration) - fixed) / max(
-        scenario.pf.particles - 10, 1
-    )
+    # blame the particle count that costs the most (the PF's, or the MPF's when it runs alone
+    # or holds more particles)
+    sec = "pf"
+    if "mpf" in estimators:
+        pf_bytes = need - estimate_memory(
+            scenario.with_overrides({"pf.particles": 10}), estimators, duration
+        )
+        mpf_bytes = PER_MPF_PARTICLE * scenario.mpf.particles
+        sec = "mpf" if mpf_bytes > pf_bytes else "pf"
+    n_now = getattr(scenario, sec).particles
+    fixed = estimate_memory(scenario.with_overrides({f"{sec}.particles": 10}), estimators, duration)
+    per = (need - fixed) / max(n_now - 10, 1)
     fit = int((limit - fixed) / per) + 10 if per > 0 and limit > fixed else None
-    key = "[pf] key 'particles'" if fit else "[route] key 'duration_s'"
+    key = f"[{sec}] key 'particles'" if fit else "[route] key 'duration_s'"
     hint = (
-        f"expected pf.particles <= {fit:,}"
+        f"expected {sec}.particles <= {fit:,}"
         if fit
         else "expected a shorter flight (route.duration_s) or a lower ins.rate_hz"
     )
     raise ScenarioError(
         f"{scenario.source}: {key}: one flight would need about {need / gib:.1f} GiB "
-        f"(pf.particles = {scenario.pf.particles:,}, {duration:.0f} s at "
+        f"({sec}.particles = {n_now:,}, {duration:.0f} s at "
         f"{scenario.ins.rate_hz:g} Hz, estimators {list(estimators)}), more than the limit of "
         f"{limit / gib:.1f} GiB ({MEMORY_FRACTION:.0%} of this machine's "
         f"{machine_memory() / gib:.1f} GiB): {hint}"
