@@ -1,7 +1,11 @@
-"""The paper's PF: one update (500 particles) and one full flight.
+"""The paper's PF: one update (500 particles) and one full flight; the MPF's update.
 
 Targets (issue 4): one PF update (map lookups, ellipse distances, weights, resampling)
-<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall.
+<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall. The MPF's update
+(prediction with the motion conditioning of the 13 linear means, the altimeter's Kalman
+update, the shot's weights, resampling, feedback and the cloud's covariance; the error model's
+discretisation, once a minute, excluded) at 500 and 20,000 particles: targets 1 ms and 20 ms,
+set from the first measurement (0.4 ms and 7 ms on a shared 2-core machine) with headroom.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import time
 import numpy as np
 
 from gravfg import config
-from gravfg.estimators import pf
+from gravfg.estimators import mpf, pf
 from gravfg.maps import default_database
 from gravfg.runs.runner import run_flight
 from gravfg.sim import trajectory
@@ -39,6 +43,35 @@ def _update_timings(repeats: int = 3000) -> np.ndarray:
     return ts[100:]
 
 
+def _mpf_update_timings(n: int, repeats: int) -> np.ndarray:
+    """Median-ready timings of one MPF shot update with ``n`` particles (s)."""
+    s = config.load("liverpool_toulouse").with_overrides({"mpf.particles": n})
+    db = default_database()
+    tr = trajectory.generate(s.route.__class__(**{**s.route.__dict__, "duration_s": 600.0}),
+                             s.ins)  # fmt: skip
+    data = simulate(s, tr, 0, database=db, gradiometer=True)
+    model = mpf.InsErrorMpfModel(s, db)
+    rng = np.random.default_rng(0)
+    filt = mpf.MarginalizedPF(n, rng, np.zeros(15), mpf.initial_covariance(s, data))
+    x = data.x0.copy()
+    ctx = mpf.Interval(x=x, dt=1.0)
+    F, Q = model.transition(ctx)
+    m = min(repeats, data.shots.t.size)
+    ts = np.empty(m)
+    for j in range(m):
+        shot = (float(data.shots.s0[j]), float(data.shots.s1[j]))
+        t0 = time.perf_counter()
+        filt.predict(F, Q)
+        filt.update_linear(*model.linear_measurement(ctx, x[2]))
+        filt.reweight(model.loglik(filt.xn, ctx, shot))
+        filt.resample_if_needed()
+        mean = filt.mean()
+        filt.shift(mean[:2], np.r_[mean[2:6], np.zeros(9)])
+        filt.position_covariance()
+        ts[j] = time.perf_counter() - t0
+    return ts[min(20, m // 10) :]
+
+
 def run(quick: bool = False) -> list[dict]:
     ts = _update_timings(500 if quick else 3000)
     rows = [
@@ -49,6 +82,17 @@ def run(quick: bool = False) -> list[dict]:
             target=150.0,
         )
     ]
+    for n, target in ((500, 1e-3), (20_000, 20e-3)):
+        t = _mpf_update_timings(n, 100 if quick else 500)
+        rows.append(
+            dict(
+                name=f"MPF update, {n:,} particles (predict + condition 13 linear means, "
+                "altimeter KF, map, ellipse, weights, resample, feedback)",
+                median=float(np.median(t)) * 1e3,
+                unit="ms",
+                target=target * 1e3,
+            )
+        )
     s = config.load("liverpool_toulouse")
     db = default_database()
     run_flight(s.with_overrides({"route.duration_s": 60.0}), 0, ["pf"], db)  # compile

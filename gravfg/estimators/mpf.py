@@ -91,6 +91,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from gravfg import earth, strapdown
 from gravfg.config import Scenario
@@ -98,7 +99,7 @@ from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
 from gravfg.estimators.pf import route_map_error
-from gravfg.estimators.resampling import effective_sample_size, resample
+from gravfg.estimators.resampling import resample
 from gravfg.ins_errors import STATES, ins_error_model
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
@@ -195,9 +196,9 @@ class MarginalizedPF:
         ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
         """
         k = self.k
-        Fnn, Fnl, Fln, Fll = F[:k, :k], F[:k, k:], F[k:, :k], F[k:, k:]
-        mu_n = self.xn @ Fnn.T + self.ml @ Fnl.T
-        mu_l = self.xn @ Fln.T + self.ml @ Fll.T
+        F = np.ascontiguousarray(F, dtype=float)
+        Fnn, Fnl, Fln, Fll = (np.ascontiguousarray(b) for b in (F[:k, :k], F[:k, k:], F[k:, :k],
+                                                                F[k:, k:]))  # fmt: skip
         PF = self.P @ Fnl.T
         Snn = _sym(Fnl @ PF + Q[:k, :k])
         Sln = Fll @ PF + Q[k:, :k]
@@ -206,9 +207,7 @@ class MarginalizedPF:
         K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
         if noise is None:
             noise = self.rng.standard_normal((self.n, k))
-        e = noise @ L.T
-        self.xn = mu_n + e
-        self.ml = mu_l + e @ K.T
+        _predict_particles(self.xn, self.ml, Fnn, Fnl, Fln, Fll, L, K, noise)
         self.P = _sym(Sll - K @ Snn @ K.T)
 
     def update_linear(self, C: np.ndarray, R: np.ndarray, z: np.ndarray) -> None:
@@ -221,12 +220,10 @@ class MarginalizedPF:
         R = np.atleast_2d(np.asarray(R, float))
         z = np.atleast_1d(np.asarray(z, float))
         S = _sym(C @ self.P @ C.T + R)
-        K = np.linalg.solve(S, C @ self.P).T
-        innov = z - self.ml @ C.T
-        self.ml = self.ml + innov @ K.T
+        K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
+        _update_particles(self.ml, self.logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
         A = np.eye(self.P.shape[0]) - K @ C
         self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
-        self.logw = self.logw - 0.5 * np.einsum("ij,ij->i", innov @ np.linalg.inv(S), innov)
         self.logw -= self.logw.max()
 
     def reweight(self, ll: np.ndarray) -> bool:
@@ -240,7 +237,7 @@ class MarginalizedPF:
     def resample_if_needed(self) -> tuple[float, bool]:
         """Resample (particles and their linear means) when ``N_eff < threshold * n``."""
         w = self.weights
-        n_eff = effective_sample_size(w)
+        n_eff = 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
         if n_eff < self.threshold * self.n:
             idx = resample(w, self.rng, self.scheme)
             self.xn, self.ml = self.xn[idx], self.ml[idx]
@@ -270,13 +267,13 @@ class MarginalizedPF:
 
     def shift(self, dn: np.ndarray, dl: np.ndarray) -> None:
         """Re-centre: subtract ``dn`` from every particle and ``dl`` from every linear mean."""
-        self.xn = self.xn - dn
-        self.ml = self.ml - dl
+        self.xn -= dn
+        self.ml -= dl
 
     def mean(self) -> np.ndarray:
         """Posterior mean of the full state, shape (d,)."""
         w = self.weights
-        return np.r_[w @ self.xn, w @ self.ml]
+        return np.r_[_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)]
 
     def covariance(self) -> np.ndarray:
         """Posterior covariance of the full state: the weighted spread plus ``P``."""
@@ -289,9 +286,99 @@ class MarginalizedPF:
 
     def position_covariance(self) -> np.ndarray:
         """Weighted covariance of the particles (the nonlinear part), shape (k, k)."""
-        w = self.weights
-        dx = self.xn - w @ self.xn
-        return (dx * w[:, None]).T @ dx
+        return _weighted_covariance(self.weights, self.xn)
+
+
+# Per-particle kernels (numba, one thread). The same algebra as numpy's matrix products over
+# the particles, but without BLAS: on a shared 2-core machine OpenBLAS's threads contend with
+# other processes and a (20,000 x 13) product or a dot of the weights took 10 ms, where these
+# loops take a few hundred microseconds.
+
+
+@njit(cache=True)
+def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
+    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``."""
+    n, k = xn.shape
+    nl = ml.shape[1]
+    mun = np.empty(k)
+    mul = np.empty(nl)
+    e = np.empty(k)
+    for i in range(n):
+        for a in range(k):
+            acc = 0.0
+            for b in range(k):
+                acc += Fnn[a, b] * xn[i, b]
+            for b in range(nl):
+                acc += Fnl[a, b] * ml[i, b]
+            mun[a] = acc
+        for a in range(nl):
+            acc = 0.0
+            for b in range(k):
+                acc += Fln[a, b] * xn[i, b]
+            for b in range(nl):
+                acc += Fll[a, b] * ml[i, b]
+            mul[a] = acc
+        for a in range(k):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += L[a, b] * noise[i, b]
+            e[a] = acc
+        for a in range(k):
+            xn[i, a] = mun[a] + e[a]
+        for a in range(nl):
+            acc = mul[a]
+            for b in range(k):
+                acc += K[a, b] * e[b]
+            ml[i, a] = acc
+
+
+@njit(cache=True)
+def _update_particles(ml, logw, C, K, z, Sinv):
+    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``."""
+    n, nl = ml.shape
+    nz = z.shape[0]
+    innov = np.empty(nz)
+    for i in range(n):
+        for a in range(nz):
+            acc = z[a]
+            for b in range(nl):
+                acc -= C[a, b] * ml[i, b]
+            innov[a] = acc
+        q = 0.0
+        for a in range(nz):
+            for b in range(nz):
+                q += innov[a] * Sinv[a, b] * innov[b]
+        logw[i] -= 0.5 * q
+        for a in range(nl):
+            acc = 0.0
+            for b in range(nz):
+                acc += K[a, b] * innov[b]
+            ml[i, a] += acc
+
+
+@njit(cache=True)
+def _weighted_mean(w, x):
+    out = np.zeros(x.shape[1])
+    for i in range(x.shape[0]):
+        for a in range(x.shape[1]):
+            out[a] += w[i] * x[i, a]
+    return out
+
+
+@njit(cache=True)
+def _weighted_covariance(w, x):
+    m = _weighted_mean(w, x)
+    k = x.shape[1]
+    out = np.zeros((k, k))
+    for i in range(x.shape[0]):
+        for a in range(k):
+            da = x[i, a] - m[a]
+            for b in range(a, k):
+                out[a, b] += w[i] * da * (x[i, b] - m[b])
+    for a in range(k):
+        for b in range(a):
+            out[a, b] = out[b, a]
+    return out
 
 
 def _sym(A: np.ndarray) -> np.ndarray:
