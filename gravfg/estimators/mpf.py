@@ -68,9 +68,17 @@ The choices
   the PF, although here the attitude is a Kalman state and not a random walk (measured below).
 - **Vertical channel**: the psi model's free vertical channel, the altimeter as its
   measurement, as the bound has it.
-- **Jitter** ``mpf.sigma_pos_m`` (default 5 m per shot, the PF's 25 m is its whole process
+- **Jitter** ``mpf.sigma_pos_m`` (default 2 m per shot; the PF's 25 m is its whole process
   noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
-  position uncertainty grows by it, so it trades accuracy against diversity (measured below).
+  position uncertainty grows by it, so it trades consistency against diversity (measured
+  below: 0 m collapses the cloud under the sharper signal-model likelihood).
+- **Likelihood** ``mpf.shot_noise``: ``"isotropic"`` (default) is exactly the PF's
+  ``sigma_S``; ``"signal"`` the signal model's own noise normal to the ellipse (the smoother's
+  ``shot_noise = "signal"``). The isotropic ``sigma_S`` is the upper envelope of that noise:
+  at the paper's ``dphi = 0.576`` rad the simulator's shot carries 5.5 times the Fisher
+  information the isotropic likelihood assumes (``analysis.information.shot_information`` /
+  ``isotropic_shot_information`` = 1.11e6 / 2.02e5 rad^-2), which is why the default filter
+  is conservative and above the bound (measured below).
 
 The core algorithm (:class:`MarginalizedPF`: weights, the shared Riccati recursion, the
 conditioning, resampling, re-centring) takes a model object (:class:`InsErrorMpfModel`, or any
@@ -81,7 +89,42 @@ and the database, never the truth.
 
 Measured
 --------
-(filled in by the measurement runs; see the final section of this docstring)
+The paper's scenario shortened to 3600 s (``gravfg run liverpool_toulouse --flights 4
+--estimators ins,pf,mpf --workers 1 --set route.duration_s=3600``; flights 0-3, the same
+sensor data for every estimator; filtering bound 346 m, smoothing bound 235 m; mean NEES of
+2 dof, 2 when consistent; wall time per flight on a shared 2-core machine, 500 particles):
+
+===========================  ========  =============  =========  ==========
+estimator                    RMS (m)   RMS / filter   mean NEES  s / flight
+===========================  ========  =============  =========  ==========
+INS                          1222      3.53           --         0.13
+PF (paper)                    584      1.69           0.28       1.11
+MPF (defaults: isotropic)     447      1.29           0.97       2.32
+MPF, ``shot_noise=signal``    343      0.99           1.70       1.78
+===========================  ========  =============  =========  ==========
+
+The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]) is met by
+``shot_noise = "signal"``; the default, the PF's own likelihood, meets the RMS but not the
+NEES on these four flights: the measured reason is the isotropic likelihood's information
+loss (5.5 x, above), which makes the cloud wider than its errors (reported sigma ~550 m
+against an RMS of 447 m). The jitter and the likelihood, varied on twelve 3600 s flights
+(0-11; RMS / filter bound, mean NEES):
+
+=========  =====================  =====================
+jitter     isotropic              signal
+=========  =====================  =====================
+0 m        1.28, 1.77             1.07, 5.64 (collapse)
+2 m        1.29, 1.45             1.01, 2.24
+5 m        1.30, 1.07             1.00, 1.52
+=========  =====================  =====================
+
+The RMS hardly depends on the jitter; the NEES falls with it, and without jitter the sharper
+signal likelihood collapses the cloud (NEES 5.6). Flights 0-3 are easier than 4-11
+(isotropic, 2 m: NEES 0.97 against 1.69), so four flights say little about the NEES.
+``mpf.feedback = "all"`` (attitude fed back too; 5 m jitter, flights 0-3): RMS 1.24 x against
+1.28 x, NEES 0.81 against 0.84: no measurable difference, so the PF's default is kept.
+Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
+discretisation excluded, a loaded 2-core machine): 0.35 ms at 500 particles, 24 ms at 20,000.
 """
 
 from __future__ import annotations
