@@ -129,6 +129,8 @@ def test_one_bad_value_is_named_or_kept_exactly(field, value):
     stored = getattr(getattr(s, sec), f.name)
     if isinstance(value, float) and math.isnan(value):
         pytest.fail(f"NaN accepted for {sec}.{f.name}")
+    if f.metadata["kind"] == "lon" and value > 180:
+        value -= 360  # the documented wrap of the 0..360 convention (config.Route)
     assert stored == value
 
 
