@@ -354,3 +354,11 @@ def test_signal_shot_noise_is_the_smoothers(paper):
     assert np.allclose(iso, -0.5 * (d / sigma_s(g)) ** 2, atol=1e-9)
     with pytest.raises(ValueError, match="shot_noise"):
         ShotLikelihood(g, db, shot_noise="loud")
+
+
+def test_run_mpf_refuses_data_without_shots(short_flight):
+    import dataclasses
+
+    s, _, data, db = short_flight
+    with pytest.raises(ValueError, match="no gradiometer shots"):
+        mpf.run_mpf(s, dataclasses.replace(data, shots=None), db, np.random.default_rng(0))

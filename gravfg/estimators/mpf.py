@@ -580,9 +580,9 @@ def run_mpf(
     spa = data.steps_per_alt
     t_shot = np.asarray(shots.t, float)
     k_shot = np.rint(t_shot / data.dt).astype(np.int64)
-    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0) or (k_shot.size and k_shot[0] <= 0):
+    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0) or np.any(k_shot < 0):
         raise ValueError(
-            "run_mpf: shot times must be increasing positive multiples of the altimeter "
+            "run_mpf: shot times must be increasing non-negative multiples of the altimeter "
             f"interval ({spa * data.dt} s)"
         )
     m = t_shot.size
