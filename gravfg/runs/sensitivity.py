@@ -65,10 +65,12 @@ SOURCES: dict[str, tuple[str, ...]] = {
 #: The estimators' model of the world's errors (issue 15): keys that may differ between the two
 #: scenarios without being a world error source. They are not rows but the second dimension of
 #: the table (:data:`MODELS`): ``before`` flies each row with the baseline's values, ``after``
-#: with the realistic scenario's. Specific keys, not whole sections: any other ``[pf]`` or
-#: ``[smoother]`` difference (particles, lag, ...) is still refused.
+#: with the realistic scenario's. Specific keys, not whole sections: any other ``[pf]``,
+#: ``[mpf]`` or ``[smoother]`` difference (particles, lag, ...) is still refused.
 MODEL: tuple[str, ...] = (
     "pf.map_error",
+    "mpf.map_error",
+    "mpf.shot_noise",
     "smoother.altimeter_error",
     "smoother.map_error",
     "smoother.gravity_disturbance",
