@@ -345,6 +345,20 @@ class Mpf:
         choices=("position_velocity", "all"),
         doc="parts of the mean error fed back into the INS every shot (all: attitude too)",
     )
+    altimeter_error: str = _f(
+        "states",
+        kind="choice",
+        choices=("ignore", "states"),
+        doc="[altimeter] bias and Gauss-Markov error as Kalman states (when declared), or "
+        "ignored (white noise_m only)",
+    )
+    gravity_disturbance: str = _f(
+        "ignore",
+        kind="choice",
+        choices=("ignore", "process_noise"),
+        doc="the felt gravity disturbance as an accelerometer-bias walk from the map's own "
+        "vector statistics (as the smoother's), or ignored (the paper)",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

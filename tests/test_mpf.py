@@ -212,6 +212,8 @@ def test_mpf_stream_appended():
         ("mpf.resampling", "best", "resampling"),
         ("mpf.feedback", "position", "feedback"),
         ("mpf.shot_noise", "loud", "shot_noise"),
+        ("mpf.altimeter_error", "markov", "altimeter_error"),
+        ("mpf.gravity_disturbance", "full", "gravity_disturbance"),
         ("mpf.gain", 0.5, "gain"),
     ],
 )
@@ -362,3 +364,69 @@ def test_run_mpf_refuses_data_without_shots(short_flight):
     s, _, data, db = short_flight
     with pytest.raises(ValueError, match="no gradiometer shots"):
         mpf.run_mpf(s, dataclasses.replace(data, shots=None), db, np.random.default_rng(0))
+
+
+def test_altimeter_error_states(paper):
+    """``mpf.altimeter_error = "states"`` appends the declared altimeter errors to the linear
+    part (none in the paper's world, so its filter is unchanged): a random-constant bias and a
+    Gauss-Markov error with its exact discretisation, both read by the altimeter (C = +1) and
+    never by the INS; the prior holds their sigmas."""
+    from gravfg.maps import default_database
+
+    db = default_database()
+    assert mpf.InsErrorMpfModel(paper, db).n_state == 15
+    alt = {"bias_m": 15.0, "markov_sigma_m": 10.0, "markov_tau_s": 500.0}
+    s = paper.with_overrides({f"altimeter.{k}": v for k, v in alt.items()})
+    model = mpf.InsErrorMpfModel(s, db)
+    assert model.extra == mpf.ALTIMETER_STATES and model.n_state == 17
+    x = np.zeros(15)
+    x[0], x[3] = 0.9, 100.0
+    F, Q = model.transition(mpf.Interval(x=x, dt=1.0))
+    phi = math.exp(-1.0 / 500.0)
+    assert F[15, 15] == 1.0 and Q[15, 15] == 0.0
+    assert F[16, 16] == pytest.approx(phi) and Q[16, 16] == pytest.approx(100.0 * (1 - phi**2))
+    assert not F[:15, 15:].any() and not F[15:, :15].any()
+    C, R, z = model.linear_measurement(mpf.Interval(x=x, dt=1.0), 3.0)
+    assert C[0, mpf.LIN_D] == -1.0 and np.array_equal(C[0, 13:], [1.0, 1.0]) and z[0] == 3.0
+    data = type("D", (), {"x0": x, "x0_sigma": None})()
+    P0 = model.initial_covariance(data)
+    assert P0[15, 15] == 225.0 and P0[16, 16] == 100.0
+    off = mpf.InsErrorMpfModel(s.with_overrides({"mpf.altimeter_error": "ignore"}), db)
+    assert off.n_state == 15
+
+
+def test_disturbance_walk_is_the_smoothers(paper, short_flight):
+    """``mpf.gravity_disturbance = "process_noise"``: the smoother's statistic (RMS of the
+    map's vector along the dead-reckoned route, 2 sigma^2 / tau), on the bias block of Q."""
+    from gravfg.estimators.pf import dead_reckoned_route
+    from gravfg.estimators.smoother.error_states import disturbance_bias_walk
+
+    s, _, data, db = short_flight
+    walk = mpf.disturbance_bias_walk(s, data, db)
+    ref = disturbance_bias_walk(s, db, dead_reckoned_route(s, data), data.x0)
+    assert np.allclose(walk, ref, rtol=1e-12)
+    model = mpf.InsErrorMpfModel(s, db, disturbance_walk=walk)
+    F, Q = model.transition(mpf.Interval(x=data.x0, dt=1.0))
+    F0, Q0 = mpf.InsErrorMpfModel(s, db).transition(mpf.Interval(x=data.x0, dt=1.0))
+    assert np.allclose(np.diag(Q - Q0)[9:12], walk**2) and np.array_equal(F, F0)
+
+
+def test_realistic_altimeter_needs_its_states():
+    """The realistic world's barometric altimeter (15 m bias, 10 m Gauss-Markov error) taken
+    as white noise corrupts the east velocity through the vertical channel (a height error B
+    is a gravity error 2 g B / R, which the filter explains partly as an Eotvos term): 600 s
+    of flight 0, white map error, NEES 9.9 with ``altimeter_error = "ignore"``, 0.9 with the
+    states (1800 s, three flights: 3412 against 1.2). The states must keep it below 3."""
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.maps import default_database
+    from gravfg.runs import runner
+
+    s = config.load("liverpool_toulouse_realistic").with_overrides(
+        {"route.duration_s": 600.0, "mpf.map_error": "white"}
+    )
+    db = default_database()
+    truth, data = runner.simulate_flight(s, 0, db)
+    est = mpf.run_mpf(s, data, db, flight_streams(s.seed, 0)["mpf"])
+    ne = horizontal_error_ne(est.lla, truth.lla[np.searchsorted(truth.t, est.t)])
+    nees = np.einsum("ki,kij,kj->k", ne[1:], np.linalg.inv(est.cov_ne[1:]), ne[1:])
+    assert np.mean(nees) < 3.0, np.mean(nees)

@@ -67,7 +67,19 @@ The choices
   states and keep driving the error through ``F``. Attitude feedback is off by default as in
   the PF, although here the attitude is a Kalman state and not a random walk (measured below).
 - **Vertical channel**: the psi model's free vertical channel, the altimeter as its
-  measurement, as the bound has it.
+  measurement, as the bound has it. Under ``mpf.altimeter_error = "states"`` (default) the
+  altimeter's declared bias (random constant) and Gauss-Markov error (``[altimeter] bias_m,
+  markov_sigma_m, markov_tau_s``, exact discretisation) are two more linear states the
+  altimeter reads (``h_alt - h_INS = -c_D + b + m + n``); the paper's altimeter declares none,
+  so there the filter is unchanged. Taken as white noise they are ruinous: a height error
+  ``B`` is a gravity error ``2 g B / R`` in the free vertical channel (4.6e-5 m/s^2 for 15 m),
+  which the Kalman part explains partly as an east-velocity error through the Eötvös term
+  (``1.2e-4 s^-1``: 0.4 m/s), and the cloud, diversified only by that confident velocity,
+  follows it (measured below).
+- **Gravity disturbance** ``mpf.gravity_disturbance = "process_noise"`` (off by default, the
+  paper's world has none): the smoother's accelerometer-bias random walk of PSD ``2 sigma^2 /
+  tau`` from the map's own vector statistics along the dead-reckoned route
+  (:func:`disturbance_bias_walk`).
 - **Jitter** ``mpf.sigma_pos_m`` (default 2 m per shot; the PF's 25 m is its whole process
   noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
   position uncertainty grows by it, so it trades consistency against diversity (measured
@@ -104,11 +116,15 @@ MPF, ``shot_noise=signal``    343      0.99           1.70       1.78
 ===========================  ========  =============  =========  ==========
 
 The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]) is met by
-``shot_noise = "signal"``; the default, the PF's own likelihood, meets the RMS but not the
-NEES on these four flights: the measured reason is the isotropic likelihood's information
-loss (5.5 x, above), which makes the cloud wider than its errors (reported sigma ~550 m
-against an RMS of 447 m). The jitter and the likelihood, varied on twelve 3600 s flights
-(0-11; RMS / filter bound, mean NEES):
+``shot_noise = "signal"``; the default, the PF's own likelihood, meets the RMS but not the NEES
+on these four flights: the measured reason is the isotropic likelihood's information loss (5.5
+x, above), which makes the cloud wider than its errors. Per 10-minute window of the four
+flights (RMS error / RMS reported sigma, m): isotropic 39/71, 237/218, 401/433, 444/607,
+514/785, 719/889; signal 41/70, 191/201, 262/303, 387/368, 430/471, 516/538 (both conservative
+in the first minutes, where the 25 m initial spread exceeds the aligned INS's error). With
+20,000 particles (isotropic, flights 0-3): RMS 425 m (1.23 x), NEES 0.92, 30-55 s per flight:
+the particle count is not what keeps the default from the target. The jitter and the
+likelihood, varied on twelve 3600 s flights (0-11; RMS / filter bound, mean NEES):
 
 =========  =====================  =====================
 jitter     isotropic              signal
@@ -123,6 +139,13 @@ signal likelihood collapses the cloud (NEES 5.6). Flights 0-3 are easier than 4-
 (isotropic, 2 m: NEES 0.97 against 1.69), so four flights say little about the NEES.
 ``mpf.feedback = "all"`` (attitude fed back too; 5 m jitter, flights 0-3): RMS 1.24 x against
 1.28 x, NEES 0.81 against 0.84: no measurable difference, so the PF's default is kept.
+Off the paper's world (``liverpool_toulouse_realistic``, 1800 s, flights 0-2, the same sensor
+data; RMS / mean NEES; the PF with its scenario's ``pf.map_error = "white"``: 764 m / 0.24):
+MPF ``map_error = "white"`` 418 m / 1.20, with ``gravity_disturbance = "process_noise"`` 389 m
+/ 0.98; with ``altimeter_error = "ignore"`` 1283 m / 3412 (the altimeter's bias and
+Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what the shipped
+realistic scenario, which has no ``[mpf]`` section, gives) 931 m / 60: like the PF, the MPF
+needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
 Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
 discretisation excluded, a loaded 2-core machine): 0.35 ms at 500 particles, 24 ms at 20,000.
 """
@@ -141,7 +164,7 @@ from gravfg.config import Scenario
 from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import route_map_error
+from gravfg.estimators.pf import dead_reckoned_route, route_map_error
 from gravfg.estimators.resampling import resample
 from gravfg.ins_errors import STATES, ins_error_model
 from gravfg.maps.accuracy import GradientErrorModel
@@ -446,39 +469,80 @@ class Interval:
     dt: float
 
 
+#: Error states of the altimeter the model may append to the linear part, in this order, each
+#: when ``mpf.altimeter_error = "states"`` and ``[altimeter]`` declares it (sigma > 0): the
+#: per-flight bias (random constant) and the first-order Gauss-Markov error, m (height up).
+ALTIMETER_STATES = ("alt_bias", "alt_markov")
+
+
 class InsErrorMpfModel:
     """The INS error model for :class:`MarginalizedPF`: psi-angle dynamics, altimeter, shots.
+
+    The state is :data:`gravfg.ins_errors.STATES` followed by :attr:`extra` (the altimeter's
+    declared errors, :data:`ALTIMETER_STATES`), of which the first two components are the
+    particles'.
 
     Parameters
     ----------
     scenario : Scenario
-        ``[ins]`` noise densities, ``[altimeter] noise_m``, ``[gradiometer]``, ``[mpf]``.
+        ``[ins]`` noise densities, ``[altimeter]`` (``noise_m``; ``bias_m``,
+        ``markov_sigma_m``, ``markov_tau_s`` under ``mpf.altimeter_error = "states"``),
+        ``[gradiometer]``, ``[mpf]``.
     database : GravityDatabase
     map_model : GradientErrorModel, optional
         Required with ``mpf.map_error = "white"``.
+    disturbance_walk : ndarray, shape (3,), optional
+        Accelerometer-bias random walk (NED, m/s^2/sqrt(s)) standing for the unmodelled
+        gravity disturbance (``mpf.gravity_disturbance = "process_noise"``,
+        :func:`disturbance_bias_walk`); None: none.
     """
 
-    def __init__(self, scenario: Scenario, database, map_model=None) -> None:
+    def __init__(self, scenario: Scenario, database, map_model=None, disturbance_walk=None):
         self.scenario = scenario
         cfg = scenario.mpf
         g = scenario.gradiometer
+        alt = scenario.altimeter
         self.shot = ShotLikelihood(g, database, cfg.map_error, map_model, cfg.shot_noise)
         self.jitter_var_per_s = cfg.sigma_pos_m**2 * g.rate_hz  # m^2 per second of flight
-        self.alt_var = max(scenario.altimeter.noise_m, 1e-3) ** 2
-        self.C_alt = np.zeros((1, len(STATES) - N_NONLINEAR))
-        self.C_alt[0, LIN_D] = -1.0  # h_alt - h_INS = -c_D + n
+        self.alt_var = max(alt.noise_m, 1e-3) ** 2
+        sig = {"alt_bias": alt.bias_m, "alt_markov": alt.markov_sigma_m}
+        on = cfg.altimeter_error == "states"
+        self.extra = tuple(n for n in ALTIMETER_STATES if on and sig[n] > 0)
+        self.extra_sigma = np.array([sig[n] for n in self.extra], float)
+        self.n_state = len(STATES) + len(self.extra)
+        self.walk = None if disturbance_walk is None else np.asarray(disturbance_walk, float)
+        self.C_alt = np.zeros((1, self.n_state - N_NONLINEAR))
+        self.C_alt[0, LIN_D] = -1.0  # h_alt - h_INS = -c_D + bias + markov + n
+        self.C_alt[0, len(STATES) - N_NONLINEAR :] = 1.0
 
     def transition(self, ctx: Interval) -> tuple[np.ndarray, np.ndarray]:
-        """``F, Q`` over ``ctx.dt`` along the INS state ``ctx.x``, jitter included."""
+        """``F, Q`` over ``ctx.dt`` along the INS state ``ctx.x``: jitter, walk, altimeter."""
         ins = self.scenario.ins
         x = ctx.x
-        F, Q = ins_error_model(
+        F15, Q15 = ins_error_model(
             ctx.dt, float(x[0]), ins.accel_noise_density, ins.gyro_noise_density, v_n=x[3:6]
         )
-        Q = Q.copy()
+        n0, n = len(STATES), self.n_state
+        F, Q = np.eye(n), np.zeros((n, n))
+        F[:n0, :n0], Q[:n0, :n0] = F15, Q15
         Q[0, 0] += self.jitter_var_per_s * ctx.dt
         Q[1, 1] += self.jitter_var_per_s * ctx.dt
+        if self.walk is not None:  # the bias walk's own variance (its drive of v over dt neglected)
+            Q[9:12, 9:12] += np.diag(self.walk**2 * ctx.dt)
+        for j, name in enumerate(self.extra):
+            if name == "alt_markov":
+                phi = math.exp(-ctx.dt / self.scenario.altimeter.markov_tau_s)
+                F[n0 + j, n0 + j] = phi
+                Q[n0 + j, n0 + j] = self.extra_sigma[j] ** 2 * (1.0 - phi * phi)
         return F, Q
+
+    def initial_covariance(self, data: SensorData) -> np.ndarray:
+        """Prior covariance of the whole state: :func:`initial_covariance` and the extras'."""
+        P = np.zeros((self.n_state, self.n_state))
+        P[: len(STATES), : len(STATES)] = initial_covariance(self.scenario, data)
+        idx = np.arange(len(STATES), self.n_state)
+        P[idx, idx] = self.extra_sigma**2
+        return P
 
     def linear_measurement(self, ctx: Interval, h_alt: float):
         """The altimeter: ``(C, R, z)`` with ``z = h_alt - h_INS``."""
@@ -487,6 +551,27 @@ class InsErrorMpfModel:
     def loglik(self, xn: np.ndarray, ctx: Interval, shot: tuple[float, float]) -> np.ndarray:
         """The PF's shot log-likelihood at the candidates ``INS + (dN, dE)``."""
         return self.shot.loglik(xn, ctx.x, *shot)
+
+
+def disturbance_bias_walk(scenario: Scenario, data: SensorData, database) -> np.ndarray:
+    """Accelerometer-bias random walk standing for the gravity disturbance the IMU feels.
+
+    As the smoother's ``gravity_disturbance = "process_noise"``: ``sqrt(2 sigma^2 / tau)`` per
+    axis, ``sigma`` the RMS of the map's own disturbance vector along the dead-reckoned route
+    (:func:`gravfg.estimators.pf.dead_reckoned_route`; horizontal components pooled), ``tau =
+    smoother.disturbance_distance_km / v`` at the initial ground speed. A statistic of the
+    map, not the world's realisation. Returns NED, m/s^2/sqrt(s), shape (3,).
+    """
+    lla = dead_reckoned_route(scenario, data)
+    dg = np.asarray(database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2]), float)
+    dg = dg[np.all(np.isfinite(dg), axis=1)]
+    if dg.size == 0:
+        raise ValueError("mpf.gravity_disturbance = 'process_noise': the map serves no vector here")
+    rms = np.sqrt(np.mean(dg**2, axis=0))
+    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
+    speed = max(math.hypot(data.x0[3], data.x0[4]), 1.0)
+    tau = scenario.smoother.disturbance_distance_km * 1e3 / speed
+    return np.sqrt(2.0 * np.array([horiz, horiz, rms[2]]) ** 2 / tau)
 
 
 def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:
@@ -563,12 +648,17 @@ def run_mpf(
     cfg = scenario.mpf
     if cfg.map_error != "ignore" and map_model is None:
         map_model = route_map_error(scenario, data, database)
-    model = InsErrorMpfModel(scenario, database, map_model if cfg.map_error != "ignore" else None)
+    walk = None
+    if cfg.gravity_disturbance == "process_noise":
+        walk = disturbance_bias_walk(scenario, data, database)
+    model = InsErrorMpfModel(
+        scenario, database, map_model if cfg.map_error != "ignore" else None, walk
+    )
     filt = MarginalizedPF(
         cfg.particles,
         rng,
-        np.zeros(len(STATES)),
-        initial_covariance(scenario, data),
+        np.zeros(model.n_state),
+        model.initial_covariance(data),
         N_NONLINEAR,
         cfg.resampling,
         cfg.resample_threshold,
@@ -621,7 +711,7 @@ def run_mpf(
         n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
         mean = filt.mean()
         dn = mean[:N_NONLINEAR]
-        dl = np.zeros(len(STATES) - N_NONLINEAR)
+        dl = np.zeros(model.n_state - N_NONLINEAR)  # the altimeter's states are never fed back
         dl[fed] = mean[N_NONLINEAR:][fed]
         apply_feedback(x, dn, dl)
         filt.shift(dn, dl)
