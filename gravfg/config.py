@@ -322,7 +322,7 @@ class Mpf:
         doc="resampling scheme",
     )
     sigma_pos_m: float = _f(
-        2.0,
+        5.0,
         kind="nonneg",
         doc="position jitter, m per shot: a random walk of the particles' north and east "
         "error, part of the model (so the cloud does not collapse)",

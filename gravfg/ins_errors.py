@@ -52,6 +52,7 @@ def ins_error_model(
     gyro_noise: float,
     v_n: np.ndarray | None = None,
     g: float | None = None,
+    C_nb: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Discrete free-inertial INS error model (3-D psi-angle form), steps of ``dt``.
 
@@ -83,6 +84,10 @@ def ins_error_model(
         Velocity for the transport rate, m/s (default: at rest).
     g : float, optional
         Gravity, m/s^2 (default: normal gravity at ``lat``).
+    C_nb : ndarray, shape (3, 3) or (m, 3, 3), optional
+        Attitude: when given, the bias states are *body-frame* accelerometer and gyro biases
+        (their columns of the system matrix rotated by ``C_nb``, constant over the step), as
+        an IMU's are; default: NED biases (the bound's form).
 
     Returns
     -------
@@ -97,10 +102,14 @@ def ins_error_model(
     G[6:9, 3:6] = np.eye(3)
     GQG = G @ np.diag([accel_noise**2] * 3 + [gyro_noise**2] * 3) @ G.T
     M = np.zeros((lats.size, 2 * n, 2 * n))
+    Cs = None if C_nb is None else np.broadcast_to(C_nb, (lats.size, 3, 3))
     for i, (la, v) in enumerate(zip(lats, vs, strict=True)):
         gi = float(earth.normal_gravity(la, 0.0)) if g is None else g
         r_n, r_e = earth.radii(la)
         A = _psi_matrices(float(la), np.asarray(v, float), gi, math.sqrt(float(r_n * r_e)))
+        if Cs is not None:
+            A[3:6, 9:12] = A[3:6, 9:12] @ Cs[i]
+            A[6:9, 12:15] = A[6:9, 12:15] @ Cs[i]
         M[i, :n, :n] = -A
         M[i, :n, n:] = GQG
         M[i, n:, n:] = A.T

@@ -430,3 +430,19 @@ def test_realistic_altimeter_needs_its_states():
     ne = horizontal_error_ne(est.lla, truth.lla[np.searchsorted(truth.t, est.t)])
     nees = np.einsum("ki,kij,kj->k", ne[1:], np.linalg.inv(est.cov_ne[1:]), ne[1:])
     assert np.mean(nees) < 3.0, np.mean(nees)
+
+
+def test_body_frame_biases():
+    """``ins_error_model(..., C_nb=...)``: identity gives the NED-bias model bit for bit; a
+    heading of 90 deg makes a body-x accelerometer bias drive the east velocity as a NED east
+    bias does (to 1e-12 of the response)."""
+    from gravfg.earth import rotations
+
+    lat, v = 0.9, np.array([100.0, 0.0, 0.0])
+    F0, Q0 = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v)
+    F1, Q1 = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v, C_nb=np.eye(3))
+    assert np.array_equal(F0, F1) and np.array_equal(Q0, Q1)
+    C = rotations._rodrigues(np.array([0.0, 0.0, math.pi / 2]))
+    F2, _ = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v, C_nb=C)
+    ix, iE = STATES.index("baN"), STATES.index("baE")  # body x is the 10th state here
+    assert np.allclose(F2[:9, ix], F0[:9, iE], atol=1e-12 * np.abs(F0[:9, iE]).max())

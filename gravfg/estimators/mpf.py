@@ -473,6 +473,9 @@ class Interval:
 #: when ``mpf.altimeter_error = "states"`` and ``[altimeter]`` declares it (sigma > 0): the
 #: per-flight bias (random constant) and the first-order Gauss-Markov error, m (height up).
 ALTIMETER_STATES = ("alt_bias", "alt_markov")
+#: Bias states in the body frame (the IMU's), the error model's bias columns rotated by the
+#: INS attitude; False: NED biases (the bound's).
+BODY_BIASES = True
 
 
 class InsErrorMpfModel:
@@ -511,6 +514,7 @@ class InsErrorMpfModel:
         self.extra_sigma = np.array([sig[n] for n in self.extra], float)
         self.n_state = len(STATES) + len(self.extra)
         self.walk = None if disturbance_walk is None else np.asarray(disturbance_walk, float)
+        self.body_biases = BODY_BIASES
         self.C_alt = np.zeros((1, self.n_state - N_NONLINEAR))
         self.C_alt[0, LIN_D] = -1.0  # h_alt - h_INS = -c_D + bias + markov + n
         self.C_alt[0, len(STATES) - N_NONLINEAR :] = 1.0
@@ -520,7 +524,12 @@ class InsErrorMpfModel:
         ins = self.scenario.ins
         x = ctx.x
         F15, Q15 = ins_error_model(
-            ctx.dt, float(x[0]), ins.accel_noise_density, ins.gyro_noise_density, v_n=x[3:6]
+            ctx.dt,
+            float(x[0]),
+            ins.accel_noise_density,
+            ins.gyro_noise_density,
+            v_n=x[3:6],
+            C_nb=x[6:15].reshape(3, 3) if self.body_biases else None,
         )
         n0, n = len(STATES), self.n_state
         F, Q = np.eye(n), np.zeros((n, n))
