@@ -9,8 +9,9 @@ particle's history, is Gaussian and is carried by a Kalman filter.
 The model
 ---------
 The state is the 15-state psi-angle error of the running INS (:func:`gravfg.ins_errors.
-ins_error_model`: NED position, NED velocity, psi angles, NED accelerometer and gyro biases),
-written as a *correction* ``c`` (truth = INS + ``c``, as the PF's particles; the model is
+ins_error_model`: NED position, NED velocity, psi angles, accelerometer and gyro biases in the
+body frame, its ``C_nb`` option: the IMU's own, whose prior sigmas are per body axis), written
+as a *correction* ``c`` (truth = INS + ``c``, as the PF's particles; the model is
 linear and homogeneous, so ``c = -error`` has the same ``F`` and ``Q``). Discretised over each
 altimeter interval along the INS solution (latitude and velocity of the interval's start)::
 
@@ -80,10 +81,11 @@ The choices
   paper's world has none): the smoother's accelerometer-bias random walk of PSD ``2 sigma^2 /
   tau`` from the map's own vector statistics along the dead-reckoned route
   (:func:`disturbance_bias_walk`).
-- **Jitter** ``mpf.sigma_pos_m`` (default 2 m per shot; the PF's 25 m is its whole process
+- **Jitter** ``mpf.sigma_pos_m`` (default 5 m per shot; the PF's 25 m is its whole process
   noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
-  position uncertainty grows by it, so it trades consistency against diversity (measured
-  below: 0 m collapses the cloud under the sharper signal-model likelihood).
+  position uncertainty grows by it, so it trades consistency against diversity. 500 particles
+  under-represent the posterior over hours: with 2 m the cloud is confidently wrong in the
+  second half of the full route (measured below), more particles or more jitter cure it.
 - **Likelihood** ``mpf.shot_noise``: ``"isotropic"`` (default) is exactly the PF's
   ``sigma_S``; ``"signal"`` the signal model's own noise normal to the ellipse (the smoother's
   ``shot_noise = "signal"``). The isotropic ``sigma_S`` is the upper envelope of that noise:
@@ -101,53 +103,65 @@ and the database, never the truth.
 
 Measured
 --------
-The paper's scenario shortened to 3600 s (``gravfg run liverpool_toulouse --flights 4
---estimators ins,pf,mpf --workers 1 --set route.duration_s=3600``; flights 0-3, the same
-sensor data for every estimator; filtering bound 346 m, smoothing bound 235 m; mean NEES of
-2 dof, 2 when consistent; wall time per flight on a shared 2-core machine, 500 particles):
+The paper's scenario, four flights (0-3), ``gravfg run liverpool_toulouse --flights 4
+--estimators ins,pf,mpf --workers 1`` (with ``--set route.duration_s=3600`` for the first
+block); the same sensor data for every estimator; RMS radial error pooled over every epoch,
+its ratio to the filtering bound, mean NEES (2 dof: 2 when consistent), wall time per flight on
+a shared, loaded 2-core machine; 500 particles, 5 m jitter:
 
-===========================  ========  =============  =========  ==========
-estimator                    RMS (m)   RMS / filter   mean NEES  s / flight
-===========================  ========  =============  =========  ==========
-INS                          1222      3.53           --         0.13
-PF (paper)                    584      1.69           0.28       1.11
-MPF (defaults: isotropic)     447      1.29           0.97       2.32
-MPF, ``shot_noise=signal``    343      0.99           1.70       1.78
-===========================  ========  =============  =========  ==========
+============================  ===========================  ===========================
+estimator                     3600 s (bound 346 m)         full route (bound 384 m)
+============================  ===========================  ===========================
+INS                           1222 m, 3.53 x               2794 m, 7.27 x
+PF (paper)                    584 m, 1.69 x, 0.28, 1.0 s   641 m, 1.67 x, 0.34, 3.2 s
+MPF (defaults: isotropic)     444 m, 1.28 x, 0.84, 3.4 s   628 m, 1.64 x, 1.32, 11.9 s
+MPF, ``shot_noise=signal``    347 m, 1.00 x, 1.27, 5.3 s   443 m, 1.15 x, 1.80, 14.8 s
+============================  ===========================  ===========================
 
-The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]) is met by
-``shot_noise = "signal"``; the default, the PF's own likelihood, meets the RMS but not the NEES
-on these four flights: the measured reason is the isotropic likelihood's information loss (5.5
-x, above), which makes the cloud wider than its errors. Per 10-minute window of the four
-flights (RMS error / RMS reported sigma, m): isotropic 39/71, 237/218, 401/433, 444/607,
-514/785, 719/889; signal 41/70, 191/201, 262/303, 387/368, 430/471, 516/538 (both conservative
-in the first minutes, where the 25 m initial spread exceeds the aligned INS's error). With
-20,000 particles (isotropic, flights 0-3): RMS 425 m (1.23 x), NEES 0.92, 30-55 s per flight:
-the particle count is not what keeps the default from the target. The jitter and the
-likelihood, varied on twelve 3600 s flights (0-11; RMS / filter bound, mean NEES):
+The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]): the
+default, the PF's own likelihood, meets the RMS over an hour but not the NEES, and on the full
+route neither; ``shot_noise = "signal"`` meets both on the full route and the RMS over an hour
+(NEES 1.27 on these four easy flights, 1.50 on twelve). The measured reason the default misses:
+the isotropic likelihood's information loss (5.5 x, above) makes the cloud wider than its
+errors (per 10-minute window of the 3600 s flights, RMS error / RMS reported sigma, m:
+isotropic 39/71, 237/218, 401/433, 444/607, 514/785, 719/889; signal 41/70, 191/201, 262/303,
+387/368, 430/471, 516/538; measured with 2 m jitter) and, given up that much information, the
+filter cannot reach the bound. With 20,000 particles (isotropic, 2 m, flights 0-3, 3600 s):
+1.23 x, NEES 0.92: the particle count is not the reason.
 
-=========  =====================  =====================
-jitter     isotropic              signal
-=========  =====================  =====================
-0 m        1.28, 1.77             1.07, 5.64 (collapse)
-2 m        1.29, 1.45             1.01, 2.24
-5 m        1.30, 1.07             1.00, 1.52
-=========  =====================  =====================
+Jitter and likelihood on twelve 3600 s flights (0-11; RMS / filter bound, mean NEES):
 
-The RMS hardly depends on the jitter; the NEES falls with it, and without jitter the sharper
-signal likelihood collapses the cloud (NEES 5.6). Flights 0-3 are easier than 4-11
-(isotropic, 2 m: NEES 0.97 against 1.69), so four flights say little about the NEES.
-``mpf.feedback = "all"`` (attitude fed back too; 5 m jitter, flights 0-3): RMS 1.24 x against
-1.28 x, NEES 0.81 against 0.84: no measurable difference, so the PF's default is kept.
+=========  ==============  ==============
+jitter     isotropic       signal
+=========  ==============  ==============
+2 m        1.26, 1.49      1.00, 2.07
+5 m        1.30, 1.13      1.03, 1.50
+10 m       1.21, 0.69      1.09, 1.08
+=========  ==============  ==============
+
+Over an hour the RMS hardly depends on the jitter and the NEES falls with it (flights 0-3 are
+easier than 4-11: isotropic 2 m NEES 0.97 against 1.69); without jitter the signal likelihood
+collapses the cloud (NEES 5.6, NED biases). The full route decides the default: with 2 m the
+500-particle cloud is confidently wrong in its second half (isotropic: 2.01 x, NEES 3.57, worse
+than the PF; flights 1-2 NEES 6.7, 3.8 and 2.2 at 500, 2000 and 8000 particles: the cloud
+under-represents the posterior), with 5 m 1.64 x / 1.32 and NEES at most 2.05 in every half
+hour, with 10 m 1.51 x / 0.87 (NED biases). ``mpf.feedback = "all"`` (attitude fed back too;
+twelve 3600 s flights, 2 m): 1.28 x / 1.46 against 1.29 x / 1.45: no difference, so the PF's
+default is kept. Body-frame against NED bias states: 1.64 x / 1.32 against 1.63 x / 1.26 on the
+full route (the heading turns 3.3 deg over the route).
+
 Off the paper's world (``liverpool_toulouse_realistic``, 1800 s, flights 0-2, the same sensor
 data; RMS / mean NEES; the PF with its scenario's ``pf.map_error = "white"``: 764 m / 0.24):
-MPF ``map_error = "white"`` 418 m / 1.20, with ``gravity_disturbance = "process_noise"`` 389 m
-/ 0.98; with ``altimeter_error = "ignore"`` 1283 m / 3412 (the altimeter's bias and
+MPF ``map_error = "white"`` 416 m / 0.91, with ``gravity_disturbance = "process_noise"`` 390 m
+/ 0.75; with ``altimeter_error = "ignore"`` 1591 m / 620 (the altimeter's bias and
 Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what the shipped
-realistic scenario, which has no ``[mpf]`` section, gives) 931 m / 60: like the PF, the MPF
+realistic scenario, which has no ``[mpf]`` section, gives) 936 m / 25: like the PF, the MPF
 needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
+
 Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
-discretisation excluded, a loaded 2-core machine): 0.35 ms at 500 particles, 24 ms at 20,000.
+discretisation excluded, load average 5-6 on the 2 cores): 0.35 ms at 500 particles, 24 ms at
+20,000 (13 ms of it the per-particle prediction kernel). A 3600 s flight takes 2-5 s, the full
+route 12-15 s (the PF: 1-3 s).
 """
 
 from __future__ import annotations
