@@ -1,0 +1,748 @@
+"""A marginalised (Rao-Blackwellised) particle filter on the INS error state.
+
+After Nordlund and Gustafsson (2009, "Marginalized particle filter for accurate and reliable
+terrain-aided navigation", IEEE TAES) and Schön, Gustafsson and Nordlund (2005): the map
+measures only the horizontal position, and the INS error dynamics are linear, so the state
+splits into a *nonlinear* part sampled by particles and a *linear* part that, given a
+particle's history, is Gaussian and is carried by a Kalman filter.
+
+The model
+---------
+The state is the 15-state psi-angle error of the running INS (:func:`gravfg.ins_errors.
+ins_error_model`: NED position, NED velocity, psi angles, accelerometer and gyro biases in the
+body frame, its ``C_nb`` option: the IMU's own, whose prior sigmas are per body axis), written
+as a *correction* ``c`` (truth = INS + ``c``, as the PF's particles; the model is
+linear and homogeneous, so ``c = -error`` has the same ``F`` and ``Q``). Discretised over each
+altimeter interval along the INS solution (latitude and velocity of the interval's start)::
+
+    c(k+1) = F c(k) + w,   w ~ N(0, Q + diag(j^2, j^2, 0, ...))
+
+``F, Q`` the Van Loan discretisation with the scenario's ``[ins]`` white noise (Table 1);
+biases random constants with prior sigmas from :meth:`gravfg.config.Ins.level_flight_bias_
+sigmas` (bias, misalignment and scale factor folded as the bound folds them); ``j`` the
+particles' position jitter (``mpf.sigma_pos_m`` per shot, scaled to the interval), a random
+walk of the north/east error that is *part of the model* (below). The initial covariance is
+the sigmas every estimator is told (:func:`gravfg.estimators.ins.initial_sigmas`) plus the bias
+sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``.
+
+- nonlinear part ``c_n = (dN, dE)``: particles. Each shot weighs them by exactly the PF's
+  likelihood (:class:`gravfg.estimators.likelihood.ShotLikelihood`, ``mpf.map_error`` ignore
+  or white);
+- linear part ``c_l`` (13: down position, velocity, psi, biases): one mean per particle and one
+  covariance ``P`` shared by all (the same Riccati recursion for every particle: the dynamics
+  and the linear measurements do not depend on the particle).
+
+Each step, for particle ``i`` with ``c_l ~ N(m_i, P)``, the joint prediction of ``(c_n(k+1),
+c_l(k+1))`` is Gaussian with means ``F [c_n,i; m_i]`` and the shared covariance ``S = F
+blockdiag(0, P) F^T + Q``. The particle's new position is drawn from its marginal ``N(mu_n,i,
+S_nn)`` (the bootstrap proposal of the marginalised model: ``S_nn = F_nl P F_nl^T + Q_nn``
+spreads each particle by the velocity and attitude uncertainty) and the linear part is then
+*conditioned on the drawn motion*::
+
+    m_i <- mu_l,i + S_ln S_nn^-1 (c_n,i(k+1) - mu_n,i),    P <- S_ll - S_ln S_nn^-1 S_nl
+
+This is the Nordlund-Gustafsson "measurement" of the linear states by the particles' motion
+(``c_n(k+1) - F_nn c_n(k) = F_nl c_l(k) + w_n``), written as one Gaussian conditioning so that
+the cross-covariance ``Q_nl`` of the position and velocity noise is kept exactly (the
+decorrelated form of Schön et al. gives the same). It is what makes the filter an MPF: a
+particle whose positions moved as a 0.1 m/s velocity error would move them gets that velocity
+error. Hence the jitter must be part of ``Q``: jitter added after the step would be read as
+velocity and make the linear means overconfident.
+
+The altimeter is a linear measurement of the down-position correction, ``h_alt - h_INS =
+-c_D + n`` (``noise_m``): a Kalman update of every mean with the shared gain, and the weights
+multiplied by each particle's innovation likelihood. The INS therefore runs *without* its own
+altimeter damping loop (the filter's vertical feedback replaces it: using the readings twice,
+in the loop and as a measurement, would count them twice).
+
+The choices
+-----------
+- **Feedback, every shot, full gain.** The weighted mean correction (position from the
+  particles; down position and velocity from the linear means; with ``mpf.feedback = "all"``
+  the attitude too) is applied to the INS and subtracted from every particle and mean: a change
+  of variables that leaves each candidate and ``P`` unchanged, so no information is lost, and
+  it keeps the INS (the point the error model is linearised about and the vertical channel,
+  unstable free-inertial) near the truth. The PF needs a small fixed gain (0.05) because its
+  kinematic correction model has no restoring dynamics; here the mean *is* the filter's
+  estimate. The biases are never fed back (that would need corrected IMU samples): they stay
+  states and keep driving the error through ``F``. Attitude feedback is off by default as in
+  the PF, although here the attitude is a Kalman state and not a random walk (measured below).
+- **Vertical channel**: the psi model's free vertical channel, the altimeter as its
+  measurement, as the bound has it. Under ``mpf.altimeter_error = "states"`` (default) the
+  altimeter's declared bias (random constant) and Gauss-Markov error (``[altimeter] bias_m,
+  markov_sigma_m, markov_tau_s``, exact discretisation) are two more linear states the
+  altimeter reads (``h_alt - h_INS = -c_D + b + m + n``); the paper's altimeter declares none,
+  so there the filter is unchanged. Taken as white noise they are ruinous: a height error
+  ``B`` is a gravity error ``2 g B / R`` in the free vertical channel (4.6e-5 m/s^2 for 15 m),
+  which the Kalman part explains partly as an east-velocity error through the Eötvös term
+  (``1.2e-4 s^-1``: 0.4 m/s), and the cloud, diversified only by that confident velocity,
+  follows it (measured below).
+- **Gravity disturbance** ``mpf.gravity_disturbance = "process_noise"`` (off by default, the
+  paper's world has none): the smoother's accelerometer-bias random walk of PSD ``2 sigma^2 /
+  tau`` from the map's own vector statistics along the dead-reckoned route
+  (:func:`disturbance_bias_walk`).
+- **Jitter** ``mpf.sigma_pos_m`` (default 5 m per shot; the PF's 25 m is its whole process
+  noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
+  position uncertainty grows by it, so it trades consistency against diversity. 500 particles
+  under-represent the posterior over hours: with 2 m the cloud is confidently wrong in the
+  second half of the full route (measured below), more particles or more jitter cure it.
+- **Likelihood** ``mpf.shot_noise``: ``"isotropic"`` (default) is exactly the PF's
+  ``sigma_S``; ``"signal"`` the signal model's own noise normal to the ellipse (the smoother's
+  ``shot_noise = "signal"``). The isotropic ``sigma_S`` is the upper envelope of that noise:
+  at the paper's ``dphi = 0.576`` rad the simulator's shot carries 5.5 times the Fisher
+  information the isotropic likelihood assumes (``analysis.information.shot_information`` /
+  ``isotropic_shot_information`` = 1.11e6 / 2.02e5 rad^-2), which is why the default filter
+  is conservative and above the bound (measured below).
+
+The core algorithm (:class:`MarginalizedPF`: weights, the shared Riccati recursion, the
+conditioning, resampling, re-centring) takes a model object (:class:`InsErrorMpfModel`, or any
+object with ``transition(ctx) -> (F, Q)``, ``loglik(c_n, ctx, y)`` and optionally
+``linear_measurement(ctx, y)``), kept apart as in nchopin/particles; tests/test_mpf.py checks
+it against a Kalman filter on a linear-Gaussian model. The filter reads only the sensor data
+and the database, never the truth.
+
+Measured
+--------
+The paper's scenario, four flights (0-3), ``gravfg run liverpool_toulouse --flights 4
+--estimators ins,pf,mpf --workers 1`` (with ``--set route.duration_s=3600`` for the first
+block); the same sensor data for every estimator; RMS radial error pooled over every epoch,
+its ratio to the filtering bound, mean NEES (2 dof: 2 when consistent), wall time per flight on
+a shared, loaded 2-core machine; 500 particles, 5 m jitter:
+
+============================  ===========================  ===========================
+estimator                     3600 s (bound 346 m)         full route (bound 384 m)
+============================  ===========================  ===========================
+INS                           1222 m, 3.53 x               2794 m, 7.27 x
+PF (paper)                    584 m, 1.69 x, 0.28, 1.0 s   641 m, 1.67 x, 0.34, 3.2 s
+MPF (defaults: isotropic)     444 m, 1.28 x, 0.84, 3.4 s   628 m, 1.64 x, 1.32, 11.9 s
+MPF, ``shot_noise=signal``    347 m, 1.00 x, 1.27, 5.3 s   443 m, 1.15 x, 1.80, 14.8 s
+============================  ===========================  ===========================
+
+The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]): the
+default, the PF's own likelihood, meets the RMS over an hour but not the NEES, and on the full
+route neither; ``shot_noise = "signal"`` meets both on the full route and the RMS over an hour
+(NEES 1.27 on these four easy flights, 1.50 on twelve). The measured reason the default misses:
+the isotropic likelihood's information loss (5.5 x, above) makes the cloud wider than its
+errors (per 10-minute window of the 3600 s flights, RMS error / RMS reported sigma, m:
+isotropic 39/71, 237/218, 401/433, 444/607, 514/785, 719/889; signal 41/70, 191/201, 262/303,
+387/368, 430/471, 516/538; measured with 2 m jitter) and, given up that much information, the
+filter cannot reach the bound. With 20,000 particles (isotropic, 2 m, flights 0-3, 3600 s):
+1.23 x, NEES 0.92: the particle count is not the reason.
+
+Jitter and likelihood on twelve 3600 s flights (0-11; RMS / filter bound, mean NEES):
+
+=========  ==============  ==============
+jitter     isotropic       signal
+=========  ==============  ==============
+2 m        1.26, 1.49      1.00, 2.07
+5 m        1.30, 1.13      1.03, 1.50
+10 m       1.21, 0.69      1.09, 1.08
+=========  ==============  ==============
+
+Over an hour the RMS hardly depends on the jitter and the NEES falls with it (flights 0-3 are
+easier than 4-11: isotropic 2 m NEES 0.97 against 1.69); without jitter the signal likelihood
+collapses the cloud (NEES 5.6, NED biases). The full route decides the default: with 2 m the
+500-particle cloud is confidently wrong in its second half (isotropic: 2.01 x, NEES 3.57, worse
+than the PF; flights 1-2 NEES 6.7, 3.8 and 2.2 at 500, 2000 and 8000 particles: the cloud
+under-represents the posterior), with 5 m 1.64 x / 1.32 and NEES at most 2.05 in every half
+hour, with 10 m 1.51 x / 0.87 (NED biases). ``mpf.feedback = "all"`` (attitude fed back too;
+twelve 3600 s flights, 2 m): 1.28 x / 1.46 against 1.29 x / 1.45: no difference, so the PF's
+default is kept. Body-frame against NED bias states: 1.64 x / 1.32 against 1.63 x / 1.26 on the
+full route (the heading turns 3.3 deg over the route).
+
+Off the paper's world (``liverpool_toulouse_realistic``, 1800 s, flights 0-2, the same sensor
+data; RMS / mean NEES; the PF with its scenario's ``pf.map_error = "white"``: 764 m / 0.24):
+MPF ``map_error = "white"`` 416 m / 0.91, with ``gravity_disturbance = "process_noise"`` 390 m
+/ 0.75; with ``altimeter_error = "ignore"`` 1591 m / 620 (the altimeter's bias and
+Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what the shipped
+realistic scenario, which has no ``[mpf]`` section, gives) 936 m / 25: like the PF, the MPF
+needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
+
+Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
+discretisation excluded, load average 5-6 on the 2 cores): 0.35 ms at 500 particles, 24 ms at
+20,000 (13 ms of it the per-particle prediction kernel). A 3600 s flight takes 2-5 s, the full
+route 12-15 s (the PF: 1-3 s).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from gravfg import earth, strapdown
+from gravfg.config import Scenario
+from gravfg.earth import rotations
+from gravfg.estimators.ins import initial_sigmas
+from gravfg.estimators.likelihood import ShotLikelihood
+from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.resampling import resample
+from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.maps.accuracy import GradientErrorModel
+from gravfg.types import Estimate, SensorData
+
+#: Size of the nonlinear part (north and east position correction, m).
+N_NONLINEAR = 2
+#: Indices, within the linear part (``STATES[2:]``), of the down position, velocity and psi.
+LIN_D, LIN_VEL, LIN_ATT = 0, slice(1, 4), slice(4, 7)
+#: Interval between re-discretisations of the error model along the INS, s: the coefficients
+#: (latitude, velocity) change by ~1e-3 relative in 60 s at 100 m/s, and one 30 x 30 matrix
+#: exponential costs about as much as 10 filter updates.
+MODEL_REFRESH_S = 60.0
+#: Linear-part components fed back into the INS, per ``mpf.feedback``.
+FEEDBACK_LINEAR = {"position_velocity": slice(0, 4), "all": slice(0, 7)}
+
+
+class MarginalizedPF:
+    """The MPF algorithm for ``x = (x_n, x_l)`` with linear-Gaussian dynamics.
+
+    Model-agnostic: ``x_n`` (the first ``n_nonlinear`` components) is sampled, ``x_l`` is
+    Gaussian given each particle's history, with one covariance ``P`` shared by every
+    particle (linear dynamics and linear measurements that do not depend on ``x_n``).
+
+    Parameters
+    ----------
+    n : int
+        Number of particles (>= 2).
+    rng : numpy.random.Generator
+        Draws the initial particles, the process noise (unless given) and the resampling.
+    mean0 : ndarray, shape (d,)
+        Prior mean of the full state.
+    P0 : ndarray, shape (d, d)
+        Prior covariance of the full state (its nonlinear block positive definite).
+    n_nonlinear : int
+        Number of leading components sampled by particles.
+    scheme : str
+        Resampling scheme (:mod:`gravfg.estimators.resampling`).
+    threshold : float
+        Resample when ``N_eff < threshold * n``.
+
+    Attributes
+    ----------
+    xn : ndarray, shape (n, n_nonlinear)
+        Particles.
+    ml : ndarray, shape (n, d - n_nonlinear)
+        Each particle's linear mean.
+    P : ndarray, shape (d - n_nonlinear, d - n_nonlinear)
+        The shared linear covariance.
+    logw : ndarray, shape (n,)
+        Log-weights (unnormalised, max 0).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        rng: np.random.Generator,
+        mean0: np.ndarray,
+        P0: np.ndarray,
+        n_nonlinear: int = N_NONLINEAR,
+        scheme: str = "systematic",
+        threshold: float = 0.5,
+    ) -> None:
+        mean0 = np.asarray(mean0, float)
+        P0 = np.asarray(P0, float)
+        d = mean0.size
+        if int(n) < 2:
+            raise ValueError(f"MarginalizedPF: n = {n!r}: expected at least 2 particles")
+        if P0.shape != (d, d) or not np.all(np.isfinite(P0)):
+            raise ValueError(f"MarginalizedPF: P0 has shape {P0.shape}: expected finite ({d}, {d})")
+        if not 0 < n_nonlinear < d:
+            raise ValueError(f"MarginalizedPF: n_nonlinear = {n_nonlinear}: expected 1..{d - 1}")
+        self.n, self.rng, self.k = int(n), rng, int(n_nonlinear)
+        self.scheme, self.threshold = scheme, float(threshold)
+        k = self.k
+        Pnn, Pln = P0[:k, :k], P0[k:, :k]
+        L = _cholesky(Pnn, "the prior covariance of the nonlinear part")
+        self.xn = mean0[:k] + rng.standard_normal((self.n, k)) @ L.T
+        G = np.linalg.solve(Pnn, Pln.T).T  # P_ln P_nn^-1
+        self.ml = mean0[k:] + (self.xn - mean0[:k]) @ G.T
+        self.P = _sym(P0[k:, k:] - G @ Pln.T)
+        self.logw = np.zeros(self.n)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (n,)."""
+        w = np.exp(self.logw - self.logw.max())
+        return w / w.sum()
+
+    def predict(self, F: np.ndarray, Q: np.ndarray, noise: np.ndarray | None = None) -> None:
+        """Time update with the motion "measurement" of the linear part (in place).
+
+        Draws each particle from ``N(F_nn x_n + F_nl m, S_nn)``, ``S_nn = F_nl P F_nl^T +
+        Q_nn``, then conditions its linear mean on the drawn motion (module docstring).
+        ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
+        """
+        k = self.k
+        F = np.ascontiguousarray(F, dtype=float)
+        Fnn, Fnl, Fln, Fll = (np.ascontiguousarray(b) for b in (F[:k, :k], F[:k, k:], F[k:, :k],
+                                                                F[k:, k:]))  # fmt: skip
+        PF = self.P @ Fnl.T
+        Snn = _sym(Fnl @ PF + Q[:k, :k])
+        Sln = Fll @ PF + Q[k:, :k]
+        Sll = Fll @ self.P @ Fll.T + Q[k:, k:]
+        L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
+        K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
+        if noise is None:
+            noise = self.rng.standard_normal((self.n, k))
+        _predict_particles(self.xn, self.ml, Fnn, Fnl, Fln, Fll, L, K, noise)
+        self.P = _sym(Sll - K @ Snn @ K.T)
+
+    def update_linear(self, C: np.ndarray, R: np.ndarray, z: np.ndarray) -> None:
+        """Kalman update with ``z = C x_l + v``, ``v ~ N(0, R)``; reweights by the innovation.
+
+        The gain and the covariance are shared (Joseph form); each particle's weight is
+        multiplied by ``N(z; C m_i, C P C^T + R)`` (its innovation's likelihood).
+        """
+        C = np.atleast_2d(np.asarray(C, float))
+        R = np.atleast_2d(np.asarray(R, float))
+        z = np.atleast_1d(np.asarray(z, float))
+        S = _sym(C @ self.P @ C.T + R)
+        K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
+        _update_particles(self.ml, self.logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
+        A = np.eye(self.P.shape[0]) - K @ C
+        self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
+        self.logw -= self.logw.max()
+
+    def reweight(self, ll: np.ndarray) -> bool:
+        """Multiply the weights by ``exp(ll)``; False (weights kept) if every particle is -inf."""
+        new = self.logw + ll
+        if not np.isfinite(new.max()):
+            return False
+        self.logw = new - new.max()
+        return True
+
+    def resample_if_needed(self) -> tuple[float, bool]:
+        """Resample (particles and their linear means) when ``N_eff < threshold * n``."""
+        w = self.weights
+        n_eff = 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
+        if n_eff < self.threshold * self.n:
+            idx = resample(w, self.rng, self.scheme)
+            self.xn, self.ml = self.xn[idx], self.ml[idx]
+            self.logw = np.zeros(self.n)
+            return n_eff, True
+        return n_eff, False
+
+    def step(self, model, ctx, y=None, y_linear=None, noise=None) -> tuple[float, bool, bool]:
+        """One model-driven step: predict, linear update, reweight by ``y``, resample.
+
+        ``model.transition(ctx) -> (F, Q)``; ``model.linear_measurement(ctx, y_linear) -> (C,
+        R, z)`` when ``y_linear`` is given; ``model.loglik(x_n, ctx, y)`` when ``y`` is given.
+
+        Returns
+        -------
+        n_eff : float
+        resampled, updated : bool
+        """
+        self.predict(*model.transition(ctx), noise)
+        if y_linear is not None:
+            self.update_linear(*model.linear_measurement(ctx, y_linear))
+        updated = False
+        if y is not None:
+            updated = self.reweight(model.loglik(self.xn, ctx, y))
+        n_eff, resampled = self.resample_if_needed()
+        return n_eff, resampled, updated
+
+    def shift(self, dn: np.ndarray, dl: np.ndarray) -> None:
+        """Re-centre: subtract ``dn`` from every particle and ``dl`` from every linear mean."""
+        self.xn -= dn
+        self.ml -= dl
+
+    def mean(self) -> np.ndarray:
+        """Posterior mean of the full state, shape (d,)."""
+        w = self.weights
+        return np.r_[_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)]
+
+    def covariance(self) -> np.ndarray:
+        """Posterior covariance of the full state: the weighted spread plus ``P``."""
+        w = self.weights
+        x = np.hstack([self.xn, self.ml])
+        dx = x - w @ x
+        cov = (dx * w[:, None]).T @ dx
+        cov[self.k :, self.k :] += self.P
+        return _sym(cov)
+
+    def position_covariance(self) -> np.ndarray:
+        """Weighted covariance of the particles (the nonlinear part), shape (k, k)."""
+        return _weighted_covariance(self.weights, self.xn)
+
+
+# Per-particle kernels (numba, one thread). The same algebra as numpy's matrix products over
+# the particles, but without BLAS: on a shared 2-core machine OpenBLAS's threads contend with
+# other processes and a (20,000 x 13) product or a dot of the weights took 10 ms, where these
+# loops take a few hundred microseconds.
+
+
+@njit(cache=True)
+def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
+    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``."""
+    n, k = xn.shape
+    nl = ml.shape[1]
+    mun = np.empty(k)
+    mul = np.empty(nl)
+    e = np.empty(k)
+    for i in range(n):
+        for a in range(k):
+            acc = 0.0
+            for b in range(k):
+                acc += Fnn[a, b] * xn[i, b]
+            for b in range(nl):
+                acc += Fnl[a, b] * ml[i, b]
+            mun[a] = acc
+        for a in range(nl):
+            acc = 0.0
+            for b in range(k):
+                acc += Fln[a, b] * xn[i, b]
+            for b in range(nl):
+                acc += Fll[a, b] * ml[i, b]
+            mul[a] = acc
+        for a in range(k):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += L[a, b] * noise[i, b]
+            e[a] = acc
+        for a in range(k):
+            xn[i, a] = mun[a] + e[a]
+        for a in range(nl):
+            acc = mul[a]
+            for b in range(k):
+                acc += K[a, b] * e[b]
+            ml[i, a] = acc
+
+
+@njit(cache=True)
+def _update_particles(ml, logw, C, K, z, Sinv):
+    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``."""
+    n, nl = ml.shape
+    nz = z.shape[0]
+    innov = np.empty(nz)
+    for i in range(n):
+        for a in range(nz):
+            acc = z[a]
+            for b in range(nl):
+                acc -= C[a, b] * ml[i, b]
+            innov[a] = acc
+        q = 0.0
+        for a in range(nz):
+            for b in range(nz):
+                q += innov[a] * Sinv[a, b] * innov[b]
+        logw[i] -= 0.5 * q
+        for a in range(nl):
+            acc = 0.0
+            for b in range(nz):
+                acc += K[a, b] * innov[b]
+            ml[i, a] += acc
+
+
+@njit(cache=True)
+def _weighted_mean(w, x):
+    out = np.zeros(x.shape[1])
+    for i in range(x.shape[0]):
+        for a in range(x.shape[1]):
+            out[a] += w[i] * x[i, a]
+    return out
+
+
+@njit(cache=True)
+def _weighted_covariance(w, x):
+    m = _weighted_mean(w, x)
+    k = x.shape[1]
+    out = np.zeros((k, k))
+    for i in range(x.shape[0]):
+        for a in range(k):
+            da = x[i, a] - m[a]
+            for b in range(a, k):
+                out[a, b] += w[i] * da * (x[i, b] - m[b])
+    for a in range(k):
+        for b in range(a):
+            out[a, b] = out[b, a]
+    return out
+
+
+def _sym(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + A.T)
+
+
+def _cholesky(A: np.ndarray, what: str) -> np.ndarray:
+    try:
+        return np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            f"MarginalizedPF: {what} is not positive definite: {A.tolist()} (give the "
+            "nonlinear part a prior and some process noise, e.g. mpf.sigma_pos_m > 0)"
+        ) from None
+
+
+@dataclass
+class Interval:
+    """What one model step needs of the running INS: its state at the step's start and ``dt``."""
+
+    x: np.ndarray
+    dt: float
+
+
+#: Error states of the altimeter the model may append to the linear part, in this order, each
+#: when ``mpf.altimeter_error = "states"`` and ``[altimeter]`` declares it (sigma > 0): the
+#: per-flight bias (random constant) and the first-order Gauss-Markov error, m (height up).
+ALTIMETER_STATES = ("alt_bias", "alt_markov")
+#: Bias states in the body frame (the IMU's), the error model's bias columns rotated by the
+#: INS attitude; False: NED biases (the bound's).
+BODY_BIASES = True
+
+
+class InsErrorMpfModel:
+    """The INS error model for :class:`MarginalizedPF`: psi-angle dynamics, altimeter, shots.
+
+    The state is :data:`gravfg.ins_errors.STATES` followed by :attr:`extra` (the altimeter's
+    declared errors, :data:`ALTIMETER_STATES`), of which the first two components are the
+    particles'.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[ins]`` noise densities, ``[altimeter]`` (``noise_m``; ``bias_m``,
+        ``markov_sigma_m``, ``markov_tau_s`` under ``mpf.altimeter_error = "states"``),
+        ``[gradiometer]``, ``[mpf]``.
+    database : GravityDatabase
+    map_model : GradientErrorModel, optional
+        Required with ``mpf.map_error = "white"``.
+    disturbance_walk : ndarray, shape (3,), optional
+        Accelerometer-bias random walk (NED, m/s^2/sqrt(s)) standing for the unmodelled
+        gravity disturbance (``mpf.gravity_disturbance = "process_noise"``,
+        :func:`disturbance_bias_walk`); None: none.
+    """
+
+    def __init__(self, scenario: Scenario, database, map_model=None, disturbance_walk=None):
+        self.scenario = scenario
+        cfg = scenario.mpf
+        g = scenario.gradiometer
+        alt = scenario.altimeter
+        self.shot = ShotLikelihood(g, database, cfg.map_error, map_model, cfg.shot_noise)
+        self.jitter_var_per_s = cfg.sigma_pos_m**2 * g.rate_hz  # m^2 per second of flight
+        self.alt_var = max(alt.noise_m, 1e-3) ** 2
+        sig = {"alt_bias": alt.bias_m, "alt_markov": alt.markov_sigma_m}
+        on = cfg.altimeter_error == "states"
+        self.extra = tuple(n for n in ALTIMETER_STATES if on and sig[n] > 0)
+        self.extra_sigma = np.array([sig[n] for n in self.extra], float)
+        self.n_state = len(STATES) + len(self.extra)
+        self.walk = None if disturbance_walk is None else np.asarray(disturbance_walk, float)
+        self.body_biases = BODY_BIASES
+        self.C_alt = np.zeros((1, self.n_state - N_NONLINEAR))
+        self.C_alt[0, LIN_D] = -1.0  # h_alt - h_INS = -c_D + bias + markov + n
+        self.C_alt[0, len(STATES) - N_NONLINEAR :] = 1.0
+
+    def transition(self, ctx: Interval) -> tuple[np.ndarray, np.ndarray]:
+        """``F, Q`` over ``ctx.dt`` along the INS state ``ctx.x``: jitter, walk, altimeter."""
+        ins = self.scenario.ins
+        x = ctx.x
+        F15, Q15 = ins_error_model(
+            ctx.dt,
+            float(x[0]),
+            ins.accel_noise_density,
+            ins.gyro_noise_density,
+            v_n=x[3:6],
+            C_nb=x[6:15].reshape(3, 3) if self.body_biases else None,
+        )
+        n0, n = len(STATES), self.n_state
+        F, Q = np.eye(n), np.zeros((n, n))
+        F[:n0, :n0], Q[:n0, :n0] = F15, Q15
+        Q[0, 0] += self.jitter_var_per_s * ctx.dt
+        Q[1, 1] += self.jitter_var_per_s * ctx.dt
+        if self.walk is not None:  # the bias walk's own variance (its drive of v over dt neglected)
+            Q[9:12, 9:12] += np.diag(self.walk**2 * ctx.dt)
+        for j, name in enumerate(self.extra):
+            if name == "alt_markov":
+                phi = math.exp(-ctx.dt / self.scenario.altimeter.markov_tau_s)
+                F[n0 + j, n0 + j] = phi
+                Q[n0 + j, n0 + j] = self.extra_sigma[j] ** 2 * (1.0 - phi * phi)
+        return F, Q
+
+    def initial_covariance(self, data: SensorData) -> np.ndarray:
+        """Prior covariance of the whole state: :func:`initial_covariance` and the extras'."""
+        P = np.zeros((self.n_state, self.n_state))
+        P[: len(STATES), : len(STATES)] = initial_covariance(self.scenario, data)
+        idx = np.arange(len(STATES), self.n_state)
+        P[idx, idx] = self.extra_sigma**2
+        return P
+
+    def linear_measurement(self, ctx: Interval, h_alt: float):
+        """The altimeter: ``(C, R, z)`` with ``z = h_alt - h_INS``."""
+        return self.C_alt, np.array([[self.alt_var]]), np.array([h_alt - ctx.x[2]])
+
+    def loglik(self, xn: np.ndarray, ctx: Interval, shot: tuple[float, float]) -> np.ndarray:
+        """The PF's shot log-likelihood at the candidates ``INS + (dN, dE)``."""
+        return self.shot.loglik(xn, ctx.x, *shot)
+
+
+def disturbance_bias_walk(scenario: Scenario, data: SensorData, database) -> np.ndarray:
+    """Accelerometer-bias random walk standing for the gravity disturbance the IMU feels.
+
+    As the smoother's ``gravity_disturbance = "process_noise"``: ``sqrt(2 sigma^2 / tau)`` per
+    axis, ``sigma`` the RMS of the map's own disturbance vector along the dead-reckoned route
+    (:func:`gravfg.estimators.pf.dead_reckoned_route`; horizontal components pooled), ``tau =
+    smoother.disturbance_distance_km / v`` at the initial ground speed. A statistic of the
+    map, not the world's realisation. Returns NED, m/s^2/sqrt(s), shape (3,).
+    """
+    lla = dead_reckoned_route(scenario, data)
+    dg = np.asarray(database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2]), float)
+    dg = dg[np.all(np.isfinite(dg), axis=1)]
+    if dg.size == 0:
+        raise ValueError("mpf.gravity_disturbance = 'process_noise': the map serves no vector here")
+    rms = np.sqrt(np.mean(dg**2, axis=0))
+    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
+    speed = max(math.hypot(data.x0[3], data.x0[4]), 1.0)
+    tau = scenario.smoother.disturbance_distance_km * 1e3 / speed
+    return np.sqrt(2.0 * np.array([horiz, horiz, rms[2]]) ** 2 / tau)
+
+
+def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:
+    """Prior covariance of the 15-state correction (:data:`gravfg.ins_errors.STATES` order).
+
+    The told sigmas (:func:`gravfg.estimators.ins.initial_sigmas`), the horizontal position at
+    least ``pf.initial_sigma_pos_m``, and the level-flight bias sigmas of ``[ins]``.
+    """
+    told = initial_sigmas(scenario, data)
+    pos = told["position"].copy()
+    pos[:2] = np.maximum(pos[:2], scenario.pf.initial_sigma_pos_m)
+    g0 = float(earth.normal_gravity(data.x0[0], data.x0[2]))
+    sig_a, sig_g = scenario.ins.level_flight_bias_sigmas(g0)
+    sig = np.r_[pos, told["velocity"], told["attitude"], sig_a, sig_g]
+    return np.diag(sig**2)
+
+
+def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
+    """Correct the packed INS state ``x`` in place by a correction (truth = INS + correction).
+
+    ``dn`` (2,): north, east (m); ``dl`` the linear part (13,), of which the down position,
+    the NED velocity and the psi angles are applied (zeros leave a part alone). The psi
+    error ``psi`` has ``C_nb(INS) = exp(-[psi x]) C_nb(true)`` to first order, so a correction
+    ``c = -psi`` is applied as ``C_nb <- exp(-[c x]) C_nb``.
+    """
+    lat, h = x[0], x[2]
+    r_n, r_e = earth.radii_kernel(lat)
+    x[0] += dn[0] / (r_n + h)
+    x[1] += dn[1] / ((r_e + h) * math.cos(lat))
+    x[2] -= dl[LIN_D]
+    x[3:6] += dl[LIN_VEL]
+    att = dl[LIN_ATT]
+    if np.any(att):
+        C = x[6:15].reshape(3, 3).copy()
+        x[6:15] = (rotations._rodrigues(-att) @ C).ravel()
+
+
+def run_mpf(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    progress: Callable[[float], None] | None = None,
+    *,
+    map_model: GradientErrorModel | None = None,
+) -> Estimate:
+    """Run the MPF-aided INS over one flight.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[mpf]`` settings, the sensors' constants, ``pf.initial_sigma_pos_m``.
+    data : SensorData
+        IMU, altimeter, shots, ``x0`` and its told sigmas (never the truth).
+    database : GravityDatabase
+        The navigation map.
+    rng : numpy.random.Generator
+        The filter's stream (``"mpf"`` of :func:`gravfg.streams.flight_streams`).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
+    map_model : GradientErrorModel, optional
+        The map's stated error for ``mpf.map_error = "white"``; by default
+        :func:`gravfg.estimators.pf.route_map_error`. Unused under ``"ignore"``.
+
+    Returns
+    -------
+    Estimate
+        Per shot (plus ``t = 0``): the corrected INS position, the particles' horizontal
+        covariance, the map's ``dg_z/dz`` at the estimate, and ``extra`` ``n_eff`` and
+        ``resampled``.
+    """
+    if data.shots is None:
+        raise ValueError("run_mpf: the sensor data hold no gradiometer shots")
+    cfg = scenario.mpf
+    if cfg.map_error != "ignore" and map_model is None:
+        map_model = route_map_error(scenario, data, database)
+    walk = None
+    if cfg.gravity_disturbance == "process_noise":
+        walk = disturbance_bias_walk(scenario, data, database)
+    model = InsErrorMpfModel(
+        scenario, database, map_model if cfg.map_error != "ignore" else None, walk
+    )
+    filt = MarginalizedPF(
+        cfg.particles,
+        rng,
+        np.zeros(model.n_state),
+        model.initial_covariance(data),
+        N_NONLINEAR,
+        cfg.resampling,
+        cfg.resample_threshold,
+    )
+    fed = FEEDBACK_LINEAR[cfg.feedback]
+    # the INS without its altimeter loop: the filter takes the readings as measurements
+    no_loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=1.0)
+    shots = data.shots
+    spa = data.steps_per_alt
+    t_shot = np.asarray(shots.t, float)
+    k_shot = np.rint(t_shot / data.dt).astype(np.int64)
+    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0) or np.any(k_shot < 0):
+        raise ValueError(
+            "run_mpf: shot times must be increasing non-negative multiples of the altimeter "
+            f"interval ({spa * data.dt} s)"
+        )
+    m = t_shot.size
+    nan_alt = np.full(1, np.nan)
+    x = data.x0.copy()
+    out = np.empty((m + 1, strapdown.STATE_SIZE))
+    out[0] = x
+    cov = np.empty((m + 1, 2, 2))
+    cov[0] = filt.position_covariance()
+    n_eff = np.empty(m + 1)
+    n_eff[0] = cfg.particles
+    resampled = np.zeros(m + 1)
+    dt_alt = spa * data.dt
+    refresh = max(1, int(round(MODEL_REFRESH_S / dt_alt)))
+    n_alt = 0  # altimeter intervals since the last discretisation
+    k0 = 0
+    for j in range(m):
+        if progress is not None and j % 60 == 0:
+            progress(float(t_shot[j]))
+        k1 = int(k_shot[j])
+        for k in range(k0, k1, spa):  # one altimeter interval each
+            if n_alt % refresh == 0:
+                F, Q = model.transition(Interval(x=x.copy(), dt=dt_alt))
+            n_alt += 1
+            strapdown.propagate(
+                x, data.f_ib_b[k : k + spa], data.omega_ib_b[k : k + spa], data.dt, nan_alt,
+                spa, no_loop,
+            )  # fmt: skip
+            filt.predict(F, Q)
+            h_alt = data.alt_h[k // spa] if k // spa < data.alt_h.size else math.nan
+            if math.isfinite(h_alt):
+                filt.update_linear(*model.linear_measurement(Interval(x=x, dt=dt_alt), h_alt))
+        if not shots.failed[j]:
+            shot = (float(shots.s0[j]), float(shots.s1[j]))
+            filt.reweight(model.loglik(filt.xn, Interval(x=x, dt=dt_alt), shot))
+        n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
+        mean = filt.mean()
+        dn = mean[:N_NONLINEAR]
+        dl = np.zeros(model.n_state - N_NONLINEAR)  # the altimeter's states are never fed back
+        dl[fed] = mean[N_NONLINEAR:][fed]
+        apply_feedback(x, dn, dl)
+        filt.shift(dn, dl)
+        out[j + 1] = x
+        cov[j + 1] = filt.position_covariance()
+        k0 = k1
+    lla = out[:, 0:3]
+    t = np.concatenate([[0.0], t_shot])
+    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
+    extra = {"n_eff": n_eff, "resampled": resampled}
+    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)

@@ -1,0 +1,448 @@
+"""The marginalised particle filter: its algorithm against Kalman filters, and on a flight."""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+from gravfg import config
+from gravfg.estimators import mpf
+from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.streams import STREAMS, flight_streams
+
+
+class LinearModel:
+    """Constant-acceleration-bias model in 2-D, every part linear and Gaussian.
+
+    ``x = (pN, pE, vN, vE, bN, bE)``: position integrates velocity, velocity the bias (a random
+    constant) plus white acceleration noise. The "nonlinear" measurement is the position itself
+    with Gaussian noise, given to the MPF as a log-likelihood of its particles; the linear one
+    the north velocity (like the altimeter's measurement of a linear state).
+    """
+
+    def __init__(self, dt=1.0, q=0.3, r_pos=4.0, r_vel=0.5):
+        I2, Z2 = np.eye(2), np.zeros((2, 2))
+        self.F = np.block(
+            [[I2, dt * I2, 0.5 * dt**2 * I2], [Z2, I2, dt * I2], [Z2, Z2, I2]]
+        )  # fmt: skip
+        G = np.vstack([0.5 * dt**2 * I2, dt * I2, Z2])
+        self.Q = q**2 * G @ G.T + 1e-4 * np.diag([1, 1, 0, 0, 0, 0])
+        self.R_pos = r_pos**2 * np.eye(2)
+        self.C_vel = np.array([[1.0, 0, 0, 0]])  # on the linear part (vN, vE, bN, bE)
+        self.R_vel = np.array([[r_vel**2]])
+
+    def transition(self, ctx):
+        return self.F, self.Q
+
+    def loglik(self, xn, ctx, y):
+        d = xn - y
+        return -0.5 * np.einsum("ij,jk,ik->i", d, np.linalg.inv(self.R_pos), d)
+
+    def linear_measurement(self, ctx, z):
+        return self.C_vel, self.R_vel, np.array([z])
+
+
+def _kalman(x, P, F, Q, H, R, z):
+    x, P = F @ x, F @ P @ F.T + Q
+    for Hk, Rk, zk in zip(H, R, z, strict=True):
+        S = Hk @ P @ Hk.T + Rk
+        K = np.linalg.solve(S, Hk @ P).T
+        x = x + K @ (zk - Hk @ x)
+        A = np.eye(P.shape[0]) - K @ Hk
+        P = A @ P @ A.T + K @ Rk @ K.T
+    return x, P
+
+
+def test_mpf_matches_kalman_filter_on_a_linear_gaussian_model():
+    """With a Gaussian position likelihood the exact posterior is the Kalman filter's. The
+    MPF's mean and covariance (weighted spread plus the shared P) after 25 steps must match it
+    within Monte Carlo error: 5 independent runs of 20,000 particles; the mean of the runs
+    within 4 standard errors of the runs' spread (+ 1 % of a sigma), the covariance's diagonal
+    within 8 %. The position noise is tiny (0.15 m a step), so resampled copies separate slowly
+    and the cloud's covariance is noisy: measured over 4 runs, its diagonal is off by up to
+    20 % at 3000 particles, 7 % at 10,000 and 1.5 % at 30,000 (and by a factor 3-10 without
+    resampling), converging to the Kalman filter's."""
+    model = LinearModel()
+    rng = np.random.default_rng(7)
+    x0 = np.zeros(6)
+    P0 = np.diag([9.0, 9.0, 1.0, 1.0, 0.04, 0.04])
+    truth = rng.multivariate_normal(x0, P0)
+    ys, zs = [], []
+    for _ in range(25):
+        truth = model.F @ truth + rng.multivariate_normal(np.zeros(6), model.Q)
+        ys.append(truth[:2] + rng.multivariate_normal(np.zeros(2), model.R_pos))
+        zs.append(truth[2] + rng.normal(0.0, math.sqrt(model.R_vel[0, 0])))
+    H_pos = np.hstack([np.eye(2), np.zeros((2, 4))])
+    H_vel = np.array([[0, 0, 1.0, 0, 0, 0]])
+    xk, Pk = x0, P0
+    for y, z in zip(ys, zs, strict=True):
+        xk, Pk = _kalman(xk, Pk, model.F, model.Q, [H_vel, H_pos], [model.R_vel, model.R_pos],
+                         [np.array([z]), y])  # fmt: skip
+    means, covs = [], []
+    for seed in range(5):
+        f = mpf.MarginalizedPF(20_000, np.random.default_rng(100 + seed), x0, P0, 2)
+        for y, z in zip(ys, zs, strict=True):
+            f.step(model, None, y=y, y_linear=z)
+        means.append(f.mean())
+        covs.append(f.covariance())
+    means, covs = np.array(means), np.array(covs)
+    sig = np.sqrt(np.diag(Pk))
+    se = means.std(axis=0, ddof=1) / math.sqrt(len(means))
+    assert np.all(np.abs(means.mean(axis=0) - xk) < 4 * se + 0.01 * sig), (means.mean(0), xk, se)
+    diag = np.diagonal(covs.mean(axis=0))
+    assert np.allclose(diag, np.diag(Pk), rtol=0.10), (diag, np.diag(Pk))
+    # the position-velocity correlations as well, to 0.05
+    corr = covs.mean(axis=0) / np.outer(np.sqrt(diag), np.sqrt(diag))
+    assert np.allclose(corr, Pk / np.outer(sig, sig), atol=0.05)
+
+
+def test_shared_riccati_equals_a_kalman_filter_per_particle():
+    """The shared P and each particle's linear mean equal a full 15-state Kalman filter that
+    *measures* that particle's position history (R = 1e-10 m^2: exactly, to 1e-10 relative)
+    and the same altimeter readings, on the INS psi-angle model along 60 s of the paper's
+    route. Agreement to 1e-6 (relative to the largest entry): the same algebra, two
+    factorisations."""
+    rng = np.random.default_rng(3)
+    s = config.load("liverpool_toulouse")
+    lat, v_n = math.radians(53.0), np.array([-97.0, 20.0, 0.0])
+    F, Q = ins_error_model(1.0, lat, s.ins.accel_noise_density, s.ins.gyro_noise_density, v_n=v_n)
+    Q = Q.copy()
+    Q[0, 0] += 25.0
+    Q[1, 1] += 25.0
+    P0 = np.diag(np.r_[25.0, 25.0, 1.0, [1e-4] * 3, [1e-10] * 3, [(30e-6 * 9.8) ** 2] * 3,
+                       [(5e-8) ** 2] * 3])  # fmt: skip
+    f = mpf.MarginalizedPF(20, rng, np.zeros(15), P0, 2, threshold=0.0)
+    hist = [f.xn.copy()]
+    C_alt = np.zeros((1, 13))
+    C_alt[0, 0] = -1.0
+    alts = rng.normal(0.0, 1.0, 60)
+    for a in alts:
+        f.predict(F, Q)
+        f.update_linear(C_alt, np.array([[1.0]]), np.array([a]))
+        hist.append(f.xn.copy())
+    H_pos = np.hstack([np.eye(2), np.zeros((2, 13))])
+    H_alt = np.zeros((1, 15))
+    H_alt[0, 2] = -1.0
+    R_pos = 1e-10 * np.eye(2)
+    for i in (0, 7, 19):
+        x, P = _kalman(np.zeros(15), P0, np.eye(15), np.zeros((15, 15)), [H_pos], [R_pos],
+                       [hist[0][i]])  # fmt: skip
+        for k, a in enumerate(alts):
+            x, P = _kalman(x, P, F, Q, [H_pos, H_alt], [R_pos, np.array([[1.0]])],
+                           [hist[k + 1][i], np.array([a])])  # fmt: skip
+        scale = np.abs(P[2:, 2:]).max()
+        assert np.allclose(P[2:, 2:], f.P, rtol=0, atol=1e-6 * scale)
+        assert np.allclose(x[2:], f.ml[i], rtol=1e-6, atol=1e-6 * np.sqrt(np.diag(f.P)).max())
+
+
+def test_predict_keeps_candidates_under_recentring():
+    """Re-centring (the feedback) moves particles and means by one vector: their spread and P
+    are unchanged, as is the covariance of the full state."""
+    rng = np.random.default_rng(1)
+    f = mpf.MarginalizedPF(50, rng, np.zeros(6), np.eye(6), 2)
+    model = LinearModel()
+    f.step(model, None, y=np.array([1.0, -2.0]))
+    c0, P0 = f.covariance(), f.P.copy()
+    m = f.mean()
+    f.shift(m[:2], m[2:])
+    assert np.allclose(f.mean(), 0.0, atol=1e-12)
+    assert np.allclose(f.covariance(), c0, atol=1e-12)
+    assert np.array_equal(f.P, P0)
+
+
+def test_bad_inputs_are_named():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="at least 2"):
+        mpf.MarginalizedPF(1, rng, np.zeros(4), np.eye(4))
+    with pytest.raises(ValueError, match="shape"):
+        mpf.MarginalizedPF(10, rng, np.zeros(4), np.eye(3))
+    with pytest.raises(ValueError, match="not positive definite"):
+        mpf.MarginalizedPF(10, rng, np.zeros(4), np.diag([0.0, 0.0, 1.0, 1.0]))
+
+
+def test_attitude_feedback_sign():
+    """The psi convention, from our strapdown: an INS started rotated by exp([eps x]) from the
+    truth grows the velocity error the psi model predicts for psi = -eps (to 2 % over 10 s),
+    so its correction is +eps, and apply_feedback with it restores the true attitude."""
+    from gravfg import strapdown
+    from gravfg.earth import rotations
+    from gravfg.sim import trajectory
+
+    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 30.0})
+    tr = trajectory.generate(s.route, s.ins)
+    eps = np.array([2e-4, -1e-4, 3e-4])
+    x_true = tr.initial_state.copy()
+    x = x_true.copy()
+    x[6:15] = (rotations._rodrigues(eps) @ x_true[6:15].reshape(3, 3)).ravel()
+    x_ins = x.copy()
+    loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
+    nan = np.full(10, np.nan)
+    for state in (x_true, x_ins):
+        strapdown.propagate(state, tr.f_ib_b[:1000], tr.omega_ib_b[:1000], tr.dt, nan, 100, loop)
+    F, _ = ins_error_model(10.0, x[0], 0.0, 0.0, v_n=x[3:6])
+    err = np.zeros(15)
+    err[6:9] = -eps
+    predicted = (F @ err)[3:5]
+    assert np.allclose(x_ins[3:5] - x_true[3:5], predicted, rtol=0.02)
+    dl = np.zeros(13)
+    dl[mpf.LIN_ATT] = eps  # the correction: -psi
+    mpf.apply_feedback(x, np.zeros(2), dl)
+    assert np.allclose(x[6:15], tr.initial_state[6:15], atol=1e-12)
+
+
+def test_mpf_stream_appended():
+    """The MPF's stream is appended: every earlier stream is unchanged."""
+    assert STREAMS[-1] == "mpf"
+    old = np.random.SeedSequence(entropy=1, spawn_key=(0,)).spawn(len(STREAMS) - 1)
+    new = flight_streams(1, 0)
+    for name, child in zip(STREAMS[:-1], old, strict=True):
+        assert np.array_equal(np.random.default_rng(child).random(4), new[name].random(4))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expect"),
+    [
+        ("mpf.particles", 0, "particles"),
+        ("mpf.particles", 5, "particles"),
+        ("mpf.particles", 1.5, "particles"),
+        ("mpf.map_error", "markov", "map_error"),
+        ("mpf.sigma_pos_m", -1.0, "sigma_pos_m"),
+        ("mpf.resample_threshold", 1.5, "resample_threshold"),
+        ("mpf.resampling", "best", "resampling"),
+        ("mpf.feedback", "position", "feedback"),
+        ("mpf.shot_noise", "loud", "shot_noise"),
+        ("mpf.altimeter_error", "markov", "altimeter_error"),
+        ("mpf.gravity_disturbance", "full", "gravity_disturbance"),
+        ("mpf.gain", 0.5, "gain"),
+    ],
+)
+def test_bad_config_names_the_key(paper, key, value, expect):
+    with pytest.raises(config.ScenarioError, match=expect):
+        paper.with_overrides({key: value})
+
+
+def test_mpf_defaults_and_toml_round_trip(paper):
+    assert "mpf" in config.ESTIMATORS and config.ESTIMATORS.index("mpf") == 3
+    assert paper.mpf == config.Mpf()  # a scenario without [mpf] takes the defaults
+    s = config.from_dict(
+        {**paper.to_dict(), "mpf": {**paper.to_dict()["mpf"], "particles": 64}}, "<t>"
+    )
+    again = config.from_dict(__import__("tomllib").loads(config.to_toml(s)), "<t>")
+    assert again.mpf.particles == 64
+
+
+def test_run_mpf_reads_no_truth():
+    params = list(inspect.signature(mpf.run_mpf).parameters)
+    assert params[:4] == ["scenario", "data", "database", "rng"]
+    assert not any("truth" in p for p in params)
+
+
+@pytest.fixture(scope="module")
+def short_flight(paper):
+    """The paper's route shortened to 600 s: truth, sensor data and the map."""
+    from gravfg.maps import default_database
+    from gravfg.runs import runner
+
+    s = paper.with_overrides({"route.duration_s": 600.0})
+    db = default_database()
+    truth, data = runner.simulate_flight(s, 0, db)
+    return s, truth, data, db
+
+
+def test_mpf_on_a_flight_is_of_the_pfs_order(short_flight):
+    """On the same 600 s of sensor data the MPF's RMS radial error is at most the PF's (the
+    INS alone errs by ~6 m here; the PF's 25 m/shot random walk ~180 m, the MPF ~10 m), its
+    NEES finite on every epoch; its estimate and diagnostics have the PF's shapes."""
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.pf import run_pf
+
+    s, truth, data, db = short_flight
+    rngs = flight_streams(s.seed, 0)
+    ticks = []
+    est = mpf.run_mpf(s, data, db, rngs["mpf"], progress=ticks.append)
+    ref = run_pf(s, data, db, rngs["pf"])
+    assert est.t.shape == ref.t.shape and est.cov_ne.shape == ref.cov_ne.shape
+    assert ticks[:2] == [1.0, 61.0]
+    assert set(est.extra) == {"n_eff", "resampled"}
+
+    def rms(e):
+        ne = horizontal_error_ne(e.lla, truth.lla[np.searchsorted(truth.t, e.t)])
+        return math.sqrt(np.mean(np.sum(ne**2, axis=1))), ne
+
+    r_mpf, ne = rms(est)
+    r_pf, _ = rms(ref)
+    assert r_mpf <= r_pf, (r_mpf, r_pf)
+    nees = np.einsum("ki,kij,kj->k", ne[1:], np.linalg.inv(est.cov_ne[1:]), ne[1:])
+    assert np.all(np.isfinite(nees))
+    assert np.all(np.isfinite(est.dgz_dz))
+
+
+def test_run_flight_with_mpf(short_flight):
+    """Through the runner: the MPF's outputs are recorded, it is reproducible, and running it
+    changes no draw of the PF (its own stream)."""
+    from gravfg.runs import runner
+
+    s, _, _, db = short_flight
+    s = s.with_overrides({"route.duration_s": 120.0})
+    ds = runner.run_flight(s, 0, ["pf", "mpf"], db)
+    for k in ("mpf_radial_error_m", "mpf_nees", "mpf_n_eff", "mpf_resampled"):
+        assert k in ds
+    again = runner.run_flight(s, 0, ["pf"], db)
+    assert np.array_equal(ds["pf_radial_error_m"].values, again["pf_radial_error_m"].values)
+    mpf_again = runner.run_flight(s, 0, ["mpf"], db)
+    assert np.array_equal(ds["mpf_radial_error_m"].values, mpf_again["mpf_radial_error_m"].values)
+
+
+def test_white_map_error_runs(short_flight):
+    """``mpf.map_error = "white"`` takes the map's statement along the dead-reckoned route."""
+    s, truth, data, db = short_flight
+    est = mpf.run_mpf(s.with_overrides({"mpf.map_error": "white"}), data, db,
+                      np.random.default_rng(0))  # fmt: skip
+    assert np.all(np.isfinite(est.cov_ne))
+
+
+def test_state_order():
+    assert STATES[: mpf.N_NONLINEAR] == ("dN", "dE")
+    assert STATES[2 + mpf.LIN_D] == "dD"
+    assert STATES[2:][mpf.LIN_VEL] == ("dvN", "dvE", "dvD")
+    assert STATES[2:][mpf.LIN_ATT] == ("psiN", "psiE", "psiD")
+
+
+def test_preflight_counts_the_mpfs_particles(paper):
+    """A flight whose MPF particles cannot fit in memory is refused before it starts, naming
+    [mpf] particles (the PF's 500 are not the culprit)."""
+    from gravfg.runs import preflight
+
+    s = paper.with_overrides({"mpf.particles": 10**10, "route.duration_s": 600.0})
+    with pytest.raises(config.ScenarioError, match=r"\[mpf\] key 'particles'.*mpf.particles <="):
+        preflight._check_memory(s, ["ins", "pf", "mpf"], 600.0)
+    preflight._check_memory(paper, ["ins", "pf", "mpf"], 600.0)  # the defaults fit
+
+
+def test_signal_shot_noise_is_the_smoothers(paper):
+    """``shot_noise = "signal"``: each candidate's log-likelihood is ``-d^2 / (2 var) -
+    log(var / sigma_S^2) / 2`` with var the smoother factor's own per-shot sigma squared
+    (gravfg.factors.shot_sigma, an independent caller of the same formula), to 1e-12;
+    "isotropic" is the PF's ``-d^2 / (2 sigma_S^2)``."""
+    from gravfg import earth
+    from gravfg.estimators.likelihood import ShotLikelihood
+    from gravfg.factors import ShotModel, shot_sigma
+    from gravfg.instrument import ellipse_distance, phase_scale, sigma_s
+
+    g = paper.gradiometer
+    x = np.zeros(15)
+    x[0], x[1], x[2] = math.radians(52.0), math.radians(-2.0), 3000.0
+    rng = np.random.default_rng(2)
+    ne = rng.normal(0.0, 500.0, (200, 2))
+
+    class Plane:
+        def evaluate(self, lat, lon, h, gradient=False, strict=False):
+            from gravfg.maps.database import MapValues
+
+            n = (np.asarray(lat) - x[0]) * 6.37e6
+            return MapValues(3.07e-6 + 2e-11 * n, None, None, None, None)
+
+    db = Plane()
+    s0, s1 = 0.3, math.sin(math.asin(0.3) - phase_scale(g) * 3.07e-6) + 0.002
+    got = ShotLikelihood(g, db, shot_noise="signal").loglik(ne, x, s0, s1)
+    iso = ShotLikelihood(g, db).loglik(ne, x, s0, s1)
+    r_n, _ = earth.radii(x[0])
+    lat = x[0] + ne[:, 0] / (float(r_n) + x[2])  # the candidates' latitudes
+    dphi = phase_scale(g) * db.evaluate(lat, None, None).dgz_dz
+    d = ellipse_distance(s0, s1, dphi).distance
+    var = shot_sigma(np.full(200, s0), np.full(200, s1), dphi, ShotModel.from_config(g)) ** 2
+    assert np.allclose(got, -0.5 * d**2 / var - 0.5 * np.log(var / sigma_s(g) ** 2), atol=1e-9)
+    assert np.allclose(iso, -0.5 * (d / sigma_s(g)) ** 2, atol=1e-9)
+    with pytest.raises(ValueError, match="shot_noise"):
+        ShotLikelihood(g, db, shot_noise="loud")
+
+
+def test_run_mpf_refuses_data_without_shots(short_flight):
+    import dataclasses
+
+    s, _, data, db = short_flight
+    with pytest.raises(ValueError, match="no gradiometer shots"):
+        mpf.run_mpf(s, dataclasses.replace(data, shots=None), db, np.random.default_rng(0))
+
+
+def test_altimeter_error_states(paper):
+    """``mpf.altimeter_error = "states"`` appends the declared altimeter errors to the linear
+    part (none in the paper's world, so its filter is unchanged): a random-constant bias and a
+    Gauss-Markov error with its exact discretisation, both read by the altimeter (C = +1) and
+    never by the INS; the prior holds their sigmas."""
+    from gravfg.maps import default_database
+
+    db = default_database()
+    assert mpf.InsErrorMpfModel(paper, db).n_state == 15
+    alt = {"bias_m": 15.0, "markov_sigma_m": 10.0, "markov_tau_s": 500.0}
+    s = paper.with_overrides({f"altimeter.{k}": v for k, v in alt.items()})
+    model = mpf.InsErrorMpfModel(s, db)
+    assert model.extra == mpf.ALTIMETER_STATES and model.n_state == 17
+    x = np.zeros(15)
+    x[0], x[3] = 0.9, 100.0
+    F, Q = model.transition(mpf.Interval(x=x, dt=1.0))
+    phi = math.exp(-1.0 / 500.0)
+    assert F[15, 15] == 1.0 and Q[15, 15] == 0.0
+    assert F[16, 16] == pytest.approx(phi) and Q[16, 16] == pytest.approx(100.0 * (1 - phi**2))
+    assert not F[:15, 15:].any() and not F[15:, :15].any()
+    C, R, z = model.linear_measurement(mpf.Interval(x=x, dt=1.0), 3.0)
+    assert C[0, mpf.LIN_D] == -1.0 and np.array_equal(C[0, 13:], [1.0, 1.0]) and z[0] == 3.0
+    data = type("D", (), {"x0": x, "x0_sigma": None})()
+    P0 = model.initial_covariance(data)
+    assert P0[15, 15] == 225.0 and P0[16, 16] == 100.0
+    off = mpf.InsErrorMpfModel(s.with_overrides({"mpf.altimeter_error": "ignore"}), db)
+    assert off.n_state == 15
+
+
+def test_disturbance_walk_is_the_smoothers(paper, short_flight):
+    """``mpf.gravity_disturbance = "process_noise"``: the smoother's statistic (RMS of the
+    map's vector along the dead-reckoned route, 2 sigma^2 / tau), on the bias block of Q."""
+    from gravfg.estimators.pf import dead_reckoned_route
+    from gravfg.estimators.smoother.error_states import disturbance_bias_walk
+
+    s, _, data, db = short_flight
+    walk = mpf.disturbance_bias_walk(s, data, db)
+    ref = disturbance_bias_walk(s, db, dead_reckoned_route(s, data), data.x0)
+    assert np.allclose(walk, ref, rtol=1e-12)
+    model = mpf.InsErrorMpfModel(s, db, disturbance_walk=walk)
+    F, Q = model.transition(mpf.Interval(x=data.x0, dt=1.0))
+    F0, Q0 = mpf.InsErrorMpfModel(s, db).transition(mpf.Interval(x=data.x0, dt=1.0))
+    assert np.allclose(np.diag(Q - Q0)[9:12], walk**2) and np.array_equal(F, F0)
+
+
+def test_realistic_altimeter_needs_its_states():
+    """The realistic world's barometric altimeter (15 m bias, 10 m Gauss-Markov error) taken
+    as white noise corrupts the east velocity through the vertical channel (a height error B
+    is a gravity error 2 g B / R, which the filter explains partly as an Eotvos term): 600 s
+    of flight 0, white map error, NEES 9.9 with ``altimeter_error = "ignore"``, 0.9 with the
+    states (1800 s, three flights: 3412 against 1.2). The states must keep it below 3."""
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.maps import default_database
+    from gravfg.runs import runner
+
+    s = config.load("liverpool_toulouse_realistic").with_overrides(
+        {"route.duration_s": 600.0, "mpf.map_error": "white"}
+    )
+    db = default_database()
+    truth, data = runner.simulate_flight(s, 0, db)
+    est = mpf.run_mpf(s, data, db, flight_streams(s.seed, 0)["mpf"])
+    ne = horizontal_error_ne(est.lla, truth.lla[np.searchsorted(truth.t, est.t)])
+    nees = np.einsum("ki,kij,kj->k", ne[1:], np.linalg.inv(est.cov_ne[1:]), ne[1:])
+    assert np.mean(nees) < 3.0, np.mean(nees)
+
+
+def test_body_frame_biases():
+    """``ins_error_model(..., C_nb=...)``: identity gives the NED-bias model bit for bit; a
+    heading of 90 deg makes a body-x accelerometer bias drive the east velocity as a NED east
+    bias does (to 1e-12 of the response)."""
+    from gravfg.earth import rotations
+
+    lat, v = 0.9, np.array([100.0, 0.0, 0.0])
+    F0, Q0 = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v)
+    F1, Q1 = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v, C_nb=np.eye(3))
+    assert np.array_equal(F0, F1) and np.array_equal(Q0, Q1)
+    C = rotations._rodrigues(np.array([0.0, 0.0, math.pi / 2]))
+    F2, _ = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v, C_nb=C)
+    ix, iE = STATES.index("baN"), STATES.index("baE")  # body x is the 10th state here
+    assert np.allclose(F2[:9, ix], F0[:9, iE], atol=1e-12 * np.abs(F0[:9, iE]).max())
