@@ -348,10 +348,11 @@ class Mpf:
         doc="the map's stated error in the likelihood: ignore (the paper), white (as the PF)",
     )
     shot_noise: str = _f(
-        "isotropic",
+        "signal",
         kind="choice",
         choices=("isotropic", "signal"),
-        doc="shot noise of the likelihood: the PF's isotropic sigma_S, or the signal model's",
+        doc="shot noise of the likelihood: the signal model's (as the smoother's), or the "
+        "PF's isotropic sigma_S (5.5 times less information than a shot holds)",
     )
     feedback: str = _f(
         "position_velocity",
