@@ -349,3 +349,68 @@ def test_online_smoother_recovers_from_a_wrong_first_mode(two_modes):
     err = horizontal_error_ne(earth.ecef_to_lla(res.r_filtered), truth.lla[:n])
     radial = np.hypot(err[:, 0], err[:, 1])
     assert np.max(radial[300:]) < 300.0
+
+
+def test_online_restart_follows_a_prior_that_rejects_the_estimate(two_modes):
+    """``online_restart``: a prior whose only mode is 4 km from the prediction (sigma 300 m,
+    beyond the chi-square 1e-5 point) restarts the window at its keyframe from the PF's state
+    and cloud, and the filtered estimate is then at that prior (within 3 sigma); the next,
+    true prior (180 s) rejects that in turn and brings it back (within 300 m after). Without
+    the setting nothing restarts. The first 200 keyframes; every other prior the truth."""
+    import dataclasses
+
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.smoother import Problem, solve_online
+
+    s, db, truth, data, pri = two_modes
+    k_jump = 120
+    mixtures = []
+    x_key = np.array([np.r_[truth.lla[k], truth.v_n[k], truth.C_nb[k].ravel()]
+                      for k in range(pri.x_key.shape[0])])  # fmt: skip
+    for k, mix in zip(pri.prior_index, pri.mixtures, strict=True):
+        cov = mix.covs[-1]
+        mean = np.array([[0.0, -WRONG_EAST_M]]) if k == k_jump else np.zeros((1, 2))
+        mixtures.append(GaussianMixture2D(np.ones(1), mean, cov[None], mix.origin_lla))
+    lat, h = truth.lla[k_jump, 0], truth.lla[k_jump, 2]
+    x_key[k_jump, 1] -= WRONG_EAST_M / ((earth.radii(lat)[1] + h) * np.cos(lat))
+    pri = dataclasses.replace(pri, mixtures=mixtures, x_key=x_key)
+    data = dataclasses.replace(data, x0=np.r_[truth.lla[0], truth.v_n[0], truth.C_nb[0].ravel()])
+    s_r = s.with_overrides({"smoother.priors": "inflated", "smoother.online_restart": True})
+    res = solve_online(Problem(s_r, data, db, pri, n_keyframes=200))
+    np.testing.assert_array_equal(np.flatnonzero(res.restarted), [k_jump, 180])
+    err = horizontal_error_ne(earth.ecef_to_lla(res.r_filtered), truth.lla[:200])
+    assert abs(err[k_jump, 1] + WRONG_EAST_M) < 900.0 and abs(err[k_jump, 0]) < 900.0
+    assert np.max(np.hypot(err[181:, 0], err[181:, 1])) < 300.0
+    res0 = solve_online(Problem(s.with_overrides({"smoother.priors": "inflated"}), data, db, pri,
+                                n_keyframes=200))  # fmt: skip
+    assert not res0.restarted.any()
+
+
+def test_local_level_prior_coupling_matches_the_frame_rotation():
+    """The smoothers' initial prior: a position error rotates ECEF attitude by the navigation
+    frame's rotation (finite differences of C_en, independent of the closed form), and the
+    square-root information inverts to the coupled covariance (1e-10 relative)."""
+    from scipy.spatial.transform import Rotation
+
+    from gravfg.estimators.smoother.imu_model import prior_covariances
+
+    x0 = _packed_state()
+    x0[6:15] = Rotation.from_euler("z", 37.0, degrees=True).as_matrix().ravel()
+    sig = {"position": np.array([1e4, 1e4, 3.0]), "velocity": np.full(3, 0.5),
+           "attitude": np.array([5e-5, 5e-5, 1.5e-3])}  # fmt: skip
+    c = prior_covariances(x0, sig)
+    C_nb = x0[6:15].reshape(3, 3)
+    lat, lon, h = x0[:3]
+    r_n, r_e = earth.radii(lat)
+    T = np.zeros((3, 2))
+    for j, (dlat, dlon) in enumerate(
+        [(1.0 / (r_n + h), 0.0), (0.0, 1.0 / ((r_e + h) * math.cos(lat)))]
+    ):
+        d = Rotation.from_matrix(earth.C_en(lat, lon).T @ earth.C_en(lat + dlat, lon + dlon))
+        T[:, j] = d.as_rotvec()  # NED rotation of the frame per metre north / east
+    # covariance of body attitude with body position = C_nb^T T Sigma_pn C_nb (horizontal)
+    sig_pn = np.diag([1e8, 1e8])
+    got = c["pose"][0:3, 3:6] @ C_nb.T  # back to NED position columns
+    np.testing.assert_allclose(got[:, :2], C_nb.T @ T @ sig_pn, rtol=1e-6, atol=1e-12)
+    W = c["navstate_sqrt_info"]
+    np.testing.assert_allclose(np.linalg.inv(W.T @ W), c["navstate"], rtol=1e-10, atol=1e-12)

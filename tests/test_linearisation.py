@@ -82,3 +82,25 @@ def test_a_larger_uncertainty_smooths_the_real_map():
 def test_bad_covariance_is_refused(bad):
     with pytest.raises(ValueError, match="cov_ne"):
         SmoothedMap(default_database(), bad)
+
+
+def test_a_cold_start_uncertainty_leaves_a_positive_residual():
+    """At a 10 km sigma (several correlation lengths) the fit is the regression on the nodes:
+    the variance it explains never exceeds the map's variance over the nodes (Cauchy-Schwarz
+    on the same quadrature), so Omega > 0 and the slope's information, slope^T Sigma slope /
+    Omega, stays of order one; the mean of the local gradients on 3 x 3 nodes gave Omega = 0
+    at points like these (each shot then moved the online smoother kilometres)."""
+    db = default_database()
+    cov = np.diag([1.0e8, 1.0e8])
+    m = SmoothedMap(db, cov)
+    for lat_deg, lon_deg in [(53.3, -2.9), (51.0, -1.5), (47.0, 0.5), (45.0, 1.0)]:
+        lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+        v = m.evaluate(lat, lon, 3000.0)
+        slope = np.array([float(v.d_north), float(v.d_east)])
+        om = m.residual_variance(lat, lon, 3000.0)
+        g = db.evaluate(*m._points(lat, lon, 3000.0), gradient=False, strict=False).dgz_dz
+        var = float(m.weights @ (g - m.weights @ g) ** 2)
+        explained = float(slope @ cov @ slope)
+        assert om > 0.0
+        assert explained <= var * (1 + 1e-9)
+        assert om == pytest.approx(var - explained, rel=1e-6, abs=1e-30)
