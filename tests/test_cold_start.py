@@ -388,8 +388,9 @@ def test_online_restart_follows_a_prior_that_rejects_the_estimate(two_modes):
 
 def test_local_level_prior_coupling_matches_the_frame_rotation():
     """The smoothers' initial prior: a position error rotates ECEF attitude by the navigation
-    frame's rotation (finite differences of C_en, independent of the closed form), and the
-    square-root information inverts to the coupled covariance (1e-10 relative)."""
+    frame's rotation (finite differences of C_en, independent of the closed form; to 1e-6 of
+    the coupling), and the square-root information inverts to the coupled covariance (its
+    correlations to 1e-9)."""
     from scipy.spatial.transform import Rotation
 
     from gravfg.estimators.smoother.imu_model import prior_covariances
@@ -411,6 +412,10 @@ def test_local_level_prior_coupling_matches_the_frame_rotation():
     # covariance of body attitude with body position = C_nb^T T Sigma_pn C_nb (horizontal)
     sig_pn = np.diag([1e8, 1e8])
     got = c["pose"][0:3, 3:6] @ C_nb.T  # back to NED position columns
-    np.testing.assert_allclose(got[:, :2], C_nb.T @ T @ sig_pn, rtol=1e-6, atol=1e-12)
+    want = C_nb.T @ T @ sig_pn
+    # 1e-6 of the coupling: the finite difference's second-order terms (1 m steps on 6.4e6 m)
+    np.testing.assert_allclose(got[:, :2], want, rtol=1e-6, atol=1e-6 * np.abs(want).max())
     W = c["navstate_sqrt_info"]
-    np.testing.assert_allclose(np.linalg.inv(W.T @ W), c["navstate"], rtol=1e-10, atol=1e-12)
+    d = 1.0 / np.sqrt(np.diag(c["navstate"]))  # compare correlations: the scales span 1e17
+    got_corr = d[:, None] * np.linalg.inv(W.T @ W) * d
+    np.testing.assert_allclose(got_corr, d[:, None] * c["navstate"] * d, atol=1e-9)
