@@ -409,7 +409,8 @@ class BootstrapPF:
             self.logw = np.full(self.n, -math.log(self.n))
             w = np.full(self.n, 1.0 / self.n)
         else:
-            self.logw = np.log(w)
+            with np.errstate(divide="ignore"):  # a weight of exactly 0 is log 0 = -inf
+                self.logw = np.log(w)
         dx = self.gain * (w @ self.p) * self.mask
         apply_correction(x, dx)
         self.p -= dx
