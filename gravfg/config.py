@@ -445,11 +445,6 @@ class Smoother:
         choices=("local", "statistical"),
         doc="online smoother's map slope: local, or fitted over the predicted uncertainty",
     )
-    online_shot_gate_m: float = _f(
-        0.0,
-        kind="nonneg",
-        doc="online smoother: shots only below this predicted sigma, m (PF priors alone above)",
-    )
     online_restart: bool = _f(
         False, kind="bool", doc="online smoother: restart from the PF when its prior rejects it"
     )

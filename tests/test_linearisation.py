@@ -104,3 +104,15 @@ def test_a_cold_start_uncertainty_leaves_a_positive_residual():
         assert om > 0.0
         assert explained <= var * (1 + 1e-9)
         assert om == pytest.approx(var - explained, rel=1e-6, abs=1e-30)
+
+
+def test_equivalent_white_factor_is_the_markov_models():
+    """The one equivalent-white factor (the PF's map error and the online slope use it):
+    ``(1 + phi) / (1 - phi)`` at ``phi = exp(-1 / 58)`` is 116.0 (100 m shots, 5.8 km), about
+    ``2 D / s``; a standstill shares one error between every shot: inf."""
+    from gravfg.maps.accuracy import equivalent_white_factor
+
+    phi = np.exp(-100.0 / 5800.0)
+    assert equivalent_white_factor(100.0, 5800.0) == pytest.approx((1 + phi) / (1 - phi))
+    assert equivalent_white_factor(100.0, 5800.0) == pytest.approx(2 * 5800.0 / 100.0, rel=1e-3)
+    assert equivalent_white_factor(0.0, 5800.0) == np.inf

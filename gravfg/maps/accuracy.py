@@ -592,8 +592,7 @@ class GradientErrorModel:
         than ``tau / dt`` has the same variance under both, so white shots at that variance
         carry the information of the correlated ones over any window much longer than ``tau``.
         """
-        phi = float(self.step_correlation(distance_m))
-        return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
+        return equivalent_white_factor(distance_m, self.markov_distance_m)
 
     @property
     def sigma(self) -> float:
@@ -672,3 +671,14 @@ def stated_error(map_cfg, database, lla: np.ndarray) -> GradientErrorModel:
             omission_scale=math.nan,
         )
     return stated_gradient_error(database, lla, commission_rms_mGal=map_cfg.commission_rms_mGal)
+
+
+def equivalent_white_factor(step_m: float, markov_distance_m: float) -> float:
+    """Equivalent-white variance factor ``(1 + phi) / (1 - phi)``, ``phi = exp(-step / D)``.
+
+    White samples ``step_m`` apart at this factor times a first-order Gauss-Markov error's
+    variance (distance constant ``D``) carry its information
+    (:meth:`GradientErrorModel.white_inflation`); inf for ``step_m <= 0``.
+    """
+    phi = math.exp(-float(step_m) / float(markov_distance_m))
+    return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf

@@ -283,8 +283,6 @@ def run_isam2(
         "update_ms": res.update_s[k] * 1e3,
         "fallback": res.failed[k].astype(float),
     }
-    if scenario.smoother.online_shot_gate_m > 0:
-        extra["shots_gated"] = res.gated[k].astype(float)
     if scenario.smoother.online_restart:
         extra["restarted"] = res.restarted[k].astype(float)
     # the causal monitor: each keyframe's residuals at its own filtered estimate

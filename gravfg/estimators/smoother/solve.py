@@ -57,6 +57,7 @@ from gravfg.factors import (
     gradiometer_residuals,
     max_mixture_factor,
 )
+from gravfg.maps.accuracy import equivalent_white_factor
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
 MAX_HALVINGS = 6  #: step halvings per iteration before giving up on a descent step
@@ -307,8 +308,6 @@ class OnlineResult:
         Keyframes whose update failed and were filled by dead reckoning from the last estimate.
     e_filtered : ndarray, shape (n, d)
         Error states right after each keyframe's update (d = 0 without them).
-    gated : ndarray of bool, shape (n,)
-        Keyframes whose shot was held out by ``smoother.online_shot_gate_m``.
     restarted : ndarray of bool, shape (n,)
         Keyframes where the window restarted from the PF (its prior rejected the estimate).
     """
@@ -322,7 +321,6 @@ class OnlineResult:
     update_s: np.ndarray
     failed: np.ndarray
     e_filtered: np.ndarray | None = None
-    gated: np.ndarray | None = None
     restarted: np.ndarray | None = None
 
 
@@ -410,20 +408,6 @@ def solve_online(
     # cold start's 10 km; a local slope there moved the first estimate by 7 km)
     cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
     shot_dt = float(np.median(np.diff(problem.shots.t))) if problem.shots.t.size > 1 else kf
-    # Shots held out while the predicted horizontal sigma exceeds the gate (a cold start): a
-    # shot cannot be linearised over kilometres of several map modes, so until the PF (which
-    # holds those modes) has decided, its priors are the graph's only position information,
-    # and enter at their own covariance: no shot of theirs is in the graph twice.
-    gate = float(sc.smoother.online_shot_gate_m)
-    gated = np.zeros(n, bool)
-
-    def held_out(k: int) -> bool:
-        if gate <= 0.0:
-            return False
-        pred = cov0 if k == 0 else cov_f[k - 1]
-        if not np.all(np.isfinite(pred)):
-            return False
-        return float(np.linalg.eigvalsh(pred)[-1]) > gate * gate
 
     def shot_map(k: int, p_e: np.ndarray, speed: float):
         """The map the shot at keyframe k reads, and the variance its linearisation adds."""
@@ -442,9 +426,10 @@ def solve_online(
                                         with_offset_jacobian=True)  # fmt: skip
         # the fit's error is nearly the same for the shots of one correlation distance: as
         # white noise it carries the correlated error's information only inflated by the
-        # shots that share it (the equivalent-white factor of the PF's map error)
-        phi = math.exp(-speed * shot_dt / LINEARISATION_DISTANCE_M)
-        return smap, float(c[0] ** 2 * omega) * (1.0 + phi) / (1.0 - phi)
+        # shots that share it (the equivalent-white factor of the PF's map error; inf at a
+        # standstill, where every shot shares one error: the shot is then left out)
+        n_c = equivalent_white_factor(speed * shot_dt, LINEARISATION_DISTANCE_M)
+        return smap, float(c[0] ** 2 * omega) * n_c
 
     restarted = np.zeros(n, bool)
 
@@ -480,14 +465,13 @@ def solve_online(
 
     def measurement_factors(k: int, p_e: np.ndarray, speed: float) -> list:
         out = []
-        gated[k] = held_out(k)
         if k in alt_at:
             out.append(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
                                         error_key=None if alt_row is None else E(k),
                                         error_row=alt_row))  # fmt: skip
-        if k in shot_at and not gated[k]:
+        smap, var = shot_map(k, p_e, speed) if k in shot_at else (None, math.inf)
+        if math.isfinite(var):
             j = shot_at[k]
-            smap, var = shot_map(k, p_e, speed)
             out.append(
                 gradiometer_factor(
                     X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model, smap,
@@ -496,8 +480,7 @@ def solve_online(
                 )
             )  # fmt: skip
         if k in prior_at and not restarted[k]:  # a restart's priors are this PF prior
-            infl = 1.0 if gated[k] else problem.inflation
-            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], infl))
+            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], problem.inflation))
         return out
 
     def record(k: int, est: gtsam.Values, target_r, target_R, target_cov) -> None:
@@ -575,8 +558,7 @@ def solve_online(
         progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
-        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, gated=gated,
-        restarted=restarted,
+        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, restarted=restarted,
     )  # fmt: skip
 
 
@@ -584,15 +566,15 @@ def solve_online(
 #: Gauss-Markov distance of the gradient field at flight height, taken as that of EGM2008's
 #: stated error at 3000 m (4 km half-value distance / ln 2 = 5.8 km, gravfg/maps/accuracy.py),
 #: whose short wavelengths dominate both. 100 m/s and 1 shot/s: each shot's Omega counts
-#: (1 + phi) / (1 - phi) = 115 times (a cold start's 10 km sigma: 22 km of information per
+#: (1 + phi) / (1 - phi) = 116 times (a cold start's 10 km sigma: 22 km of information per
 #: shot without it, and 600 shots held the online smoother 13 km off with a 2 km sigma).
 LINEARISATION_DISTANCE_M = 5800.0
 #: Under ``smoother.online_restart`` (cold start), a PF prior whose every component is farther
 #: than this (squared Mahalanobis, the prior's and the prediction's covariances summed;
 #: chi-square 2 dof at 1e-5) from the predicted position restarts the window from the PF's
-#: state: the online
-#: smoother sits in a mode the PF has left, and its own shots hold it there (measured: 18-31
-#: km off for 30 minutes on flight 2 of cold_start_paper while the PF was back within 1 km).
+#: state: the online smoother sits in a mode the PF has left, and its own shots hold it there
+#: (measured: 18-31 km off for 30 minutes on flight 2 of cold_start_paper while the PF was
+#: back within 1 km).
 RESTART_CHI2 = 23.03
 
 
@@ -731,8 +713,10 @@ def _reanchor(chain, est: gtsam.Values, first: int, last: int) -> None:
 
     Each interval's gravity was taken at the position predicted when it was added; a cold
     start's estimate then moves by kilometres, and a gravity vector fixed 10 km away tilts by
-    1.6 mrad: a 16 mm/s^2 horizontal force the smoother would fit as motion (measured: a
-    Schuler-like swing to 39 km on a 10 km start). The window is rebuilt on the new gravity.
+    1.6 mrad: a 16 mm/s^2 horizontal force the smoother would fit as motion. The window is
+    rebuilt on the new gravity. (Its effect alone was not isolated: on the 14.6 km start
+    whose online estimate swung to 38 km, re-anchoring changed nothing; the cause there was
+    the statistical slope, :data:`LINEARISATION_DISTANCE_M`.)
     """
     r = np.full((chain.n, 3), np.nan)
     for j in range(first, last + 1):
