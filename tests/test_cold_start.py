@@ -377,13 +377,43 @@ def test_online_restart_follows_a_prior_that_rejects_the_estimate(two_modes):
     data = dataclasses.replace(data, x0=np.r_[truth.lla[0], truth.v_n[0], truth.C_nb[0].ravel()])
     s_r = s.with_overrides({"smoother.priors": "inflated", "smoother.online_restart": True})
     res = solve_online(Problem(s_r, data, db, pri, n_keyframes=200))
-    np.testing.assert_array_equal(np.flatnonzero(res.restarted), [k_jump, 180])
+    # (60 s: the first prior below the acquisition sigma, where the told 10 km start ends)
+    np.testing.assert_array_equal(np.flatnonzero(res.restarted), [60, k_jump, 180])
     err = horizontal_error_ne(earth.ecef_to_lla(res.r_filtered), truth.lla[:200])
     assert abs(err[k_jump, 1] + WRONG_EAST_M) < 900.0 and abs(err[k_jump, 0]) < 900.0
     assert np.max(np.hypot(err[181:, 0], err[181:, 1])) < 300.0
     res0 = solve_online(Problem(s.with_overrides({"smoother.priors": "inflated"}), data, db, pri,
                                 n_keyframes=200))  # fmt: skip
     assert not res0.restarted.any()
+
+
+def test_online_smoother_follows_the_pf_while_it_acquires(two_modes):
+    """``online_restart``: while the PF acquires, the online smoother's output is the PF's.
+
+    The flight is told a 10 km start (above ``ACQUISITION_SIGMA_M``), and its priors at 60,
+    120 and 180 s are multi-modal (0.8 on a mode 4 km east, 0.2 on the true one): until the
+    first unimodal prior (240 s) every filtered and smoothed output is the PF's estimate and
+    covariance, to rounding, and flagged ``acquiring``. At 240 s the window starts from that
+    prior (restarted there, and nowhere else), within 3 of its 300 m sigmas, and the later
+    true priors hold it within 300 m over the last 300 s. The same flight without the setting
+    stays in the wrong mode at 60-180 s (the test above)."""
+    from gravfg.earth.geodesy import horizontal_error_ne
+    from gravfg.estimators.smoother import Problem, solve_online
+
+    s, db, truth, data, pri = two_modes
+    s_r = s.with_overrides({"smoother.priors": "inflated", "smoother.online_restart": True})
+    res = solve_online(Problem(s_r, data, db, pri))
+    np.testing.assert_array_equal(np.flatnonzero(res.acquiring), np.arange(240))
+    np.testing.assert_array_equal(np.flatnonzero(res.restarted), [240])
+    pf_r = earth.lla_to_ecef(pri.estimate.lla[:240])
+    for r, cov in ((res.r_filtered, res.cov_filtered), (res.r_smoothed, res.cov_smoothed)):
+        np.testing.assert_allclose(r[:240], pf_r, rtol=0, atol=1e-6)  # m
+        np.testing.assert_allclose(cov[:240], pri.estimate.cov_ne[:240], rtol=1e-12)
+    n = res.r_filtered.shape[0]
+    err = horizontal_error_ne(earth.ecef_to_lla(res.r_filtered), truth.lla[:n])
+    assert np.hypot(*err[240]) < 900.0
+    assert np.max(np.hypot(err[300:, 0], err[300:, 1])) < 300.0
+    assert np.all(np.isfinite(res.r_smoothed)) and np.all(np.isfinite(res.cov_smoothed))
 
 
 def test_local_level_prior_coupling_matches_the_frame_rotation():

@@ -285,6 +285,7 @@ def run_isam2(
     }
     if scenario.smoother.online_restart:
         extra["restarted"] = res.restarted[k].astype(float)
+        extra["acquiring"] = res.acquiring[k].astype(float)
     # the causal monitor: each keyframe's residuals at its own filtered estimate
     extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered))
     extra.update(_modes(scenario, pf, prob.kf, t, lla))

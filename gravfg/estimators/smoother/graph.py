@@ -500,16 +500,26 @@ def _prior_wanted(scheme: str, mixture) -> bool:
     if scheme == "none":
         return False
     if scheme == "multimodal":
-        w = np.asarray(mixture.weights, float)
-        mu, cov = np.asarray(mixture.means_ne, float), np.asarray(mixture.covs, float)
-        big = np.flatnonzero(w >= MULTIMODAL_MIN_WEIGHT)
-        for i in big:  # two weighty components more than 3 sigma apart: separate modes
-            for j in big[big > i]:
-                d = mu[i] - mu[j]
-                if d @ np.linalg.solve(cov[i] + cov[j], d) > MULTIMODAL_SEPARATION**2:
-                    return True
-        return False
+        return is_multimodal(mixture)
     return True
+
+
+def is_multimodal(mixture) -> bool:
+    """Whether a PF prior's mixture holds separate modes.
+
+    At least two components of weight :data:`MULTIMODAL_MIN_WEIGHT` or more whose means are
+    more than :data:`MULTIMODAL_SEPARATION` sigmas apart (Mahalanobis, the two covariances
+    summed).
+    """
+    w = np.asarray(mixture.weights, float)
+    mu, cov = np.asarray(mixture.means_ne, float), np.asarray(mixture.covs, float)
+    big = np.flatnonzero(w >= MULTIMODAL_MIN_WEIGHT)
+    for i in big:
+        for j in big[big > i]:
+            d = mu[i] - mu[j]
+            if d @ np.linalg.solve(cov[i] + cov[j], d) > MULTIMODAL_SEPARATION**2:
+                return True
+    return False
 
 
 def _orthonormal(C: np.ndarray) -> np.ndarray:

@@ -350,7 +350,9 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
     x0 : ndarray, shape (15,)
         Packed initial INS state.
     sigmas : dict
-        ``position`` (m), ``velocity`` (m/s), ``attitude`` (rad), NED / about N, E, D, (3,).
+        ``position`` (m), ``velocity`` (m/s), ``attitude`` (rad), NED / about N, E, D, (3,);
+        optionally ``position_cov_ned`` (3, 3), m^2, a full NED position covariance that
+        replaces ``position`` (an elongated cloud's, as a PF restart hands over).
 
     Returns
     -------
@@ -390,6 +392,9 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
         "velocity_body": rot(C_nb.T, sigmas["velocity"]),
         "velocity_e": rot(C_en, sigmas["velocity"]),
     }
+    if sigmas.get("position_cov_ned") is not None:
+        p_ned = np.asarray(sigmas["position_cov_ned"], float)
+        c["position"] = C_nb.T @ (0.5 * (p_ned + p_ned.T)) @ C_nb
     lat, h = float(x0[0]), float(x0[2])
     r_n, r_e = (float(r) for r in earth.radii(lat))
     j_n = np.array(  # theta_n per NED position error (d theta / d p_n)

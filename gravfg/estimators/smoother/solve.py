@@ -48,8 +48,18 @@ import numpy as np
 from gtsam.symbol_shorthand import B, E, N, V, X
 
 from gravfg import earth
-from gravfg.estimators.smoother.graph import Problem, SmootherError, horizontal_cov_ne, nav_arrays
-from gravfg.estimators.smoother.imu_model import initial_priors
+from gravfg.estimators.smoother.graph import (
+    Problem,
+    SmootherError,
+    horizontal_cov_ne,
+    is_multimodal,
+    nav_arrays,
+)
+from gravfg.estimators.smoother.imu_model import (
+    initial_priors,
+    navstate_from_packed,
+    packed_to_ecef,
+)
 from gravfg.estimators.smoother.linearisation import SmoothedMap
 from gravfg.factors import (
     altimeter_factor,
@@ -309,7 +319,11 @@ class OnlineResult:
     e_filtered : ndarray, shape (n, d)
         Error states right after each keyframe's update (d = 0 without them).
     restarted : ndarray of bool, shape (n,)
-        Keyframes where the window restarted from the PF (its prior rejected the estimate).
+        Keyframes where the window restarted from the PF (its prior rejected the estimate, or
+        the PF had just acquired).
+    acquiring : ndarray of bool, shape (n,)
+        Keyframes where the PF was still acquiring: the outputs there are the PF's
+        (:data:`ACQUISITION_SIGMA_M`).
     """
 
     r_filtered: np.ndarray
@@ -322,6 +336,7 @@ class OnlineResult:
     failed: np.ndarray
     e_filtered: np.ndarray | None = None
     restarted: np.ndarray | None = None
+    acquiring: np.ndarray | None = None
 
 
 def isam2_params() -> gtsam.ISAM2Params:
@@ -445,12 +460,30 @@ def solve_online(
         m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
         return bool(m2.min() > RESTART_CHI2)
 
+    def acquiring(k: int) -> bool:
+        """Whether the PF's prior at k is still ambiguous (see ACQUISITION_SIGMA_M)."""
+        if not sc.smoother.online_restart or k == 0 or k not in prior_at:
+            return False
+        mix = problem.mixtures[prior_at[k]]
+        sig = math.sqrt(float(np.linalg.eigvalsh(mix.moment_matched().covs[0])[-1]))
+        return sig > ACQUISITION_SIGMA_M or is_multimodal(mix)
+
     def restart_factors(k: int, vals: gtsam.Values) -> list:
-        """Keyframe k's priors from the PF's state: the window starts again there."""
+        """Keyframe k's priors from the PF's state: the window starts again there.
+
+        Position: the cloud's mean and covariance (its prior's moment-matched Gaussian), at the
+        PF's height; velocity and attitude: the PF's corrected INS state, with the sigmas told
+        at the start; biases at the window's estimate.
+        """
         mix = problem.mixtures[prior_at[k]].moment_matched()
-        x_pf = np.asarray(problem.priors.x_key[k], float)
+        x_pf = np.array(problem.priors.x_key[k], float)
+        lla = earth.ecef_to_lla(mix.to_ecef(mix.means_ne, h=float(x_pf[2])))[0]
+        x_pf[0:2] = lla[0:2]
         sig = dict(problem.x0_sigma)
-        sig["position"] = np.r_[np.sqrt(np.diag(mix.covs[0])), sig["position"][2]]
+        p_ned = np.zeros((3, 3))
+        p_ned[:2, :2] = mix.covs[0]  # the cloud's full covariance: it is elongated along track
+        p_ned[2, 2] = float(sig["position"][2]) ** 2
+        sig["position_cov_ned"] = p_ned
         factors, v0 = initial_priors(x_pf, problem.noise, sig, k)
         for key in (X(k), V(k)):
             vals.erase(key)
@@ -490,8 +523,35 @@ def solve_online(
         c = window.marginal_covariance(X(k))
         target_cov[k] = horizontal_cov_ne(c[None], target_r[k][None], target_R[k][None])[0]
 
+    # acquisition (online_restart): while the PF's cloud is ambiguous the output is the PF's,
+    # and the window starts from the PF's state at the first prior that is not
+    pf_take = None
+    acq = False
+    if sc.smoother.online_restart:
+        pf_take = _pf_outputs(problem)
+        acq = float(np.max(np.asarray(problem.x0_sigma["position"], float)[:2])) > (
+            ACQUISITION_SIGMA_M
+        )
+    acquired = np.zeros(n, bool)
     state = None
     for k in range(n):
+        leave = False
+        if k > 0 and sc.smoother.online_restart and k in prior_at:
+            was, acq = acq, acquiring(k)
+            leave = was and not acq
+            if acq and not was:  # the window's last keyframes: their smoothed values now
+                est = window.estimate()
+                for j in range(max(window.start, k - lag_steps + 1), k):
+                    record(j, est, r_s, R_s, cov_s)
+        if acq:
+            acquired[k] = True
+            r_f[k], R_f[k], cov_f[k], x_pf = pf_take(k)
+            r_s[k], R_s[k], cov_s[k] = r_f[k], R_f[k], cov_f[k]
+            e_f[k] = e_est
+            state = navstate_from_packed(x_pf)
+            if progress is not None and k % 10 == 0:
+                progress(k * kf)
+            continue
         vals = gtsam.Values()
         if k == 0:
             motion = list(problem.initial_factors) + problem.error_factors(0)
@@ -510,11 +570,13 @@ def solve_online(
             if ne:
                 vals.insert(E(k), errs.transition @ e_est)
         t0 = time.perf_counter()
-        if rejects(k, vals.atPose3(X(k)).translation()):
-            # the PF's prior rejects the estimate: a wrong mode the window cannot leave
-            est = window.estimate()
-            for j in range(max(0, k - lag_steps + 1), k):
-                record(j, est, r_s, R_s, cov_s)
+        if leave or rejects(k, vals.atPose3(X(k)).translation()):
+            # the PF has acquired (the window starts from its state), or its prior rejects
+            # the estimate: a wrong mode the window cannot leave
+            if not leave:
+                est = window.estimate()
+                for j in range(max(window.start, k - lag_steps + 1), k):
+                    record(j, est, r_s, R_s, cov_s)
             window.restart(k)
             restarted[k] = True
             motion = restart_factors(k, vals)
@@ -526,8 +588,10 @@ def solve_online(
             if k == 0:
                 raise SmootherError(f"online solver: first update failed: {exc}") from exc
             # keep the prediction, drop this keyframe's measurements: retry with IMU only
+            # (on an iSAM2 rebuilt from the window's factors: the failed one holds keyframe k)
             failed[k] = True
             try:
+                window.rebuild(est)
                 window.add(k, motion, vals)
             except RuntimeError as exc2:
                 raise SmootherError(
@@ -551,15 +615,32 @@ def solve_online(
             t0 = time.perf_counter()
             window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
             upd[k] += time.perf_counter() - t0
-    est = window.estimate()
-    for k in range(max(window.start, n - lag_steps + 1), n):
-        record(k, est, r_s, R_s, cov_s)
+    if not acq:  # (acquisition recorded the window's keyframes when it began)
+        est = window.estimate()
+        for k in range(max(window.start, n - lag_steps + 1), n):
+            record(k, est, r_s, R_s, cov_s)
     if progress is not None:
         progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
         cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, restarted=restarted,
+        acquiring=acquired,
     )  # fmt: skip
+
+
+def _pf_outputs(problem: Problem) -> Callable[[int], tuple]:
+    """``take(k)``: the PF's position, C_eb, north/east covariance and state at keyframe k."""
+    est = problem.priors.estimate
+    t_est = np.asarray(est.t, float)
+
+    def take(k: int) -> tuple:
+        i = int(np.clip(np.searchsorted(t_est, k * problem.kf - 1e-9), 0, t_est.size - 1))
+        x = np.asarray(problem.priors.x_key[k], float)
+        _, _, c_eb = packed_to_ecef(x)
+        r = earth.lla_to_ecef(np.asarray(est.lla[i], float)[None])[0]
+        return r, c_eb, np.asarray(est.cov_ne[i], float), x
+
+    return take
 
 
 #: Distance over which the statistically linearised map's fit error decorrelates, m: the
@@ -576,6 +657,17 @@ LINEARISATION_DISTANCE_M = 5800.0
 #: (measured: 18-31 km off for 30 minutes on flight 2 of cold_start_paper while the PF was
 #: back within 1 km).
 RESTART_CHI2 = 23.03
+#: Under ``smoother.online_restart``, while the PF acquires, at each of its priors the window
+#: restarts from the PF's state (its cloud's mean and covariance): while the cloud is
+#: multi-modal (:func:`gravfg.estimators.smoother.graph.is_multimodal`) or its largest sigma
+#: exceeds this distance, m, the map's linearisation distance
+#: (:data:`LINEARISATION_DISTANCE_M`: beyond it a slope fitted over the predicted uncertainty
+#: is not the field's local slope). A single Gaussian cannot hold the modes, and its own shots,
+#: linearised at one of them, shrink its covariance onto it (measured, realistic cold start,
+#: flight 17: 26 km off with a 6.8 km sigma at 480 s; without the PF's priors 39 km off with
+#: a 3 km sigma). The acquisition mode of SITAN's bank of filters (Hostetler and Andreas 1983,
+#: IEEE TAC 28(3)), here with the PF as the bank.
+ACQUISITION_SIGMA_M = LINEARISATION_DISTANCE_M
 
 
 #: The window may grow by this fraction of its length before its oldest keyframes are
@@ -634,6 +726,35 @@ class SlidingWindow:
         self.keys[k] = list(values.keys())
         self.factors[k] = [(f, _oldest(f)) for f in factors]
         self.last = k
+
+    def rebuild(self, est: gtsam.Values) -> None:
+        """A new iSAM2 over the window's factors at ``est``, after an update that failed.
+
+        A failed ``ISAM2.update`` has already taken the new keyframe's variables, so the
+        same iSAM2 cannot be given them again (it raises "key already exists"). ``est`` must
+        hold every variable of the window (it may hold more: they are left out).
+        """
+        keep = gtsam.NonlinearFactorGraph()
+        for f in self.prior:
+            keep.add(f)
+        for fs in self.factors.values():
+            for f, _ in fs:
+                keep.add(f)
+        values = gtsam.Values()
+        window_keys = {key for keys in self.keys.values() for key in keys}
+        for key in est.keys():
+            if key not in window_keys:
+                continue
+            sym = chr(gtsam.Symbol(key).chr())
+            if sym == "x":
+                values.insert(key, est.atPose3(key))
+            elif sym == "b":
+                values.insert(key, est.atConstantBias(key))
+            else:
+                values.insert(key, est.atVector(key))
+        self.isam = gtsam.ISAM2(self.params)
+        if keep.size():
+            self.isam.update(keep, values)
 
     def restart(self, k: int) -> None:
         """Forget the window: a new iSAM2 whose first keyframe will be ``k``."""
