@@ -446,7 +446,10 @@ class Smoother:
         doc="online smoother's map slope: local, or fitted over the predicted uncertainty",
     )
     online_restart: bool = _f(
-        False, kind="bool", doc="online smoother: restart from the PF when its prior rejects it"
+        False,
+        kind="bool",
+        doc="online smoother: the PF's output while it acquires; restart from it on leaving "
+        "acquisition or when its prior rejects the estimate",
     )
     integrity_window_s: float = _f(60.0, kind="pos", doc="integrity monitor: residual window, s")
     integrity_alpha: float = _f(

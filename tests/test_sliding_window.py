@@ -57,13 +57,16 @@ def _data(n: int, seed: int = 3):
     return np.array(z), d
 
 
-def _kalman(z, d):
-    """Textbook Kalman filter: filtered means and covariances of p(k)."""
+def _kalman(z, d, skip=()):
+    """Textbook Kalman filter: filtered means and covariances of p(k) (no update at ``skip``)."""
     x, C = np.zeros(2), P0.copy()
     out = []
     for k in range(z.size):
         if k:
             C = C + Q
+        if k in skip:
+            out.append((x.copy(), C.copy()))
+            continue
         for Hm, zm, R in [(H, np.array([z[k]]), np.array([[SIG_Z**2]]))] + (
             [(np.eye(2), d[k], SIG_D**2 * np.eye(2))] if k in d else []
         ):
@@ -155,3 +158,50 @@ def test_window_refuses_bad_arguments():
     _, w, est = next(run)
     with pytest.raises(ValueError, match="window ends at 0"):
         w.slide(2, est)
+
+
+def test_window_rebuilt_after_a_failed_update_continues_exactly():
+    """An update that throws leaves iSAM2 holding the keyframe ("key already exists" on a
+    retry); :meth:`SlidingWindow.rebuild` at the last estimate lets the keyframe be added
+    again, here with its random-walk factor only, and the window is then the Kalman filter
+    without that keyframe's measurements (relative 1e-8, as above)."""
+    n, lag, slack, bad = 30, 5, 2, 17
+    z, d = _data(n)
+    d.pop(bad, None)
+    kf = _kalman(z, d, skip={bad})
+    w = SlidingWindow(_params(), slack)
+    est = None
+    for k in range(n):
+        vals = gtsam.Values()
+        vals.insert(P(k), est.atVector(P(k - 1)) if k else np.zeros(2))
+        if k == 0:
+            p0 = gtsam.noiseModel.Gaussian.Covariance(P0)
+            motion = [gtsam.PriorFactorVector(P(0), np.zeros(2), p0)]
+        else:
+            q = gtsam.noiseModel.Gaussian.Covariance(Q)
+            motion = [gtsam.BetweenFactorVector(P(k - 1), P(k), np.zeros(2), q)]
+        meas = [_scalar_factor(P(k), z[k])]
+        if k in d:
+            meas.append(
+                gtsam.PriorFactorVector(P(k), d[k], gtsam.noiseModel.Isotropic.Sigma(2, SIG_D))
+            )
+        if k == bad:
+
+            def boom(this, values, jacobians):
+                raise RuntimeError("a measurement that cannot be evaluated")
+
+            meas = [gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, 1.0), [P(k)], boom)]
+            with pytest.raises(RuntimeError):
+                w.add(k, motion + meas, vals)
+            with pytest.raises(RuntimeError, match="already exists"):
+                w.add(k, motion, vals)  # what the solver did before
+            w.rebuild(est)
+            w.add(k, motion, vals)
+        else:
+            w.add(k, motion + meas, vals)
+        est = w.estimate()
+        x, C = kf[k]
+        np.testing.assert_allclose(est.atVector(P(k)), x, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(w.isam.marginalCovariance(P(k)), C, rtol=1e-8, atol=1e-10)
+        if k - lag + 1 >= 0:
+            w.slide(k - lag + 1, est)
