@@ -120,3 +120,32 @@ def ins_error_model(
     if np.ndim(lat) == 0:
         return F[0], Q[0]
     return F, Q
+
+
+def level_rotation(lat: float, h: float) -> np.ndarray:
+    """``J = d theta_n / d p_n``: how a NED position error rotates the local level, rad/m.
+
+    The computed navigation frame at the INS's position is rotated from the one at the truth by
+    ``theta_n = J dp_n = (dE / (R_E + h), -dN / (R_N + h), -dE tan(lat) / (R_E + h))``, and the
+    psi angle is the attitude error relative to the computed frame: ``psi = phi - J dp`` with
+    ``phi`` the local-level attitude error. An INS whose level is right (``phi = 0``) but whose
+    position is 10 km off has ``psi`` = 1.6 mrad, which cancels the position error's Schuler
+    term exactly (no acceleration error); the bound's and the smoothers' initial priors use the
+    same coupling (:mod:`gravfg.analysis.bound`, ``smoother.imu_model.prior_covariances``).
+
+    Parameters
+    ----------
+    lat : float
+        Geodetic latitude, rad.
+    h : float
+        Height, m.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+    """
+    r_n, r_e = (float(r) for r in earth.radii(lat))
+    return np.array(
+        [[0.0, 1.0 / (r_e + h), 0.0], [-1.0 / (r_n + h), 0.0, 0.0],
+         [0.0, -math.tan(lat) / (r_e + h), 0.0]]
+    )  # fmt: skip

@@ -446,3 +446,91 @@ def test_body_frame_biases():
     F2, _ = ins_error_model(1.0, lat, 1e-4, 1e-6, v_n=v, C_nb=C)
     ix, iE = STATES.index("baN"), STATES.index("baE")  # body x is the 10th state here
     assert np.allclose(F2[:9, ix], F0[:9, iE], atol=1e-12 * np.abs(F0[:9, iE]).max())
+
+
+def _levelled_cold_start(d_ne=(10e3, -7e3), seconds=600.0):
+    """The paper's route: the truth, and an INS started ``d_ne`` (m) off it with the truth's
+    ``C_nb`` (level where it believes it is, as the simulator's cold start), both run by our
+    strapdown on the true IMU for ``seconds`` (an exact altimeter holds the vertical channel).
+    Returns the scenario, both packed states at 0 and at the end."""
+    from gravfg import earth, strapdown
+    from gravfg.sim import trajectory
+
+    s = config.load("cold_start_paper").with_overrides({"route.duration_s": seconds + 10.0})
+    tr = trajectory.generate(s.route, s.ins)
+    x_true = tr.initial_state.copy()
+    x_ins = x_true.copy()
+    r_n, r_e = earth.radii_kernel(x_true[0])
+    x_ins[0] += d_ne[0] / (r_n + x_true[2])
+    x_ins[1] += d_ne[1] / ((r_e + x_true[2]) * math.cos(x_true[0]))
+    start = (x_true.copy(), x_ins.copy())
+    n = int(round(seconds / tr.dt))
+    loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=20.0)
+    h = np.full(int(seconds), x_true[2])
+    for state in (x_true, x_ins):
+        strapdown.propagate(state, tr.f_ib_b[:n], tr.omega_ib_b[:n], tr.dt, h, 100, loop)
+    return s, start, (x_true, x_ins)
+
+
+class _NoMap:
+    """A stand-in database: the error model's dynamics read no map."""
+
+
+def _predict(s, x, c, seconds, steps=10):
+    """The MPF model's own prediction of the correction ``c`` over ``seconds`` along ``x``."""
+    model = mpf.InsErrorMpfModel(s, _NoMap())
+    for _ in range(steps):
+        F, _ = model.transition(mpf.Interval(x=x, dt=seconds / steps))
+        c = F @ c
+    return c
+
+
+def _levelled_prior(s, x_ins0, x_true0):
+    """A cold-start MPF of two particles, both on the truth; its prior's conditional mean."""
+    from types import SimpleNamespace
+
+    from gravfg.earth.geodesy import horizontal_error_ne
+
+    c_n = -horizontal_error_ne(x_ins0[None, :3], x_true0[None, :3])[0]  # truth - INS
+    P0 = mpf.initial_covariance(s, SimpleNamespace(x0=x_ins0, x0_sigma=None))
+    filt = mpf.MarginalizedPF(2, np.random.default_rng(0), np.zeros(15), P0, 2)
+    G = np.linalg.solve(P0[:2, :2], P0[2:, :2].T).T  # P_ln P_nn^-1
+    filt.xn[:] = c_n
+    filt.ml[:] = G @ c_n
+    return filt, c_n
+
+
+def test_levelled_position_error_has_no_velocity_error():
+    """A cold start's INS is level where it believes it is: 12 km off, our strapdown grows
+    almost no velocity error from it (the reference). The MPF's prior, given a particle on the
+    truth, must hold the psi angles that make it so (psi = phi - J dp): propagated by the
+    model's own F for 600 s, its velocity correction is the strapdown's. A prior without the
+    coupling (before issue 16's fix) gave that particle the Schuler term's ~8 m/s instead."""
+    s, (x_true0, x_ins0), (x_true, x_ins) = _levelled_cold_start()
+    dv_ref = x_true[3:5] - x_ins[3:5]  # the correction the strapdown says (truth - INS)
+    assert np.all(np.abs(dv_ref) < 0.3), dv_ref
+    filt, c_n = _levelled_prior(s, x_ins0, x_true0)
+    c = _predict(s, x_ins0, np.r_[filt.xn[0], filt.ml[0]], 600.0)
+    assert np.allclose(c[3:5], dv_ref, atol=0.1), (c[3:5], dv_ref)
+
+
+def test_feedback_of_a_position_levels_the_psi_means():
+    """Feeding a 12 km position correction back moves the INS onto the candidate with its
+    C_nb kept: an INS at the truth with the truth's attitude, whose psi is 0 and whose error
+    does not grow (our strapdown: the fed-back INS *is* the truth). The re-centred linear means
+    must say so: psi ~ 0 and the model's 600 s prediction without a velocity error. Without the
+    J dn term (before issue 16's fix) each kept its 1.6 mrad tilt, ~5 m/s in 600 s."""
+    s, (x_true0, x_ins0), _ = _levelled_cold_start(seconds=10.0)
+    filt, c_n = _levelled_prior(s, x_ins0, x_true0)
+    assert np.abs(filt.ml[0, mpf.LIN_ATT]).max() > 1e-3  # the levelled prior's tilt
+    x = x_ins0.copy()
+    mpf.feed_back(filt, x, mpf.FEEDBACK_LINEAR["position_velocity"])
+    from gravfg.earth.geodesy import horizontal_error_ne
+
+    off = horizontal_error_ne(x[None, :3], x_true0[None, :3])[0]
+    assert np.hypot(*off) < 30.0, off  # on the candidate (metres to radians: to 2e-3)
+    assert np.allclose(x[6:15], x_true0[6:15])
+    assert np.allclose(filt.xn, 0.0, atol=1e-6)
+    assert np.abs(filt.ml[:, mpf.LIN_ATT]).max() < 2e-6, filt.ml[0, mpf.LIN_ATT]
+    c = _predict(s, x, np.r_[filt.xn[0], filt.ml[0]], 600.0)
+    assert np.all(np.abs(c[3:5]) < 0.05), c[3:5]

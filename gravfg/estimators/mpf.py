@@ -180,7 +180,7 @@ from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
 from gravfg.estimators.pf import dead_reckoned_route, route_map_error
 from gravfg.estimators.resampling import resample
-from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
 
@@ -609,7 +609,11 @@ def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:
     g0 = float(earth.normal_gravity(data.x0[0], data.x0[2]))
     sig_a, sig_g = scenario.ins.level_flight_bias_sigmas(g0)
     sig = np.r_[pos, told["velocity"], told["attitude"], sig_a, sig_g]
-    return np.diag(sig**2)
+    # the told attitude error is a local-level one, psi is relative to the computed frame:
+    # psi = phi - J dp (an INS levelled 10 km off has psi = 1.6 mrad and no acceleration error)
+    M = np.eye(len(STATES))
+    M[6:9, 0:3] = -level_rotation(float(data.x0[0]), float(data.x0[2]))
+    return M @ np.diag(sig**2) @ M.T
 
 
 def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
@@ -630,6 +634,29 @@ def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
     if np.any(att):
         C = x[6:15].reshape(3, 3).copy()
         x[6:15] = (rotations._rodrigues(-att) @ C).ravel()
+
+
+def feed_back(filt: MarginalizedPF, x: np.ndarray, fed: slice) -> None:
+    """Feed the weighted mean correction back into the INS ``x`` and re-centre ``filt``.
+
+    The mean position and the linear components ``fed`` (of the down position, velocity,
+    psi; the altimeter's states never) are applied to the INS (:func:`apply_feedback`) and
+    subtracted from every particle and linear mean, a change of variables that leaves each
+    candidate unchanged. In the psi-angle model that change is not only the subtraction: the
+    INS moved by ``dn`` with its ``C_nb`` kept has its computed frame rotated by ``J dn``
+    (:func:`gravfg.ins_errors.level_rotation`), so each psi correction gains ``J dn``; without
+    it a 10 km position correction leaves every candidate with a 1.6 mrad tilt it does not
+    have, a 16 mm/s^2 acceleration (the cold start's fault, module docstring).
+    """
+    mean = filt.mean()
+    k = filt.k
+    dn = mean[:k]
+    dl = np.zeros(mean.size - k)
+    dl[fed] = mean[k:][fed]
+    shift = dl.copy()
+    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.r_[dn, 0.0]
+    apply_feedback(x, dn, dl)
+    filt.shift(dn, shift)
 
 
 def run_mpf(
@@ -732,12 +759,7 @@ def run_mpf(
             shot = (float(shots.s0[j]), float(shots.s1[j]))
             filt.reweight(model.loglik(filt.xn, Interval(x=x, dt=dt_alt), shot))
         n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
-        mean = filt.mean()
-        dn = mean[:N_NONLINEAR]
-        dl = np.zeros(model.n_state - N_NONLINEAR)  # the altimeter's states are never fed back
-        dl[fed] = mean[N_NONLINEAR:][fed]
-        apply_feedback(x, dn, dl)
-        filt.shift(dn, dl)
+        feed_back(filt, x, fed)
         out[j + 1] = x
         cov[j + 1] = filt.position_covariance()
         k0 = k1
