@@ -420,6 +420,13 @@ class Smoother:
         choices=("inflated", "multimodal", "none"),
         doc="PF priors: every K s inflated, only where the cloud is multi-modal, or none",
     )
+    prior_source: str = _f(
+        "pf",
+        kind="choice",
+        choices=("pf", "mpf"),
+        doc="filter whose clouds give the priors and the keyframe initial states: the "
+        "bootstrap PF ([pf]) or the marginalised PF ([mpf])",
+    )
     prior_form: str = _f(
         "mixture",
         kind="choice",

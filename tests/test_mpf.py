@@ -534,3 +534,65 @@ def test_feedback_of_a_position_levels_the_psi_means():
     assert np.abs(filt.ml[:, mpf.LIN_ATT]).max() < 2e-6, filt.ml[0, mpf.LIN_ATT]
     c = _predict(s, x, np.r_[filt.xn[0], filt.ml[0]], 600.0)
     assert np.all(np.abs(c[3:5]) < 0.05), c[3:5]
+
+
+def test_smoother_priors_from_the_mpf(short_flight):
+    """``smoother.prior_source = "mpf"``: the priors, the keyframe states and the estimate are
+    the MPF's (the same filter as :func:`mpf.run_mpf` on the priors' derived stream), the
+    estimator's generator is not advanced, and the default still takes the PF's."""
+    from gravfg.estimators.smoother import priors
+    from gravfg.runs import runner
+
+    s, _, _, db = short_flight
+    s = s.with_overrides({"route.duration_s": 240.0})
+    _, data = runner.simulate_flight(s, 0, db)
+    rng = np.random.default_rng(7)
+    state = repr(rng.bit_generator.state)
+    s_m = s.with_overrides({"smoother.prior_source": "mpf"})
+    pri = priors.pf_priors(s_m, data, db, rng)
+    assert repr(rng.bit_generator.state) == state
+    ref = mpf.run_mpf(s_m, data, db, priors.split_rng(rng)[0])
+    assert np.array_equal(pri.estimate.lla, ref.lla)
+    assert set(pri.estimate.extra) == {"n_eff", "resampled"}  # the MPF's diagnostics
+    k = np.searchsorted(ref.t, pri.t_key)
+    assert np.allclose(pri.x_key[:, :3], ref.lla[k], rtol=0, atol=1e-12)
+    assert pri.prior_index == [60, 120, 180, 240]  # a cloud every 60 s, from the first shot
+    assert len(pri.mixtures) == 4
+    from gravfg.estimators.pf import run_pf
+
+    pf = priors.pf_priors(s, data, db, rng)  # the default: the PF's
+    assert np.array_equal(pf.estimate.lla, run_pf(s, data, db, priors.split_rng(rng)[0]).lla)
+
+
+def test_smoothers_run_on_mpf_priors(short_flight):
+    """Both smoothers run end to end on the MPF's priors (240 s of the paper's flight):
+    finite estimates and covariances, no fallback, and the batch at most the MPF's error."""
+    from gravfg.runs import runner
+
+    s, _, _, db = short_flight
+    s = s.with_overrides({"route.duration_s": 240.0, "smoother.prior_source": "mpf"})
+    ds = runner.run_flight(s, 0, ["mpf", "isam2", "batch"], db)
+    for name in ("isam2", "batch"):
+        assert np.all(ds[f"{name}_fallback"].values == 0), name
+        assert np.isfinite(ds[f"{name}_radial_error_m"].values).all(), name
+        assert np.isfinite(ds[f"{name}_nees"].values[1:]).all(), name
+    rms = {e: float(np.sqrt(np.mean(ds[f"{e}_radial_error_m"].values ** 2)))
+           for e in ("mpf", "batch")}  # fmt: skip
+    print("RMS, m:", rms)
+    assert rms["batch"] <= 1.5 * rms["mpf"] + 5.0, rms
+
+
+def test_preflight_counts_the_prior_sources_particles(paper):
+    """With ``smoother.prior_source = "mpf"`` a smoother's memory is the MPF's particles'."""
+    from gravfg.runs.preflight import estimate_memory
+
+    s = paper.with_overrides({"smoother.prior_source": "mpf"})
+
+    def mem(**kw):
+        over = {f"{k.replace('_', '.', 1)}": v for k, v in kw.items()}
+        return estimate_memory(s.with_overrides(over), ["batch"], 600.0)
+
+    assert mem(pf_particles=100) == mem(pf_particles=100_000)
+    assert mem(mpf_particles=100_000) > mem(mpf_particles=100)
+    p = paper.with_overrides({"pf.particles": 100_000})
+    assert estimate_memory(p, ["batch"], 600.0) > estimate_memory(paper, ["batch"], 600.0)

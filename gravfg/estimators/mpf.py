@@ -178,7 +178,7 @@ from gravfg.config import Scenario
 from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.pf import Cloud, dead_reckoned_route, route_map_error
 from gravfg.estimators.resampling import resample
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
@@ -693,6 +693,56 @@ def run_mpf(
         covariance, the map's ``dg_z/dz`` at the estimate, and ``extra`` ``n_eff`` and
         ``resampled``.
     """
+    est, _ = run_mpf_with_clouds(scenario, data, database, rng, None, progress, map_model=map_model)
+    return est
+
+
+def run_mpf_with_clouds(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    every_s: float | None = None,
+    progress: Callable[[float], None] | None = None,
+    *,
+    map_model: GradientErrorModel | None = None,
+    full_every_s: float | None = None,
+) -> tuple[Estimate, list[Cloud]]:
+    """Run the MPF and also return its cloud every ``every_s`` seconds of flight.
+
+    As :func:`gravfg.estimators.pf.run_pf_with_clouds` for the PF (the smoothers' priors
+    under ``smoother.prior_source = "mpf"``): each cloud is taken after the shot's feedback,
+    the candidates ``INS + (dN, dE)`` at the INS's height, with the corrected INS state. The
+    same ``rng`` gives exactly :func:`run_mpf`'s filter.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[mpf]`` settings, the sensors' constants, ``pf.initial_sigma_pos_m``.
+    data : SensorData
+        IMU, altimeter, shots, ``x0`` and its told sigmas (never the truth).
+    database : GravityDatabase
+        The navigation map.
+    rng : numpy.random.Generator
+        The filter's stream (``"mpf"`` of :func:`gravfg.streams.flight_streams`).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
+    map_model : GradientErrorModel, optional
+        The map's stated error for ``mpf.map_error = "white"``; by default
+        :func:`gravfg.estimators.pf.route_map_error`. Unused under ``"ignore"``.
+    every_s : float, optional
+        Cloud spacing, s (default: no clouds).
+    full_every_s : float, optional
+        Keep the particles only at multiples of this (a multiple of ``every_s``), the INS
+        state alone at the other clouds (default: the particles at every cloud).
+
+    Returns
+    -------
+    estimate : Estimate
+        As :func:`run_mpf`.
+    clouds : list of Cloud
+        At the shots whose time is a multiple of ``every_s``.
+    """
     if data.shots is None:
         raise ValueError("run_mpf: the sensor data hold no gradiometer shots")
     cfg = scenario.mpf
@@ -738,6 +788,9 @@ def run_mpf(
     dt_alt = spa * data.dt
     refresh = max(1, int(round(MODEL_REFRESH_S / dt_alt)))
     n_alt = 0  # altimeter intervals since the last discretisation
+    clouds: list[Cloud] = []
+    every_k = None if not every_s else int(round(every_s / data.dt))
+    full_k = every_k if not full_every_s else int(round(full_every_s / data.dt))
     k0 = 0
     for j in range(m):
         if progress is not None and j % 60 == 0:
@@ -762,9 +815,29 @@ def run_mpf(
         feed_back(filt, x, fed)
         out[j + 1] = x
         cov[j + 1] = filt.position_covariance()
+        if every_k and k1 % every_k == 0:
+            if k1 % full_k == 0:
+                clouds.append(Cloud(t=k1 * data.dt, lla=candidates(filt.xn, x),
+                                    weights=filt.weights, x_ins=x.copy()))  # fmt: skip
+            else:
+                clouds.append(Cloud(t=k1 * data.dt, lla=None, weights=None, x_ins=x.copy()))
         k0 = k1
     lla = out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
     extra = {"n_eff": n_eff, "resampled": resampled}
-    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)
+    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra), clouds
+
+
+def candidates(xn: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The particles' positions ``INS + (dN, dE)`` (lat, lon, h; rad, rad, m; at the INS's h).
+
+    The metres-to-radians of :func:`apply_feedback`, at the INS's latitude.
+    """
+    lat, h = float(x[0]), float(x[2])
+    r_n, r_e = earth.radii_kernel(lat)
+    out = np.empty((xn.shape[0], 3))
+    out[:, 0] = lat + xn[:, 0] / (r_n + h)
+    out[:, 1] = x[1] + xn[:, 1] / ((r_e + h) * math.cos(lat))
+    out[:, 2] = h
+    return out

@@ -96,21 +96,24 @@ def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float
 
     A fixed part (the interpreter, numba, GTSAM, the embedded map: a peak RSS of 2.2 GiB
     measured for 500 particles over 120 s), the IMU-rate arrays of the flight, and for the PF
-    and the smoothers (which run their own PF for their priors) the particles: a 256-shot block
-    of process noise (8 states, 16 KiB) per particle, and for the smoothers one cloud per prior
-    interval. An upper bound: 80,000 particles over 480 s peaked at 2.63 GiB (estimate 3.4 GiB);
+    and the smoothers (which run their own PF for their priors, or the MPF under
+    ``smoother.prior_source = "mpf"``) the particles: a 256-shot block of process noise (8
+    states, 16 KiB) per particle, and for the smoothers one cloud per prior interval. An upper
+    bound: 80,000 particles over 480 s peaked at 2.63 GiB (estimate 3.4 GiB);
     ``pf.particles = 1e10`` would need 150,000 GiB.
     """
     s = scenario
     total = BASE_BYTES + PER_IMU_SAMPLE * duration_s * s.ins.rate_hz
-    pf_like = {"pf", "isam2", "batch"} & set(estimators)
-    if pf_like:
+    smoothers = bool({"isam2", "batch"} & set(estimators))
+    mpf_priors = smoothers and s.smoother.prior_source == "mpf"  # they run the MPF instead
+    if "pf" in estimators or (smoothers and not mpf_priors):
         total += PER_PARTICLE * s.pf.particles
-    if "mpf" in estimators:
+    if "mpf" in estimators or mpf_priors:
         total += PER_MPF_PARTICLE * s.mpf.particles
-    if {"isam2", "batch"} & set(estimators):
+    if smoothers:
         clouds = duration_s / s.smoother.prior_interval_s + 1
-        total += PER_PARTICLE_CLOUD * s.pf.particles * clouds
+        n_cloud = s.mpf.particles if mpf_priors else s.pf.particles
+        total += PER_PARTICLE_CLOUD * n_cloud * clouds
         total += PER_KEYFRAME * (duration_s / s.smoother.keyframe_interval_s + 1)
     return float(total)
 

@@ -6,6 +6,14 @@ seconds its weighted cloud is summarised by :meth:`gravfg.factors.GaussianMixtur
 max-mixture prior. The PF's corrected INS state at every keyframe also initialises the batch
 solve.
 
+Which filter: ``smoother.prior_source`` (``"pf"``, the default: the bootstrap PF of ``[pf]``,
+:func:`gravfg.estimators.pf.run_pf_with_clouds`; ``"mpf"``: the marginalised PF of ``[mpf]``,
+:func:`gravfg.estimators.mpf.run_mpf_with_clouds`). Both hand over the same things: the
+cloud every K s, the corrected INS state at every keyframe, the estimate. The MPF's cloud
+holds the horizontal position only (its linear part is one Gaussian shared by every
+particle); its process noise is ``mpf.sigma_pos_m`` (5 m a shot) against the PF's 25 m, so
+its clouds remember more shots, which the inflation below must cover.
+
 Double counting (docs/architecture.md: PF -> smoother)
     A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
     again through the gradiometer factors; consecutive clouds also share most of their shots.
@@ -25,7 +33,7 @@ Random numbers
     ``Generator.spawn`` into the PF's stream and the mixture fitting's stream, so the ``isam2``
     and ``batch`` estimators of one flight see the same PF realisation whatever their order.
     (This PF is an independent realisation of the standalone ``pf`` estimator's, which uses
-    the flight's ``pf`` stream.)
+    the flight's ``pf`` stream; likewise the MPF of the standalone ``mpf``'s.)
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gravfg.config import Scenario
+from gravfg.estimators.mpf import run_mpf_with_clouds
 from gravfg.estimators.pf import run_pf_with_clouds
 from gravfg.factors import GaussianMixture2D
 from gravfg.types import Estimate, SensorData
@@ -84,18 +93,25 @@ def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.
 _LAST_RUN: list = []
 
 
-def _pf_run(scenario, data, database, rng, kf: float, K: float):
-    """The PF's estimate and clouds for the smoother, computed once per flight and prior setup.
+#: The filters that may give the priors (``smoother.prior_source``), each as
+#: ``run(scenario, data, database, rng, every_s=..., full_every_s=...) -> (Estimate, clouds)``.
+PRIOR_SOURCES = {"pf": run_pf_with_clouds, "mpf": run_mpf_with_clouds}
 
-    Returns the estimate, the clouds (the state every ``kf``, the particles every ``K``) and
-    the mixture fits' generator, each call a fresh copy of the same derived stream.
+
+def _pf_run(scenario, data, database, rng, kf: float, K: float):
+    """The filter's estimate and clouds for the smoother, once per flight and prior setup.
+
+    The filter is ``smoother.prior_source``'s. Returns the estimate, the clouds (the state every
+    ``kf``, the particles every ``K``) and the mixture fits' generator, each call a fresh copy
+    of the same derived stream.
     """
-    key = (repr(rng.bit_generator.state), float(kf), float(K))
+    source = scenario.smoother.prior_source
+    key = (source, repr(rng.bit_generator.state), float(kf), float(K))
     pf_rng, mix_rng = split_rng(rng)
     for sc, d, db, k, run in _LAST_RUN:
         if sc is scenario and d is data and db is database and k == key:
             return (*run, mix_rng)
-    run = run_pf_with_clouds(scenario, data, database, pf_rng, every_s=kf, full_every_s=K)
+    run = PRIOR_SOURCES[source](scenario, data, database, pf_rng, every_s=kf, full_every_s=K)
     _LAST_RUN[:] = [(scenario, data, database, key, run)]
     return (*run, mix_rng)
 
@@ -111,7 +127,9 @@ def pf_priors(
     inflation: float | None = None,
     n_keyframes: int | None = None,
 ) -> PfPriors:
-    """Run the PF and build the mixture priors and keyframe initial states.
+    """Run the PF (or the MPF) and build the mixture priors and keyframe initial states.
+
+    The filter is ``smoother.prior_source``'s (module docstring).
 
     Parameters
     ----------
