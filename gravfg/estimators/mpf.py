@@ -23,7 +23,8 @@ sigmas` (bias, misalignment and scale factor folded as the bound folds them); ``
 particles' position jitter (``mpf.sigma_pos_m`` per shot, scaled to the interval), a random
 walk of the north/east error that is *part of the model* (below). The initial covariance is
 the sigmas every estimator is told (:func:`gravfg.estimators.ins.initial_sigmas`) plus the bias
-sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``.
+sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``, with the psi angles
+coupled to the position error (below, "The psi angles follow the position").
 
 - nonlinear part ``c_n = (dN, dE)``: particles. Each shot weighs them by exactly the PF's
   likelihood (:class:`gravfg.estimators.likelihood.ShotLikelihood`, ``mpf.map_error`` ignore
@@ -60,13 +61,26 @@ The choices
 - **Feedback, every shot, full gain.** The weighted mean correction (position from the
   particles; down position and velocity from the linear means; with ``mpf.feedback = "all"``
   the attitude too) is applied to the INS and subtracted from every particle and mean: a change
-  of variables that leaves each candidate and ``P`` unchanged, so no information is lost, and
+  of variables that leaves each candidate and ``P`` unchanged (with the psi means' ``J dn``,
+  next item), so no information is lost, and
   it keeps the INS (the point the error model is linearised about and the vertical channel,
   unstable free-inertial) near the truth. The PF needs a small fixed gain (0.05) because its
   kinematic correction model has no restoring dynamics; here the mean *is* the filter's
   estimate. The biases are never fed back (that would need corrected IMU samples): they stay
   states and keep driving the error through ``F``. Attitude feedback is off by default as in
   the PF, although here the attitude is a Kalman state and not a random walk (measured below).
+- **The psi angles follow the position** (issue 16). The psi angle is the attitude error
+  relative to the *computed* frame, which a position error ``dp`` rotates by ``theta = J dp``
+  (:func:`gravfg.ins_errors.level_rotation`): ``psi = phi - J dp``, ``phi`` the local-level
+  error the INS is told. An INS levelled 10 km off (the simulator's cold start) has ``psi``
+  = 1.6 mrad, which cancels the position error's Schuler term: no acceleration error. Two
+  places hold it: the prior couples ``psi`` to the position (as the bound's and the
+  smoothers' priors do), and the feedback's re-centring adds ``J dn`` to every psi mean (the
+  INS moved by ``dn`` with its ``C_nb`` kept: :func:`feed_back`). Without them every
+  particle kilometres off carried a 16 mm/s^2 acceleration per 10 km that it does not have,
+  the feedback put tens of m/s into the INS, and the cloud settled confidently on wrong
+  modes: the cold start's failure (measured below). At the paper's 1 m start both are
+  negligible.
 - **Vertical channel**: the psi model's free vertical channel, the altimeter as its
   measurement, as the bound has it. Under ``mpf.altimeter_error = "states"`` (default) the
   altimeter's declared bias (random constant) and Gauss-Markov error (``[altimeter] bias_m,
@@ -157,6 +171,37 @@ MPF ``map_error = "white"`` 416 m / 0.91, with ``gravity_disturbance = "process_
 Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what the shipped
 realistic scenario, which has no ``[mpf]`` section, gives) 936 m / 25: like the PF, the MPF
 needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
+
+The cold start (issue 16; ``scenarios/cold_start.toml``: realistic world, 10 km per axis,
+3600 s, 5000 particles, ``map_error = "white"``). Before the psi angles followed the position
+(20 flights, ``/work/runs/i16/cs_mpf``): RMS 10920 m, mean NEES 133, converged 0.00 against
+the adaptive PF's 0.15, 43 % of epochs after 600 s in a wrong mode. The measurement that
+showed the cause (flights 6, 9, 12, a script driving :func:`run_mpf`): the velocity fed back
+into the INS summed to 18-40 m/s over the hour (the INS's own velocity error is ~0.5 m/s),
+up to 1.5-3.5 m/s in one shot: the order of the Schuler term of a particle 10 km off with
+``psi = 0`` (8.6 m/s in 600 s, tests/test_mpf.py). Not depletion: the
+effective count never fell below 2000 of 5000 and the filter resampled 10-31 times an hour.
+On those flights, mean NEES (RMS): before 518, 544, 719 (23.9, 19.4, 20.8 km); the coupled
+prior alone 716, 166, 2.6; the re-centring's ``J dn`` alone 344, 718, 50; both 2.0, 6.0, 2.1
+(4.7, 8.3, 3.8 km), and with the scenario's ``gravity_disturbance = "process_noise"`` (the
+smoothers' model of the felt disturbance, which the fed-back east velocity still drifted
+without: 6 m/s by 3600 s on flight 9) 1.5, 3.2, 0.7 (4.5, 8.1, 3.4 km). After (``gravfg run
+cold_start --flights 20 --estimators ins,mpf``, filtering bound 4194 m):
+
+================  ========  =========  =========  ================  ==========
+estimator         RMS       mean NEES  converged  time to converge  wrong mode
+================  ========  =========  =========  ================  ==========
+PF (adaptive)     5246 m    0.85       0.15       3311 s            1.7 %
+MPF, before       10920 m   133        0.00                         43 %
+MPF               5159 m    1.42       0.15       2693 s            1.4 %
+================  ========  =========  =========  ================  ==========
+
+(0.0 % of the MPF's epochs outside its 99 % ellipse, 9.7 s a flight.) In the paper's world
+from the same start (``cold_start_paper``, flights 0-9, ``--estimators ins,pf,mpf``): MPF RMS
+1971 m, NEES 2.18, converged 0.90 against the PF's 2497 m, 0.53, 0.70 (before: 2013 m, NEES
+10.5, 0.60). On the paper's full route (six flights, ``gravfg run liverpool_toulouse
+--flights 6 --estimators ins,pf,mpf``): 401 m, 1.04 x the filtering bound, NEES 1.54 (before
+the fix 442 m, 1.15 x, 1.83; the PF 740 m, 0.41).
 
 Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
 discretisation excluded, load average 5-6 on the 2 cores): 0.35 ms at 500 particles, 24 ms at
