@@ -596,3 +596,24 @@ def test_preflight_counts_the_prior_sources_particles(paper):
     assert mem(mpf_particles=100_000) > mem(mpf_particles=100)
     p = paper.with_overrides({"pf.particles": 100_000})
     assert estimate_memory(p, ["batch"], 600.0) > estimate_memory(paper, ["batch"], 600.0)
+
+
+@pytest.mark.slow
+def test_cold_start_flights_are_consistent():
+    """Issue 16: flights 6 and 12 of ``cold_start`` (realistic world, 10 km per axis, 3600 s),
+    where the MPF with psi uncoupled from the position reached mean NEES 518 and 719 and
+    21-24 km RMS (worse than the INS's 11 km). Now consistent (measured 1.5 and 0.7) and well
+    inside the INS's error (4.5 and 3.4 km). About 35 s of CPU."""
+    from gravfg.maps import default_database
+    from gravfg.runs import runner
+
+    s = config.load("cold_start")
+    db = default_database()
+    for k in (6, 12):
+        ds = runner.run_flight(s, k, ["ins", "mpf"], db)
+        nees = float(np.nanmean(ds["mpf_nees"].values[1:]))
+        rms = {e: float(np.sqrt(np.mean(ds[f"{e}_radial_error_m"].values ** 2)))
+               for e in ("ins", "mpf")}  # fmt: skip
+        print(k, round(nees, 2), {e: round(v) for e, v in rms.items()})
+        assert nees < 3.0, (k, nees)
+        assert rms["mpf"] < 0.6 * rms["ins"], (k, rms)
