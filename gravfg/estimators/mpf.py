@@ -180,7 +180,9 @@ showed the cause (flights 6, 9, 12, a script driving :func:`run_mpf`): the veloc
 into the INS summed to 18-40 m/s over the hour (the INS's own velocity error is ~0.5 m/s),
 up to 1.5-3.5 m/s in one shot: the order of the Schuler term of a particle 10 km off with
 ``psi = 0`` (8.6 m/s in 600 s, tests/test_mpf.py). Not depletion: the
-effective count never fell below 2000 of 5000 and the filter resampled 10-31 times an hour.
+effective count never fell below 2000 of 5000 and the filter resampled 10-31 times an hour,
+and the unfixed filter with 20,000 particles failed alike (NEES 370, 316, 986 on flights 6,
+9, 12).
 On those flights, mean NEES (RMS): before 518, 544, 719 (23.9, 19.4, 20.8 km); the coupled
 prior alone 716, 166, 2.6; the re-centring's ``J dn`` alone 344, 718, 50; both 2.0, 6.0, 2.1
 (4.7, 8.3, 3.8 km), and with the scenario's ``gravity_disturbance = "process_noise"`` (the
@@ -193,10 +195,12 @@ estimator         RMS       mean NEES  converged  time to converge  wrong mode
 ================  ========  =========  =========  ================  ==========
 PF (adaptive)     5246 m    0.85       0.15       3311 s            1.7 %
 MPF, before       10920 m   133        0.00                         43 %
+MPF, no walk      5385 m    2.86       0.00                         1.6 %
 MPF               5159 m    1.42       0.15       2693 s            1.4 %
 ================  ========  =========  =========  ================  ==========
 
-(0.0 % of the MPF's epochs outside its 99 % ellipse, 9.7 s a flight.) In the paper's world
+("no walk": the psi fix with ``mpf.gravity_disturbance = "ignore"``, 6.1 % of its epochs
+outside its 99 % ellipse; the MPF 0.0 %, 9.7 s a flight.) In the paper's world
 from the same start (``cold_start_paper``, flights 0-9, ``--estimators ins,pf,mpf``): MPF RMS
 1971 m, NEES 2.18, converged 0.90 against the PF's 2497 m, 0.53, 0.70 (before: 2013 m, NEES
 10.5, 0.60). On the paper's full route (six flights, ``gravfg run liverpool_toulouse

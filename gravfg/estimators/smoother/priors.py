@@ -12,7 +12,11 @@ Which filter: ``smoother.prior_source`` (``"pf"``, the default: the bootstrap PF
 cloud every K s, the corrected INS state at every keyframe, the estimate. The MPF's cloud
 holds the horizontal position only (its linear part is one Gaussian shared by every
 particle); its process noise is ``mpf.sigma_pos_m`` (5 m a shot) against the PF's 25 m, so
-its clouds remember more shots, which the inflation below must cover.
+its clouds remember more shots, which the inflation below must cover. Measured, the batch on
+``cold_start_paper`` flights 0-9: PF priors 355 m, mean NEES 2.29, 4.5 % of epochs outside its
+99 % ellipse; MPF priors at the same tenfold inflation 344 m, NEES 4.89, 15.6 % (over-
+confident: double counting); MPF priors inflated x100 336 m, NEES 2.11, 2.3 %. On ``cold_start``
+(20 flights, x10): PF 1993 m / 1.78, MPF 2029 m / 1.86, both converged 0.20.
 
 Double counting (docs/architecture.md: PF -> smoother)
     A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
