@@ -121,7 +121,8 @@ The paper's scenario, four flights (0-3), ``gravfg run liverpool_toulouse --flig
 --estimators ins,pf,mpf --workers 1`` (with ``--set route.duration_s=3600`` for the first
 block); the same sensor data for every estimator; RMS radial error pooled over every epoch,
 its ratio to the filtering bound, mean NEES (2 dof: 2 when consistent), wall time per flight on
-a shared, loaded 2-core machine; 500 particles, 5 m jitter:
+a shared, loaded 2-core machine; 500 particles, 5 m jitter (before issue 16's fix of the
+psi angles; after it, below, "The cold start"):
 
 ============================  ===========================  ===========================
 estimator                     3600 s (bound 346 m)         full route (bound 384 m)
