@@ -23,7 +23,8 @@ sigmas` (bias, misalignment and scale factor folded as the bound folds them); ``
 particles' position jitter (``mpf.sigma_pos_m`` per shot, scaled to the interval), a random
 walk of the north/east error that is *part of the model* (below). The initial covariance is
 the sigmas every estimator is told (:func:`gravfg.estimators.ins.initial_sigmas`) plus the bias
-sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``.
+sigmas, the horizontal position at least ``pf.initial_sigma_pos_m``, with the psi angles
+coupled to the position error (below, "The psi angles follow the position").
 
 - nonlinear part ``c_n = (dN, dE)``: particles. Each shot weighs them by exactly the PF's
   likelihood (:class:`gravfg.estimators.likelihood.ShotLikelihood`, ``mpf.map_error`` ignore
@@ -60,13 +61,26 @@ The choices
 - **Feedback, every shot, full gain.** The weighted mean correction (position from the
   particles; down position and velocity from the linear means; with ``mpf.feedback = "all"``
   the attitude too) is applied to the INS and subtracted from every particle and mean: a change
-  of variables that leaves each candidate and ``P`` unchanged, so no information is lost, and
+  of variables that leaves each candidate and ``P`` unchanged (with the psi means' ``J dn``,
+  next item), so no information is lost, and
   it keeps the INS (the point the error model is linearised about and the vertical channel,
   unstable free-inertial) near the truth. The PF needs a small fixed gain (0.05) because its
   kinematic correction model has no restoring dynamics; here the mean *is* the filter's
   estimate. The biases are never fed back (that would need corrected IMU samples): they stay
   states and keep driving the error through ``F``. Attitude feedback is off by default as in
   the PF, although here the attitude is a Kalman state and not a random walk (measured below).
+- **The psi angles follow the position** (issue 16). The psi angle is the attitude error
+  relative to the *computed* frame, which a position error ``dp`` rotates by ``theta = J dp``
+  (:func:`gravfg.ins_errors.level_rotation`): ``psi = phi - J dp``, ``phi`` the local-level
+  error the INS is told. An INS levelled 10 km off (the simulator's cold start) has ``psi``
+  = 1.6 mrad, which cancels the position error's Schuler term: no acceleration error. Two
+  places hold it: the prior couples ``psi`` to the position (as the bound's and the
+  smoothers' priors do), and the feedback's re-centring adds ``J dn`` to every psi mean (the
+  INS moved by ``dn`` with its ``C_nb`` kept: :func:`feed_back`). Without them every
+  particle kilometres off carried a 16 mm/s^2 acceleration per 10 km that it does not have,
+  the feedback put tens of m/s into the INS, and the cloud settled confidently on wrong
+  modes: the cold start's failure (measured below). At the paper's 1 m start both are
+  negligible.
 - **Vertical channel**: the psi model's free vertical channel, the altimeter as its
   measurement, as the bound has it. Under ``mpf.altimeter_error = "states"`` (default) the
   altimeter's declared bias (random constant) and Gauss-Markov error (``[altimeter] bias_m,
@@ -107,7 +121,8 @@ The paper's scenario, four flights (0-3), ``gravfg run liverpool_toulouse --flig
 --estimators ins,pf,mpf --workers 1`` (with ``--set route.duration_s=3600`` for the first
 block); the same sensor data for every estimator; RMS radial error pooled over every epoch,
 its ratio to the filtering bound, mean NEES (2 dof: 2 when consistent), wall time per flight on
-a shared, loaded 2-core machine; 500 particles, 5 m jitter:
+a shared, loaded 2-core machine; 500 particles, 5 m jitter (before issue 16's fix of the
+psi angles; after it, below, "The cold start"):
 
 ============================  ===========================  ===========================
 estimator                     3600 s (bound 346 m)         full route (bound 384 m)
@@ -158,6 +173,41 @@ Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what t
 realistic scenario, which has no ``[mpf]`` section, gives) 936 m / 25: like the PF, the MPF
 needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
 
+The cold start (issue 16; ``scenarios/cold_start.toml``: realistic world, 10 km per axis,
+3600 s, 5000 particles, ``map_error = "white"``). Before the psi angles followed the position
+(20 flights, ``/work/runs/i16/cs_mpf``): RMS 10920 m, mean NEES 133, converged 0.00 against
+the adaptive PF's 0.15, 43 % of epochs after 600 s in a wrong mode. The measurement that
+showed the cause (flights 6, 9, 12, a script driving :func:`run_mpf`): the velocity fed back
+into the INS summed to 18-40 m/s over the hour (the INS's own velocity error is ~0.5 m/s),
+up to 1.5-3.5 m/s in one shot: the order of the Schuler term of a particle 10 km off with
+``psi = 0`` (8.6 m/s in 600 s, tests/test_mpf.py). Not depletion: the
+effective count never fell below 2000 of 5000 and the filter resampled 10-31 times an hour,
+and the unfixed filter with 20,000 particles failed alike (NEES 370, 316, 986 on flights 6,
+9, 12).
+On those flights, mean NEES (RMS): before 518, 544, 719 (23.9, 19.4, 20.8 km); the coupled
+prior alone 716, 166, 2.6; the re-centring's ``J dn`` alone 344, 718, 50; both 2.0, 6.0, 2.1
+(4.7, 8.3, 3.8 km), and with the scenario's ``gravity_disturbance = "process_noise"`` (the
+smoothers' model of the felt disturbance, which the fed-back east velocity still drifted
+without: 6 m/s by 3600 s on flight 9) 1.5, 3.2, 0.7 (4.5, 8.1, 3.4 km). After (``gravfg run
+cold_start --flights 20 --estimators ins,mpf``, filtering bound 4194 m):
+
+================  ========  =========  =========  ================  ==========
+estimator         RMS       mean NEES  converged  time to converge  wrong mode
+================  ========  =========  =========  ================  ==========
+PF (adaptive)     5246 m    0.85       0.15       3311 s            1.7 %
+MPF, before       10920 m   133        0.00                         43 %
+MPF, no walk      5385 m    2.86       0.00                         1.6 %
+MPF               5159 m    1.42       0.15       2693 s            1.4 %
+================  ========  =========  =========  ================  ==========
+
+("no walk": the psi fix with ``mpf.gravity_disturbance = "ignore"``, 6.1 % of its epochs
+outside its 99 % ellipse; the MPF 0.0 %, 9.7 s a flight.) In the paper's world
+from the same start (``cold_start_paper``, flights 0-9, ``--estimators ins,pf,mpf``): MPF RMS
+1971 m, NEES 2.18, converged 0.90 against the PF's 2497 m, 0.53, 0.70 (before: 2013 m, NEES
+10.5, 0.60). On the paper's full route (six flights, ``gravfg run liverpool_toulouse
+--flights 6 --estimators ins,pf,mpf``): 401 m, 1.04 x the filtering bound, NEES 1.54 (before
+the fix 442 m, 1.15 x, 1.83; the PF 740 m, 0.41).
+
 Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
 discretisation excluded, load average 5-6 on the 2 cores): 0.35 ms at 500 particles, 24 ms at
 20,000 (13 ms of it the per-particle prediction kernel). A 3600 s flight takes 2-5 s, the full
@@ -178,9 +228,9 @@ from gravfg.config import Scenario
 from gravfg.earth import rotations
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.pf import Cloud, dead_reckoned_route, route_map_error
 from gravfg.estimators.resampling import resample
-from gravfg.ins_errors import STATES, ins_error_model
+from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
 
@@ -609,7 +659,11 @@ def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:
     g0 = float(earth.normal_gravity(data.x0[0], data.x0[2]))
     sig_a, sig_g = scenario.ins.level_flight_bias_sigmas(g0)
     sig = np.r_[pos, told["velocity"], told["attitude"], sig_a, sig_g]
-    return np.diag(sig**2)
+    # the told attitude error is a local-level one, psi is relative to the computed frame:
+    # psi = phi - J dp (an INS levelled 10 km off has psi = 1.6 mrad and no acceleration error)
+    M = np.eye(len(STATES))
+    M[6:9, 0:3] = -level_rotation(float(data.x0[0]), float(data.x0[2]))
+    return M @ np.diag(sig**2) @ M.T
 
 
 def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
@@ -630,6 +684,29 @@ def apply_feedback(x: np.ndarray, dn: np.ndarray, dl: np.ndarray) -> None:
     if np.any(att):
         C = x[6:15].reshape(3, 3).copy()
         x[6:15] = (rotations._rodrigues(-att) @ C).ravel()
+
+
+def feed_back(filt: MarginalizedPF, x: np.ndarray, fed: slice) -> None:
+    """Feed the weighted mean correction back into the INS ``x`` and re-centre ``filt``.
+
+    The mean position and the linear components ``fed`` (of the down position, velocity,
+    psi; the altimeter's states never) are applied to the INS (:func:`apply_feedback`) and
+    subtracted from every particle and linear mean, a change of variables that leaves each
+    candidate unchanged. In the psi-angle model that change is not only the subtraction: the
+    INS moved by ``dn`` with its ``C_nb`` kept has its computed frame rotated by ``J dn``
+    (:func:`gravfg.ins_errors.level_rotation`), so each psi correction gains ``J dn``; without
+    it a 10 km position correction leaves every candidate with a 1.6 mrad tilt it does not
+    have, a 16 mm/s^2 acceleration (the cold start's fault, module docstring).
+    """
+    mean = filt.mean()
+    k = filt.k
+    dn = mean[:k]
+    dl = np.zeros(mean.size - k)
+    dl[fed] = mean[k:][fed]
+    shift = dl.copy()
+    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.r_[dn, 0.0]
+    apply_feedback(x, dn, dl)
+    filt.shift(dn, shift)
 
 
 def run_mpf(
@@ -665,6 +742,56 @@ def run_mpf(
         Per shot (plus ``t = 0``): the corrected INS position, the particles' horizontal
         covariance, the map's ``dg_z/dz`` at the estimate, and ``extra`` ``n_eff`` and
         ``resampled``.
+    """
+    est, _ = run_mpf_with_clouds(scenario, data, database, rng, None, progress, map_model=map_model)
+    return est
+
+
+def run_mpf_with_clouds(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    every_s: float | None = None,
+    progress: Callable[[float], None] | None = None,
+    *,
+    map_model: GradientErrorModel | None = None,
+    full_every_s: float | None = None,
+) -> tuple[Estimate, list[Cloud]]:
+    """Run the MPF and also return its cloud every ``every_s`` seconds of flight.
+
+    As :func:`gravfg.estimators.pf.run_pf_with_clouds` for the PF (the smoothers' priors
+    under ``smoother.prior_source = "mpf"``): each cloud is taken after the shot's feedback,
+    the candidates ``INS + (dN, dE)`` at the INS's height, with the corrected INS state. The
+    same ``rng`` gives exactly :func:`run_mpf`'s filter.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        ``[mpf]`` settings, the sensors' constants, ``pf.initial_sigma_pos_m``.
+    data : SensorData
+        IMU, altimeter, shots, ``x0`` and its told sigmas (never the truth).
+    database : GravityDatabase
+        The navigation map.
+    rng : numpy.random.Generator
+        The filter's stream (``"mpf"`` of :func:`gravfg.streams.flight_streams`).
+    progress : callable, optional
+        ``progress(t_s)`` with the simulated time reached, every 60 shots.
+    map_model : GradientErrorModel, optional
+        The map's stated error for ``mpf.map_error = "white"``; by default
+        :func:`gravfg.estimators.pf.route_map_error`. Unused under ``"ignore"``.
+    every_s : float, optional
+        Cloud spacing, s (default: no clouds).
+    full_every_s : float, optional
+        Keep the particles only at multiples of this (a multiple of ``every_s``), the INS
+        state alone at the other clouds (default: the particles at every cloud).
+
+    Returns
+    -------
+    estimate : Estimate
+        As :func:`run_mpf`.
+    clouds : list of Cloud
+        At the shots whose time is a multiple of ``every_s``.
     """
     if data.shots is None:
         raise ValueError("run_mpf: the sensor data hold no gradiometer shots")
@@ -711,6 +838,9 @@ def run_mpf(
     dt_alt = spa * data.dt
     refresh = max(1, int(round(MODEL_REFRESH_S / dt_alt)))
     n_alt = 0  # altimeter intervals since the last discretisation
+    clouds: list[Cloud] = []
+    every_k = None if not every_s else int(round(every_s / data.dt))
+    full_k = every_k if not full_every_s else int(round(full_every_s / data.dt))
     k0 = 0
     for j in range(m):
         if progress is not None and j % 60 == 0:
@@ -732,17 +862,32 @@ def run_mpf(
             shot = (float(shots.s0[j]), float(shots.s1[j]))
             filt.reweight(model.loglik(filt.xn, Interval(x=x, dt=dt_alt), shot))
         n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
-        mean = filt.mean()
-        dn = mean[:N_NONLINEAR]
-        dl = np.zeros(model.n_state - N_NONLINEAR)  # the altimeter's states are never fed back
-        dl[fed] = mean[N_NONLINEAR:][fed]
-        apply_feedback(x, dn, dl)
-        filt.shift(dn, dl)
+        feed_back(filt, x, fed)
         out[j + 1] = x
         cov[j + 1] = filt.position_covariance()
+        if every_k and k1 % every_k == 0:
+            if k1 % full_k == 0:
+                clouds.append(Cloud(t=k1 * data.dt, lla=candidates(filt.xn, x),
+                                    weights=filt.weights, x_ins=x.copy()))  # fmt: skip
+            else:
+                clouds.append(Cloud(t=k1 * data.dt, lla=None, weights=None, x_ins=x.copy()))
         k0 = k1
     lla = out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
     extra = {"n_eff": n_eff, "resampled": resampled}
-    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)
+    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra), clouds
+
+
+def candidates(xn: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The particles' positions ``INS + (dN, dE)`` (lat, lon, h; rad, rad, m; at the INS's h).
+
+    The metres-to-radians of :func:`apply_feedback`, at the INS's latitude.
+    """
+    lat, h = float(x[0]), float(x[2])
+    r_n, r_e = earth.radii_kernel(lat)
+    out = np.empty((xn.shape[0], 3))
+    out[:, 0] = lat + xn[:, 0] / (r_n + h)
+    out[:, 1] = x[1] + xn[:, 1] / ((r_e + h) * math.cos(lat))
+    out[:, 2] = h
+    return out
