@@ -141,6 +141,47 @@ def _predict(p, C_nb, dt, noise, sig):
             p[i, k] += sig[k] * noise[i, k]
 
 
+@njit(cache=True)
+def _reweight(logw, ll, w):
+    """Multiply the weights by ``exp(ll)``: ``logw`` normalised in place, ``w`` the weights.
+
+    ``logw + ll`` is shifted so that its maximum is 0, ``w = exp(.) / sum``, and ``logw``
+    becomes ``log w`` (``logw - log sum``: a weight that underflows to 0 keeps its finite
+    log). One pass of exponentials instead of numpy's six temporaries (issue 16's 2 ms
+    update at 20,000 particles). Returns False, changing nothing, when no ``logw + ll`` is
+    finite (every particle off the map).
+    """
+    n = logw.shape[0]
+    m = -np.inf
+    for i in range(n):
+        v = logw[i] + ll[i]
+        if v > m:
+            m = v
+    if not np.isfinite(m):
+        return False
+    s = 0.0
+    for i in range(n):
+        v = logw[i] + ll[i] - m
+        logw[i] = v
+        e = math.exp(v)
+        w[i] = e
+        s += e
+    inv = 1.0 / s
+    log_s = math.log(s)
+    for i in range(n):
+        w[i] *= inv
+        logw[i] -= log_s
+    return True
+
+
+@njit(cache=True)
+def _subtract_row(p, dx):
+    """``p -= dx`` for every row (numpy's broadcast over 8 columns is 4 x slower)."""
+    for i in range(p.shape[0]):
+        for k in range(p.shape[1]):
+            p[i, k] -= dx[k]
+
+
 def dead_reckoned_route(scenario: Scenario, data: SensorData) -> np.ndarray:
     """The unaided INS route from ``data.x0``, every ``ROUTE_SPACING_S`` s, shape (m, 3).
 
@@ -392,14 +433,13 @@ class BootstrapPF:
     def step(self, x, dt, shot: tuple[float, float] | None, noise) -> PfStep:
         """Predict, reweight (unless ``shot`` is None), resample and correct ``x`` in place."""
         self.model.predict(self.p, x, dt, noise)
+        w = np.empty(self.n)
         updated = False
         if shot is not None:
-            ll = self.model.loglik(self.p, x, *shot)
-            new = self.logw + ll
-            if np.isfinite(new.max()):  # else every particle is off the map: keep old weights
-                self.logw = new - new.max()
-                updated = True
-        w = self.weights
+            # else every particle is off the map: the old weights are kept
+            updated = _reweight(self.logw, self.model.loglik(self.p, x, *shot), w)
+        if not updated:
+            _reweight(self.logw, np.zeros(self.n), w)
         n_eff = effective_sample_size(w)
         resampled = n_eff < self.threshold * self.n
         if resampled:
@@ -408,12 +448,9 @@ class BootstrapPF:
             self.p = self.p[resample(w, self.rng, self.scheme, self.n)]
             self.logw = np.full(self.n, -math.log(self.n))
             w = np.full(self.n, 1.0 / self.n)
-        else:
-            with np.errstate(divide="ignore"):  # a weight of exactly 0 is log 0 = -inf
-                self.logw = np.log(w)
         dx = self.gain * (w @ self.p) * self.mask
         apply_correction(x, dx)
-        self.p -= dx
+        _subtract_row(self.p, dx)
         return PfStep(n_eff=n_eff, resampled=resampled, updated=updated)
 
     def position_covariance(self) -> np.ndarray:
