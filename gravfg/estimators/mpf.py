@@ -722,19 +722,8 @@ def run_mpf(
 
     Parameters
     ----------
-    scenario : Scenario
-        ``[mpf]`` settings, the sensors' constants, ``pf.initial_sigma_pos_m``.
-    data : SensorData
-        IMU, altimeter, shots, ``x0`` and its told sigmas (never the truth).
-    database : GravityDatabase
-        The navigation map.
-    rng : numpy.random.Generator
-        The filter's stream (``"mpf"`` of :func:`gravfg.streams.flight_streams`).
-    progress : callable, optional
-        ``progress(t_s)`` with the simulated time reached, every 60 shots.
-    map_model : GradientErrorModel, optional
-        The map's stated error for ``mpf.map_error = "white"``; by default
-        :func:`gravfg.estimators.pf.route_map_error`. Unused under ``"ignore"``.
+    scenario, data, database, rng, progress, map_model
+        As for :func:`run_mpf_with_clouds`.
 
     Returns
     -------
