@@ -339,14 +339,41 @@ class OnlineResult:
     acquiring: np.ndarray | None = None
 
 
-def isam2_params() -> gtsam.ISAM2Params:
-    """ISAM2 parameters: QR factorisation (Cholesky fails on navigation-grade IMU noise)."""
+#: Relinearisation of the online window (issue 17): every ``RELINEARIZE_SKIP`` updates, the
+#: variables whose tangent step since their linearisation exceeds, per kind: pose (rotation
+#: rad, position m), velocity (m/s), biases (m/s^2, rad/s), error states (m or E). The
+#: position threshold sets the cost: 0.05 m relinearised nearly every keyframe of the window
+#: at every fifth update; a shot's map slope changes over kilometres, so 10 m moves its
+#: Jacobian by well under 1 %, and the altimeter and error-state terms are linear in E
+#: (1 m of altimeter error, 1 E of map error against a 6 E signal). Measured, 1200 s flights:
+#: the paper's 8.5 -> 6.5 s, the realistic scenario's 13.4 -> 8.6 s, RMS and NEES of both
+#: outputs within 0.2 % (README, "Benchmarks").
+RELINEARIZE_SKIP = 5
+RELINEARIZE_THRESHOLDS = {"rotation": 0.05, "position": 10.0, "velocity": 0.1, "bias": 0.05,
+                          "error": 1.0}  # fmt: skip
+
+
+def isam2_params(n_errors: int = 0) -> gtsam.ISAM2Params:
+    """ISAM2 parameters: QR factorisation (Cholesky fails on navigation-grade IMU noise).
+
+    Relinearisation per :data:`RELINEARIZE_THRESHOLDS`; ``n_errors`` is the dimension of the
+    error states ``E(k)`` (0: none).
+    """
     p = gtsam.ISAM2Params()
     p.setFactorization("QR")
-    # relinearise every 5th update, variables whose tangent step exceeds 0.05 (rad or m):
-    # the window's Python callbacks dominate the cost of an update
-    p.relinearizeSkip = 5
-    p.setRelinearizeThreshold(0.05)
+    p.relinearizeSkip = RELINEARIZE_SKIP
+    th = RELINEARIZE_THRESHOLDS
+    m = gtsam.ISAM2ThresholdMap()
+    m.insert(("x", np.r_[np.full(3, th["rotation"]), np.full(3, th["position"])]))
+    m.insert(("v", np.full(3, th["velocity"])))
+    m.insert(("b", np.full(6, th["bias"])))
+    # (every variable kind needs its thresholds: GTSAM refuses the others; the batch's
+    # NavState ``n`` [rotation, position, velocity] for an iSAM2 over its linear system)
+    m.insert(("n", np.r_[np.full(3, th["rotation"]), np.full(3, th["position"]),
+                         np.full(3, th["velocity"])]))  # fmt: skip
+    if n_errors:
+        m.insert(("e", np.full(int(n_errors), th["error"])))
+    p.setRelinearizeThreshold(m)
     return p
 
 
@@ -393,7 +420,7 @@ def solve_online(
     lag_steps = int(math.ceil(lag / kf))
     errs = problem.errors
     ne = errs.dim
-    window = SlidingWindow(isam2_params(), max(1, int(math.ceil(WINDOW_SLACK * lag_steps))))
+    window = SlidingWindow(isam2_params(ne), max(1, int(math.ceil(WINDOW_SLACK * lag_steps))))
     r_f = np.full((n, 3), np.nan)
     R_f = np.full((n, 3, 3), np.nan)
     cov_f = np.full((n, 2, 2), np.nan)
