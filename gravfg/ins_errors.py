@@ -130,8 +130,10 @@ def level_rotation(lat: float, h: float) -> np.ndarray:
     psi angle is the attitude error relative to the computed frame: ``psi = phi - J dp`` with
     ``phi`` the local-level attitude error. An INS whose level is right (``phi = 0``) but whose
     position is 10 km off has ``psi`` = 1.6 mrad, which cancels the position error's Schuler
-    term exactly (no acceleration error); the bound's and the smoothers' initial priors use the
-    same coupling (:mod:`gravfg.analysis.bound`, ``smoother.imu_model.prior_covariances``).
+    term exactly (no acceleration error). The MPF's prior and feedback, the bound's initial
+    covariance (:mod:`gravfg.analysis.bound`) and the smoothers' initial priors
+    (``smoother.imu_model.prior_covariances``, tested against finite differences of ``C_en`` in
+    tests/test_cold_start.py) all take it from here.
 
     Parameters
     ----------

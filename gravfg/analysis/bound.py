@@ -38,8 +38,6 @@ model both equal the Kalman filter's and smoother's covariances (tested).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from gravfg import earth
@@ -52,6 +50,7 @@ from gravfg.analysis.error_models import (
     world_error_model,
 )
 from gravfg.analysis.information import position_information
+from gravfg.ins_errors import level_rotation
 from gravfg.instrument import phase_scale
 from gravfg.sim.sensors import altimeter_times, shot_epochs
 from gravfg.units import EOTVOS
@@ -315,12 +314,8 @@ def route_bound(
         # frame, which a position error rotates by theta = J dp: psi = phi - J dp (an INS
         # whose level is right but whose position is 10 km off has psi = -1.6 mrad and no
         # acceleration error; the smoother's prior has the same coupling)
-        lat0, h0 = float(lla[0, 0]), float(lla[0, 2])
-        r_n0, r_e0 = (float(r) for r in earth.radii(lat0))
-        J = np.array([[0.0, 1.0 / (r_e0 + h0), 0.0], [-1.0 / (r_n0 + h0), 0.0, 0.0],
-                      [0.0, -math.tan(lat0) / (r_e0 + h0), 0.0]])  # fmt: skip
         M = np.eye(P0.shape[0])
-        M[6:9, 0:3] = -J
+        M[6:9, 0:3] = -level_rotation(float(lla[0, 0]), float(lla[0, 2]))
         P0 = M @ P0 @ M.T
         # coefficients along the route (latitude, velocity), one step per 1 s epoch
         F, Q = ins_error_model(

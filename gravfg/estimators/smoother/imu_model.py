@@ -54,6 +54,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from gravfg import earth
 from gravfg.config import Ins
+from gravfg.ins_errors import level_rotation
 from gravfg.types import SensorData
 
 OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
@@ -395,12 +396,7 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
     if sigmas.get("position_cov_ned") is not None:
         p_ned = np.asarray(sigmas["position_cov_ned"], float)
         c["position"] = C_nb.T @ (0.5 * (p_ned + p_ned.T)) @ C_nb
-    lat, h = float(x0[0]), float(x0[2])
-    r_n, r_e = (float(r) for r in earth.radii(lat))
-    j_n = np.array(  # theta_n per NED position error (d theta / d p_n)
-        [[0.0, 1.0 / (r_e + h), 0.0], [-1.0 / (r_n + h), 0.0, 0.0],
-         [0.0, -math.tan(lat) / (r_e + h), 0.0]]
-    )  # fmt: skip
+    j_n = level_rotation(float(x0[0]), float(x0[2]))  # theta_n per NED position error
     v_n = x0[3:6]
     skew_v = np.array([[0.0, -v_n[2], v_n[1]], [v_n[2], 0.0, -v_n[0]], [-v_n[1], v_n[0], 0.0]])
     j_att = C_nb.T @ j_n @ C_nb  # body attitude error per body position error
