@@ -150,6 +150,27 @@ def test_memory_beyond_the_machine_is_refused_before_allocating(tmp_path):
     preflight.preflight(s, ["pf"])  # the advertised count passes
 
 
+def test_adaptive_pf_memory_counts_its_ceiling():
+    """Under ``pf.adaptive`` the PF may hold ``particles_max`` (a cold start's 20,000), not
+    ``particles`` (its floor): the estimate grows with the ceiling by the PF's per-particle
+    bytes, and a ceiling beyond the machine is refused naming ``particles_max``, with a count
+    that then passes."""
+    s = config.load(
+        "liverpool_toulouse",
+        {"route.duration_s": 30, "pf.adaptive": True, "pf.particles_max": 20000},
+    )
+    lo = preflight.estimate_memory(s.with_overrides({"pf.particles_max": 500}), ["pf"], 30.0)
+    hi = preflight.estimate_memory(s, ["pf"], 30.0)
+    assert hi - lo == pytest.approx(preflight.PER_PARTICLE * 19500)
+    big = s.with_overrides({"pf.particles_max": 10_000_000_000})
+    with pytest.raises(config.ScenarioError, match="key 'particles_max'") as exc:
+        preflight.preflight(big, ["pf"])
+    msg = str(exc.value)
+    assert "pf.particles = " not in msg
+    fit = int(msg.split("expected pf.particles_max <= ")[1].split()[0].replace(",", ""))
+    preflight.preflight(s.with_overrides({"pf.particles_max": fit}), ["pf"])
+
+
 def test_run_and_sweep_refuse_before_any_flight(tmp_path):
     """run and sweep call the same checks before anything is computed or written; a sweep
     checks every point."""

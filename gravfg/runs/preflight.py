@@ -106,16 +106,36 @@ def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float
     total = BASE_BYTES + PER_IMU_SAMPLE * duration_s * s.ins.rate_hz
     smoothers = bool({"isam2", "batch"} & set(estimators))
     mpf_priors = smoothers and s.smoother.prior_source == "mpf"  # they run the MPF instead
+    n_pf = _pf_count(s)[1]
     if "pf" in estimators or (smoothers and not mpf_priors):
-        total += PER_PARTICLE * s.pf.particles
+        total += PER_PARTICLE * n_pf
     if "mpf" in estimators or mpf_priors:
         total += PER_MPF_PARTICLE * s.mpf.particles
     if smoothers:
         clouds = duration_s / s.smoother.prior_interval_s + 1
-        n_cloud = s.mpf.particles if mpf_priors else s.pf.particles
+        n_cloud = s.mpf.particles if mpf_priors else n_pf
         total += PER_PARTICLE_CLOUD * n_cloud * clouds
         total += PER_KEYFRAME * (duration_s / s.smoother.keyframe_interval_s + 1)
     return float(total)
+
+
+def _pf_count(s: Scenario) -> tuple[str, int]:
+    """The ``[pf]`` key whose count sets the PF's memory, and that count.
+
+    Under ``pf.adaptive`` the ceiling ``particles_max`` (a cold start's 20,000), else
+    ``particles``.
+    """
+    if s.pf.adaptive:
+        return "particles_max", s.pf.particles_max
+    return "particles", s.pf.particles
+
+
+def _with_few(scenario: Scenario, sec: str) -> Scenario:
+    """``scenario`` with 10 particles in section ``sec`` (both counts of an adaptive PF)."""
+    over = {f"{sec}.particles": 10}
+    if sec == "pf" and scenario.pf.adaptive:
+        over["pf.particles_max"] = 10
+    return scenario.with_overrides(over)
 
 
 def machine_memory() -> float:
@@ -136,24 +156,22 @@ def _check_memory(scenario: Scenario, estimators: list[str], duration: float) ->
     # or holds more particles)
     sec = "pf"
     if "mpf" in estimators:
-        pf_bytes = need - estimate_memory(
-            scenario.with_overrides({"pf.particles": 10}), estimators, duration
-        )
+        pf_bytes = need - estimate_memory(_with_few(scenario, "pf"), estimators, duration)
         mpf_bytes = PER_MPF_PARTICLE * scenario.mpf.particles
         sec = "mpf" if mpf_bytes > pf_bytes else "pf"
-    n_now = getattr(scenario, sec).particles
-    fixed = estimate_memory(scenario.with_overrides({f"{sec}.particles": 10}), estimators, duration)
+    name, n_now = _pf_count(scenario) if sec == "pf" else ("particles", scenario.mpf.particles)
+    fixed = estimate_memory(_with_few(scenario, sec), estimators, duration)
     per = (need - fixed) / max(n_now - 10, 1)
     fit = int((limit - fixed) / per) + 10 if per > 0 and limit > fixed else None
-    key = f"[{sec}] key 'particles'" if fit else "[route] key 'duration_s'"
+    key = f"[{sec}] key '{name}'" if fit else "[route] key 'duration_s'"
     hint = (
-        f"expected {sec}.particles <= {fit:,}"
+        f"expected {sec}.{name} <= {fit:,}"
         if fit
         else "expected a shorter flight (route.duration_s) or a lower ins.rate_hz"
     )
     raise ScenarioError(
         f"{scenario.source}: {key}: one flight would need about {need / gib:.1f} GiB "
-        f"({sec}.particles = {n_now:,}, {duration:.0f} s at "
+        f"({sec}.{name} = {n_now:,}, {duration:.0f} s at "
         f"{scenario.ins.rate_hz:g} Hz, estimators {list(estimators)}), more than the limit of "
         f"{limit / gib:.1f} GiB ({MEMORY_FRACTION:.0%} of this machine's "
         f"{machine_memory() / gib:.1f} GiB): {hint}"
