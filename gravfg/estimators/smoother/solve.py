@@ -488,9 +488,7 @@ def solve_online(
         return bool(m2.min() > RESTART_CHI2)
 
     def acquiring(k: int) -> bool:
-        """Whether the PF's prior at k is still ambiguous (see ACQUISITION_SIGMA_M)."""
-        if not sc.smoother.online_restart or k == 0 or k not in prior_at:
-            return False
+        """Whether the PF's prior at keyframe k is still ambiguous (see ACQUISITION_SIGMA_M)."""
         mix = problem.mixtures[prior_at[k]]
         sig = math.sqrt(float(np.linalg.eigvalsh(mix.moment_matched().covs[0])[-1]))
         return sig > ACQUISITION_SIGMA_M or is_multimodal(mix)
