@@ -11,6 +11,9 @@ Factors
 :func:`gradiometer_factor`
     Signed distance of a shot's (S0, S1) to the ellipse predicted from the gravity database at
     the shot position (laser phase profiled out).
+:func:`keyframe_factor`
+    Every altimeter reading and shot of one keyframe (at it and until the next, placed by the
+    preintegrated motion) in one factor: one callback per keyframe.
 :func:`max_mixture_factor`
     Max-mixture (Olson & Agarwal 2013) horizontal position prior from a
     :class:`GaussianMixture2D` fitted to the particle filter's cloud.
@@ -43,6 +46,7 @@ from gravfg.factors.gradiometer import (
     gradiometer_residuals,
     shot_sigma,
 )
+from gravfg.factors.keyframe import keyframe_factor
 from gravfg.factors.mixture import GaussianMixture2D, max_mixture_factor, max_mixture_residuals
 
 __all__ = [
@@ -55,6 +59,7 @@ __all__ = [
     "geodetic_height_and_gradient",
     "gradiometer_factor",
     "gradiometer_residuals",
+    "keyframe_factor",
     "local_frame",
     "max_mixture_factor",
     "max_mixture_residuals",

@@ -332,25 +332,41 @@ def gradiometer_residuals(
         sig.append(a)
     model = _check_model(model)
     database = _check_database(database)
-    lla = _geodetic(r)
-    lat, lon = lla[:, 0], lla[:, 1]
-    mv = database.evaluate(lat, lon, lla[:, 2], gradient=True, strict=bool(strict))
-    dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
-    ok = np.isfinite(dgz)
+    off = None
     if dgz_offset is not None:
         off = np.asarray(dgz_offset, dtype=np.float64)
         if off.shape != (m,) or not np.all(np.isfinite(off)):
             raise ValueError(f"dgz_offset: expected {m} finite values (s^-2), got {off.shape}")
-        dgz = dgz + off
-    dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
-    ed = instrument.ellipse_distance(sig[0], sig[1], dphi, model.bias0, model.bias1)
+    lla = _geodetic(r)
+    lat, lon = lla[:, 0], lla[:, 1]
+    res, cn, ce, c = _shot_terms(lat, lon, lla[:, 2], sig[0], sig[1], model, database,
+                                 bool(strict), off)  # fmt: skip
     n_e, e_e, _ = _basis(lat, lon)
-    c = np.asarray(ed.d_signed_d_dphi) * model.k_phase
-    dn = np.where(ok, np.asarray(mv.d_north, dtype=np.float64), 0.0)
-    de = np.where(ok, np.asarray(mv.d_east, dtype=np.float64), 0.0)
-    jac = (c * dn)[:, None] * n_e + (c * de)[:, None] * e_e
-    res = np.where(ok, np.asarray(ed.signed), 0.0)
-    jac[~ok] = 0.0
+    jac = cn[:, None] * n_e + ce[:, None] * e_e
     if with_offset_jacobian:
-        return res, jac, np.where(ok, c, 0.0)
+        return res, jac, c
     return res, jac
+
+
+def _shot_terms(lat, lon, h, s0, s1, model: ShotModel, database, strict: bool, dgz_offset=None,
+                gradient: bool = True):  # fmt: skip
+    """Residuals of shots at geodetic points and their derivatives, unchecked.
+
+    Returns ``res``, ``d res / d north``, ``d res / d east`` (per m; None without
+    ``gradient``) and ``d res / d dgz_dz`` (s^2), each 0 outside coverage: the core of
+    :func:`gradiometer_residuals` and of :func:`gravfg.factors.keyframe_factor`.
+    """
+    mv = database.evaluate(lat, lon, h, gradient=gradient, strict=strict)
+    dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
+    ok = np.isfinite(dgz)
+    if dgz_offset is not None:
+        dgz = dgz + dgz_offset
+    dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
+    ed = instrument.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
+    c = np.where(ok, np.asarray(ed.d_signed_d_dphi) * model.k_phase, 0.0)
+    res = np.where(ok, np.asarray(ed.signed), 0.0)
+    if not gradient:
+        return res, None, None, c
+    cn = np.where(ok, c * np.asarray(mv.d_north, dtype=np.float64), 0.0)
+    ce = np.where(ok, c * np.asarray(mv.d_east, dtype=np.float64), 0.0)
+    return res, cn, ce, c

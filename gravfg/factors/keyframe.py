@@ -1,0 +1,237 @@
+"""Keyframe measurement factor: every altimeter reading and shot tied to one keyframe, at once.
+
+One ``CustomFactor`` carries all the measurements an online update adds to a keyframe: the
+altimeter readings and gradiometer shots at the keyframe itself and between it and the next.
+Each measurement at time ``tau`` after the keyframe is placed at the IMU-predicted position
+
+    ``p = t + v tau + R offset_b + g tau^2 / 2``
+
+(``R = C_eb``, ``t``: the Pose3; ``v``: the ECEF velocity; ``offset_b``: the body-frame double
+integral of the specific force from the keyframe to the measurement; ``g``: gravitation plus
+centrifugal acceleration at the keyframe, fixed when the factor is made), the same tie as the
+batch smoother's (:mod:`gravfg.estimators.smoother.graph`). Coriolis over ``tau`` is neglected
+(``omega_ie v tau^2``: 0.18 m at 5 s and 100 m/s, against a map that changes over kilometres).
+
+Its error is the column of the altimeter residuals ``h(p) - h_meas`` (m) followed by the
+shots' signed distances to their predicted ellipses (:mod:`gravfg.factors.gradiometer`),
+evaluated together in numpy (the models of :func:`gravfg.factors.altimeter_residuals` and
+:func:`gravfg.factors.gradiometer_residuals`, one geodetic conversion for all rows): one Python
+callback per keyframe instead of one per measurement. Rows are whitened by their own sigmas
+(a diagonal noise model).
+
+Jacobians, per row with ``a = d res / d p`` (ECEF)::
+
+    pose (rows x 6)      [offset_b x (R^T a), R^T a]      (gravfg.factors.position_to_pose_jacobian)
+    velocity (rows x 3)  tau a
+    error (rows x d)     altimeter: alt_row;  shot: d_signed/d_dphi k_phase map_row
+
+The change of ``g`` with the position (3e-6 s^-2 per m) is neglected in the Jacobian, as it is
+in the position: 4e-5 per metre at 5 s.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from gravfg.earth.geodesy import ecef_to_lla
+from gravfg.factors.altimeter import _check_key, _check_noise
+from gravfg.factors.gradiometer import ShotModel, _check_database, _check_model, _shot_terms
+
+
+def _rows(name: str, tau, offset_b, m: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.zeros(m) if tau is None else np.asarray(tau, dtype=np.float64).reshape(-1)
+    o = np.zeros((m, 3)) if offset_b is None else np.asarray(offset_b, dtype=np.float64)
+    if t.shape != (m,) or not np.all(np.isfinite(t)) or np.any(t < 0.0):
+        raise ValueError(f"{name} tau: expected {m} finite times >= 0 after the keyframe, s")
+    if o.shape != (m, 3) or not np.all(np.isfinite(o)):
+        raise ValueError(f"{name} offset_b: expected a finite array of shape ({m}, 3), m")
+    return t, o
+
+
+def keyframe_factor(
+    pose_key: int,
+    velocity_key: int | None = None,
+    *,
+    alt_h=None,
+    alt_tau=None,
+    alt_offset_b=None,
+    alt_sigma=None,
+    s0=None,
+    s1=None,
+    shot_tau=None,
+    shot_offset_b=None,
+    shot_sigma=None,
+    model: ShotModel | None = None,
+    database=None,
+    gravity_e=None,
+    noise_model=None,
+    error_key: int | None = None,
+    alt_row=None,
+    map_row=None,
+    strict: bool = False,
+) -> gtsam.CustomFactor:
+    """Altimeter and gradiometer terms of one keyframe in one factor (see the module notes).
+
+    Parameters
+    ----------
+    pose_key : int
+        Key of the keyframe's ``gtsam.Pose3`` (R = C_eb, t = ECEF position, m).
+    velocity_key : int, optional
+        Key of its ECEF velocity (``gtsam`` Vector3, m/s); required when a measurement lies
+        after the keyframe (``tau > 0``).
+    alt_h : array_like, shape (ma,), optional
+        Altimeter readings (ellipsoidal heights), m.
+    alt_tau, alt_offset_b : array_like, optional
+        Their times after the keyframe (s, default 0) and body-frame offsets (m, default 0).
+    alt_sigma : float or array_like
+        Their standard deviations, m.
+    s0, s1 : array_like, shape (ms,), optional
+        Measured normalised signals of the shots (finite: failed shots get no row).
+    shot_tau, shot_offset_b : array_like, optional
+        As for the altimeter.
+    shot_sigma : float or array_like
+        Standard deviations of the signed distances (normalised units).
+    model : ShotModel
+        Required with shots.
+    database : GravityDatabase or compatible
+        Vectorised ``evaluate(lat, lon, h, gradient=True, strict=...)``; required with shots.
+    gravity_e : array_like, shape (3,), optional
+        Gravitation plus centrifugal acceleration at the keyframe, ECEF, m/s^2; required when
+        a measurement lies after the keyframe.
+    noise_model : gtsam.noiseModel.Base, optional
+        Replaces the diagonal model of the sigmas (e.g. a robust one), dimension ma + ms.
+    error_key : int, optional
+        Key of the keyframe's error-state vector; ``alt_row @ e`` (m) is added to the height,
+        ``map_row @ e`` (s^-2) to the map's ``dgz_dz``.
+    alt_row, map_row : array_like, shape (d,), optional
+        With ``error_key`` (a missing one reads no state).
+    strict : bool
+        As for :func:`gravfg.factors.gradiometer_factor` (outside coverage: 0 or raise).
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Keys ``[pose, (velocity), (error)]``; error ``[h(p) - h_meas ..., signed ...]``.
+    """
+    key = _check_key(pose_key)
+    h = np.zeros(0) if alt_h is None else np.asarray(alt_h, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(h)):
+        raise ValueError("alt_h: expected finite altimeter readings (leave missing ones out), m")
+    ma = h.size
+    ta, oa = _rows("altimeter", alt_tau, alt_offset_b, ma)
+    a0 = np.zeros(0) if s0 is None else np.asarray(s0, dtype=np.float64).reshape(-1)
+    a1 = np.zeros(0) if s1 is None else np.asarray(s1, dtype=np.float64).reshape(-1)
+    ms = a0.size
+    if a1.shape != (ms,) or not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1))):
+        raise ValueError(f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)")
+    ts, os_ = _rows("shot", shot_tau, shot_offset_b, ms)
+    if ma + ms == 0:
+        raise ValueError("keyframe_factor: no altimeter reading and no shot")
+    if ms:
+        model = _check_model(model)
+        database = _check_database(database)
+    sig = []
+    for name, v, m in (("alt_sigma", alt_sigma, ma), ("shot_sigma", shot_sigma, ms)):
+        if not m:
+            continue
+        s = np.broadcast_to(np.asarray(v if v is not None else np.nan, dtype=np.float64), (m,))
+        if not (np.all(np.isfinite(s)) and np.all(s > 0.0)):
+            raise ValueError(f"{name} = {v!r}: expected standard deviations > 0 for {m} rows")
+        sig.append(s)
+    sig = np.concatenate(sig)
+    if noise_model is None:
+        noise_model = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    else:
+        _check_noise(noise_model, ma + ms)
+    moving = bool(np.any(ta > 0.0) or np.any(ts > 0.0))
+    g = np.zeros(3)
+    if moving:
+        if velocity_key is None or gravity_e is None:
+            raise ValueError(
+                "keyframe_factor: measurements after the keyframe (tau > 0) need velocity_key "
+                "and gravity_e"
+            )
+        g = np.asarray(gravity_e, dtype=np.float64)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity_e = {gravity_e!r}: expected a finite ECEF vector, m/s^2")
+    keys = [key]
+    if moving:
+        keys.append(_check_key(velocity_key))
+    rows = {}
+    if error_key is not None:
+        d = None
+        for name, r in (("alt_row", alt_row), ("map_row", map_row)):
+            if r is not None:
+                rr = np.atleast_1d(np.asarray(r, dtype=np.float64))
+                if rr.ndim != 1 or not np.all(np.isfinite(rr)) or (d and rr.size != d):
+                    raise ValueError(f"{name} = {r!r}: expected a finite vector of the states")
+                d = rr.size
+                rows[name] = rr
+        if d is None:
+            raise ValueError("error_key without alt_row or map_row: the factor reads no state")
+        keys.append(_check_key(error_key))
+    ra = rows.get("alt_row") if ma else None
+    rm = rows.get("map_row") if ms else None
+    d_err = next(iter(rows.values())).size if rows else 0
+    tau = np.concatenate([ta, ts])
+    off = np.concatenate([oa, os_])
+    # the measurements' positions relative to the keyframe, less the attitude-dependent part
+    drift = tau[:, None] ** 2 * (0.5 * g)[None, :]
+    has_off = bool(np.any(off))
+    strict = bool(strict)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+        ks = this.keys()
+        pose = values.atPose3(ks[0])
+        rot = pose.rotation().matrix()
+        p = pose.translation()[None, :] + drift
+        if moving:
+            p = p + tau[:, None] * values.atVector(ks[1])[None, :]
+        if has_off:
+            p = p + off @ rot.T
+        e = values.atVector(ks[-1]) if rows else None
+        lla = ecef_to_lla(p)  # one conversion for every row
+        lat, lon, hgt = lla[:, 0], lla[:, 1], lla[:, 2]
+        res = np.empty(ma + ms)
+        res[:ma] = hgt[:ma] - h
+        if ra is not None:
+            res[:ma] += float(ra @ e)
+        if ms:
+            dgz_off = None if rm is None else np.full(ms, float(rm @ e))
+            res[ma:], cn, ce, c = _shot_terms(lat[ma:], lon[ma:], hgt[ma:], a0, a1, model,
+                                              database, strict, dgz_off, H is not None)  # fmt: skip
+        if H is None:
+            return res
+        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+        jac = np.empty((ma + ms, 3))  # d res / d p, ECEF: up (altimeter), slope (shots)
+        jac[:ma, 0], jac[:ma, 1], jac[:ma, 2] = cl[:ma] * co[:ma], cl[:ma] * so[:ma], sl[:ma]
+        if ms:
+            s_, c_, so_, co_ = sl[ma:], cl[ma:], so[ma:], co[ma:]
+            jac[ma:, 0] = -cn * s_ * co_ - ce * so_
+            jac[ma:, 1] = -cn * s_ * so_ + ce * co_
+            jac[ma:, 2] = cn * c_
+        b = jac @ rot  # R^T a, per row
+        jp = np.empty((ma + ms, 6))
+        jp[:, 3:] = b
+        if has_off:  # offset x (R^T a), written out: np.cross costs ~15 us
+            jp[:, 0] = off[:, 1] * b[:, 2] - off[:, 2] * b[:, 1]
+            jp[:, 1] = off[:, 2] * b[:, 0] - off[:, 0] * b[:, 2]
+            jp[:, 2] = off[:, 0] * b[:, 1] - off[:, 1] * b[:, 0]
+        else:
+            jp[:, :3] = 0.0
+        H[0] = jp
+        i = 1
+        if moving:
+            H[1] = jac * tau[:, None]
+            i = 2
+        if rows:
+            jerr = np.zeros((ma + ms, d_err))
+            if ra is not None:
+                jerr[:ma] = ra
+            if rm is not None:
+                jerr[ma:] = c[:, None] * rm[None, :]
+            H[i] = jerr
+        return res
+
+    return gtsam.CustomFactor(noise_model, keys, error)
