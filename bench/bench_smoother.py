@@ -1,12 +1,16 @@
 """GTSAM smoother on the paper's full flight: speed, memory and accuracy against the PF.
 
 Targets (issue 5): one full 11,370 s flight, batch <= 60 s; online iSAM2 <= 120 s in total with
-the 99th-percentile update < 100 ms; memory < 4 GiB. Accuracy over a few full flights: batch
-route RMS radial error <= 0.5 x the PF's, iSAM2 (lag-smoothed) <= 0.7 x, mean NEES in [1, 4]
-(i.e. [0.5, 2] x 2 dof). The PF-prior inflation (double counting of shots) is shown by the
-batch NEES with the inflation switched off (1) beside the default.
+the 99th-percentile update < 100 ms; memory < 4 GiB. Issue 17: online iSAM2 <= 20 s a full
+flight, <= 1.5 x the batch in the same process, 99th-percentile update <= 20 ms. Accuracy over
+a few full flights: batch route RMS radial error <= 0.5 x the PF's, iSAM2 (lag-smoothed)
+<= 0.7 x, mean NEES in [1, 4] (i.e. [0.5, 2] x 2 dof). The PF-prior inflation (double
+counting of shots) is shown by the batch NEES with the inflation switched off (1) beside the
+default.
 
-Wall times include the smoother's internal PF run and mixture fits.
+Wall times are each smoother's own: the PF run and the mixture fits both share are made
+before the clock starts (``pf_priors``, cached per flight), and the IMU chain each builds is
+included.
 """
 
 from __future__ import annotations
@@ -18,10 +22,13 @@ import time
 import numpy as np
 
 from gravfg import config, streams
+from gravfg.analysis.evaluation import compare
 from gravfg.analysis.metrics import nees
 from gravfg.earth.geodesy import horizontal_error_ne
+from gravfg.estimators.registry import run_estimators
+from gravfg.estimators.smoother.priors import pf_priors
 from gravfg.maps import default_database
-from gravfg.runs.runner import run_flight
+from gravfg.runs.runner import simulate_flight, true_field
 from gravfg.sim import sensors, trajectory
 
 
@@ -42,7 +49,14 @@ def run(quick: bool = False) -> list[dict]:
     res = []
     for f in range(n_flights):
         t0 = time.perf_counter()
-        ds = run_flight(s, f, ["pf", "isam2", "batch"], db)
+        truth, data = simulate_flight(s, f, db)
+        rngs = streams.flight_streams(s.seed, f)
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):  # as run_estimators
+            pf_priors(s, data, db, rngs["smoother"])  # shared by both smoothers
+        est = run_estimators(s, data, ["pf", "isam2", "batch"], db, flight_index=f)
+        ds = compare(truth, est, true_field(s, db, truth, f), f)
         print(f"flight {f}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         res.append(ds)
     ds = res[0]
@@ -52,8 +66,17 @@ def run(quick: bool = False) -> list[dict]:
     mem = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     rows += [
         _row("batch smoother, one full flight", tb, "s", 60.0, tb <= 60.0),
-        _row("online iSAM2 (fixed lag), one full flight", ti, "s", 120.0, ti <= 120.0),
-        _row("iSAM2 update, 99th percentile", p99, "ms", 100.0, p99 < 100.0),
+        _row(
+            "online iSAM2 (fixed lag), one full flight (issue 17: 20 s)", ti, "s", 20.0, ti <= 20.0
+        ),  # fmt: skip
+        _row(
+            "online iSAM2 / batch smoother, one full flight in one process",
+            ti / tb,
+            "x",
+            1.5,
+            ti / tb <= 1.5,
+        ),  # fmt: skip
+        _row("iSAM2 update, 99th percentile (issue 17: 20 ms)", p99, "ms", 20.0, p99 <= 20.0),
         _row("iSAM2 update, median", float(np.nanmedian(upd)), "ms"),
         _row("peak memory (process)", mem, "GiB", 4.0, mem < 4.0),
     ]

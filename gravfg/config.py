@@ -452,6 +452,13 @@ class Smoother:
         choices=("local", "statistical"),
         doc="online smoother's map slope: local, or fitted over the predicted uncertainty",
     )
+    online_keyframe_interval_s: float = _f(
+        5.0,
+        kind="pos",
+        doc="spacing of the online smoother's states, s: a multiple of keyframe_interval_s "
+        "that divides prior_interval_s; the measurements between are tied to the states by "
+        "the preintegrated motion",
+    )
     online_restart: bool = _f(
         False,
         kind="bool",
@@ -816,6 +823,20 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
             f"unknown {bad}; expected some of {list(ESTIMATORS)}"
         )
+    sm = s.smoother
+    for key, num, den in (
+        ("online_keyframe_interval_s", sm.online_keyframe_interval_s, sm.keyframe_interval_s),
+        ("prior_interval_s", sm.prior_interval_s, sm.online_keyframe_interval_s),
+    ):
+        q = num / den
+        if abs(q - round(q)) > 1e-9 or round(q) < 1:
+            raise ScenarioError(
+                f"{s.source}: [smoother] key '{key}' = {num}: expected a whole multiple of "
+                f"{den} s: the online smoother's states are every online_keyframe_interval_s "
+                "(default 5), on keyframes of the batch's (keyframe_interval_s), and its PF "
+                "priors every prior_interval_s fall on its states; e.g. set "
+                f"online_keyframe_interval_s = {sm.keyframe_interval_s}"
+            )
     period = 1.0 / s.gradiometer.rate_hz
     if abs(period - round(period)) > 1e-9:
         raise ScenarioError(

@@ -116,3 +116,18 @@ def test_equivalent_white_factor_is_the_markov_models():
     assert equivalent_white_factor(100.0, 5800.0) == pytest.approx((1 + phi) / (1 - phi))
     assert equivalent_white_factor(100.0, 5800.0) == pytest.approx(2 * 5800.0 / 100.0, rel=1e-3)
     assert equivalent_white_factor(0.0, 5800.0) == np.inf
+
+
+def test_points_in_one_call_are_each_points_own_evaluation():
+    """The keyframe factor's batch of shots: an array call is the scalar call per point."""
+    db = default_database()
+    m = SmoothedMap(db, SIGMA)
+    lat = np.radians([47.0, 48.5, 50.2])
+    lon = np.radians([1.0, -0.5, 2.0])
+    h = np.array([3000.0, 2950.0, 3100.0])
+    many = m.evaluate(lat, lon, h)
+    for i in range(3):
+        one = m.evaluate(lat[i], lon[i], h[i])
+        for f in ("dgz_dz", "d_north", "d_east"):
+            assert getattr(many, f)[i] == float(getattr(one, f))
+    assert m.evaluate(lat, lon, h, gradient=False).d_north is None

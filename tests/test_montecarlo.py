@@ -179,9 +179,51 @@ def test_isam2_progress_moves_inside_the_online_solver(short):
     s = short.with_overrides({"route.duration_s": 120.0})
     seen = []
     runner.run_flight(s, 0, ["isam2"], default_database(), progress=lambda *a: seen.append(a))
-    inner = [t for st, t in seen if st == "isam2" and t > 0]
-    assert len(inner) >= 10 and inner == sorted(inner)
-    assert inner[-1] >= 119.0  # the last keyframe, whole seconds
+    # its passes in order: the PF it runs for its priors, the IMU chain, the solve
+    passes = [st for st, _ in seen if st.startswith("isam2:")]
+    firsts = sorted(set(passes), key=passes.index)
+    assert firsts == ["isam2:PF", "isam2:chain", "isam2:solve"], firsts
+    for name in firsts:
+        inner = [t for st, t in seen if st == name]
+        assert inner == sorted(inner), name
+    solve = [t for st, t in seen if st == "isam2:solve"]
+    assert len(solve) >= 3 and solve[-1] >= 119.0  # the last keyframe, whole seconds
+
+
+def test_flight_bar_is_weighted_by_measured_wall_time(monkeypatch):
+    """The flight bar's position is its stages' expected wall time done: the first flight's
+    from the table, the next flights' from what the finished ones measured, so the ETA of a
+    flight whose online smoother costs 20 x its INS is not the simulated time left."""
+    from gravfg.runs import progress as pr
+    from gravfg.runs.executors import Task
+
+    clock = [0.0]
+    monkeypatch.setattr(pr.time, "perf_counter", lambda: clock[0])
+    bars = pr.FlightBars(True, 2, 0, ["sensors", "ins", "isam2"], 3600.0)
+    a, b = Task(spec=None, index=0, path="a"), Task(spec=None, index=1, path="b")
+    table = pr.STAGE_COST_S_PER_H
+    first = table["sensors"] + table["ins"] + table["isam2"]
+    bars.flight(a, "sensors", 0.0)
+    assert bars.slots[a].total == pytest.approx(first)
+    clock[0] = 2.0
+    bars.flight(a, "ins", 0.0)
+    clock[0] = 3.0
+    bars.flight(a, "isam2:PF", 1800.0)  # half of the PF pass
+    want = table["sensors"] + table["ins"] + 0.5 * table["isam2"] * pr.PHASE_SHARE["PF"]
+    assert bars.slots[a].n == pytest.approx(want)
+    clock[0] = 4.0
+    bars.flight(a, "isam2:chain", 0.0)
+    clock[0] = 10.0
+    bars.flight(a, "isam2:solve", 3600.0)
+    clock[0] = 30.0
+    bars.done(a)
+    # flight b is weighted by a's walls: sensors 2, ins 1, PF 1, chain 6, solve 20 s
+    bars.flight(b, "sensors", 0.0)
+    assert bars.slots[b].total == pytest.approx(30.0)
+    bars.flight(b, "isam2:solve", 1800.0)
+    assert bars.slots[b].n == pytest.approx(2 + 1 + 1 + 6 + 10)
+    bars.done(b)
+    bars.close()
 
 
 def test_progress_bars_and_log_lines(short, tmp_path, capsys):

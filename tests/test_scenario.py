@@ -149,3 +149,18 @@ def test_cli_validate(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "missing required key" in err and str(bad) in err
     assert cli.main(["validate", "liverpool_toulouse", "--set", "route.speed_mps=-1"]) == 2
+
+
+@pytest.mark.parametrize(
+    "over, key",
+    [
+        ({"smoother.online_keyframe_interval_s": 2.5}, "online_keyframe_interval_s"),
+        ({"smoother.online_keyframe_interval_s": 7.0}, "prior_interval_s"),
+    ],
+)
+def test_online_keyframes_must_fit_the_keyframes_and_the_priors(over, key):
+    """Online keyframes: a whole number of keyframes, a whole number of them per prior."""
+    from gravfg.config import ScenarioError
+
+    with pytest.raises(ScenarioError, match=f"key '{key}'"):
+        config.load("liverpool_toulouse", over)

@@ -246,7 +246,9 @@ def test_sparse_keyframes_keep_the_batch_solution(scen, db, flight):
     ref = run_estimators(s, data, ["batch"], db, flight_index=flight)["batch"][0]
     r_ref, n_ref = _rms(ref, truth), float(_nees(ref, truth).mean())
     for kf in (2.0, 5.0, 10.0):
-        sv = s.with_overrides({"smoother.keyframe_interval_s": kf})
+        # (the online smoother's keyframes must be batch keyframes: 10 s suits all three)
+        sv = s.with_overrides({"smoother.keyframe_interval_s": kf,
+                               "smoother.online_keyframe_interval_s": 10.0})  # fmt: skip
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             est = run_estimators(sv, data, ["batch"], db, flight_index=flight)["batch"][0]
@@ -274,23 +276,6 @@ def _smoother_pf(s, data, db):
     return pf_priors(s, data, db, flight_streams(s.seed, 0)["smoother"]).estimate
 
 
-@pytest.mark.slow
-def test_isam2_sparse_keyframes_fall_back_to_pf_flagged(short_flight, db):
-    """README: "Failures are caught and fall back to the PF, flagged". The online solver
-    cannot take measurements between keyframes, so keyframe_interval_s = 2 is such a failure:
-    a warning, every epoch flagged, the PF's trajectory (and as its filtered trajectory too).
-    Measured: 0.4 s (the PF only)."""
-    s, _, data, _ = short_flight
-    sv = s.with_overrides({"smoother.keyframe_interval_s": 2.0})
-    with pytest.warns(UserWarning, match="falling back to the PF"):
-        est = run_estimators(sv, data, ["isam2"], db, flight_index=0)["isam2"][0]
-    assert np.all(est.extra["fallback"] == 1)
-    pf = _smoother_pf(sv, data, db)
-    np.testing.assert_array_equal(est.lla, pf.lla)
-    np.testing.assert_array_equal(est.extra["filtered_lat"], pf.lla[:, 0])
-    np.testing.assert_array_equal(est.extra["filtered_lon"], pf.lla[:, 1])
-
-
 class _FlakySmoother(solve.SlidingWindow):
     """The online solver's window; its update raises on the first attempt at chosen
     keyframes (as GTSAM's IndeterminantLinearSystemException does, a RuntimeError)."""
@@ -311,20 +296,24 @@ def test_isam2_failed_update_is_flagged_and_recovered(short_flight, db, monkeypa
     """A failed update keeps the IMU prediction, drops that keyframe's measurements and is
     flagged (fallback = 1 at that epoch only); the rest of the flight is unaffected.
 
-    Measured (600 s, failures at keyframes 100 and 250): exactly those two epochs flagged,
-    positions within 0.28 m of the unfailed run (RMS 18.6 vs 18.7 m). Tolerance 5 m: one
-    second without a shot and an altimeter reading cannot move a ~20 m-accurate solution by
-    more than the INS drift over 1 s plus the lost information (metres).
+    With keyframes every 5 s (online_keyframe_interval_s) a failed update drops the five
+    seconds of measurements it would have added; the epochs of its keyframe's interval are
+    flagged. Measured (600 s, failures at keyframes 20 and 50, t = 100 and 250 s): exactly
+    those ten epochs flagged, positions within 0.88 m of the unfailed run (RMS 17.5 vs 17.7 m).
+    Tolerance 5 m: five seconds without shots cannot move a ~20 m-accurate solution by more
+    than the INS drift over 5 s plus the lost information (metres).
     """
     s, truth, data, normal = short_flight
-    _FlakySmoother.fail_at, _FlakySmoother.log = {100, 250}, {}
+    kf = s.smoother.online_keyframe_interval_s
+    _FlakySmoother.fail_at, _FlakySmoother.log = {20, 50}, {}
     monkeypatch.setattr(solve, "SlidingWindow", _FlakySmoother)
     est = run_estimators(s, data, ["isam2"], db, flight_index=0)["isam2"][0]
     monkeypatch.undo()
     # the wrapper was on the solver's path (else this test could not fail)
-    assert len(_FlakySmoother.log["updates"]) == int(FALLBACK_S) + 1 + 2
-    assert sorted(_FlakySmoother.log["failed"]) == [100, 250]
-    assert np.flatnonzero(est.extra["fallback"]).tolist() == [100, 250]
+    assert len(_FlakySmoother.log["updates"]) == int(FALLBACK_S / kf) + 1 + 2
+    assert sorted(_FlakySmoother.log["failed"]) == [20, 50]
+    flagged = [int(k * kf) + i for k in (20, 50) for i in range(int(kf))]
+    assert np.flatnonzero(est.extra["fallback"]).tolist() == flagged
     assert np.isfinite(est.lla).all() and np.isfinite(est.cov_ne[1:]).all()
     dev = np.hypot(*horizontal_error_ne(est.lla, normal.lla).T)
     assert dev.max() < 5.0, dev.max()

@@ -163,3 +163,40 @@ def test_statistical_linearisation_reaches_the_online_factors(short):
     assert d.max() > 0.0
     assert d.max() < 1.0, d.max()
     assert np.isfinite(stat.cov_filtered).all()
+
+
+def test_priors_on_sparser_keyframes_are_the_same_priors(short):
+    """every(): the online smoother's keyframes every 5 s keep the PF's clouds and states."""
+    from gravfg.estimators.smoother.priors import every
+
+    _, _, _, _, pri = short
+    sub = every(pri, 5)
+    assert sub.prior_index == [k // 5 for k in pri.prior_index]
+    np.testing.assert_array_equal(sub.x_key, pri.x_key[::5])
+    assert sub.mixtures == pri.mixtures
+    with pytest.raises(ValueError, match="multiple of online_keyframe_interval_s"):
+        every(pri, 7)
+
+
+def test_online_keyframes_every_5_s_tie_the_shots_between(short):
+    """Keyframes every 5 s, the shots between tied by the preintegrated motion: the same
+    trajectory as keyframes every second. Over 120 s the two lag-smoothed estimates differ by
+    less than a tenth of their own sigma (the tie's neglected Coriolis is 0.2 m); between
+    keyframes the epochs are placed, not held (no 5 s steps of 500 m)."""
+    from gravfg.estimators.smoother import run_isam2
+
+    s, db, truth, data, _ = short
+    rng = streams.flight_streams(s.seed, 0)["smoother"]
+    one = run_isam2(s, data, db, rng)
+    s5 = s.with_overrides({"smoother.online_keyframe_interval_s": 5.0})
+    five = run_isam2(s5, data, db, rng)
+    np.testing.assert_array_equal(five.t, one.t)
+    assert np.all(five.extra["fallback"] == 0)
+    d = np.hypot(*horizontal_error_ne(five.lla, one.lla).T)
+    sig = np.sqrt(np.trace(one.cov_ne, axis1=1, axis2=2))
+    assert np.all(d < 0.1 * sig), (d.max(), sig.min())
+    err5 = np.hypot(*horizontal_error_ne(five.lla, truth.lla[: five.t.size]).T)
+    assert np.abs(np.diff(err5)).max() < 5.0  # 100 m/s flown between epochs, placed to metres
+    # updates run at keyframes only
+    upd = five.extra["update_ms"]
+    assert np.isfinite(upd[::5]).all() and np.isnan(np.delete(upd, np.s_[::5])).all()

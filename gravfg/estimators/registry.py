@@ -95,7 +95,9 @@ def run_estimators(
         (``seed`` defaults to ``scenario.seed``).
     progress : callable, optional
         ``progress(name, t_s)``: each estimator's start (``t_s = 0``) and, for estimators
-        that accept a ``progress`` argument, the simulated time reached inside their loops.
+        that accept a ``progress`` argument, the simulated time reached inside their loops
+        (``progress(t_s, phase)`` from an estimator of several passes gives the stage
+        ``"name:phase"``, e.g. ``"isam2:chain"``).
 
     Returns
     -------
@@ -121,7 +123,11 @@ def _run(scenario, data, estimators, database, seed, flight_index, progress):
         if progress is not None:
             progress(name, 0.0)
             if _accepts_progress(reg[name]):
-                kw["progress"] = lambda t_s, name=name: progress(name, float(t_s))
+                # an estimator of several passes (the smoothers: their PF, the IMU chain,
+                # the solve) names the pass: the stage is then "name:phase"
+                kw["progress"] = lambda t_s, phase=None, name=name: progress(
+                    name if phase is None else f"{name}:{phase}", float(t_s)
+                )
         t0 = time.perf_counter()
         est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]), **kw)
         out[name] = (est, time.perf_counter() - t0)

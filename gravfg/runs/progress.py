@@ -1,15 +1,38 @@
-"""Progress of a run: a bar over flights and one bar per running flight, with ETAs."""
+"""Progress of a run: a bar over flights and one bar per running flight, with ETAs.
+
+A flight's bar is weighted by the wall time of its stages, not their simulated time.
+"""
 
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 
 from gravfg.runs.executors import Task
 
+#: Wall time of each stage per simulated hour, s, measured on the reference machine (2 cores,
+#: one flight per core, the paper's scenario; README "Benchmarks"): the weights of the first
+#: flights' bars, until a flight of this run has finished and measured its own.
+STAGE_COST_S_PER_H = {"sensors": 2.0, "ins": 0.3, "ellipse_fit": 1.0, "pf": 2.0, "mpf": 6.0,
+                      "isam2": 9.0, "batch": 7.0}  # fmt: skip
+#: The passes of the estimators that report them (``stage:phase``), in their order, and each
+#: one's share of its stage's first-flight weight (a flight's second smoother reuses the
+#: first one's PF run: the run measures that, from its first finished flight).
+PHASES = {"isam2": ("PF", "chain", "solve"), "batch": ("PF", "chain", "solve")}
+PHASE_SHARE = {"PF": 0.25, "chain": 0.3, "solve": 0.45}
+
 
 class FlightBars:
-    """The flights bar and, while they run, one bar per flight over its simulated time."""
+    """The flights bar and, while they run, one bar per flight, weighted by each stage's cost.
+
+    A flight's bar runs over the stages (and the smoothers' passes, :data:`PHASES`) in order,
+    each weighted by its expected wall time: the mean measured on this run's finished flights,
+    or :data:`STAGE_COST_S_PER_H` before the first has finished. Within a pass the bar moves
+    with the simulated time the pass reports, so its ETA is the wall time left, not the
+    simulated time left over a rate averaged across stages of very different costs (a PF
+    second costs a fifth of an online smoother's).
+    """
 
     def __init__(
         self, enabled: bool, total: int, initial: int, stages: list[str], duration_s: float
@@ -18,8 +41,11 @@ class FlightBars:
         self.main = None
         self.slots: dict[Task, object] = {}
         self.stages = list(stages)
+        self.units = [(st, ph) for st in self.stages for ph in PHASES.get(st, (None,))]
         self.duration = float(duration_s) if enabled else 0.0
         self.finished: set[Task] = set()
+        self.measured: dict[tuple, list[float]] = {}  #: unit -> wall s per finished flight
+        self._current: dict[Task, tuple] = {}  #: task -> (unit, its start, wall per unit)
         if enabled:
             from tqdm import tqdm
 
@@ -28,19 +54,51 @@ class FlightBars:
                 total=total, initial=initial, unit="flight", desc="flights", dynamic_ncols=True
             )
 
+    def expected(self, unit: tuple) -> float:
+        """Expected wall time of a stage's pass in one flight, s."""
+        got = self.measured.get(unit)
+        if got:
+            return sum(got) / len(got)
+        stage, phase = unit
+        w = STAGE_COST_S_PER_H.get(stage, 1.0) * self.duration / 3600.0
+        return w * (PHASE_SHARE.get(phase, 1.0) if phase else 1.0)
+
+    def _unit(self, stage: str) -> tuple | None:
+        base, _, phase = stage.partition(":")
+        if base not in self.stages:
+            return None
+        phases = PHASES.get(base, (None,))
+        if phase and phase in phases:
+            return (base, phase)
+        return (base, phases[0])
+
+    def _clock(self, task: Task, unit: tuple) -> None:
+        """Time the passes of ``task``: the wall time of the one before ``unit`` ends now."""
+        now = time.perf_counter()
+        cur = self._current.get(task)
+        if cur is None:
+            self._current[task] = (unit, now, {})
+            return
+        last, t0, walls = cur
+        if unit != last:
+            walls[last] = walls.get(last, 0.0) + now - t0
+            self._current[task] = (unit, now, walls)
+
     def flight(self, task: Task, stage: str, t_s: float) -> None:
-        """Move ``task``'s bar to simulated time ``t_s`` (s) of ``stage``."""
+        """Move ``task``'s bar to simulated time ``t_s`` (s) of ``stage`` (``stage:phase``)."""
         if not self.enabled or task in self.finished:  # a heartbeat late for its flight
             return
+        unit = None if stage == "done" else self._unit(stage)
+        if unit is not None:
+            self._clock(task, unit)
         bar = self.slots.get(task)
         if bar is None:
             used = {b.pos for b in self.slots.values()}
             pos = next(k for k in range(1, len(self.slots) + 2) if k not in used)
             bar = self._tqdm(
-                total=len(self.stages) * self.duration,
+                total=round(sum(self.expected(u) for u in self.units), 3),
                 desc=f"flight {task.index}",
-                unit="s sim",
-                unit_scale=True,
+                unit="s",
                 position=pos,
                 leave=False,
                 dynamic_ncols=True,
@@ -50,12 +108,16 @@ class FlightBars:
             self.slots[task] = bar
         if stage == "done":
             n = bar.total
+        elif unit is None:
+            n = bar.n
         else:
-            k = self.stages.index(stage) if stage in self.stages else 0
-            n = k * self.duration + min(t_s, self.duration)
-        bar.n = n
+            i = self.units.index(unit)
+            frac = min(max(t_s, 0.0) / self.duration, 1.0) if self.duration > 0 else 0.0
+            n = sum(self.expected(u) for u in self.units[:i]) + frac * self.expected(unit)
+        bar.n = min(n, bar.total)
+        label = stage if unit is None or unit[1] is None else f"{unit[0]} ({unit[1]})"
         bar.set_description_str(
-            f"flight {task.index}: {stage} {t_s:,.0f}/{self.duration:,.0f} s simulated"
+            f"flight {task.index}: {label} {t_s:,.0f}/{self.duration:,.0f} s simulated"
         )
 
     def done(self, task: Task) -> None:
@@ -63,6 +125,12 @@ class FlightBars:
         if not self.enabled:
             return
         self.finished.add(task)
+        cur = self._current.pop(task, None)
+        if cur is not None:  # this flight's wall time per pass: the next flights' weights
+            last, t0, walls = cur
+            walls[last] = walls.get(last, 0.0) + time.perf_counter() - t0
+            for u in self.units:
+                self.measured.setdefault(u, []).append(walls.get(u, 0.0))
         bar = self.slots.pop(task, None)
         if bar is not None:
             bar.close()

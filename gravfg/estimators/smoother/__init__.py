@@ -37,8 +37,8 @@ from gravfg import earth
 from gravfg.config import Scenario
 from gravfg.estimators import modes
 from gravfg.estimators.integrity import integrity_test, offset_test
-from gravfg.estimators.smoother.graph import Problem, SmootherError, whole_seconds
-from gravfg.estimators.smoother.priors import PfPriors, pf_priors
+from gravfg.estimators.smoother.graph import Problem, SmootherError, _tie, whole_seconds
+from gravfg.estimators.smoother.priors import PfPriors, every, pf_priors
 from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
 from gravfg.types import Estimate, SensorData
 
@@ -158,10 +158,18 @@ def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
                     extra=extra)  # fmt: skip
 
 
-def _pf_priors(scenario, data, database, rng, inflation):
+def _pf_priors(scenario, data, database, rng, inflation, progress=None):
     """Checked inputs, then the PF's mixture priors (inflation: scenario default if None)."""
     _check_inputs(scenario, data, database)
-    return pf_priors(scenario, data, database, rng, inflation=inflation)
+    return pf_priors(scenario, data, database, rng, inflation=inflation,
+                     progress=_phase(progress, "PF"))  # fmt: skip
+
+
+def _phase(progress, phase: str):
+    """``progress(t_s)`` of one pass of a smoother: ``progress(t_s, phase)``, or None."""
+    if progress is None:
+        return None
+    return lambda t_s: progress(t_s, phase)
 
 
 def run_batch(
@@ -171,6 +179,7 @@ def run_batch(
     rng: np.random.Generator,
     *,
     inflation: float | None = None,
+    progress: Callable[..., None] | None = None,
 ) -> Estimate:
     """Offline batch smoother over the whole flight, initialised from the PF.
 
@@ -185,6 +194,10 @@ def run_batch(
     inflation : float, optional
         Covariance inflation of the PF mixture priors (:mod:`gravfg.estimators.smoother.priors`);
         default ``scenario.smoother.prior_inflation``.
+    progress : callable, optional
+        ``progress(t_s, phase)`` of its passes: ``"PF"`` (the PF's simulated time, when it
+        runs), ``"chain"`` (the flight time preintegrated), ``"solve"`` (the flight's duration
+        times the fraction of the Gauss-Newton iterations done, at most).
 
     Returns
     -------
@@ -192,15 +205,13 @@ def run_batch(
         1 Hz ``lla``, ``cov_ne`` (m^2), ``dgz_dz`` (database at the estimate), ``extra``:
         ``fallback`` (1 where the PF solution was substituted).
     """
-    pf = _pf_priors(scenario, data, database, rng, inflation)
+    pf = _pf_priors(scenario, data, database, rng, inflation, progress)
     try:
-        prob = Problem(scenario, data, database, pf)
-        res = solve_batch(prob, prob.initial_values(pf.x_key))
+        prob = Problem(scenario, data, database, pf, progress=_phase(progress, "chain"))
+        res = solve_batch(prob, prob.initial_values(pf.x_key), progress=_phase(progress, "solve"))
     except SmootherError as exc:
         return _fallback(pf, database, f"batch: {exc}")
     t, k = _epochs(prob)
-    from gravfg.estimators.smoother.graph import _tie
-
     m = _tie(t, data, prob.kf, prob.n)
     r = prob.predicted_positions(m, res.r, res.R, res.v)
     lla = earth.ecef_to_lla(r)
@@ -249,8 +260,9 @@ def run_isam2(
     scenario, data, database, rng, inflation
         As for :func:`run_batch`.
     progress : callable, optional
-        ``progress(t_s)``: the simulated time the online solver has reached (every 10
-        keyframes), so a progress bar moves while it runs.
+        ``progress(t_s, phase)`` of its passes: ``"PF"`` and ``"chain"`` as for
+        :func:`run_batch`, ``"solve"`` the simulated time the online solver has reached
+        (every 10 keyframes), so a progress bar moves while it runs.
 
     Returns
     -------
@@ -260,34 +272,47 @@ def run_isam2(
         ``filtered_cov_ee`` m^2), ``update_ms`` (wall time of the update that added each
         keyframe) and ``fallback`` (1 where an update failed and its measurements were dropped).
     """
-    pf = _pf_priors(scenario, data, database, rng, inflation)
+    pf = _pf_priors(scenario, data, database, rng, inflation, progress)
     try:
         # the online smoother's own prior scheme, through the one validated setting
         online = scenario.with_overrides({"smoother.priors": scenario.smoother.online_priors})
-        prob = Problem(online, data, database, pf)
-        res = solve_online(prob, progress=progress)
+        sm = scenario.smoother
+        step = int(round(sm.online_keyframe_interval_s / sm.keyframe_interval_s))
+        prob = Problem(online, data, database, every(pf, step),
+                       keyframe_interval_s=sm.online_keyframe_interval_s,
+                       progress=_phase(progress, "chain"))  # fmt: skip
+        res = solve_online(prob, progress=_phase(progress, "solve"))
     except SmootherError as exc:
         return _fallback(pf, database, f"isam2: {exc}", _FILTERED)
     t, k = _epochs(prob)
-    if np.any(np.abs(k * prob.kf - t) > 1e-9):
-        return _fallback(pf, database, "isam2: epochs between keyframes", _FILTERED)
-    lla = earth.ecef_to_lla(res.r_smoothed[k])
-    lla_f = earth.ecef_to_lla(res.r_filtered[k])
-    cf = res.cov_filtered[k]
+    # the 1 Hz epochs between keyframes, placed from their keyframe's estimate by the
+    # preintegrated motion (the filtered output there is the prediction from the last update)
+    m = _tie(t, data, prob.kf, prob.n)
+    r_s = prob.predicted_positions(m, res.r_smoothed, res.R_smoothed, res.v_smoothed)
+    r_f = prob.predicted_positions(m, res.r_filtered, res.R_filtered, res.v_filtered)
+    lla = earth.ecef_to_lla(r_s)
+    lla_f = earth.ecef_to_lla(r_f)
+    cs, cf = res.cov_smoothed[k], res.cov_filtered[k]
+    acq = res.acquiring[k]
+    if acq.any():  # while the PF acquires, the outputs at every epoch are the PF's own
+        i = np.clip(np.searchsorted(pf.estimate.t, t[acq] - 1e-9), 0, len(pf.estimate.t) - 1)
+        lla[acq] = lla_f[acq] = np.asarray(pf.estimate.lla, float)[i]
+        cs[acq] = cf[acq] = np.asarray(pf.estimate.cov_ne, float)[i]
     extra = {
         "filtered_lat": lla_f[:, 0],
         "filtered_lon": lla_f[:, 1],
         "filtered_cov_nn": cf[:, 0, 0],
         "filtered_cov_ne": cf[:, 0, 1],
         "filtered_cov_ee": cf[:, 1, 1],
-        "update_ms": res.update_s[k] * 1e3,
+        # (at the keyframes; NaN between them, where no update runs)
+        "update_ms": np.where(m.tau == 0.0, res.update_s[k] * 1e3, np.nan),
         "fallback": res.failed[k].astype(float),
     }
     if scenario.smoother.online_restart:
         extra["restarted"] = res.restarted[k].astype(float)
         extra["acquiring"] = res.acquiring[k].astype(float)
     # the causal monitor: each keyframe's residuals at its own filtered estimate
-    extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered))
-    extra.update(_modes(scenario, pf, prob.kf, t, lla))
-    return Estimate(t=t, lla=lla, cov_ne=res.cov_smoothed[k], dgz_dz=_dgz(database, lla),
-                    extra=extra)  # fmt: skip
+    extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered,
+                            res.v_filtered))  # fmt: skip
+    extra.update(_modes(scenario, pf, scenario.smoother.keyframe_interval_s, t, lla))
+    return Estimate(t=t, lla=lla, cov_ne=cs, dgz_dz=_dgz(database, lla), extra=extra)

@@ -121,6 +121,8 @@ class Problem:
         Use only the first keyframes (default: the whole flight).
     keyframe_interval_s : float, optional
         Override ``scenario.smoother.keyframe_interval_s``.
+    progress : callable, optional
+        ``progress(t_s)`` while the IMU chain is preintegrated (its slowest part).
     """
 
     def __init__(
@@ -132,6 +134,7 @@ class Problem:
         *,
         n_keyframes: int | None = None,
         keyframe_interval_s: float | None = None,
+        progress=None,
     ) -> None:
         if data.shots is None:
             raise SmootherError("the sensor data hold no gradiometer shots")
@@ -150,7 +153,7 @@ class Problem:
             walk = disturbance_bias_walk(scenario, database, route, data.x0)
             rw = np.hypot(np.broadcast_to(self.noise.accel_bias_rw, (3,)), walk)
             self.noise = dataclasses.replace(self.noise, accel_bias_rw=rw)
-        self.chain = ImuChain(data, self.noise, self.kf, n_keyframes)
+        self.chain = ImuChain(data, self.noise, self.kf, n_keyframes, progress)
         self.errors: ErrorStates = build_error_states(scenario, data.x0, database, route, self.kf)
         self.robust = sm.robust
         self.robust_k = float(sm.robust_k)

@@ -46,6 +46,7 @@ Initial state
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
@@ -228,6 +229,8 @@ class ImuChain:
         Keyframe spacing; must be a whole number of IMU samples.
     n_keyframes : int, optional
         Build only the first ``n_keyframes`` keyframes (default: as many as the data hold).
+    progress : callable, optional
+        ``progress(t_s)``: the flight time preintegrated so far, every 100 intervals.
 
     Attributes
     ----------
@@ -245,6 +248,7 @@ class ImuChain:
         noise: ImuNoise,
         keyframe_interval_s: float = 1.0,
         n_keyframes: int | None = None,
+        progress: Callable[[float], None] | None = None,
     ) -> None:
         steps = keyframe_interval_s / data.dt
         if keyframe_interval_s <= 0 or abs(steps - round(steps)) > 1e-6:
@@ -279,6 +283,8 @@ class ImuChain:
                 pim.integrateMeasurement(f[i], w[i], self.dt)
             self.params.append(p)
             self.pims.append(pim)
+            if progress is not None and k % 100 == 0:
+                progress(float(k * self.interval))
         self._anchor = None
 
     @property

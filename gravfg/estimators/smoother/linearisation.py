@@ -124,13 +124,36 @@ class SmoothedMap:
         return la, lo, np.full(la.size, h)
 
     def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = False) -> SmoothedValues:
-        """Smoothed ``dgz_dz`` (s^-2) and slope (s^-2/m) at one point (NaN outside coverage)."""
-        mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
+        """Smoothed ``dgz_dz`` (s^-2) and slope (s^-2/m) at points (NaN outside coverage).
+
+        ``lat``, ``lon`` (rad) and ``h`` (m) are scalars or arrays of one shape; the values
+        have that shape.
+        """
+        la, lo, hh = np.broadcast_arrays(*(np.asarray(x, float) for x in (lat, lon, h)))
+        if la.ndim == 0:
+            mv = self.database.evaluate(*self._points(float(la), float(lo), float(hh)),
+                                        gradient=True, strict=strict)  # fmt: skip
+            g, slope, _ = self._fit(mv)
+            if not gradient:
+                return SmoothedValues(np.asarray(g), None, None)
+            return SmoothedValues(np.asarray(g), np.asarray(slope[0]), np.asarray(slope[1]))
+        shape = la.shape
+        pts = [self._points(float(a), float(b), float(c))
+               for a, b, c in zip(la.ravel(), lo.ravel(), hh.ravel(), strict=True)]  # fmt: skip
+        q = len(self.weights)
+        mv = self.database.evaluate(*(np.concatenate([p[i] for p in pts]) for i in range(3)),
                                     gradient=True, strict=strict)  # fmt: skip
-        g, slope, _ = self._fit(mv)
+        g = np.empty(len(pts))
+        dn = np.empty(len(pts))
+        de = np.empty(len(pts))
+        for i in range(len(pts)):
+            sl = slice(i * q, (i + 1) * q)
+            g[i], slope, _ = self._fit(_Slice(mv, sl))
+            dn[i], de[i] = slope
+        g = g.reshape(shape)
         if not gradient:
-            return SmoothedValues(np.asarray(g), None, None)
-        return SmoothedValues(np.asarray(g), np.asarray(slope[0]), np.asarray(slope[1]))
+            return SmoothedValues(g, None, None)
+        return SmoothedValues(g, dn.reshape(shape), de.reshape(shape))
 
     def residual_variance(self, lat: float, lon: float, h: float) -> float:
         """``Omega``: the part of ``g``'s variance the linear fit leaves, s^-4.
@@ -142,3 +165,14 @@ class SmoothedMap:
         if not np.all(np.isfinite(np.asarray(mv.dgz_dz, float))):
             return 0.0
         return self._fit(mv)[2]
+
+
+class _Slice:
+    """The nodes of one point among a batch's map values (what :meth:`SmoothedMap._fit` reads)."""
+
+    __slots__ = ("dgz_dz", "d_north", "d_east")
+
+    def __init__(self, mv, sl: slice) -> None:
+        self.dgz_dz = np.asarray(mv.dgz_dz)[sl]
+        self.d_north = np.asarray(mv.d_north)[sl]
+        self.d_east = np.asarray(mv.d_east)[sl]

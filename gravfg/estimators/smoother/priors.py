@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,12 +98,19 @@ def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.
 _LAST_RUN: list = []
 
 
+#: The last priors built and what from: the mixture fits of a flight's PF clouds (0.6 s per
+#: 1200 s of flight) are made once for both smoothers (the fits' generator is a fresh copy of
+#: the same stream at every call, so a second fit would give the same mixtures). Shared:
+#: callers must not modify it.
+_LAST_PRIORS: list = []
+
+
 #: The filters that may give the priors (``smoother.prior_source``), each as
 #: ``run(scenario, data, database, rng, every_s=..., full_every_s=...) -> (Estimate, clouds)``.
 PRIOR_SOURCES = {"pf": run_pf_with_clouds, "mpf": run_mpf_with_clouds}
 
 
-def _pf_run(scenario, data, database, rng, kf: float, K: float):
+def _pf_run(scenario, data, database, rng, kf: float, K: float, progress=None):
     """The filter's estimate and clouds for the smoother, once per flight and prior setup.
 
     The filter is ``smoother.prior_source``'s. Returns the estimate, the clouds (the state every
@@ -115,7 +123,8 @@ def _pf_run(scenario, data, database, rng, kf: float, K: float):
     for sc, d, db, k, run in _LAST_RUN:
         if sc is scenario and d is data and db is database and k == key:
             return (*run, mix_rng)
-    run = PRIOR_SOURCES[source](scenario, data, database, pf_rng, every_s=kf, full_every_s=K)
+    run = PRIOR_SOURCES[source](scenario, data, database, pf_rng, every_s=kf, full_every_s=K,
+                                progress=progress)  # fmt: skip
     _LAST_RUN[:] = [(scenario, data, database, key, run)]
     return (*run, mix_rng)
 
@@ -130,6 +139,7 @@ def pf_priors(
     prior_interval_s: float | None = None,
     inflation: float | None = None,
     n_keyframes: int | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> PfPriors:
     """Run the PF (or the MPF) and build the mixture priors and keyframe initial states.
 
@@ -149,6 +159,9 @@ def pf_priors(
         default ``scenario.smoother.prior_inflation``.
     n_keyframes : int, optional
         Number of keyframes (default: as many as the IMU data hold).
+    progress : callable, optional
+        ``progress(t_s)``: the simulated time the filter has reached (when it runs: a flight's
+        second smoother reuses the first one's run).
 
     Returns
     -------
@@ -174,7 +187,12 @@ def pf_priors(
             f"smoother.keyframe_interval_s = {kf}: expected a positive multiple of the shot "
             f"interval {shot_dt} s"
         )
-    est, clouds, mix_rng = _pf_run(scenario, data, database, rng, kf, K)
+    key = (cfg.prior_source, repr(rng.bit_generator.state), kf, K, float(inflation),
+           n_keyframes, cfg.mixture_components)  # fmt: skip
+    for sc, d, db, k, out in _LAST_PRIORS:
+        if sc is scenario and d is data and db is database and k == key:
+            return out
+    est, clouds, mix_rng = _pf_run(scenario, data, database, rng, kf, K, progress)
     n_max = data.f_ib_b.shape[0] // int(round(kf / data.dt)) + 1
     n = n_max if n_keyframes is None else min(int(n_keyframes), n_max)
     t_key = np.arange(n) * kf
@@ -201,7 +219,33 @@ def pf_priors(
             f"PF produced no state at keyframe(s) {missing[:5]} (t = {t_key[missing[0]]} s): "
             "expected a shot at every keyframe"
         )
-    return PfPriors(
+    out = PfPriors(
         estimate=est, t_key=t_key, x_key=x_key, prior_index=idx, mixtures=mixtures,
         inflation=float(inflation),
+    )  # fmt: skip
+    _LAST_PRIORS[:] = [(scenario, data, database, key, out)]
+    return out
+
+
+def every(priors: PfPriors, step: int) -> PfPriors:
+    """The same priors on keyframes ``step`` times sparser (every ``step``-th keyframe).
+
+    The online smoother's keyframes (``smoother.online_keyframe_interval_s``) from the PF run
+    the batch's keyframes share: the clouds, mixtures and states are the same, not refitted.
+    """
+    step = int(step)
+    if step < 1:
+        raise ValueError(f"step = {step!r}: expected a whole number of keyframes >= 1")
+    if step == 1:
+        return priors
+    bad = [k for k in priors.prior_index if k % step]
+    if bad:
+        raise ValueError(
+            f"prior at keyframe {bad[0]}: not on every {step}-th keyframe (prior_interval_s "
+            "must be a multiple of online_keyframe_interval_s)"
+        )
+    return PfPriors(
+        estimate=priors.estimate, t_key=priors.t_key[::step], x_key=priors.x_key[::step],
+        prior_index=[k // step for k in priors.prior_index], mixtures=list(priors.mixtures),
+        inflation=priors.inflation,
     )  # fmt: skip

@@ -61,12 +61,7 @@ from gravfg.estimators.smoother.imu_model import (
     packed_to_ecef,
 )
 from gravfg.estimators.smoother.linearisation import SmoothedMap
-from gravfg.factors import (
-    altimeter_factor,
-    gradiometer_factor,
-    gradiometer_residuals,
-    max_mixture_factor,
-)
+from gravfg.factors import gradiometer_residuals, keyframe_factor, max_mixture_factor
 from gravfg.maps.accuracy import equivalent_white_factor
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
@@ -212,6 +207,7 @@ def solve_batch(
     *,
     max_iterations: int = MAX_ITERATIONS,
     covariances: bool = True,
+    progress: Callable[[float], None] | None = None,
 ) -> BatchResult:
     """Gauss-Newton over the whole flight (see the module docstring).
 
@@ -223,6 +219,10 @@ def solve_batch(
     max_iterations : int
     covariances : bool
         Compute the per-keyframe north/east marginals.
+    progress : callable, optional
+        ``progress(t_s)`` after each iteration: the flight's duration times the fraction of
+        ``max_iterations`` done (an upper bound on the work left: it usually converges in
+        3-6), and the duration at the end.
 
     Returns
     -------
@@ -276,6 +276,8 @@ def solve_batch(
             break
         values, arrays, cost = cand, cand_arrays, new_cost
         costs.append(cost)
+        if progress is not None:
+            progress(float(problem.chain.t[-1]) * it / max_iterations)
         if alpha * step < STEP_TOL_M:
             converged = True
             break
@@ -285,6 +287,8 @@ def solve_batch(
         bn = _eliminate(problem.batch_linear_graph(values, arrays), n, "batch marginals", ne)
         cov = horizontal_cov_ne(chain_marginals(bn, n, ne), arrays[0], arrays[1])
         tm["marginals"] = time.perf_counter() - t0
+    if progress is not None:
+        progress(float(problem.chain.t[-1]))
     return BatchResult(
         values=values,
         r=arrays[0],
@@ -324,6 +328,8 @@ class OnlineResult:
     acquiring : ndarray of bool, shape (n,)
         Keyframes where the PF was still acquiring: the outputs there are the PF's
         (:data:`ACQUISITION_SIGMA_M`).
+    v_filtered, v_smoothed : ndarray, shape (n, 3)
+        ECEF velocities of the two estimates, m/s (they place the epochs between keyframes).
     """
 
     r_filtered: np.ndarray
@@ -337,6 +343,8 @@ class OnlineResult:
     e_filtered: np.ndarray | None = None
     restarted: np.ndarray | None = None
     acquiring: np.ndarray | None = None
+    v_filtered: np.ndarray | None = None
+    v_smoothed: np.ndarray | None = None
 
 
 #: Relinearisation of the online window (issue 17): every ``RELINEARIZE_SKIP`` updates, the
@@ -408,14 +416,10 @@ def solve_online(
     kf = problem.kf
     chain = problem.chain
     alt_noise = problem.alt_sigma
-    # measurements per keyframe (tau = 0 only: the online solver needs shots at keyframes)
-    if not (problem.alt.at_keyframe and problem.shots.at_keyframe):
-        raise SmootherError(
-            "online solver: measurements between keyframes are not supported; set "
-            "smoother.keyframe_interval_s to the shot interval"
-        )
-    alt_at = {int(k): i for i, k in enumerate(problem.alt.k)}
-    shot_at = {int(k): i for i, k in enumerate(problem.shots.k)}
+    # the measurements each update adds: those at its keyframe (tau = 0) and those since the
+    # previous keyframe, tied to that one (tau > 0; see keyframe_factor)
+    alt_at, alt_after = _rows_by_keyframe(problem.alt)
+    shot_at, shot_after = _rows_by_keyframe(problem.shots)
     prior_at = {int(k): i for i, k in enumerate(problem.prior_k)}
     lag_steps = int(math.ceil(lag / kf))
     errs = problem.errors
@@ -423,9 +427,11 @@ def solve_online(
     window = SlidingWindow(isam2_params(ne), max(1, int(math.ceil(WINDOW_SLACK * lag_steps))))
     r_f = np.full((n, 3), np.nan)
     R_f = np.full((n, 3, 3), np.nan)
+    v_f = np.full((n, 3), np.nan)
     cov_f = np.full((n, 2, 2), np.nan)
     r_s = np.full((n, 3), np.nan)
     R_s = np.full((n, 3, 3), np.nan)
+    v_s = np.full((n, 3), np.nan)
     cov_s = np.full((n, 2, 2), np.nan)
     upd = np.zeros(n)
     failed = np.zeros(n, bool)
@@ -451,27 +457,26 @@ def solve_online(
     cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
     shot_dt = float(np.median(np.diff(problem.shots.t))) if problem.shots.t.size > 1 else kf
 
-    def shot_map(k: int, p_e: np.ndarray, speed: float):
-        """The map the shot at keyframe k reads, and the variance its linearisation adds."""
-        pred = cov0 if k == 0 else cov_f[k - 1]
-        if not statistical or not np.all(np.isfinite(pred)):
-            return problem.database, 0.0
-        # the predicted north/east covariance of keyframe k: the last filtered one (1 s older)
+    def shot_map(pred: np.ndarray, rows: np.ndarray, p_e: np.ndarray, speed: float):
+        """The map the shots ``rows`` (at ECEF ``p_e``) read; the variance it adds to each.
+
+        ``pred``: the predicted north/east covariance, m^2. The variance is inf where the shot
+        is left out.
+        """
+        if not statistical or not np.all(np.isfinite(pred)) or rows.size == 0:
+            return problem.database, np.zeros(rows.size)
         smap = SmoothedMap(problem.database, pred)
-        lat, lon, h = earth.ecef_to_lla_scalar(*p_e.tolist())
-        omega = smap.residual_variance(lat, lon, h)
-        if omega <= 0.0:
-            return smap, 0.0
-        j = shot_at[k]
-        _, _, c = gradiometer_residuals(p_e[None], problem.s0[j : j + 1], problem.s1[j : j + 1],
-                                        problem.model, problem.database,
-                                        with_offset_jacobian=True)  # fmt: skip
+        lla = earth.ecef_to_lla(p_e)
+        omega = np.array([smap.residual_variance(*x) for x in lla.tolist()])
+        _, _, c = gradiometer_residuals(p_e, problem.s0[rows], problem.s1[rows], problem.model,
+                                        problem.database, with_offset_jacobian=True)  # fmt: skip
         # the fit's error is nearly the same for the shots of one correlation distance: as
         # white noise it carries the correlated error's information only inflated by the
         # shots that share it (the equivalent-white factor of the PF's map error; inf at a
         # standstill, where every shot shares one error: the shot is then left out)
         n_c = equivalent_white_factor(speed * shot_dt, LINEARISATION_DISTANCE_M)
-        return smap, float(c[0] ** 2 * omega) * n_c
+        var = np.where(omega > 0.0, c**2 * omega * n_c, 0.0)
+        return smap, var
 
     restarted = np.zeros(n, bool)
 
@@ -521,30 +526,67 @@ def solve_online(
             out.append(problem.errors.prior_factor(E(k)))
         return out
 
-    def measurement_factors(k: int, p_e: np.ndarray, speed: float) -> list:
-        out = []
-        if k in alt_at:
-            out.append(altimeter_factor(X(k), float(problem.alt_h[alt_at[k]]), alt_noise,
-                                        error_key=None if alt_row is None else E(k),
-                                        error_row=alt_row))  # fmt: skip
-        smap, var = shot_map(k, p_e, speed) if k in shot_at else (None, math.inf)
-        if math.isfinite(var):
-            j = shot_at[k]
-            out.append(
-                gradiometer_factor(
-                    X(k), float(problem.s0[j]), float(problem.s1[j]), problem.model, smap,
-                    noise_model=shot_noise(math.sqrt(float(problem.shot_sig[j]) ** 2 + var)),
-                    error_key=None if map_row is None else E(k), error_row=map_row,
-                )
-            )  # fmt: skip
+    def tied(k: int, alt_rows, shot_rows, base, pred, speed: float) -> list:
+        """Keyframe k's factors for these measurement rows, placed from its state ``base``.
+
+        One keyframe factor (one per shot under a robust kernel); ``pred``: the predicted
+        north/east covariance (:func:`shot_map`).
+        """
+        if alt_rows.size + shot_rows.size == 0:
+            return []
+        m_alt, m_shot = problem.alt, problem.shots
+        r0 = base.position()
+        C = base.attitude().matrix()
+        g = _gravity(r0)
+        tau = m_shot.tau[shot_rows, None]
+        p = r0 + tau * base.velocity() + m_shot.offset_b[shot_rows] @ C.T + 0.5 * tau**2 * g
+        smap, var = shot_map(pred, shot_rows, p, speed)
+        keep = np.isfinite(var)
+        shot_rows, sig = shot_rows[keep], np.sqrt(problem.shot_sig[shot_rows[keep]] ** 2
+                                                  + var[keep])  # fmt: skip
+        reads = ne and (alt_row is not None or map_row is not None)
+        common = dict(gravity_e=g, error_key=E(k) if reads else None, alt_row=alt_row,
+                      map_row=map_row, model=problem.model, database=smap)  # fmt: skip
+        alt = dict(alt_h=problem.alt_h[alt_rows], alt_tau=m_alt.tau[alt_rows],
+                   alt_offset_b=m_alt.offset_b[alt_rows], alt_sigma=alt_noise)  # fmt: skip
+
+        def shots(i: slice) -> dict:
+            j = shot_rows[i]
+            return dict(s0=problem.s0[j], s1=problem.s1[j], shot_tau=m_shot.tau[j],
+                        shot_offset_b=m_shot.offset_b[j], shot_sigma=sig[i])  # fmt: skip
+
+        if kernel is None:
+            if alt_rows.size + shot_rows.size == 0:
+                return []
+            return [keyframe_factor(X(k), V(k), **common, **alt, **shots(slice(None)))]
+        out = [keyframe_factor(X(k), V(k), **common, **alt)] if alt_rows.size else []
+        for i in range(shot_rows.size):
+            out.append(keyframe_factor(X(k), V(k), **common, **shots(slice(i, i + 1)),
+                                       noise_model=shot_noise(float(sig[i]))))  # fmt: skip
+        return out
+
+    def measurement_factors(k: int, vals: gtsam.Values, prev, speed: float) -> list:
+        """Keyframe k's measurements, the PF's prior at k, and the measurements since k - 1.
+
+        The last are tied to keyframe k - 1 when the window holds it (``prev``: its estimate).
+        """
+        here = gtsam.NavState(vals.atPose3(X(k)), vals.atVector(V(k)))
+        # the predicted covariance of keyframe k and of the measurements before it: the last
+        # filtered one (keyframe 0: its prior's)
+        pred = cov0 if k == 0 else cov_f[k - 1]
+        out = tied(k, alt_at.get(k, _NONE), shot_at.get(k, _NONE), here, pred, speed)
+        if prev is not None:
+            out += tied(k - 1, alt_after.get(k - 1, _NONE), shot_after.get(k - 1, _NONE), prev,
+                        pred, speed)  # fmt: skip
         if k in prior_at and not restarted[k]:  # a restart's priors are this PF prior
             out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], problem.inflation))
         return out
 
-    def record(k: int, est: gtsam.Values, target_r, target_R, target_cov) -> None:
+    def record(k: int, est: gtsam.Values, target_r, target_R, target_cov, target_v) -> None:
         p = est.atPose3(X(k))
         target_r[k] = p.translation()
         target_R[k] = p.rotation().matrix()
+        target_v[k] = est.atVector(V(k))
         c = window.marginal_covariance(X(k))
         target_cov[k] = horizontal_cov_ne(c[None], target_r[k][None], target_R[k][None])[0]
 
@@ -567,11 +609,12 @@ def solve_online(
             if acq and not was:  # the window's last keyframes: their smoothed values now
                 est = window.estimate()
                 for j in range(max(window.start, k - lag_steps + 1), k):
-                    record(j, est, r_s, R_s, cov_s)
+                    record(j, est, r_s, R_s, cov_s, v_s)
         if acq:
             acquired[k] = True
             r_f[k], R_f[k], cov_f[k], x_pf = pf_take(k)
-            r_s[k], R_s[k], cov_s[k] = r_f[k], R_f[k], cov_f[k]
+            v_f[k] = packed_to_ecef(x_pf[None])[1][0]
+            r_s[k], R_s[k], cov_s[k], v_s[k] = r_f[k], R_f[k], cov_f[k], v_f[k]
             e_f[k] = e_est
             state = navstate_from_packed(x_pf)
             if progress is not None and k % 10 == 0:
@@ -601,14 +644,16 @@ def solve_online(
             if not leave:
                 est = window.estimate()
                 for j in range(max(window.start, k - lag_steps + 1), k):
-                    record(j, est, r_s, R_s, cov_s)
+                    record(j, est, r_s, R_s, cov_s, v_s)
             window.restart(k)
             restarted[k] = True
             motion = restart_factors(k, vals)
+        # the window's estimate of keyframe k - 1, when it holds it: the measurements since then
+        # are tied to it
+        prev = state if (k > 0 and not restarted[k] and window.last == k - 1) else None
         try:
             speed = float(np.linalg.norm(vals.atVector(V(k))))
-            window.add(k, motion + measurement_factors(k, vals.atPose3(X(k)).translation(), speed),
-                       vals)  # fmt: skip
+            window.add(k, motion + measurement_factors(k, vals, prev, speed), vals)
         except RuntimeError as exc:
             if k == 0:
                 raise SmootherError(f"online solver: first update failed: {exc}") from exc
@@ -632,25 +677,45 @@ def solve_online(
         if ne:
             e_est = est.atVector(E(k))
             e_f[k] = e_est
-        record(k, est, r_f, R_f, cov_f)
+        record(k, est, r_f, R_f, cov_f, v_f)
         old = k - lag_steps + 1
         if old >= window.start:  # (a restart recorded the keyframes before it)
             # the oldest keyframe of a lag_s window: its smoothed value
-            record(old, est, r_s, R_s, cov_s)
+            record(old, est, r_s, R_s, cov_s, v_s)
             t0 = time.perf_counter()
             window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
             upd[k] += time.perf_counter() - t0
     if not acq:  # (acquisition recorded the window's keyframes when it began)
         est = window.estimate()
         for k in range(max(window.start, n - lag_steps + 1), n):
-            record(k, est, r_s, R_s, cov_s)
+            record(k, est, r_s, R_s, cov_s, v_s)
     if progress is not None:
         progress((n - 1) * kf)
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
         cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, restarted=restarted,
-        acquiring=acquired,
+        acquiring=acquired, v_filtered=v_f, v_smoothed=v_s,
     )  # fmt: skip
+
+
+_NONE = np.zeros(0, dtype=np.int64)
+
+
+def _rows_by_keyframe(m) -> tuple[dict, dict]:
+    """Rows of measurements ``m`` at each keyframe (tau = 0) and after it (tau > 0)."""
+    at, after = {}, {}
+    for d, sel in ((at, m.tau == 0.0), (after, m.tau > 0.0)):
+        rows = np.flatnonzero(sel)
+        ks = m.k[rows]
+        for k in np.unique(ks):
+            d[int(k)] = rows[ks == k]
+    return at, after
+
+
+def _gravity(r: np.ndarray) -> np.ndarray:
+    """Gravitation plus centrifugal acceleration at ECEF ``r``, m/s^2 (the tie's ``g``)."""
+    r = np.asarray(r, float)
+    return earth.gravitation_e(r) + earth.OMEGA_E**2 * np.array([r[0], r[1], 0.0])
 
 
 def _pf_outputs(problem: Problem) -> Callable[[int], tuple]:
