@@ -6,6 +6,9 @@ Figures (median over repeats, this machine):
   factors, and for ``gtsam.PriorFactorPose3`` as the built-in reference; the custom figures include
   GTSAM's copy of the Values into the callback (one variable here; how that grows with the graph:
   docs/architecture.md, "GTSAM, as measured here");
+- the online smoother's ``keyframe_factor`` with a keyframe's 5 s of measurements (5 shots and
+  5 altimeter readings, on the pose and the velocity): one callback where the per-measurement
+  factors took ten;
 - the batched numpy functions, per residual, over a flight's worth of points (11,370);
 - fitting the mixture prior to a 500-particle cloud (ms).
 
@@ -29,6 +32,7 @@ from gravfg.factors import (
     altimeter_residuals,
     gradiometer_factor,
     gradiometer_residuals,
+    keyframe_factor,
     max_mixture_factor,
     max_mixture_residuals,
 )
@@ -81,6 +85,15 @@ def run(quick: bool = False) -> list[dict]:
         ),
         "max_mixture_factor (3 components)": max_mixture_factor(key, mix, inflation=2.0),
     }
+    vkey = gtsam.symbol("v", 0)
+    values.insert(vkey, np.array([80.0, -50.0, 0.3]))
+    tau = np.arange(5.0)
+    factors["keyframe_factor (5 shots + 5 altimeter readings)"] = keyframe_factor(
+        key, vkey, alt_h=np.full(5, 2990.0), alt_tau=tau, alt_offset_b=np.zeros((5, 3)),
+        alt_sigma=5.0, s0=np.full(5, s0), s1=np.full(5, s1), shot_tau=tau,
+        shot_offset_b=np.zeros((5, 3)), shot_sigma=model.sigma_s, model=model, database=db,
+        gravity_e=np.array([0.0, 0.0, -9.8]),
+    )  # fmt: skip
     rows = []
     for name, f in factors.items():
         rows.append(_row(f"{name}: evaluate", _median_us(lambda f=f: f.unwhitenedError(values),

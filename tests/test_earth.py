@@ -8,6 +8,7 @@ import pytest
 from pyproj import Geod
 
 from gravfg import earth
+from gravfg.earth.geodesy import ecef_to_lla_kernel
 
 
 def test_published_normal_gravity():
@@ -104,6 +105,9 @@ def test_ecef_conversions_match_pyproj():
     np.testing.assert_allclose(got[:, 2], lla[:, 2], atol=1e-7, rtol=0)
     for row, want in zip(ref[::37], got[::37], strict=True):
         np.testing.assert_allclose(earth.ecef_to_lla_scalar(*row), want, atol=1e-15, rtol=1e-15)
+        # the compiled twin (the keyframe factor's): the same operations; heights to 1e-8 m
+        # (compiled rounding of the 6.4e6 m terms)
+        np.testing.assert_allclose(ecef_to_lla_kernel(*row), want, atol=1e-8, rtol=1e-15)
 
 
 def test_ecef_roundtrip_and_kernel():

@@ -145,8 +145,10 @@ def test_between_keyframes_it_is_the_batch_tie(rng):
             rows.append(r)
             jacs.append(position_to_pose_jacobian(j, np.broadcast_to(C, (r.size, 3, 3)), off))
         vals = _values(pose, vel)
-        np.testing.assert_allclose(f.unwhitenedError(vals), np.concatenate(rows), rtol=1e-12,
-                                   atol=1e-12)  # fmt: skip
+        # 1e-8 (m for the altimeter, signal units for the shots, 1e-5 of their sigma): the
+        # factor's compiled scalar geodetic conversion and numpy's round differently (1e-9 m)
+        np.testing.assert_allclose(f.unwhitenedError(vals), np.concatenate(rows), rtol=0,
+                                   atol=1e-8)  # fmt: skip
         A = f.linearize(vals).jacobian()[0] * f.noiseModel().sigmas()[:, None]
         np.testing.assert_allclose(A[:, :6], np.vstack(jacs), rtol=1e-9, atol=1e-15)
 

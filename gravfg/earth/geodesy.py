@@ -151,6 +151,10 @@ def ecef_to_lla_scalar(x: float, y: float, z: float) -> tuple[float, float, floa
     return lat, lon, h
 
 
+#: The same scalar twin compiled, for numba loops (the keyframe factor's rows).
+ecef_to_lla_kernel = njit(cache=True)(ecef_to_lla_scalar)
+
+
 def ecef_to_lla(r_e: np.ndarray) -> np.ndarray:
     """ECEF (m) to geodetic (lat rad, lon rad, h m), shapes (..., 3): the package's one inverse.
 

@@ -31,10 +31,13 @@ in the position: 4e-5 per metre at 5 s.
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
+from numba import njit
 
-from gravfg.earth.geodesy import ecef_to_lla
+from gravfg.earth.geodesy import ecef_to_lla_kernel
 from gravfg.factors.altimeter import _check_key, _check_noise
 from gravfg.factors.gradiometer import ShotModel, _check_database, _check_model, _shot_terms
 
@@ -174,52 +177,32 @@ def keyframe_factor(
     ra = rows.get("alt_row") if ma else None
     rm = rows.get("map_row") if ms else None
     d_err = next(iter(rows.values())).size if rows else 0
-    tau = np.concatenate([ta, ts])
-    off = np.concatenate([oa, os_])
+    tau = np.ascontiguousarray(np.concatenate([ta, ts]))
+    off = np.ascontiguousarray(np.concatenate([oa, os_]))
     # the measurements' positions relative to the keyframe, less the attitude-dependent part
     drift = tau[:, None] ** 2 * (0.5 * g)[None, :]
-    has_off = bool(np.any(off))
     strict = bool(strict)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         ks = this.keys()
         pose = values.atPose3(ks[0])
         rot = pose.rotation().matrix()
-        p = pose.translation()[None, :] + drift
-        if moving:
-            p = p + tau[:, None] * values.atVector(ks[1])[None, :]
-        if has_off:
-            p = p + off @ rot.T
-        e = values.atVector(ks[-1]) if rows else None
-        lla = ecef_to_lla(p)  # one conversion for every row
+        v = values.atVector(ks[1]) if moving else _ZERO3
+        lla = _place(pose.translation(), rot, v, tau, off, drift)  # numba: every row at once
         lat, lon, hgt = lla[:, 0], lla[:, 1], lla[:, 2]
+        e = values.atVector(ks[-1]) if rows else None
         res = np.empty(ma + ms)
         res[:ma] = hgt[:ma] - h
         if ra is not None:
             res[:ma] += float(ra @ e)
+        cn = ce = _EMPTY
         if ms:
             dgz_off = None if rm is None else np.full(ms, float(rm @ e))
             res[ma:], cn, ce, c = _shot_terms(lat[ma:], lon[ma:], hgt[ma:], a0, a1, model,
                                               database, strict, dgz_off, H is not None)  # fmt: skip
         if H is None:
             return res
-        sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
-        jac = np.empty((ma + ms, 3))  # d res / d p, ECEF: up (altimeter), slope (shots)
-        jac[:ma, 0], jac[:ma, 1], jac[:ma, 2] = cl[:ma] * co[:ma], cl[:ma] * so[:ma], sl[:ma]
-        if ms:
-            s_, c_, so_, co_ = sl[ma:], cl[ma:], so[ma:], co[ma:]
-            jac[ma:, 0] = -cn * s_ * co_ - ce * so_
-            jac[ma:, 1] = -cn * s_ * so_ + ce * co_
-            jac[ma:, 2] = cn * c_
-        b = jac @ rot  # R^T a, per row
-        jp = np.empty((ma + ms, 6))
-        jp[:, 3:] = b
-        if has_off:  # offset x (R^T a), written out: np.cross costs ~15 us
-            jp[:, 0] = off[:, 1] * b[:, 2] - off[:, 2] * b[:, 1]
-            jp[:, 1] = off[:, 2] * b[:, 0] - off[:, 0] * b[:, 2]
-            jp[:, 2] = off[:, 0] * b[:, 1] - off[:, 1] * b[:, 0]
-        else:
-            jp[:, :3] = 0.0
+        jac, jp = _jacobians(lat, lon, ma, cn, ce, rot, off)
         H[0] = jp
         i = 1
         if moving:
@@ -235,3 +218,53 @@ def keyframe_factor(
         return res
 
     return gtsam.CustomFactor(noise_model, keys, error)
+
+
+_ZERO3 = np.zeros(3)
+_EMPTY = np.zeros(0)
+
+
+@njit(cache=True)
+def _place(t, rot, v, tau, off, drift):  # pragma: no cover - compiled
+    """Geodetic coordinates (m, 3) of the rows at ``t + v tau + rot off + drift``."""
+    m = tau.size
+    out = np.empty((m, 3))
+    for i in range(m):
+        x = t[0] + v[0] * tau[i] + drift[i, 0]
+        y = t[1] + v[1] * tau[i] + drift[i, 1]
+        z = t[2] + v[2] * tau[i] + drift[i, 2]
+        for j in range(3):
+            x += rot[0, j] * off[i, j]
+            y += rot[1, j] * off[i, j]
+            z += rot[2, j] * off[i, j]
+        out[i, 0], out[i, 1], out[i, 2] = ecef_to_lla_kernel(x, y, z)
+    return out
+
+
+@njit(cache=True)
+def _jacobians(lat, lon, ma, cn, ce, rot, off):  # pragma: no cover - compiled
+    """``d res / d p`` and the pose Jacobian ``[off x (R^T a), R^T a]`` of every row.
+
+    ``d res / d p`` (ECEF) is the up normal for the altimeter rows, the map slope for the shots.
+    """
+    m = lat.size
+    jac = np.empty((m, 3))
+    jp = np.empty((m, 6))
+    for i in range(m):
+        sl, cl = math.sin(lat[i]), math.cos(lat[i])
+        so, co = math.sin(lon[i]), math.cos(lon[i])
+        if i < ma:
+            a0, a1, a2 = cl * co, cl * so, sl
+        else:
+            n, e = cn[i - ma], ce[i - ma]
+            a0, a1, a2 = -n * sl * co - e * so, -n * sl * so + e * co, n * cl
+        jac[i, 0], jac[i, 1], jac[i, 2] = a0, a1, a2
+        b0 = rot[0, 0] * a0 + rot[1, 0] * a1 + rot[2, 0] * a2
+        b1 = rot[0, 1] * a0 + rot[1, 1] * a1 + rot[2, 1] * a2
+        b2 = rot[0, 2] * a0 + rot[1, 2] * a1 + rot[2, 2] * a2
+        o0, o1, o2 = off[i, 0], off[i, 1], off[i, 2]
+        jp[i, 0] = o1 * b2 - o2 * b1
+        jp[i, 1] = o2 * b0 - o0 * b2
+        jp[i, 2] = o0 * b1 - o1 * b0
+        jp[i, 3], jp[i, 4], jp[i, 5] = b0, b1, b2
+    return jac, jp

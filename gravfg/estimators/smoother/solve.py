@@ -17,8 +17,11 @@ Offline (:func:`solve_batch`)
     NED.
 Online (:func:`solve_online`)
     iSAM2 (QR factorisation) over a sliding window of keyframes (:class:`SlidingWindow`),
-    updated once per keyframe as the data arrive: the new IMU and bias factors, that keyframe's
-    altimeter and gradiometer custom factors and, every K s, the PF's max-mixture prior.
+    updated once per keyframe as the data arrive: the new IMU and bias factors, one
+    :func:`~gravfg.factors.keyframe_factor` with that keyframe's altimeter reading and shot,
+    one with the measurements since the previous keyframe (tied to it by the preintegrated
+    motion: ``smoother.online_keyframe_interval_s``, default 5 s, is sparser than the 1 Hz
+    shots) and, every K s, the PF's max-mixture prior.
     Keyframes older than ``smoother.lag_s`` are marginalised by us, in batches, with QR
     (``gtsam.IncrementalFixedLagSmoother``'s own marginalisation corrupted the marginals and
     the estimate once error states were in the window: docs/architecture.md), so custom
