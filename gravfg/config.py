@@ -823,6 +823,16 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
             f"unknown {bad}; expected some of {list(ESTIMATORS)}"
         )
+    t_alt = 1.0 / s.altimeter.rate_hz
+    if s.altimeter.loop_time_constant_s < t_alt:
+        # the damping loop corrects the height by k_h = 2 T / tau of each reading's residual
+        # (strapdown.AltimeterLoop): at tau = T it is deadbeat, below T / 2 it diverges
+        raise ScenarioError(
+            f"{s.source}: [altimeter] key 'loop_time_constant_s' = "
+            f"{s.altimeter.loop_time_constant_s}: expected at least the altimeter's interval "
+            f"{t_alt:g} s (1 / rate_hz): a shorter time constant over-corrects the height at "
+            "every reading and the vertical channel diverges (the default is 20 s)"
+        )
     sm = s.smoother
     for key, num, den in (
         ("online_keyframe_interval_s", sm.online_keyframe_interval_s, sm.keyframe_interval_s),

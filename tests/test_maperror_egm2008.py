@@ -260,7 +260,9 @@ def test_random_field_unchanged(paper, paper_truth):
     for k in (0, 3):
         tf = me.truth_field(s, db, paper_truth, flight_index=k)
         e = tf.error.ev(*tf._ne(lla[:, 0], lla[:, 1]))
-        np.testing.assert_array_equal(e, RANDOM_FIELD_REFERENCE)
+        # the same draw: a different one differs by O(1); FFT and BLAS builds round the same
+        # draw differently by ~1e-15 (numpy 2.4 against the reference's), hence 1e-12
+        np.testing.assert_allclose(e, RANDOM_FIELD_REFERENCE, rtol=1e-12, atol=0)
 
 
 def test_egm2008_error_end_to_end(paper):

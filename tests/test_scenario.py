@@ -164,3 +164,11 @@ def test_online_keyframes_must_fit_the_keyframes_and_the_priors(over, key):
 
     with pytest.raises(ScenarioError, match=f"key '{key}'"):
         config.load("liverpool_toulouse", over)
+
+
+def test_altimeter_loop_faster_than_its_readings_is_refused():
+    """A damping loop whose time constant is below the altimeter's interval over-corrects
+    (k_h = 2 T / tau > 2) and diverges; 1e-320 s divided by zero (found by tests/test_fuzz)."""
+    with pytest.raises(ScenarioError, match="key 'loop_time_constant_s' = 1e-320"):
+        config.load("liverpool_toulouse", {"altimeter.loop_time_constant_s": 1e-320})
+    config.load("liverpool_toulouse", {"altimeter.loop_time_constant_s": 1.0})  # deadbeat: ok
