@@ -63,6 +63,7 @@ def run(quick: bool = False) -> list[dict]:
     tb, ti = ds.attrs["batch_wall_s"], ds.attrs["isam2_wall_s"]
     upd = ds["isam2_update_ms"].values[1:]
     p99 = float(np.nanpercentile(upd, 99))
+    lat99 = float(np.nanpercentile(upd - ds["isam2_marginalise_ms"].values[1:], 99))
     mem = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     rows += [
         _row("batch smoother, one full flight", tb, "s", 60.0, tb <= 60.0),
@@ -77,6 +78,14 @@ def run(quick: bool = False) -> list[dict]:
             ti / tb <= 1.5,
         ),  # fmt: skip
         _row("iSAM2 update, 99th percentile (issue 17: 20 ms)", p99, "ms", 20.0, p99 <= 20.0),
+        _row(
+            "iSAM2 update, 99th percentile, data to estimate (the marginalisation after it "
+            "left out)",
+            lat99,
+            "ms",
+            20.0,
+            lat99 <= 20.0,
+        ),
         _row("iSAM2 update, median", float(np.nanmedian(upd)), "ms"),
         _row("peak memory (process)", mem, "GiB", 4.0, mem < 4.0),
     ]

@@ -270,7 +270,9 @@ def run_isam2(
         ``lla``/``cov_ne``: the lag-smoothed trajectory; ``extra``: the filtered trajectory
         (``filtered_lat``, ``filtered_lon`` rad; ``filtered_cov_nn``, ``filtered_cov_ne``,
         ``filtered_cov_ee`` m^2), ``update_ms`` (wall time of the update that added each
-        keyframe) and ``fallback`` (1 where an update failed and its measurements were dropped).
+        keyframe, at the keyframes' epochs; NaN between), ``marginalise_ms`` (of it, the
+        window's marginalisation after the estimate was out) and ``fallback`` (1 where an
+        update failed and its measurements were dropped).
     """
     pf = _pf_priors(scenario, data, database, rng, inflation, progress)
     try:
@@ -306,6 +308,8 @@ def run_isam2(
         "filtered_cov_ee": cf[:, 1, 1],
         # (at the keyframes; NaN between them, where no update runs)
         "update_ms": np.where(m.tau == 0.0, res.update_s[k] * 1e3, np.nan),
+        # of it, the window's marginalisation after the keyframe's estimate was out
+        "marginalise_ms": np.where(m.tau == 0.0, res.marginalise_s[k] * 1e3, np.nan),
         "fallback": res.failed[k].astype(float),
     }
     if scenario.smoother.online_restart:

@@ -320,7 +320,7 @@ class OnlineResult:
     cov_filtered, cov_smoothed : ndarray, shape (n, 2, 2)
         North/east marginal covariances, m^2.
     update_s : ndarray, shape (n,)
-        Wall time of each update, s.
+        Wall time of each update, s, including the marginalisation that follows it.
     failed : ndarray of bool, shape (n,)
         Keyframes whose update failed and were filled by dead reckoning from the last estimate.
     e_filtered : ndarray, shape (n, d)
@@ -333,6 +333,10 @@ class OnlineResult:
         (:data:`ACQUISITION_SIGMA_M`).
     v_filtered, v_smoothed : ndarray, shape (n, 3)
         ECEF velocities of the two estimates, m/s (they place the epochs between keyframes).
+    marginalise_s : ndarray, shape (n,)
+        Of ``update_s``, the window's marginalisation after the keyframe's estimate was out
+        (0 where the window did not slide): ``update_s - marginalise_s`` is the latency from
+        the keyframe's data to its estimate.
     """
 
     r_filtered: np.ndarray
@@ -348,6 +352,7 @@ class OnlineResult:
     acquiring: np.ndarray | None = None
     v_filtered: np.ndarray | None = None
     v_smoothed: np.ndarray | None = None
+    marginalise_s: np.ndarray | None = None
 
 
 #: Relinearisation of the online window (issue 17): every ``RELINEARIZE_SKIP`` updates, the
@@ -437,6 +442,7 @@ def solve_online(
     v_s = np.full((n, 3), np.nan)
     cov_s = np.full((n, 2, 2), np.nan)
     upd = np.zeros(n)
+    marg = np.zeros(n)
     failed = np.zeros(n, bool)
     bias_est = gtsam.imuBias.ConstantBias()
     e_f = np.full((n, ne), np.nan)
@@ -687,7 +693,8 @@ def solve_online(
             record(old, est, r_s, R_s, cov_s, v_s)
             t0 = time.perf_counter()
             window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
-            upd[k] += time.perf_counter() - t0
+            marg[k] = time.perf_counter() - t0
+            upd[k] += marg[k]
     if not acq:  # (acquisition recorded the window's keyframes when it began)
         est = window.estimate()
         for k in range(max(window.start, n - lag_steps + 1), n):
@@ -697,7 +704,7 @@ def solve_online(
     return OnlineResult(
         r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
         cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, restarted=restarted,
-        acquiring=acquired, v_filtered=v_f, v_smoothed=v_s,
+        acquiring=acquired, v_filtered=v_f, v_smoothed=v_s, marginalise_s=marg,
     )  # fmt: skip
 
 
