@@ -4,8 +4,10 @@
 ``--full``) is profiled, and its wall time split into:
 
 - GTSAM's ``update`` of the fixed-lag smoother, net of the Python callbacks it makes;
-- the custom factors' Python callbacks (altimeter, gradiometer, max-mixture), with their calls
-  per keyframe (every relinearisation of a factor in the window calls it again);
+- the custom factors' Python callbacks (the keyframe factor of each keyframe's altimeter
+  readings and shots, the max-mixture prior; the per-measurement altimeter and gradiometer
+  factors before issue 17), with their calls per keyframe (every relinearisation of a factor in
+  the window calls it again);
 - ``calculateEstimate`` and ``marginalCovariance`` (the outputs: two estimates and two
   marginals per keyframe);
 - the Python glue: prediction, preintegration gravity, building the new factors, recording.
@@ -28,7 +30,8 @@ def _split(stats: pstats.Stats, total: float) -> dict[str, tuple[float, int]]:
     """(seconds, calls) per category: each callback's cumulative time (what it calls inside
     included), GTSAM's methods' own time (net of the callbacks they make), the rest glue."""
     out: dict[str, tuple[float, int]] = {}
-    callbacks = {"altimeter": "altimeter", "gradiometer": "gradiometer", "mixture": "mixture"}
+    callbacks = {"altimeter": "altimeter", "gradiometer": "gradiometer", "mixture": "mixture",
+                 "keyframe": "keyframe"}  # fmt: skip
     methods = {"update": "GTSAM update (net of callbacks)", "calculateEstimate":
                "calculateEstimate", "marginalCovariance": "marginalCovariance"}  # fmt: skip
     for (file, _line, name), (_cc, nc, tt, ct, _callers) in stats.stats.items():
@@ -55,7 +58,7 @@ def run(quick: bool = False, full: bool = False) -> list[dict]:
     from bench import row
     from gravfg import config
     from gravfg.estimators.smoother.graph import Problem
-    from gravfg.estimators.smoother.priors import pf_priors
+    from gravfg.estimators.smoother.priors import every, pf_priors
     from gravfg.estimators.smoother.solve import solve_online
     from gravfg.maps import default_database
     from gravfg.runs import runner
@@ -66,10 +69,12 @@ def run(quick: bool = False, full: bool = False) -> list[dict]:
     db = default_database()
     _, data = runner.simulate_flight(s, 0, db)
     pf = pf_priors(s, data, db, flight_streams(s.seed, 0)["smoother"])
+    kf = s.smoother.online_keyframe_interval_s  # the online smoother's keyframes (run_isam2's)
+    pf = every(pf, int(round(kf / s.smoother.keyframe_interval_s)))
     t0 = time.perf_counter()
-    solve_online(Problem(s, data, db, pf))
+    solve_online(Problem(s, data, db, pf, keyframe_interval_s=kf))
     wall = time.perf_counter() - t0
-    prob = Problem(s, data, db, pf)
+    prob = Problem(s, data, db, pf, keyframe_interval_s=kf)
     prof = cProfile.Profile()
     prof.enable()
     solve_online(prob)

@@ -200,3 +200,20 @@ def test_online_keyframes_every_5_s_tie_the_shots_between(short):
     # updates run at keyframes only
     upd = five.extra["update_ms"]
     assert np.isfinite(upd[::5]).all() and np.isnan(np.delete(upd, np.s_[::5])).all()
+
+
+def test_online_outputs_reach_the_flight_end_between_keyframes(short):
+    """A flight whose end is not a keyframe (123 s at 5 s keyframes): the online smoother still
+    reports every 1 Hz epoch, the last three predicted from the last keyframe (123 s is
+    whole seconds of IMU data; before, epochs 121-123 were NaN)."""
+    from gravfg.estimators.smoother import run_isam2
+
+    s, db, truth, _, _ = short
+    s3 = s.with_overrides({"route.duration_s": 123.0})
+    tr = trajectory.generate(s3.route, s3.ins)
+    data = sensors.simulate(s3, tr, 0, database=db, gradiometer=True)
+    est = run_isam2(s3, data, db, streams.flight_streams(s3.seed, 0)["smoother"])
+    np.testing.assert_array_equal(est.t, np.arange(124.0))
+    assert np.isfinite(est.lla).all() and np.isfinite(est.extra["filtered_lat"]).all()
+    err = np.hypot(*horizontal_error_ne(est.lla, tr.lla[:124]).T)
+    assert err[-4:].max() < 3.0 * np.sqrt(np.trace(est.cov_ne[-4], axis1=0, axis2=1))

@@ -67,14 +67,14 @@ def _check_inputs(scenario: Scenario, data: SensorData, database) -> None:
         raise ValueError(f"database = {database!r}: expected a gravfg.maps.GravityDatabase")
 
 
-def _epochs(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
-    """1 Hz epoch times and the keyframe index serving each (keyframes must include them)."""
-    t = whole_seconds(prob.chain.t[-1])
-    k = np.rint(t / prob.kf).astype(np.int64)
-    if np.any(np.abs(k * prob.kf - t) > 1e-9):
-        # epochs between keyframes: served by their keyframe (batch interpolates positions)
-        k = np.floor(t / prob.kf + 1e-9).astype(np.int64)
-    return t, np.minimum(k, prob.n - 1)
+def _epochs(prob: Problem, data: SensorData):
+    """Every 1 Hz epoch the IMU data reach, tied to the keyframe serving it (:func:`_tie`).
+
+    The flight's end need not be a keyframe; epochs between keyframes (and after the last)
+    are placed from their keyframe's estimate by the preintegrated motion.
+    """
+    t = whole_seconds(data.f_ib_b.shape[0] * data.dt)
+    return t, _tie(t, data, prob.kf, prob.n, beyond=True)
 
 
 def _dgz(database, lla: np.ndarray) -> np.ndarray:
@@ -211,8 +211,8 @@ def run_batch(
         res = solve_batch(prob, prob.initial_values(pf.x_key), progress=_phase(progress, "solve"))
     except SmootherError as exc:
         return _fallback(pf, database, f"batch: {exc}")
-    t, k = _epochs(prob)
-    m = _tie(t, data, prob.kf, prob.n)
+    t, m = _epochs(prob, data)
+    k = m.k
     r = prob.predicted_positions(m, res.r, res.R, res.v)
     lla = earth.ecef_to_lla(r)
     cov = res.cov_ne[m.k]
@@ -286,10 +286,11 @@ def run_isam2(
         res = solve_online(prob, progress=_phase(progress, "solve"))
     except SmootherError as exc:
         return _fallback(pf, database, f"isam2: {exc}", _FILTERED)
-    t, k = _epochs(prob)
-    # the 1 Hz epochs between keyframes, placed from their keyframe's estimate by the
-    # preintegrated motion (the filtered output there is the prediction from the last update)
-    m = _tie(t, data, prob.kf, prob.n)
+    # every 1 Hz epoch the IMU data reach (the flight's end need not be a keyframe), those
+    # between keyframes placed from their keyframe's estimate by the preintegrated motion (the
+    # filtered output there is the prediction from the last update)
+    t, m = _epochs(prob, data)
+    k = m.k
     r_s = prob.predicted_positions(m, res.r_smoothed, res.R_smoothed, res.v_smoothed)
     r_f = prob.predicted_positions(m, res.r_filtered, res.R_filtered, res.v_filtered)
     lla = earth.ecef_to_lla(r_s)

@@ -87,12 +87,23 @@ class Measurements:
         return bool(np.all(self.tau == 0.0))
 
 
-def _tie(t: np.ndarray, data: SensorData, kf: float, n: int) -> Measurements:
-    """Tie measurement times to keyframes; times beyond the last keyframe are dropped."""
+def _tie(
+    t: np.ndarray, data: SensorData, kf: float, n: int, *, beyond: bool = False
+) -> Measurements:
+    """Tie measurement times to keyframes.
+
+    Times beyond the last keyframe are dropped, unless ``beyond``: then they are tied to the
+    last keyframe (the IMU data reach them; the online smoother's 1 Hz outputs of a flight
+    whose end is not a keyframe).
+    """
     t = np.asarray(t, float)
     k = np.floor(t / kf + 1e-9).astype(np.int64)
-    keep = (k < n) & (t >= 0.0)
-    keep &= ~((k == n - 1) & (t - k * kf > 1e-9))
+    keep = t >= 0.0
+    if beyond:
+        keep &= t <= data.f_ib_b.shape[0] * data.dt + 1e-9
+        k = np.minimum(k, n - 1)
+    else:
+        keep &= (k < n) & ~((k == n - 1) & (t - k * kf > 1e-9))
     t, k = t[keep], k[keep]
     tau = np.where(np.abs(t - k * kf) < 1e-9, 0.0, t - k * kf)
     off = np.zeros((t.size, 3))
