@@ -217,3 +217,33 @@ def test_online_outputs_reach_the_flight_end_between_keyframes(short):
     assert np.isfinite(est.lla).all() and np.isfinite(est.extra["filtered_lat"]).all()
     err = np.hypot(*horizontal_error_ne(est.lla, tr.lla[:124]).T)
     assert err[-4:].max() < 3.0 * np.sqrt(np.trace(est.cov_ne[-4], axis1=0, axis2=1))
+
+
+def test_online_robust_kernel_bounds_an_outlier_between_keyframes(short):
+    """smoother.robust online: each shot its own keyframe factor under the kernel (a kernel on
+    a keyframe's stacked rows would weigh five shots by one norm), the shots between keyframes
+    included. Ten gross outliers (s0 moved by 0.3, 300 sigma) at 61-70 s: measured, the plain
+    online smoother moves by 0.14 m (a shot's position information is small: a 20 m sigma
+    needs hundreds of shots), under Huber by 0.01 m. Bounds: the plain one moves (> 5 cm),
+    Huber takes away at least three quarters of it."""
+    import dataclasses
+
+    from gravfg.estimators.smoother import run_isam2
+
+    s, db, truth, data, _ = short
+    bad = data.shots.s0.copy()
+    hit = np.arange(61, 71)  # t = 61..70 s: between and on the 5 s keyframes
+    bad[hit] += 0.3
+    dirty = dataclasses.replace(data, shots=dataclasses.replace(data.shots, s0=bad))
+    rng = streams.flight_streams(s.seed, 0)["smoother"]
+    clean = run_isam2(s, data, db, rng)
+
+    def shift(sv):
+        est = run_isam2(sv, dirty, db, rng)
+        assert np.all(est.extra["fallback"] == 0)
+        return np.hypot(*horizontal_error_ne(est.lla, clean.lla).T).max()
+
+    plain = shift(s)
+    huber = shift(s.with_overrides({"smoother.robust": "huber"}))
+    assert plain > 0.05, plain  # the outliers do reach the plain smoother
+    assert huber < 0.25 * plain, (huber, plain)
