@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 #: Arrays that measure time on the machine, not the computation.
-TIMINGS = ("isam2_update_ms",)
+TIMINGS = ("isam2_update_ms", "isam2_marginalise_ms")
 
 
 def arrays(duration_s: float = 400.0, flight: int = 1) -> dict[str, np.ndarray]:

@@ -209,7 +209,7 @@ def test_flight_bar_is_weighted_by_measured_wall_time(monkeypatch):
     bars.flight(a, "ins", 0.0)
     clock[0] = 3.0
     bars.flight(a, "isam2:PF", 1800.0)  # half of the PF pass
-    want = table["sensors"] + table["ins"] + 0.5 * table["isam2"] * pr.PHASE_SHARE["PF"]
+    want = table["sensors"] + table["ins"] + 0.5 * table["isam2"] * pr.PHASE_SHARE["isam2"]["PF"]
     assert bars.slots[a].n == pytest.approx(want)
     clock[0] = 4.0
     bars.flight(a, "isam2:chain", 0.0)

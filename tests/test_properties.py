@@ -35,7 +35,7 @@ def scen():
 
 
 ALL = ["ins", "ellipse_fit", "pf", "isam2", "batch"]
-TIMING = ("update_ms",)  # wall-clock diagnostics inside Estimate.extra
+TIMING = ("update_ms", "marginalise_ms")  # wall-clock diagnostics inside Estimate.extra
 
 
 def _poison_truth_generator(monkeypatch):

@@ -11,16 +11,18 @@ from collections.abc import Callable
 
 from gravfg.runs.executors import Task
 
-#: Wall time of each stage per simulated hour, s, measured on the reference machine (2 cores,
-#: one flight per core, the paper's scenario; README "Benchmarks"): the weights of the first
-#: flights' bars, until a flight of this run has finished and measured its own.
-STAGE_COST_S_PER_H = {"sensors": 2.0, "ins": 0.3, "ellipse_fit": 1.0, "pf": 2.0, "mpf": 6.0,
-                      "isam2": 9.0, "batch": 7.0}  # fmt: skip
-#: The passes of the estimators that report them (``stage:phase``), in their order, and each
-#: one's share of its stage's first-flight weight (a flight's second smoother reuses the
-#: first one's PF run: the run measures that, from its first finished flight).
+#: Wall time of each stage per simulated hour, s: medians of the README's first command's
+#: flights (issue 17; 2 workers side by side on 2 cores, the paper's full flight; the MPF's from
+#: its update benchmark), the weights of a run's first flights' bars until one of its own
+#: flights has finished and measured them.
+STAGE_COST_S_PER_H = {"sensors": 0.5, "ins": 0.2, "ellipse_fit": 0.05, "pf": 2.0, "mpf": 4.0,
+                      "isam2": 11.5, "batch": 7.5}  # fmt: skip
+#: The passes of the estimators that report them (``stage:phase``), in their order, with each
+#: one's share of its stage's first-flight weight (the same flights' profile: iSAM2 runs the
+#: PF for both smoothers, the batch then reuses it).
 PHASES = {"isam2": ("PF", "chain", "solve"), "batch": ("PF", "chain", "solve")}
-PHASE_SHARE = {"PF": 0.25, "chain": 0.3, "solve": 0.45}
+PHASE_SHARE = {"isam2": {"PF": 0.2, "chain": 0.15, "solve": 0.65},
+               "batch": {"PF": 0.0, "chain": 0.25, "solve": 0.75}}  # fmt: skip
 
 
 class FlightBars:
@@ -61,7 +63,7 @@ class FlightBars:
             return sum(got) / len(got)
         stage, phase = unit
         w = STAGE_COST_S_PER_H.get(stage, 1.0) * self.duration / 3600.0
-        return w * (PHASE_SHARE.get(phase, 1.0) if phase else 1.0)
+        return w * (PHASE_SHARE.get(stage, {}).get(phase, 1.0) if phase else 1.0)
 
     def _unit(self, stage: str) -> tuple | None:
         base, _, phase = stage.partition(":")
