@@ -10,7 +10,7 @@ in every mechanisation. Magnitude on the ellipsoid: Somigliana's closed form to 
   one conversion, vectorised, with scalar and numba twins for callbacks and loops; pyproj is
   its test reference), ``C_en``, Earth and transport rates, horizontal differences in metres;
 - :mod:`gravfg.earth.gravity`: normal gravity (NED), gravitation (ECEF), the vertical normal
-  gradient, the Schuler period;
+  gradient and the full normal tensor (NED, analytic), the Schuler period;
 - :mod:`gravfg.earth.rotations`: Rodrigues, SO(3) log, Euler angles, allocation-free kernels.
 
 Scalar kernels (``_kernel`` suffix) are numba-compiled so the 100 Hz loops can call them; the
@@ -47,6 +47,7 @@ from gravfg.earth.gravity import (
     normal_gradient,
     normal_gradient_kernel,
     normal_gravity,
+    normal_tensor_n,
     schuler_period,
 )
 from gravfg.earth.rotations import euler_from_C_nb, yaw_to_C_nb
@@ -58,5 +59,6 @@ __all__ = [
     "lla_to_ecef", "lla_to_ecef_kernel", "radii", "radii_kernel", "transport_rate_n",
     "transport_rate_n_kernel", "gravitation_e", "gravitation_e_kernel", "gravity_n",
     "gravity_n_kernel", "normal_gradient", "normal_gradient_kernel", "normal_gravity",
+    "normal_tensor_n",
     "schuler_period", "euler_from_C_nb", "yaw_to_C_nb",
 ]  # fmt: skip

@@ -1,4 +1,4 @@
-"""WGS84 normal gravity: NED gravity, ECEF gravitation, the vertical normal gradient.
+"""WGS84 normal gravity: NED gravity, ECEF gravitation, the vertical normal gradient and tensor.
 
 The normal potential of the level ellipsoid expanded in zonal harmonics J2..J8 plus the
 centrifugal potential (NIMA TR8350.2). Its magnitude on the ellipsoid matches Somigliana's
@@ -167,6 +167,114 @@ def gravitation_e(r_e: np.ndarray) -> np.ndarray:
 def _fill_gravitation(r, out):
     for i in range(r.shape[0]):
         out[i, 0], out[i, 1], out[i, 2] = gravitation_e_kernel(r[i, 0], r[i, 1], r[i, 2])
+
+
+def normal_tensor_n(lat: np.ndarray | float, h: np.ndarray | float) -> np.ndarray:
+    """Gradient tensor of normal gravity in NED, ``d(gamma_i)/dx_j``, s^-2, analytic.
+
+    The Hessian of the same normal potential as :func:`gravity_n` (zonal J2..J8 of NIMA
+    TR8350.2 plus the centrifugal ``omega^2 (x^2 + y^2) / 2``), differentiated in closed form
+    and projected on the local geodetic frame at (lat, h): with ``U(r, t) = GM sum_n c_n
+    r^-(n+1) P_n(t)``, ``t = z/r``, ``c_0 = 1``, ``c_n = -J_n a^n``,
+
+        Hess U = U_rr e_r e_r' + U_rt (e_r t' + t' e_r') + U_tt t' t' + U_r (I - e_r e_r')/r
+                 + U_t (3 t e_r e_r' - t I - e_z e_r' - e_r e_z') / r^2,   t' = (e_z - t e_r)/r
+
+    (``P_n'' = (n+1) P_(n-1)' + t P_(n-1)''``), and ``omega^2 diag(1, 1, 0)`` for the rotation.
+    Exact for that model to rounding: its trace is ``2 omega^2`` (10.6 E, Poisson's equation
+    in free air), ``DD`` is :func:`normal_gradient` (+3086 E at the equator) and ``NN``, ``EE``
+    are near ``-1540 E``; ``ND`` is the northward growth of normal gravity (about 8 E at 45
+    deg), ``NE`` and ``ED`` are zero (rotational symmetry). Its ``DD`` is, to first order in
+    the flattening, the textbook series of normal gravity in height (Heiskanen and Moritz
+    1967, ch. 2: ``gamma(h) = gamma_0 (1 - 2 (1 + f + m - 2 f sin^2 lat) h/a + 3 h^2/a^2)``,
+    ``m = omega^2 a^2 b / GM``); the whole tensor is tested against GeographicLib's closed-form
+    normal field (``Gravity -G`` minus ``Gravity -D``) by finite differences.
+
+    Parameters
+    ----------
+    lat, h : array_like
+        Geodetic latitude (rad) and height above the ellipsoid (m), broadcastable.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        (row i, column j) = ``d(gamma_i)/dx_j``, x = (north, east, down), symmetric.
+    """
+    lat_b, h_b = np.broadcast_arrays(np.asarray(lat, float), np.asarray(h, float))
+    out = np.empty(lat_b.shape + (3, 3))
+    _fill_tensor(lat_b.ravel(), h_b.ravel(), out.reshape(-1, 3, 3))
+    return out
+
+
+@njit(cache=True)
+def _fill_tensor(lat, h, out):
+    for i in range(lat.size):
+        _normal_tensor_kernel(lat[i], h[i], out[i])
+
+
+@njit(cache=True)
+def _normal_tensor_kernel(lat: float, h: float, out: np.ndarray) -> None:
+    """Write the NED normal-gravity tensor at (lat, h) into ``out`` (3, 3); see above."""
+    x, _, z = lla_to_ecef_kernel(lat, 0.0, h)  # meridian plane: y = 0
+    r2 = x * x + z * z
+    r = math.sqrt(r2)
+    t = z / r
+    p = np.empty(10)
+    dp = np.empty(10)
+    ddp = np.empty(10)
+    p[0] = 1.0
+    p[1] = t
+    dp[0] = 0.0
+    dp[1] = 1.0
+    ddp[0] = 0.0
+    ddp[1] = 0.0
+    for n in range(2, 10):
+        p[n] = ((2 * n - 1) * t * p[n - 1] - (n - 1) * p[n - 2]) / n
+        dp[n] = n * p[n - 1] + t * dp[n - 1]
+        ddp[n] = (n + 1) * dp[n - 1] + t * ddp[n - 1]
+    # partial derivatives of U(r, t); the central term first
+    u_r = -GM / r2
+    u_rr = 2.0 * GM / (r2 * r)
+    u_t = 0.0
+    u_rt = 0.0
+    u_tt = 0.0
+    for k in range(4):
+        n = 2 * (k + 1)
+        c = -J_EVEN[k] * A**n
+        q = GM * c / r ** (n + 1)
+        u_r += -(n + 1) * q / r * p[n]
+        u_rr += (n + 1) * (n + 2) * q / r2 * p[n]
+        u_t += q * dp[n]
+        u_rt += -(n + 1) * q / r * dp[n]
+        u_tt += q * ddp[n]
+    er = np.array([x / r, 0.0, z / r])
+    ez = np.array([0.0, 0.0, 1.0])
+    tg = (ez - t * er) / r
+    hess = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            eye = 1.0 if a == b else 0.0
+            hess[a, b] = (
+                u_rr * er[a] * er[b]
+                + u_rt * (er[a] * tg[b] + tg[a] * er[b])
+                + u_tt * tg[a] * tg[b]
+                + u_r * (eye - er[a] * er[b]) / r
+                + u_t * (3.0 * t * er[a] * er[b] - t * eye - ez[a] * er[b] - er[a] * ez[b]) / r2
+            )
+    w2 = OMEGA_E * OMEGA_E
+    hess[0, 0] += w2
+    hess[1, 1] += w2
+    s = math.sin(lat)
+    cs = math.cos(lat)
+    # rows: north, east, down axes at lon = 0
+    c_ne = np.array([[-s, 0.0, cs], [0.0, 1.0, 0.0], [-cs, 0.0, -s]])
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for i in range(3):
+                for j in range(3):
+                    acc += c_ne[a, i] * hess[i, j] * c_ne[b, j]
+            out[a, b] = acc
 
 
 def schuler_period() -> float:
