@@ -11,6 +11,7 @@ Public interface::
     v.layer                                      # index into db.layer_names
     db.covers(lat, lon)                          # bool array
     db.gravity_disturbance(lat, lon, h)          # (..., 3) N, E, D m/s^2: grad T (EGM2008)
+    db.disturbance_tensor(lat, lon, h)           # (..., 3, 3) d(dg_i)/dx_j, NED, s^-2
 
 The embedded grid (``data/default_egm2008.nc``) holds the EGM2008 (degree 2190) disturbance of
 dg_z/dz and its height derivative at 3000 m, 1 arc-minute, over 42.5-54.5 N, 5.5 W-8.5 E (the

@@ -13,7 +13,9 @@ or, with ``strict=False``, come back as NaN with ``layer == -1``.
 The gravity disturbance *vector* (``grad T``, NED) is served by
 :meth:`GravityDatabase.gravity_disturbance` from the first layer that carries it (the EGM2008
 grids of ``gravfg map build``; terrain layers do not), carried to the point's height with the
-curl-free relations of a gradient field.
+curl-free relations of a gradient field; its gradient, the disturbance *tensor* (NED, s^-2),
+by :meth:`GravityDatabase.disturbance_tensor` from the same layers (horizontal derivatives of
+the stored vector, ``DD`` the stored dg_z/dz disturbance).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 
 from gravfg.maps.errors import MapError, OutsideCoverageError
 from gravfg.maps.gridio import read_layer
-from gravfg.maps.kernels import layer_kernel, vector_kernel
+from gravfg.maps.kernels import layer_kernel, tensor_kernel, vector_kernel
 from gravfg.maps.layer import GridLayer
 
 DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
@@ -246,6 +248,97 @@ class GravityDatabase:
         if self.disturbance_scale != 1.0:
             out *= self.disturbance_scale
         return out.T.reshape(*shape, 3)
+
+    def disturbance_tensor(self, lat, lon, h, strict: bool = True) -> np.ndarray:
+        """Gradient tensor of the gravity disturbance, ``T_ij = d(dg_i)/dx_j``, NED, s^-2.
+
+        ``x`` = (north, east, down), the local geodetic frame at the point: the Hessian of the
+        disturbing potential ``T`` projected on that frame, symmetric, and trace-free in free
+        air (``T`` is harmonic; the centrifugal parts of ``W`` and ``U`` cancel). Served, as
+        :meth:`gravity_disturbance`, by the highest-priority layer that carries the vector and
+        serves the point: a layer without it (a terrain layer) is skipped, so over a land
+        layer all six components are those of the EGM2008 grid below it, and ``DD`` there
+        differs from :meth:`evaluate`'s ``disturbance`` by the residual terrain's dg_z/dz
+        (the terrain layer stores no vector to differentiate). From that layer
+        (:func:`gravfg.maps.kernels.tensor_kernel`):
+
+        - ``DD``: the layer's ``disturbance`` (``T_zz``, z down) at ``h``, as :meth:`evaluate`
+          returns it (to rounding);
+        - ``NN``, ``EE``, ``NE``: horizontal derivatives of the stored ``dg_north``,
+          ``dg_east`` (sixth-order differences at the nodes, interpolated bicubically) at the
+          grid height, carried to ``h`` by a Taylor step whose trace part is Laplace's;
+        - ``ND``, ``ED``: horizontal derivatives of the stored ``dg_down`` carried to ``h``
+          as :meth:`gravity_disturbance` carries the vector;
+        - the turning of the local frame (``dg/(R+h)`` terms, up to 0.2 E on the corridor)
+          where it belongs.
+
+        Symmetry and Laplace are imposed where the data over-determine them. ``NE`` is
+        estimated twice, from ``d(dg_N)/dx_E`` and from ``d(dg_E)/dx_N``, and the mean is
+        returned (they differ by the interpolation, < 0.08 E on the embedded grid). ``DD`` is
+        kept as stored (the component the rest of the package uses, and the best known: a
+        value, not a derivative, 0.004 E RMS off GeographicLib at 3000 m against 0.015-0.020 E
+        for ``NN`` and ``EE``), and the raw trace ``NN + EE + DD`` (< 0.08 E) is taken half
+        from ``NN`` and half from ``EE``: the least-squares correction of two equally good
+        components onto ``NN + EE = -DD``, which lowered their RMS error by 10-35 % at 2700,
+        3000 and 3300 m. Against GeographicLib (tests/test_maps_tensor.py), on the route and
+        the corridor, Alps included: every component within 0.05 E at 3000 m and 0.16 E at
+        2700-3300 m. Within three nodes of a grid's edge the node differences drop to fourth
+        and second order. ``disturbance_scale`` multiplies the tensor.
+
+        Parameters
+        ----------
+        lat, lon : array_like
+            Geodetic latitude and longitude, rad (any broadcastable shapes).
+        h : array_like
+            Ellipsoidal height, m.
+        strict : bool
+            If True (default) a point no vector-carrying layer serves raises
+            :class:`OutsideCoverageError`; if False its nine components are NaN.
+
+        Returns
+        -------
+        ndarray, shape (..., 3, 3)
+            The broadcast input shape plus (row i, column j) = ``d(dg_i)/dx_j``, s^-2
+            (1 E = 1e-9 s^-2).
+
+        Raises
+        ------
+        MapError
+            If no layer carries the vector.
+        """
+        parts, shape = self._tensor_parts(lat, lon, h, strict)
+        nn, ee, dd, ne, en, nd, ed = parts
+        half_trace = 0.5 * (nn + ee + dd)
+        nn = nn - half_trace
+        ee = ee - half_trace
+        ne = 0.5 * (ne + en)
+        t = np.stack([nn, ne, nd, ne, ee, ed, nd, ed, dd], axis=-1)
+        return t.reshape(*shape, 3, 3)
+
+    def _tensor_parts(self, lat, lon, h, strict: bool = True):
+        """The tensor kernel's raw outputs (NN, EE, DD, NE, EN, ND, ED), (7, n), and the shape.
+
+        Nothing imposed: ``NE`` and ``EN`` are the two estimates of that component, and the
+        trace is what the data give (the checks of :meth:`disturbance_tensor`).
+        """
+        if not self._packed_vector:
+            raise self._no_vector_error()
+        la, lo, hh, shape = _flatten(lat, lon, h)
+        n = la.size
+        out = np.full((7, n), np.nan)
+        which = np.full(n, -1, dtype=np.int64)
+        for i, geom, vfields, rows, land, land_only in self._packed_vector:
+            tensor_kernel(la, lo, hh, geom, vfields, self.layers[i].tensor_fields(), rows, land,
+                          land_only, i, out, which)  # fmt: skip
+        bad = which < 0
+        if bad.any():
+            if strict:
+                carriers = [self.layers[i] for i, *_ in self._packed_vector]
+                raise self._coverage_error(la, lo, hh, which, carriers, " carrying the vector")
+            out[:, bad] = np.nan
+        if self.disturbance_scale != 1.0:
+            out *= self.disturbance_scale
+        return out, shape
 
     def _no_vector_error(self) -> MapError:
         files = "; ".join(f"{ly.name} [{ly.source}]" for ly in self.layers)

@@ -1,10 +1,12 @@
-"""The numba interpolation kernels that serve a grid layer: dg_z/dz and the disturbance vector.
+"""The numba interpolation kernels that serve a grid layer: dg_z/dz, the vector, the tensor.
 
 :func:`layer_kernel` serves dg_z/dz (value and horizontal gradient), :func:`vector_kernel` the
-gravity disturbance vector ``grad T`` (NED).
+gravity disturbance vector ``grad T`` (NED), :func:`tensor_kernel` its gradient tensor.
 """
 
 from __future__ import annotations
+
+import math
 
 from numba import njit
 
@@ -267,4 +269,182 @@ def vector_kernel(lat, lon, h, geom, vfields, rows, land, land_only, index, out,
         out[0, k] = vn + dz * (vd_y * m_n + vn / (r_n + h0)) + hz * tzz_y * m_n
         out[1, k] = ve + dz * (vd_x * m_e + ve / (r_e + h0)) + hz * tzz_x * m_e
         out[2, k] = vd + dz * tzz - hz * tzz_h
+        which[k] = index
+
+
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _row(f, row, c, k, w0, w1, w2, w3):
+    """One row's 4-node weighted sum of field ``k`` from column ``c``."""
+    a = w0 * f[row, c, k] + w1 * f[row, c + 1, k]
+    return a + (w2 * f[row, c + 2, k] + w3 * f[row, c + 3, k])
+
+
+@njit(cache=True, fastmath=_FAST)
+def tensor_kernel(lat, lon, h, geom, vfields, dfields, rows, land, land_only, index, out, which):
+    """Serve the gravity disturbance gradient tensor at the points not yet served.
+
+    The tensor ``T_ij = n_i . Hess(T) . n_j`` (i, j in north, east, down; s^-2). The
+    horizontal derivatives come from ``dfields``, the derivatives of the stored vector and of
+    ``T_zz`` along the grid's rows and columns *at the nodes*, by 7-point (sixth-order) central
+    differences (:func:`gravfg.maps.layer.node_derivatives`), interpolated by the same
+    Catmull-Rom weights as the values: the derivative of the Catmull-Rom interpolant itself is
+    a 3-point difference at the nodes, 1.9 E off GeographicLib over the Alps at 1' against
+    0.05 E for this. In four parts:
+
+    * at the grid height ``h0``: ``d(dg_N)/dx_N``, ``d(dg_E)/dx_E``, ``d(dg_N)/dx_E``,
+      ``d(dg_E)/dx_N`` (metres on the grid's surface);
+    * carried to ``h`` by a Taylor step in ``z = h0 - h``: the sum ``NN + EE`` with the stored
+      ``disturbance_dh`` (Laplace: ``d(NN + EE)/dz = -d(DD)/dz``), the difference ``NN - EE``
+      and ``NE`` curl-free (``d(NN)/dz = d2(dg_D)/dx_N2``, ``d(NE)/dz = d2(dg_D)/dx_N dx_E``:
+      the Catmull-Rom derivatives of the node derivatives of ``dg_D``); the frame terms of
+      the step (``T/R``, < 0.002 E over 300 m) are dropped;
+    * ``ND``, ``ED``: horizontal derivatives of ``dg_D`` at ``h`` through the vector's Taylor
+      step (:func:`vector_kernel`: ``dg_D(h) = dg_D + dz T_zz - dz^2/2 dT_zz/dh``);
+    * ``DD``: the layer's ``disturbance`` at ``h`` (``T_zz + (h - h0) dT_zz/dh``, as
+      :func:`layer_kernel` serves it);
+
+    plus the turning of the local frame along the meridian and the parallel, with the vector
+    ``dg`` at ``h`` and ``R + h`` (up to 0.2 E on the corridor): ``NN -= dg_D/(R_N+h)``,
+    ``EE -= (tan(lat) dg_N + dg_D)/(R_E+h)``, ``NE += tan(lat) dg_E/(R_E+h)``,
+    ``ND += dg_N/(R_N+h)``, ``ED += dg_E/(R_E+h)`` (from ``d n_N/dx_N = n_D/(R_N+h)``,
+    ``d n_N/dx_E = -tan(lat) n_E/(R_E+h)``, ``d n_E/dx_E = (tan(lat) n_N + n_D)/(R_E+h)``,
+    ``d n_D/dx_N = -n_N/(R_N+h)``, ``d n_D/dx_E = -n_E/(R_E+h)``, ``d n_E/dx_N = 0``).
+
+    Parameters
+    ----------
+    lat, lon, h : ndarray, shape (n,)
+        rad, rad, m.
+    geom, vfields, rows, land, land_only, index
+        As :func:`vector_kernel`.
+    dfields : ndarray of float32, shape (nlat, nlon, 8)
+        Per grid step (not per metre), at the nodes: d/dy and d/dx of ``dg_north``, of
+        ``dg_east``, of ``dg_down`` and of ``T_zz``, in that order (y along the latitude
+        axis, x along the longitude axis).
+    out : ndarray, shape (7, n)
+        NN, EE, DD, NE (from ``d(dg_N)/dx_E``), EN (from ``d(dg_E)/dx_N``), ND, ED, s^-2,
+        written for the points served here. NE and EN are the same component estimated from
+        the two horizontal components of the vector (they differ by the interpolation error).
+    which : ndarray of int64, shape (n,)
+        Serving layer per point (-1 = none yet; -2 = covered but outside the height range).
+    """
+    lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
+    nlat = vfields.shape[0]
+    nlon = vfields.shape[1]
+    for k in range(lat.size):
+        if which[k] >= 0:
+            continue
+        fy = (lat[k] - lat0) / dlat
+        fx = (lon[k] - lon0) / dlon
+        if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+            continue
+        if land_only:
+            if land[int(fy + 0.5), int(fx + 0.5)] == 0:
+                continue
+        dh = h[k] - h0
+        if not abs(dh) <= hr:
+            which[k] = -2
+            continue
+        iy = min(int(fy), nlat - 3)
+        ix = min(int(fx), nlon - 3)
+        ty = fy - iy
+        tx = fx - ix
+        t2 = tx * tx
+        t3 = t2 * tx
+        wx0 = 0.5 * (-t3 + 2.0 * t2 - tx)
+        wx1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+        wx2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + tx)
+        wx3 = 0.5 * (t3 - t2)
+        dx0 = 0.5 * (-3.0 * t2 + 4.0 * tx - 1.0)
+        dx1 = 0.5 * (9.0 * t2 - 10.0 * tx)
+        dx2 = 0.5 * (-9.0 * t2 + 8.0 * tx + 1.0)
+        dx3 = 0.5 * (3.0 * t2 - 2.0 * tx)
+        t2 = ty * ty
+        t3 = t2 * ty
+        wy0 = 0.5 * (-t3 + 2.0 * t2 - ty)
+        wy1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+        wy2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + ty)
+        wy3 = 0.5 * (t3 - t2)
+        dy0 = 0.5 * (-3.0 * t2 + 4.0 * ty - 1.0)
+        dy1 = 0.5 * (9.0 * t2 - 10.0 * ty)
+        dy2 = 0.5 * (-9.0 * t2 + 8.0 * ty + 1.0)
+        dy3 = 0.5 * (3.0 * t2 - 2.0 * ty)
+        vn = 0.0
+        ve = 0.0
+        vd = 0.0
+        tzz = 0.0
+        th = 0.0
+        th_y = 0.0
+        th_x = 0.0
+        nn0 = 0.0
+        ne0 = 0.0
+        en0 = 0.0
+        ee0 = 0.0
+        vd_y = 0.0
+        vd_x = 0.0
+        vd_yy = 0.0
+        vd_xx = 0.0
+        vd_xy = 0.0
+        vd_yx = 0.0
+        tzz_y = 0.0
+        tzz_x = 0.0
+        for a in range(4):
+            row = iy - 1 + a
+            c = ix - 1
+            if a == 0:
+                wa, da = wy0, dy0
+            elif a == 1:
+                wa, da = wy1, dy1
+            elif a == 2:
+                wa, da = wy2, dy2
+            else:
+                wa, da = wy3, dy3
+            vn += wa * _row(vfields, row, c, 0, wx0, wx1, wx2, wx3)
+            ve += wa * _row(vfields, row, c, 1, wx0, wx1, wx2, wx3)
+            vd += wa * _row(vfields, row, c, 2, wx0, wx1, wx2, wx3)
+            tzz += wa * _row(vfields, row, c, 3, wx0, wx1, wx2, wx3)
+            s = _row(vfields, row, c, 4, wx0, wx1, wx2, wx3)
+            th += wa * s
+            th_y += da * s
+            th_x += wa * _row(vfields, row, c, 4, dx0, dx1, dx2, dx3)
+            nn0 += wa * _row(dfields, row, c, 0, wx0, wx1, wx2, wx3)
+            ne0 += wa * _row(dfields, row, c, 1, wx0, wx1, wx2, wx3)
+            en0 += wa * _row(dfields, row, c, 2, wx0, wx1, wx2, wx3)
+            ee0 += wa * _row(dfields, row, c, 3, wx0, wx1, wx2, wx3)
+            s = _row(dfields, row, c, 4, wx0, wx1, wx2, wx3)
+            vd_y += wa * s
+            vd_yy += da * s
+            vd_yx += wa * _row(dfields, row, c, 4, dx0, dx1, dx2, dx3)
+            s = _row(dfields, row, c, 5, wx0, wx1, wx2, wx3)
+            vd_x += wa * s
+            vd_xy += da * s
+            vd_xx += wa * _row(dfields, row, c, 5, dx0, dx1, dx2, dx3)
+            tzz_y += wa * _row(dfields, row, c, 6, wx0, wx1, wx2, wx3)
+            tzz_x += wa * _row(dfields, row, c, 7, wx0, wx1, wx2, wx3)
+        r_n = rows[0, iy] + ty * (rows[0, iy + 1] - rows[0, iy])
+        r_e = rows[1, iy] + ty * (rows[1, iy + 1] - rows[1, iy])
+        cl = rows[2, iy] + ty * (rows[2, iy + 1] - rows[2, iy])
+        tl = math.tan(lat[k])
+        # metres per grid step on the grid's surface (h0) and at the point's height (h)
+        m_n = 1.0 / (dlat * (r_n + h0))
+        m_e = 1.0 / (dlon * (r_e + h0) * cl)
+        rn_h = r_n + h[k]
+        re_h = r_e + h[k]
+        mh_n = 1.0 / (dlat * rn_h)
+        mh_e = 1.0 / (dlon * re_h * cl)
+        dz = -dh
+        hz = 0.5 * dz * dz
+        # the vector at h (vector_kernel's Taylor step), for the frame terms
+        g_n = vn + dz * (vd_y * m_n + vn / (r_n + h0)) + hz * tzz_y * m_n
+        g_e = ve + dz * (vd_x * m_e + ve / (r_e + h0)) + hz * tzz_x * m_e
+        g_d = vd + dz * tzz - hz * th
+        # height step of the horizontal block: the sum by Laplace, the rest curl-free
+        dif_z = vd_yy * m_n * m_n - vd_xx * m_e * m_e
+        ne_z = 0.5 * (vd_xy + vd_yx) * m_n * m_e
+        out[0, k] = nn0 * m_n + 0.5 * dz * (th + dif_z) - g_d / rn_h
+        out[1, k] = ee0 * m_e + 0.5 * dz * (th - dif_z) - (tl * g_n + g_d) / re_h
+        out[2, k] = tzz + dh * th
+        out[3, k] = ne0 * m_e + dz * ne_z + tl * g_e / re_h
+        out[4, k] = en0 * m_n + dz * ne_z
+        out[5, k] = (vd_y + dz * tzz_y - hz * th_y) * mh_n + g_n / rn_h
+        out[6, k] = (vd_x + dz * tzz_x - hz * th_x) * mh_e + g_e / re_h
         which[k] = index

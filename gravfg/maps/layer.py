@@ -142,6 +142,7 @@ class GridLayer:
             )
         else:
             self._vfields = np.zeros((1, 1, 5), dtype=np.float32)
+        self._tfields = None  # tensor_fields(), on first use
         r_n, r_e = earth.radii(self.lat)
         self._rows = np.ascontiguousarray(np.stack([r_n, r_e, np.cos(self.lat)]))
         self._geom = np.array(
@@ -158,6 +159,29 @@ class GridLayer:
             self._land = np.ascontiguousarray(self.land, dtype=np.uint8)
         else:
             self._land = np.ones((1, 1), dtype=np.uint8)
+
+    def tensor_fields(self) -> np.ndarray:
+        """The node derivatives the tensor kernel interpolates, built on first use and kept.
+
+        ``(nlat, nlon, 8)`` float32: d/dy and d/dx (per grid step; y along latitude, x along
+        longitude) of ``dg_north``, ``dg_east``, ``dg_down`` and the disturbance ``T_zz``, by
+        :func:`node_derivatives` of the values the kernels read (the float32 ``_vfields``).
+        19 MB for the embedded grid; only a layer asked for its tensor holds it.
+
+        Raises
+        ------
+        GridFileError
+            If the layer carries no vector.
+        """
+        if self._tfields is None:
+            if self.vector is None:
+                raise GridFileError(f"{self.source}: no gravity-disturbance vector: no tensor")
+            v = self._vfields.astype(np.float64)
+            parts = []
+            for k in range(4):
+                parts += [node_derivatives(v[..., k], 0), node_derivatives(v[..., k], 1)]
+            self._tfields = np.ascontiguousarray(np.stack(parts, axis=-1), dtype=np.float32)
+        return self._tfields
 
     @property
     def has_vector(self) -> bool:
@@ -209,6 +233,8 @@ class GridLayer:
         ]
         if self.vector is not None:
             arrays.append(self.vector)
+        if self._tfields is not None:
+            arrays.append(self._tfields)
         return int(sum(np.asarray(a).nbytes for a in arrays))
 
     def to_dataset(self, attrs: dict | None = None):
@@ -263,3 +289,35 @@ class GridLayer:
         if attrs:
             ds.attrs.update(attrs)
         return ds
+
+
+def node_derivatives(f: np.ndarray, axis: int) -> np.ndarray:
+    """Derivative per grid step of a node field along one axis, by central differences.
+
+    Sixth order (7 points: ``(-f_-3 + 9 f_-2 - 45 f_-1 + 45 f_1 - 9 f_2 + f_3) / 60``) where
+    the stencil fits, fourth and second order one and two nodes from the edges, one-sided
+    second order at the edge nodes. Truncation ``(k d)^6 / 140`` of a wave of wavenumber ``k``
+    at step ``d``, against ``(k d)^2 / 6`` for the 3-point difference that the derivative of
+    the Catmull-Rom interpolant is at the nodes; the 0.01 mGal rounding of stored vectors is
+    amplified by ``sqrt(sum c^2) = 1.1`` (against 0.71).
+
+    Parameters
+    ----------
+    f : ndarray
+        Values on the nodes (float64).
+    axis : int
+        The axis to differentiate along (at least 3 nodes).
+
+    Returns
+    -------
+    ndarray
+        The same shape as ``f``: df/di, i the node index along ``axis``.
+    """
+    g = np.moveaxis(np.asarray(f, dtype=np.float64), axis, 0)
+    d = np.empty_like(g)
+    d[0] = (-3.0 * g[0] + 4.0 * g[1] - g[2]) / 2.0
+    d[-1] = (3.0 * g[-1] - 4.0 * g[-2] + g[-3]) / 2.0
+    d[1:-1] = (g[2:] - g[:-2]) / 2.0
+    d[2:-2] = (g[:-4] - 8.0 * g[1:-3] + 8.0 * g[3:-1] - g[4:]) / 12.0
+    d[3:-3] = (-g[:-6] + 9.0 * (g[1:-5] - g[5:-1]) - 45.0 * (g[2:-4] - g[4:-2]) + g[6:]) / 60.0
+    return np.moveaxis(d, 0, axis)
