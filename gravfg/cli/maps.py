@@ -26,7 +26,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     sub.required = True
 
     s = sub.add_parser(
-        "sample", help="print dg_z/dz and the gravity disturbance vector at one point as JSON"
+        "sample",
+        help="print dg_z/dz, the gravity disturbance vector and its gradient tensor (E, NED) "
+        "at one point as JSON",
     )
     s.add_argument("lat_deg", type=float, metavar="LAT_DEG")
     s.add_argument("lon_deg", type=float, metavar="LON_DEG")

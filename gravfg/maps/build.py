@@ -165,7 +165,9 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
     Keys: ``dgz_dz_E``, ``disturbance_E``, ``normal_E``, ``d_north_E_per_km``,
     ``d_east_E_per_km``, ``layer`` (name), ``disturbance_ned_mGal`` (the gravity disturbance
     vector, [north, east, down] in mGal; null when no layer of the database carries the
-    vector or none serves the point), plus the inputs.
+    vector or none serves the point), ``tensor_ned_E`` (the gravity disturbance gradient
+    tensor, :meth:`GravityDatabase.disturbance_tensor`: ``{"NN", "EE", "DD", "NE", "ND",
+    "ED"}`` in E, x = north, east, down; null as the vector is), plus the inputs.
     """
     from gravfg.maps.database import default_database
 
@@ -177,12 +179,22 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
         raise MapError(f"argument 'HEIGHT_M' = {height_m}: expected a finite height in metres")
     v = db.evaluate(math.radians(lat_deg), math.radians(lon_deg), height_m, gradient=True)
     ned = None
+    tensor = None
     if any(ly.has_vector for ly in db.layers):
         dg = db.gravity_disturbance(
             math.radians(lat_deg), math.radians(lon_deg), height_m, strict=False
         )
         if np.all(np.isfinite(dg)):
             ned = [float(x) / MGAL for x in dg]
+        t = db.disturbance_tensor(
+            math.radians(lat_deg), math.radians(lon_deg), height_m, strict=False
+        )
+        if np.all(np.isfinite(t)):
+            axes = {"N": 0, "E": 1, "D": 2}
+            tensor = {
+                key: float(t[axes[key[0]], axes[key[1]]]) / EOTVOS
+                for key in ("NN", "EE", "DD", "NE", "ND", "ED")
+            }
     return {
         "lat_deg": lat_deg,
         "lon_deg": lon_deg,
@@ -194,4 +206,5 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
         "d_east_E_per_km": float(v.d_east) * 1e3 / EOTVOS,
         "layer": db.layer_names[int(v.layer)],
         "disturbance_ned_mGal": ned,
+        "tensor_ned_E": tensor,
     }
