@@ -234,19 +234,11 @@ class GravityDatabase:
             If no layer carries the vector (the message names the files and the command that
             builds a grid with it).
         """
-        if not self._packed_vector:
-            raise self._no_vector_error()
-        la, lo, hh, shape = _flatten(lat, lon, h)
-        n = la.size
-        out = np.full((3, n), np.nan)
-        which = np.full(n, -1, dtype=np.int64)
-        for i, geom, vfields, rows, land, land_only in self._packed_vector:
+
+        def call(i, la, lo, hh, geom, vfields, rows, land, land_only, out, which):
             vector_kernel(la, lo, hh, geom, vfields, rows, land, land_only, i, out, which)
-        if strict and (which < 0).any():
-            carriers = [self.layers[i] for i, *_ in self._packed_vector]
-            raise self._coverage_error(la, lo, hh, which, carriers, " carrying the vector")
-        if self.disturbance_scale != 1.0:
-            out *= self.disturbance_scale
+
+        out, shape = self._serve_vector(lat, lon, h, strict, 3, call)
         return out.T.reshape(*shape, 3)
 
     def disturbance_tensor(self, lat, lon, h, strict: bool = True) -> np.ndarray:
@@ -321,21 +313,31 @@ class GravityDatabase:
         Nothing imposed: ``NE`` and ``EN`` are the two estimates of that component, and the
         trace is what the data give (the checks of :meth:`disturbance_tensor`).
         """
+
+        def call(i, la, lo, hh, geom, vfields, rows, land, land_only, out, which):
+            tensor_kernel(la, lo, hh, geom, vfields, self.layers[i].tensor_fields(), rows, land,
+                          land_only, i, out, which)  # fmt: skip
+
+        return self._serve_vector(lat, lon, h, strict, 7, call)
+
+    def _serve_vector(self, lat, lon, h, strict: bool, n_out: int, call):
+        """Points served by the vector-carrying layers in priority order, through ``call``.
+
+        ``call(i, lat, lon, h, geom, vfields, rows, land, land_only, out, which)`` runs one
+        layer's kernel; returns ``out`` (n_out, n), NaN where no layer served the point (or
+        raises with ``strict``), scaled by ``disturbance_scale``, and the input shape.
+        """
         if not self._packed_vector:
             raise self._no_vector_error()
         la, lo, hh, shape = _flatten(lat, lon, h)
         n = la.size
-        out = np.full((7, n), np.nan)
+        out = np.full((n_out, n), np.nan)
         which = np.full(n, -1, dtype=np.int64)
         for i, geom, vfields, rows, land, land_only in self._packed_vector:
-            tensor_kernel(la, lo, hh, geom, vfields, self.layers[i].tensor_fields(), rows, land,
-                          land_only, i, out, which)  # fmt: skip
-        bad = which < 0
-        if bad.any():
-            if strict:
-                carriers = [self.layers[i] for i, *_ in self._packed_vector]
-                raise self._coverage_error(la, lo, hh, which, carriers, " carrying the vector")
-            out[:, bad] = np.nan
+            call(i, la, lo, hh, geom, vfields, rows, land, land_only, out, which)
+        if strict and (which < 0).any():
+            carriers = [self.layers[i] for i, *_ in self._packed_vector]
+            raise self._coverage_error(la, lo, hh, which, carriers, " carrying the vector")
         if self.disturbance_scale != 1.0:
             out *= self.disturbance_scale
         return out, shape

@@ -14,6 +14,47 @@ from numba import njit
 _FAST = {"contract", "reassoc", "arcp", "nsz"}  # no 'nnan': NaN inputs must stay NaN
 
 
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _cell(lat, lon, h, geom, nlat, nlon, land, land_only):
+    """Where one point falls in a layer's grid: the kernels' common start.
+
+    Returns ``(status, iy, ix, ty, tx, dh)``: status 1 served (cell ``iy, ix``, fractions
+    ``ty, tx``, height above the grid ``dh``), 0 not covered (outside the grid's interior or,
+    with ``land_only``, over sea), -1 covered but outside the height range.
+    """
+    lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
+    fy = (lat - lat0) / dlat
+    fx = (lon - lon0) / dlon
+    if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+        return 0, 0, 0, 0.0, 0.0, 0.0
+    if land_only:
+        if land[int(fy + 0.5), int(fx + 0.5)] == 0:
+            return 0, 0, 0, 0.0, 0.0, 0.0
+    dh = h - h0
+    if not abs(dh) <= hr:
+        return -1, 0, 0, 0.0, 0.0, dh
+    iy = min(int(fy), nlat - 3)
+    ix = min(int(fx), nlon - 3)
+    return 1, iy, ix, fy - iy, fx - ix, dh
+
+
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _catmull_rom(t):
+    """Catmull-Rom weights of the 4 nodes at fraction ``t`` and their derivatives in ``t``."""
+    t2 = t * t
+    t3 = t2 * t
+    return (
+        0.5 * (-t3 + 2.0 * t2 - t),
+        0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+        0.5 * (-3.0 * t3 + 4.0 * t2 + t),
+        0.5 * (t3 - t2),
+        0.5 * (-3.0 * t2 + 4.0 * t - 1.0),
+        0.5 * (9.0 * t2 - 10.0 * t),
+        0.5 * (-9.0 * t2 + 8.0 * t + 1.0),
+        0.5 * (3.0 * t2 - 2.0 * t),
+    )
+
+
 @njit(cache=True, fastmath=_FAST)
 def layer_kernel(
     lat, lon, h, geom, fields, normal, rows, land, land_only, index, gradient, out, which
@@ -44,48 +85,20 @@ def layer_kernel(
     which : ndarray of int64, shape (n,)
         Serving layer per point (-1 = none yet; -2 = covered but outside the height range).
     """
-    lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
+    dlat, dlon = geom[1], geom[3]
     nlat = fields.shape[0]
     nlon = fields.shape[1]
     for k in range(lat.size):
         if which[k] >= 0:
             continue
-        fy = (lat[k] - lat0) / dlat
-        fx = (lon[k] - lon0) / dlon
-        if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+        status, iy, ix, ty, tx, dh = _cell(lat[k], lon[k], h[k], geom, nlat, nlon, land,
+                                           land_only)  # fmt: skip
+        if status <= 0:
+            if status < 0:
+                which[k] = -2
             continue
-        if land_only:
-            if land[int(fy + 0.5), int(fx + 0.5)] == 0:
-                continue
-        dh = h[k] - h0
-        if not abs(dh) <= hr:
-            which[k] = -2
-            continue
-        iy = min(int(fy), nlat - 3)
-        ix = min(int(fx), nlon - 3)
-        ty = fy - iy
-        tx = fx - ix
-        # Catmull-Rom weights and their derivatives
-        t2 = tx * tx
-        t3 = t2 * tx
-        wx0 = 0.5 * (-t3 + 2.0 * t2 - tx)
-        wx1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wx2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + tx)
-        wx3 = 0.5 * (t3 - t2)
-        dx0 = 0.5 * (-3.0 * t2 + 4.0 * tx - 1.0)
-        dx1 = 0.5 * (9.0 * t2 - 10.0 * tx)
-        dx2 = 0.5 * (-9.0 * t2 + 8.0 * tx + 1.0)
-        dx3 = 0.5 * (3.0 * t2 - 2.0 * tx)
-        t2 = ty * ty
-        t3 = t2 * ty
-        wy0 = 0.5 * (-t3 + 2.0 * t2 - ty)
-        wy1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wy2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + ty)
-        wy3 = 0.5 * (t3 - t2)
-        dy0 = 0.5 * (-3.0 * t2 + 4.0 * ty - 1.0)
-        dy1 = 0.5 * (9.0 * t2 - 10.0 * ty)
-        dy2 = 0.5 * (-9.0 * t2 + 8.0 * ty + 1.0)
-        dy3 = 0.5 * (3.0 * t2 - 2.0 * ty)
+        wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _catmull_rom(tx)
+        wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _catmull_rom(ty)
         v = 0.0
         vy = 0.0
         vx = 0.0
@@ -167,47 +180,20 @@ def vector_kernel(lat, lon, h, geom, vfields, rows, land, land_only, index, out,
     which : ndarray of int64, shape (n,)
         Serving layer per point (-1 = none yet; -2 = covered but outside the height range).
     """
-    lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
+    dlat, dlon, h0 = geom[1], geom[3], geom[4]
     nlat = vfields.shape[0]
     nlon = vfields.shape[1]
     for k in range(lat.size):
         if which[k] >= 0:
             continue
-        fy = (lat[k] - lat0) / dlat
-        fx = (lon[k] - lon0) / dlon
-        if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+        status, iy, ix, ty, tx, dh = _cell(lat[k], lon[k], h[k], geom, nlat, nlon, land,
+                                           land_only)  # fmt: skip
+        if status <= 0:
+            if status < 0:
+                which[k] = -2
             continue
-        if land_only:
-            if land[int(fy + 0.5), int(fx + 0.5)] == 0:
-                continue
-        dh = h[k] - h0
-        if not abs(dh) <= hr:
-            which[k] = -2
-            continue
-        iy = min(int(fy), nlat - 3)
-        ix = min(int(fx), nlon - 3)
-        ty = fy - iy
-        tx = fx - ix
-        t2 = tx * tx
-        t3 = t2 * tx
-        wx0 = 0.5 * (-t3 + 2.0 * t2 - tx)
-        wx1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wx2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + tx)
-        wx3 = 0.5 * (t3 - t2)
-        dx0 = 0.5 * (-3.0 * t2 + 4.0 * tx - 1.0)
-        dx1 = 0.5 * (9.0 * t2 - 10.0 * tx)
-        dx2 = 0.5 * (-9.0 * t2 + 8.0 * tx + 1.0)
-        dx3 = 0.5 * (3.0 * t2 - 2.0 * tx)
-        t2 = ty * ty
-        t3 = t2 * ty
-        wy0 = 0.5 * (-t3 + 2.0 * t2 - ty)
-        wy1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wy2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + ty)
-        wy3 = 0.5 * (t3 - t2)
-        dy0 = 0.5 * (-3.0 * t2 + 4.0 * ty - 1.0)
-        dy1 = 0.5 * (9.0 * t2 - 10.0 * ty)
-        dy2 = 0.5 * (-9.0 * t2 + 8.0 * ty + 1.0)
-        dy3 = 0.5 * (3.0 * t2 - 2.0 * ty)
+        wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _catmull_rom(tx)
+        wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _catmull_rom(ty)
         vn = 0.0
         ve = 0.0
         vd = 0.0
@@ -327,47 +313,20 @@ def tensor_kernel(lat, lon, h, geom, vfields, dfields, rows, land, land_only, in
     which : ndarray of int64, shape (n,)
         Serving layer per point (-1 = none yet; -2 = covered but outside the height range).
     """
-    lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
+    dlat, dlon, h0 = geom[1], geom[3], geom[4]
     nlat = vfields.shape[0]
     nlon = vfields.shape[1]
     for k in range(lat.size):
         if which[k] >= 0:
             continue
-        fy = (lat[k] - lat0) / dlat
-        fx = (lon[k] - lon0) / dlon
-        if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+        status, iy, ix, ty, tx, dh = _cell(lat[k], lon[k], h[k], geom, nlat, nlon, land,
+                                           land_only)  # fmt: skip
+        if status <= 0:
+            if status < 0:
+                which[k] = -2
             continue
-        if land_only:
-            if land[int(fy + 0.5), int(fx + 0.5)] == 0:
-                continue
-        dh = h[k] - h0
-        if not abs(dh) <= hr:
-            which[k] = -2
-            continue
-        iy = min(int(fy), nlat - 3)
-        ix = min(int(fx), nlon - 3)
-        ty = fy - iy
-        tx = fx - ix
-        t2 = tx * tx
-        t3 = t2 * tx
-        wx0 = 0.5 * (-t3 + 2.0 * t2 - tx)
-        wx1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wx2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + tx)
-        wx3 = 0.5 * (t3 - t2)
-        dx0 = 0.5 * (-3.0 * t2 + 4.0 * tx - 1.0)
-        dx1 = 0.5 * (9.0 * t2 - 10.0 * tx)
-        dx2 = 0.5 * (-9.0 * t2 + 8.0 * tx + 1.0)
-        dx3 = 0.5 * (3.0 * t2 - 2.0 * tx)
-        t2 = ty * ty
-        t3 = t2 * ty
-        wy0 = 0.5 * (-t3 + 2.0 * t2 - ty)
-        wy1 = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-        wy2 = 0.5 * (-3.0 * t3 + 4.0 * t2 + ty)
-        wy3 = 0.5 * (t3 - t2)
-        dy0 = 0.5 * (-3.0 * t2 + 4.0 * ty - 1.0)
-        dy1 = 0.5 * (9.0 * t2 - 10.0 * ty)
-        dy2 = 0.5 * (-9.0 * t2 + 8.0 * ty + 1.0)
-        dy3 = 0.5 * (3.0 * t2 - 2.0 * ty)
+        wx0, wx1, wx2, wx3, dx0, dx1, dx2, dx3 = _catmull_rom(tx)
+        wy0, wy1, wy2, wy3, dy0, dy1, dy2, dy3 = _catmull_rom(ty)
         vn = 0.0
         ve = 0.0
         vd = 0.0
