@@ -18,7 +18,7 @@ from gtsam.symbol_shorthand import E, V, X
 from test_factors import MAP, MODEL, random_poses, shot_near_ellipse
 
 from gravfg import earth
-from gravfg.estimators.smoother.solve import _gravity
+from gravfg.estimators.smoother.graph import tie_gravity
 from gravfg.factors import (
     altimeter_factor,
     altimeter_residuals,
@@ -33,7 +33,7 @@ from gravfg.factors import (
 def _case(rng, pose, vel, n_alt=2, n_shot=4, tau_max=4.0):
     """Measurements after a keyframe at ``pose`` moving at ``vel``, near their predictions."""
     C = pose.rotation().matrix()
-    g = _gravity(pose.translation())
+    g = tie_gravity(pose.translation())
     tau_a = np.sort(rng.uniform(0.0, tau_max, n_alt))
     tau_s = np.sort(rng.uniform(0.0, tau_max, n_shot))
     off_a = rng.normal(0.0, 20.0, (n_alt, 3))

@@ -381,12 +381,9 @@ class Problem:
     def predicted_positions(self, m: Measurements, r, R, v) -> np.ndarray:
         """ECEF positions (m, 3) of measurements from keyframe states (see module doc)."""
         k = m.k
-        p = r[k].copy()
-        if not m.at_keyframe:
-            g = earth.gravitation_e(r[k]) + earth.OMEGA_E**2 * np.c_[r[k][:, :2], np.zeros(k.size)]
-            tau = m.tau[:, None]
-            p += v[k] * tau + np.einsum("mij,mj->mi", R[k], m.offset_b) + 0.5 * g * tau**2
-        return p
+        if m.at_keyframe:
+            return r[k].copy()
+        return tied_positions(r[k], R[k], v[k], m.tau, m.offset_b)
 
     def measurement_terms(self, r, R, v, e=None, *, with_jacobians: bool = True):
         """Whitened residuals and Jacobians of all altimeter, shot and prior terms.
@@ -563,6 +560,30 @@ def horizontal_cov_ne(cov_pose: np.ndarray, r: np.ndarray, R: np.ndarray) -> np.
     T = C_ne @ R  # body -> NED
     P = T @ cov_pose[:, 3:, 3:] @ np.swapaxes(T, -1, -2)
     return P[:, :2, :2]
+
+
+def tie_gravity(r: np.ndarray) -> np.ndarray:
+    """Gravitation plus centrifugal acceleration at ECEF points ``r`` (..., 3), m/s^2.
+
+    The ``g`` of the tie between keyframes (module docstring).
+    """
+    r = np.asarray(r, float)
+    return earth.gravitation_e(r) + earth.OMEGA_E**2 * np.concatenate(
+        [r[..., :2], np.zeros(r.shape[:-1] + (1,))], axis=-1
+    )
+
+
+def tied_positions(r, R, v, tau, offset_b) -> np.ndarray:
+    """ECEF positions ``r + v tau + R offset_b + g tau^2 / 2`` of measurements after keyframes.
+
+    ``r`` (m, 3) or (3,), ``R`` C_eb (m, 3, 3) or (3, 3), ``v`` the ECEF velocity; ``tau``
+    (m,) s, ``offset_b`` (m, 3) (module docstring).
+    """
+    r = np.asarray(r, float)
+    t = np.asarray(tau, float)[:, None]
+    R, off = np.asarray(R, float), np.asarray(offset_b, float)
+    off_e = off @ R.T if R.ndim == 2 else np.einsum("mij,mj->mi", R, off)
+    return r + v * t + off_e + 0.5 * tie_gravity(r) * t**2
 
 
 def whole_seconds(t_end: float) -> np.ndarray:

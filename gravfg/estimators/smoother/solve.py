@@ -57,6 +57,8 @@ from gravfg.estimators.smoother.graph import (
     horizontal_cov_ne,
     is_multimodal,
     nav_arrays,
+    tie_gravity,
+    tied_positions,
 )
 from gravfg.estimators.smoother.imu_model import (
     initial_priors,
@@ -545,10 +547,9 @@ def solve_online(
             return []
         m_alt, m_shot = problem.alt, problem.shots
         r0 = base.position()
-        C = base.attitude().matrix()
-        g = _gravity(r0)
-        tau = m_shot.tau[shot_rows, None]
-        p = r0 + tau * base.velocity() + m_shot.offset_b[shot_rows] @ C.T + 0.5 * tau**2 * g
+        g = tie_gravity(r0)
+        p = tied_positions(r0, base.attitude().matrix(), base.velocity(), m_shot.tau[shot_rows],
+                           m_shot.offset_b[shot_rows])  # fmt: skip
         smap, var = shot_map(pred, shot_rows, p, speed)
         keep = np.isfinite(var)
         shot_rows, sig = shot_rows[keep], np.sqrt(problem.shot_sig[shot_rows[keep]] ** 2
@@ -621,8 +622,7 @@ def solve_online(
                     record(j, est, r_s, R_s, cov_s, v_s)
         if acq:
             acquired[k] = True
-            r_f[k], R_f[k], cov_f[k], x_pf = pf_take(k)
-            v_f[k] = packed_to_ecef(x_pf[None])[1][0]
+            r_f[k], R_f[k], v_f[k], cov_f[k], x_pf = pf_take(k)
             r_s[k], R_s[k], cov_s[k], v_s[k] = r_f[k], R_f[k], cov_f[k], v_f[k]
             e_f[k] = e_est
             state = navstate_from_packed(x_pf)
@@ -722,23 +722,17 @@ def _rows_by_keyframe(m) -> tuple[dict, dict]:
     return at, after
 
 
-def _gravity(r: np.ndarray) -> np.ndarray:
-    """Gravitation plus centrifugal acceleration at ECEF ``r``, m/s^2 (the tie's ``g``)."""
-    r = np.asarray(r, float)
-    return earth.gravitation_e(r) + earth.OMEGA_E**2 * np.array([r[0], r[1], 0.0])
-
-
 def _pf_outputs(problem: Problem) -> Callable[[int], tuple]:
-    """``take(k)``: the PF's position, C_eb, north/east covariance and state at keyframe k."""
+    """``take(k)``: the PF's position, C_eb, velocity, north/east covariance, state at k."""
     est = problem.priors.estimate
     t_est = np.asarray(est.t, float)
 
     def take(k: int) -> tuple:
         i = int(np.clip(np.searchsorted(t_est, k * problem.kf - 1e-9), 0, t_est.size - 1))
         x = np.asarray(problem.priors.x_key[k], float)
-        _, _, c_eb = packed_to_ecef(x)
+        _, v, c_eb = packed_to_ecef(x)
         r = earth.lla_to_ecef(np.asarray(est.lla[i], float)[None])[0]
-        return r, c_eb, np.asarray(est.cov_ne[i], float), x
+        return r, c_eb, v, np.asarray(est.cov_ne[i], float), x
 
     return take
 
