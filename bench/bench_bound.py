@@ -1,4 +1,4 @@
-"""Posterior Cramér-Rao bound of a full flight (issue 7: under 10 s per flight).
+"""Posterior Cramér-Rao bound of a full flight (under 10 s per flight).
 
 Both INS error models: the textbook psi-angle model (time-varying coefficients along the route)
 and our own strapdown step linearised numerically along the truth. The truth is cached, so the

@@ -1,4 +1,4 @@
-"""The cost of the smoothers' error states (issue 15: at most 30 % more time per flight).
+"""The cost of the smoothers' error states (at most 30 % more time per flight).
 
 One realistic flight (``liverpool_toulouse_realistic``), the same sensor data, each smoother
 run twice: with the realistic scenario's models (altimeter bias and Gauss-Markov states, the

@@ -14,7 +14,7 @@ Figures (median over repeats, this machine):
 
 Target: the batched residual functions at most 10 us per residual (with Jacobian), so one
 Gauss-Newton iteration over a full flight's 11,370 shots costs ~0.1 s against the 60 s batch
-budget of issue 5. The per-call factor figures have no target (reported beside the built-in).
+budget. The per-call factor figures have no target (reported beside the built-in).
 """
 
 from __future__ import annotations

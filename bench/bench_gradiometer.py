@@ -1,7 +1,7 @@
 """Gradiometer: point-to-ellipse distance for the particle filter, simulator and ellipse fit.
 
 Targets: ``ellipse_distance`` of one shot against 500 particles <= 40 us median (the whole PF
-update has 150 us, issue 4); the ellipse fit over a 3-hour flight (11,370 shots) well under 1 s;
+update has 150 us); the ellipse fit over a 3-hour flight (11,370 shots) well under 1 s;
 simulating the flight's shots likewise.
 """
 

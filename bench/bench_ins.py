@@ -1,6 +1,6 @@
 """Truth + IMU + INS for the paper's flight; the unaided-INS Monte Carlo.
 
-Targets (issue 2): one full flight (~1.14 M 100 Hz steps) truth + IMU + INS <= 3 s;
+Targets: one full flight (~1.14 M 100 Hz steps) truth + IMU + INS <= 3 s;
 50 flights <= 60 s on both cores; peak memory for 50 flights < 2 GiB.
 """
 

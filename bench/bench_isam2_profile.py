@@ -1,4 +1,4 @@
-"""Where the online smoother's time goes (issue 17, item 1): one flight under cProfile.
+"""Where the online smoother's time goes: one flight under cProfile.
 
 ``solve_online`` of the paper's scenario over ``DURATION_S`` (the full flight with
 ``--full``) is profiled, and its wall time split into:
@@ -6,7 +6,7 @@
 - GTSAM's ``update`` of the fixed-lag smoother, net of the Python callbacks it makes;
 - the custom factors' Python callbacks (the keyframe factor of each keyframe's altimeter
   readings and shots, the max-mixture prior; the per-measurement altimeter and gradiometer
-  factors before issue 17), with their calls per keyframe (every relinearisation of a factor in
+  factors of the batch), with their calls per keyframe (every relinearisation of a factor in
   the window calls it again);
 - ``calculateEstimate`` and ``marginalCovariance`` (the outputs: two estimates and two
   marginals per keyframe);

@@ -1,4 +1,4 @@
-"""Flight logs on the paper's 3-hour flight (issue 8).
+"""Flight logs on the paper's 3-hour flight.
 
 Targets: reading and validating a 3-hour log (~1.14 M IMU samples) <= 3 s; ``smooth`` on it
 within 10 % of ``run``'s time for the same estimators (ratio <= 1.1). ``run`` here is

@@ -106,7 +106,7 @@ def run(quick: bool = False) -> list[dict]:
         _row("maps.default_db_rss", mem["rss_mb"], "MB", 100.0, "lower"),
         _row("maps.default_db_arrays", mem["arrays_mb"], "MB", 100.0, "lower"),
         _row("maps.process_rss_with_default_db", mem["process_mb"], "MB", None, "info"),
-        # issue 14: the disturbance vector took it from 2.15 to 4.24 MB; the limit is 5 MB
+        # the disturbance vector takes it from 2.15 to 4.24 MB; the limit is 5 MB
         _row("maps.embedded_file", DEFAULT_FILE.stat().st_size / 1e6, "MB", 5.0, "lower"),
     ]
     if not quick:

@@ -1,4 +1,4 @@
-"""Monte Carlo at scale (issue 6): scaling over cores, resume overhead, memory.
+"""Monte Carlo at scale: scaling over cores, resume overhead, memory.
 
 Targets:
 

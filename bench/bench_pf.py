@@ -1,7 +1,7 @@
 """The paper's PF: one update (500 particles) and one full flight; the MPF's update.
 
-Targets (issue 4): one PF update (map lookups, ellipse distances, weights, resampling)
-<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall. Issue 16: one update at
+Targets: one PF update (map lookups, ellipse distances, weights, resampling)
+<= 150 us median; one full flight INS + gradiometer + PF <= 5 s wall; one update at
 20,000 particles (a cold start's cloud) <= 2 ms median, with and without drawing its process
 noise (8 normals a particle, which the filter draws every shot). The MPF's update
 (prediction with the motion conditioning of the 13 linear means, the altimeter's Kalman

@@ -1,6 +1,6 @@
 """A moving gradiometer's cost: simulation and PF per flight, against the ideal mount's.
 
-Target (issue 18): simulating a flight's sensors and running the PF over it cost at most
+Target: simulating a flight's sensors and running the PF over it cost at most
 1.5 x the ideal mount's for the same duration, for the gimballed (3.3 deg residual tilt) and
 the strapdown mount with the platform modelled (``pf.platform = "model"``). The route is the
 paper's first 3600 s (1800 s with ``--quick``); the truth is built before the clock starts

@@ -1,7 +1,7 @@
 """GTSAM smoother on the paper's full flight: speed, memory and accuracy against the PF.
 
-Targets (issue 5): one full 11,370 s flight, batch <= 60 s; online iSAM2 <= 120 s in total with
-the 99th-percentile update < 100 ms; memory < 4 GiB. Issue 17: online iSAM2 <= 20 s a full
+Targets: one full 11,370 s flight, batch <= 60 s; online iSAM2 <= 120 s in total with
+the 99th-percentile update < 100 ms; memory < 4 GiB; online iSAM2 <= 20 s a full
 flight, <= 1.5 x the batch in the same process, 99th-percentile update <= 20 ms. Accuracy over
 a few full flights: batch route RMS radial error <= 0.5 x the PF's, iSAM2 (lag-smoothed)
 <= 0.7 x, mean NEES in [1, 4] (i.e. [0.5, 2] x 2 dof). The PF-prior inflation (double
@@ -68,7 +68,7 @@ def run(quick: bool = False) -> list[dict]:
     rows += [
         _row("batch smoother, one full flight", tb, "s", 60.0, tb <= 60.0),
         _row(
-            "online iSAM2 (fixed lag), one full flight (issue 17: 20 s)", ti, "s", 20.0, ti <= 20.0
+            "online iSAM2 (fixed lag), one full flight (20 s)", ti, "s", 20.0, ti <= 20.0
         ),  # fmt: skip
         _row(
             "online iSAM2 / batch smoother, one full flight in one process",
@@ -77,7 +77,7 @@ def run(quick: bool = False) -> list[dict]:
             1.5,
             ti / tb <= 1.5,
         ),  # fmt: skip
-        _row("iSAM2 update, 99th percentile (issue 17: 20 ms)", p99, "ms", 20.0, p99 <= 20.0),
+        _row("iSAM2 update, 99th percentile (20 ms)", p99, "ms", 20.0, p99 <= 20.0),
         _row(
             "iSAM2 update, 99th percentile, data to estimate (the marginalisation after it "
             "left out)",

@@ -1,4 +1,4 @@
-"""The truth in today's world and in the realistic one (issue 14), the paper's full flight.
+"""The truth in the paper's world and in the realistic one, the paper's full flight.
 
 Target: the realistic world (``[world] attitude = "coordinated"``, ``imu_gravity = "full"``)
 costs at most 20 % more time to build the truth than today's (ratio <= 1.2). Both are

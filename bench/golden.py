@@ -4,7 +4,7 @@
 400 s, runs every estimator and stores every simulated array (truth, IMU, altimeter, shots) and
 every per-epoch result; ``python -m bench.golden compare A.npz B.npz`` lists the arrays that
 differ. A pure move of code changes none but the measured times (``*_update_ms``, wall times).
-The restructure of issue 12 was checked this way (only ``isam2_update_ms`` differed).
+The restructure along the data flow was checked this way (only ``isam2_update_ms`` differed).
 """
 
 from __future__ import annotations

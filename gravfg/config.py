@@ -121,8 +121,8 @@ class Route:
     wrapped on load to its equivalent in (-180, 0] (e.g. 350 -> -10), so the scenario, its
     run.json and its reports hold the same value; [-180, 180] is kept as given.
 
-    ``waypoints`` (default none: the geodesic between the end points, as before the key
-    existed) are ``[lat_deg, lon_deg, height_m]`` points flown by, in order: geodesic legs at
+    ``waypoints`` (default none: the geodesic between the end points, the paper's
+    route) are ``[lat_deg, lon_deg, height_m]`` points flown by, in order: geodesic legs at
     the constant ground speed joined by coordinated turns (bank at most ``bank_limit_deg``,
     curvature ramped so that the roll rate stays within ``roll_rate_deg_s``), each height
     reached on the leg before its waypoint at ``climb_rate_mps`` (the start at ``height_m``,

@@ -1,4 +1,4 @@
-"""Issue 14: the alignment error and the barometric altimeter of the realistic world.
+"""The alignment error and the barometric altimeter of the realistic world.
 
 References are independent of the code under test: the Gauss-Markov process's analytic
 autocovariance ``sigma^2 exp(-|dt| / tau)``, geodesy through pyproj (ECEF) for the position

@@ -201,7 +201,7 @@ def test_shot_information_is_a_schur_complement():
 
 def test_route_bound_below_unaided(paper, paper_truth):
     """Shots can only add information: smoothing <= filtering <= the bound without shots
-    (its speed, issue 7's 10 s per flight, is measured in bench/bench_bound.py)."""
+    (its speed, at most 10 s per flight, is measured in bench/bench_bound.py)."""
     from gravfg.maps import default_database
 
     db = default_database()

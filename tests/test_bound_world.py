@@ -1,4 +1,4 @@
-"""The bound follows the world (issue 15 item 5): the realistic world's errors as error states."""
+"""The bound follows the world: the realistic world's errors as error states."""
 
 import math
 

@@ -1,5 +1,5 @@
 """Calibration of every estimator with a covariance: the fraction outside its own 99 % ellipse
-and the observed coverage of its ellipses at nominal levels (issue 15, item 4)."""
+and the observed coverage of its ellipses at nominal levels."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hostile command lines (issue 13 items 5 and 7): each is refused with exit code 2 and a message
+"""Hostile command lines: each is refused with exit code 2 and a message
 saying what is wrong and what to do; no traceback; no file made or changed that was not asked
 for."""
 

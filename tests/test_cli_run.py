@@ -97,7 +97,7 @@ def test_report_rebuilds_from_flight_files(tmp_path):
     assert json.loads((out / "summary.json").read_text()) == before
     assert (out / "report.md").exists()
     assert cli.main(["report", str(tmp_path / "nothing")]) == 2
-    # a summary.json from before the convergence figures (issue 16): rebuilt with them
+    # a summary.json from before the convergence figures: rebuilt with them
     assert before["estimators"]["ins"]["converged_fraction"] == 1.0  # 600 s of INS drift
     old = json.loads(json.dumps(before))
     for entry in old["estimators"].values():

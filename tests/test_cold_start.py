@@ -1,4 +1,4 @@
-"""Cold start (issue 16): the initial error's setting, the adaptive PF, the mode diagnostics.
+"""Cold start: the initial error's setting, the adaptive PF, the mode diagnostics.
 
 Purpose of each test:
 

@@ -1,4 +1,4 @@
-"""Convergence from a cold start (issue 16): the metrics on arrays with known answers, their
+"""Convergence from a cold start: the metrics on arrays with known answers, their
 place in summary.json, and the report's Convergence section and figure."""
 
 from __future__ import annotations

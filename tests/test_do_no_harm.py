@@ -1,4 +1,4 @@
-"""Do no harm over the fleet (issue 15): every 600 s window, each estimator's RMS radial error
+"""Do no harm over the fleet: every 600 s window, each estimator's RMS radial error
 over the flights at most the unaided INS's within the Monte Carlo standard error; and the
 integrity monitor's flagged fraction in the summary and the report."""
 

@@ -1,4 +1,4 @@
-"""The smoother's error states (issue 15): factors with an error key, the chain, the marginals.
+"""The smoother's error states: factors with an error key, the chain, the marginals.
 
 Jacobians against central differences (as GTSAM's own test_custom_factor.py does), the
 Gauss-Markov discretisation against its stationary statistics, the chain marginals with the

@@ -1,4 +1,4 @@
-"""Fuzz-and-fault suite (issue 13, item 8): the classes of bad input, tried systematically.
+"""Fuzz-and-fault suite: the classes of bad input, tried systematically.
 
 For every input below the contract is the same: ``gravfg`` exits 0 (success) or 2 (an error
 line for the user), never prints a Python traceback (nor lets an exception escape

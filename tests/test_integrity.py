@@ -1,4 +1,4 @@
-"""The integrity monitor: a windowed chi-square test on whitened residuals (issue 15, item 3)."""
+"""The integrity monitor: a windowed chi-square test on whitened residuals."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The integrity monitor on a flight: a map fault is detected, not followed (issue 15)."""
+"""The integrity monitor on a flight: a map fault is detected, not followed."""
 
 from __future__ import annotations
 

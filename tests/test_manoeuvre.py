@@ -1,4 +1,4 @@
-"""The manoeuvring truth (issue 18, deliverable 1): waypoints, turns, climbs, turbulence.
+"""The manoeuvring truth: waypoints, turns, climbs, turbulence.
 
 Each check has a reference independent of the construction where one exists: pyproj's
 geodesics (legs through the waypoints, the geodesic equation integrated with zero curvature),

@@ -1,4 +1,4 @@
-"""The gravity disturbance gradient tensor (issue 18) and the normal field's tensor.
+"""The gravity disturbance gradient tensor and the normal field's tensor.
 
 ``T_ij = d(dg_i)/dx_j``, x = (north, east, down) in the local geodetic frame, s^-2; 1 E = 1e-9
 s^-2. References are built without the package's frame algebra: the disturbance vector of

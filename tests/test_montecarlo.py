@@ -172,8 +172,8 @@ def test_run_flight_reports_simulated_time(short):
 
 def test_isam2_progress_moves_inside_the_online_solver(short):
     """The online smoother reports the keyframe time it has reached (every 10 keyframes), so
-    the flight's bar moves instead of freezing for the minute of online smoothing (issue 13
-    item 7); before, ``run_isam2`` took no ``progress`` and the bar sat at the stage start."""
+    the flight's bar moves instead of freezing for the minute of online smoothing;
+    without it, ``run_isam2`` took no ``progress`` and the bar sat at the stage start."""
     from gravfg.maps import default_database
 
     s = short.with_overrides({"route.duration_s": 120.0})

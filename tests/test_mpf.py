@@ -506,7 +506,7 @@ def test_levelled_position_error_has_no_velocity_error():
     almost no velocity error from it (the reference). The MPF's prior, given a particle on the
     truth, must hold the psi angles that make it so (psi = phi - J dp): propagated by the
     model's own F for 600 s, its velocity correction is the strapdown's. A prior without the
-    coupling (before issue 16's fix) gave that particle the Schuler term's ~8 m/s instead."""
+    coupling gave that particle the Schuler term's ~8 m/s instead."""
     s, (x_true0, x_ins0), (x_true, x_ins) = _levelled_cold_start()
     dv_ref = x_true[3:5] - x_ins[3:5]  # the correction the strapdown says (truth - INS)
     assert np.all(np.abs(dv_ref) < 0.3), dv_ref
@@ -520,7 +520,7 @@ def test_feedback_of_a_position_levels_the_psi_means():
     C_nb kept: an INS at the truth with the truth's attitude, whose psi is 0 and whose error
     does not grow (our strapdown: the fed-back INS *is* the truth). The re-centred linear means
     must say so: psi ~ 0 and the model's 600 s prediction without a velocity error. Without the
-    J dn term (before issue 16's fix) each kept its 1.6 mrad tilt, ~5 m/s in 600 s."""
+    J dn term each kept its 1.6 mrad tilt, ~5 m/s in 600 s."""
     s, (x_true0, x_ins0), _ = _levelled_cold_start(seconds=10.0)
     filt, c_n = _levelled_prior(s, x_ins0, x_true0)
     assert np.abs(filt.ml[0, mpf.LIN_ATT]).max() > 1e-3  # the levelled prior's tilt
@@ -601,7 +601,7 @@ def test_preflight_counts_the_prior_sources_particles(paper):
 
 @pytest.mark.slow
 def test_cold_start_flights_are_consistent():
-    """Issue 16: flights 6 and 12 of ``cold_start`` (realistic world, 10 km per axis, 3600 s),
+    """Flights 6 and 12 of ``cold_start`` (realistic world, 10 km per axis, 3600 s),
     where the MPF with psi uncoupled from the position reached mean NEES 518 and 719 and
     21-24 km RMS (worse than the INS's 11 km). Now consistent (measured 1.5 and 0.7) and well
     inside the INS's error (4.5 and 3.4 km). About 35 s of CPU."""

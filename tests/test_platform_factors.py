@@ -1,4 +1,4 @@
-"""The moving-gradiometer factors' Jacobians against central differences (issue 18 item 4).
+"""The moving-gradiometer factors' Jacobians against central differences.
 
 The attitude enters only through the axis (``C_nb M_b C_nb'``), so the rotation columns are
 checked exactly; the horizontal position through the map (``dg_z/dz`` analytic, the tensor's

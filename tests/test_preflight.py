@@ -1,4 +1,4 @@
-"""`gravfg validate` promises what `gravfg run` does (issue 13, items 1 and 2).
+"""`gravfg validate` promises what `gravfg run` does.
 
 Each refusal is checked up front (gravfg.runs.preflight, gravfg.config's cross-checks): exit
 code 2, a message naming the key and what would work, no traceback, and (for run and sweep)

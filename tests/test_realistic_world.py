@@ -1,4 +1,4 @@
-"""Issue 14: the realistic scenario, end to end.
+"""The realistic scenario, end to end.
 
 The paper's scenario keeps the paper's world exactly; the realistic one differs from it only by
 the error sources `gravfg sensitivity` isolates; each source changes what it should and

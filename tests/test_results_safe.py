@@ -1,4 +1,4 @@
-"""Results are never lost or silently misdescribed (issue 13, item 4).
+"""Results are never lost or silently misdescribed.
 
 Each refusal: exit code 2, a message naming the path and what to do, no traceback, and the
 files the user did not ask to change are byte-identical afterwards.

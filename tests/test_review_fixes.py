@@ -1,4 +1,4 @@
-"""Issue 12 review fixes: one source for each constant and rule, no silent fallbacks or shims.
+"""Review fixes: one source for each constant and rule, no silent fallbacks or shims.
 
 Each test fails on the code before its fix (the item's name is in the test's name).
 """

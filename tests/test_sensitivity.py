@@ -291,7 +291,7 @@ def test_report_refuses_a_corrupt_sensitivity_json(capsys, tmp_path, text):
     assert (out / "sensitivity.json").read_text() == text
 
 
-# The estimators' model of the errors (issue 15): a second dimension, before / after.
+# The estimators' model of the errors: a second dimension, before / after.
 MODELLED = {**REALISTIC, "pf.map_error": "white", "smoother.map_error": "markov"}
 
 

@@ -91,7 +91,7 @@ def full_flights(scen, db):
 @pytest.mark.slow
 def test_full_route_batch_within_1p2_of_smoothing_bound(full_flights):
     """README: on the full route the batch smoother's RMS equals the smoothing PCRB (1.00 over
-    20 flights; issue 7's goal: within 1.5 x; this tier: 1.2 x over 5 flights).
+    20 flights; the goal: within 1.5 x; this tier: 1.2 x over 5 flights).
 
     Measured (flights 0-4): per-flight RMS / bound 1.10, 0.80, 0.87, 0.66, 1.42; pooled 1.008.
     Per-flight ratios scatter with sd ~0.3 (the error is correlated over tens of minutes, a

@@ -1,9 +1,9 @@
-"""Slow tier: a moving gradiometer on the manoeuvring hour (issue 18; ``python -m pytest -m slow``).
+"""Slow tier: a moving gradiometer on the manoeuvring hour (``python -m pytest -m slow``).
 
 Three flights of ``manoeuvres`` (four turns, a climb, light Dryden turbulence, the realistic
 world) over its SRTM land layer, built here from the shared tiles as ``gravfg map terrain``
-builds it (skipped without ``../shared/data/srtm3``), the batch smoother and the PF with the
-platform's terms modelled against the same flights ignoring them (the ablation):
+builds it (skipped without the SRTM3 tiles beside the checkout), the batch smoother and the PF
+with the platform's terms modelled against the same flights ignoring them (the ablation):
 
 - strapdown, modelled: batch RMS within 1.5 x its smoothing PCRB and below the unaided INS,
   mean NEES in [0.5, 4]; ignored: the batch diverges (RMS above 2 x the modelled one). The PF

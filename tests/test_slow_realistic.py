@@ -1,4 +1,4 @@
-"""Slow tier: the estimators of issue 15 in the realistic world (``python -m pytest -m slow``).
+"""Slow tier: the estimators that model the realistic world (``python -m pytest -m slow``).
 
 Four 1800 s flights of ``liverpool_toulouse_realistic`` (alignment error, barometric altimeter
 with bias and Gauss-Markov error, full gravity felt by the IMU, EGM2008's own error in the

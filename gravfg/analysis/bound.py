@@ -224,7 +224,7 @@ def _axis_at_truth(scenario, truth, at: np.ndarray, database):
                                           1.0 / g.rate_hz)  # fmt: skip
     # the tilt's own variance, not the estimators' equivalent-white inflation of it: white
     # noise of the same variance averages down faster than the correlated tilt, so the bound
-    # stays a lower bound (the inflated one was 1.6 x higher at 5 deg, above the smoother)
+    # stays a lower bound (the inflated one is 1.6 x higher at 5 deg, above the smoother)
     am = dataclasses.replace(am, tilt_white=1.0)
     v_e = np.einsum("mij,mj->mi", earth.C_en(lla[:, 0], lla[:, 1]), truth.v_n[at])
     return platform.axis_field(database, lla[:, 0], lla[:, 1], lla[:, 2], am, v_e=v_e)
@@ -268,7 +268,7 @@ def route_bound(
         (:func:`gravfg.analysis.error_models.world_error_model`: the altimeter's bias and
         Gauss-Markov error, the map's Gauss-Markov error, the felt gravity disturbance as a
         Gauss-Markov acceleration per axis), so that the bound is the bound of *that* world;
-        the paper's world declares none and gives today's bound bit for bit. False: the ideal
+        the paper's world declares none and gives the ideal bound bit for bit. False: the ideal
         world's bound (exact map, white altimeter, normal gravity) whatever the scenario
         declares. A :class:`WorldErrorModel` is used as given.
     disturbance_distance_km : float
@@ -395,7 +395,7 @@ def route_bound(
     if lag_s is not None:
         lag = _check_lag(int(round(float(lag_s) / dt)))
         # the horizontal block alone when the world adds states (2 n^2 a step, not 2 n^3); the
-        # ideal world keeps the full recursion, so that its bound stays bit for bit today's
+        # ideal world keeps the full recursion, so that its bound is bit for bit the ideal one
         Pl = _fixed_lag_block(Pf, *gains, lag) if extra else _fixed_lag(Pf, *gains, lag)
         sl = np.sqrt(Pl[:, 0, 0] + Pl[:, 1, 1])
         out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),

@@ -240,7 +240,7 @@ def windowed_rms(
     return t_start, rms, se
 
 
-#: Convergence radius of a cold start (issue 16): a flight has converged when its radial error
+#: Convergence radius of a cold start: a flight has converged when its radial error
 #: falls below this and stays below it to the end, m.
 CONVERGED_M = 1000.0
 #: The wrong-mode fraction counts the epochs from this long after the first epoch on, s: the

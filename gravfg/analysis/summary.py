@@ -9,7 +9,7 @@ from gravfg._version import __version__
 from gravfg.analysis import metrics
 from gravfg.config import Scenario
 
-#: The windows of the fleet's "do no harm" test (issue 15): every 600 s of the flight.
+#: The windows of the fleet's "do no harm" test: every 600 s of the flight.
 DO_NO_HARM_WINDOW_S = 600.0
 #: Its tolerance, in combined Monte Carlo standard errors of the two RMS.
 DO_NO_HARM_K = 2.0
@@ -64,7 +64,7 @@ def summarise(
         monitor (``<e>_integrity_flag``) has ``integrity_flagged_fraction``; every position
         output but the INS's, when the INS is in ``results``, has ``do_no_harm`` and
         ``do_no_harm_ok`` (:func:`do_no_harm`). Every position output has the convergence
-        figures of a cold start (issue 16, :func:`convergence_statistics`):
+        figures of a cold start (:func:`convergence_statistics`):
         ``converged_fraction``, ``time_to_converge_s``, ``time_to_converge_p90_s`` and, but
         the INS's, ``wrong_mode_fraction`` with its ``wrong_mode_threshold``.
     """
@@ -138,7 +138,7 @@ def estimator_statistics(results: xr.Dataset, name: str) -> dict | None:
 def do_no_harm(
     results: xr.Dataset, name: str, *, window_s: float = DO_NO_HARM_WINDOW_S
 ) -> dict | None:
-    """The fleet's "do no harm" test of one output against the unaided INS (issue 15).
+    """The fleet's "do no harm" test of one output against the unaided INS.
 
     In every ``window_s`` window of the flight, the first included (and a shorter last one),
     the output's RMS radial error over the flights and the window's epochs must be at most the
@@ -198,7 +198,7 @@ def do_no_harm(
 
 
 def convergence_statistics(results: xr.Dataset, name: str, bound: dict | None = None) -> dict:
-    """A position output's convergence from a cold start (issue 16), over its flights.
+    """A position output's convergence from a cold start, over its flights.
 
     ``converged_fraction``, ``time_to_converge_s`` and ``time_to_converge_p90_s``
     (:func:`gravfg.analysis.metrics.convergence` at

@@ -1,4 +1,4 @@
-"""Integrity monitor: a windowed chi-square test on whitened measurement residuals (issue 15).
+"""Integrity monitor: a windowed chi-square test on whitened measurement residuals.
 
 An estimator that has lost its solution (a wrong PF mode, a map error, a faulty instrument) keeps
 reporting a covariance that no longer describes its error; its measurement residuals show it

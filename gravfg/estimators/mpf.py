@@ -68,8 +68,8 @@ The choices
   kinematic correction model has no restoring dynamics; here the mean *is* the filter's
   estimate. The biases are never fed back (that would need corrected IMU samples): they stay
   states and keep driving the error through ``F``. Attitude feedback is off by default as in
-  the PF, although here the attitude is a Kalman state and not a random walk (measured below).
-- **The psi angles follow the position** (issue 16). The psi angle is the attitude error
+  the PF, although here the attitude is a Kalman state and not a random walk (docs/results.md).
+- **The psi angles follow the position.** The psi angle is the attitude error
   relative to the *computed* frame, which a position error ``dp`` rotates by ``theta = J dp``
   (:func:`gravfg.ins_errors.level_rotation`): ``psi = phi - J dp``, ``phi`` the local-level
   error the INS is told. An INS levelled 10 km off (the simulator's cold start) has ``psi``
@@ -79,7 +79,7 @@ The choices
   INS moved by ``dn`` with its ``C_nb`` kept: :func:`feed_back`). Without them every
   particle kilometres off carried a 16 mm/s^2 acceleration per 10 km that it does not have,
   the feedback put tens of m/s into the INS, and the cloud settled confidently on wrong
-  modes: the cold start's failure (measured below). At the paper's 1 m start both are
+  modes: the realistic cold start fails so (docs/results.md). At the paper's 1 m start both are
   negligible.
 - **Vertical channel**: the psi model's free vertical channel, the altimeter as its
   measurement, as the bound has it. Under ``mpf.altimeter_error = "states"`` (default) the
@@ -90,7 +90,7 @@ The choices
   ``B`` is a gravity error ``2 g B / R`` in the free vertical channel (4.6e-5 m/s^2 for 15 m),
   which the Kalman part explains partly as an east-velocity error through the Eötvös term
   (``1.2e-4 s^-1``: 0.4 m/s), and the cloud, diversified only by that confident velocity,
-  follows it (measured below).
+  follows it (docs/results.md).
 - **Gravity disturbance** ``mpf.gravity_disturbance = "process_noise"`` (off by default, the
   paper's world has none): the smoother's accelerometer-bias random walk of PSD ``2 sigma^2 /
   tau`` from the map's own vector statistics along the dead-reckoned route
@@ -99,14 +99,14 @@ The choices
   noise): keeps the cloud from collapsing onto copies after resampling; the filter's own
   position uncertainty grows by it, so it trades consistency against diversity. 500 particles
   under-represent the posterior over hours: with 2 m the cloud is confidently wrong in the
-  second half of the full route (measured below), more particles or more jitter cure it.
-- **Likelihood** ``mpf.shot_noise``: ``"isotropic"`` (default) is exactly the PF's
-  ``sigma_S``; ``"signal"`` the signal model's own noise normal to the ellipse (the smoother's
-  ``shot_noise = "signal"``). The isotropic ``sigma_S`` is the upper envelope of that noise:
+  second half of the full route (docs/results.md); more particles or more jitter cure it.
+- **Likelihood** ``mpf.shot_noise``: ``"signal"`` (default) is the signal model's own noise
+  normal to the ellipse (the smoother's ``shot_noise = "signal"``); ``"isotropic"`` exactly the
+  PF's ``sigma_S``. The isotropic ``sigma_S`` is the upper envelope of that noise:
   at the paper's ``dphi = 0.576`` rad the simulator's shot carries 5.5 times the Fisher
   information the isotropic likelihood assumes (``analysis.information.shot_information`` /
-  ``isotropic_shot_information`` = 1.11e6 / 2.02e5 rad^-2), which is why the default filter
-  is conservative and above the bound (measured below).
+  ``isotropic_shot_information`` = 1.11e6 / 2.02e5 rad^-2), which is why the isotropic filter
+  is conservative and above the bound (docs/results.md).
 
 The core algorithm (:class:`MarginalizedPF`: weights, the shared Riccati recursion, the
 conditioning, resampling, re-centring) takes a model object (:class:`InsErrorMpfModel`, or any
@@ -117,101 +117,9 @@ and the database, never the truth.
 
 Measured
 --------
-The paper's scenario, four flights (0-3), ``gravfg run liverpool_toulouse --flights 4
---estimators ins,pf,mpf --workers 1`` (with ``--set route.duration_s=3600`` for the first
-block); the same sensor data for every estimator; RMS radial error pooled over every epoch,
-its ratio to the filtering bound, mean NEES (2 dof: 2 when consistent), wall time per flight on
-a shared, loaded 2-core machine; 500 particles, 5 m jitter (before issue 16's fix of the
-psi angles; after it, below, "The cold start"):
-
-============================  ===========================  ===========================
-estimator                     3600 s (bound 346 m)         full route (bound 384 m)
-============================  ===========================  ===========================
-INS                           1222 m, 3.53 x               2794 m, 7.27 x
-PF (paper)                    584 m, 1.69 x, 0.28, 1.0 s   641 m, 1.67 x, 0.34, 3.2 s
-MPF (defaults: isotropic)     444 m, 1.28 x, 0.84, 3.4 s   628 m, 1.64 x, 1.32, 11.9 s
-MPF, ``shot_noise=signal``    347 m, 1.00 x, 1.27, 5.3 s   443 m, 1.15 x, 1.80, 14.8 s
-============================  ===========================  ===========================
-
-The issue's target (RMS within 1.3 x the filtering bound, mean NEES in [1.4, 2.8]): the
-default, the PF's own likelihood, meets the RMS over an hour but not the NEES, and on the full
-route neither; ``shot_noise = "signal"`` meets both on the full route and the RMS over an hour
-(NEES 1.27 on these four easy flights, 1.50 on twelve). The measured reason the default misses:
-the isotropic likelihood's information loss (5.5 x, above) makes the cloud wider than its
-errors (per 10-minute window of the 3600 s flights, RMS error / RMS reported sigma, m:
-isotropic 39/71, 237/218, 401/433, 444/607, 514/785, 719/889; signal 41/70, 191/201, 262/303,
-387/368, 430/471, 516/538; measured with 2 m jitter) and, given up that much information, the
-filter cannot reach the bound. With 20,000 particles (isotropic, 2 m, flights 0-3, 3600 s):
-1.23 x, NEES 0.92: the particle count is not the reason.
-
-Jitter and likelihood on twelve 3600 s flights (0-11; RMS / filter bound, mean NEES):
-
-=========  ==============  ==============
-jitter     isotropic       signal
-=========  ==============  ==============
-2 m        1.26, 1.49      1.00, 2.07
-5 m        1.30, 1.13      1.03, 1.50
-10 m       1.21, 0.69      1.09, 1.08
-=========  ==============  ==============
-
-Over an hour the RMS hardly depends on the jitter and the NEES falls with it (flights 0-3 are
-easier than 4-11: isotropic 2 m NEES 0.97 against 1.69); without jitter the signal likelihood
-collapses the cloud (NEES 5.6, NED biases). The full route decides the default: with 2 m the
-500-particle cloud is confidently wrong in its second half (isotropic: 2.01 x, NEES 3.57, worse
-than the PF; flights 1-2 NEES 6.7, 3.8 and 2.2 at 500, 2000 and 8000 particles: the cloud
-under-represents the posterior), with 5 m 1.64 x / 1.32 and NEES at most 2.05 in every half
-hour, with 10 m 1.51 x / 0.87 (NED biases). ``mpf.feedback = "all"`` (attitude fed back too;
-twelve 3600 s flights, 2 m): 1.28 x / 1.46 against 1.29 x / 1.45: no difference, so the PF's
-default is kept. Body-frame against NED bias states: 1.64 x / 1.32 against 1.63 x / 1.26 on the
-full route (the heading turns 3.3 deg over the route).
-
-Off the paper's world (``liverpool_toulouse_realistic``, 1800 s, flights 0-2, the same sensor
-data; RMS / mean NEES; the PF with its scenario's ``pf.map_error = "white"``: 764 m / 0.24):
-MPF ``map_error = "white"`` 416 m / 0.91, with ``gravity_disturbance = "process_noise"`` 390 m
-/ 0.75; with ``altimeter_error = "ignore"`` 1591 m / 620 (the altimeter's bias and
-Gauss-Markov error as white noise, above); with ``map_error = "ignore"`` (what the shipped
-realistic scenario, which has no ``[mpf]`` section, gives) 936 m / 25: like the PF, the MPF
-needs ``map_error = "white"`` against EGM2008's own error (``--set mpf.map_error=white``).
-
-The cold start (issue 16; ``scenarios/cold_start.toml``: realistic world, 10 km per axis,
-3600 s, 5000 particles, ``map_error = "white"``). Before the psi angles followed the position
-(20 flights, ``/work/runs/i16/cs_mpf``): RMS 10920 m, mean NEES 133, converged 0.00 against
-the adaptive PF's 0.15, 43 % of epochs after 600 s in a wrong mode. The measurement that
-showed the cause (flights 6, 9, 12, a script driving :func:`run_mpf`): the velocity fed back
-into the INS summed to 18-40 m/s over the hour (the INS's own velocity error is ~0.5 m/s),
-up to 1.5-3.5 m/s in one shot: the order of the Schuler term of a particle 10 km off with
-``psi = 0`` (8.6 m/s in 600 s, tests/test_mpf.py). Not depletion: the
-effective count never fell below 2000 of 5000 and the filter resampled 10-31 times an hour,
-and the unfixed filter with 20,000 particles failed alike (NEES 370, 316, 986 on flights 6,
-9, 12).
-On those flights, mean NEES (RMS): before 518, 544, 719 (23.9, 19.4, 20.8 km); the coupled
-prior alone 716, 166, 2.6; the re-centring's ``J dn`` alone 344, 718, 50; both 2.0, 6.0, 2.1
-(4.7, 8.3, 3.8 km), and with the scenario's ``gravity_disturbance = "process_noise"`` (the
-smoothers' model of the felt disturbance, which the fed-back east velocity still drifted
-without: 6 m/s by 3600 s on flight 9) 1.5, 3.2, 0.7 (4.5, 8.1, 3.4 km). After (``gravfg run
-cold_start --flights 20 --estimators ins,mpf``, filtering bound 4194 m):
-
-================  ========  =========  =========  ================  ==========
-estimator         RMS       mean NEES  converged  time to converge  wrong mode
-================  ========  =========  =========  ================  ==========
-PF (adaptive)     5246 m    0.85       0.15       3311 s            1.7 %
-MPF, before       10920 m   133        0.00                         43 %
-MPF, no walk      5385 m    2.86       0.00                         1.6 %
-MPF               5159 m    1.42       0.15       2693 s            1.4 %
-================  ========  =========  =========  ================  ==========
-
-("no walk": the psi fix with ``mpf.gravity_disturbance = "ignore"``, 6.1 % of its epochs
-outside its 99 % ellipse; the MPF 0.0 %, 9.7 s a flight.) In the paper's world
-from the same start (``cold_start_paper``, flights 0-9, ``--estimators ins,pf,mpf``): MPF RMS
-1971 m, NEES 2.18, converged 0.90 against the PF's 2497 m, 0.53, 0.70 (before: 2013 m, NEES
-10.5, 0.60). On the paper's full route (six flights, ``gravfg run liverpool_toulouse
---flights 6 --estimators ins,pf,mpf``): 401 m, 1.04 x the filtering bound, NEES 1.54 (before
-the fix 442 m, 1.15 x, 1.83; the PF 740 m, 0.41).
-
-Update time (``bench/bench_pf.py``, median over shots, the error model's once-a-minute
-discretisation excluded, load average 5-6 on the 2 cores): 0.35 ms at 500 particles, 24 ms at
-20,000 (13 ms of it the per-particle prediction kernel). A 3600 s flight takes 2-5 s, the full
-route 12-15 s (the PF: 1-3 s).
+The figures (the paper's scenario against the PF and the bound, jitter and likelihood, the
+realistic world, the cold start, update time) are in docs/results.md, "The marginalised
+particle filter" and "Cold start", each with the command that regenerates it.
 """
 
 from __future__ import annotations

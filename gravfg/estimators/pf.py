@@ -147,8 +147,8 @@ def _reweight(logw, ll, w):
 
     ``logw + ll`` is shifted so that its maximum is 0, ``w = exp(.) / sum``, and ``logw``
     becomes ``log w`` (``logw - log sum``: a weight that underflows to 0 keeps its finite
-    log). One pass of exponentials instead of numpy's six temporaries (issue 16's 2 ms
-    update at 20,000 particles). Returns False, changing nothing, when no ``logw + ll`` is
+    log). One pass of exponentials instead of numpy's six temporaries (the 2 ms
+    update target at 20,000 particles). Returns False, changing nothing, when no ``logw + ll`` is
     finite (every particle off the map).
     """
     n = logw.shape[0]

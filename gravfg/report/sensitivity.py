@@ -1,7 +1,7 @@
 """The sensitivity report: rows (error sources) x estimators, drawn from ``sensitivity.json``.
 
 It computes nothing: every number comes from :mod:`gravfg.runs.sensitivity`. With both models
-(``before``: the baseline's estimator settings; ``after``: the realistic scenario's, issue 15)
+(``before``: the baseline's estimator settings; ``after``: the realistic scenario's)
 each estimator has a ``before`` and an ``after`` column side by side, and the figure draws
 ``before`` hollow and ``after`` filled; an estimator that reads no model key (the INS) has one
 column. A directory with ``before`` alone draws exactly the table and figure without models.

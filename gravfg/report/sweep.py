@@ -3,7 +3,7 @@
 A paired axis (``a.x+b.y``, :mod:`gravfg.runs.sweep`) is drawn and tabulated under its first
 key's name, the x label naming the keys set with it. With the INS among the estimators, the
 report states for each other estimator the swept values at which its mean route-averaged error
-is below the INS's (issue 15's design chart: the map accuracy at which the advantage returns).
+is below the INS's (the map-accuracy design chart: the accuracy at which the advantage returns).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ _INS = "ins"
 
 
 #: An estimator "degrades" where its mean error first exceeds this factor of its value at the
-#: axis's smallest point (the tilt requirement of issue 18: the tilt an estimator tolerates).
+#: axis's smallest point (the tilt requirement: the tilt an estimator tolerates).
 DEGRADATION_FACTOR = 1.5
 
 

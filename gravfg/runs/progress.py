@@ -12,7 +12,7 @@ from collections.abc import Callable
 from gravfg.runs.executors import Task
 
 #: Wall time of each stage per simulated hour, s: medians of the README's first command's
-#: flights (issue 17; 2 workers side by side on 2 cores, the paper's full flight; the MPF's from
+#: flights (2 workers side by side on 2 cores, the paper's full flight; the MPF's from
 #: its update benchmark), the weights of a run's first flights' bars until one of its own
 #: flights has finished and measured them.
 STAGE_COST_S_PER_H = {"sensors": 0.5, "ins": 0.2, "ellipse_fit": 0.05, "pf": 2.0, "mpf": 4.0,

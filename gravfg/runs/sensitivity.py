@@ -10,7 +10,7 @@ and outside :data:`MODEL` is refused, naming the keys (the rows would not isolat
 otherwise).
 
 The keys of :data:`MODEL` (the PF's and smoothers' model of the world's errors, and what the
-map states about its own accuracy: issue 15) are a second dimension, the *models*
+map states about its own accuracy) are a second dimension, the *models*
 (:data:`MODELS`): every row is flown ``before`` (the baseline's estimator settings: the row's
 world exactly as above) and ``after`` (the same world, the realistic scenario's estimator
 settings, :func:`model_overrides`). ``--models before,after`` chooses; the default is both when
@@ -62,7 +62,7 @@ SOURCES: dict[str, tuple[str, ...]] = {
     "attitude": ("world.attitude",),
 }
 
-#: The estimators' model of the world's errors (issue 15): keys that may differ between the two
+#: The estimators' model of the world's errors: keys that may differ between the two
 #: scenarios without being a world error source. They are not rows but the second dimension of
 #: the table (:data:`MODELS`): ``before`` flies each row with the baseline's values, ``after``
 #: with the realistic scenario's. Specific keys, not whole sections: any other ``[pf]``,

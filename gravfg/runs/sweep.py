@@ -1,4 +1,4 @@
-"""Parameter sweeps as one resumable job (the paper's Figures 4 and 5, issue 15's design chart).
+"""Parameter sweeps as one resumable job (the paper's Figures 4 and 5, the map design chart).
 
 A sweep is the Cartesian product of ``--set section.key=v1,v2,...`` lists. Each point is an
 ordinary Monte Carlo run in ``DIR/points/<label>/`` (so it resumes like ``gravfg run``), with the
@@ -7,7 +7,7 @@ shared across points (they come from their own random streams, see :mod:`gravfg.
 
 Paired keys: ``--set a.x+b.y=v1,v2,...`` (keys joined by :data:`PAIR`) is one axis of the grid
 along which every key of the pair takes the same value at each point, e.g. the world's map
-error and what the map states about itself, swept together (issue 15's design chart)::
+error and what the map states about itself, swept together (the map-accuracy design chart)::
 
     gravfg sweep liverpool_toulouse_realistic \
         --set map_error.amplitude_E+map.stated_rms_E=0.25,0.5,1,2,4 \

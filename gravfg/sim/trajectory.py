@@ -311,8 +311,8 @@ def generate(
     -------
     Truth
         ``lla`` and ``v_n`` are the same in every world; ``C_nb``, ``f_ib_b`` and
-        ``omega_ib_b`` follow ``attitude`` and ``disturbance``. The defaults give today's truth
-        bit for bit.
+        ``omega_ib_b`` follow ``attitude`` and ``disturbance``. The defaults give the paper's
+        truth bit for bit.
 
     Raises
     ------

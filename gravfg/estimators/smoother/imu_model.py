@@ -429,7 +429,7 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
 
 
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
-    """A GTSAM noise model of ``cov``: diagonal sigmas when it is diagonal (as before)."""
+    """A GTSAM noise model of ``cov``: diagonal sigmas when it is diagonal."""
     if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
         return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
     return gtsam.noiseModel.Gaussian.Covariance(cov)

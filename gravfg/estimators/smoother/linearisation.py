@@ -30,7 +30,7 @@ gradient overstated the slope, ``Omega`` was clipped to 0, and each shot moved t
 smoother by 2-3 km (measured on a 14.6 km start; the estimate swung out to 38 km). Along an
 axis narrower than 1 m the local gradient is used. As ``Sigma -> 0`` it is the local
 linearisation. The batch smoother keeps the local one: it relinearises the whole flight from
-the PF's solution and is consistent without it (README).
+the PF's solution and is consistent without it (docs/results.md).
 """
 
 from __future__ import annotations

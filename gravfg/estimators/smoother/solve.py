@@ -357,15 +357,15 @@ class OnlineResult:
     marginalise_s: np.ndarray | None = None
 
 
-#: Relinearisation of the online window (issue 17): every ``RELINEARIZE_SKIP`` updates, the
+#: Relinearisation of the online window: every ``RELINEARIZE_SKIP`` updates, the
 #: variables whose tangent step since their linearisation exceeds, per kind: pose (rotation
 #: rad, position m), velocity (m/s), biases (m/s^2, rad/s), error states (m or E). The
 #: position threshold sets the cost: 0.05 m relinearised nearly every keyframe of the window
 #: at every fifth update; a shot's map slope changes over kilometres, so 10 m moves its
 #: Jacobian by well under 1 %, and the altimeter and error-state terms are linear in E
 #: (1 m of altimeter error, 1 E of map error against a 6 E signal). Measured, 1200 s flights:
-#: the paper's 8.5 -> 6.5 s, the realistic scenario's 13.4 -> 8.6 s, RMS and NEES of both
-#: outputs within 0.2 % (README, "Benchmarks").
+#: the paper's 6.5 s against 8.5 s with 0.05 m, the realistic scenario's 8.6 s against 13.4 s,
+#: RMS and NEES of both outputs within 0.2 % (docs/modelling.md, "The online smoother's cost").
 RELINEARIZE_SKIP = 5
 RELINEARIZE_THRESHOLDS = {"rotation": 0.05, "position": 10.0, "velocity": 0.1, "bias": 0.05,
                           "error": 1.0}  # fmt: skip
