@@ -5,7 +5,7 @@ Figures (median over repeats, this machine):
   the altimeter, gradiometer (real EGM2008 grid, with and without a lever arm) and max-mixture
   factors, and for ``gtsam.PriorFactorPose3`` as the built-in reference; the custom figures include
   GTSAM's copy of the Values into the callback (one variable here; how that grows with the graph:
-  docs/architecture.md, "GTSAM, as measured here");
+  docs/modelling.md, "GTSAM, as measured here");
 - the online smoother's ``keyframe_factor`` with a keyframe's 5 s of measurements (5 shots and
   5 altimeter readings, on the pose and the velocity): one callback where the per-measurement
   factors took ten;

@@ -12,7 +12,7 @@ kinematics carry no interpolation error.
 
 The ideal IMU (specific force and angular rate in the body frame) is obtained by inverting the
 strapdown update of :mod:`gravfg.strapdown` step by step, so that an error-free IMU reproduces the
-truth (docs/architecture.md, modelling decisions: Truth). Because that construction could hide a
+truth (docs/modelling.md: Truth). Because that construction could hide a
 physics error, the tests also compare it with the continuous kinematic equations
 ``f_n = dv_n/dt - g_n + (2 omega_ie_n + omega_en_n) x v_n`` and
 ``omega_ib_b = C_bn (omega_ie_n + omega_en_n) + omega_nb_b``, and the GTSAM smoother checks it

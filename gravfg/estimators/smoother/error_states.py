@@ -1,7 +1,7 @@
 """The smoother's model of the errors its sensors and its map declare: extra graph states.
 
 A smoother that believes an exact map and a white-noise altimeter is confidently wrong in a
-world that has neither (docs/architecture.md: the realistic world). Each error the scenario
+world that has neither (docs/modelling.md: the realistic world). Each error the scenario
 declares, and the smoother is asked to model (``[smoother]``), becomes part of one vector
 state ``E(k)`` per keyframe (units chosen for conditioning):
 
@@ -35,7 +35,7 @@ k_phase`` at the PF's position and ``N_c = (1 + phi) / (1 - phi)`` (about ``2 ta
 :meth:`gravfg.maps.accuracy.GradientErrorModel.white_inflation`, the PF's factor too), so
 that the shots over which the error is correlated carry the information of one independent
 map sample, not of each. It is what the realistic scenario uses (measured against the states
-in docs/architecture.md).
+in docs/modelling.md).
 
 ``gravity_disturbance = "process_noise"``: the gravity disturbance the accelerometers feel and
 normal gravity does not model, as an accelerometer-bias random walk of PSD ``2 sigma^2 /

@@ -1,6 +1,6 @@
 """Navigation model of the smoother: ECEF keyframe states and IMU preintegration.
 
-Frame (docs/architecture.md: Smoother frame)
+Frame (docs/modelling.md: Smoother frame)
     GTSAM's preintegration assumes one Cartesian navigation frame rotating at a constant rate
     and one constant gravity vector per :class:`gtsam.PreintegrationParams`. The smoother
     navigates in ECEF: ``omegaCoriolis = omega_ie_e = [0, 0, 7.292115e-5]`` rad/s (the Earth

@@ -5,7 +5,7 @@ is uncertain by a sizeable fraction of the map's correlation length (in the real
 the online smoother's sigma reaches 2 km against a 4.4 km half-value distance), that slope
 says little about the map over the region the aircraft may be in, and a filter that trusts it
 locks onto wrong slopes: measured, an online smoother 9.4 km off against the INS's 3.3 km
-with NEES 22 (docs/architecture.md).
+with NEES 22 (docs/modelling.md).
 
 Statistical linearisation (Gelb 1974, Applied Optimal Estimation, sec. 6.2; SITAN's
 stochastic linearisation of terrain, Hostetler & Andreas 1983, IEEE Trans. Automatic Control

@@ -18,7 +18,7 @@ its clouds remember more shots, which the inflation below must cover. Measured, 
 confident: double counting); MPF priors inflated x100 336 m, NEES 2.11, 2.3 %. On ``cold_start``
 (20 flights, x10): PF 1993 m / 1.78, MPF 2029 m / 1.86, both converged 0.20.
 
-Double counting (docs/architecture.md: PF -> smoother)
+Double counting (docs/modelling.md: PF priors in the smoother)
     A cloud at time t summarises the shots the PF has seen, and those same shots enter the graph
     again through the gradiometer factors; consecutive clouds also share most of their shots.
     Choice: the mixture's covariances are inflated by ``inflation`` (default

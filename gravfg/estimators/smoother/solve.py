@@ -1,7 +1,7 @@
 """Solvers: offline batch Gauss-Newton and the online fixed-lag iSAM2 smoother.
 
 Offline (:func:`solve_batch`)
-    docs/architecture.md (GTSAM, as measured here): GTSAM's own optimisers call Python
+    docs/modelling.md (GTSAM, as measured here): GTSAM's own optimisers call Python
     ``CustomFactor`` callbacks with a copy of every value, which is hopeless over a whole flight.
     The batch solve is a Gauss-Newton loop driven from Python: each iteration linearises the
     *built-in* factors with
@@ -24,7 +24,7 @@ Online (:func:`solve_online`)
     shots) and, every K s, the PF's max-mixture prior.
     Keyframes older than ``smoother.lag_s`` are marginalised by us, in batches, with QR
     (``gtsam.IncrementalFixedLagSmoother``'s own marginalisation corrupted the marginals and
-    the estimate once error states were in the window: docs/architecture.md), so custom
+    the estimate once error states were in the window: docs/modelling.md), so custom
     factors leave the window with their keyframes and every update calls only the few Python
     callbacks of the window. The *filtered* estimate of a keyframe is the one right after the
     update that added it; its *smoothed* estimate is the one when it is ``lag_s`` old (a
@@ -787,7 +787,7 @@ class SlidingWindow:
     ``gtsam.IncrementalFixedLagSmoother`` marginalises keys out of the middle of Bayes-tree
     cliques; with a second chain of states at every keyframe (the error states) its marginal
     covariances went wrong by orders of magnitude, then threw, once keys began to leave the
-    window, and its estimate was no better than the INS (docs/architecture.md, GTSAM as
+    window, and its estimate was no better than the INS (docs/modelling.md, GTSAM as
     measured here). Here iSAM2 never marginalises. The window grows by one keyframe per
     :meth:`add`; :meth:`slide` moves its start to keyframe ``c`` once that drops at least
     ``slack`` keyframes: every factor touching a keyframe before ``c`` is linearised at the
