@@ -5,7 +5,7 @@ Figures (median over repeats, this machine):
   the altimeter, gradiometer (real EGM2008 grid, with and without a lever arm) and max-mixture
   factors, and for ``gtsam.PriorFactorPose3`` as the built-in reference; the custom figures include
   GTSAM's copy of the Values into the callback (one variable here; how that grows with the graph:
-  docs/architecture.md, "GTSAM, as measured here");
+  docs/modelling.md, "GTSAM, as measured here");
 - the online smoother's ``keyframe_factor`` with a keyframe's 5 s of measurements (5 shots and
   5 altimeter readings, on the pose and the velocity): one callback where the per-measurement
   factors took ten;
@@ -14,7 +14,7 @@ Figures (median over repeats, this machine):
 
 Target: the batched residual functions at most 10 us per residual (with Jacobian), so one
 Gauss-Newton iteration over a full flight's 11,370 shots costs ~0.1 s against the 60 s batch
-budget of issue 5. The per-call factor figures have no target (reported beside the built-in).
+budget. The per-call factor figures have no target (reported beside the built-in).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Navigation model of the smoother: ECEF keyframe states and IMU preintegration.
 
-Frame (docs/architecture.md: Smoother frame)
+Frame (docs/modelling.md: Smoother frame)
     GTSAM's preintegration assumes one Cartesian navigation frame rotating at a constant rate
     and one constant gravity vector per :class:`gtsam.PreintegrationParams`. The smoother
     navigates in ECEF: ``omegaCoriolis = omega_ie_e = [0, 0, 7.292115e-5]`` rad/s (the Earth
@@ -429,7 +429,7 @@ def prior_covariances(x0: np.ndarray, sigmas: dict) -> dict[str, np.ndarray]:
 
 
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
-    """A GTSAM noise model of ``cov``: diagonal sigmas when it is diagonal (as before)."""
+    """A GTSAM noise model of ``cov``: diagonal sigmas when it is diagonal."""
     if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
         return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))
     return gtsam.noiseModel.Gaussian.Covariance(cov)

@@ -5,7 +5,7 @@ is uncertain by a sizeable fraction of the map's correlation length (in the real
 the online smoother's sigma reaches 2 km against a 4.4 km half-value distance), that slope
 says little about the map over the region the aircraft may be in, and a filter that trusts it
 locks onto wrong slopes: measured, an online smoother 9.4 km off against the INS's 3.3 km
-with NEES 22 (docs/architecture.md).
+with NEES 22 (docs/modelling.md).
 
 Statistical linearisation (Gelb 1974, Applied Optimal Estimation, sec. 6.2; SITAN's
 stochastic linearisation of terrain, Hostetler & Andreas 1983, IEEE Trans. Automatic Control
@@ -30,7 +30,7 @@ gradient overstated the slope, ``Omega`` was clipped to 0, and each shot moved t
 smoother by 2-3 km (measured on a 14.6 km start; the estimate swung out to 38 km). Along an
 axis narrower than 1 m the local gradient is used. As ``Sigma -> 0`` it is the local
 linearisation. The batch smoother keeps the local one: it relinearises the whole flight from
-the PF's solution and is consistent without it (README).
+the PF's solution and is consistent without it (docs/results.md).
 """
 
 from __future__ import annotations
