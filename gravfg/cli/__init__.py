@@ -297,55 +297,36 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild summary.json and report.md of a finished run or sweep (no flight recomputed)."""
-    from gravfg.config import from_dict
-    from gravfg.runs import outputs, store
+
+    def warn(msg: str) -> None:  # each flight file left out, and why
+        print(msg, file=sys.stderr, flush=True)
 
     out = Path(args.dir)
     if (out / "sensitivity.json").is_file():
         from gravfg.report.sensitivity import table_lines
         from gravfg.runs.sensitivity import rebuild as rebuild_sensitivity
 
-        summary = rebuild_sensitivity(out)
+        summary = rebuild_sensitivity(out, warn)
         print("\n".join(table_lines(summary)), file=sys.stderr)
         print(f"{out / 'sensitivity.json'}, {out / 'report.md'}")
         return 0
     if (out / "sweep.json").is_file():
         from gravfg.runs.sweep import rebuild
 
-        rebuild(out)
+        rebuild(out, warn)
         print(f"{out / 'sweep.json'}, {out / 'report.md'}")
         return 0
-    meta_path = out / "run.json"
-    if not meta_path.is_file():
-        raise CliError(f"{out}: no run.json: expected the output directory of gravfg run")
-    from gravfg.runs.montecarlo import _read_meta
+    from gravfg.runs.outputs import rebuild_run
 
-    meta = _read_meta(meta_path)  # a corrupt run.json: refused, with how to recover
-    # keys added to the schema since the run take their defaults; retired keys are dropped
-    # with a warning
-    s = from_dict(meta["scenario"], str(meta_path))
-    est = list(meta["estimators"])
-    flights = 0
-    while (out / "flights" / f"flight_{flights:04d}.nc").is_file():
-        flights += 1
-    if flights == 0:
-        raise CliError(f"{out}/flights: no flight files")
-    asked = meta.get("flights")
-    asked = max(asked, flights) if isinstance(asked, int) else flights
-    with store._lock(out):  # no run writes into the directory meanwhile
-        results = store.combine(out, flights)
-        summary, rep = outputs.write_outputs(
-            out, results, s, est, outputs.map_database(s, est), requested=asked
-        )
-        (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
-        store.write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    summary, rep, held = rebuild_run(out, warn)  # the flights a resumed run would keep
     if summary["missing_flights"]:
         print(
-            f"{out}: flights {summary['missing_flights']} of the {asked} asked for are missing "
-            "(summary.json lists them); run the same command again to compute them",
+            f"{out}: flights {summary['missing_flights']} of the {held.asked} asked for are "
+            "missing or refused (summary.json lists them); run the same command again to "
+            "compute them",
             file=sys.stderr,
         )
-    print(f"{out / 'summary.json'}, {rep} ({flights} flights)")
+    print(f"{out / 'summary.json'}, {rep} ({len(held.indices)} flights)")
     return 0
 
 

@@ -253,10 +253,13 @@ def write_sweep_report(out: Path, summary: dict, estimators: list[str]) -> Path:
 
     def cell(r: dict, e: str) -> str:
         if e not in r["estimators"]:
-            return ""
+            return "no usable flight" if not r["estimators"] and r.get("missing_flights") else ""
         v = r["estimators"][e]
         text = f"{v['mean']:.0f} ± {v['std']:.0f}"
-        return text + (f", {v['nees_mean']:.2f}" if "nees_mean" in v else "")
+        text += f", {v['nees_mean']:.2f}" if "nees_mean" in v else ""
+        if r.get("missing_flights"):  # the point's mean is over fewer flights than the others'
+            text += f" ({len(v['route_mean_m'])} of {summary['flights']} flights)"
+        return text
 
     for r in summary["points"]:
         cells = [cell(r, e) for e in est]

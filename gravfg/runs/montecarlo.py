@@ -46,7 +46,9 @@ from gravfg.runs.store import (
     _lock,
     check_flight,
     combine,
+    flight_indices,
     refuse_foreign_dir,
+    refuse_user_files,
     write_text_atomic,
 )
 from gravfg.sim.trajectory import flown_seconds, route_geometry
@@ -120,8 +122,11 @@ def _prepare(
     overwrite: bool,
     overrides: dict | None,
     log: Callable[[str], None] | None,
+    command: str = "run",
 ) -> _Job:
     refuse_foreign_dir(out, "run")  # a sweep's or a smoothing's directory
+    # only gravfg run has --overwrite; a sweep's point or a sensitivity row is refused outright
+    refuse_user_files(out, "run", overwrite if command == "run" else None)
     out.mkdir(parents=True, exist_ok=True)
     (out / "flights").mkdir(exist_ok=True)
     lock = _lock(out)
@@ -151,10 +156,18 @@ def _prepare(
             if diff and not overwrite:
                 changes = _differences({k: old.get(k) for k in meta}, meta)
                 shown = "; ".join(changes[:8]) + ("; ..." if len(changes) > 8 else "")
+                if command == "run":
+                    remedy = "use another --out, or --overwrite to discard them"
+                else:  # sweep and sensitivity have no --overwrite: say what does work
+                    remedy = (
+                        f"use another --out, or give the settings of the earlier gravfg "
+                        f"{command} to resume it; to discard these results, delete {out} and "
+                        "run the same command again: only that directory's flights are "
+                        "recomputed"
+                    )
                 raise RunDirError(
                     f"{out}: holds results of a different run ({', '.join(diff)} differ, held -> "
-                    f"asked: {shown}; see "
-                    f"{meta_path}); use another --out, or --overwrite to discard them"
+                    f"asked: {shown}; see {meta_path}); {remedy}"
                 )
             if diff:
                 if log:
@@ -189,6 +202,96 @@ def _prepare(
     except BaseException:
         lock.close()
         raise
+
+
+def recorded_run_keys(meta: dict) -> set[str]:
+    """The run keys ``run.json`` records for its flights (``run_key``, ``accepted_run_keys``)."""
+    keys = meta.get("accepted_run_keys")
+    keys = list(keys) if isinstance(keys, list) else []
+    return {k for k in (meta.get("run_key"), *keys) if isinstance(k, str)}
+
+
+@dataclass
+class HeldFlights:
+    """The flights of a run directory that can be summarised, and those that cannot.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The run's scenario, from its ``run.json``.
+    estimators : list of str
+    asked : int
+        Flights ``0..asked-1`` belong to the run (``run.json``'s ``flights``, or more when
+        more files are on disk).
+    checksums : dict
+        Flight index -> verified checksum, for every usable flight file.
+    refused : dict
+        Flight index -> why its file is not used (the file named): damaged, of another
+        flight or run, incomplete, or edited (checksum mismatch).
+    """
+
+    scenario: Scenario
+    estimators: list[str]
+    asked: int
+    checksums: dict[int, str]
+    refused: dict[int, str]
+
+    @property
+    def indices(self) -> list[int]:
+        """The flights to summarise, in order."""
+        return sorted(self.checksums)
+
+    @property
+    def missing(self) -> list[int]:
+        """The flights of ``0..asked-1`` that are absent or refused."""
+        return [i for i in range(self.asked) if i not in self.checksums]
+
+
+def held_flights(out: str | Path) -> HeldFlights:
+    """Every flight of a run directory checked as ``gravfg run`` checks it before resuming.
+
+    The same :func:`gravfg.runs.store.check_flight`, with the run keys ``run.json`` records, so
+    a report takes no flight file that a resumed run would recompute: a damaged file, one
+    whose checksum no longer matches (an edited value), one of another run (another seed,
+    scenario or estimator set) or of another flight is refused, with why. Nothing is moved
+    or written (the caller holds the directory's lock while it reads the files).
+
+    Raises
+    ------
+    RunDirError
+        ``run.json`` is absent or corrupt.
+    ScenarioError
+        Its scenario no longer loads.
+    """
+    out = Path(out)
+    meta_path = out / "run.json"
+    if not meta_path.is_file():
+        raise RunDirError(f"{out}: no run.json: expected the output directory of gravfg run")
+    meta = _read_meta(meta_path)
+    # keys added to the schema since the run take their defaults; retired keys are dropped
+    # with a warning
+    scenario = config.from_dict(meta["scenario"], str(meta_path))
+    estimators = list(meta["estimators"])
+    accepted = recorded_run_keys(meta)
+    if not accepted and meta.get("gravfg_version") == __version__:
+        # a run.json from before run keys were recorded: its flights carry the key of its own
+        # scenario, estimators and version, as _prepare computes it
+        base = replace(scenario, montecarlo=config.MonteCarlo())
+        accepted = {FlightSpec(config.to_toml(base), base.source, tuple(estimators)).run_key}
+    on_disk = flight_indices(out)
+    asked = meta.get("flights")
+    asked = asked if isinstance(asked, int) and not isinstance(asked, bool) and asked > 0 else 0
+    asked = max([asked, *(i + 1 for i in on_disk)])
+    checksums: dict[int, str] = {}
+    refused: dict[int, str] = {}
+    for i in on_disk:
+        p = _flight_path(out, i)
+        checksum, problem = check_flight(p, i, estimators, accepted)
+        if problem is None:
+            checksums[i] = checksum
+        else:
+            refused[i] = f"{p}: {problem}"
+    return HeldFlights(scenario, estimators, asked, checksums, refused)
 
 
 def _read_meta(meta_path: Path) -> dict:
@@ -271,6 +374,7 @@ def run(
     executor=None,
     overrides: dict | None = None,
     finish: Callable[[xr.Dataset], object] | None = None,
+    command: str = "run",
 ) -> xr.Dataset:
     """Run (or resume) a Monte Carlo and return the combined per-flight results.
 
@@ -308,7 +412,7 @@ def run(
         ``DIR/flights.nc``, opened lazily: per-flight results along a ``flight`` dimension.
     """
     out = Path(out)
-    job = _prepare(scenario, flights, estimators, out, overwrite, overrides, log)
+    job = _prepare(scenario, flights, estimators, out, overwrite, overrides, log, command)
     try:
         if job.todo:
             if progress is None:

@@ -9,6 +9,7 @@ report is then drawn from these values; it computes nothing itself.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import xarray as xr
@@ -159,3 +160,51 @@ def write_outputs(
     return summary, write_report(
         out, results, scenario, estimators, summary, bound, database, truth
     )
+
+
+def rebuild_run(out: str | Path, log: Callable[[str], None] | None = None):
+    """``gravfg report`` of a run directory: its outputs rebuilt from every usable flight file.
+
+    Every flight file on disk is checked as a resumed ``gravfg run`` checks it
+    (:func:`gravfg.runs.montecarlo.held_flights`); the good ones are summarised, gaps or not,
+    and ``summary.json`` lists them (``flight_indices``) and the run's flights that are absent
+    or refused (``missing_flights``). ``log`` receives one line per refused file and why. No
+    flight is computed, moved or deleted.
+
+    Returns
+    -------
+    summary : dict
+    report : Path
+    held : HeldFlights
+        The flights used and refused.
+
+    Raises
+    ------
+    RunDirError
+        No ``run.json``, a corrupt one, or no usable flight file.
+    """
+    import json
+
+    from gravfg.runs import montecarlo, store
+
+    out = Path(out)
+    with store._lock(out):  # no run writes into the directory meanwhile
+        held = montecarlo.held_flights(out)
+        for i in sorted(held.refused):
+            if log:
+                log(f"{out}: flight {i} left out: {held.refused[i]}")
+        if not held.indices:
+            refused = f" ({len(held.refused)} refused, above)" if held.refused else ""
+            raise store.RunDirError(
+                f"{out / 'flights'}: no usable flight file{refused}; run the gravfg run "
+                "command that made this directory again to compute its flights"
+            )
+        s, est = held.scenario, held.estimators
+        results = store.combine(out, held.indices, held.checksums)
+        with results:
+            summary, rep = write_outputs(
+                out, results, s, est, map_database(s, est), requested=held.asked
+            )
+        (out / store.OUTPUTS_STAMP).unlink(missing_ok=True)
+        store.write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary, rep, held

@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import threading
 from pathlib import Path
 
@@ -127,12 +128,68 @@ def refuse_foreign_dir(out: str | Path, command: str) -> None:
             )
 
 
+#: What marks a directory as written by each command (any one of them), and what else that
+#: command writes at its top: the files a user's own directory must not lose to it.
+_OWN = {
+    "run": (("run.json",), ("summary.json", "report.md", "flights.nc")),
+    "sweep": (("sweep.json", "points"), ("report.md",)),
+    "sensitivity": (("sensitivity.json", "rows", "after"), ("report.md",)),
+}
+
+
+def refuse_user_files(out: str | Path, command: str, overwrite: bool | None = None) -> None:
+    """Refuse ``gravfg run`` / ``sweep`` / ``sensitivity`` an ``--out`` of the user's own files.
+
+    A directory that holds none of ``command``'s marks (``run.json``; ``sweep.json`` or
+    ``points/``; ``sensitivity.json``, ``rows/`` or ``after/``) is not one of its directories:
+    a file there that the command would write (``summary.json``, ``report.md``,
+    ``flights.nc``, ``figures/*.png``) is the user's, and replacing it without a word loses
+    it. ``overwrite``: the command's ``--overwrite`` was given (True: replace them) or the
+    command has none (None).
+    """
+    out = Path(out)
+    if not out.is_dir() or overwrite:
+        return
+    marks, files = _OWN[command]
+    if any((out / m).exists() for m in marks):
+        return
+    held = [out / n for n in files if (out / n).exists()]
+    held += sorted((out / "figures").glob("*.png")) if (out / "figures").is_dir() else []
+    if not held:
+        return
+    shown = ", ".join(map(str, held[:3])) + (f" and {len(held) - 3} more" if len(held) > 3 else "")
+    what = f"no {' or '.join(marks)}"
+    remedy = "; or give --overwrite to replace them" if overwrite is False else ""
+    raise RunDirError(
+        f"{out}: is not a directory of gravfg {command} ({what}) and holds {shown}, which "
+        f"gravfg {command} would replace: give as --out a new or empty directory, or one that "
+        f"gravfg {command} wrote{remedy}"
+    )
+
+
 def _flight_path(out: Path, i: int) -> Path:
     return out / "flights" / f"flight_{i:04d}.nc"
 
 
 def _open(path: Path) -> xr.Dataset:
     return xr.open_dataset(path, decode_times=False, decode_timedelta=False)
+
+
+def _read_or_refuse(path: Path) -> xr.Dataset:
+    """A flight file opened, or a :class:`RunDirError` saying it is damaged (not a path error)."""
+    try:
+        return _open(path)
+    except Exception as exc:  # the reader's errors (OSError, ValueError, ...) are all damage
+        raise RunDirError(
+            f"{path}: damaged ({_reader_problem(exc)}); run the same gravfg command again: it "
+            "sets the file aside as .corrupt and recomputes that flight"
+        ) from None
+
+
+def _reader_problem(exc: Exception) -> str:
+    """What the netCDF reader said of a file it could not read, in one line."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return f"not a complete netCDF flight file, truncated or overwritten: {text}"
 
 
 def check_flight(
@@ -159,7 +216,7 @@ def check_flight(
         with _open(path) as ds:
             ds.load()
     except Exception as exc:  # any file the reader rejects is recomputed
-        return None, f"unreadable or truncated ({type(exc).__name__}: {exc})"
+        return None, f"damaged ({_reader_problem(exc)})"
     attrs = ds.attrs
     try:
         held = int(attrs.get("flight", -1))
@@ -215,53 +272,73 @@ def write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _digest(checksums: dict[int, str] | None, flights: int) -> str | None:
+def _digest(checksums: dict[int, str] | None, indices: list[int]) -> str | None:
     """Digest of the flights' checksums; None when none are given (not a run's own combine)."""
     if not checksums:
         return None
-    missing = [i for i in range(flights) if i not in checksums]
+    missing = [i for i in indices if i not in checksums]
     if missing:
-        raise ValueError(f"checksums: none for flight(s) {missing[:5]} of {flights}")
-    return hashlib.sha256("\n".join(checksums[i] for i in range(flights)).encode()).hexdigest()
+        raise ValueError(f"checksums: none for flight(s) {missing[:5]} of {indices[:5]}...")
+    return hashlib.sha256("\n".join(checksums[i] for i in indices).encode()).hexdigest()
 
 
-def combine(out: str | Path, flights: int, checksums: dict | None = None) -> xr.Dataset:
+def flight_indices(out: str | Path) -> list[int]:
+    """The indices of the flight files in ``DIR/flights`` (``flight_NNNN.nc``), sorted.
+
+    Every file on disk, gaps or not: a missing flight must not hide the ones after it.
+    """
+    found = []
+    for p in (Path(out) / "flights").glob("flight_*.nc"):
+        m = re.fullmatch(r"flight_(\d{4,})\.nc", p.name)
+        if m and p.is_file():
+            found.append(int(m.group(1)))
+    return sorted(found)
+
+
+def combine(out: str | Path, flights: int | list[int], checksums: dict | None = None) -> xr.Dataset:
     """Stream ``flight_0000.nc`` ... into ``DIR/flights.nc`` and open it (lazily).
 
+    ``flights``: how many (indices ``0..flights-1``) or the indices themselves, which become
+    the ``flight`` coordinate (a run with a gap keeps its flights' own numbers).
     Flights are read and written one at a time, so memory does not grow with their number.
     Variables are ``(flight, time)``; each flight's wall times become ``(flight,)``
     variables ``{e}_wall_s`` and ``flight_wall_s``. When ``checksums`` (flight index ->
     checksum) are given and ``flights.nc`` already holds exactly those flights, it is kept.
+    A flight file that cannot be read is a :class:`RunDirError` naming it (check the files
+    with :func:`check_flight` first to leave such a flight out instead).
     """
     import netCDF4
 
     out = Path(out)
     path = out / "flights.nc"
-    digest = _digest(checksums or {}, flights)
+    indices = list(range(flights)) if isinstance(flights, int) else [int(i) for i in flights]
+    if not indices:
+        raise ValueError("combine: no flights to combine")
+    digest = _digest(checksums or {}, indices)
     if digest is not None and path.exists():
         with contextlib.suppress(Exception):
             with netCDF4.Dataset(path) as nc:
                 if getattr(nc, "flights_digest", None) == digest:
                     return _open(path)
-    files = [_flight_path(out, i) for i in range(flights)]
+    files = [_flight_path(out, i) for i in indices]
     tmp = path.with_name(f".flights.nc.{os.getpid()}.tmp")
     try:
-        with _open(files[0]) as d0:
+        with _read_or_refuse(files[0]) as d0:
             t = d0["time"].values
             t_attrs = dict(d0["time"].attrs)
         with netCDF4.Dataset(tmp, "w", format="NETCDF4") as nc:
             if digest is not None:
                 nc.flights_digest = digest
-            nc.createDimension("flight", flights)
+            nc.createDimension("flight", len(indices))
             nc.createDimension("time", t.size)
-            nc.createVariable("flight", "i8", ("flight",))[:] = np.arange(flights)
+            nc.createVariable("flight", "i8", ("flight",))[:] = np.asarray(indices)
             v = nc.createVariable("time", t.dtype, ("time",))
             v.setncatts(t_attrs)
             v[:] = t
             # The union of every flight's variables: one a flight lacks stays at the fill
             # value there, never dropped.
             for i, f in enumerate(files):
-                with _open(f) as d:
+                with _read_or_refuse(f) as d:
                     if d.sizes["time"] != t.size:
                         raise RunDirError(
                             f"{f}: {d.sizes['time']} epochs, expected {t.size} as in {files[0]}"

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,7 @@ def run_sweep(
     """
     out = Path(out)
     store.refuse_foreign_dir(out, "sweep")  # a run's or a smoothing's directory
+    store.refuse_user_files(out, "sweep")  # the user's own report.md, figures
     points = grid_points(grid)
     labels = grid_labels(grid)
     for p in points:  # validate every point before computing anything
@@ -182,6 +184,7 @@ def run_sweep(
             progress=progress,
             log=log,
             executor=executor,
+            command="sweep",
             # the point's summary.json is written while its lock is held
             finish=lambda res, p=p, lab=lab, s=s, d=point_dir: rows.append(
                 _row(lab, s, res, estimators, d, p)
@@ -200,17 +203,22 @@ def _row(
     estimators: list[str],
     point_dir: Path,
     overrides: dict | None = None,
+    *,
+    requested: int | None = None,
 ) -> dict:
     """One point's entry of sweep.json from its combined results.
 
     ``point``: by the axes' names (the label); ``overrides``: every key flown, recorded when
     it differs (a paired axis). Writes the point's own ``summary.json`` (the schema of
-    ``gravfg run``, bound included); the row carries its ``bound_m``.
+    ``gravfg run``, bound included); the row carries its ``bound_m`` and the point's flights
+    that ``res`` lacks of ``0..requested-1`` (``missing_flights``).
     """
     row: dict = {"point": point, "estimators": {}}
     if overrides is not None and overrides != point:
         row["overrides"] = overrides
-    summary, _ = outputs.analyse(res, s, estimators, outputs.map_database(s, estimators))
+    db = outputs.map_database(s, estimators)
+    summary, _ = outputs.analyse(res, s, estimators, db, requested=requested)
+    row["missing_flights"] = summary["missing_flights"]
     store.write_text_atomic(point_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     with res:
         for e in estimators:
@@ -234,21 +242,94 @@ def _row(
     return row
 
 
-def rebuild(out: str | Path) -> dict:
-    """Rebuild ``sweep.json`` and the sweep report from the points' flight files."""
-    from gravfg.config import from_dict
+def rebuild(out: str | Path, log: Callable[[str], None] | None = None) -> dict:
+    """Rebuild ``sweep.json`` and the sweep report from the points' flight files.
 
+    Each point takes the flight files a resumed run would keep
+    (:func:`gravfg.runs.montecarlo.held_flights`): ``log`` receives a line for every file
+    left out and why, and the point's row lists the flights it lacks (``missing_flights``).
+    A point without a usable flight keeps its place in the table, empty.
+    """
     out = Path(out)
-    old = json.loads((out / "sweep.json").read_text())
+    old = _read_sweep(out / "sweep.json")
     rows = []
+    est: list[str] = []
     for r in old["points"]:
         d = out / "points" / _label(r["point"])
-        meta = json.loads((d / "run.json").read_text())
-        s = from_dict(meta["scenario"], str(d / "run.json"))
-        est = list(meta["estimators"])
-        res = store.combine(d, old["flights"])
-        rows.append(_row(r["point"], s, res, est, d, r.get("overrides")))
+        if not (d / "run.json").is_file():
+            if log:
+                log(f"{d}: no run.json (the point was not run): its row is empty")
+            rows.append(_empty_row(r, list(range(old["flights"]))))
+            continue
+        with store._lock(d):  # no run writes into the point meanwhile
+            held = montecarlo.held_flights(d)
+            for i in sorted(held.refused):
+                if log:
+                    log(f"{d}: flight {i} left out: {held.refused[i]}")
+            est = est or held.estimators
+            asked = max(old["flights"], held.asked)
+            if not held.indices:
+                rows.append(_empty_row(r, list(range(asked))))
+                continue
+            res = store.combine(d, held.indices, held.checksums)
+            rows.append(
+                _row(
+                    r["point"],
+                    held.scenario,
+                    res,
+                    held.estimators,
+                    d,
+                    r.get("overrides"),
+                    requested=asked,
+                )  # fmt: skip
+            )
+    missing = {_label(r["point"]): r["missing_flights"] for r in rows if r["missing_flights"]}
+    if missing and log:
+        log(
+            f"{out}: points with missing or refused flights: "
+            + "; ".join(f"{k}: {v}" for k, v in missing.items())
+            + " (sweep.json lists them); run the same gravfg sweep command again to compute them"
+        )
     summary = {**old, "points": rows}
-    (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    store.write_text_atomic(out / "sweep.json", json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, est)
     return summary
+
+
+def _empty_row(old_row: dict, missing: list[int]) -> dict:
+    row = {"point": old_row["point"], "estimators": {}, "missing_flights": missing}
+    if "overrides" in old_row:
+        row["overrides"] = old_row["overrides"]
+    return row
+
+
+def _read_sweep(path: Path) -> dict:
+    """A sweep directory's ``sweep.json``; a corrupt one is refused, with the remedy."""
+    problem = None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        problem = f"is not readable JSON ({type(exc).__name__}: {' '.join(str(exc).split())})"
+    else:
+        if not isinstance(old, dict):
+            problem = f"holds a JSON {type(old).__name__}, expected an object"
+        else:
+            lacking = [k for k in ("flights", "grid", "points") if k not in old]
+            if lacking:
+                problem = f"lacks the key(s) {', '.join(lacking)}"
+            elif not (
+                isinstance(old["points"], list)
+                and all(isinstance(r, dict) and isinstance(r.get("point"), dict)
+                        for r in old["points"])
+                and isinstance(old["flights"], int)
+                and isinstance(old["grid"], dict)
+            ):  # fmt: skip
+                problem = "has points, flights or grid of the wrong type"
+    if problem is None:
+        return old
+    raise store.RunDirError(
+        f"{path}: corrupt: it {problem}. The points under {path.parent / 'points'} are not "
+        "touched: run the gravfg sweep command that made this directory again (the same "
+        "scenario, --set, --fix, --flights and --estimators) to rewrite it; no finished flight "
+        "is recomputed"
+    )
