@@ -39,7 +39,7 @@ def cell_text(cell: dict | None, flights: int | None = None) -> str:
 
 def columns(summary: dict) -> list[str]:
     """The table's columns: every output with a position (``isam2`` adds ``isam2_filtered``)."""
-    held = [n for r in summary["rows"] for n in r["cells"]]
+    held = [n for r in summary["rows"] for k in _cell_keys(r) for n in (r.get(k) or {})]
     cols = []
     for e in summary["estimators"]:
         for n in [e, f"{e}_filtered"] if e == "isam2" else [e]:
@@ -58,20 +58,24 @@ def _cells_key(model: str) -> str:
     return "cells" if model == "before" else f"cells_{model}"
 
 
+def _cell_keys(row: dict) -> list[str]:
+    """The keys of a row's cells, whichever models it was flown with."""
+    return [k for k in row if k == "cells" or k.startswith("cells_")]
+
+
 def model_columns(summary: dict) -> list[tuple[str, str]]:
     """``(output, model)`` per table column: each output's models side by side.
 
     An output of an estimator in ``summary["model_blind"]`` (the INS) has its ``before``
-    column only.
+    column only, whichever models were flown: it reads no model key, so ``before`` is all
+    of it (with ``after`` alone too).
     """
     ms = models(summary)
     blind = set(summary.get("model_blind") or [])
-    return [
-        (c, m)
-        for c in columns(summary)
-        for m in ms
-        if m == "before" or c.removesuffix("_filtered") not in blind or len(ms) == 1
-    ]
+    cols: list[tuple[str, str]] = []
+    for c in columns(summary):
+        cols += [(c, "before")] if c.removesuffix("_filtered") in blind else [(c, m) for m in ms]
+    return cols
 
 
 def table_lines(summary: dict) -> list[str]:
@@ -81,12 +85,12 @@ def table_lines(summary: dict) -> list[str]:
     output's ``before`` and ``after`` side by side (``pf before (2 flights)``).
     """
     cols = model_columns(summary)
-    both = len(models(summary)) > 1
+    tagged = models(summary) != ["before"]  # name the model where it is not the baseline's alone
     blind = set(summary.get("model_blind") or [])
     planned = {n: summary["flights"][n.removesuffix("_filtered")] for n, _ in cols}
 
     def head(n: str, m: str) -> str:
-        tag = f" {m}" if both and n.removesuffix("_filtered") not in blind else ""
+        tag = f" {m}" if tagged and n.removesuffix("_filtered") not in blind else ""
         return f"{n}{tag} ({_flights(planned[n])})"
 
     lines = [
@@ -136,8 +140,9 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     for j, c in enumerate(cols):
         off = [k - 0.4 + width * (j + 0.5) for k in y]
         if not both:
-            rms = [value(r, c, "rms_m") for r in rows]
-            nees = [value(r, c, "nees_mean") for r in rows]
+            m = "before" if c.removesuffix("_filtered") in blind else models(summary)[0]
+            rms = [value(r, c, "rms_m", m) for r in rows]
+            nees = [value(r, c, "nees_mean", m) for r in rows]
             if any(v == v for v in rms):
                 ax_r.barh(off, rms, height=width, label=c)
                 drawn = True
@@ -200,6 +205,34 @@ def sensitivity_figure(summary: dict, path: str | Path) -> Path | None:
     return path
 
 
+def _models_lines(summary: dict) -> list[str]:
+    """The paragraph saying which estimator settings the columns were flown with (none: before)."""
+    ms = models(summary)
+    if "after" not in ms:
+        return []
+    settings = (
+        ", ".join(
+            f"`{k} = {json.dumps(v)}`" for k, v in (summary.get("model_overrides") or {}).items()
+        )
+        or "none"
+    )
+    if len(ms) > 1:
+        text = (
+            "Models: `before` flies each row with the baseline's estimator settings; `after` "
+            f"the same world with the realistic scenario's ({settings})."
+        )
+        blind = " flown before only."
+    else:
+        text = (
+            "Models: `after` alone: each row is flown with the realistic scenario's estimator "
+            f"settings ({settings})."
+        )
+        blind = " its column is the baseline's, the same flights."
+    if summary.get("model_blind"):
+        text += f" {', '.join(summary['model_blind'])} reads none of these settings:" + blind
+    return [text, ""]
+
+
 def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
     """Write ``DIR/report.md``: the command, the table, what each row and cell means."""
     out = Path(out)
@@ -221,29 +254,7 @@ def write_sensitivity_report(out: str | Path, summary: dict) -> Path:
         f"{pct:g} % quantile; a consistent estimator has {100 - pct:g} % outside). `n/a`: the "
         "estimator reports no covariance (the unaided INS).",
         "",
-        *(
-            [
-                "Models: `before` flies each row with the baseline's estimator settings; "
-                "`after` the same world with the realistic scenario's ("
-                + (
-                    ", ".join(
-                        f"`{k} = {json.dumps(v)}`"
-                        for k, v in (summary.get("model_overrides") or {}).items()
-                    )
-                    or "none"
-                )
-                + ")."
-                + (
-                    f" {', '.join(summary['model_blind'])} reads none of these settings: "
-                    "flown before only."
-                    if summary.get("model_blind")
-                    else ""
-                ),
-                "",
-            ]
-            if len(models(summary)) > 1
-            else []
-        ),
+        *_models_lines(summary),
         *table_lines(summary),
         "",
         *(

@@ -48,7 +48,7 @@ from scipy import stats
 
 from gravfg._version import __version__
 from gravfg.analysis.summary import estimator_statistics
-from gravfg.config import Scenario, ScenarioError
+from gravfg.config import ESTIMATORS, Scenario, ScenarioError
 from gravfg.report.sensitivity import write_sensitivity_report
 from gravfg.runs import montecarlo, store
 
@@ -93,6 +93,10 @@ MODELS: tuple[str, ...] = ("before", "after")
 #: Estimators that read none of the :data:`MODEL` keys: flown ``before`` only (their ``after``
 #: would repeat it flight for flight); the report shows their one column.
 MODEL_BLIND: tuple[str, ...] = ("ins",)
+
+#: Estimators that estimate no position: the table has no column for them (the ellipse fit
+#: estimates the gradiometer's mount, not where the aircraft is).
+NO_POSITION: tuple[str, ...] = ("ellipse_fit",)
 
 #: Keys that may differ between the two scenarios without being an error source: what the
 #: scenario is called and the ``[montecarlo]`` defaults (flights and estimators are given on
@@ -268,6 +272,41 @@ def cells_key(model: str) -> str:
     return "cells" if model == "before" else f"cells_{model}"
 
 
+def flown(models: list[str], estimators) -> list[tuple[str, str]]:
+    """``(model, estimator)`` of every directory a row flies, in the order they are flown.
+
+    Each estimator with each model, but those of :data:`MODEL_BLIND` (the INS) once, with
+    ``before``: their ``after`` would repeat it flight for flight, so with ``--models after``
+    alone they are still flown (their one column), in the ``before`` directory they share with
+    every other measurement.
+    """
+    out = []
+    for n, m in enumerate(models):
+        for est in estimators:
+            if est not in MODEL_BLIND:
+                out.append((m, est))
+            elif n == 0:
+                out.append(("before", est))
+    return out
+
+
+def check_estimators(estimators) -> None:
+    """Refuse an estimator list that gives the table no column (only :data:`NO_POSITION`).
+
+    Raises
+    ------
+    ScenarioError
+        Before any flight: such a run would fly flights for an empty table.
+    """
+    if any(e not in NO_POSITION for e in estimators):
+        return
+    raise ScenarioError(
+        f"--estimators {','.join(estimators)}: the sensitivity table reports each estimator's "
+        f"position error, and {', '.join(estimators)} estimates no position; give one or more "
+        "of " + ", ".join(e for e in ESTIMATORS if e not in NO_POSITION)
+    )
+
+
 def outputs_of(estimator: str) -> list[str]:
     """The evaluated outputs of an estimator: iSAM2 has its filtered one too."""
     return [estimator, f"{estimator}_filtered"] if estimator == "isam2" else [estimator]
@@ -312,6 +351,7 @@ def _plan(
     models: list[str],
     model: dict,
 ) -> dict:
+    held = [m for m in MODELS if any(m == mm for mm, _ in flown(models, flights))]
     return {
         "gravfg_version": __version__,
         "command": command,
@@ -335,7 +375,7 @@ def _plan(
                 "row": r.name,
                 "overrides": r.overrides,
                 "same_as": r.same_as,
-                **{cells_key(m): {} for m in models},
+                **{cells_key(m): {} for m in held},
             }
             for r in rows
         ],
@@ -387,6 +427,7 @@ def run_sensitivity(
         The contents of ``sensitivity.json``.
     """
     out = Path(out)
+    check_estimators(list(flights))
     rows = build_rows(baseline, realistic)
     model = model_overrides(baseline, realistic)
     models = parse_models(None if models is None else ",".join(models), bool(model))
@@ -394,6 +435,7 @@ def run_sensitivity(
         if r.same_as is None and "after" in models:
             row_scenario(baseline, r, model)
     store.refuse_foreign_dir(out, "sensitivity")  # a run's, a sweep's or a smoothing's
+    store.refuse_user_files(out, "sensitivity")  # the user's own report.md, figures
     out.mkdir(parents=True, exist_ok=True)
     lock = store._lock(out)
     try:
@@ -404,65 +446,61 @@ def run_sensitivity(
         todo = [r for r in rows if r.same_as is None]
         for n, r in enumerate(todo):
             entry = next(e for e in summary["rows"] if e["row"] == r.name)
-            for m in models:
+            for m, est in flown(models, flights):
                 ov = {**r.overrides, **(model if m == "after" else {})}
                 s = row_scenario(baseline, r, model if m == "after" else None)
-                for est, k in flights.items():
-                    if m == "after" and est in MODEL_BLIND:
-                        continue
-                    if log:
-                        log(
-                            f"sensitivity row {n + 1}/{len(todo)} {r.name} ({r.overrides}), "
-                            f"{m}: {est}"
-                        )
-                    res = montecarlo.run(
-                        s,
-                        k,
-                        [est],
-                        row_dir(out, r.name, est, m),
-                        workers=workers,
-                        progress=progress,
-                        log=log,
-                        executor=executor,
-                        overrides=ov,
-                    )
-                    entry[cells_key(m)].update(_cells(res, est))
-                _write(out, summary)
+                if log:
+                    log(f"sensitivity row {n + 1}/{len(todo)} {r.name} ({r.overrides}), {m}: {est}")
+                res = montecarlo.run(
+                    s,
+                    flights[est],
+                    [est],
+                    row_dir(out, r.name, est, m),
+                    workers=workers,
+                    progress=progress,
+                    log=log,
+                    executor=executor,
+                    overrides=ov,
+                    command="sensitivity",
+                )
+                entry[cells_key(m)].update(_cells(res, est))
+            _write(out, summary)
         return summary
     finally:
         lock.close()
 
 
-def rebuild(out: str | Path) -> dict:
+def rebuild(out: str | Path, log: Callable[[str], None] | None = None) -> dict:
     """Rebuild ``sensitivity.json`` and the report from the flight files (none recomputed).
 
-    A half-finished run is described by the flights it holds: each cell says how many.
+    A half-finished run is described by the flights it holds: each cell says how many. Each
+    cell takes the flight files a resumed run would keep
+    (:func:`gravfg.runs.montecarlo.held_flights`); ``log`` receives a line for every file left
+    out and why.
     """
     out = Path(out)
     old = _read_summary(out / SUMMARY)
     lock = store._lock(out)
     try:
         models = [m for m in old.get("models", ["before"]) if m in MODELS] or ["before"]
+        pairs = flown(models, old["flights"])
         for entry in old["rows"]:
-            for m in models:
+            for m in dict.fromkeys(m for m, _ in pairs):
                 entry[cells_key(m)] = {}
             if entry.get("same_as"):
                 continue
-            for m in models:
-                for est in old["flights"]:
-                    if m == "after" and est in MODEL_BLIND:
-                        continue
-                    d = row_dir(out, entry["row"], est, m)
-                    held = 0
-                    while store._flight_path(d, held).is_file():
-                        held += 1
-                    if held == 0:
-                        continue
-                    row_lock = store._lock(d)
-                    try:
-                        entry[cells_key(m)].update(_cells(store.combine(d, held), est))
-                    finally:
-                        row_lock.close()
+            for m, est in pairs:
+                d = row_dir(out, entry["row"], est, m)
+                if not (d / "run.json").is_file():
+                    continue  # not flown yet
+                with store._lock(d):
+                    held = montecarlo.held_flights(d)
+                    for i in sorted(held.refused):
+                        if log:
+                            log(f"{d}: flight {i} left out: {held.refused[i]}")
+                    if held.indices:
+                        res = store.combine(d, held.indices, held.checksums)
+                        entry[cells_key(m)].update(_cells(res, est))
         _write(out, old)
         return old
     finally:
