@@ -131,7 +131,8 @@ def refuse_foreign_dir(out: str | Path, command: str) -> None:
 #: What marks a directory as written by each command (any one of them), and what else that
 #: command writes at its top: the files a user's own directory must not lose to it.
 _OWN = {
-    "run": (("run.json",), ("summary.json", "report.md", "flights.nc")),
+    # flights/ too: a run whose run.json was lost is still a run (each flight carries its key)
+    "run": (("run.json", "flights"), ("summary.json", "report.md", "flights.nc")),
     "sweep": (("sweep.json", "points"), ("report.md",)),
     "sensitivity": (("sensitivity.json", "rows", "after"), ("report.md",)),
 }
@@ -140,12 +141,12 @@ _OWN = {
 def refuse_user_files(out: str | Path, command: str, overwrite: bool | None = None) -> None:
     """Refuse ``gravfg run`` / ``sweep`` / ``sensitivity`` an ``--out`` of the user's own files.
 
-    A directory that holds none of ``command``'s marks (``run.json``; ``sweep.json`` or
-    ``points/``; ``sensitivity.json``, ``rows/`` or ``after/``) is not one of its directories:
-    a file there that the command would write (``summary.json``, ``report.md``,
-    ``flights.nc``, ``figures/*.png``) is the user's, and replacing it without a word loses
-    it. ``overwrite``: the command's ``--overwrite`` was given (True: replace them) or the
-    command has none (None).
+    A directory that holds none of ``command``'s marks (``run.json`` or ``flights/``;
+    ``sweep.json`` or ``points/``; ``sensitivity.json``, ``rows/`` or ``after/``) is not one
+    of its directories: a file there that the command would write (``summary.json``,
+    ``report.md``, ``flights.nc``, ``figures/*.png``) is the user's, and replacing it without
+    a word loses it. ``overwrite``: the command's ``--overwrite`` was given (True: replace
+    them) or not (False), or the command has none (None).
     """
     out = Path(out)
     if not out.is_dir() or overwrite:
