@@ -682,7 +682,9 @@ def solve_online(
             # (on an iSAM2 rebuilt from the window's factors: the failed one holds keyframe k)
             failed[k] = True
             try:
-                window.rebuild(est)
+                # a window restarted at k (the PF's acquisition just ended) holds nothing yet,
+                # and no estimate of it exists: rebuild it empty
+                window.rebuild(est if window.keys else gtsam.Values())
                 window.add(k, motion, vals)
             except RuntimeError as exc2:
                 raise SmootherError(

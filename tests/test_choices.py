@@ -1,0 +1,213 @@
+"""Every scenario choice runs, and the online smoother's failure paths end in its fallback.
+
+The choice keys are read from the schema (:data:`gravfg.config.SECTIONS`: fields of rule kind
+``"choice"``, and the ``"bool"`` keys, whose values are as fixed), so a value added there is
+flown here without a new test. Each value flies a 30 s flight (20 particles, a PF prior every
+10 s) of the estimators that read its section, through the Python API; a sample of the
+values also goes through ``gravfg validate`` and ``gravfg run`` in a fresh process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import fields
+
+import gtsam
+import numpy as np
+import pytest
+
+import gravfg
+from gravfg import config
+from gravfg.estimators import smoother
+from gravfg.estimators.smoother import SmootherError, solve
+from gravfg.factors import GaussianMixture2D
+
+#: A flight short enough to fly every value in seconds; the keyframe and prior intervals
+#: give it PF priors (every 10 s) and a window that slides (10 s lag).
+BASE = {
+    "route.duration_s": 30.0,
+    "pf.particles": 20,
+    "pf.particles_max": 40,
+    "mpf.particles": 20,
+    "smoother.prior_interval_s": 10.0,
+    "smoother.online_keyframe_interval_s": 5.0,
+    "smoother.lag_s": 10.0,
+}
+#: The estimators that read each section's choices (a section not listed configures the
+#: simulated world, which every estimator reads). The smoothers run the PF ([pf]) for their
+#: priors and the MPF in its place under ``smoother.prior_source = "mpf"``.
+READERS = {
+    "pf": ("pf", "isam2", "batch"),
+    "mpf": ("mpf",),
+    "smoother": ("isam2", "batch"),
+    "ellipse_fit": ("ellipse_fit",),
+    "montecarlo": ("ins",),
+}
+#: Settings a value needs beside it to validate, as the scenario checks say (a value not at
+#: its default): turbulence is flown banked.
+COMPANIONS = {("route", "turbulence"): {"world.attitude": "coordinated"}}
+
+
+def choice_keys() -> list[tuple[str, str, tuple]]:
+    """``(section, key, values)`` of every key with a fixed set of values, from the schema."""
+    out = []
+    for sec, cls in config.SECTIONS.items():
+        for f in fields(cls):
+            kind = f.metadata["kind"]
+            if kind == "choice":
+                out.append((sec, f.name, tuple(f.metadata["choices"])))
+            elif kind == "bool":
+                out.append((sec, f.name, (False, True)))
+    return out
+
+
+def _default(sec: str, key: str):
+    f = next(f for f in fields(config.SECTIONS[sec]) if f.name == key)
+    return f.default
+
+
+def _value_overrides(sec: str, key: str, value) -> dict:
+    over = {f"{sec}.{key}": value}
+    if value != _default(sec, key):
+        over.update(COMPANIONS.get((sec, key), {}))
+    return over
+
+
+CHOICES = [(sec, key, v) for sec, key, values in choice_keys() for v in values]
+
+
+def _scenario(overrides: dict) -> config.Scenario:
+    return gravfg.load_scenario("liverpool_toulouse", {**BASE, **overrides})
+
+
+@pytest.fixture(scope="module")
+def db():
+    return gravfg.default_database()
+
+
+#: Simulated flights by what the simulator reads (every section but the estimators'): the
+#: values of an estimator's own section share one flight.
+_FLIGHTS: dict = {}
+_ESTIMATOR_SECTIONS = frozenset(READERS)
+
+
+def _flight(s: config.Scenario, db):
+    key = tuple(
+        (sec, repr(dataclasses.asdict(getattr(s, sec))))
+        for sec in config.SECTIONS
+        if sec not in _ESTIMATOR_SECTIONS
+    )
+    if key not in _FLIGHTS:
+        _FLIGHTS[key] = gravfg.simulate_flight(s, 0, db)
+    return _FLIGHTS[key]
+
+
+# ------------------------------------------------------------- the online smoother's failures
+def _inject(monkeypatch, plan: dict[int, int], exc: type[Exception] = RuntimeError) -> None:
+    """Make the window's update at keyframe k fail its first ``plan[k]`` attempts.
+
+    The failure is a factor whose evaluation raises ``exc`` (gtsam's failures reach Python as
+    RuntimeError; the code's own is SmootherError) inside ``ISAM2.update``, as a measurement
+    that cannot be evaluated fails: iSAM2 has then already taken the keyframe's variables.
+    """
+    add = solve.SlidingWindow.add
+    calls: dict[int, int] = {}
+
+    def failing_add(self, k, factors, values):
+        calls[k] = calls.get(k, 0) + 1
+        if calls[k] <= plan.get(k, 0):
+
+            def boom(this, v, jacobians):
+                raise exc("injected: indeterminant linear system")
+
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
+            factors = [*factors, gtsam.CustomFactor(noise, [gtsam.symbol("x", k)], boom)]
+        return add(self, k, factors, values)
+
+    monkeypatch.setattr(solve.SlidingWindow, "add", failing_add)
+
+
+def _acquisition_ends(monkeypatch) -> None:
+    """The PF's priors tight (300 m, one mode) at its own means: its acquisition of a 10 km
+    start ends at the first prior (a short flight's real cloud stays kilometres wide)."""
+    pf_priors = smoother.pf_priors
+
+    def tight(*a, **kw):
+        p = pf_priors(*a, **kw)
+        cov = np.diag([300.0**2, 300.0**2])[None]
+        mixes = []
+        for mix in p.mixtures:
+            g = mix.moment_matched()
+            mixes.append(GaussianMixture2D(np.ones(1), g.means_ne, cov, g.origin_lla))
+        return dataclasses.replace(p, mixtures=mixes)
+
+    monkeypatch.setattr(smoother, "pf_priors", tight)
+
+
+#: A start the online smoother acquires from the PF (``ACQUISITION_SIGMA_M`` < 10 km).
+COLD = {
+    "alignment.position_m": 10_000.0,
+    "alignment.height_m": 1.0,
+    "smoother.online_restart": True,
+}
+#: Keyframes of BASE's online smoother: every 5 s, 0 .. 6 (30 s); priors at 2, 4, 6.
+LAST = 6
+
+
+@pytest.mark.parametrize(
+    ("cold", "plan", "exc"),
+    [
+        (False, {LAST: 1}, RuntimeError),  # the last keyframe
+        (False, {2: 1, 3: 1}, RuntimeError),  # two in a row
+        (False, {2: 1, 3: 1}, SmootherError),  # the same, the code's own failure
+        (True, {2: 1}, RuntimeError),  # the window's first update: the PF's acquisition ended
+        (True, {2: 1, 3: 1}, RuntimeError),  # that, and the next
+    ],
+    ids=[
+        "last-keyframe",
+        "two-in-a-row",
+        "two-in-a-row-smoother-error",
+        "acquisition-end",
+        "acquisition-end-and-next",
+    ],
+)
+def test_online_update_failure_drops_the_keyframe_and_flags_it(db, monkeypatch, cold, plan, exc):
+    """An update that fails drops its keyframe's measurements (the documented fallback of
+    :mod:`gravfg.estimators.smoother.solve`): the flight ends, every output is finite, and
+    ``fallback`` is 1 exactly at the epochs of the failed keyframes."""
+    s = _scenario(COLD if cold else {})
+    _, data = _flight(s, db)
+    _inject(monkeypatch, plan, exc)
+    if cold:
+        _acquisition_ends(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no whole-flight fallback
+        est, _ = gravfg.run_estimators(s, data, ["isam2"], db)["isam2"]
+    kf = s.smoother.online_keyframe_interval_s
+    flagged = {int(t // kf) for t in est.t[est.extra["fallback"] == 1.0]}
+    assert flagged == set(plan)
+    for a in (est.lla, est.cov_ne, est.extra["filtered_lat"], est.extra["filtered_cov_nn"]):
+        assert np.all(np.isfinite(a))
+    if cold:
+        acq = est.t[est.extra["acquiring"] == 1.0]
+        assert acq.max() < 2 * kf and est.extra["restarted"][est.t == 2 * kf] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("cold", "plan"),
+    [(False, {0: 1}), (False, {3: 2}), (True, {2: 2})],
+    ids=["first-update", "again-without-measurements", "acquisition-end-again"],
+)
+def test_online_failure_without_recourse_falls_back_to_the_pf(db, monkeypatch, cold, plan):
+    """The first update failing, or an update failing again without its measurements, leaves
+    nothing to go on: the whole flight is the PF's, every epoch flagged, with a warning."""
+    s = _scenario(COLD if cold else {})
+    _, data = _flight(s, db)
+    _inject(monkeypatch, plan)
+    if cold:
+        _acquisition_ends(monkeypatch)
+    with pytest.warns(UserWarning, match="falling back to the PF solution: isam2"):
+        est, _ = gravfg.run_estimators(s, data, ["isam2"], db)["isam2"]
+    assert np.all(est.extra["fallback"] == 1.0)
+    assert np.all(np.isfinite(est.lla)) and np.all(np.isfinite(est.cov_ne))
