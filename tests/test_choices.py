@@ -10,6 +10,10 @@ values also goes through ``gravfg validate`` and ``gravfg run`` in a fresh proce
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
+import subprocess
+import sys
 import warnings
 from dataclasses import fields
 
@@ -44,9 +48,19 @@ READERS = {
     "ellipse_fit": ("ellipse_fit",),
     "montecarlo": ("ins",),
 }
-#: Settings a value needs beside it to validate, as the scenario checks say (a value not at
-#: its default): turbulence is flown banked.
-COMPANIONS = {("route", "turbulence"): {"world.attitude": "coordinated"}}
+#: Settings beside every value of a key: what its values need to validate (turbulence is
+#: flown banked) or to differ at all (a platform model needs a moving mount; altimeter error
+#: states an altimeter error to estimate).
+_MOVING = {"gradiometer.mount": "strapdown"}
+_ALT_ERROR = {"altimeter.bias_m": 2.0, "altimeter.markov_sigma_m": 1.0}
+COMPANIONS = {
+    ("route", "turbulence"): {"world.attitude": "coordinated"},
+    ("pf", "platform"): _MOVING,
+    ("mpf", "platform"): _MOVING,
+    ("smoother", "platform"): _MOVING,
+    ("mpf", "altimeter_error"): _ALT_ERROR,
+    ("smoother", "altimeter_error"): _ALT_ERROR,
+}
 
 
 def choice_keys() -> list[tuple[str, str, tuple]]:
@@ -68,10 +82,7 @@ def _default(sec: str, key: str):
 
 
 def _value_overrides(sec: str, key: str, value) -> dict:
-    over = {f"{sec}.{key}": value}
-    if value != _default(sec, key):
-        over.update(COMPANIONS.get((sec, key), {}))
-    return over
+    return {**COMPANIONS.get((sec, key), {}), f"{sec}.{key}": value}
 
 
 CHOICES = [(sec, key, v) for sec, key, values in choice_keys() for v in values]
@@ -211,3 +222,111 @@ def test_online_failure_without_recourse_falls_back_to_the_pf(db, monkeypatch, c
         est, _ = gravfg.run_estimators(s, data, ["isam2"], db)["isam2"]
     assert np.all(est.extra["fallback"] == 1.0)
     assert np.all(np.isfinite(est.lla)) and np.all(np.isfinite(est.cov_ne))
+
+
+# ----------------------------------------------------------------------- every choice runs
+def _preflight_or_skip(s: config.Scenario, estimators, db) -> None:
+    """The preflight ``gravfg run`` does; a value needing data this checkout lacks skips."""
+    from gravfg.runs.preflight import preflight
+
+    try:
+        preflight(s, list(estimators), db)
+    except config.ScenarioError as exc:
+        if "gravfg map build" in str(exc) or "no such" in str(exc).lower():
+            pytest.skip(f"needs data this checkout lacks: {exc}")
+        raise
+
+
+def _fly(s: config.Scenario, estimators, db):
+    """One flight of ``estimators`` through the API, compared with its truth."""
+    truth, data = _flight(s, db)
+    with warnings.catch_warnings():
+        # a smoother falling back to the PF on a plain flight is a choice that does not work
+        warnings.filterwarnings("error", message="smoother failed")
+        return gravfg.evaluate_flight(s, data, truth, list(estimators), db)
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value"), CHOICES, ids=[f"{s}.{k}={v}" for s, k, v in CHOICES]
+)
+def test_every_choice_runs(db, section, key, value):
+    """A 30 s flight with each value of each choice key, of the estimators that read it,
+    ends with finite errors for every estimator and epoch."""
+    s = _scenario(_value_overrides(section, key, value))
+    estimators = READERS.get(section, config.ESTIMATORS)
+    _preflight_or_skip(s, estimators, db)
+    ds = _fly(s, estimators, db)
+    n = int(s.route.duration_s) + 1
+    for name in estimators:
+        if name == "ellipse_fit":  # a gradient estimate only, once its first window is full
+            err = ds["ellipse_fit_dgz_error_E"].values
+            assert err.size == n and np.isfinite(err[s.ellipse_fit.window :]).all()
+            continue
+        for var in (f"{name}_radial_error_m", f"{name}_filtered_radial_error_m"):
+            if var in ds:
+                err = ds[var].values
+                assert err.size == n and np.all(np.isfinite(err)), var
+
+
+def _sample_rows() -> list[dict]:
+    """Two rows of every choice key at once, each key off its default (where it has one
+    other value, both rows take it; with more, the rows take the first and the last)."""
+    rows: list[dict] = [{}, {}]
+    for sec, key, values in choice_keys():
+        others = [v for v in values if v != _default(sec, key)]
+        for row, v in zip(rows, (others[0], others[-1]), strict=True):
+            row.update(_value_overrides(sec, key, v))
+    return rows
+
+
+def _gravfg(*args: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "gravfg.cli", *args], capture_output=True, text=True, cwd=cwd
+    )
+
+
+def test_every_choice_off_its_default_runs_from_the_command_line(tmp_path):
+    """``gravfg validate`` then ``gravfg run`` of every estimator, with every choice key off its
+    default at once (each at its last value): exit 0, and every estimator's summary finite.
+    (The other row, each key at its first other value: tests/test_slow_choices.py.)"""
+    cli_run_every_estimator(tmp_path, _sample_rows()[1])
+
+
+def cli_run_every_estimator(tmp_path, row: dict) -> None:
+    """``gravfg validate`` and ``gravfg run`` of every estimator with ``row`` over BASE."""
+    sets = [a for k, v in {**BASE, **row}.items()
+            for a in ("--set", f"{k}={json.dumps(v)}")]  # fmt: skip
+    every = ",".join(config.ESTIMATORS)
+    out = _gravfg("validate", "liverpool_toulouse", *sets, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    out = _gravfg("run", "liverpool_toulouse", "--estimators", every, "--flights", "1",
+                  "--workers", "1", "--quiet", "--out", str(tmp_path / "run"), *sets,
+                  cwd=tmp_path)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for name in config.ESTIMATORS:
+        if name != "ellipse_fit":  # (a gradient estimate: no position error)
+            rms = summary["estimators"][name]["radial_error_m"]["rms"]
+            assert math.isfinite(rms), name
+
+
+def test_a_cloud_on_one_line_has_infinite_nees_and_draws(tmp_path):
+    """A PF cloud resampled onto a few particles on one line (a moving axis's ablation in
+    moderate turbulence: the sample row above) has a covariance singular to rounding, whose
+    determinant rounds to either sign: its NEES is inf, not a LinAlgError, and the report's
+    NEES figure draws around it."""
+    import xarray as xr
+
+    from gravfg.analysis import metrics
+    from gravfg.report.figures import nees_figure
+
+    line = np.array([[6674.440417671643, -596.1945216738671],
+                     [-596.1945216738671, 53.255087382730444]])  # fmt: skip
+    ok = np.diag([100.0, 100.0])
+    v = metrics.nees(np.ones((2, 2)), np.stack([line, ok]))
+    assert v[0] == np.inf and v[1] == pytest.approx(0.02)
+    ds = xr.Dataset(
+        {"pf_nees": (("flight", "time"), [[1.0, np.inf, 3.0]])}, coords={"time": [0.0, 1.0, 2.0]}
+    )
+    assert nees_figure(ds, ["pf"], tmp_path / "nees.png").stat().st_size > 1000

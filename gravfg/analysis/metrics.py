@@ -40,6 +40,13 @@ def pooled_stats(err: np.ndarray) -> dict[str, float]:
     }
 
 
+#: Relative determinant ``(P_nn P_ee - P_ne^2) / (P_nn P_ee)`` at or below which a 2 x 2
+#: covariance is singular to rounding: a cloud of particles on one line (a few distinct ones
+#: after resampling) has it near 1e-16, positive or negative, and numpy's solve may raise on
+#: it; a genuine ellipse at 45 deg with sigmas 1e6 times apart still has 4e-12.
+SINGULAR_DET = 1e-12
+
+
 def nees(err_ne: np.ndarray, cov_ne: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared of the horizontal position.
 
@@ -54,15 +61,18 @@ def nees(err_ne: np.ndarray, cov_ne: np.ndarray) -> np.ndarray:
     -------
     ndarray, shape (...,)
         e^T P^-1 e; chi-square with 2 degrees of freedom for a consistent estimator. ``inf``
-        where the covariance is not positive definite (a particle cloud collapsed onto one
-        point claims certainty: its solve would return rounding noise of either sign); NaN
-        where the inputs are.
+        where the covariance is not positive definite to rounding, its determinant at most
+        :data:`SINGULAR_DET` of ``P_nn P_ee`` (a particle cloud collapsed onto one point, or
+        a line, claims certainty: its solve would return rounding noise of either sign, or
+        raise); NaN where the inputs are.
     """
     cov_ne = np.asarray(cov_ne, float)
     err_ne = np.asarray(err_ne, float)
     a, b, c = cov_ne[..., 0, 0], cov_ne[..., 0, 1], cov_ne[..., 1, 1]
     with np.errstate(invalid="ignore"):
-        singular = np.all(np.isfinite(cov_ne), axis=(-2, -1)) & ~((a > 0) & (a * c - b * b > 0))
+        singular = np.all(np.isfinite(cov_ne), axis=(-2, -1)) & ~(
+            (a > 0) & (a * c - b * b > SINGULAR_DET * a * c)
+        )
     if singular.any():  # solve the rest only (an exactly singular one would raise)
         cov_ne = np.where(singular[..., None, None], np.eye(2), cov_ne)
     sol = np.linalg.solve(cov_ne, err_ne[..., None])[..., 0]

@@ -154,8 +154,8 @@ def nees_figure(results: xr.Dataset, estimators: list[str], path: Path) -> Path 
     for e in est:
         mean = np.nanmean(results[f"{e}_nees"].values, axis=0)
         ax.plot(t_h, mean, lw=0.8, color=COLORS.get(e), label=LABELS.get(e, e))
-        if np.isfinite(mean).any():
-            top = max(top, 2.0 * float(np.nanmax(mean)))
+        if np.isfinite(mean).any():  # (a collapsed cloud's NEES is inf: no axis limit)
+            top = max(top, 2.0 * float(np.max(mean[np.isfinite(mean)])))
     ax.axhspan(lo, hi, color="grey", alpha=0.2, label=f"95 % band, {n} flights")
     ax.axhline(2.0, color="k", lw=0.6)
     ax.set_yscale("log")
