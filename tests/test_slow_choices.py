@@ -3,7 +3,7 @@
 Every pair of values of two choice keys (rule kind ``"choice"`` or ``"bool"`` in
 :data:`gravfg.config.SECTIONS`, read from the schema) meets in at least one flight of an
 all-pairs design built here by a deterministic greedy generator, not the full product (a few
-tens of flights instead of 2.2 million). The gradiometer's mount is a factor too: the
+tens of flights instead of 12 million). The gradiometer's mount is a factor too: the
 ``platform`` keys do something only on a moving axis. Each combination flies 300 s (PF priors
 every 60 s, the online window sliding after 60 s) of the PF and both smoothers, which run the
 PF, or the MPF under ``smoother.prior_source = "mpf"``, for their priors.
