@@ -88,8 +88,9 @@ def _value_overrides(sec: str, key: str, value) -> dict:
 CHOICES = [(sec, key, v) for sec, key, values in choice_keys() for v in values]
 
 
-def _scenario(overrides: dict) -> config.Scenario:
-    return gravfg.load_scenario("liverpool_toulouse", {**BASE, **overrides})
+def _scenario(overrides: dict, base: dict | None = None) -> config.Scenario:
+    return gravfg.load_scenario("liverpool_toulouse", {**(BASE if base is None else base),
+                                                       **overrides})  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -252,7 +253,12 @@ def _fly(s: config.Scenario, estimators, db):
 def test_every_choice_runs(db, section, key, value):
     """A 30 s flight with each value of each choice key, of the estimators that read it,
     ends with finite errors for every estimator and epoch."""
-    s = _scenario(_value_overrides(section, key, value))
+    fly_choice(db, section, key, value, BASE)
+
+
+def fly_choice(db, section: str, key: str, value, base: dict) -> None:
+    """One value's flight over ``base``: finite errors of every estimator reading it."""
+    s = _scenario(_value_overrides(section, key, value), base)
     estimators = READERS.get(section, config.ESTIMATORS)
     _preflight_or_skip(s, estimators, db)
     ds = _fly(s, estimators, db)

@@ -17,7 +17,7 @@ import warnings
 
 import numpy as np
 import pytest
-from test_choices import _sample_rows, choice_keys, cli_run_every_estimator
+from test_choices import CHOICES, _sample_rows, choice_keys, cli_run_every_estimator, fly_choice
 
 import gravfg
 
@@ -126,3 +126,23 @@ def test_every_choice_at_its_first_other_value_runs_from_the_command_line(tmp_pa
     """The default suite's command-line row with each key at its first value other than its
     default: ``gravfg validate`` and ``gravfg run`` of every estimator, exit 0, finite."""
     cli_run_every_estimator(tmp_path, _sample_rows()[0])
+
+
+#: Every choice's flight of the default suite, ten times longer, with 10 times the particles
+#: and the shipped intervals (priors every 60 s, a 60 s lag).
+LONG = {
+    "route.duration_s": 300.0,
+    "pf.particles": 200,
+    "pf.particles_max": 1000,
+    "mpf.particles": 200,
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("section", "key", "value"), CHOICES, ids=[f"{s}.{k}={v}" for s, k, v in CHOICES]
+)
+def test_every_choice_flies_300_s(db, section, key, value):
+    """Each value of each choice key: 300 s of the estimators that read it, every epoch's
+    error finite."""
+    fly_choice(db, section, key, value, LONG)
