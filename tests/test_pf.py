@@ -201,3 +201,21 @@ def test_starved_pf_shows_inconsistent(paper):
     bad = runner.run_flight(starved, 1, ["pf"], db)["pf_nees"].values
     assert np.nanmean(good) < 2.0
     assert np.nanmean(bad) > 20.0
+
+
+@pytest.mark.parametrize("name", ["pf", "mpf"])
+def test_filters_refuse_a_shot_at_negative_time(paper, db, name):
+    """Both particle filters refuse a shot at a negative time (the INS starts at t = 0),
+    naming the shot and its time, instead of running it with a negative interval."""
+    import dataclasses
+
+    from gravfg.estimators import mpf
+
+    s = paper.with_overrides({"route.duration_s": 30.0})
+    _, data = runner.simulate_flight(s, 0, db)
+    step = data.steps_per_alt * data.dt
+    t = data.shots.t - data.shots.t[0] - step  # every shot still a multiple of the interval
+    data = dataclasses.replace(data, shots=dataclasses.replace(data.shots, t=t))
+    run = {"pf": pf.run_pf, "mpf": mpf.run_mpf}[name]
+    with pytest.raises(ValueError, match=r"shot 0 at t = -.*non-negative multiples"):
+        run(s, data, db, np.random.default_rng(0))

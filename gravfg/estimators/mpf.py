@@ -134,10 +134,10 @@ from numba import njit
 from gravfg import earth, platform, strapdown
 from gravfg.config import Scenario
 from gravfg.earth import rotations
+from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import Cloud, dead_reckoned_route, route_map_error
-from gravfg.estimators.resampling import resample
+from gravfg.estimators.pf import dead_reckoned_route, route_map_error
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
@@ -272,16 +272,24 @@ class MarginalizedPF:
         self.logw = new - new.max()
         return True
 
+    def effective_size(self) -> tuple[np.ndarray, float]:
+        """The normalised weights and ``N_eff``."""
+        w = self.weights
+        return w, 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
+
+    def resample_size(self, w: np.ndarray) -> int:
+        """The next generation's count: the fixed ``n``."""
+        return self.n
+
+    def select(self, idx: np.ndarray) -> None:
+        """Keep the particles ``idx`` and their linear means, with equal weights."""
+        self.xn, self.ml = self.xn[idx], self.ml[idx]
+        self.logw = np.zeros(self.n)
+
     def resample_if_needed(self) -> tuple[float, bool]:
         """Resample (particles and their linear means) when ``N_eff < threshold * n``."""
-        w = self.weights
-        n_eff = 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
-        if n_eff < self.threshold * self.n:
-            idx = resample(w, self.rng, self.scheme)
-            self.xn, self.ml = self.xn[idx], self.ml[idx]
-            self.logw = np.zeros(self.n)
-            return n_eff, True
-        return n_eff, False
+        w, n_eff = self.effective_size()
+        return n_eff, resample_step(self, w, n_eff)
 
     def step(self, model, ctx, y=None, y_linear=None, noise=None) -> tuple[float, bool, bool]:
         """One model-driven step: predict, linear update, reweight by ``y``, resample.
@@ -690,8 +698,7 @@ def run_mpf_with_clouds(
     clouds : list of Cloud
         At the shots whose time is a multiple of ``every_s``.
     """
-    if data.shots is None:
-        raise ValueError("run_mpf: the sensor data hold no gradiometer shots")
+    k_shot = shot_steps(data, "run_mpf")
     cfg = scenario.mpf
     if cfg.map_error != "ignore" and map_model is None:
         map_model = route_map_error(scenario, data, database)
@@ -711,70 +718,81 @@ def run_mpf_with_clouds(
         cfg.resampling,
         cfg.resample_threshold,
     )
-    fed = FEEDBACK_LINEAR[cfg.feedback]
-    # the INS without its altimeter loop: the filter takes the readings as measurements
-    no_loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=1.0)
-    shots = data.shots
-    spa = data.steps_per_alt
-    t_shot = np.asarray(shots.t, float)
-    k_shot = np.rint(t_shot / data.dt).astype(np.int64)
-    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0) or np.any(k_shot < 0):
-        raise ValueError(
-            "run_mpf: shot times must be increasing non-negative multiples of the altimeter "
-            f"interval ({spa * data.dt} s)"
-        )
-    m = t_shot.size
-    nan_alt = np.full(1, np.nan)
-    x = data.x0.copy()
-    out = np.empty((m + 1, strapdown.STATE_SIZE))
-    out[0] = x
-    cov = np.empty((m + 1, 2, 2))
-    cov[0] = filt.position_covariance()
-    n_eff = np.empty(m + 1)
-    n_eff[0] = cfg.particles
-    resampled = np.zeros(m + 1)
-    dt_alt = spa * data.dt
-    refresh = max(1, int(round(MODEL_REFRESH_S / dt_alt)))
-    n_alt = 0  # altimeter intervals since the last discretisation
-    clouds: list[Cloud] = []
-    every_k = None if not every_s else int(round(every_s / data.dt))
-    full_k = every_k if not full_every_s else int(round(full_every_s / data.dt))
-    k0 = 0
-    for j in range(m):
-        if progress is not None and j % 60 == 0:
-            progress(float(t_shot[j]))
-        k1 = int(k_shot[j])
-        for k in range(k0, k1, spa):  # one altimeter interval each
-            if n_alt % refresh == 0:
-                F, Q = model.transition(Interval(x=x.copy(), dt=dt_alt))
-            n_alt += 1
+    flight = MpfFlight(filt, model, data, FEEDBACK_LINEAR[cfg.feedback])
+    return run_shots(
+        flight, data, database, k_shot, every_s=every_s, full_every_s=full_every_s,
+        progress=progress,
+    )  # fmt: skip
+
+
+class MpfFlight:
+    """The MPF over one flight, for :func:`gravfg.estimators.driver.run_shots`.
+
+    Between shots, one altimeter interval at a time: the INS *without* its altimeter loop (the
+    filter takes the readings as measurements), the prediction with the error model
+    re-discretised every :data:`MODEL_REFRESH_S`, and the altimeter's Kalman update.
+
+    Parameters
+    ----------
+    filt : MarginalizedPF
+    model : InsErrorMpfModel
+    data : SensorData
+    fed : slice
+        Linear-part components fed back (:data:`FEEDBACK_LINEAR`).
+    """
+
+    def __init__(self, filt: MarginalizedPF, model, data: SensorData, fed: slice) -> None:
+        self.filt, self.model, self.data, self.fed = filt, model, data, fed
+        self.dt_alt = data.steps_per_alt * data.dt
+        self.refresh = max(1, int(round(MODEL_REFRESH_S / self.dt_alt)))
+        self.n_alt = 0  # altimeter intervals since the start
+        self.no_loop = strapdown.AltimeterLoop(interval_s=1.0, time_constant_s=1.0)
+        self.nan_alt = np.full(1, np.nan)
+        self.FQ = None
+
+    def advance(self, x: np.ndarray, k0: int, k1: int, j: int) -> None:
+        """The INS and the filter from sample ``k0`` to ``k1``, one altimeter interval each."""
+        d, spa, filt, dt_alt = self.data, self.data.steps_per_alt, self.filt, self.dt_alt
+        for k in range(k0, k1, spa):
+            if self.n_alt % self.refresh == 0:
+                self.FQ = self.model.transition(Interval(x=x.copy(), dt=dt_alt))
+            self.n_alt += 1
             strapdown.propagate(
-                x, data.f_ib_b[k : k + spa], data.omega_ib_b[k : k + spa], data.dt, nan_alt,
-                spa, no_loop,
+                x, d.f_ib_b[k : k + spa], d.omega_ib_b[k : k + spa], d.dt, self.nan_alt,
+                spa, self.no_loop,
             )  # fmt: skip
-            filt.predict(F, Q)
-            h_alt = data.alt_h[k // spa] if k // spa < data.alt_h.size else math.nan
+            filt.predict(*self.FQ)
+            h_alt = d.alt_h[k // spa] if k // spa < d.alt_h.size else math.nan
             if math.isfinite(h_alt):
-                filt.update_linear(*model.linear_measurement(Interval(x=x, dt=dt_alt), h_alt))
-        if not shots.failed[j]:
-            shot = (float(shots.s0[j]), float(shots.s1[j]), j)
-            filt.reweight(model.loglik(filt.xn, Interval(x=x, dt=dt_alt), shot))
-        n_eff[j + 1], resampled[j + 1] = filt.resample_if_needed()
-        feed_back(filt, x, fed)
-        out[j + 1] = x
-        cov[j + 1] = filt.position_covariance()
-        if every_k and k1 % every_k == 0:
-            if k1 % full_k == 0:
-                clouds.append(Cloud(t=k1 * data.dt, lla=candidates(filt.xn, x),
-                                    weights=filt.weights, x_ins=x.copy()))  # fmt: skip
-            else:
-                clouds.append(Cloud(t=k1 * data.dt, lla=None, weights=None, x_ins=x.copy()))
-        k0 = k1
-    lla = out[:, 0:3]
-    t = np.concatenate([[0.0], t_shot])
-    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
-    extra = {"n_eff": n_eff, "resampled": resampled}
-    return Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra), clouds
+                filt.update_linear(*self.model.linear_measurement(Interval(x=x, dt=dt_alt), h_alt))
+
+    def weigh(self, x: np.ndarray, shot: tuple | None) -> tuple[np.ndarray, float]:
+        """Reweight by ``shot`` (None: failed); the normalised weights and ``N_eff``."""
+        if shot is not None:
+            ll = self.model.loglik(self.filt.xn, Interval(x=x, dt=self.dt_alt), shot)
+            self.filt.reweight(ll)
+        return self.filt.effective_size()
+
+    def correct(self, x: np.ndarray) -> None:
+        """Feed the estimate back into ``x`` and re-centre the particles."""
+        feed_back(self.filt, x, self.fed)
+
+    def position_covariance(self) -> np.ndarray:
+        """The cloud's north/east covariance, m^2, shape (2, 2)."""
+        return self.filt.position_covariance()
+
+    def candidates(self, x: np.ndarray) -> np.ndarray:
+        """Candidate positions (lat, lon, h at the INS's; rad, rad, m), shape (n, 3)."""
+        return candidates(self.filt.xn, x)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (n,)."""
+        return self.filt.weights
+
+    def epoch_extras(self) -> dict[str, float]:
+        """None: the MPF reports no per-epoch diagnostics of its own."""
+        return {}
 
 
 def candidates(xn: np.ndarray, x: np.ndarray) -> np.ndarray:

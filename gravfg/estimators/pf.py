@@ -92,9 +92,10 @@ from gravfg import earth, platform, strapdown
 from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
 from gravfg.estimators import modes
+from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood, candidate_positions
-from gravfg.estimators.resampling import effective_sample_size, kld_count, resample
+from gravfg.estimators.resampling import effective_sample_size, kld_count
 from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.types import Estimate, SensorData
 from gravfg.units import EOTVOS
@@ -425,6 +426,7 @@ class BootstrapPF:
         # a model of the plain protocol, initial(n, rng), works when no sigmas are told
         self.p = model.initial(n, rng) if told is None else model.initial(n, rng, told)
         self.logw = np.full(n, -math.log(n))
+        self._w = np.full(n, 1.0 / n)  # the weights :meth:`correct` uses, set by weigh/select
 
     @property
     def weights(self) -> np.ndarray:
@@ -432,27 +434,48 @@ class BootstrapPF:
         w = np.exp(self.logw - self.logw.max())
         return w / w.sum()
 
-    def step(self, x, dt, shot: tuple[float, float] | None, noise) -> PfStep:
-        """Predict, reweight (unless ``shot`` is None), resample and correct ``x`` in place."""
+    def predict(self, x: np.ndarray, dt: float, noise: np.ndarray) -> None:
+        """Propagate the particles over ``dt`` given the INS state ``x`` (the model's dynamics)."""
         self.model.predict(self.p, x, dt, noise)
+
+    def weigh(self, x: np.ndarray, shot: tuple | None) -> tuple[np.ndarray, float, bool]:
+        """Reweight by ``shot`` ``(s0, s1[, j])``; the normalised weights, ``N_eff``, updated.
+
+        With ``shot`` None, or every particle off the map, the weights are kept (and
+        ``updated`` is False).
+        """
         w = np.empty(self.n)
         updated = False
         if shot is not None:
-            # else every particle is off the map: the old weights are kept
             updated = _reweight(self.logw, self.model.loglik(self.p, x, *shot), w)
         if not updated:
             _reweight(self.logw, np.zeros(self.n), w)
-        n_eff = effective_sample_size(w)
-        resampled = n_eff < self.threshold * self.n
-        if resampled:
-            if self.kld is not None:
-                self.n = self.kld.count(w, self.p, self.rng)
-            self.p = self.p[resample(w, self.rng, self.scheme, self.n)]
-            self.logw = np.full(self.n, -math.log(self.n))
-            w = np.full(self.n, 1.0 / self.n)
-        dx = self.gain * (w @ self.p) * self.mask
+        self._w = w
+        return w, effective_sample_size(w), updated
+
+    def resample_size(self, w: np.ndarray) -> int:
+        """The next generation's count: the KLD rule's, or the fixed ``n``."""
+        return self.n if self.kld is None else self.kld.count(w, self.p, self.rng)
+
+    def select(self, idx: np.ndarray) -> None:
+        """Keep the particles ``idx`` with equal weights."""
+        self.n = idx.size
+        self.p = self.p[idx]
+        self.logw = np.full(self.n, -math.log(self.n))
+        self._w = np.full(self.n, 1.0 / self.n)
+
+    def correct(self, x: np.ndarray) -> None:
+        """Apply ``gain`` times the weighted-mean correction to ``x``; re-centre the particles."""
+        dx = self.gain * (self._w @ self.p) * self.mask
         apply_correction(x, dx)
         _subtract_row(self.p, dx)
+
+    def step(self, x, dt, shot: tuple[float, float] | None, noise) -> PfStep:
+        """Predict, reweight (unless ``shot`` is None), resample and correct ``x`` in place."""
+        self.predict(x, dt, noise)
+        w, n_eff, updated = self.weigh(x, shot)
+        resampled = resample_step(self, w, n_eff)
+        self.correct(x)
         return PfStep(n_eff=n_eff, resampled=resampled, updated=updated)
 
     def position_covariance(self) -> np.ndarray:
@@ -460,29 +483,6 @@ class BootstrapPF:
         w = self.weights
         d = self.p[:, POS]
         return (d * w[:, None]).T @ d
-
-
-@dataclass(frozen=True)
-class Cloud:
-    """The particle cloud at one epoch, as handed to the smoother.
-
-    Attributes
-    ----------
-    t : float
-        Epoch time, s.
-    lla : ndarray, shape (n, 3), or None
-        Candidate positions (INS solution plus each particle's correction), rad, rad, m
-        (None at the epochs where only the state was asked for: ``full_every_s``).
-    weights : ndarray, shape (n,), or None
-        Normalised weights (None with ``lla``).
-    x_ins : ndarray, shape (15,)
-        The corrected INS state at ``t`` (packed, see :mod:`gravfg.strapdown`).
-    """
-
-    t: float
-    lla: np.ndarray | None
-    weights: np.ndarray | None
-    x_ins: np.ndarray
 
 
 def run_pf(
@@ -548,14 +548,14 @@ def run_pf_with_clouds(
     clouds : list of Cloud
         At the shots whose time is a multiple of ``every_s``.
     """
-    if data.shots is None:
-        raise ValueError("run_pf: the sensor data hold no gradiometer shots")
+    k_shot = shot_steps(data, "run_pf")
     cfg = scenario.pf
     if cfg.map_error != "ignore" and map_model is None:
         map_model = route_map_error(scenario, data, database)
     model = CorrectionModel(scenario, database, map_model if cfg.map_error != "ignore" else None)
     model.shot.axes = platform.estimator_axes(scenario, data, cfg.platform)
     kld = KldRule.from_config(cfg)
+    # a copy of the filter's stream ahead of its first draw: the fits leave the filter unchanged
     diag_rng = modes.diagnostics_rng(rng) if cfg.mode_diagnostics_s > 0 else None
     pf = BootstrapPF(
         model, cfg.particles, rng, cfg.resampling, cfg.resample_threshold, cfg.gain, cfg.feedback,
@@ -565,86 +565,84 @@ def run_pf_with_clouds(
         interval_s=1.0 / scenario.altimeter.rate_hz,
         time_constant_s=scenario.altimeter.loop_time_constant_s,
     )
-    shots = data.shots
-    spa = data.steps_per_alt
-    t_shot = np.asarray(shots.t, float)
-    k_shot = np.rint(t_shot / data.dt).astype(np.int64)
-    if np.any(k_shot % spa) or np.any(np.diff(k_shot) <= 0):
-        raise ValueError(
-            "run_pf: shot times must be increasing multiples of the altimeter interval "
-            f"({spa * data.dt} s)"
-        )
-    m = t_shot.size
-    x = data.x0.copy()
-    out = np.empty((m + 1, strapdown.STATE_SIZE))
-    out[0] = x
-    cov = np.empty((m + 1, 2, 2))
-    cov[0] = pf.position_covariance()
-    n_eff = np.empty(m + 1)
-    n_eff[0] = pf.n
-    n_particles = np.empty(m + 1)
-    n_particles[0] = pf.n
-    resampled = np.zeros(m + 1)
-    diag = modes.ModeLog(m + 1) if diag_rng is not None else None
-    diag_k = None if diag is None else int(round(cfg.mode_diagnostics_s / data.dt))
-    k_mix = scenario.smoother.mixture_components
-    markov = model.n_state > N_STATE
-    offset = np.zeros(m + 1) if markov else None
-    if markov:
-        offset[0] = pf.weights @ pf.p[:, MAP]
-    clouds: list[Cloud] = []
-    every_k = None if not every_s else int(round(every_s / data.dt))
-    full_k = every_k if not full_every_s else int(round(full_every_s / data.dt))
-    block = 256  # shots per block of pre-drawn process noise
-    k0 = 0
-    for j in range(m):
-        if progress is not None and j % 60 == 0:
-            progress(float(t_shot[j]))
-        if kld is not None:  # the count changes: draw this shot's noise alone
-            noise = rng.standard_normal((1, pf.n, model.n_state))
-        elif j % block == 0:
-            noise = rng.standard_normal((min(block, m - j), cfg.particles, model.n_state))
-        k1 = k_shot[j]
+    return run_shots(
+        PfFlight(pf, data, loop, k_shot.size), data, database, k_shot,
+        every_s=every_s, full_every_s=full_every_s, progress=progress,
+        modes_s=cfg.mode_diagnostics_s, modes_rng=diag_rng,
+        k_mix=scenario.smoother.mixture_components,
+    )  # fmt: skip
+
+
+class PfFlight:
+    """The bootstrap PF over one flight, for :func:`gravfg.estimators.driver.run_shots`.
+
+    The INS runs with its altimeter loop; the process noise is drawn in blocks of
+    :attr:`BLOCK` shots (one shot at a time when the KLD rule changes the count).
+
+    Parameters
+    ----------
+    filt : BootstrapPF
+    data : SensorData
+    loop : strapdown.AltimeterLoop
+    m : int
+        Number of shots.
+    """
+
+    #: Shots per block of pre-drawn process noise.
+    BLOCK = 256
+
+    def __init__(self, filt: BootstrapPF, data: SensorData, loop, m: int) -> None:
+        self.filt, self.data, self.loop, self.m = filt, data, loop, m
+        self.n_state = getattr(filt.model, "n_state", N_STATE)
+        self.markov = self.n_state > N_STATE
+        self._block = None
+
+    def _noise(self, j: int) -> np.ndarray:
+        f = self.filt
+        if f.kld is not None:  # the count changes: draw this shot's noise alone
+            return f.rng.standard_normal((1, f.n, self.n_state))[0]
+        if j % self.BLOCK == 0:
+            self._block = f.rng.standard_normal((min(self.BLOCK, self.m - j), f.n, self.n_state))
+        return self._block[j % self.BLOCK]
+
+    def advance(self, x: np.ndarray, k0: int, k1: int, j: int) -> None:
+        """The INS (with its altimeter loop) and the particles from sample ``k0`` to ``k1``."""
+        d, spa = self.data, self.data.steps_per_alt
+        noise = self._noise(j)
         strapdown.propagate(
-            x,
-            data.f_ib_b[k0:k1],
-            data.omega_ib_b[k0:k1],
-            data.dt,
-            data.alt_h[k0 // spa : k1 // spa],
-            spa,
-            loop,
-        )
-        shot = None if shots.failed[j] else (float(shots.s0[j]), float(shots.s1[j]), j)
-        st = pf.step(x, (k1 - k0) * data.dt, shot, noise[0 if kld is not None else j % block])
-        out[j + 1] = x
-        cov[j + 1] = pf.position_covariance()
-        n_eff[j + 1] = st.n_eff
-        n_particles[j + 1] = pf.n
-        resampled[j + 1] = st.resampled
-        if markov:
-            offset[j + 1] = pf.weights @ pf.p[:, MAP]
-        want_cloud = every_k and k1 % every_k == 0
-        want_diag = diag is not None and k1 % diag_k == 0
-        full = want_cloud and k1 % full_k == 0
-        if full or want_diag:
-            lat, lon = model.candidates(pf.p, x)
-            lla_c = np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
-        if want_cloud and full:
-            clouds.append(Cloud(t=k1 * data.dt, lla=lla_c, weights=pf.weights, x_ins=x.copy()))
-        elif want_cloud:
-            clouds.append(Cloud(t=k1 * data.dt, lla=None, weights=None, x_ins=x.copy()))
-        if want_diag:
-            diag.record(j + 1, modes.cloud_modes(lla_c, pf.weights, x[:3], diag_rng, k_mix))
-        k0 = k1
-    lla = out[:, 0:3]
-    t = np.concatenate([[0.0], t_shot])
-    dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz
-    extra = {"n_eff": n_eff, "resampled": resampled}
-    if kld is not None:
-        extra["n_particles"] = n_particles
-    if diag is not None:
-        extra.update(diag.extras())
-    if markov:
-        extra["map_offset_E"] = offset / EOTVOS
-    est = Estimate(t=t, lla=lla.copy(), cov_ne=cov, dgz_dz=dgz, extra=extra)
-    return est, clouds
+            x, d.f_ib_b[k0:k1], d.omega_ib_b[k0:k1], d.dt, d.alt_h[k0 // spa : k1 // spa], spa,
+            self.loop,
+        )  # fmt: skip
+        self.filt.predict(x, (k1 - k0) * d.dt, noise)
+
+    def weigh(self, x: np.ndarray, shot: tuple | None) -> tuple[np.ndarray, float]:
+        """Reweight by ``shot`` (None: failed); the normalised weights and ``N_eff``."""
+        w, n_eff, _ = self.filt.weigh(x, shot)
+        return w, n_eff
+
+    def correct(self, x: np.ndarray) -> None:
+        """Feed the estimate back into ``x`` and re-centre the particles."""
+        self.filt.correct(x)
+
+    def position_covariance(self) -> np.ndarray:
+        """The cloud's north/east covariance, m^2, shape (2, 2)."""
+        return self.filt.position_covariance()
+
+    def candidates(self, x: np.ndarray) -> np.ndarray:
+        """Candidate positions (lat, lon, h at the INS's; rad, rad, m), shape (n, 3)."""
+        lat, lon = self.filt.model.candidates(self.filt.p, x)
+        return np.stack([lat, lon, np.full(lat.size, x[2])], axis=-1)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights, shape (n,)."""
+        return self.filt.weights
+
+    def epoch_extras(self) -> dict[str, float]:
+        """``n_particles`` under the KLD rule, ``map_offset_E`` under ``"markov"``."""
+        out = {}
+        if self.filt.kld is not None:
+            out["n_particles"] = self.filt.n
+        if self.markov:
+            out["map_offset_E"] = (self.filt.weights @ self.filt.p[:, MAP]) / EOTVOS
+        return out
