@@ -281,6 +281,36 @@ def geocentric(lat: float, h: float) -> tuple[float, float]:
 
 
 @njit(cache=True)
+def _row_frame(lat, h, n_max, a_ref):
+    """What every row synthesis needs of its latitude: ``r``, the psi rotation, ``q^n``.
+
+    Returns ``(r, sin psi, cos psi, sin phi', cos phi', qn)``: geocentric radius (m), the
+    angle ``psi`` between the geodetic and geocentric verticals, the geocentric latitude's
+    sine and cosine, and ``qn[n] = (a_ref / r)^n`` for ``n = 0 .. n_max``.
+    """
+    r, latc = geocentric(lat, h)
+    psi = lat - latc
+    q = a_ref / r
+    qn = np.empty(n_max + 1)
+    qn[0] = 1.0
+    for n in range(1, n_max + 1):
+        qn[n] = qn[n - 1] * q
+    return r, math.sin(psi), math.cos(psi), math.sin(latc), math.cos(latc), qn
+
+
+@njit(cache=True)
+def _sectoral_step(m, pmm, fac, u):
+    """The scaled sectoral seed ``Pbar_mm / u^m`` and the factor ``u^m / seed`` at order ``m``."""
+    if m == 1:
+        pmm = pmm * math.sqrt(3.0)
+    elif m > 1:
+        pmm = pmm * math.sqrt((2.0 * m + 1.0) / (2.0 * m))
+    if m > 0:
+        fac *= u
+    return pmm, fac
+
+
+@njit(cache=True)
 def _row_lumped(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
     """Per-order lumped coefficients of T_nn and dT_nn/dh on one row of geodetic latitude.
 
@@ -289,18 +319,8 @@ def _row_lumped(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
     ``T_nn(lam) = sum_m out[m,0] cos m lam + out[m,1] sin m lam`` (s^-2), likewise the derivative
     (s^-2 m^-1).
     """
-    r, latc = geocentric(lat, h)
-    psi = lat - latc
-    sp = math.sin(psi)
-    cp = math.cos(psi)
-    t = math.sin(latc)
-    u = math.cos(latc)
+    r, sp, cp, t, u, qn = _row_frame(lat, h, n_max, a_ref)
     tanl = t / u
-    q = a_ref / r
-    qn = np.empty(n_max + 1)
-    qn[0] = 1.0
-    for n in range(1, n_max + 1):
-        qn[n] = qn[n - 1] * q
     # n-dependent weights (without the m^2 term), see the module docstring.
     w_p = np.empty(n_max + 1)  # value, P part
     w_d = np.empty(n_max + 1)  # value, dP part
@@ -320,12 +340,7 @@ def _row_lumped(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
     pmm = _SEED  # Pbar_mm / u^m, scaled
     fac = 1.0 / _SEED  # u^m / seed
     for m in range(m_max + 1):
-        if m == 1:
-            pmm = pmm * math.sqrt(3.0)
-        elif m > 1:
-            pmm = pmm * math.sqrt((2.0 * m + 1.0) / (2.0 * m))
-        if m > 0:
-            fac *= u
+        pmm, fac = _sectoral_step(m, pmm, fac, u)
         base = offset[m]
         # accumulators: value (P-weighted, dP-weighted, plain P), derivative (P, dP)
         vc = 0.0
@@ -361,33 +376,6 @@ def _row_lumped(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
         out[m, 3] = k4 * fac * ds
 
 
-@njit(cache=True, parallel=True)
-def _synth_rows(lats, lons, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref):
-    """T_nn and dT_nn/dh at ``lats[i]`` x ``lons[i, :]``; returns two (nrow, nlon) arrays."""
-    nrow = lats.size
-    nlon = lons.shape[1]
-    val = np.empty((nrow, nlon))
-    der = np.empty((nrow, nlon))
-    for i in prange(nrow):
-        lump = np.empty((m_max + 1, 4))
-        _row_lumped(lats[i], h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, lump)
-        for j in range(nlon):
-            lam = lons[i, j]
-            c1 = math.cos(lam)
-            s1 = math.sin(lam)
-            cm = 1.0
-            sm = 0.0
-            v = 0.0
-            d = 0.0
-            for m in range(m_max + 1):
-                v += lump[m, 0] * cm + lump[m, 1] * sm
-                d += lump[m, 2] * cm + lump[m, 3] * sm
-                cm, sm = cm * c1 - sm * s1, sm * c1 + cm * s1
-            val[i, j] = v
-            der[i, j] = d
-    return val, der
-
-
 @njit(cache=True)
 def _row_lumped_vector(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, out):
     """Per-order lumped coefficients of the gravity-disturbance vector on one row.
@@ -401,27 +389,12 @@ def _row_lumped_vector(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref
     (C cos + S sin)`` and ``T_lam/(r u) = GM/(r^2 u) sum q^n m P (S cos - C sin)`` (q = a/r),
     rotated by psi into the geodetic up/north directions (module docstring).
     """
-    r, latc = geocentric(lat, h)
-    psi = lat - latc
-    sp = math.sin(psi)
-    cp = math.cos(psi)
-    t = math.sin(latc)
-    u = math.cos(latc)
-    q = a_ref / r
-    qn = np.empty(n_max + 1)
-    qn[0] = 1.0
-    for n in range(1, n_max + 1):
-        qn[n] = qn[n - 1] * q
+    r, sp, cp, t, u, qn = _row_frame(lat, h, n_max, a_ref)
     k2 = gm / (r * r)
     pmm = _SEED  # Pbar_mm / u^m, scaled
     fac = 1.0 / _SEED  # u^m / seed
     for m in range(m_max + 1):
-        if m == 1:
-            pmm = pmm * math.sqrt(3.0)
-        elif m > 1:
-            pmm = pmm * math.sqrt((2.0 * m + 1.0) / (2.0 * m))
-        if m > 0:
-            fac *= u
+        pmm, fac = _sectoral_step(m, pmm, fac, u)
         base = offset[m]
         rc = 0.0  # sum (n+1) q^n P C (radial)
         rs = 0.0
@@ -464,32 +437,47 @@ def _row_lumped_vector(lat, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref
 
 
 @njit(cache=True, parallel=True)
-def _synth_rows_vector(lats, lons, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref):
-    """NED gravity disturbance at ``lats[i]`` x ``lons[i, :]``; returns (nrow, nlon, 3)."""
+def _synth_rows(lats, lons, h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, vector):
+    """Each row's lumped coefficients summed over the orders at ``lats[i]`` x ``lons[i, :]``.
+
+    ``vector`` False: :func:`_row_lumped`, returns (nrow, nlon, 2), ``T_nn`` and
+    ``dT_nn/dh``; True: :func:`_row_lumped_vector`, returns (nrow, nlon, 3), the NED gravity
+    disturbance. The sum over ``m`` of ``lump[m, 2p] cos m lam + lump[m, 2p + 1] sin m lam``
+    for each quantity ``p``, with ``cos m lam``, ``sin m lam`` by the angle-sum recursion.
+    """
     nrow = lats.size
     nlon = lons.shape[1]
-    vec = np.empty((nrow, nlon, 3))
+    out = np.empty((nrow, nlon, 3 if vector else 2))
     for i in prange(nrow):
-        lump = np.empty((m_max + 1, 6))
-        _row_lumped_vector(lats[i], h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, lump)
+        if vector:
+            lump = np.empty((m_max + 1, 6))
+            _row_lumped_vector(lats[i], h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, lump)
+        else:
+            lump = np.empty((m_max + 1, 4))
+            _row_lumped(lats[i], h, n_max, m_max, c, s, offset, ta, tb, tf, gm, a_ref, lump)
         for j in range(nlon):
             lam = lons[i, j]
             c1 = math.cos(lam)
             s1 = math.sin(lam)
             cm = 1.0
             sm = 0.0
-            up = 0.0
-            no = 0.0
-            ea = 0.0
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
             for m in range(m_max + 1):
-                up += lump[m, 0] * cm + lump[m, 1] * sm
-                no += lump[m, 2] * cm + lump[m, 3] * sm
-                ea += lump[m, 4] * cm + lump[m, 5] * sm
+                a0 += lump[m, 0] * cm + lump[m, 1] * sm
+                a1 += lump[m, 2] * cm + lump[m, 3] * sm
+                if vector:
+                    a2 += lump[m, 4] * cm + lump[m, 5] * sm
                 cm, sm = cm * c1 - sm * s1, sm * c1 + cm * s1
-            vec[i, j, 0] = no
-            vec[i, j, 1] = ea
-            vec[i, j, 2] = -up
-    return vec
+            if vector:  # up, north, east -> north, east, down
+                out[i, j, 0] = a1
+                out[i, j, 1] = a2
+                out[i, j, 2] = -a0
+            else:
+                out[i, j, 0] = a0
+                out[i, j, 1] = a1
+    return out
 
 
 class Synthesizer:
@@ -600,16 +588,16 @@ class Synthesizer:
         self._check(lat, h)
         return self._run_vector(lat, lon.reshape(-1, 1).copy(), h)[:, 0, :]
 
-    def _run_vector(self, lat, lons, h):
-        k = self.coef
-        return _synth_rows_vector(
-            lat, lons, float(h), k.n_max, k.m_max, k.c, k.s, k.offset,
-            self._ta, self._tb, self._tf, k.gm, k.a,
-        )  # fmt: skip
-
-    def _run(self, lat, lons, h):
+    def _synth(self, lat, lons, h, vector: bool) -> np.ndarray:
         k = self.coef
         return _synth_rows(
             lat, lons, float(h), k.n_max, k.m_max, k.c, k.s, k.offset,
-            self._ta, self._tb, self._tf, k.gm, k.a,
+            self._ta, self._tb, self._tf, k.gm, k.a, vector,
         )  # fmt: skip
+
+    def _run_vector(self, lat, lons, h):
+        return self._synth(lat, lons, h, True)
+
+    def _run(self, lat, lons, h):
+        out = self._synth(lat, lons, h, False)
+        return np.ascontiguousarray(out[..., 0]), np.ascontiguousarray(out[..., 1])
