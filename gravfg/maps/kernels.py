@@ -25,7 +25,8 @@ def _cell(lat, lon, h, geom, nlat, nlon, land, land_only):
     lat0, dlat, lon0, dlon, h0, hr = geom[0], geom[1], geom[2], geom[3], geom[4], geom[5]
     fy = (lat - lat0) / dlat
     fx = (lon - lon0) / dlon
-    if not (fy >= 1.0 and fy <= nlat - 2 and fx >= 1.0 and fx <= nlon - 2):
+    inside, iy, ix, ty, tx = _grid_cell(fy, fx, nlat, nlon)
+    if not inside:
         return 0, 0, 0, 0.0, 0.0, 0.0
     if land_only:
         if land[int(fy + 0.5), int(fx + 0.5)] == 0:
@@ -33,14 +34,34 @@ def _cell(lat, lon, h, geom, nlat, nlon, land, land_only):
     dh = h - h0
     if not abs(dh) <= hr:
         return -1, 0, 0, 0.0, 0.0, dh
-    iy = min(int(fy), nlat - 3)
-    ix = min(int(fx), nlon - 3)
-    return 1, iy, ix, fy - iy, fx - ix, dh
+    return 1, iy, ix, ty, tx, dh
+
+
+@njit(cache=True, fastmath=_FAST, inline="always")
+def _grid_cell(fy, fx, ny, nx):
+    """The Catmull-Rom cell of the fractional grid position ``(fy, fx)`` (row, column).
+
+    The one cell lookup of every map kernel and of the map-error field
+    (:class:`gravfg.sim.maperror.CatmullRomGrid`). Returns ``(inside, iy, ix, ty, tx)``:
+    ``inside`` when the 4 x 4 stencil, rows ``iy - 1 .. iy + 2`` and columns ``ix - 1 .. ix +
+    2``, lies in the ``ny x nx`` grid (``1 <= fy <= ny - 2``, likewise ``fx``; False for NaN);
+    ``ty, tx`` the fractions in the cell, in [0, 1]. Inlined into each caller, so it is
+    compiled with the caller's floating-point flags.
+    """
+    if not (fy >= 1.0 and fy <= ny - 2 and fx >= 1.0 and fx <= nx - 2):
+        return False, 0, 0, 0.0, 0.0
+    iy = min(int(fy), ny - 3)
+    ix = min(int(fx), nx - 3)
+    return True, iy, ix, fy - iy, fx - ix
 
 
 @njit(cache=True, fastmath=_FAST, inline="always")
 def _catmull_rom(t):
-    """Catmull-Rom weights of the 4 nodes at fraction ``t`` and their derivatives in ``t``."""
+    """Catmull-Rom weights of the 4 nodes at fraction ``t`` and their derivatives in ``t``.
+
+    The one set of weights of every map kernel and of the map-error field; inlined, as
+    :func:`_grid_cell`.
+    """
     t2 = t * t
     t3 = t2 * t
     return (

@@ -86,6 +86,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import RectBivariateSpline
 
 from gravfg import earth
@@ -117,6 +118,7 @@ from gravfg.maps.accuracy import (  # noqa: F401 (re-exported)
     tscherning_rapp_anomaly_variances,
     tscherning_rapp_gradient_variances,
 )
+from gravfg.maps.kernels import _catmull_rom, _grid_cell
 from gravfg.units import EOTVOS
 
 
@@ -360,28 +362,32 @@ class CatmullRomGrid:
         """Values at ``(north, east)`` (m), shape of the inputs."""
         fy = (np.asarray(north, float) - self.n0) / self.dn
         fx = (np.asarray(east, float) - self.e0) / self.de
-        ny, nx = self.values.shape
-        ok = (fy >= 1.0) & (fy <= ny - 2) & (fx >= 1.0) & (fx <= nx - 2)
-        iy = np.clip(np.floor(fy).astype(np.int64), 1, ny - 3)
-        ix = np.clip(np.floor(fx).astype(np.int64), 1, nx - 3)
-        wy = _catmull_rom_weights(fy - iy)
-        wx = _catmull_rom_weights(fx - ix)
-        out = np.zeros(np.shape(fy))
+        fy, fx = np.broadcast_arrays(fy, fx)
+        out = np.empty(fy.shape)
+        _catmull_rom_grid(fy.ravel(), fx.ravel(), self.values, out.reshape(-1))
+        return out
+
+
+@njit(cache=True)
+def _catmull_rom_grid(fy, fx, values, out):
+    """``out[k]`` the bicubic value of ``values`` at fractional position ``(fy[k], fx[k])``.
+
+    The map kernels' cell lookup and weights (:mod:`gravfg.maps.kernels`), without their
+    fast-math flags; NaN outside the grid's interior.
+    """
+    ny, nx = values.shape
+    for k in range(fy.size):
+        inside, iy, ix, ty, tx = _grid_cell(fy[k], fx[k], ny, nx)
+        if not inside:
+            out[k] = np.nan
+            continue
+        wy = _catmull_rom(ty)
+        wx = _catmull_rom(tx)
+        acc = 0.0
         for a in range(4):
             for b in range(4):
-                out += wy[a] * wx[b] * self.values[iy - 1 + a, ix - 1 + b]
-        return np.where(ok, out, np.nan)
-
-
-def _catmull_rom_weights(t: np.ndarray) -> tuple[np.ndarray, ...]:
-    t2 = t * t
-    t3 = t2 * t
-    return (
-        0.5 * (-t3 + 2.0 * t2 - t),
-        0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
-        0.5 * (-3.0 * t3 + 4.0 * t2 + t),
-        0.5 * (t3 - t2),
-    )
+                acc += wy[a] * wx[b] * values[iy - 1 + a, ix - 1 + b]
+        out[k] = acc
 
 
 #: The last few flights' fields, by (seed, flight, extent, height): a flight asks twice
