@@ -20,3 +20,11 @@ def paper_truth(paper):
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def db():
+    """The embedded EGM2008 map (session-wide: a database is never changed once built)."""
+    from gravfg.maps import default_database
+
+    return default_database()

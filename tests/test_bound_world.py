@@ -14,13 +14,6 @@ from gravfg.sim.sensors import altimeter_times
 
 
 @pytest.fixture(scope="module")
-def db():
-    from gravfg.maps import default_database
-
-    return default_database()
-
-
-@pytest.fixture(scope="module")
 def short(paper):
     """The paper's scenario over 600 s and its truth."""
     s = paper.with_overrides({"route.duration_s": 600.0})

@@ -12,7 +12,6 @@ from gravfg.estimators import registry
 from gravfg.logs import FORMAT_NAME, flight_groups, parse_groups, read_log, write_log
 from gravfg.logs.smooth import one_flight, smooth
 from gravfg.logs.tables import write_csv_log
-from gravfg.maps import default_database
 from gravfg.runs import outputs, runner
 
 FLIGHT = 1
@@ -22,11 +21,6 @@ OVERRIDE = {"route.duration_s": 300}
 @pytest.fixture(scope="module")
 def short():
     return config.load("liverpool_toulouse", OVERRIDE)
-
-
-@pytest.fixture(scope="module")
-def db():
-    return default_database()
 
 
 @pytest.fixture(scope="module")

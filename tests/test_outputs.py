@@ -20,17 +20,11 @@ from gravfg import config
 from gravfg.estimators.registry import NEEDS_MAP, needs_map
 from gravfg.logs import flight_groups, read_log, write_log
 from gravfg.logs.smooth import smooth
-from gravfg.maps import default_database
 from gravfg.runs import montecarlo, outputs, runner
 from gravfg.sim.maperror import truth_field
 
 SHORT = {"route.duration_s": 120, "pf.particles": 50}
 FLIGHT = 0
-
-
-@pytest.fixture(scope="module")
-def db():
-    return default_database()
 
 
 @pytest.fixture(scope="module")

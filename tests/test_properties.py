@@ -19,14 +19,8 @@ import pytest
 
 from gravfg import config, earth
 from gravfg.estimators.registry import run_estimators
-from gravfg.maps import default_database
 from gravfg.runs.runner import simulate_flight
 from gravfg.types import Shots
-
-
-@pytest.fixture(scope="module")
-def db():
-    return default_database()
 
 
 @pytest.fixture(scope="module")

@@ -14,15 +14,9 @@ import xarray as xr
 
 from gravfg import cli, config
 from gravfg.analysis import diagnostics
-from gravfg.maps import default_database
 from gravfg.runs import runner, sensitivity
 
 SHORT = {"route.duration_s": 300}
-
-
-@pytest.fixture(scope="module")
-def db():
-    return default_database()
 
 
 def test_paper_scenario_is_the_paper_world():

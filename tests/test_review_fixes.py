@@ -19,13 +19,6 @@ SHORT = {"route.duration_s": 120, "pf.particles": 50}
 
 
 @pytest.fixture(scope="module")
-def db():
-    from gravfg.maps import default_database
-
-    return default_database()
-
-
-@pytest.fixture(scope="module")
 def short():
     return config.load("liverpool_toulouse", SHORT)
 

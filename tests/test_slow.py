@@ -21,7 +21,6 @@ from gravfg.analysis.bound import route_bound
 from gravfg.earth import horizontal_error_ne
 from gravfg.estimators.registry import run_estimators
 from gravfg.estimators.smoother import pf_priors, run_batch, solve
-from gravfg.maps import default_database
 from gravfg.runs.runner import simulate_flight
 from gravfg.sim.trajectory import generate
 from gravfg.streams import flight_streams
@@ -36,11 +35,6 @@ ISAM2_FLIGHTS = 3  # full iSAM2 flights (~80 s each)
 @pytest.fixture(scope="module")
 def scen():
     return config.load("liverpool_toulouse")
-
-
-@pytest.fixture(scope="module")
-def db():
-    return default_database()
 
 
 def _err(est, truth):
