@@ -112,8 +112,10 @@ The core algorithm (:class:`MarginalizedPF`: weights, the shared Riccati recursi
 conditioning, resampling, re-centring) takes a model object (:class:`InsErrorMpfModel`, or any
 object with ``transition(ctx) -> (F, Q)``, ``loglik(c_n, ctx, y)`` and optionally
 ``linear_measurement(ctx, y)``), kept apart as in nchopin/particles; tests/test_mpf.py checks
-it against a Kalman filter on a linear-Gaussian model. The filter reads only the sensor data
-and the database, never the truth.
+it against a Kalman filter on a linear-Gaussian model. Over a flight, :class:`MpfFlight`
+carries the INS and the filter between shots and :func:`gravfg.estimators.driver.run_shots`,
+the driver the PF shares, runs the loop over shots, resamples and collects the outputs. The
+filter reads only the sensor data and the database, never the truth.
 
 Measured
 --------

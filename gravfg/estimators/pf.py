@@ -75,9 +75,11 @@ more; "ignore" is overconfident by an order of magnitude. Cost: a few per cent (
 dead-reckoned route and the statement, under 0.1 s, and one more noise column under
 "markov"). Recommended for the realistic scenario: "white".
 
-The model (correction dynamics and likelihood) is kept apart from the algorithm (weights,
-resampling, gain) as in nchopin/particles. The filter reads only the sensor data and the
-database, never the truth.
+The model (correction dynamics and likelihood, :class:`CorrectionModel`) is kept apart from
+the algorithm (weights, gain: :class:`BootstrapPF`) as in nchopin/particles; :class:`PfFlight`
+carries both over a flight and :func:`gravfg.estimators.driver.run_shots`, the driver the MPF
+shares, runs the loop over shots, resamples and collects the outputs. The filter reads only
+the sensor data and the database, never the truth.
 """
 
 from __future__ import annotations
