@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numba import njit
 
+from gravfg.maps.cache import map_dir
 from gravfg.maps.errors import MapError, OutsideCoverageError
 from gravfg.maps.gridio import read_layer
 from gravfg.maps.kernels import layer_kernel, tensor_kernel, vector_kernel
@@ -36,12 +36,6 @@ from gravfg.maps.layer import GridLayer
 
 DEFAULT_FILE = Path(__file__).parent / "data" / "default_egm2008.nc"
 DEFAULT_NAME = "egm2008"
-
-
-def map_dir() -> Path:
-    """Where built layers live by default: ``$GRAVFG_MAP_DIR`` or ``~/.cache/gravfg/maps``."""
-    env = os.environ.get("GRAVFG_MAP_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "gravfg" / "maps"
 
 
 @dataclass(frozen=True)

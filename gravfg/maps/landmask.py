@@ -15,6 +15,7 @@ import os
 
 import numpy as np
 
+from gravfg.maps.cache import map_dir
 from gravfg.maps.errors import MapError
 
 
@@ -102,8 +103,6 @@ def _packed_reader(packed: np.ndarray):
 
 def _packed_file(src: str):
     """The packed mask's cache file for this mask file, or None where no cache can be kept."""
-    from gravfg.maps.database import map_dir
-
     try:
         size = os.path.getsize(src)
     except OSError:
