@@ -55,6 +55,15 @@ TURBULENCE_MIN_HEIGHT_M = 609.6
 #: Lowest speed with turbulence, m/s: the Dryden model's frozen field needs gusts (up to
 #: ~3 m/s rms) small against the speed.
 TURBULENCE_MIN_SPEED_MPS = 30.0
+#: Largest integer a scenario key (and the seed, and a flight index) may hold: TOML's integers
+#: are 64-bit signed, and so are the netCDF attributes a log records the seed and flight in.
+MAX_INT = 2**63 - 1
+#: Most waypoints a route may have. Planning a fly-by turn integrates its curvature (measured
+#: 0.03-0.09 s a turn), and every command plans the whole route (validate, run, each worker),
+#: whatever ``duration_s`` flies of it: 1000 turns took 94 s to validate, 200,000 would take hours.
+MAX_WAYPOINTS = 500
+#: Fewest shots an ellipse fit takes (a conic has 5 degrees of freedom; one more to fit it).
+ELLIPSE_FIT_MIN_WINDOW = 6
 
 
 class ScenarioError(ValueError):
@@ -763,8 +772,21 @@ def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
             raise ScenarioError(f"{pre}: expected an integer > 0 ({doc})")
         if kind == "int_nonneg" and value < 0:
             raise ScenarioError(f"{pre}: expected an integer >= 0 ({doc})")
+        if value > MAX_INT:
+            lo = 1 if kind == "int_pos" else 0
+            raise ScenarioError(
+                f"{pre}: expected an integer in [{lo}, 2**63 - 1 = {MAX_INT}] ({doc}): "
+                "too large for a 64-bit integer"
+            )
         return value
     if kind == "waypoints":
+        if isinstance(value, list) and len(value) > MAX_WAYPOINTS:  # before any repr of them
+            raise ScenarioError(
+                f"{where}: key '{key}': {len(value)} waypoints: expected at most "
+                f"{MAX_WAYPOINTS} (every command plans each fly-by turn of the whole route, "
+                "0.03-0.09 s a turn, whatever duration_s flies of it); fly a longer survey as "
+                "several scenarios"
+            )
         return _check_waypoints(pre, value, doc)
     if kind in ("str", "choice"):
         if not isinstance(value, str):
@@ -875,6 +897,11 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
         )
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"{source}: key 'seed' = {seed!r}: expected an integer >= 0")
+    if seed > MAX_INT:
+        raise ScenarioError(
+            f"{source}: key 'seed' = {seed!r}: expected an integer in [0, 2**63 - 1 = {MAX_INT}] "
+            "(a flight log records it as a 64-bit integer)"
+        )
     desc = data.get("description", "")
     if not isinstance(desc, str):
         raise ScenarioError(f"{source}: key 'description' = {desc!r}: expected a string")
@@ -923,6 +950,19 @@ def _cross_checks(s: Scenario) -> None:
         raise ScenarioError(
             f"{s.source}: [montecarlo] key 'estimators' = []: expected at least one of "
             f"{list(ESTIMATORS)}"
+        )
+    twice = sorted({e for e in s.montecarlo.estimators if s.montecarlo.estimators.count(e) > 1})
+    if twice:
+        # each estimator's results are keyed by its name: a second run would replace the
+        # first's figures in the report with another realisation's
+        raise ScenarioError(
+            f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
+            f"{', '.join(map(repr, twice))} given more than once: expected each estimator once"
+        )
+    if s.ellipse_fit.window < ELLIPSE_FIT_MIN_WINDOW:
+        raise ScenarioError(
+            f"{s.source}: [ellipse_fit] key 'window' = {s.ellipse_fit.window}: expected an "
+            f"integer >= {ELLIPSE_FIT_MIN_WINDOW} (a conic fit needs 6 shots; 20 typical)"
         )
     if s.pf.adaptive and s.pf.particles_max < s.pf.particles:
         raise ScenarioError(

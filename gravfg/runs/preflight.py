@@ -73,6 +73,8 @@ def preflight(scenario: Scenario, estimators: list[str], database=None) -> None:
         )
     duration = float(flown_seconds(scenario.route))
     _check_memory(scenario, estimators, duration)
+    if "ellipse_fit" in estimators:
+        _check_ellipse_window(scenario, duration)
     felt = scenario.world.imu_gravity == "full"
     if not (needs_map(estimators) or felt):
         return
@@ -220,6 +222,21 @@ def _check_felt_gravity(scenario: Scenario, database, t: np.ndarray, lla: np.nda
         )
 
 
+def _check_ellipse_window(scenario: Scenario, duration: float) -> None:
+    """The ellipse fit's window must fit in the flight's shots (else every fit is NaN)."""
+    from gravfg.sim.sensors import shot_epochs
+
+    shots = int(shot_epochs(scenario, int(math.floor(duration + 1e-9)) + 1).size)
+    w = scenario.ellipse_fit.window
+    if w > shots:
+        raise ScenarioError(
+            f"{scenario.source}: [ellipse_fit] key 'window' = {w}: expected at most the "
+            f"{shots} shots of the {duration:.0f} s flight (gradiometer.rate_hz = "
+            f"{scenario.gradiometer.rate_hz:g}): a fit needs 'window' valid shots, so a longer "
+            "window leaves every estimate undefined; shorten it or fly longer"
+        )
+
+
 def _load(scenario: Scenario, map_cfg, section: str) -> GravityDatabase:
     try:
         return GravityDatabase.from_config(map_cfg, base_dir=Path(scenario.source).parent)
@@ -254,6 +271,19 @@ def _check_coverage(scenario: Scenario, db: GravityDatabase, t, lla, keys: str) 
             {(ly.height - ly.height_range, ly.height + ly.height_range) for ly in db.layers}
         )
         ok = " or ".join(f"{lo:.0f}..{hi:.0f} m" for lo, hi in bands)
+        served = [lo <= r.height_m <= hi for lo, hi in bands]
+        off = [
+            i for i, w in enumerate(r.waypoints, 1) if not any(lo <= w[2] <= hi for lo, hi in bands)
+        ]
+        if any(served) and off:  # the start's height is served: a waypoint's height is not
+            i = off[0]
+            raise ScenarioError(
+                f"{scenario.source}: [route] key 'waypoints': waypoint {i} = "
+                f"{r.waypoints[i - 1]} has height {r.waypoints[i - 1][2]:g} m: the map ({keys}) "
+                f"serves only heights {ok} (a layer serves its own height +- height_range_m), "
+                f"first point outside {where}: expected waypoint heights in {ok}, or a map "
+                "built at that height ('gravfg map build --height ...')"
+            )
         raise ScenarioError(
             f"{scenario.source}: [route] key 'height_m' = {r.height_m}: the map ({keys}) "
             f"serves only heights {ok} (a layer serves its own height +- height_range_m), "
