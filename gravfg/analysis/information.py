@@ -93,8 +93,11 @@ def map_information_profile(truth, database) -> dict:
 
     Parameters
     ----------
-    truth : Truth
-        True 1 Hz positions and attitudes (heading gives the track direction).
+    truth : Truth or LogTruth
+        True 1 Hz positions; the track direction is the heading of the attitude ``C_nb``, or
+        without one (a CSV log's truth holds positions only) the direction of the velocity
+        ``v_n``, else of the positions' time derivative: the split needs the track, not the
+        attitude.
     database : GravityDatabase
 
     Returns
@@ -106,7 +109,7 @@ def map_information_profile(truth, database) -> dict:
     """
     lla = truth.lla
     v = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=True, strict=False)
-    yaw = np.arctan2(truth.C_nb[:, 1, 0], truth.C_nb[:, 0, 0])
+    yaw = _track_direction(truth)
     along = v.d_north * np.cos(yaw) + v.d_east * np.sin(yaw)
     cross = -v.d_north * np.sin(yaw) + v.d_east * np.cos(yaw)
     k = 1e-12
@@ -116,3 +119,22 @@ def map_information_profile(truth, database) -> dict:
         "along_E_per_km": along / k,
         "cross_E_per_km": cross / k,
     }
+
+
+def _track_direction(truth) -> np.ndarray:
+    """Direction of travel at each epoch, rad from north (see :func:`map_information_profile`)."""
+    if getattr(truth, "C_nb", None) is not None:
+        return np.arctan2(truth.C_nb[:, 1, 0], truth.C_nb[:, 0, 0])
+    v = getattr(truth, "v_n", None)
+    if v is None:
+        lla = np.asarray(truth.lla, float)
+        if lla.shape[0] < 2:
+            return np.zeros(lla.shape[0])
+        from gravfg.earth.geodesy import radii
+
+        r_n, r_e = radii(lla[:, 0])
+        t = np.asarray(truth.t, float)
+        north = np.gradient(np.unwrap(lla[:, 0]), t) * (r_n + lla[:, 2])
+        east = np.gradient(np.unwrap(lla[:, 1]), t) * (r_e + lla[:, 2]) * np.cos(lla[:, 0])
+        return np.arctan2(east, north)
+    return np.arctan2(v[:, 1], v[:, 0])

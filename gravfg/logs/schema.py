@@ -123,12 +123,19 @@ class LogTruth:
         True NED velocity, m/s.
     C_nb : ndarray, shape (m, 3, 3) or None
         True attitude.
+    omega_ib_b : ndarray, shape (n, 3) or None
+        Body rates over each IMU interval, rad/s: a log holds none; the bound of a strapdown
+        gradiometer takes the gyros' (:mod:`gravfg.logs.smooth`).
+    dt : float or None
+        IMU interval of ``omega_ib_b``, s.
     """
 
     t: np.ndarray
     lla: np.ndarray
     v_n: np.ndarray | None = None
     C_nb: np.ndarray | None = None
+    omega_ib_b: np.ndarray | None = None
+    dt: float | None = None
 
 
 @dataclass(frozen=True)

@@ -119,6 +119,14 @@ def _check_shots(log: FlightLog, estimators: list[str]) -> None:
             f"{log.source}: estimators {need} need gradiometer shots: the log has no "
             f"'/gradiometer' group (or no shot inside the IMU's time span)"
         )
+    w = log.scenario.ellipse_fit.window
+    valid = int(np.count_nonzero(~np.asarray(shots.failed, bool)))
+    if "ellipse_fit" in estimators and w > valid:
+        raise LogError(
+            f"{log.source}: [ellipse_fit] key 'window' = {w}: expected at most the log's "
+            f"{valid} valid shots: a fit needs 'window' valid shots, so a longer window leaves "
+            "every estimate undefined; give a shorter one (--set ellipse_fit.window=...)"
+        )
     spa = log.data.steps_per_alt
     k = np.rint(np.asarray(shots.t) / log.data.dt).astype(np.int64)
     bad = k % spa != 0
@@ -129,6 +137,25 @@ def _check_shots(log: FlightLog, estimators: list[str]) -> None:
             f"not at an altimeter reading time: the PF and the smoother step from reading to "
             f"reading, expected shot times on the altimeter grid ({spa * log.data.dt:g} s)"
         )
+
+
+def _bound_truth(log: FlightLog, scenario):
+    """The log's truth as the bound needs it: a strapdown axis needs the body rates.
+
+    A log's truth holds no body rates; the gyros' (the log's IMU, which the estimators turn
+    the axis with) stand in for them, off the truth's by the gyros' errors (Table 1: 0.05
+    micro-rad/s of bias against turn rates of 1e-2 rad/s). A truth without attitude, or with
+    epochs off the IMU's sample grid, gives no strapdown bound (its velocity is left out, which
+    :func:`gravfg.runs.outputs.run_bound` answers with no bound).
+    """
+    truth = log.truth
+    if truth is None or scenario.gradiometer.mount != "strapdown":
+        return truth
+    dt = float(log.data.dt)
+    k = np.asarray(truth.t, float) / dt
+    if truth.C_nb is None or truth.v_n is None or np.max(np.abs(k - np.rint(k))) > 1e-6:
+        return dataclasses.replace(truth, v_n=None)
+    return dataclasses.replace(truth, omega_ib_b=log.data.omega_ib_b, dt=dt)
 
 
 def epochs(estimates: dict, truth_t: np.ndarray | None) -> np.ndarray:
@@ -270,7 +297,9 @@ def smooth(
             )
         ds = compare(log.truth, est, field, log.flight_index)
         results = one_flight(ds, log.flight_index)
-        summary, bound = outputs.analyse(results, scen, estimators, database, log.truth)
+        summary, bound = outputs.analyse(
+            results, scen, estimators, database, _bound_truth(log, scen)
+        )
     return SmoothResult(
         estimates=est, trajectories=traj, results=results, summary=summary, bound=bound
     )
