@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from gravfg.config import ESTIMATORS, ScenarioError, load, parse_overrides
+from gravfg.config import ESTIMATORS, MAX_INT, ScenarioError, load, parse_overrides
 from gravfg.logs.schema import MAX_GAP_SAMPLES, LogError
 
 
@@ -118,12 +118,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from gravfg.maps import GravityDatabase
     from gravfg.runs import runner
 
+    if not 0 <= args.flight <= MAX_INT:  # the log records it as a 64-bit integer
+        return _fail(f"--flight {args.flight}: expected an integer in [0, 2**63 - 1 = {MAX_INT}]")
     ov = parse_overrides(args.set)
     if args.seed is not None:
         ov["seed"] = args.seed
     s = load(args.scenario, ov)
-    if args.flight < 0:
-        return _fail(f"--flight {args.flight}: expected an integer >= 0")
     _refuse_unwritable(Path(args.out), want_dir=False)
     _refuse_existing_log(Path(args.out), args.overwrite)
     db = GravityDatabase.from_config(s.map, base_dir=Path(s.source).parent)
@@ -156,6 +156,34 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``--set`` keys ``gravfg smooth`` cannot apply, and why: the flight is the log's. The
+#: estimators' sections ([pf], [mpf], [smoother], [ellipse_fit]), their model of the sensors
+#: ([ins], [altimeter], [gradiometer]), the map, montecarlo.estimators and, for a log without
+#: its own initial sigmas, [alignment]'s sigmas are applied.
+SMOOTH_FIXED = {
+    "route": "the route flown is the log's (its IMU and truth)",
+    "world": "the world the flight was flown in is the log's",
+    "map_error": "the field the shots measured is the log's (the evaluation's truth field "
+    "follows the log's scenario)",
+    "seed": "the log's 'seed' attribute selects the estimators' random streams",
+    "montecarlo.flights": "a log is one flight",
+    "alignment.draw_error": "the initial state is the log's [initial_state]",
+}
+
+
+def _refuse_fixed_overrides(overrides: dict) -> None:
+    """``smooth --set`` of a key the log fixes: refused, not silently ignored."""
+    for key in overrides:
+        why = SMOOTH_FIXED.get(key) or SMOOTH_FIXED.get(key.split(".")[0])
+        if why is not None:
+            raise LogError(
+                f"--set {key}: gravfg smooth cannot apply it: {why}; settings it applies: the "
+                "estimators' sections ([pf], [mpf], [smoother], [ellipse_fit]), their sensor "
+                "models ([ins], [altimeter], [gradiometer]), [map], [alignment] sigmas (for a log "
+                "without its own) and montecarlo.estimators"
+            )
+
+
 @_guard
 def cmd_smooth(args: argparse.Namespace) -> int:
     """Run the estimators on a log and write trajectories, summary and (with truth) report."""
@@ -166,6 +194,8 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from gravfg.maps import GravityDatabase
 
     t_start = time.perf_counter()
+    overrides = parse_overrides(args.set)
+    _refuse_fixed_overrides(overrides)
     if args.out and not args.check:  # before reading the log: refuse before any work
         _refuse_unwritable(Path(args.out), want_dir=True)
         _refuse_used_dir(Path(args.out), args.overwrite)
@@ -177,8 +207,16 @@ def cmd_smooth(args: argparse.Namespace) -> int:
         max_gap_samples=args.max_imu_gap,
         check_magnitudes=not args.no_magnitude_check,
         scenario=base,
-        overrides=parse_overrides(args.set),
+        overrides=overrides,
     )
+
+    told = [k for k in overrides if k.startswith("alignment.")]
+    if told and log.data.x0_sigma is not None:
+        raise LogError(
+            f"--set {told[0]}: gravfg smooth cannot apply it: the log's [initial_state] gives "
+            "the initial sigmas the estimators are told (sigma_position, sigma_velocity, "
+            "sigma_attitude); [alignment] applies only to a log without them"
+        )
 
     def say(msg: str) -> None:
         if not args.quiet:

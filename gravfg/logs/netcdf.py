@@ -265,12 +265,16 @@ def write_log(path: str | Path, groups: dict[str, xr.Dataset]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    mode = "w"
-    for name, ds in groups.items():
-        enc = {v: {"zlib": False} for v in ds.data_vars}
-        ds.to_netcdf(tmp, mode=mode, group=name or None, engine="netcdf4", encoding=enc)
-        mode = "a"
-    os.replace(tmp, path)
+    try:
+        mode = "w"
+        for name, ds in groups.items():
+            enc = {v: {"zlib": False} for v in ds.data_vars}
+            ds.to_netcdf(tmp, mode=mode, group=name or None, engine="netcdf4", encoding=enc)
+            mode = "a"
+        os.replace(tmp, path)
+    except BaseException:  # a failed (or interrupted) write leaves neither the log nor its tmp
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

@@ -51,6 +51,7 @@ significant digits, so a CSV log round-trips float64 values exactly.
 from __future__ import annotations
 
 import json
+import os
 import tomllib
 from pathlib import Path
 
@@ -125,6 +126,29 @@ def write_csv_log(header: str | Path, groups: dict[str, xr.Dataset]) -> list[Pat
     """
     header = Path(header)
     header.parent.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []  # temporary files: renamed at the end, removed on any failure
+    try:
+        paths = _write_csv_files(header, groups, written)
+        for p in reversed(paths):  # the header last: it names the tables
+            os.replace(_tmp_name(p), p)
+    except BaseException:
+        for t in written:
+            t.unlink(missing_ok=True)
+        raise
+    return paths
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def _write_csv_files(header: Path, groups: dict[str, xr.Dataset], written: list) -> list[Path]:
+    """:func:`write_csv_log`'s files, each to its temporary name (listed in ``written``)."""
+
+    def table(path: Path, columns: dict) -> None:
+        written.append(_tmp_name(path))
+        _write_table(written[-1], columns)
+
     stem = header.with_suffix("")
     root = groups[""].attrs
     lines = [f"format = {_toml_value(FORMAT_NAME)}", f"format_version = {FORMAT_VERSION}"]
@@ -149,7 +173,7 @@ def write_csv_log(header: str | Path, groups: dict[str, xr.Dataset]) -> list[Pat
     for nm in (a, b):
         for j, ax in enumerate("xyz"):
             cols[f"{nm}_{ax}"] = imu[nm].values[:, j]
-    _write_table(p, cols)
+    table(p, cols)
     paths.append(p)
     section("imu", dict(imu.attrs), {"file": p.name, "units": _units(imu, ("time", a, b))})
     tables = {"gradiometer": "shots", "altimeter": "altimeter", "truth": "truth"}
@@ -158,7 +182,7 @@ def write_csv_log(header: str | Path, groups: dict[str, xr.Dataset]) -> list[Pat
             continue
         ds = groups[g]
         p = Path(f"{stem}.{suffix}.csv")
-        _write_table(p, {c: ds[c].values for c in TABLE_COLUMNS[g]})
+        table(p, {c: ds[c].values for c in TABLE_COLUMNS[g]})
         paths.append(p)
         attrs = {k: v for k, v in ds.attrs.items() if k != "comment"}
         section(g, attrs, {"file": p.name, "units": _units(ds, TABLE_COLUMNS[g])})
@@ -166,7 +190,8 @@ def write_csv_log(header: str | Path, groups: dict[str, xr.Dataset]) -> list[Pat
     vals = {k: float(st[k].values) for k in SCALARS}
     vals.update({k: st[k].values.tolist() for k in STATE_VECTORS if k in st})
     section("initial_state", {}, {**vals, "units": _units(st, (*SCALARS, *STATE_VECTORS))})
-    header.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    written.append(_tmp_name(header))
+    written[-1].write_text("\n".join(lines) + "\n", encoding="utf-8")
     return paths
 
 
@@ -211,6 +236,7 @@ def _table(src: Path, sec: dict, name: str, columns) -> pd.DataFrame:
         df = pd.read_csv(p, skipinitialspace=True, **_EXACT)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise LogError(f"{p}: not a readable CSV table ({exc})") from None
+    _refuse_cut_last_record(p, len(df))
     df.columns = [str(c).strip() for c in df.columns]
     missing = [c for c in columns if c not in df.columns]
     if missing:
@@ -233,6 +259,27 @@ def _table(src: Path, sec: dict, name: str, columns) -> pd.DataFrame:
                 )
             raise LogError(f"{p}: column '{c}' has dtype {df[c].dtype}: expected numbers")
     return df
+
+
+def _refuse_cut_last_record(p: Path, rows: int) -> None:
+    """A table whose last record has no line end was cut (a copy or a write that stopped).
+
+    Its last number may have lost digits and still parse (``-9.80665`` cut to ``-9.8``), so
+    the only sign is the missing line end: every record gravfg writes ends with one.
+    """
+    with open(p, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        if fh.tell() == 0:
+            return
+        fh.seek(-1, os.SEEK_END)
+        if fh.read(1) in (b"\n", b"\r"):
+            return
+    raise LogError(
+        f"{p}: line {rows + 1}: the last record ends without a line end: the file looks "
+        "truncated (cut mid-record, its last number possibly short of digits); expected every "
+        "record to end with a newline: copy the file again, or delete that line (or add the "
+        "newline, if the record is complete)"
+    )
 
 
 def _attrs(sec: dict) -> dict:
