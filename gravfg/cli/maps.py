@@ -1,9 +1,10 @@
 """The ``gravfg map`` command group (argument parsing only; the work is in the maps modules).
 
 Wire it with ``register(subparsers)`` from the top-level parser. Negative numbers work as plain
-positional arguments (``gravfg map sample 53.1 -2.8 3000``): argparse treats ``-2.8`` as a
-value as long as no option of the parser looks like a negative number, which none here does
-(tested).
+arguments in every float form (``gravfg map sample 53.1 -2.8 3000``, ``-1e-3``, ``-.5``, ``-0``,
+``-inf``): argparse itself takes only ``-2.8``-like forms for values, so each parser here takes
+any argument that starts with ``-`` and parses as a float for a value (no option of these
+parsers looks like a number; tested).
 """
 
 from __future__ import annotations
@@ -16,6 +17,37 @@ from pathlib import Path
 from gravfg.maps.errors import MapError
 
 
+class _NegativeNumber:
+    """argparse's test of "a negative number, not an option", widened to every float form."""
+
+    @staticmethod
+    def match(text: str) -> bool:
+        if not text.startswith("-") or text.startswith("--"):
+            return False
+        try:
+            float(text)
+        except ValueError:
+            return False
+        return True
+
+
+def _numbers_as_values(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    # argparse's own pattern (-\d+ or -\d*.\d+) leaves -1e-3 to be taken as an option
+    parser._negative_number_matcher = _NegativeNumber()
+    return parser
+
+
+def _refuse_existing(out: Path, overwrite: bool, what: str = "--out") -> None:
+    """A layer file is never replaced unless asked: an existing ``--out`` needs ``--overwrite``."""
+    if out.is_dir():
+        raise MapError(f"argument '{what}' = {str(out)!r}: is a directory; give a file name in it")
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise MapError(
+            f"argument '{what}' = {str(out)!r}: the file already exists; choose another "
+            "--out, or give --overwrite to replace it"
+        )
+
+
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``map`` command group to an argparse ``subparsers`` object.
 
@@ -25,10 +57,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="map_command", metavar="COMMAND")
     sub.required = True
 
-    s = sub.add_parser(
-        "sample",
-        help="print dg_z/dz, the gravity disturbance vector and its gradient tensor (E, NED) "
-        "at one point as JSON",
+    s = _numbers_as_values(
+        sub.add_parser(
+            "sample",
+            help="print dg_z/dz, the gravity disturbance vector and its gradient tensor (E, NED) "
+            "at one point as JSON (a longitude beyond 180 is wrapped into (-180, 180])",
+        )
     )
     s.add_argument("lat_deg", type=float, metavar="LAT_DEG")
     s.add_argument("lon_deg", type=float, metavar="LON_DEG")
@@ -36,7 +70,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--scenario", help="use this scenario's [map] instead of the default grid")
     s.set_defaults(func=_sample)
 
-    b = sub.add_parser("build", help="synthesise an EGM2008 grid layer from the coefficients")
+    b = _numbers_as_values(
+        sub.add_parser("build", help="synthesise an EGM2008 grid layer from the coefficients")
+    )
     b.add_argument("--region", nargs=4, type=float, required=True, metavar=("S", "N", "W", "E"),
                    help="degrees")  # fmt: skip
     b.add_argument("--height", type=float, required=True, help="ellipsoidal height, m")
@@ -46,15 +82,27 @@ def register(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--coefficients", default=None, help="egm2008.egm.cof (default: PyPI pkg)")
     b.add_argument("--height-range", type=float, default=300.0,
                    help="half-width of the served height band, m (default 300)")  # fmt: skip
+    b.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out file (without it, it is refused, exit 2)",
+    )
     b.set_defaults(func=_build)
 
-    t = sub.add_parser("terrain", help="build the SRTM land layer (topographic forward model)")
+    t = _numbers_as_values(
+        sub.add_parser("terrain", help="build the SRTM land layer (topographic forward model)")
+    )
     t.add_argument("--srtm-dir", required=True, help="directory with SRTM3 .hgt tiles")
     t.add_argument("--out", default=None, help="output file (default: <map dir>/srtm_provence.nc)")
     t.add_argument("--height", type=float, default=3000.0, help="flight height, m")
     t.add_argument("--step-arcsec", type=float, default=15.0, help="layer grid step (default 15)")
     t.add_argument("--density", type=float, default=2670.0, help="kg/m^3 (default 2670)")
     t.add_argument("--name", default="srtm_provence", help="layer name")
+    t.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output file (without it, it is refused, exit 2)",
+    )
     t.set_defaults(func=_terrain)
 
     f = sub.add_parser("figure", help="the paper's Figure 2 for a scenario")
@@ -93,6 +141,7 @@ def _build(args) -> int:
     def go(a):
         from gravfg.maps.build import build_grid
 
+        _refuse_existing(Path(a.out), a.overwrite)
         out = build_grid(tuple(a.region), a.height, a.step_arcmin, a.out, a.degree,
                          a.coefficients, a.height_range)  # fmt: skip
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
@@ -103,10 +152,19 @@ def _build(args) -> int:
 
 def _terrain(args) -> int:
     def go(a):
+        try:  # before any tile is read: the forward model needs it
+            import harmonica  # noqa: F401
+        except ImportError:
+            raise MapError(
+                "the terrain layer's forward model needs harmonica, which is not installed: "
+                'pip install "gravfg[terrain]" (or, in a source checkout, '
+                'pip install -e ".[terrain]")'
+            ) from None
         from gravfg.maps.database import map_dir
         from gravfg.maps.terrain import build_terrain_layer
 
         out = Path(a.out) if a.out else map_dir() / f"{a.name}.nc"
+        _refuse_existing(out, a.overwrite)
         build_terrain_layer(a.srtm_dir, out, height=a.height, step_arcsec=a.step_arcsec,
                             density=a.density, name=a.name, log=print)  # fmt: skip
         print(f"wrote {out}")

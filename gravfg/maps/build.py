@@ -167,7 +167,8 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
     vector, [north, east, down] in mGal; null when no layer of the database carries the
     vector or none serves the point), ``tensor_ned_E`` (the gravity disturbance gradient
     tensor, :meth:`GravityDatabase.disturbance_tensor`: ``{"NN", "EE", "DD", "NE", "ND",
-    "ED"}`` in E, x = north, east, down; null as the vector is), plus the inputs.
+    "ED"}`` in E, x = north, east, down; null as the vector is), plus the inputs (the
+    longitude wrapped into (-180, 180]).
     """
     from gravfg.maps.database import default_database
 
@@ -175,6 +176,11 @@ def sample(lat_deg: float, lon_deg: float, height_m: float, db=None) -> dict:
     for key, v, lim in (("LAT_DEG", lat_deg, 90.0), ("LON_DEG", lon_deg, 360.0)):
         if not (math.isfinite(v) and abs(v) <= lim):
             raise MapError(f"argument '{key}' = {v}: expected a finite angle within +-{lim} deg")
+    # into (-180, 180], as scenarios are: the layers' longitudes are, and 359.9 is -0.1
+    if lon_deg > 180.0:
+        lon_deg -= 360.0
+    elif lon_deg <= -180.0:
+        lon_deg += 360.0
     if not math.isfinite(height_m):
         raise MapError(f"argument 'HEIGHT_M' = {height_m}: expected a finite height in metres")
     v = db.evaluate(math.radians(lat_deg), math.radians(lon_deg), height_m, gradient=True)

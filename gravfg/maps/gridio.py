@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +53,14 @@ def write_layer(layer: GridLayer, path: str | Path, attrs: dict | None = None) -
                         "shuffle": True}  # fmt: skip
     if "land" in ds:
         enc["land"] = {"zlib": True, "complevel": 9}
-    ds.to_netcdf(path, encoding=enc, engine="netcdf4")
+    # a temporary name, then a rename: a failed write leaves neither a half file nor its tmp
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        ds.to_netcdf(tmp, encoding=enc, engine="netcdf4")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
