@@ -116,6 +116,7 @@ HOSTILE_TOML = [
     "340282366920938463463374607431768211456", '""', '" "', '"a/b"', '"../../escape"',
     '"/dev/null/x"', '"C:\\\\x"', "[]", "[1, 2]", '["a", "b"]', "[[]]", '[""]', '["ins"]',
     "true", "false", "{}", "{a = 1}", "1", "2", "10", "0.5", "1e9", "1e-9", "1979-05-27",
+    '["pf", "pf"]', '["ins", "ins"]', "100000000", "18446744073709551616", "[[48.5, 0.0, 5000.0]]",
 ]  # fmt: skip
 hostile_values = st.one_of(
     st.sampled_from(HOSTILE_TOML),
@@ -281,6 +282,23 @@ def test_smooth_check_corrupted_log(tmp_path_factory, clean_log, kind, data):
     _check(["smooth", log, "--check"], root)
 
 
+@settings(
+    deadline=None,
+    max_examples=40,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(st.sampled_from(FIELDS + [("", "seed"), ("", "name")]), hostile_values)
+def test_smooth_check_hostile_overrides(tmp_path_factory, clean_log, field, value):
+    """`gravfg smooth LOG --check --set SECTION.KEY=VALUE`: exit 0 or 2 (a key the log fixes,
+    such as the route, refused), no traceback, the log unchanged."""
+    root = tmp_path_factory.mktemp("o")
+    log = root / "log.nc"
+    log.write_bytes(clean_log[1].read_bytes())
+    sec, key = field
+    _check(["smooth", log, "--check", "--set", f"{f'{sec}.' if sec else ''}{key}={value}"], root)
+
+
 # ------------------------------------------------------------------ 3. hostile paths
 
 
@@ -288,6 +306,8 @@ def test_smooth_check_corrupted_log(tmp_path_factory, clean_log, kind, data):
 def sandbox(tmp_path, clean_log):
     """A directory with the things users point gravfg at by mistake."""
     (tmp_path / "exists.txt").write_text("precious\n")
+    (tmp_path / "exists.nc").write_text("a precious layer\n")
+    (tmp_path / "srtm").mkdir()
     (tmp_path / "adir").mkdir()
     (tmp_path / "emptydir").mkdir()
     (tmp_path / "empty.toml").write_bytes(b"")
@@ -411,6 +431,60 @@ CASES = [
     _case("smooth-scenario-binary", ["smooth", "log.nc", "--check", "--scenario", "binary.toml"]),
     _case("smooth-map-missing", ["smooth", "log.nc", "--check", "--map", "missing.nc"]),
     _case("smooth-map-text", ["smooth", "log.nc", "--check", "--map", "text.nc"]),
+    # simulate: flight index and seed beyond 64 bits, refused before anything is written
+    *[
+        _case(f"simulate-{n}", ["simulate", SCEN, *SHORT, "--quiet", *a, "--out", o])
+        for n, a, o in [
+            ("flight-huge", ["--flight", "99999999999999999999"], "s.nc"),
+            ("flight-2**63", ["--flight", str(2**63)], "s.toml"),
+            ("flight-negative", ["--flight", "-1"], "s.nc"),
+            ("seed-huge", ["--seed", "99999999999999999999"], "s.toml"),
+            ("set-seed-2**64", ["--set", f"seed={2**64}"], "s.nc"),
+        ]
+    ],
+    # smooth --set of what the log fixes; an ellipse-fit window longer than the log
+    *[
+        _case(f"smooth-set-{k}", ["smooth", "log.nc", "--check", "--set", k])
+        for k in [
+            "route.height_m=5000",
+            "world.attitude='coordinated'",
+            "seed=3",
+            "map_error.kind='random_field'",
+            "montecarlo.flights=3",
+            "alignment.position_m=10",
+            'montecarlo.estimators=["pf","pf"]',
+        ]
+    ],  # fmt: skip
+    _case(
+        "smooth-ellipse-window",
+        [
+            "smooth",
+            "log.nc",
+            "--estimators",
+            "ellipse_fit",
+            "--set",
+            "ellipse_fit.window=1000",
+            "--quiet",
+            "--out",
+            "o",
+        ],
+        ["o"],
+    ),  # fmt: skip
+    # map sample: every negative float form, longitudes beyond 180
+    *[
+        _case(f"map-sample-form-{n}", ["map", "sample", *v])
+        for n, v in [
+            ("lon-exp", ["48", "-1e-3", "3000"]),
+            ("lon-dot", ["48", "-.5", "3000"]),
+            ("lon-zero", ["48", "-0", "3000"]),
+            ("lat-exp", ["-4.8e1", "2", "3000"]),
+            ("h-exp", ["48", "2", "-3e3"]),
+            ("lon-359.9", ["48", "359.9", "3000"]),
+            ("lon--359.9", ["48", "-359.9", "3000"]),
+            ("lon-ninf", ["48", "-inf", "3000"]),
+            ("lon-nan", ["48", "-nan", "3000"]),
+        ]
+    ],  # fmt: skip
     # map sample
     *[
         _case(f"map-sample-{n}", ["map", "sample", *v])
@@ -461,6 +535,57 @@ CASES = [
             ("region-out-of-range", ["-100", "100", "1", "2"], "3000", "b.nc"),
         ]
     ],
+    # map build and terrain: an existing --out is kept unless --overwrite
+    _case(
+        "map-build-out-exists",
+        [
+            "map",
+            "build",
+            "--region",
+            "44",
+            "45",
+            "1",
+            "2",
+            "--height",
+            "3000",
+            "--degree",
+            "8",
+            "--step-arcmin",
+            "20",
+            "--out",
+            "exists.nc",
+        ],
+    ),  # fmt: skip
+    _case(
+        "map-build-overwrite",
+        [
+            "map",
+            "build",
+            "--region",
+            "44",
+            "45",
+            "1",
+            "-1e-3",
+            "--height",
+            "3000",
+            "--degree",
+            "8",
+            "--step-arcmin",
+            "20",
+            "--out",
+            "exists.nc",
+            "--overwrite",
+        ],
+        ["exists.nc"],
+    ),  # fmt: skip
+    _case(
+        "map-terrain-out-exists", ["map", "terrain", "--srtm-dir", "srtm", "--out", "exists.nc"]
+    ),  # fmt: skip
+    _case(
+        "map-terrain-overwrite",
+        ["map", "terrain", "--srtm-dir", "srtm", "--out", "exists.nc", "--overwrite"],
+        ["exists.nc"],
+    ),  # fmt: skip
     # map terrain
     _case(
         "map-terrain-missing",
