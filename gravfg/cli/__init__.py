@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from gravfg._version import __version__
@@ -58,20 +61,36 @@ def _flights(value: int | None, default: int, flag: str = "--flights") -> int:
     return n
 
 
-def _executor(args: argparse.Namespace):
-    """The executor of ``--executor``/``--scheduler``/``--workers`` (a context manager)."""
-    from gravfg.runs.executors import make_executor
+@contextlib.contextmanager
+def _executor(args: argparse.Namespace) -> Iterator:
+    """The executor of ``--executor``/``--scheduler``/``--workers``, open while in use.
+
+    A Dask cluster that fails the run (its scheduler lost, a flight that keeps killing its
+    workers) is a one-line error (the finished flights are on disk, and the same command
+    resumes), not a traceback.
+    """
+    from gravfg.runs.executors import ClusterError, make_executor
 
     kind = args.executor or ("dask" if args.scheduler else "process")
     if args.workers is not None and args.workers <= 0:
         raise CliError(f"--workers {args.workers}: expected a positive integer")
     try:
         ex = make_executor(kind, args.workers, args.scheduler)
+        if kind == "dask":
+            # gravfg says itself what failed and how to resume; distributed's own log lines (a
+            # traceback when the scheduler connection drops, warnings as a local cluster
+            # stops) would bury that one line. Set after make_executor imported distributed,
+            # whose import sets the level from its configuration.
+            logging.getLogger("distributed").setLevel(logging.CRITICAL)
         if args.scheduler:  # fail fast, before the run creates anything in --out
             ex.connect()
-        return ex
     except (ImportError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    with ex:
+        try:
+            yield ex
+        except ClusterError as exc:
+            raise CliError(str(exc)) from None
 
 
 def _can_write_in(directory: Path) -> bool:

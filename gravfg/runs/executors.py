@@ -31,7 +31,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -375,13 +375,8 @@ class DaskExecutor:
         """
         if self._client is not None or not self.scheduler:
             return
-        from distributed import Client
-
         try:
-            # not the process's default client: a failed connection must leave nothing
-            # behind (xarray's netCDF locks follow the default client: a half-made one made
-            # later writes in this process try to reach the bad address)
-            self._client = Client(self.scheduler, timeout=timeout, set_as_default=False)
+            self._client = _open_client(self.scheduler, timeout)
         except (OSError, ValueError, TypeError) as exc:
             raise ValueError(
                 f"--scheduler {self.scheduler!r}: cannot connect to a Dask scheduler ({exc}); "
@@ -389,20 +384,22 @@ class DaskExecutor:
                 "scheduler, or leave --scheduler out to start a local cluster"
             ) from None
 
-    def _ensure(self):
+    def _ensure(self, n_tasks: int):
         if self._client is None:
-            from distributed import Client, LocalCluster
+            from distributed import LocalCluster
 
             if self.scheduler:
                 self.connect()
             else:
+                # As the process pool: no more workers than flights to compute (each worker
+                # is a process that imports the estimators and loads the map).
                 self._cluster = LocalCluster(
-                    n_workers=self.workers,
+                    n_workers=max(1, min(self.workers, n_tasks)),
                     threads_per_worker=1,
                     processes=True,
                     dashboard_address=None,
                 )
-                self._client = Client(self._cluster, set_as_default=False)
+                self._client = _open_client(self._cluster, CONNECT_TIMEOUT_S)
         return self._client
 
     def run(self, tasks: Iterable[Task], on_progress: OnProgress | None = None) -> Iterator[Done]:
@@ -412,12 +409,11 @@ class DaskExecutor:
         flights.
         """
         from distributed import as_completed
-        from distributed.client import FutureCancelledError
 
         tasks = list(tasks)
         if not tasks:
             return
-        client = self._ensure()
+        client = self._ensure(len(tasks))
         tries: dict[Task, int] = {}
         futs = {}
 
@@ -434,38 +430,104 @@ class DaskExecutor:
             futs[f] = t
             return f
 
-        ac = as_completed([submit(t) for t in tasks])
+        # Our client is not the process's default one, which as_completed would look for:
+        # it is given the client's event loop instead.
+        ac = as_completed([submit(t) for t in tasks], loop=client.loop)
         for f in ac:
             t = futs.pop(f)
             try:
                 ds, walls = f.result()
-            except (FutureCancelledError, KeyboardInterrupt):
+            except KeyboardInterrupt:
                 raise
             except Exception as exc:
-                if tries[t] > self.resubmit or not _is_worker_loss(exc):
+                left = f"{len(futs) + 1} of {len(tasks)} flights not computed"
+                if _is_scheduler_loss(exc, client):
+                    raise ClusterError(
+                        f"{self._where()}: lost the connection to the Dask scheduler, {left}; "
+                        f"{_RESUME}, with the scheduler running"
+                    ) from None
+                if not _is_worker_loss(exc):
                     raise
+                if tries[t] > self.resubmit:
+                    raise ClusterError(
+                        f"{self._where()}: flight {t.index} was lost with its Dask worker "
+                        f"{tries[t]} times ({type(exc).__name__}), {left}; check the workers' "
+                        f"logs (memory limit?), then {_RESUME}"
+                    ) from None
                 ac.add(submit(t))
                 continue
             finally:
                 f.release()
             yield Done(t, walls, ds)
 
+    def _where(self) -> str:
+        return f"--scheduler {self.scheduler}" if self.scheduler else "--executor dask"
+
     def abort(self) -> None:
         """Cancel whatever is still queued or running on the cluster for this client."""
-        if self._client is not None:
+        client = self._client
+        if client is not None and client.status == "running":
             try:
-                self._client.cancel(list(self._client.futures.values()), force=True)
+                client.cancel(list(client.futures.values()), force=True)
             except Exception:  # the cluster may be gone already
                 pass
 
     def close(self) -> None:
         """Close the client and the local cluster (if they were started here)."""
         if self._own_client and self._client is not None:
-            self._client.close()
+            _close_client(self._client)
             self._client = None
         if self._cluster is not None:
             self._cluster.close()
             self._cluster = None
+
+
+class ClusterError(RuntimeError):
+    """The Dask cluster failed a run: its scheduler went away, or a flight kept killing workers.
+
+    The flights finished until then are on disk; the message says how to resume.
+    """
+
+
+_RESUME = "every finished flight is saved: run the same command again to compute only the rest"
+
+
+def _open_client(address, timeout: float):
+    """A client of ``address`` (a scheduler's address or a cluster), not the default one.
+
+    Not the process's default client: a failed connection must leave nothing behind
+    (xarray's netCDF locks follow the default client: a half-made one made later writes in
+    this process try to reach the bad address). And a client whose constructor failed (a
+    malformed address) is closed here, while its event loop runs: left to its finaliser at
+    interpreter exit, it waited 10 s for a stopped loop and printed a traceback.
+    """
+    from distributed import Client
+
+    client = Client.__new__(Client)
+    try:
+        client.__init__(address, timeout=timeout, set_as_default=False)
+    except BaseException:
+        _close_client(client)
+        raise
+    return client
+
+
+def _close_client(client) -> None:
+    """Close ``client`` within a few seconds, whatever state its scheduler is in."""
+    if getattr(client, "status", "newly-created") in ("closed", "newly-created"):
+        return
+    try:
+        client.close(timeout=CONNECT_TIMEOUT_S)
+    except Exception:  # a scheduler gone or a client half made: nothing left to release
+        client.status = "closed"
+
+
+def _is_scheduler_loss(exc: BaseException, client) -> bool:
+    from distributed.client import FutureCancelledError
+
+    if isinstance(exc, FutureCancelledError) and exc.reason == "scheduler-connection-lost":
+        return True
+    return isinstance(exc, CancelledError) and client.status != "running"
 
 
 def _is_worker_loss(exc: BaseException) -> bool:
