@@ -195,7 +195,9 @@ def assert_same_results(out: Path, ref: Path, flights: int) -> None:
         assert sorted(got[name]) == sorted(arrays), name
         for k, v in arrays.items():
             np.testing.assert_array_equal(got[name][k], v, err_msg=f"{name}: {k}")
-    assert summary_numbers(out) == summary_numbers(ref)
+    # as text: a NaN statistic equals itself there
+    as_text = [json.dumps(summary_numbers(d), sort_keys=True) for d in (out, ref)]
+    assert as_text[0] == as_text[1]
 
 
 def assert_clean_success(r: subprocess.CompletedProcess) -> None:
@@ -208,13 +210,25 @@ def assert_clean_success(r: subprocess.CompletedProcess) -> None:
 RUN = ["--estimators", "ins", "--flights", "2", "--set", "route.duration_s=30"]
 
 
+def process_reference(out: Path, run: list[str]) -> Path:
+    """``run`` computed in this process on the process executor (two worker processes), with
+    ``summary.json`` made by the function ``gravfg run`` makes it with (the report aside)."""
+    from gravfg import config
+    from gravfg.runs import montecarlo, outputs
+    from gravfg.runs.executors import ProcessExecutor
+
+    opts = dict(zip(run[::2], run[1::2], strict=True))
+    s = config.load(SCENARIO, config.parse_overrides([opts["--set"]]))
+    est, flights = opts["--estimators"].split(","), int(opts["--flights"])
+    with ProcessExecutor(2) as ex, montecarlo.run(s, flights, est, out, executor=ex) as res:
+        summary, _ = outputs.analyse(res, s, est, outputs.map_database(s, est), requested=flights)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return out
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> Path:
-    """The same run on the process executor (two worker processes)."""
-    out = tmp_path_factory.mktemp("ref") / "run"
-    r = gravfg_run(out, *RUN, "--executor", "process", "--workers", "2")
-    assert r.returncode == 0, r.stderr
-    return out
+    return process_reference(tmp_path_factory.mktemp("ref") / "run", RUN)
 
 
 def test_scheduler_matches_process_executor(servers, reference, tmp_path):
@@ -257,22 +271,20 @@ def test_malformed_scheduler_refused_quickly(tmp_path):
     # waited 10 s for an event loop already stopped, then printed a traceback.
     argv = [sys.executable, "-X", "dev", "-m", "gravfg.cli", "run", SCENARIO, *RUN]
     argv += ["--scheduler", "notanaddress", "--quiet", "--out", str(tmp_path / "run")]
-    t0 = time.monotonic()
-    r = subprocess.run(argv, capture_output=True, text=True, env=server_env(), timeout=120)
-    took = time.monotonic() - t0
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.startswith("gravfg: error: --scheduler 'notanaddress'"), r.stderr
-    assert "missing port number" in r.stderr and "tcp://host:8786" in r.stderr, r.stderr
-    assert r.stderr.count("\n") == 1, r.stderr  # no Client.__del__ traceback
+    proc = subprocess.Popen(
+        argv, stderr=subprocess.PIPE, text=True, env=server_env(), start_new_session=True
+    )
+    try:
+        first = proc.stderr.readline()
+        t_said = time.monotonic()
+        rest = proc.stderr.read()
+        proc.wait(timeout=120)
+        t_exit = time.monotonic()
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 2, first + rest
+    assert first.startswith("gravfg: error: --scheduler 'notanaddress'"), first
+    assert "missing port number" in first and "tcp://host:8786" in first, first
+    assert rest == "", rest  # no Client.__del__ traceback
+    assert t_exit - t_said < 5.0, f"exited {t_exit - t_said:.1f} s after the message"
     assert not (tmp_path / "run").exists()
-    # start-up and scenario checks take a few seconds on a loaded machine; the 10 s wait
-    # on a stopped loop must not be there
-    assert took < 9.0 + _startup_s(), took
-
-
-def _startup_s() -> float:
-    """Wall time of importing the CLI and distributed in a fresh interpreter (this machine)."""
-    t0 = time.monotonic()
-    code = "import gravfg.cli, distributed, gravfg.runs.executors"
-    subprocess.run([sys.executable, "-X", "dev", "-c", code], env=server_env(), check=True)
-    return time.monotonic() - t0

@@ -80,8 +80,10 @@ def _executor(args: argparse.Namespace) -> Iterator:
             # gravfg says itself what failed and how to resume; distributed's own log lines (a
             # traceback when the scheduler connection drops, warnings as a local cluster
             # stops) would bury that one line. Set after make_executor imported distributed,
-            # whose import sets the level from its configuration.
-            logging.getLogger("distributed").setLevel(logging.CRITICAL)
+            # whose import sets the levels (some loggers have their own) from its configuration.
+            names = [n for n in logging.root.manager.loggerDict if n.startswith("distributed.")]
+            for name in ("distributed", *names):
+                logging.getLogger(name).setLevel(logging.CRITICAL)
         if args.scheduler:  # fail fast, before the run creates anything in --out
             ex.connect()
     except (ImportError, ValueError) as exc:

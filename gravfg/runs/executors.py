@@ -444,15 +444,15 @@ class DaskExecutor:
                 if _is_scheduler_loss(exc, client):
                     raise ClusterError(
                         f"{self._where()}: lost the connection to the Dask scheduler, {left}; "
-                        f"{_RESUME}, with the scheduler running"
+                        f"{_SAVED}: once a scheduler runs, {_RESUME}"
                     ) from None
                 if not _is_worker_loss(exc):
                     raise
                 if tries[t] > self.resubmit:
                     raise ClusterError(
                         f"{self._where()}: flight {t.index} was lost with its Dask worker "
-                        f"{tries[t]} times ({type(exc).__name__}), {left}; check the workers' "
-                        f"logs (memory limit?), then {_RESUME}"
+                        f"{tries[t]} times ({type(exc).__name__}), {left}; {_SAVED}: check "
+                        f"the workers' logs (memory limit?), then {_RESUME}"
                     ) from None
                 ac.add(submit(t))
                 continue
@@ -489,7 +489,8 @@ class ClusterError(RuntimeError):
     """
 
 
-_RESUME = "every finished flight is saved: run the same command again to compute only the rest"
+_SAVED = "every finished flight is saved"
+_RESUME = "run the same command again to compute only the rest"
 
 
 def _open_client(address, timeout: float):
