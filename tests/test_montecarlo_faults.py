@@ -137,7 +137,9 @@ def _cluster(processes: bool):
 
 def test_dask_local_cluster_matches_local(short, reference, tmp_path):
     distributed, cluster = _cluster(processes=False)
-    with cluster, distributed.Client(cluster) as client:
+    # not the process's default client (gravfg's own is not one): the executor must not rely
+    # on a default client being there
+    with cluster, distributed.Client(cluster, set_as_default=False) as client:
         ex = DaskExecutor(client=client)
         lines: list[str] = []
         with montecarlo.run(short, 6, EST, tmp_path / "d", executor=ex, log=lines.append) as r:
@@ -153,7 +155,7 @@ def test_dask_worker_dies_mid_flight(short, reference, tmp_path):
     # the comparison exact; four flights with one killed worker is enough.
     distributed, cluster = _cluster(processes=True)
     killed: list[int] = []
-    with cluster, distributed.Client(cluster) as client:
+    with cluster, distributed.Client(cluster, set_as_default=False) as client:
         pids = client.run(os.getpid)
         client.wait_for_workers(2)
 
