@@ -12,6 +12,8 @@ and are killed at teardown, whatever the test's outcome.
   more workers than the process pool would.
 - ``test_malformed_scheduler_refused_quickly``: ``--scheduler notanaddress`` is one line, exit 2,
   at once: no wait for a dead event loop at exit, no ``Client.__del__`` traceback.
+- ``test_flight_that_keeps_killing_workers_is_a_clear_error``: a flight Dask gave up on more
+  often than allowed ends the run with a message naming it and how to resume.
 
 Faults (a worker or the scheduler killed mid-run) and a soak are in ``test_slow_dask.py``.
 """
@@ -26,6 +28,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -288,3 +291,30 @@ def test_malformed_scheduler_refused_quickly(tmp_path):
     assert rest == "", rest  # no Client.__del__ traceback
     assert t_exit - t_said < 5.0, f"exited {t_exit - t_said:.1f} s after the message"
     assert not (tmp_path / "run").exists()
+
+
+def test_flight_that_keeps_killing_workers_is_a_clear_error(monkeypatch, tmp_path):
+    """A flight Dask gave up on (``KilledWorker``) more often than ``resubmit`` allows ends
+    the run with a :class:`ClusterError` naming the flight and how to resume (``gravfg``
+    prints it as one line, exit 2, as it does a lost scheduler above)."""
+    import distributed
+    from distributed.scheduler import KilledWorker
+
+    from gravfg import config
+    from gravfg.runs import executors, montecarlo
+
+    def dies(spec, index):
+        gone = SimpleNamespace(address="tcp://127.0.0.1:1")
+        raise KilledWorker(f"flight-{index}", gone, allowed_failures=3)
+
+    monkeypatch.setattr(executors, "_dask_flight", dies)
+    s = config.load(SCENARIO, {"route.duration_s": 30})
+    kw = dict(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+    with distributed.LocalCluster(**kw) as cluster:
+        with distributed.Client(cluster, set_as_default=False) as client:
+            ex = executors.DaskExecutor(client=client, resubmit=1)
+            with pytest.raises(executors.ClusterError) as err:
+                montecarlo.run(s, 1, ["ins"], tmp_path / "run", executor=ex, progress=False)
+    msg = str(err.value)
+    assert "flight 0 was lost with its Dask worker 2 times (KilledWorker)" in msg, msg
+    assert "run the same command again" in msg and "\n" not in msg, msg

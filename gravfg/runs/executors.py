@@ -45,6 +45,9 @@ EXECUTORS = ("process", "dask")
 #: Seconds a client waits for a Dask scheduler before giving up (distributed's default: 30).
 CONNECT_TIMEOUT_S = 5.0
 
+#: Seconds a client waits for the scheduler of a local cluster it has just started.
+LOCAL_CONNECT_TIMEOUT_S = 30.0
+
 #: Seconds between two heartbeats of one running flight.
 HEARTBEAT_S = 0.5
 
@@ -336,11 +339,16 @@ class DaskExecutor:
         :class:`~distributed.LocalCluster` of ``workers`` single-threaded worker processes is
         started (and stopped at the end).
     workers : int, optional
-        Workers of the local cluster (default: the machine's cores).
+        Workers of the local cluster (default: the machine's cores), at most the flights of
+        the first run to compute, as for the process pool.
     client : distributed.Client, optional
-        Use this client (tests, notebooks); it is not closed here.
+        Use this client (tests, notebooks); it is not closed here, and need not be the
+        process's default client.
     resubmit : int
         How many times a flight that Dask gave up on (its workers died) is submitted again.
+
+    A lost scheduler, or a flight lost with its workers more than ``resubmit`` times, ends the
+    run with a :class:`ClusterError` saying how to resume (every finished flight is on disk).
     """
 
     name = "dask"
@@ -399,7 +407,9 @@ class DaskExecutor:
                     processes=True,
                     dashboard_address=None,
                 )
-                self._client = _open_client(self._cluster, CONNECT_TIMEOUT_S)
+                # distributed's own connect timeout: the cluster is up, but workers starting on
+                # a loaded machine can keep its scheduler busy for a while
+                self._client = _open_client(self._cluster, LOCAL_CONNECT_TIMEOUT_S)
         return self._client
 
     def run(self, tasks: Iterable[Task], on_progress: OnProgress | None = None) -> Iterator[Done]:
@@ -519,8 +529,8 @@ def _close_client(client) -> None:
         return
     try:
         client.close(timeout=CONNECT_TIMEOUT_S)
-    except Exception:  # a scheduler gone or a client half made: nothing left to release
-        client.status = "closed"
+    except Exception:  # a scheduler gone or a client half made: nothing left to release,
+        client.status = "closed"  # and its finaliser must not wait for it again at exit
 
 
 def _is_scheduler_loss(exc: BaseException, client) -> bool:
