@@ -34,8 +34,9 @@ pytestmark = pytest.mark.slow
 
 psutil = pytest.importorskip("psutil")
 
-#: Flights of a few seconds each (the unaided INS over 3000 s), so a kill lands mid-flight.
-LONG = ["--estimators", "ins", "--flights", "4", "--set", "route.duration_s=3000"]
+#: Flights of several seconds each (the unaided INS over 8000 s), so a kill lands mid-flight.
+N_LONG = 6
+LONG = ["--estimators", "ins", "--flights", str(N_LONG), "--set", "route.duration_s=8000"]
 
 
 @pytest.fixture(scope="module")
@@ -49,16 +50,26 @@ def _worker_processes(nanny) -> list:
     return [k for k in kids if "spawn_main" in " ".join(k.cmdline())]
 
 
-def _busy(proc, over_s: float = 0.3) -> bool:
-    """Whether ``proc`` is computing (a flight), not waiting for one, over ``over_s``.
+def _busy(procs: list, over_s: float = 0.3) -> list:
+    """Those of ``procs`` computing (a flight), not waiting for one, over ``over_s``.
 
     An idle worker uses about 1 % of a core; one in a flight most of a core, or of its share
     on a loaded machine.
     """
-    try:
-        return proc.cpu_percent(interval=over_s) > 15.0
-    except psutil.Error:
-        return False
+    for p in procs:
+        try:
+            p.cpu_percent(None)
+        except psutil.Error:
+            pass
+    time.sleep(over_s)
+    out = []
+    for p in procs:
+        try:
+            if p.cpu_percent(None) > 15.0:
+                out.append(p)
+        except psutil.Error:
+            pass
+    return out
 
 
 def test_worker_killed_mid_flight(servers, long_reference, tmp_path):  # noqa: F811
@@ -71,18 +82,17 @@ def test_worker_killed_mid_flight(servers, long_reference, tmp_path):  # noqa: F
         wait_for_flights(out, 1, proc)
         deadline = time.monotonic() + 60
         while not killed and time.monotonic() < deadline and proc.poll() is None:
-            for w in (w for n in nannies for w in _worker_processes(n)):
-                if _busy(w):
-                    left = 4 - len(list((out / "flights").glob("flight_*.nc")))
-                    w.kill()  # SIGKILL
-                    killed.append((w.pid, left))
-                    break
+            busy = _busy([w for n in nannies for w in _worker_processes(n)])
+            if busy:
+                left = N_LONG - len(list((out / "flights").glob("flight_*.nc")))
+                busy[0].kill()  # SIGKILL
+                killed.append((busy[0].pid, left))
 
     r = gravfg_run(out, *LONG, "--scheduler", address, on_start=kill_a_busy_worker)
     assert killed, "no worker was busy with a flight after the first one was saved"
     assert killed[0][1] >= 1, killed  # a flight was still to come: the killed one's
     assert_clean_success(r)
-    assert_same_results(out, long_reference, 4)
+    assert_same_results(out, long_reference, N_LONG)
 
 
 def test_scheduler_killed_mid_run_then_resumed(servers, long_reference, tmp_path):  # noqa: F811
@@ -104,7 +114,7 @@ def test_scheduler_killed_mid_run_then_resumed(servers, long_reference, tmp_path
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
     assert took < 30, f"{took:.1f} s from the scheduler's death to gravfg's exit"
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "flights").glob("flight_*.nc")}
-    assert 1 <= len(kept) < 4, kept
+    assert 1 <= len(kept) < N_LONG, kept
 
     servers.stop()  # the old workers too: a new cluster
     _, address = servers.scheduler()
@@ -113,7 +123,7 @@ def test_scheduler_killed_mid_run_then_resumed(servers, long_reference, tmp_path
     assert_clean_success(r)
     again = {p.name: p.stat().st_mtime_ns for p in (out / "flights").glob("flight_*.nc")}
     assert {k: again[k] for k in kept} == kept  # the saved flights were not computed again
-    assert_same_results(out, long_reference, 4)
+    assert_same_results(out, long_reference, N_LONG)
 
 
 #: 40 short flights, the particle filter (the map) among the estimators.
