@@ -27,6 +27,7 @@ from gravfg import earth
 from gravfg.config import Gradiometer
 from gravfg.factors import (
     GaussianMixture2D,
+    KeyframeMeasurements,
     ShotModel,
     altimeter_factor,
     altimeter_residuals,
@@ -89,10 +90,12 @@ def run(quick: bool = False) -> list[dict]:
     values.insert(vkey, np.array([80.0, -50.0, 0.3]))
     tau = np.arange(5.0)
     factors["keyframe_factor (5 shots + 5 altimeter readings)"] = keyframe_factor(
-        key, vkey, alt_h=np.full(5, 2990.0), alt_tau=tau, alt_offset_b=np.zeros((5, 3)),
-        alt_sigma=5.0, s0=np.full(5, s0), s1=np.full(5, s1), shot_tau=tau,
-        shot_offset_b=np.zeros((5, 3)), shot_sigma=model.sigma_s, model=model, database=db,
-        gravity_e=np.array([0.0, 0.0, -9.8]),
+        key, KeyframeMeasurements(
+            alt_h=np.full(5, 2990.0), alt_tau=tau, alt_offset_b=np.zeros((5, 3)), alt_sigma=5.0,
+            s0=np.full(5, s0), s1=np.full(5, s1), shot_tau=tau, shot_offset_b=np.zeros((5, 3)),
+            shot_sigma=model.sigma_s, model=model, database=db,
+            gravity_e=np.array([0.0, 0.0, -9.8]),
+        ), velocity_key=vkey,
     )  # fmt: skip
     rows = []
     for name, f in factors.items():

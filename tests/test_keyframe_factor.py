@@ -20,6 +20,7 @@ from test_factors import MAP, MODEL, random_poses, shot_near_ellipse
 from gravfg import earth
 from gravfg.estimators.smoother.graph import tie_gravity
 from gravfg.factors import (
+    KeyframeMeasurements,
     altimeter_factor,
     altimeter_residuals,
     geodetic,
@@ -76,8 +77,8 @@ def test_jacobians_match_central_differences(rng):
         vel = rng.normal(0.0, 100.0, 3)
         e = np.array([rng.normal(0.0, 5.0), rng.normal(0.0, 2e-9)])
         case = _case(rng, pose, vel)
-        f = keyframe_factor(X(0), V(0), **case, error_key=E(0), alt_row=alt_row,
-                            map_row=map_row)  # fmt: skip
+        meas = KeyframeMeasurements(**case, alt_row=alt_row, map_row=map_row)
+        f = keyframe_factor(X(0), meas, velocity_key=V(0), error_key=E(0))
         vals = _values(pose, vel, e)
         A = f.linearize(vals).jacobian()[0] * f.noiseModel().sigmas()[:, None]
         m = f.dim()
@@ -109,7 +110,7 @@ def test_at_the_keyframe_it_is_the_per_measurement_factors(rng):
         case = _case(rng, pose, np.zeros(3), n_alt=1, n_shot=1, tau_max=0.0)
         case.update(alt_tau=None, alt_offset_b=None, shot_tau=None, shot_offset_b=None,
                     gravity_e=None)  # fmt: skip
-        f = keyframe_factor(X(0), **case)
+        f = keyframe_factor(X(0), KeyframeMeasurements(**case))
         assert f.keys() == [X(0)]  # no velocity key when nothing lies after the keyframe
         fa = altimeter_factor(X(0), float(case["alt_h"][0]), 2.0)
         fs = gradiometer_factor(X(0), float(case["s0"][0]), float(case["s1"][0]), MODEL, MAP)
@@ -128,7 +129,7 @@ def test_between_keyframes_it_is_the_batch_tie(rng):
     for pose in random_poses(rng, 10):
         vel = rng.normal(0.0, 100.0, 3)
         case = _case(rng, pose, vel)
-        f = keyframe_factor(X(0), V(0), **case)
+        f = keyframe_factor(X(0), KeyframeMeasurements(**case), velocity_key=V(0))
         C = pose.rotation().matrix()
         g = (
             earth.gravitation_e(pose.translation())
@@ -155,7 +156,8 @@ def test_between_keyframes_it_is_the_batch_tie(rng):
 
 def test_outside_coverage_gives_zero_rows(rng):
     pose = gtsam.Pose3(gtsam.Rot3(), earth.lla_to_ecef(np.array([[0.1, 0.1, 3000.0]]))[0])
-    f = keyframe_factor(X(0), s0=[0.1], s1=[0.2], shot_sigma=1e-3, model=MODEL, database=MAP)
+    meas = KeyframeMeasurements(s0=[0.1], s1=[0.2], shot_sigma=1e-3, model=MODEL, database=MAP)
+    f = keyframe_factor(X(0), meas)
     v = gtsam.Values()
     v.insert(X(0), pose)
     assert f.unwhitenedError(v)[0] == 0.0
@@ -172,10 +174,12 @@ def test_outside_coverage_gives_zero_rows(rng):
         (dict(alt_h=[1.0], alt_sigma=1.0, alt_tau=[1.0]), "need velocity_key and gravity_e"),
         (dict(s0=[0.1], s1=[0.2, 0.3], shot_sigma=1e-3, model=MODEL, database=MAP), "s0, s1"),
         (dict(s0=[0.1], s1=[0.2], shot_sigma=1e-3, database=MAP), "model"),
-        (dict(alt_h=[1.0], alt_sigma=1.0, error_key=E(0)), "reads no state"),
+        (dict(alt_h=[1.0], alt_sigma=1.0), "reads no state"),
         (dict(alt_h=[1.0], alt_sigma=1.0, shot_offset_b=[[0, 0, 0]]), "shot offset_b"),
     ],
 )
 def test_bad_input_is_refused_with_its_name(kwargs, match):
+    # the error key is the one argument the refusal of "reads no state" needs
+    error_key = E(0) if match == "reads no state" else None
     with pytest.raises(ValueError, match=match):
-        keyframe_factor(X(0), **kwargs)
+        keyframe_factor(X(0), KeyframeMeasurements(**kwargs), error_key=error_key)

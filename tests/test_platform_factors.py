@@ -20,6 +20,7 @@ from gtsam.symbol_shorthand import V, X
 from gravfg import config, earth, instrument, platform
 from gravfg.estimators.smoother.graph import tie_gravity
 from gravfg.factors import (
+    KeyframeMeasurements,
     ShotModel,
     keyframe_factor,
     platform_gradiometer_factor,
@@ -129,10 +130,9 @@ def test_keyframe_factor_with_axes_rotation_jacobian(setup):
                                                                1.5 + tau))  # fmt: skip
         g = tie_gravity(pose.translation())
         sig = rng.uniform(-0.9, 0.9, (3, 2))
-        f = keyframe_factor(
-            X(0), V(0), s0=sig[:, 0], s1=sig[:, 1], shot_tau=tau, shot_sigma=1e-3, model=model,
-            database=db, gravity_e=g, axes=am,
-        )  # fmt: skip
+        meas = KeyframeMeasurements(s0=sig[:, 0], s1=sig[:, 1], shot_tau=tau, shot_sigma=1e-3,
+                                    model=model, database=db, gravity_e=g, axes=am)  # fmt: skip
+        f = keyframe_factor(X(0), meas, velocity_key=V(0))
         vals = gtsam.Values()
         vals.insert(X(0), pose)
         vals.insert(V(0), vel)

@@ -48,11 +48,12 @@ from gravfg.factors.gradiometer import (
     platform_residuals,
     shot_sigma,
 )
-from gravfg.factors.keyframe import keyframe_factor
+from gravfg.factors.keyframe import KeyframeMeasurements, keyframe_factor
 from gravfg.factors.mixture import GaussianMixture2D, max_mixture_factor, max_mixture_residuals
 
 __all__ = [
     "GaussianMixture2D",
+    "KeyframeMeasurements",
     "ShotModel",
     "shot_sigma",
     "altimeter_factor",

@@ -32,6 +32,9 @@ in the position: 4e-5 per metre at 5 s.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -58,38 +61,42 @@ def _rows(name: str, tau, offset_b, m: int) -> tuple[np.ndarray, np.ndarray]:
     return t, o
 
 
-def keyframe_factor(
-    pose_key: int,
-    velocity_key: int | None = None,
-    *,
-    alt_h=None,
-    alt_tau=None,
-    alt_offset_b=None,
-    alt_sigma=None,
-    s0=None,
-    s1=None,
-    shot_tau=None,
-    shot_offset_b=None,
-    shot_sigma=None,
-    model: ShotModel | None = None,
-    database=None,
-    gravity_e=None,
-    noise_model=None,
-    error_key: int | None = None,
-    alt_row=None,
-    map_row=None,
-    strict: bool = False,
-    axes=None,
-) -> gtsam.CustomFactor:
-    """Altimeter and gradiometer terms of one keyframe in one factor (see the module notes).
+def _vector(value) -> np.ndarray:
+    return np.zeros(0) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
 
-    Parameters
+
+def _sigmas(name: str, value, m: int) -> np.ndarray:
+    s = np.broadcast_to(np.asarray(value if value is not None else np.nan, dtype=np.float64), (m,))
+    if not (np.all(np.isfinite(s)) and np.all(s > 0.0)):
+        raise ValueError(f"{name} = {value!r}: expected standard deviations > 0 for {m} rows")
+    return s
+
+
+def _error_rows(alt_row, map_row) -> dict[str, np.ndarray]:
+    """The rows of the error-state vector the altimeter and the shots read (given ones only)."""
+    rows, d = {}, None
+    for name, r in (("alt_row", alt_row), ("map_row", map_row)):
+        if r is None:
+            continue
+        rr = np.atleast_1d(np.asarray(r, dtype=np.float64))
+        if rr.ndim != 1 or not np.all(np.isfinite(rr)) or (d and rr.size != d):
+            raise ValueError(f"{name} = {r!r}: expected a finite vector of the states")
+        d = rr.size
+        rows[name] = rr
+    if d is None:
+        raise ValueError("error_key without alt_row or map_row: the factor reads no state")
+    return rows
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeMeasurements:
+    """The altimeter readings and shots of one keyframe, with what it takes to model them.
+
+    Validated and converted to float arrays when made (a bad field raises ``ValueError``
+    naming it); :func:`keyframe_factor` adds the keys.
+
+    Attributes
     ----------
-    pose_key : int
-        Key of the keyframe's ``gtsam.Pose3`` (R = C_eb, t = ECEF position, m).
-    velocity_key : int, optional
-        Key of its ECEF velocity (``gtsam`` Vector3, m/s); required when a measurement lies
-        after the keyframe (``tau > 0``).
     alt_h : array_like, shape (ma,), optional
         Altimeter readings (ellipsoidal heights), m.
     alt_tau, alt_offset_b : array_like, optional
@@ -111,11 +118,9 @@ def keyframe_factor(
         a measurement lies after the keyframe.
     noise_model : gtsam.noiseModel.Base, optional
         Replaces the diagonal model of the sigmas (e.g. a robust one), dimension ma + ms.
-    error_key : int, optional
-        Key of the keyframe's error-state vector; ``alt_row @ e`` (m) is added to the height,
-        ``map_row @ e`` (s^-2) to the map's ``dgz_dz``.
     alt_row, map_row : array_like, shape (d,), optional
-        With ``error_key`` (a missing one reads no state).
+        Read with an error key: ``alt_row @ e`` (m) is added to the height, ``map_row @ e``
+        (s^-2) to the map's ``dgz_dz`` (a missing one reads no state).
     strict : bool
         As for :func:`gravfg.factors.gradiometer_factor` (outside coverage: 0 or raise).
     axes : gravfg.platform.AxisMoments, optional
@@ -123,6 +128,104 @@ def keyframe_factor(
         frame): the shots' rows are then :func:`gravfg.factors.platform_residuals`' (the
         tensor on the axis, with the attitude's Jacobian added to the pose's rotation
         columns). The sigmas should include the axis's variance. None: the ideal ``dg_z/dz``.
+    """
+
+    alt_h: Any = None
+    alt_tau: Any = None
+    alt_offset_b: Any = None
+    alt_sigma: Any = None
+    s0: Any = None
+    s1: Any = None
+    shot_tau: Any = None
+    shot_offset_b: Any = None
+    shot_sigma: Any = None
+    model: ShotModel | None = None
+    database: Any = None
+    gravity_e: Any = None
+    noise_model: Any = None
+    alt_row: Any = None
+    map_row: Any = None
+    strict: bool = False
+    axes: Any = None
+    #: the rows' sigmas, altimeter first (set when made)
+    sigmas: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        put = partial(object.__setattr__, self)
+        h = _vector(self.alt_h)
+        if not np.all(np.isfinite(h)):
+            raise ValueError(
+                "alt_h: expected finite altimeter readings (leave missing ones out), m"
+            )
+        ta, oa = _rows("altimeter", self.alt_tau, self.alt_offset_b, h.size)
+        a0, a1 = _vector(self.s0), _vector(self.s1)
+        ms = a0.size
+        if a1.shape != (ms,) or not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1))):
+            raise ValueError(
+                f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)"
+            )
+        ts, os_ = _rows("shot", self.shot_tau, self.shot_offset_b, ms)
+        if self.axes is not None and len(self.axes) != ms:
+            raise ValueError(f"axes: expected the moments of {ms} shots, got {len(self.axes)}")
+        if h.size + ms == 0:
+            raise ValueError("keyframe_factor: no altimeter reading and no shot")
+        if ms:
+            put("model", _check_model(self.model))
+            put("database", _check_database(self.database))
+        sig = [("alt_sigma", self.alt_sigma, h.size), ("shot_sigma", self.shot_sigma, ms)]
+        put("sigmas", np.concatenate([_sigmas(name, v, m) for name, v, m in sig if m]))
+        if self.noise_model is not None:
+            _check_noise(self.noise_model, h.size + ms)
+        arrays = dict(alt_h=h, alt_tau=ta, alt_offset_b=oa, s0=a0, s1=a1)
+        arrays.update(shot_tau=ts, shot_offset_b=os_)
+        for name, value in arrays.items():
+            put(name, value)
+        put("strict", bool(self.strict))
+        if self.moving and self.gravity_e is not None:
+            g = np.asarray(self.gravity_e, dtype=np.float64)
+            if g.shape != (3,) or not np.all(np.isfinite(g)):
+                raise ValueError(
+                    f"gravity_e = {self.gravity_e!r}: expected a finite ECEF vector, m/s^2"
+                )
+            put("gravity_e", g)
+
+    @property
+    def n_alt(self) -> int:
+        """Number of altimeter rows."""
+        return self.alt_h.size
+
+    @property
+    def n_shots(self) -> int:
+        """Number of shot rows."""
+        return self.s0.size
+
+    @property
+    def moving(self) -> bool:
+        """Whether a measurement lies after the keyframe (the factor then reads a velocity)."""
+        return bool(np.any(self.alt_tau > 0.0) or np.any(self.shot_tau > 0.0))
+
+
+def keyframe_factor(
+    pose_key: int,
+    measurements: KeyframeMeasurements,
+    *,
+    velocity_key: int | None = None,
+    error_key: int | None = None,
+) -> gtsam.CustomFactor:
+    """Altimeter and gradiometer terms of one keyframe in one factor (see the module notes).
+
+    Parameters
+    ----------
+    pose_key : int
+        Key of the keyframe's ``gtsam.Pose3`` (R = C_eb, t = ECEF position, m).
+    measurements : KeyframeMeasurements
+        The readings and shots, their times, the instrument constants and noise.
+    velocity_key : int, optional
+        Key of its ECEF velocity (``gtsam`` Vector3, m/s); required when a measurement lies
+        after the keyframe (``tau > 0``).
+    error_key : int, optional
+        Key of the keyframe's error-state vector, read through ``measurements.alt_row`` and
+        ``measurements.map_row``.
 
     Returns
     -------
@@ -130,128 +233,98 @@ def keyframe_factor(
         Keys ``[pose, (velocity), (error)]``; error ``[h(p) - h_meas ..., signed ...]``.
     """
     key = _check_key(pose_key)
-    h = np.zeros(0) if alt_h is None else np.asarray(alt_h, dtype=np.float64).reshape(-1)
-    if not np.all(np.isfinite(h)):
-        raise ValueError("alt_h: expected finite altimeter readings (leave missing ones out), m")
-    ma = h.size
-    ta, oa = _rows("altimeter", alt_tau, alt_offset_b, ma)
-    a0 = np.zeros(0) if s0 is None else np.asarray(s0, dtype=np.float64).reshape(-1)
-    a1 = np.zeros(0) if s1 is None else np.asarray(s1, dtype=np.float64).reshape(-1)
-    ms = a0.size
-    if a1.shape != (ms,) or not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1))):
-        raise ValueError(f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)")
-    ts, os_ = _rows("shot", shot_tau, shot_offset_b, ms)
-    if axes is not None and len(axes) != ms:
-        raise ValueError(f"axes: expected the moments of {ms} shots, got {len(axes)}")
-    if ma + ms == 0:
-        raise ValueError("keyframe_factor: no altimeter reading and no shot")
-    if ms:
-        model = _check_model(model)
-        database = _check_database(database)
-    sig = []
-    for name, v, m in (("alt_sigma", alt_sigma, ma), ("shot_sigma", shot_sigma, ms)):
-        if not m:
-            continue
-        s = np.broadcast_to(np.asarray(v if v is not None else np.nan, dtype=np.float64), (m,))
-        if not (np.all(np.isfinite(s)) and np.all(s > 0.0)):
-            raise ValueError(f"{name} = {v!r}: expected standard deviations > 0 for {m} rows")
-        sig.append(s)
-    sig = np.concatenate(sig)
+    m = measurements
+    if not isinstance(m, KeyframeMeasurements):
+        raise ValueError(f"measurements = {m!r}: expected a KeyframeMeasurements")
+    noise_model = m.noise_model
     if noise_model is None:
-        noise_model = gtsam.noiseModel.Diagonal.Sigmas(sig)
-    else:
-        _check_noise(noise_model, ma + ms)
-    moving = bool(np.any(ta > 0.0) or np.any(ts > 0.0))
+        noise_model = gtsam.noiseModel.Diagonal.Sigmas(m.sigmas)
     g = np.zeros(3)
-    if moving:
-        if velocity_key is None or gravity_e is None:
+    keys = [key]
+    if m.moving:
+        if velocity_key is None or m.gravity_e is None:
             raise ValueError(
                 "keyframe_factor: measurements after the keyframe (tau > 0) need velocity_key "
                 "and gravity_e"
             )
-        g = np.asarray(gravity_e, dtype=np.float64)
-        if g.shape != (3,) or not np.all(np.isfinite(g)):
-            raise ValueError(f"gravity_e = {gravity_e!r}: expected a finite ECEF vector, m/s^2")
-    keys = [key]
-    if moving:
+        g = m.gravity_e
         keys.append(_check_key(velocity_key))
     rows = {}
     if error_key is not None:
-        d = None
-        for name, r in (("alt_row", alt_row), ("map_row", map_row)):
-            if r is not None:
-                rr = np.atleast_1d(np.asarray(r, dtype=np.float64))
-                if rr.ndim != 1 or not np.all(np.isfinite(rr)) or (d and rr.size != d):
-                    raise ValueError(f"{name} = {r!r}: expected a finite vector of the states")
-                d = rr.size
-                rows[name] = rr
-        if d is None:
-            raise ValueError("error_key without alt_row or map_row: the factor reads no state")
+        rows = _error_rows(m.alt_row, m.map_row)
         keys.append(_check_key(error_key))
-    ra = rows.get("alt_row") if ma else None
-    rm = rows.get("map_row") if ms else None
-    d_err = next(iter(rows.values())).size if rows else 0
-    tau = np.ascontiguousarray(np.concatenate([ta, ts]))
-    off = np.ascontiguousarray(np.concatenate([oa, os_]))
-    # the measurements' positions relative to the keyframe, less the attitude-dependent part
-    drift = tau[:, None] ** 2 * (0.5 * g)[None, :]
-    strict = bool(strict)
+    return gtsam.CustomFactor(noise_model, keys, _Rows(m, g, rows).error)
 
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
+
+class _Rows:
+    """The error callback of one keyframe factor: every row placed and evaluated at once."""
+
+    def __init__(self, m: KeyframeMeasurements, g: np.ndarray, rows: dict) -> None:
+        self.m = m
+        self.ma, self.ms = m.n_alt, m.n_shots
+        self.moving = m.moving
+        self.reads = bool(rows)
+        self.ra = rows.get("alt_row") if self.ma else None
+        self.rm = rows.get("map_row") if self.ms else None
+        self.d_err = next(iter(rows.values())).size if rows else 0
+        self.tau = np.ascontiguousarray(np.concatenate([m.alt_tau, m.shot_tau]))
+        self.off = np.ascontiguousarray(np.concatenate([m.alt_offset_b, m.shot_offset_b]))
+        # the measurements' positions relative to the keyframe, less the attitude-dependent part
+        self.drift = self.tau[:, None] ** 2 * (0.5 * g)[None, :]
+
+    def error(self, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         ks = this.keys()
+        ma, ms = self.ma, self.ms
         pose = values.atPose3(ks[0])
         rot = pose.rotation().matrix()
-        v = values.atVector(ks[1]) if moving else _ZERO3
-        lla = _place(pose.translation(), rot, v, tau, off, drift)  # numba: every row at once
+        v = values.atVector(ks[1]) if self.moving else _ZERO3
+        lla = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)  # numba
         lat, lon, hgt = lla[:, 0], lla[:, 1], lla[:, 2]
-        e = values.atVector(ks[-1]) if rows else None
+        e = values.atVector(ks[-1]) if self.reads else None
         res = np.empty(ma + ms)
-        res[:ma] = hgt[:ma] - h
-        if ra is not None:
-            res[:ma] += float(ra @ e)
-        cn = ce = _EMPTY
+        res[:ma] = hgt[:ma] - self.m.alt_h
+        if self.ra is not None:
+            res[:ma] += float(self.ra @ e)
+        cn = ce = c = _EMPTY
         jrot = None
         if ms:
-            dgz_off = None if rm is None else np.full(ms, float(rm @ e))
-            if axes is None:
-                res[ma:], cn, ce, c = _shot_terms(
-                    lat[ma:],
-                    lon[ma:],
-                    hgt[ma:],
-                    a0,
-                    a1,
-                    model,
-                    database,
-                    strict,
-                    dgz_off,
-                    H is not None,
-                )
-            else:
-                res[ma:], cn, ce, c, jrot, _ = _platform_terms(
-                    lat[ma:], lon[ma:], hgt[ma:], a0, a1, model, database,
-                    np.broadcast_to(rot, (ms, 3, 3)), axes, ts, np.broadcast_to(v, (ms, 3)),
-                    strict, dgz_off, H is not None,
-                )  # fmt: skip
-        if H is None:
-            return res
-        jac, jp = _jacobians(lat, lon, ma, cn, ce, rot, off)
+            res[ma:], cn, ce, c, jrot = self._shots(lat[ma:], lon[ma:], hgt[ma:], rot, v, e,
+                                                    H is not None)  # fmt: skip
+        if H is not None:
+            self._jacobians(H, lat, lon, cn, ce, c, rot, jrot)
+        return res
+
+    def _shots(self, lat, lon, hgt, rot, v, e, jacobians: bool) -> tuple:
+        """The shots' signed distances, map slopes, ``d res / d dgz_dz`` and attitude rows."""
+        m, ms = self.m, self.ms
+        dgz_off = None if self.rm is None else np.full(ms, float(self.rm @ e))
+        if m.axes is None:
+            res, cn, ce, c = _shot_terms(lat, lon, hgt, m.s0, m.s1, m.model, m.database,
+                                         m.strict, dgz_off, jacobians)  # fmt: skip
+            return res, cn, ce, c, None
+        res, cn, ce, c, jrot, _ = _platform_terms(
+            lat, lon, hgt, m.s0, m.s1, m.model, m.database, np.broadcast_to(rot, (ms, 3, 3)),
+            m.axes, m.shot_tau, np.broadcast_to(v, (ms, 3)), m.strict, dgz_off, jacobians,
+        )  # fmt: skip
+        return res, cn, ce, c, jrot
+
+    def _jacobians(self, H, lat, lon, cn, ce, c, rot, jrot) -> None:
+        ma, ms = self.ma, self.ms
+        jac, jp = _jacobians(lat, lon, ma, cn, ce, rot, self.off)
         if jrot is not None:
             jp[ma:, :3] += jrot
         H[0] = jp
         i = 1
-        if moving:
-            H[1] = jac * tau[:, None]
+        if self.moving:
+            H[1] = jac * self.tau[:, None]
             i = 2
-        if rows:
-            jerr = np.zeros((ma + ms, d_err))
-            if ra is not None:
-                jerr[:ma] = ra
-            if rm is not None:
-                jerr[ma:] = c[:, None] * rm[None, :]
+        if self.reads:
+            jerr = np.zeros((ma + ms, self.d_err))
+            if self.ra is not None:
+                jerr[:ma] = self.ra
+            if self.rm is not None:
+                jerr[ma:] = c[:, None] * self.rm[None, :]
             H[i] = jerr
-        return res
-
-    return gtsam.CustomFactor(noise_model, keys, error)
 
 
 _ZERO3 = np.zeros(3)

@@ -66,7 +66,12 @@ from gravfg.estimators.smoother.imu_model import (
     packed_to_ecef,
 )
 from gravfg.estimators.smoother.linearisation import SmoothedMap
-from gravfg.factors import gradiometer_residuals, keyframe_factor, max_mixture_factor
+from gravfg.factors import (
+    KeyframeMeasurements,
+    gradiometer_residuals,
+    keyframe_factor,
+    max_mixture_factor,
+)
 from gravfg.maps.accuracy import equivalent_white_factor
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
@@ -577,14 +582,19 @@ def solve_online(
                         shot_offset_b=m_shot.offset_b[j], shot_sigma=sig[i],
                         axes=None if problem.axes is None else problem.axes.take(j))  # fmt: skip
 
+        keys = dict(velocity_key=V(k), error_key=common.pop("error_key"))
         if kernel is None:
             if alt_rows.size + shot_rows.size == 0:
                 return []
-            return [keyframe_factor(X(k), V(k), **common, **alt, **shots(slice(None)))]
-        out = [keyframe_factor(X(k), V(k), **common, **alt)] if alt_rows.size else []
+            meas = KeyframeMeasurements(**common, **alt, **shots(slice(None)))
+            return [keyframe_factor(X(k), meas, **keys)]
+        out = []
+        if alt_rows.size:
+            out.append(keyframe_factor(X(k), KeyframeMeasurements(**common, **alt), **keys))
         for i in range(shot_rows.size):
-            out.append(keyframe_factor(X(k), V(k), **common, **shots(slice(i, i + 1)),
-                                       noise_model=shot_noise(float(sig[i]))))  # fmt: skip
+            meas = KeyframeMeasurements(**common, **shots(slice(i, i + 1)),
+                                        noise_model=shot_noise(float(sig[i])))  # fmt: skip
+            out.append(keyframe_factor(X(k), meas, **keys))
         return out
 
     def measurement_factors(k: int, vals: gtsam.Values, prev, speed: float) -> list:
