@@ -183,3 +183,9 @@ def test_bad_input_is_refused_with_its_name(kwargs, match):
     error_key = E(0) if match == "reads no state" else None
     with pytest.raises(ValueError, match=match):
         keyframe_factor(X(0), KeyframeMeasurements(**kwargs), error_key=error_key)
+
+
+def test_the_measurements_must_be_a_bundle():
+    """The keyword arguments of the factor are the bundle's: anything else is named."""
+    with pytest.raises(ValueError, match="measurements = .*: expected a KeyframeMeasurements"):
+        keyframe_factor(X(0), dict(alt_h=[1.0], alt_sigma=1.0))

@@ -247,3 +247,24 @@ def test_online_robust_kernel_bounds_an_outlier_between_keyframes(short):
     huber = shift(s.with_overrides({"smoother.robust": "huber"}))
     assert plain > 0.05, plain  # the outliers do reach the plain smoother
     assert huber < 0.25 * plain, (huber, plain)
+
+
+def test_a_second_online_window_is_a_second_hypothesis(short):
+    """Two OnlineWindow instances over one problem share nothing: updating one leaves the
+    other empty, and the same keyframe given to both gives the same estimate, bit for bit
+    (the bank of hypotheses an online smoother may hold is instances of this part)."""
+    s, db, _, data, pri = short
+    prob = Problem(s, data, db, pri)
+    assembly = solve.KeyframeAssembly(prob)
+    windows = [solve.OnlineWindow(prob, 2), solve.OnlineWindow(prob, 2)]
+    estimates = []
+    for i, w in enumerate(windows):
+        vals, motion = w.predict(0)
+        speed = float(np.linalg.norm(vals.atVector(gtsam.symbol("v", 0))))
+        factors = assembly.factors(0, vals, None, speed, assembly.cov0, True)
+        assert not w.update(0, motion, vals, lambda factors=factors: factors)
+        if i == 0:
+            assert windows[1].window.last == -1 and windows[1].state is None
+        estimates.append(w.absorb(0).atPose3(gtsam.symbol("x", 0)).translation())
+    np.testing.assert_array_equal(estimates[0], estimates[1])
+    assert windows[0].window.isam is not windows[1].window.isam

@@ -29,6 +29,11 @@ Online (:func:`solve_online`)
     callbacks of the window. The *filtered* estimate of a keyframe is the one right after the
     update that added it; its *smoothed* estimate is the one when it is ``lag_s`` old (a
     fixed-lag smoother with lag ``lag_s``), or the final one for the last ``lag_s`` seconds.
+    The solver is an :class:`OnlineSmoother` of named parts: the window and the state its
+    updates carry (:class:`OnlineWindow`: one hypothesis; a second is a second instance), the
+    assembly of each keyframe's factors (:class:`KeyframeAssembly`), the acquisition policy of
+    ``smoother.online_restart`` (:class:`AcquisitionPolicy`) and the outputs
+    (:class:`OnlineOutputs`).
 Failures
     Indeterminate systems, non-finite residuals and divergence raise :class:`SmootherError` inside
     the solvers; the public entry points (:mod:`gravfg.estimators.smoother`) catch it and fall
@@ -408,6 +413,8 @@ def solve_online(
 ) -> OnlineResult:
     """Fixed-lag iSAM2 over the flight, one update per keyframe (see the module docstring).
 
+    Builds an :class:`OnlineSmoother` and runs it.
+
     Parameters
     ----------
     problem : Problem
@@ -425,311 +432,7 @@ def solve_online(
     SmootherError
         The very first update failed (nothing to recover from).
     """
-    sc = problem.scenario
-    lag = float(lag_s or sc.smoother.lag_s)
-    n = problem.n
-    kf = problem.kf
-    chain = problem.chain
-    alt_noise = problem.alt_sigma
-    # the measurements each update adds: those at its keyframe (tau = 0) and those since the
-    # previous keyframe, tied to that one (tau > 0; see keyframe_factor)
-    alt_at, alt_after = _rows_by_keyframe(problem.alt)
-    shot_at, shot_after = _rows_by_keyframe(problem.shots)
-    prior_at = {int(k): i for i, k in enumerate(problem.prior_k)}
-    lag_steps = int(math.ceil(lag / kf))
-    errs = problem.errors
-    ne = errs.dim
-    window = SlidingWindow(isam2_params(ne), max(1, int(math.ceil(WINDOW_SLACK * lag_steps))))
-    r_f = np.full((n, 3), np.nan)
-    R_f = np.full((n, 3, 3), np.nan)
-    v_f = np.full((n, 3), np.nan)
-    cov_f = np.full((n, 2, 2), np.nan)
-    r_s = np.full((n, 3), np.nan)
-    R_s = np.full((n, 3, 3), np.nan)
-    v_s = np.full((n, 3), np.nan)
-    cov_s = np.full((n, 2, 2), np.nan)
-    upd = np.zeros(n)
-    marg = np.zeros(n)
-    failed = np.zeros(n, bool)
-    bias_est = gtsam.imuBias.ConstantBias()
-    e_f = np.full((n, ne), np.nan)
-    e_est = np.zeros(ne)
-    # the rows of E(k) the altimeter and the shots read (None: they read no error state)
-    alt_row = errs.alt_row if ne and errs.alt_row.any() else None
-    map_row = errs.map_row if ne and errs.map_row.any() else None
-    kernel = None
-    if problem.robust == "huber":
-        kernel = gtsam.noiseModel.mEstimator.Huber.Create(problem.robust_k)
-    elif problem.robust == "cauchy":
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(problem.robust_k)
-
-    def shot_noise(sig: float) -> gtsam.noiseModel.Base:
-        base = gtsam.noiseModel.Isotropic.Sigma(1, sig)
-        return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
-
-    statistical = sc.smoother.online_linearisation == "statistical"
-    # keyframe 0's predicted covariance is its prior's: the horizontal sigmas it is told (a
-    # cold start's 10 km; a local slope there moved the first estimate by 7 km)
-    cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
-    shot_dt = float(np.median(np.diff(problem.shots.t))) if problem.shots.t.size > 1 else kf
-
-    def shot_map(pred: np.ndarray, rows: np.ndarray, p_e: np.ndarray, speed: float, c=None):
-        """The map the shots ``rows`` (at ECEF ``p_e``) read; the variance it adds to each.
-
-        ``pred``: the predicted north/east covariance, m^2; ``c``: the shots' ``d res / d
-        dgz_dz`` (default: the ideal mount's at ``p_e``; a moving axis's from its own model).
-        The variance is inf where the shot is left out.
-        """
-        if not statistical or not np.all(np.isfinite(pred)) or rows.size == 0:
-            return problem.database, np.zeros(rows.size)
-        smap = SmoothedMap(problem.database, pred)
-        lla = earth.ecef_to_lla(p_e)
-        omega = np.array([smap.residual_variance(*x) for x in lla.tolist()])
-        if c is None:
-            _, _, c = gradiometer_residuals(p_e, problem.s0[rows], problem.s1[rows],
-                                            problem.model, problem.database,
-                                            with_offset_jacobian=True)  # fmt: skip
-        # the fit's error is nearly the same for the shots of one correlation distance: as
-        # white noise it carries the correlated error's information only inflated by the
-        # shots that share it (the equivalent-white factor of the PF's map error; inf at a
-        # standstill, where every shot shares one error: the shot is then left out)
-        n_c = equivalent_white_factor(speed * shot_dt, LINEARISATION_DISTANCE_M)
-        var = np.where(omega > 0.0, c**2 * omega * n_c, 0.0)
-        return smap, var
-
-    restarted = np.zeros(n, bool)
-
-    def rejects(k: int, p_e: np.ndarray) -> bool:
-        """Whether the PF's prior at k rejects the predicted position (see RESTART_CHI2)."""
-        if not sc.smoother.online_restart or k == 0 or k not in prior_at:
-            return False
-        if not np.all(np.isfinite(cov_f[k - 1])):
-            return False
-        mix = problem.mixtures[prior_at[k]]
-        d = mix.means_ne - mix.to_ne(p_e[None])[0]
-        s_ = mix.covs + cov_f[k - 1][None]
-        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
-        return bool(m2.min() > RESTART_CHI2)
-
-    def acquiring(k: int) -> bool:
-        """Whether the PF's prior at keyframe k is still ambiguous (see ACQUISITION_SIGMA_M)."""
-        mix = problem.mixtures[prior_at[k]]
-        sig = math.sqrt(float(np.linalg.eigvalsh(mix.moment_matched().covs[0])[-1]))
-        return sig > ACQUISITION_SIGMA_M or is_multimodal(mix)
-
-    def restart_factors(k: int, vals: gtsam.Values) -> list:
-        """Keyframe k's priors from the PF's state: the window starts again there.
-
-        Position: the cloud's mean and covariance (its prior's moment-matched Gaussian), at the
-        PF's height; velocity and attitude: the PF's corrected INS state, with the sigmas told
-        at the start; biases at the window's estimate.
-        """
-        mix = problem.mixtures[prior_at[k]].moment_matched()
-        x_pf = np.array(problem.priors.x_key[k], float)
-        lla = earth.ecef_to_lla(mix.to_ecef(mix.means_ne, h=float(x_pf[2])))[0]
-        x_pf[0:2] = lla[0:2]
-        sig = dict(problem.x0_sigma)
-        p_ned = np.zeros((3, 3))
-        p_ned[:2, :2] = mix.covs[0]  # the cloud's full covariance: it is elongated along track
-        p_ned[2, 2] = float(sig["position"][2]) ** 2
-        sig["position_cov_ned"] = p_ned
-        factors, v0 = initial_priors(x_pf, problem.noise, sig, k)
-        for key in (X(k), V(k)):
-            vals.erase(key)
-        vals.insert(X(k), v0.atPose3(X(k)))
-        vals.insert(V(k), v0.atVector(V(k)))
-        out = factors[:2]
-        out.append(gtsam.PriorFactorConstantBias(B(k), vals.atConstantBias(B(k)),
-                                                 problem.noise.bias_prior()))  # fmt: skip
-        if ne:
-            out.append(problem.errors.prior_factor(E(k)))
-        return out
-
-    def tied(k: int, alt_rows, shot_rows, base, pred, speed: float) -> list:
-        """Keyframe k's factors for these measurement rows, placed from its state ``base``.
-
-        One keyframe factor (one per shot under a robust kernel); ``pred``: the predicted
-        north/east covariance (:func:`shot_map`).
-        """
-        if alt_rows.size + shot_rows.size == 0:
-            return []
-        m_alt, m_shot = problem.alt, problem.shots
-        r0 = base.position()
-        g = tie_gravity(r0)
-        p = tied_positions(r0, base.attitude().matrix(), base.velocity(), m_shot.tau[shot_rows],
-                           m_shot.offset_b[shot_rows])  # fmt: skip
-        axis = None  # a moving axis's own model of the shots, as predicted from ``base``
-        if problem.axes is not None and shot_rows.size:
-            m_rows = shot_rows.size
-            axis = problem.shot_terms(p, np.broadcast_to(base.attitude().matrix(), (m_rows, 3, 3)),
-                                      np.broadcast_to(base.velocity(), (m_rows, 3)),
-                                      rows=shot_rows)  # fmt: skip
-        smap, var = shot_map(pred, shot_rows, p, speed, None if axis is None else axis[2])
-        if axis is not None:  # the axis's own errors
-            var = var + axis[4]
-        keep = np.isfinite(var)
-        shot_rows, sig = shot_rows[keep], np.sqrt(problem.shot_sig[shot_rows[keep]] ** 2
-                                                  + var[keep])  # fmt: skip
-        reads = ne and (alt_row is not None or map_row is not None)
-        common = dict(gravity_e=g, error_key=E(k) if reads else None, alt_row=alt_row,
-                      map_row=map_row, model=problem.model, database=smap)  # fmt: skip
-        alt = dict(alt_h=problem.alt_h[alt_rows], alt_tau=m_alt.tau[alt_rows],
-                   alt_offset_b=m_alt.offset_b[alt_rows], alt_sigma=alt_noise)  # fmt: skip
-
-        def shots(i: slice) -> dict:
-            j = shot_rows[i]
-            return dict(s0=problem.s0[j], s1=problem.s1[j], shot_tau=m_shot.tau[j],
-                        shot_offset_b=m_shot.offset_b[j], shot_sigma=sig[i],
-                        axes=None if problem.axes is None else problem.axes.take(j))  # fmt: skip
-
-        keys = dict(velocity_key=V(k), error_key=common.pop("error_key"))
-        if kernel is None:
-            if alt_rows.size + shot_rows.size == 0:
-                return []
-            meas = KeyframeMeasurements(**common, **alt, **shots(slice(None)))
-            return [keyframe_factor(X(k), meas, **keys)]
-        out = []
-        if alt_rows.size:
-            out.append(keyframe_factor(X(k), KeyframeMeasurements(**common, **alt), **keys))
-        for i in range(shot_rows.size):
-            meas = KeyframeMeasurements(**common, **shots(slice(i, i + 1)),
-                                        noise_model=shot_noise(float(sig[i])))  # fmt: skip
-            out.append(keyframe_factor(X(k), meas, **keys))
-        return out
-
-    def measurement_factors(k: int, vals: gtsam.Values, prev, speed: float) -> list:
-        """Keyframe k's measurements, the PF's prior at k, and the measurements since k - 1.
-
-        The last are tied to keyframe k - 1 when the window holds it (``prev``: its estimate).
-        """
-        here = gtsam.NavState(vals.atPose3(X(k)), vals.atVector(V(k)))
-        # the predicted covariance of keyframe k and of the measurements before it: the last
-        # filtered one (keyframe 0: its prior's)
-        pred = cov0 if k == 0 else cov_f[k - 1]
-        out = tied(k, alt_at.get(k, _NONE), shot_at.get(k, _NONE), here, pred, speed)
-        if prev is not None:
-            out += tied(k - 1, alt_after.get(k - 1, _NONE), shot_after.get(k - 1, _NONE), prev,
-                        pred, speed)  # fmt: skip
-        if k in prior_at and not restarted[k]:  # a restart's priors are this PF prior
-            out.append(max_mixture_factor(X(k), problem.mixtures[prior_at[k]], problem.inflation))
-        return out
-
-    def record(k: int, est: gtsam.Values, target_r, target_R, target_cov, target_v) -> None:
-        p = est.atPose3(X(k))
-        target_r[k] = p.translation()
-        target_R[k] = p.rotation().matrix()
-        target_v[k] = est.atVector(V(k))
-        c = window.marginal_covariance(X(k))
-        target_cov[k] = horizontal_cov_ne(c[None], target_r[k][None], target_R[k][None])[0]
-
-    # acquisition (online_restart): while the PF's cloud is ambiguous the output is the PF's,
-    # and the window starts from the PF's state at the first prior that is not
-    pf_take = None
-    acq = False
-    if sc.smoother.online_restart:
-        pf_take = _pf_outputs(problem)
-        acq = float(np.max(np.asarray(problem.x0_sigma["position"], float)[:2])) > (
-            ACQUISITION_SIGMA_M
-        )
-    acquired = np.zeros(n, bool)
-    state = None
-    for k in range(n):
-        leave = False
-        if k > 0 and sc.smoother.online_restart and k in prior_at:
-            was, acq = acq, acquiring(k)
-            leave = was and not acq
-            if acq and not was:  # the window's last keyframes: their smoothed values now
-                est = window.estimate()
-                for j in range(max(window.start, k - lag_steps + 1), k):
-                    record(j, est, r_s, R_s, cov_s, v_s)
-        if acq:
-            acquired[k] = True
-            r_f[k], R_f[k], v_f[k], cov_f[k], x_pf = pf_take(k)
-            r_s[k], R_s[k], cov_s[k], v_s[k] = r_f[k], R_f[k], cov_f[k], v_f[k]
-            e_f[k] = e_est
-            state = navstate_from_packed(x_pf)
-            if progress is not None and k % 10 == 0:
-                progress(k * kf)
-            continue
-        vals = gtsam.Values()
-        if k == 0:
-            motion = list(problem.initial_factors) + problem.error_factors(0)
-            vals = gtsam.Values(problem.values0)
-            if ne:
-                vals.insert(E(0), np.zeros(ne))
-            state = gtsam.NavState(problem.values0.atPose3(X(0)), problem.values0.atVector(V(0)))
-        else:
-            mid = state.position() + 0.5 * kf * state.velocity()
-            chain.params[k - 1].n_gravity = _gravitation(mid)
-            pred = chain.pims[k - 1].predict(state, bias_est)
-            motion = [chain.factor(k - 1), chain.bias_factor(k - 1), *problem.error_factors(k)]
-            vals.insert(X(k), pred.pose())
-            vals.insert(V(k), pred.velocity())
-            vals.insert(B(k), bias_est)
-            if ne:
-                vals.insert(E(k), errs.transition @ e_est)
-        t0 = time.perf_counter()
-        if leave or rejects(k, vals.atPose3(X(k)).translation()):
-            # the PF has acquired (the window starts from its state), or its prior rejects
-            # the estimate: a wrong mode the window cannot leave
-            if not leave:
-                est = window.estimate()
-                for j in range(max(window.start, k - lag_steps + 1), k):
-                    record(j, est, r_s, R_s, cov_s, v_s)
-            window.restart(k)
-            restarted[k] = True
-            motion = restart_factors(k, vals)
-        # the window's estimate of keyframe k - 1, when it holds it: the measurements since then
-        # are tied to it
-        prev = state if (k > 0 and not restarted[k] and window.last == k - 1) else None
-        try:
-            speed = float(np.linalg.norm(vals.atVector(V(k))))
-            window.add(k, motion + measurement_factors(k, vals, prev, speed), vals)
-        except RuntimeError as exc:
-            if k == 0:
-                raise SmootherError(f"online solver: first update failed: {exc}") from exc
-            # keep the prediction, drop this keyframe's measurements: retry with IMU only
-            # (on an iSAM2 rebuilt from the window's factors: the failed one holds keyframe k)
-            failed[k] = True
-            try:
-                # a window restarted at k (the PF's acquisition just ended) holds nothing yet,
-                # and no estimate of it exists: rebuild it empty
-                window.rebuild(est if window.keys else gtsam.Values())
-                window.add(k, motion, vals)
-            except RuntimeError as exc2:
-                raise SmootherError(
-                    f"online solver: update at keyframe {k} (t = {k * kf} s) failed even "
-                    f"without measurements: {exc2}"
-                ) from exc2
-        est = window.estimate()
-        upd[k] = time.perf_counter() - t0
-        if progress is not None and k % 10 == 0:
-            progress(k * kf)
-        state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
-        bias_est = est.atConstantBias(B(k))
-        if ne:
-            e_est = est.atVector(E(k))
-            e_f[k] = e_est
-        record(k, est, r_f, R_f, cov_f, v_f)
-        old = k - lag_steps + 1
-        if old >= window.start:  # (a restart recorded the keyframes before it)
-            # the oldest keyframe of a lag_s window: its smoothed value
-            record(old, est, r_s, R_s, cov_s, v_s)
-            t0 = time.perf_counter()
-            window.slide(old, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
-            marg[k] = time.perf_counter() - t0
-            upd[k] += marg[k]
-    if not acq:  # (acquisition recorded the window's keyframes when it began)
-        est = window.estimate()
-        for k in range(max(window.start, n - lag_steps + 1), n):
-            record(k, est, r_s, R_s, cov_s, v_s)
-    if progress is not None:
-        progress((n - 1) * kf)
-    return OnlineResult(
-        r_filtered=r_f, r_smoothed=r_s, R_filtered=R_f, R_smoothed=R_s, cov_filtered=cov_f,
-        cov_smoothed=cov_s, update_s=upd, failed=failed, e_filtered=e_f, restarted=restarted,
-        acquiring=acquired, v_filtered=v_f, v_smoothed=v_s, marginalise_s=marg,
-    )  # fmt: skip
+    return OnlineSmoother(problem, lag_s=lag_s).run(progress)
 
 
 _NONE = np.zeros(0, dtype=np.int64)
@@ -965,3 +668,484 @@ def _reanchor(chain, est: gtsam.Values, first: int, last: int) -> None:
 
 def _gravitation(r: np.ndarray) -> np.ndarray:
     return earth.gravitation_e(np.asarray(r, float))
+
+
+# ------------------------------------------------------------ the online smoother's parts
+class OnlineOutputs:
+    """The online smoother's per-keyframe outputs, filled as keyframes are estimated.
+
+    Parameters
+    ----------
+    n : int
+        Keyframes.
+    n_errors : int
+        Dimension of the error states.
+    """
+
+    def __init__(self, n: int, n_errors: int) -> None:
+        self.r_f = np.full((n, 3), np.nan)
+        self.R_f = np.full((n, 3, 3), np.nan)
+        self.v_f = np.full((n, 3), np.nan)
+        self.cov_f = np.full((n, 2, 2), np.nan)
+        self.r_s = np.full((n, 3), np.nan)
+        self.R_s = np.full((n, 3, 3), np.nan)
+        self.v_s = np.full((n, 3), np.nan)
+        self.cov_s = np.full((n, 2, 2), np.nan)
+        self.upd = np.zeros(n)
+        self.marg = np.zeros(n)
+        self.failed = np.zeros(n, bool)
+        self.e_f = np.full((n, n_errors), np.nan)
+        self.restarted = np.zeros(n, bool)
+        self.acquired = np.zeros(n, bool)
+
+    def record(self, k: int, est: gtsam.Values, window: SlidingWindow, smoothed: bool) -> None:
+        """Keyframe k's estimate in ``est`` and its marginal in ``window``: filtered or smoothed."""
+        if smoothed:
+            r, R, cov, v = self.r_s, self.R_s, self.cov_s, self.v_s
+        else:
+            r, R, cov, v = self.r_f, self.R_f, self.cov_f, self.v_f
+        p = est.atPose3(X(k))
+        r[k] = p.translation()
+        R[k] = p.rotation().matrix()
+        v[k] = est.atVector(V(k))
+        c = window.marginal_covariance(X(k))
+        cov[k] = horizontal_cov_ne(c[None], r[k][None], R[k][None])[0]
+
+    def record_pf(self, k: int, pf: tuple, e_est: np.ndarray) -> None:
+        """Keyframe k's outputs are the PF's (``_pf_outputs``): it is acquiring."""
+        self.acquired[k] = True
+        self.r_f[k], self.R_f[k], self.v_f[k], self.cov_f[k], _ = pf
+        self.r_s[k], self.R_s[k], self.cov_s[k], self.v_s[k] = (
+            self.r_f[k], self.R_f[k], self.cov_f[k], self.v_f[k]
+        )  # fmt: skip
+        self.e_f[k] = e_est
+
+    def result(self) -> OnlineResult:
+        """The outputs as an :class:`OnlineResult`."""
+        return OnlineResult(
+            r_filtered=self.r_f, r_smoothed=self.r_s, R_filtered=self.R_f, R_smoothed=self.R_s,
+            cov_filtered=self.cov_f, cov_smoothed=self.cov_s, update_s=self.upd,
+            failed=self.failed, e_filtered=self.e_f, restarted=self.restarted,
+            acquiring=self.acquired, v_filtered=self.v_f, v_smoothed=self.v_s,
+            marginalise_s=self.marg,
+        )  # fmt: skip
+
+
+class OnlineWindow:
+    """One sliding window and the state its updates carry from keyframe to keyframe.
+
+    The part of the online smoother a hypothesis is: a second hypothesis is a second
+    instance. It holds the :class:`SlidingWindow`, the last estimate of the window, and the
+    navigation state, biases and error states the next keyframe is predicted from.
+
+    Parameters
+    ----------
+    problem : Problem
+    slack : int
+        Keyframes dropped at least per marginalisation (:class:`SlidingWindow`).
+    """
+
+    def __init__(self, problem: Problem, slack: int) -> None:
+        self.problem = problem
+        self.window = SlidingWindow(isam2_params(problem.errors.dim), slack)
+        self.state: gtsam.NavState | None = None  #: the last keyframe's navigation state
+        self.bias = gtsam.imuBias.ConstantBias()  #: the last keyframe's bias estimate
+        self.e = np.zeros(problem.errors.dim)  #: the last keyframe's error states
+        self.est: gtsam.Values | None = None  #: the window's last estimate
+
+    def predict(self, k: int) -> tuple[gtsam.Values, list]:
+        """Keyframe k's predicted variables and the motion factors that tie it to k - 1.
+
+        Keyframe 0: the problem's initial values and priors.
+        """
+        problem = self.problem
+        ne = problem.errors.dim
+        vals = gtsam.Values()
+        if k == 0:
+            motion = list(problem.initial_factors) + problem.error_factors(0)
+            vals = gtsam.Values(problem.values0)
+            if ne:
+                vals.insert(E(0), np.zeros(ne))
+            v0 = problem.values0
+            self.state = gtsam.NavState(v0.atPose3(X(0)), v0.atVector(V(0)))
+            return vals, motion
+        chain, state = problem.chain, self.state
+        mid = state.position() + 0.5 * problem.kf * state.velocity()
+        chain.params[k - 1].n_gravity = _gravitation(mid)
+        pred = chain.pims[k - 1].predict(state, self.bias)
+        motion = [chain.factor(k - 1), chain.bias_factor(k - 1), *problem.error_factors(k)]
+        vals.insert(X(k), pred.pose())
+        vals.insert(V(k), pred.velocity())
+        vals.insert(B(k), self.bias)
+        if ne:
+            vals.insert(E(k), problem.errors.transition @ self.e)
+        return vals, motion
+
+    def update(
+        self, k: int, motion: list, vals: gtsam.Values, measurements: Callable[[], list]
+    ) -> bool:
+        """Add keyframe k with its motion and ``measurements()``; whether that failed.
+
+        When it fails, the keyframe is added again with its motion factors only (on an
+        iSAM2 rebuilt from the window's factors: the failed one holds keyframe k).
+
+        Raises
+        ------
+        SmootherError
+            The first update failed, or the update failed again without measurements.
+        """
+        window = self.window
+        try:
+            window.add(k, motion + measurements(), vals)
+            return False
+        except RuntimeError as exc:
+            if k == 0:
+                raise SmootherError(f"online solver: first update failed: {exc}") from exc
+        try:
+            # a window restarted at k (the PF's acquisition just ended) holds nothing yet,
+            # and no estimate of it exists: rebuild it empty
+            window.rebuild(self.est if window.keys else gtsam.Values())
+            window.add(k, motion, vals)
+        except RuntimeError as exc2:
+            raise SmootherError(
+                f"online solver: update at keyframe {k} (t = {k * self.problem.kf} s) failed "
+                f"even without measurements: {exc2}"
+            ) from exc2
+        return True
+
+    def absorb(self, k: int) -> gtsam.Values:
+        """The window's estimate after keyframe k's update; keyframe k's state from it."""
+        est = self.est = self.window.estimate()
+        self.state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
+        self.bias = est.atConstantBias(B(k))
+        if self.problem.errors.dim:
+            self.e = est.atVector(E(k))
+        return est
+
+    def slide(self, c: int, est: gtsam.Values) -> None:
+        """Marginalise the keyframes before c, the IMU's gravity re-anchored at ``est``."""
+        chain = self.problem.chain
+        self.window.slide(c, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
+
+
+class KeyframeAssembly:
+    """The measurement factors one online update adds, from the problem's rows.
+
+    Those at the keyframe (tau = 0), those since the previous keyframe tied to it by the
+    preintegrated motion (tau > 0; :func:`~gravfg.factors.keyframe_factor`), and the PF's
+    max-mixture prior; under ``smoother.online_linearisation = "statistical"`` the shots read
+    the map smoothed over the predicted uncertainty (:class:`SmoothedMap`).
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.alt_at, self.alt_after = _rows_by_keyframe(problem.alt)
+        self.shot_at, self.shot_after = _rows_by_keyframe(problem.shots)
+        self.prior_at = {int(k): i for i, k in enumerate(problem.prior_k)}
+        errs = problem.errors
+        ne = errs.dim
+        # the rows of E(k) the altimeter and the shots read (None: they read no error state)
+        self.alt_row = errs.alt_row if ne and errs.alt_row.any() else None
+        self.map_row = errs.map_row if ne and errs.map_row.any() else None
+        self.reads = bool(ne and (self.alt_row is not None or self.map_row is not None))
+        self.kernel = None
+        if problem.robust == "huber":
+            self.kernel = gtsam.noiseModel.mEstimator.Huber.Create(problem.robust_k)
+        elif problem.robust == "cauchy":
+            self.kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(problem.robust_k)
+        self.statistical = problem.scenario.smoother.online_linearisation == "statistical"
+        # keyframe 0's predicted covariance is its prior's: the horizontal sigmas it is told (a
+        # cold start's 10 km; a local slope there moved the first estimate by 7 km)
+        self.cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
+        t = problem.shots.t
+        self.shot_dt = float(np.median(np.diff(t))) if t.size > 1 else problem.kf
+
+    def factors(
+        self, k: int, vals: gtsam.Values, prev, speed: float, pred: np.ndarray, prior: bool
+    ) -> list:
+        """Keyframe k's measurements, the PF's prior at k, and the measurements since k - 1.
+
+        The last are tied to keyframe k - 1 when the window holds it (``prev``: its estimate).
+        ``pred``: the predicted north/east covariance of keyframe k and of the measurements
+        before it (:meth:`shot_map`); ``prior``: whether to add the PF's prior at k (a
+        restart's priors are that prior).
+        """
+        problem = self.problem
+        here = gtsam.NavState(vals.atPose3(X(k)), vals.atVector(V(k)))
+        out = self.tied(k, self.alt_at.get(k, _NONE), self.shot_at.get(k, _NONE), here, pred,
+                        speed)  # fmt: skip
+        if prev is not None:
+            out += self.tied(k - 1, self.alt_after.get(k - 1, _NONE),
+                             self.shot_after.get(k - 1, _NONE), prev, pred, speed)  # fmt: skip
+        if k in self.prior_at and prior:
+            mix = problem.mixtures[self.prior_at[k]]
+            out.append(max_mixture_factor(X(k), mix, problem.inflation))
+        return out
+
+    def shot_map(self, pred: np.ndarray, rows: np.ndarray, p_e: np.ndarray, speed: float,
+                 c=None) -> tuple:  # fmt: skip
+        """The map the shots ``rows`` (at ECEF ``p_e``) read; the variance it adds to each.
+
+        ``pred``: the predicted north/east covariance, m^2; ``c``: the shots' ``d res / d
+        dgz_dz`` (default: the ideal mount's at ``p_e``; a moving axis's from its own model).
+        The variance is inf where the shot is left out.
+        """
+        problem = self.problem
+        if not self.statistical or not np.all(np.isfinite(pred)) or rows.size == 0:
+            return problem.database, np.zeros(rows.size)
+        smap = SmoothedMap(problem.database, pred)
+        lla = earth.ecef_to_lla(p_e)
+        omega = np.array([smap.residual_variance(*x) for x in lla.tolist()])
+        if c is None:
+            _, _, c = gradiometer_residuals(p_e, problem.s0[rows], problem.s1[rows],
+                                            problem.model, problem.database,
+                                            with_offset_jacobian=True)  # fmt: skip
+        # the fit's error is nearly the same for the shots of one correlation distance: as
+        # white noise it carries the correlated error's information only inflated by the
+        # shots that share it (the equivalent-white factor of the PF's map error; inf at a
+        # standstill, where every shot shares one error: the shot is then left out)
+        n_c = equivalent_white_factor(speed * self.shot_dt, LINEARISATION_DISTANCE_M)
+        var = np.where(omega > 0.0, c**2 * omega * n_c, 0.0)
+        return smap, var
+
+    def tied(self, k: int, alt_rows, shot_rows, base, pred, speed: float) -> list:
+        """Keyframe k's factors for these measurement rows, placed from its state ``base``.
+
+        One keyframe factor (one per shot under a robust kernel); ``pred``: the predicted
+        north/east covariance (:meth:`shot_map`).
+        """
+        if alt_rows.size + shot_rows.size == 0:
+            return []
+        smap, shot_rows, sig = self._shots(shot_rows, base, pred, speed)
+        problem, m_alt = self.problem, self.problem.alt
+        common = dict(gravity_e=tie_gravity(base.position()), alt_row=self.alt_row,
+                      map_row=self.map_row, model=problem.model, database=smap)  # fmt: skip
+        alt = dict(alt_h=problem.alt_h[alt_rows], alt_tau=m_alt.tau[alt_rows],
+                   alt_offset_b=m_alt.offset_b[alt_rows], alt_sigma=problem.alt_sigma)  # fmt: skip
+        keys = dict(velocity_key=V(k), error_key=E(k) if self.reads else None)
+        if self.kernel is None:
+            if alt_rows.size + shot_rows.size == 0:
+                return []
+            meas = KeyframeMeasurements(**common, **alt, **self._shot_fields(shot_rows, sig))
+            return [keyframe_factor(X(k), meas, **keys)]
+        out = []
+        if alt_rows.size:
+            out.append(keyframe_factor(X(k), KeyframeMeasurements(**common, **alt), **keys))
+        for i in range(shot_rows.size):
+            shot = self._shot_fields(shot_rows[i : i + 1], sig[i : i + 1])
+            noise = self._shot_noise(float(sig[i]))
+            meas = KeyframeMeasurements(**common, **shot, noise_model=noise)
+            out.append(keyframe_factor(X(k), meas, **keys))
+        return out
+
+    def _shots(self, shot_rows, base, pred, speed: float) -> tuple:
+        """The map the shots read, the shots kept (finite variance) and their sigmas."""
+        problem, m_shot = self.problem, self.problem.shots
+        rot, vel = base.attitude().matrix(), base.velocity()
+        p = tied_positions(base.position(), rot, vel, m_shot.tau[shot_rows],
+                           m_shot.offset_b[shot_rows])  # fmt: skip
+        axis = None  # a moving axis's own model of the shots, as predicted from ``base``
+        if problem.axes is not None and shot_rows.size:
+            m_rows = shot_rows.size
+            rots, vels = np.broadcast_to(rot, (m_rows, 3, 3)), np.broadcast_to(vel, (m_rows, 3))
+            axis = problem.shot_terms(p, rots, vels, rows=shot_rows)
+        smap, var = self.shot_map(pred, shot_rows, p, speed, None if axis is None else axis[2])
+        if axis is not None:  # the axis's own errors
+            var = var + axis[4]
+        keep = np.isfinite(var)
+        sig = np.sqrt(problem.shot_sig[shot_rows[keep]] ** 2 + var[keep])
+        return smap, shot_rows[keep], sig
+
+    def _shot_fields(self, j: np.ndarray, sig: np.ndarray) -> dict:
+        problem, m_shot = self.problem, self.problem.shots
+        return dict(s0=problem.s0[j], s1=problem.s1[j], shot_tau=m_shot.tau[j],
+                    shot_offset_b=m_shot.offset_b[j], shot_sigma=sig,
+                    axes=None if problem.axes is None else problem.axes.take(j))  # fmt: skip
+
+    def _shot_noise(self, sig: float) -> gtsam.noiseModel.Base:
+        base = gtsam.noiseModel.Isotropic.Sigma(1, sig)
+        return base if self.kernel is None else gtsam.noiseModel.Robust.Create(self.kernel, base)
+
+
+class AcquisitionPolicy:
+    """Under ``smoother.online_restart``: follow the PF while it acquires, restart from it.
+
+    While the PF's cloud is ambiguous (:data:`ACQUISITION_SIGMA_M`) the outputs are the PF's;
+    the window starts from the PF's state at the first prior that is not, and again wherever
+    a PF prior rejects the window's prediction (:data:`RESTART_CHI2`). Without
+    ``online_restart`` it never acts.
+    """
+
+    def __init__(self, problem: Problem, prior_at: dict[int, int]) -> None:
+        self.problem = problem
+        self.prior_at = prior_at
+        self.enabled = bool(problem.scenario.smoother.online_restart)
+        self.pf_take = _pf_outputs(problem) if self.enabled else None
+        sigma0 = float(np.max(np.asarray(problem.x0_sigma["position"], float)[:2]))
+        #: whether the PF is acquiring (its outputs are the online smoother's)
+        self.active = self.enabled and sigma0 > ACQUISITION_SIGMA_M
+
+    def step(self, k: int) -> tuple[bool, bool]:
+        """At keyframe k: whether the acquisition (ends here, begins here)."""
+        if not (k > 0 and self.enabled and k in self.prior_at):
+            return False, False
+        was = self.active
+        self.active = self.acquiring(k)
+        return was and not self.active, self.active and not was
+
+    def acquiring(self, k: int) -> bool:
+        """Whether the PF's prior at keyframe k is still ambiguous (see ACQUISITION_SIGMA_M)."""
+        mix = self.problem.mixtures[self.prior_at[k]]
+        sig = math.sqrt(float(np.linalg.eigvalsh(mix.moment_matched().covs[0])[-1]))
+        return sig > ACQUISITION_SIGMA_M or is_multimodal(mix)
+
+    def rejects(self, k: int, p_e: np.ndarray, cov_prev: np.ndarray) -> bool:
+        """Whether the PF's prior at k rejects the predicted position (see RESTART_CHI2).
+
+        ``cov_prev``: the filtered north/east covariance of keyframe k - 1.
+        """
+        if not self.enabled or k == 0 or k not in self.prior_at:
+            return False
+        if not np.all(np.isfinite(cov_prev)):
+            return False
+        mix = self.problem.mixtures[self.prior_at[k]]
+        d = mix.means_ne - mix.to_ne(p_e[None])[0]
+        s_ = mix.covs + cov_prev[None]
+        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
+        return bool(m2.min() > RESTART_CHI2)
+
+    def restart_factors(self, k: int, vals: gtsam.Values) -> list:
+        """Keyframe k's priors from the PF's state: the window starts again there.
+
+        Position: the cloud's mean and covariance (its prior's moment-matched Gaussian), at the
+        PF's height; velocity and attitude: the PF's corrected INS state, with the sigmas told
+        at the start; biases at the window's estimate. ``vals`` takes the PF's pose and
+        velocity.
+        """
+        problem = self.problem
+        mix = problem.mixtures[self.prior_at[k]].moment_matched()
+        x_pf = np.array(problem.priors.x_key[k], float)
+        lla = earth.ecef_to_lla(mix.to_ecef(mix.means_ne, h=float(x_pf[2])))[0]
+        x_pf[0:2] = lla[0:2]
+        sig = dict(problem.x0_sigma)
+        p_ned = np.zeros((3, 3))
+        p_ned[:2, :2] = mix.covs[0]  # the cloud's full covariance: it is elongated along track
+        p_ned[2, 2] = float(sig["position"][2]) ** 2
+        sig["position_cov_ned"] = p_ned
+        factors, v0 = initial_priors(x_pf, problem.noise, sig, k)
+        for key in (X(k), V(k)):
+            vals.erase(key)
+        vals.insert(X(k), v0.atPose3(X(k)))
+        vals.insert(V(k), v0.atVector(V(k)))
+        out = factors[:2]
+        out.append(gtsam.PriorFactorConstantBias(B(k), vals.atConstantBias(B(k)),
+                                                 problem.noise.bias_prior()))  # fmt: skip
+        if problem.errors.dim:
+            out.append(problem.errors.prior_factor(E(k)))
+        return out
+
+
+class OnlineSmoother:
+    """The online fixed-lag smoother (see the module docstring), one update per keyframe.
+
+    Its parts: the window and the state it carries (:class:`OnlineWindow`), the assembly of
+    each keyframe's measurement factors (:class:`KeyframeAssembly`), the acquisition policy
+    (:class:`AcquisitionPolicy`) and the outputs (:class:`OnlineOutputs`).
+
+    Parameters
+    ----------
+    problem : Problem
+    lag_s : float, optional
+        Smoother lag, s (default ``scenario.smoother.lag_s``).
+    """
+
+    def __init__(self, problem: Problem, *, lag_s: float | None = None) -> None:
+        self.problem = problem
+        lag = float(lag_s or problem.scenario.smoother.lag_s)
+        self.lag_steps = int(math.ceil(lag / problem.kf))
+        self.assembly = KeyframeAssembly(problem)
+        self.policy = AcquisitionPolicy(problem, self.assembly.prior_at)
+        slack = max(1, int(math.ceil(WINDOW_SLACK * self.lag_steps)))
+        self.track = OnlineWindow(problem, slack)
+        self.out = OnlineOutputs(problem.n, problem.errors.dim)
+
+    def run(self, progress: Callable[[float], None] | None = None) -> OnlineResult:
+        """Every keyframe in turn; ``progress`` as for :func:`solve_online`.
+
+        Raises
+        ------
+        SmootherError
+            The very first update failed (nothing to recover from).
+        """
+        n, kf = self.problem.n, self.problem.kf
+        for k in range(n):
+            leave, begin = self.policy.step(k)
+            if begin:  # the window's last keyframes: their smoothed values now
+                self._record_smoothed(self._last_of_window(k))
+            if self.policy.active:
+                self._follow_pf(k)
+            else:
+                self._update(k, leave)
+            if progress is not None and k % 10 == 0:
+                progress(k * kf)
+        if not self.policy.active:  # (acquisition recorded the window's keyframes when it began)
+            self._record_smoothed(self._last_of_window(n))
+        if progress is not None:
+            progress((n - 1) * kf)
+        return self.out.result()
+
+    def _last_of_window(self, k: int) -> range:
+        """The window's keyframes before k within the lag: not smoothed yet."""
+        return range(max(self.track.window.start, k - self.lag_steps + 1), k)
+
+    def _record_smoothed(self, ks: range) -> None:
+        est = self.track.est = self.track.window.estimate()
+        for j in ks:
+            self.out.record(j, est, self.track.window, smoothed=True)
+
+    def _follow_pf(self, k: int) -> None:
+        """The PF acquires: its outputs, and its state for the next prediction."""
+        pf = self.policy.pf_take(k)
+        self.out.record_pf(k, pf, self.track.e)
+        self.track.state = navstate_from_packed(pf[4])
+
+    def _update(self, k: int, leave: bool) -> None:
+        """Keyframe k's update; its filtered estimate, and the smoothed one of k - lag."""
+        track, out = self.track, self.out
+        vals, motion = track.predict(k)
+        t0 = time.perf_counter()
+        cov_prev = out.cov_f[k - 1] if k > 0 else None
+        if leave or self.policy.rejects(k, vals.atPose3(X(k)).translation(), cov_prev):
+            # the PF has acquired (the window starts from its state), or its prior rejects
+            # the estimate: a wrong mode the window cannot leave
+            if not leave:
+                self._record_smoothed(self._last_of_window(k))
+            track.window.restart(k)
+            out.restarted[k] = True
+            motion = self.policy.restart_factors(k, vals)
+        # the window's estimate of keyframe k - 1, when it holds it: the measurements since then
+        # are tied to it
+        tie = k > 0 and not out.restarted[k] and track.window.last == k - 1
+        prev = track.state if tie else None
+        # the predicted covariance of keyframe k and of the measurements before it: the last
+        # filtered one (keyframe 0: its prior's)
+        pred = self.assembly.cov0 if k == 0 else out.cov_f[k - 1]
+
+        def measurements() -> list:
+            speed = float(np.linalg.norm(vals.atVector(V(k))))
+            return self.assembly.factors(k, vals, prev, speed, pred, not out.restarted[k])
+
+        out.failed[k] = track.update(k, motion, vals, measurements)
+        est = track.absorb(k)
+        out.upd[k] = time.perf_counter() - t0
+        if self.problem.errors.dim:
+            out.e_f[k] = track.e
+        out.record(k, est, track.window, smoothed=False)
+        old = k - self.lag_steps + 1
+        if old >= track.window.start:  # (a restart recorded the keyframes before it)
+            # the oldest keyframe of a lag_s window: its smoothed value
+            out.record(old, est, track.window, smoothed=True)
+            t0 = time.perf_counter()
+            track.slide(old, est)
+            out.marg[k] = time.perf_counter() - t0
+            out.upd[k] += out.marg[k]
