@@ -289,96 +289,25 @@ def route_bound(
     information is ``i(dphi) k^2 h h^T`` over (north, east, m) with ``h = [grad_N, grad_E,
     1 E]``.
     """
-    ins = scenario.ins
-    g = scenario.gradiometer
-    alt = scenario.altimeter
     if model not in ("psi", "linearised"):
         raise ValueError(f"route_bound: model = {model!r}: expected 'psi' or 'linearised'")
-    lla = truth.lla
-    m = lla.shape[0] - 1  # bound steps: the truth's epochs (1 s)
+    m = truth.lla.shape[0] - 1  # bound steps: the truth's epochs (1 s)
     dt = float(truth.t[1] - truth.t[0])
     at = shot_epochs(scenario, m + 1)  # the epochs the simulator takes shots at
-    if valid is not None:
-        valid = np.asarray(valid, bool)
-        if valid.shape != at.shape:
-            raise ValueError(
-                f"route_bound: valid has shape {valid.shape}: expected ({at.size},), one entry "
-                f"per shot of the {m * dt:.0f} s route at {g.rate_hz:g} Hz"
-            )
+    valid = _check_valid(valid, at, m * dt, scenario.gradiometer.rate_hz)
     if world is True:
         world = world_error_model(scenario, truth, database, disturbance_distance_km)
     elif world is False:
         world = None
     extra = world.states if world is not None else ()
     n0 = len(STATES)
-    n = n0 + len(extra)
     idx = {name: n0 + j for j, name in enumerate(extra)}
-    v = database.evaluate(lla[at, 0], lla[at, 1], lla[at, 2], gradient=True)
-    grad = np.stack([v.d_north, v.d_east], axis=-1)
-    w_map = np.ones(at.size)
-    extra_var = None
-    dphi = phase_scale(g) * v.dgz_dz
-    if g.mount != "ideal":  # a moving axis: the field on it, and its own errors as noise
-        ax = _axis_at_truth(scenario, truth, at, database)
-        grad = np.stack([ax.d_north, ax.d_east], axis=-1)
-        w_map, extra_var, dphi = ax.wdd, ax.variance, phase_scale(g) * ax.g_eff
-    if "map_E" in idx:  # d(dg_z/dz)/d(north, east, map error in E)
-        grad = np.column_stack([grad, w_map * EOTVOS])
-    cols = [0, 1] + ([idx["map_E"]] if "map_E" in idx else [])
-    infos = np.zeros((m, n, n))  # infos[k]: the measurements at epoch k + 1
-    shot = position_information(grad, dphi, g, valid, extra_var)
-    if valid is None:
-        shot = shot * (1.0 - g.failure_probability)
-    infos[np.ix_(at - 1, cols, cols)] = shot
-    # the altimeter measures the height: each reading's 1/sigma^2 at the epoch ending its step
-    spe = int(round(ins.rate_hz))  # IMU samples per second: the readings' grid
-    t_alt = altimeter_times(scenario, int(round(m * dt * spe)), 1.0 / spe)
-    k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
-    w_alt = np.bincount(k_alt, minlength=m)[:m] / max(alt.noise_m, 1e-3) ** 2
-    infos[:, 2, 2] += w_alt
-    # with its bias and Gauss-Markov error: each reading measures -dD + b + a (H = [-1, 1, 1])
-    a_cols = [idx[s] for s in ("alt_bias", "alt_markov") if s in idx]
-    for i in a_cols:
-        infos[:, 2, i] -= w_alt
-        infos[:, i, 2] -= w_alt
-        for j in a_cols:
-            infos[:, i, j] += w_alt
-    # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
-    # vertical scale factor as a vertical one: the smoother's bias prior, the same formula
-    g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
-    sig_a, sig_g = ins.level_flight_bias_sigmas(g0)
-    # the initial state's sigmas the estimators are told ([alignment]; the paper's perfect
-    # alignment softened to 1 m, 0.01 m/s, 10 micro-rad), as the smoother's priors
-    s0 = scenario.alignment.sigmas
-    P0 = np.diag(np.r_[s0["position"] ** 2, s0["velocity"] ** 2, s0["attitude"] ** 2,
-                       sig_a**2, sig_g**2])  # fmt: skip
-    if model == "psi":
-        # the told attitude error is a local-level one; psi is relative to the computed
-        # frame, which a position error rotates by theta = J dp: psi = phi - J dp (an INS
-        # whose level is right but whose position is 10 km off has psi = -1.6 mrad and no
-        # acceleration error; the smoother's prior has the same coupling)
-        M = np.eye(P0.shape[0])
-        M[6:9, 0:3] = -level_rotation(float(lla[0, 0]), float(lla[0, 2]))
-        P0 = M @ P0 @ M.T
-        # coefficients along the route (latitude, velocity), one step per 1 s epoch
-        F, Q = ins_error_model(
-            dt,
-            lla[:-1, 0],
-            ins.accel_noise_density,
-            ins.gyro_noise_density,
-            v_n=truth.v_n[:-1],
-        )
-    else:
-        F, Q = linearised_ins_model(scenario, truth)
+    infos = _shot_information(scenario, truth, database, valid, at, n0 + len(extra), idx)
+    _add_altimeter_information(infos, scenario, idx, dt)
+    P0 = _initial_covariance(scenario, truth.lla, model)
+    F, Q = _ins_dynamics(scenario, truth, model, dt)
     if extra:
-        if F.ndim == 2:
-            F, Q = np.broadcast_to(F, (m,) + F.shape), np.broadcast_to(Q, (m,) + Q.shape)
-        if truth.v_n is not None:
-            speed = np.hypot(truth.v_n[:-1, 0], truth.v_n[:-1, 1])
-        else:
-            speed = np.full(m, float(scenario.route.speed_mps))
-        to_ned = None if model == "psi" else truth.C_nb[:-1]
-        F, Q, P0 = augment_world(F, Q, P0, world, dt, speed, to_ned)
+        F, Q, P0 = _with_world_states(F, Q, P0, world, scenario, truth, model, dt)
     Pf = pcrb_filter(F, Q, P0, infos)
     gains = _rts_gains(F, Q, Pf)
     Ps = _smoothed(Pf, *gains)
@@ -401,3 +330,124 @@ def route_bound(
         out.update(fixed_lag_sigma_m=sl, fixed_lag_rms_m=float(np.sqrt(np.mean(sl**2))),
                    lag_s=lag * dt)  # fmt: skip
     return out
+
+
+def _check_valid(
+    valid: np.ndarray | None, at: np.ndarray, duration_s: float, rate_hz: float
+) -> np.ndarray | None:
+    """``valid`` as booleans, one per shot of the route, or None (every shot, expected)."""
+    if valid is None:
+        return None
+    valid = np.asarray(valid, bool)
+    if valid.shape != at.shape:
+        raise ValueError(
+            f"route_bound: valid has shape {valid.shape}: expected ({at.size},), one entry "
+            f"per shot of the {duration_s:.0f} s route at {rate_hz:g} Hz"
+        )
+    return valid
+
+
+def _shot_information(
+    scenario, truth, database, valid: np.ndarray | None, at: np.ndarray, n: int, idx: dict
+) -> np.ndarray:
+    """The shots' information, (m, n, n): ``infos[k]`` holds the shots at epoch ``k + 1``.
+
+    Over (north, east) and, when the world declares a map error, its state ``map_E``; a moving
+    axis (a mount other than ideal) sees the field along itself and adds its own errors as
+    noise.
+    """
+    g = scenario.gradiometer
+    lla = truth.lla
+    m = lla.shape[0] - 1
+    v = database.evaluate(lla[at, 0], lla[at, 1], lla[at, 2], gradient=True)
+    grad = np.stack([v.d_north, v.d_east], axis=-1)
+    w_map = np.ones(at.size)
+    extra_var = None
+    dphi = phase_scale(g) * v.dgz_dz
+    if g.mount != "ideal":  # a moving axis: the field on it, and its own errors as noise
+        ax = _axis_at_truth(scenario, truth, at, database)
+        grad = np.stack([ax.d_north, ax.d_east], axis=-1)
+        w_map, extra_var, dphi = ax.wdd, ax.variance, phase_scale(g) * ax.g_eff
+    if "map_E" in idx:  # d(dg_z/dz)/d(north, east, map error in E)
+        grad = np.column_stack([grad, w_map * EOTVOS])
+    cols = [0, 1] + ([idx["map_E"]] if "map_E" in idx else [])
+    infos = np.zeros((m, n, n))  # infos[k]: the measurements at epoch k + 1
+    shot = position_information(grad, dphi, g, valid, extra_var)
+    if valid is None:
+        shot = shot * (1.0 - g.failure_probability)
+    infos[np.ix_(at - 1, cols, cols)] = shot
+    return infos
+
+
+def _add_altimeter_information(infos: np.ndarray, scenario, idx: dict, dt: float) -> None:
+    """Add the altimeter's readings to ``infos`` (in place): each measures the height.
+
+    With the world's altimeter bias and Gauss-Markov error among the states, each reading
+    measures ``-dD + b + a`` (``H = [-1, 1, 1]``).
+    """
+    m = infos.shape[0]
+    # each reading's 1/sigma^2 at the epoch ending its step
+    spe = int(round(scenario.ins.rate_hz))  # IMU samples per second: the readings' grid
+    t_alt = altimeter_times(scenario, int(round(m * dt * spe)), 1.0 / spe)
+    k_alt = np.ceil(t_alt / dt - 1e-9).astype(np.int64) - 1
+    w_alt = np.bincount(k_alt, minlength=m)[:m] / max(scenario.altimeter.noise_m, 1e-3) ** 2
+    infos[:, 2, 2] += w_alt
+    a_cols = [idx[s] for s in ("alt_bias", "alt_markov") if s in idx]
+    for i in a_cols:
+        infos[:, 2, i] -= w_alt
+        infos[:, i, 2] -= w_alt
+        for j in a_cols:
+            infos[:, i, j] += w_alt
+
+
+def _initial_covariance(scenario, lla: np.ndarray, model: str) -> np.ndarray:
+    """The initial state's covariance the estimators are told, over the INS error states."""
+    ins = scenario.ins
+    # misalignment under 1 g acts as a further horizontal bias (10 urad -> 10 ug), the
+    # vertical scale factor as a vertical one: the smoother's bias prior, the same formula
+    g0 = float(earth.normal_gravity(lla[0, 0], lla[0, 2]))
+    sig_a, sig_g = ins.level_flight_bias_sigmas(g0)
+    # the initial state's sigmas the estimators are told ([alignment]; the paper's perfect
+    # alignment softened to 1 m, 0.01 m/s, 10 micro-rad), as the smoother's priors
+    s0 = scenario.alignment.sigmas
+    P0 = np.diag(np.r_[s0["position"] ** 2, s0["velocity"] ** 2, s0["attitude"] ** 2,
+                       sig_a**2, sig_g**2])  # fmt: skip
+    if model == "psi":
+        # the told attitude error is a local-level one; psi is relative to the computed
+        # frame, which a position error rotates by theta = J dp: psi = phi - J dp (an INS
+        # whose level is right but whose position is 10 km off has psi = -1.6 mrad and no
+        # acceleration error; the smoother's prior has the same coupling)
+        M = np.eye(P0.shape[0])
+        M[6:9, 0:3] = -level_rotation(float(lla[0, 0]), float(lla[0, 2]))
+        P0 = M @ P0 @ M.T
+    return P0
+
+
+def _ins_dynamics(scenario, truth, model: str, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The INS error model's transition ``F`` and noise ``Q`` from epoch to epoch."""
+    if model != "psi":
+        return linearised_ins_model(scenario, truth)
+    # coefficients along the route (latitude, velocity), one step per 1 s epoch
+    ins = scenario.ins
+    return ins_error_model(
+        dt,
+        truth.lla[:-1, 0],
+        ins.accel_noise_density,
+        ins.gyro_noise_density,
+        v_n=truth.v_n[:-1],
+    )
+
+
+def _with_world_states(
+    F, Q, P0, world: WorldErrorModel, scenario, truth, model: str, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The INS error model ``F``, ``Q``, ``P0`` augmented with the world's error states."""
+    m = truth.lla.shape[0] - 1
+    if F.ndim == 2:
+        F, Q = np.broadcast_to(F, (m,) + F.shape), np.broadcast_to(Q, (m,) + Q.shape)
+    if truth.v_n is not None:
+        speed = np.hypot(truth.v_n[:-1, 0], truth.v_n[:-1, 1])
+    else:
+        speed = np.full(m, float(scenario.route.speed_mps))
+    to_ned = None if model == "psi" else truth.C_nb[:-1]
+    return augment_world(F, Q, P0, world, dt, speed, to_ned)
