@@ -242,35 +242,11 @@ class GaussianMixture2D:
         -------
         GaussianMixture2D
         """
-        x = np.asarray(lla, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0 or not np.all(np.isfinite(x)):
-            raise ValueError(f"lla: expected a finite array of shape (n, 3), got {x.shape}")
-        n = x.shape[0]
-        w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-            raise ValueError(
-                f"weights: expected shape ({n},), finite, >= 0 and not all zero, got shape "
-                f"{w.shape}"
-            )
-        if isinstance(k_max, bool) or not isinstance(k_max, int | np.integer) or k_max < 1:
-            raise ValueError(f"k_max = {k_max!r}: expected an integer >= 1")
-        if not (isinstance(min_weight, int | float) and 0.0 <= min_weight < 1.0):
-            raise ValueError(f"min_weight = {min_weight!r}: expected a number in [0, 1)")
-        if not (isinstance(cov_floor_m2, int | float) and cov_floor_m2 > 0.0):
-            raise ValueError(f"cov_floor_m2 = {cov_floor_m2!r}: expected a number > 0 (m^2)")
-        if rng is None:
-            rng = np.random.default_rng(0)
-        elif not isinstance(rng, np.random.Generator):
-            raise ValueError(f"rng = {rng!r}: expected a numpy.random.Generator or None")
+        x, w = _check_cloud(lla, weights)
+        rng = _check_fit_options(k_max, min_weight, cov_floor_m2, rng)
         w = w / w.sum()
         r = earth.lla_to_ecef(x)
-        if origin_lla is None:
-            org = earth.ecef_to_lla(w @ r)
-            org[2] = float(w @ x[:, 2])
-        else:
-            org = np.asarray(origin_lla, dtype=np.float64)
-            if org.shape != (3,) or not np.all(np.isfinite(org)):
-                raise ValueError(f"origin_lla = {origin_lla!r}: expected finite shape (3,)")
+        org = _tangent_origin(x, w, r, origin_lla)
         r0, proj = _plane(org)
         ne = (r - r0) @ proj.T
         n_eff = 1.0 / float(w @ w)
@@ -279,23 +255,72 @@ class GaussianMixture2D:
         for k in range(1, int(k_max) + 1):
             if k > 1 and n_distinct < 6 * k:
                 break
-            fit = None
-            for _ in range(max(1, int(n_init)) if k > 1 else 1):  # k = 1: EM is exact
-                cand = _em(ne, w, _kmeanspp(ne, w, k, rng), cov_floor_m2, max_iter)
-                if fit is None or cand[3] > fit[3]:
-                    fit = cand
-            keep = fit[0] >= min_weight
-            if not keep.all():
-                if not keep.any():
-                    keep[np.argmax(fit[0])] = True
-                fit = _em(ne, w, fit[1][keep], cov_floor_m2, max_iter, covs=fit[2][keep],
-                          wts=fit[0][keep])  # fmt: skip
+            fit = _fit_k(ne, w, k, rng, n_init, min_weight, cov_floor_m2, max_iter)
             kk = fit[0].shape[0]
             bic = -2.0 * n_eff * fit[3] + (6 * kk - 1) * math.log(max(n_eff, 1.0 + 1e-12))
             if best is None or bic < best[0] - 1e-9:
                 best = (bic, fit)
         wts, mu, cov, _ = best[1]
         return cls(weights=wts, means_ne=mu, covs=cov, origin_lla=org)
+
+
+def _check_cloud(lla, weights) -> tuple[np.ndarray, np.ndarray]:
+    """The particles' positions (n, 3) and weights (n,) as float64, refused unless usable."""
+    x = np.asarray(lla, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(f"lla: expected a finite array of shape (n, 3), got {x.shape}")
+    n = x.shape[0]
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(
+            f"weights: expected shape ({n},), finite, >= 0 and not all zero, got shape {w.shape}"
+        )
+    return x, w
+
+
+def _check_fit_options(k_max, min_weight, cov_floor_m2, rng) -> np.random.Generator:
+    """Refuse a fit option out of range; the generator to use (default seed 0)."""
+    if isinstance(k_max, bool) or not isinstance(k_max, int | np.integer) or k_max < 1:
+        raise ValueError(f"k_max = {k_max!r}: expected an integer >= 1")
+    if not (isinstance(min_weight, int | float) and 0.0 <= min_weight < 1.0):
+        raise ValueError(f"min_weight = {min_weight!r}: expected a number in [0, 1)")
+    if not (isinstance(cov_floor_m2, int | float) and cov_floor_m2 > 0.0):
+        raise ValueError(f"cov_floor_m2 = {cov_floor_m2!r}: expected a number > 0 (m^2)")
+    if rng is None:
+        return np.random.default_rng(0)
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng = {rng!r}: expected a numpy.random.Generator or None")
+    return rng
+
+
+def _tangent_origin(x: np.ndarray, w: np.ndarray, r: np.ndarray, origin_lla) -> np.ndarray:
+    """The tangent point: ``origin_lla`` checked, or the weighted mean position and height."""
+    if origin_lla is None:
+        org = earth.ecef_to_lla(w @ r)
+        org[2] = float(w @ x[:, 2])
+        return org
+    org = np.asarray(origin_lla, dtype=np.float64)
+    if org.shape != (3,) or not np.all(np.isfinite(org)):
+        raise ValueError(f"origin_lla = {origin_lla!r}: expected finite shape (3,)")
+    return org
+
+
+def _fit_k(ne, w, k, rng, n_init, min_weight, floor, max_iter) -> tuple:
+    """The best of ``n_init`` EM fits with ``k`` components, light components dropped.
+
+    Returns (weights, means, covs, mean loglik) as :func:`_em`.
+    """
+    fit = None
+    for _ in range(max(1, int(n_init)) if k > 1 else 1):  # k = 1: EM is exact
+        cand = _em(ne, w, _kmeanspp(ne, w, k, rng), floor, max_iter)
+        if fit is None or cand[3] > fit[3]:
+            fit = cand
+    keep = fit[0] >= min_weight
+    if not keep.all():
+        if not keep.any():
+            keep[np.argmax(fit[0])] = True
+        fit = _em(ne, w, fit[1][keep], floor, max_iter, covs=fit[2][keep], wts=fit[0][keep])
+    return fit
 
 
 def _check_inflation(inflation) -> float:
