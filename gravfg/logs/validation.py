@@ -294,8 +294,35 @@ def _initial_state(groups: dict, src: str, notes: list[str]) -> tuple[float, np.
 
 
 def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray, dict]:
+    """The IMU's interval (s), specific force and angular rate (n, 3) and its attributes.
+
+    On the sample grid ``initial_state/time + k dt``, k = 1 .. n, gaps bridged (at most
+    ``max_gap`` samples) and increments turned into mean rates.
+    """
+    attrs = dict(groups["imu"].attrs)
+    meas, names, t, a, b = _imu_records(groups, attrs, src)
+    dt = _imu_interval(attrs, t, src, notes)
+    _check_imu_samples(t, a, b, names, dt, meas, src)
+    t, (a, b) = _drop_duplicates(t, [a, b], "imu/time", src, notes)
+    k = _imu_grid_index(t, t0, dt, src)
+    before = k < 0
+    if before.any():
+        notes.append(
+            f"imu: dropped {int(before.sum())} sample(s) ending at or before the initial state "
+            f"(t <= {t0} s)"
+        )
+        k, a, b = k[~before], a[~before], b[~before]
+    if k.size == 0:
+        raise LogError(f"{src}: no IMU sample after initial_state/time = {t0} s")
+    f, w = _imu_on_grid(k, a, b, t0, dt, max_gap, src, notes)
+    if meas == "increment":
+        f, w = f / dt, w / dt
+    return dt, f, w, attrs
+
+
+def _imu_records(groups, attrs: dict, src: str) -> tuple:
+    """(measurement, variable names and units, time, first and second variable) as logged."""
     g = "imu"
-    attrs = dict(groups[g].attrs)
     meas = attrs.get("measurement")
     if meas == "mean_rate":
         names = (("specific_force", "m s-2"), ("angular_rate", "rad s-1"))
@@ -317,6 +344,11 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
             )
     if t.size < 2:
         raise LogError(f"{src}: 'imu/time' has {t.size} sample(s): expected at least 2")
+    return meas, names, t, a, b
+
+
+def _imu_interval(attrs: dict, t: np.ndarray, src: str, notes: list[str]) -> float:
+    """The sample interval (s): the attribute, checked against the stamps, or their median."""
     d_med = float(np.median(np.diff(t)))
     dt = _attr_float(attrs, "sample_interval_s", "imu", src)
     if dt is None:
@@ -329,8 +361,11 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
             f"{src}: attribute 'imu:sample_interval_s' = {dt} s but the median interval of "
             f"'imu/time' is {d_med} s: expected them to agree"
         )
-    _check_imu_samples(t, a, b, names, dt, meas, src)
-    t, (a, b) = _drop_duplicates(t, [a, b], "imu/time", src, notes)
+    return dt
+
+
+def _imu_grid_index(t: np.ndarray, t0: float, dt: float, src: str) -> np.ndarray:
+    """Each sample's interval index ``k`` (0 ends at ``t0 + dt``); refused off the grid."""
     kf = (t - t0) / dt - 1.0
     far = ~(np.abs(kf) < 2.0**62)  # beyond int64 (or NaN): off any sample grid
     if far.any():
@@ -354,15 +389,15 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
             f"{src}: 'imu/time'[{i - 1}] and [{i}] ({float(t[i - 1])!r}, {float(t[i])!r} s) "
             f"fall in the same sample interval: expected one sample per {dt} s"
         )
-    before = k < 0
-    if before.any():
-        notes.append(
-            f"imu: dropped {int(before.sum())} sample(s) ending at or before the initial state "
-            f"(t <= {t0} s)"
-        )
-        k, a, b = k[~before], a[~before], b[~before]
-    if k.size == 0:
-        raise LogError(f"{src}: no IMU sample after initial_state/time = {t0} s")
+    return k
+
+
+def _imu_on_grid(k, a, b, t0, dt, max_gap, src, notes) -> tuple[np.ndarray, np.ndarray]:
+    """The samples on every interval 0 .. k[-1]: missing or non-finite ones bridged.
+
+    A gap of at most ``max_gap`` samples holds the last sample (one at the very start, the
+    first); a longer one is refused.
+    """
     finite = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
     n = int(k[-1]) + 1
     if not finite.all():
@@ -370,36 +405,33 @@ def _imu(groups, src, t0, max_gap, notes) -> tuple[float, np.ndarray, np.ndarray
             f"imu: {int((~finite).sum())} sample(s) with non-finite values treated as missing"
         )
     if finite.all() and k.size == n:  # the clean case: no copy
-        f, w = a, b
-    else:
-        kv = k[finite]
-        present = np.zeros(n, bool)
-        present[kv] = True
-        starts, lengths = _runs(~present)
-        if lengths.size and lengths.max() > max_gap:
-            j = int(np.argmax(lengths > max_gap))
-            s0, ln = int(starts[j]), int(lengths[j])
-            raise LogError(
-                f"{src}: IMU gap of {ln} samples ({ln * dt:.3f} s) from t = "
-                f"{t0 + s0 * dt:.3f} s to {t0 + (s0 + ln) * dt:.3f} s (log time): longer "
-                f"than the {max_gap} samples bridged by holding the last sample; split the log "
-                f"there or allow longer gaps (max_gap_samples / --max-imu-gap)"
-            )
-        f = np.empty((n, 3))
-        w = np.empty((n, 3))
-        f[kv], w[kv] = a[finite], b[finite]
-        src_idx = np.where(present, np.arange(n), -1)
-        src_idx = np.maximum.accumulate(src_idx)
-        src_idx[src_idx < 0] = kv[0]  # a gap at the very start holds the first sample back
-        f, w = f[src_idx], w[src_idx]
-        if starts.size:
-            notes.append(
-                f"imu: bridged {starts.size} gap(s) of at most {max_gap} samples by holding "
-                f"the last sample: {_fmt_runs(starts, lengths, t0, dt)}"
-            )
-    if meas == "increment":
-        f, w = f / dt, w / dt
-    return dt, f, w, attrs
+        return a, b
+    kv = k[finite]
+    present = np.zeros(n, bool)
+    present[kv] = True
+    starts, lengths = _runs(~present)
+    if lengths.size and lengths.max() > max_gap:
+        j = int(np.argmax(lengths > max_gap))
+        s0, ln = int(starts[j]), int(lengths[j])
+        raise LogError(
+            f"{src}: IMU gap of {ln} samples ({ln * dt:.3f} s) from t = "
+            f"{t0 + s0 * dt:.3f} s to {t0 + (s0 + ln) * dt:.3f} s (log time): longer "
+            f"than the {max_gap} samples bridged by holding the last sample; split the log "
+            f"there or allow longer gaps (max_gap_samples / --max-imu-gap)"
+        )
+    f = np.empty((n, 3))
+    w = np.empty((n, 3))
+    f[kv], w[kv] = a[finite], b[finite]
+    src_idx = np.where(present, np.arange(n), -1)
+    src_idx = np.maximum.accumulate(src_idx)
+    src_idx[src_idx < 0] = kv[0]  # a gap at the very start holds the first sample back
+    f, w = f[src_idx], w[src_idx]
+    if starts.size:
+        notes.append(
+            f"imu: bridged {starts.size} gap(s) of at most {max_gap} samples by holding "
+            f"the last sample: {_fmt_runs(starts, lengths, t0, dt)}"
+        )
+    return f, w
 
 
 def _check_imu_samples(t, a, b, names, dt, meas, src) -> None:
@@ -724,69 +756,9 @@ def _estimator_scenario(
 ) -> Scenario:
     """The base scenario with its sensor sections replaced by the log's constants."""
     d = base.to_dict()
-    rate = 1.0 / dt
-    if not _same(d["ins"]["rate_hz"], rate):
-        d["ins"]["rate_hz"] = rate
-    missing = [k for k in INS_KEYS if k not in imu_a]
-    for k in INS_KEYS:
-        if k in imu_a:
-            d["ins"][k] = _attr_float(imu_a, k, "imu", src)
-    if missing:
-        notes.append(
-            f"imu: error-model attribute(s) {missing} missing; the smoother's noise model uses "
-            f"the scenario's [ins] values for them"
-        )
-    alt_rate = 1.0 / (spa * dt)
-    if not _same(d["altimeter"]["rate_hz"], alt_rate):
-        d["altimeter"]["rate_hz"] = alt_rate
-    if "noise_m" in alt_a:
-        d["altimeter"]["noise_m"] = _attr_float(alt_a, "noise_m", "altimeter", src)
-    else:
-        notes.append(
-            f"altimeter: no 'noise_m' attribute; using the scenario's {d['altimeter']['noise_m']} m"
-        )
-    scale = None
-    if grad_a:
-        gd = d["gradiometer"]
-        for k in GRAD_KEYS:
-            if k in grad_a:
-                gd[k] = _attr_float(grad_a, k, "gradiometer", src)
-        if "mount" in grad_a:  # how the axis moves: the scenario's schema checks the name
-            gd["mount"] = str(grad_a["mount"])
-        scale = _attr_float(grad_a, "phase_scale_rad_s2", "gradiometer", src)
-        if not all(k in grad_a for k in GRAD_PHYSICAL):
-            if scale is None:
-                raise LogError(
-                    f"{src}: gradiometer constants: expected either all of {list(GRAD_PHYSICAL)} "
-                    f"or 'phase_scale_rad_s2' (rad per s^-2) as attributes of '/gradiometer'"
-                )
-            # Express the given phase scale through the recoil velocity (the rest kept).
-            gd["recoil_velocity_mps"] = (
-                scale
-                * HBAR
-                / (gd["atom_mass_kg"] * gd["baseline_m"] * gd["pulse_separation_s"] ** 2)
-            )
-        if "atom_number" not in grad_a:
-            sig = _attr_float(grad_a, "sigma_s", "gradiometer", src)
-            if sig is None:
-                raise LogError(
-                    f"{src}: gradiometer noise: expected 'atom_number' (and 'phase_noise_rad') "
-                    f"or 'sigma_s' as attributes of '/gradiometer'"
-                )
-            var = sig**2 - gd["phase_noise_rad"] ** 2
-            if var <= 0:
-                raise LogError(
-                    f"{src}: gradiometer 'sigma_s' = {sig} is not above 'phase_noise_rad' = "
-                    f"{gd['phase_noise_rad']}: expected sigma_s^2 = 1/N + phase_noise^2"
-                )
-            gd["atom_number"] = 1.0 / var
-        for k in ("bias_s0", "bias_s1"):
-            if k not in grad_a:
-                gd[k] = 0.0
-                notes.append(f"gradiometer: no '{k}' attribute; assumed 0")
-        rate_g = _attr_float(grad_a, "rate_hz", "gradiometer", src)
-        if rate_g is not None:
-            gd["rate_hz"] = rate_g
+    _ins_from_log(d["ins"], dt, imu_a, src, notes)
+    _altimeter_from_log(d["altimeter"], 1.0 / (spa * dt), alt_a, src, notes)
+    scale = _gradiometer_from_log(d["gradiometer"], grad_a, src, notes) if grad_a else None
     try:
         s = from_dict(d, base.source)
     except ScenarioError as exc:
@@ -798,6 +770,83 @@ def _estimator_scenario(
             f"constants (k_eff dz T^2 = {phase_scale(s.gradiometer)}): expected them to agree"
         )
     return s
+
+
+def _ins_from_log(ins: dict, dt: float, imu_a: dict, src: str, notes: list[str]) -> None:
+    """Set the scenario's ``[ins]`` (a dict, in place) from the IMU's interval and attributes."""
+    rate = 1.0 / dt
+    if not _same(ins["rate_hz"], rate):
+        ins["rate_hz"] = rate
+    missing = [k for k in INS_KEYS if k not in imu_a]
+    for k in INS_KEYS:
+        if k in imu_a:
+            ins[k] = _attr_float(imu_a, k, "imu", src)
+    if missing:
+        notes.append(
+            f"imu: error-model attribute(s) {missing} missing; the smoother's noise model uses "
+            f"the scenario's [ins] values for them"
+        )
+
+
+def _altimeter_from_log(alt: dict, rate: float, alt_a: dict, src: str, notes: list[str]) -> None:
+    """Set the scenario's ``[altimeter]`` (a dict, in place) from the log's rate and noise."""
+    if not _same(alt["rate_hz"], rate):
+        alt["rate_hz"] = rate
+    if "noise_m" in alt_a:
+        alt["noise_m"] = _attr_float(alt_a, "noise_m", "altimeter", src)
+    else:
+        notes.append(f"altimeter: no 'noise_m' attribute; using the scenario's {alt['noise_m']} m")
+
+
+def _gradiometer_from_log(gd: dict, grad_a: dict, src: str, notes: list[str]) -> float | None:
+    """Set the scenario's ``[gradiometer]`` (a dict, in place) from the log's attributes.
+
+    Returns the log's ``phase_scale_rad_s2`` (None if it gives none), for the caller to check
+    against the physical constants once the scenario is built.
+    """
+    for k in GRAD_KEYS:
+        if k in grad_a:
+            gd[k] = _attr_float(grad_a, k, "gradiometer", src)
+    if "mount" in grad_a:  # how the axis moves: the scenario's schema checks the name
+        gd["mount"] = str(grad_a["mount"])
+    scale = _attr_float(grad_a, "phase_scale_rad_s2", "gradiometer", src)
+    if not all(k in grad_a for k in GRAD_PHYSICAL):
+        if scale is None:
+            raise LogError(
+                f"{src}: gradiometer constants: expected either all of {list(GRAD_PHYSICAL)} "
+                f"or 'phase_scale_rad_s2' (rad per s^-2) as attributes of '/gradiometer'"
+            )
+        # Express the given phase scale through the recoil velocity (the rest kept).
+        gd["recoil_velocity_mps"] = (
+            scale * HBAR / (gd["atom_mass_kg"] * gd["baseline_m"] * gd["pulse_separation_s"] ** 2)
+        )
+    if "atom_number" not in grad_a:
+        gd["atom_number"] = _atom_number_from_sigma(gd, grad_a, src)
+    for k in ("bias_s0", "bias_s1"):
+        if k not in grad_a:
+            gd[k] = 0.0
+            notes.append(f"gradiometer: no '{k}' attribute; assumed 0")
+    rate_g = _attr_float(grad_a, "rate_hz", "gradiometer", src)
+    if rate_g is not None:
+        gd["rate_hz"] = rate_g
+    return scale
+
+
+def _atom_number_from_sigma(gd: dict, grad_a: dict, src: str) -> float:
+    """The atom number from the log's signal noise ``sigma_s^2 = 1/N + phase_noise^2``."""
+    sig = _attr_float(grad_a, "sigma_s", "gradiometer", src)
+    if sig is None:
+        raise LogError(
+            f"{src}: gradiometer noise: expected 'atom_number' (and 'phase_noise_rad') "
+            f"or 'sigma_s' as attributes of '/gradiometer'"
+        )
+    var = sig**2 - gd["phase_noise_rad"] ** 2
+    if var <= 0:
+        raise LogError(
+            f"{src}: gradiometer 'sigma_s' = {sig} is not above 'phase_noise_rad' = "
+            f"{gd['phase_noise_rad']}: expected sigma_s^2 = 1/N + phase_noise^2"
+        )
+    return 1.0 / var
 
 
 # ---------------------------------------------------------------------------- parse
