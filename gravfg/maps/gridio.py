@@ -129,83 +129,18 @@ def read_layer(
     GridFileError
         Any problem with the file (named, with the value seen and what was expected).
     """
-    import xarray as xr
-
     p = Path(path)
     src = str(p)
-    if not p.is_file():
-        raise GridFileError(f"{src}: grid file not found")
-    try:
-        ds = xr.open_dataset(p, engine="netcdf4", mask_and_scale=True)
-    except Exception as exc:  # netCDF4 raises OSError / ValueError variants
-        raise GridFileError(f"{src}: cannot be read as netCDF: {exc}") from None
+    ds = _open_grid(p, src)
     with ds:
-        if "disturbance" not in ds.data_vars:
-            raise GridFileError(
-                f"{src}: no variable 'disturbance': expected the dg_z/dz disturbance "
-                f"(found {sorted(ds.data_vars)})"
-            )
-        var = ds["disturbance"]
-        dims = tuple(var.dims)
-        if dims not in DIM_NAMES:
-            raise GridFileError(
-                f"{src}: variable 'disturbance' has dimensions {dims}: expected one of "
-                f"{[list(d) for d in DIM_NAMES]}"
-            )
-        ydim, xdim = dims
-        for d in dims:
-            if d not in ds.coords:
-                raise GridFileError(f"{src}: dimension '{d}' has no coordinate variable")
-        lat = _check_axis(src, ydim, ds[ydim].values, ds[ydim].attrs.get("units"),
-                          "degrees_north")  # fmt: skip
-        lon = _check_axis(src, xdim, ds[xdim].values, ds[xdim].attrs.get("units"),
-                          "degrees_east")  # fmt: skip
-        if lat[0] < -90 or lat[-1] > 90 or lat[-1] < -90 or lat[0] > 90:
-            raise GridFileError(f"{src}: latitudes {lat[0]}..{lat[-1]}: expected within +-90")
-        fac = _units_factor(src, "disturbance", var.attrs.get("units"), E_UNITS)
-        vals = np.asarray(var.values, dtype=float) * fac
-        n_bad = int(np.count_nonzero(~np.isfinite(vals)))
-        if n_bad:
-            iy, ix = np.argwhere(~np.isfinite(vals))[0]
-            raise GridFileError(
-                f"{src}: variable 'disturbance' has {n_bad} NaN/void value(s) (first at lat "
-                f"{lat[iy]:.5f}, lon {lon[ix]:.5f}): expected a complete grid (fill voids first)"
-            )
+        dims, lat, lon = _grid_axes(ds, src)
+        vals = _read_disturbance(ds, src, lat, lon)
+        dvals = None
         if "disturbance_dh" in ds.data_vars:
-            dv = ds["disturbance_dh"]
-            if tuple(dv.dims) != dims:
-                raise GridFileError(
-                    f"{src}: variable 'disturbance_dh' has dimensions {tuple(dv.dims)}: "
-                    f"expected {dims}"
-                )
-            dfac = _units_factor(src, "disturbance_dh", dv.attrs.get("units"), E_PER_M_UNITS)
-            dvals = np.asarray(dv.values, dtype=float) * dfac
-            if not np.all(np.isfinite(dvals)):
-                raise GridFileError(
-                    f"{src}: variable 'disturbance_dh' has NaN/void values: expected a "
-                    f"complete grid"
-                )
-        else:
-            dvals = None
+            dvals = _read_complete(ds, "disturbance_dh", src, dims, E_PER_M_UNITS)
         vector = _read_vector(ds, src, dims)
         attrs = dict(ds.attrs)
-        if "height_m" not in attrs:
-            raise GridFileError(
-                f"{src}: no global attribute 'height_m': expected the grid's ellipsoidal height"
-            )
-        try:
-            height = float(attrs["height_m"])
-            hrange = float(attrs.get("height_range_m", DEFAULT_HEIGHT_RANGE_M))
-        except (TypeError, ValueError):
-            raise GridFileError(
-                f"{src}: attribute 'height_m' = {attrs['height_m']!r} / 'height_range_m' = "
-                f"{attrs.get('height_range_m')!r}: expected numbers in metres"
-            ) from None
-        if not (math.isfinite(height) and -1000 <= height <= 50000) or not hrange >= 0:
-            raise GridFileError(
-                f"{src}: attribute 'height_m' = {height}, 'height_range_m' = {hrange}: expected "
-                f"a height in [-1000, 50000] m and a range >= 0"
-            )
+        height, hrange = _height_attrs(attrs, src)
         serve = serve or str(attrs.get("serve", default_serve))
         if serve not in SERVE_CHOICES:
             raise GridFileError(
@@ -214,18 +149,7 @@ def read_layer(
         land = None
         if "land" in ds.data_vars:
             land = (np.asarray(ds["land"].values) > 0).astype(np.uint8)
-    if lat[1] < lat[0]:
-        lat = lat[::-1]
-        vals = vals[::-1]
-        dvals = None if dvals is None else dvals[::-1]
-        land = None if land is None else land[::-1]
-        vector = None if vector is None else vector[::-1]
-    if lon[1] < lon[0]:
-        lon = lon[::-1]
-        vals = vals[:, ::-1]
-        dvals = None if dvals is None else dvals[:, ::-1]
-        land = None if land is None else land[:, ::-1]
-        vector = None if vector is None else vector[:, ::-1]
+    lat, lon, (vals, dvals, land, vector) = _ascending(lat, lon, (vals, dvals, land, vector))
     if dvals is None:
         dvals = fft_height_derivative(vals, lat, lon, src)
     if serve == "land" and land is None:
@@ -248,6 +172,108 @@ def read_layer(
     )
 
 
+def _open_grid(p: Path, src: str):
+    """The file opened as an xarray Dataset; a missing or unreadable file is refused."""
+    import xarray as xr
+
+    if not p.is_file():
+        raise GridFileError(f"{src}: grid file not found")
+    try:
+        return xr.open_dataset(p, engine="netcdf4", mask_and_scale=True)
+    except Exception as exc:  # netCDF4 raises OSError / ValueError variants
+        raise GridFileError(f"{src}: cannot be read as netCDF: {exc}") from None
+
+
+def _grid_axes(ds, src: str) -> tuple[tuple, np.ndarray, np.ndarray]:
+    """The disturbance's dimensions and its latitude and longitude axes (deg), checked."""
+    if "disturbance" not in ds.data_vars:
+        raise GridFileError(
+            f"{src}: no variable 'disturbance': expected the dg_z/dz disturbance "
+            f"(found {sorted(ds.data_vars)})"
+        )
+    dims = tuple(ds["disturbance"].dims)
+    if dims not in DIM_NAMES:
+        raise GridFileError(
+            f"{src}: variable 'disturbance' has dimensions {dims}: expected one of "
+            f"{[list(d) for d in DIM_NAMES]}"
+        )
+    ydim, xdim = dims
+    for d in dims:
+        if d not in ds.coords:
+            raise GridFileError(f"{src}: dimension '{d}' has no coordinate variable")
+    lat = _check_axis(src, ydim, ds[ydim].values, ds[ydim].attrs.get("units"),
+                      "degrees_north")  # fmt: skip
+    lon = _check_axis(src, xdim, ds[xdim].values, ds[xdim].attrs.get("units"),
+                      "degrees_east")  # fmt: skip
+    if lat[0] < -90 or lat[-1] > 90 or lat[-1] < -90 or lat[0] > 90:
+        raise GridFileError(f"{src}: latitudes {lat[0]}..{lat[-1]}: expected within +-90")
+    return dims, lat, lon
+
+
+def _read_disturbance(ds, src: str, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """The disturbance in s^-2 (dimensions checked with the axes); a void is refused."""
+    var = ds["disturbance"]
+    fac = _units_factor(src, "disturbance", var.attrs.get("units"), E_UNITS)
+    vals = np.asarray(var.values, dtype=float) * fac
+    n_bad = int(np.count_nonzero(~np.isfinite(vals)))
+    if n_bad:
+        iy, ix = np.argwhere(~np.isfinite(vals))[0]
+        raise GridFileError(
+            f"{src}: variable 'disturbance' has {n_bad} NaN/void value(s) (first at lat "
+            f"{lat[iy]:.5f}, lon {lon[ix]:.5f}): expected a complete grid (fill voids first)"
+        )
+    return vals
+
+
+def _read_complete(ds, key: str, src: str, dims: tuple, units: dict) -> np.ndarray:
+    """Variable ``key`` in SI units (a factor from the ``units`` table), complete, on ``dims``."""
+    v = ds[key]
+    if tuple(v.dims) != dims:
+        raise GridFileError(
+            f"{src}: variable '{key}' has dimensions {tuple(v.dims)}: expected {dims}"
+        )
+    fac = _units_factor(src, key, v.attrs.get("units"), units)
+    vals = np.asarray(v.values, dtype=float) * fac
+    if not np.all(np.isfinite(vals)):
+        raise GridFileError(
+            f"{src}: variable '{key}' has NaN/void values: expected a complete grid"
+        )
+    return vals
+
+
+def _height_attrs(attrs: dict, src: str) -> tuple[float, float]:
+    """The grid's height and height range (m) from its global attributes, checked."""
+    if "height_m" not in attrs:
+        raise GridFileError(
+            f"{src}: no global attribute 'height_m': expected the grid's ellipsoidal height"
+        )
+    try:
+        height = float(attrs["height_m"])
+        hrange = float(attrs.get("height_range_m", DEFAULT_HEIGHT_RANGE_M))
+    except (TypeError, ValueError):
+        raise GridFileError(
+            f"{src}: attribute 'height_m' = {attrs['height_m']!r} / 'height_range_m' = "
+            f"{attrs.get('height_range_m')!r}: expected numbers in metres"
+        ) from None
+    if not (math.isfinite(height) and -1000 <= height <= 50000) or not hrange >= 0:
+        raise GridFileError(
+            f"{src}: attribute 'height_m' = {height}, 'height_range_m' = {hrange}: expected "
+            f"a height in [-1000, 50000] m and a range >= 0"
+        )
+    return height, hrange
+
+
+def _ascending(lat: np.ndarray, lon: np.ndarray, grids: tuple) -> tuple:
+    """Both axes ascending: (lat, lon, grids) with each grid (or None) flipped to match."""
+    if lat[1] < lat[0]:
+        lat = lat[::-1]
+        grids = tuple(None if a is None else a[::-1] for a in grids)
+    if lon[1] < lon[0]:
+        lon = lon[::-1]
+        grids = tuple(None if a is None else a[:, ::-1] for a in grids)
+    return lat, lon, grids
+
+
 def _read_vector(ds, src: str, dims: tuple) -> np.ndarray | None:
     """The gravity disturbance vector (nlat, nlon, 3) NED m s^-2, or None if the file has none."""
     keys = [k for k, _ in VECTOR_VARS]
@@ -259,18 +285,5 @@ def _read_vector(ds, src: str, dims: tuple) -> np.ndarray | None:
             f"{src}: gravity-disturbance vector incomplete: has {present}, expected all of "
             f"{keys} or none (rebuild the grid with 'gravfg map build')"
         )
-    comps = []
-    for k in keys:
-        v = ds[k]
-        if tuple(v.dims) != dims:
-            raise GridFileError(
-                f"{src}: variable '{k}' has dimensions {tuple(v.dims)}: expected {dims}"
-            )
-        fac = _units_factor(src, k, v.attrs.get("units"), ACCEL_UNITS)
-        vals = np.asarray(v.values, dtype=float) * fac
-        if not np.all(np.isfinite(vals)):
-            raise GridFileError(
-                f"{src}: variable '{k}' has NaN/void values: expected a complete grid"
-            )
-        comps.append(vals)
+    comps = [_read_complete(ds, k, src, dims, ACCEL_UNITS) for k in keys]
     return np.stack(comps, axis=-1)
