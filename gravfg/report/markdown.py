@@ -242,83 +242,20 @@ def write_report(
     # the paper's numbers describe its whole 3-hour flight, nothing shorter or elsewhere
     # (the paper's scenario itself: liverpool_toulouse_realistic flies its route in another world)
     paper = not cut and scenario.name == "liverpool_toulouse"
-    desc = scenario.description.strip()
-    if desc and desc[-1] not in ".!?":
-        desc += "."
-    lines = [
-        f"# gravfg report: {scenario.name}",
-        "",
-        f"{desc}"
-        + (
-            f" Flown here: the first {summary['duration_s']:.0f} s of the route "
-            "(`route.duration_s`), so the paper's full-flight figures are not compared."
-            if cut
-            else ""
-        ),
-        "",
-        f"- flights: {summary['flights']}, seed {summary['seed']}, duration "
-        f"{summary['duration_s']:.0f} s, gravfg {summary['gravfg_version']}",
-        f"- estimators: {', '.join(estimators)}",
-        "",
-        "## Radial position error",
-        "",
-    ]
+    lines = _header(summary, scenario, estimators, cut)
     p = radial_error_figure(results, estimators, figs / "radial_error.png", land, bound, profile)
     lines += [f"![mean radial error vs time]({p.relative_to(out)})", ""]
     if bound is not None:
-        lines += [
-            f"Posterior Cramér-Rao bound (route-averaged RMS): filtering "
-            f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m"
-            + (
-                f", fixed-lag smoothing ({bound['lag_s']:.0f} s, the online smoother's lag) "
-                f"{bound['fixed_lag_rms_m']:.0f} m."
-                if "fixed_lag_rms_m" in bound
-                else "."
-            )
-            + " It is what any estimator could reach with this INS (free-inertial error model,"
-            " Table 1 biases and noise), the altimeter as a measurement of height and the"
-            " gradiometer's expected information at the true positions on the navigation map"
-            " (`gravfg.analysis.bound`); each estimator's RMS as a multiple of it is in the table"
-            " below.",
-            "",
-        ]
+        lines += _bound_text(bound)
     p = nees_figure(results, estimators, figs / "nees.png")
     if p is not None:
         lines += [f"![NEES]({p.relative_to(out)})", ""]
     p = envelope_figure(results, estimators, figs / "envelope.png")
     if p is not None:
         lines += [f"![error and 3 sigma]({p.relative_to(out)})", ""]
-    lines += [
-        "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
-        "| NEES mean | outside 99 % (expected 1 %) | wall s/flight |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for e, entry in summary["estimators"].items():
-        r = entry["radial_error_m"]
-        nees = entry.get("nees_mean")
-        lines.append(
-            f"| {LABELS.get(e, e)} | {_fmt(r['mean'])} | {_fmt(r['rms'])} | {_fmt(r['median'])} "
-            f"| {_fmt(r['p95'])} | {_fmt(r['max'])} | {_fmt(r['final_mean'])} "
-            f"| {'' if nees is None else f'{nees:.2f}'} "
-            f"| {_pct(entry.get('fraction_outside_99'), '.2f')} "
-            f"| {entry['wall_s_per_flight']:.2f} |"
-        )
-    lines.append("")
+    lines += _estimators_table(summary)
     if summary.get("bound_m"):
-        lag = "fixed_lag" in summary["bound_m"]
-        lines += [
-            "| estimator | RMS / filtering bound | RMS / smoothing bound |"
-            + (" RMS / fixed-lag bound |" if lag else ""),
-            "|---|---|---|" + ("---|" if lag else ""),
-        ]
-        for e, entry in summary["estimators"].items():
-            fl = entry.get("rms_over_fixed_lag_bound")
-            lines.append(
-                f"| {LABELS.get(e, e)} | {entry['rms_over_filtering_bound']:.2f} "
-                f"| {entry['rms_over_smoothing_bound']:.2f} |"
-                + ((f" {fl:.2f} |" if fl is not None else " |") if lag else "")
-            )
-        lines.append("")
+        lines += _bound_table(summary)
     if paper and "ins" in summary["estimators"]:
         ins_final = summary["estimators"]["ins"]["radial_error_m"]["final_mean"]
         lines += [
@@ -336,36 +273,133 @@ def write_report(
         conv = convergence_figure(results, summary, figs / "convergence.png")
         lines += _convergence(summary, conv, out)
     if summary.get("gradient_error_E"):
-        for p in gradient_figures(results, estimators, figs):
-            lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
-        lines += [
-            "## Gradient error (estimate minus truth of dg_z/dz)",
-            "",
-            "| estimator | mean (E) | std (E) | paper mean (E) | paper std (E) |",
-            "|---|---|---|---|---|",
-        ]
-        for e, g in summary["gradient_error_E"].items():
-            pm, ps = PAPER.get(f"{e}_dgz_E", (None, None)) if paper else (None, None)
-            lines.append(
-                f"| {LABELS.get(e, e)} | {g['mean']:.2f} | {g['std']:.2f} "
-                f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"
-            )
-        lines.append("")
-    lag = fit_lag
-    if lag is not None:
-        w = scenario.ellipse_fit.window
-        lines += [
-            "Ellipse-fit bias from the field varying within each window: regressing its error "
-            "on the rate of change of dg_z/dz along the route gives a slope of "
-            f"{lag['slope_s']:.2f} s "
-            f"(a causal window of {w} shots predicts -(w-1)/2 = {-(w - 1) / 2:.1f} s). The field "
-            f"changes by {lag['rate_std_E_per_s']:.3f} E/s (std), so the lag adds "
-            f"{abs(lag['slope_s']) * lag['rate_std_E_per_s']:.2f} E (std) to the shot-noise error "
-            f"of {lag['residual_std_E']:.2f} E.",
-            "",
-        ]
+        lines += _gradient_error(results, summary, estimators, figs, out, paper)
+    if fit_lag is not None:
+        lines += _fit_lag(fit_lag, scenario.ellipse_fit.window)
     for p in map_figures or []:
         lines += [f"![{Path(p).stem}]({Path(p).relative_to(out)})", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _header(summary: dict, scenario: Scenario, estimators: list[str], cut: bool) -> list[str]:
+    """The title, the scenario's description and the run's facts, up to the first figure."""
+    desc = scenario.description.strip()
+    if desc and desc[-1] not in ".!?":
+        desc += "."
+    return [
+        f"# gravfg report: {scenario.name}",
+        "",
+        f"{desc}"
+        + (
+            f" Flown here: the first {summary['duration_s']:.0f} s of the route "
+            "(`route.duration_s`), so the paper's full-flight figures are not compared."
+            if cut
+            else ""
+        ),
+        "",
+        f"- flights: {summary['flights']}, seed {summary['seed']}, duration "
+        f"{summary['duration_s']:.0f} s, gravfg {summary['gravfg_version']}",
+        f"- estimators: {', '.join(estimators)}",
+        "",
+        "## Radial position error",
+        "",
+    ]
+
+
+def _bound_text(bound: dict) -> list[str]:
+    """The posterior Cramér-Rao bound's route-averaged RMS, and what it means."""
+    return [
+        f"Posterior Cramér-Rao bound (route-averaged RMS): filtering "
+        f"{bound['filter_rms_m']:.0f} m, smoothing {bound['smoother_rms_m']:.0f} m"
+        + (
+            f", fixed-lag smoothing ({bound['lag_s']:.0f} s, the online smoother's lag) "
+            f"{bound['fixed_lag_rms_m']:.0f} m."
+            if "fixed_lag_rms_m" in bound
+            else "."
+        )
+        + " It is what any estimator could reach with this INS (free-inertial error model,"
+        " Table 1 biases and noise), the altimeter as a measurement of height and the"
+        " gradiometer's expected information at the true positions on the navigation map"
+        " (`gravfg.analysis.bound`); each estimator's RMS as a multiple of it is in the table"
+        " below.",
+        "",
+    ]
+
+
+def _estimators_table(summary: dict) -> list[str]:
+    """Each estimator's radial error statistics, NEES, covariance coverage and wall time."""
+    lines = [
+        "| estimator | mean (m) | RMS (m) | median (m) | p95 (m) | max (m) | final mean (m) "
+        "| NEES mean | outside 99 % (expected 1 %) | wall s/flight |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e, entry in summary["estimators"].items():
+        r = entry["radial_error_m"]
+        nees = entry.get("nees_mean")
+        lines.append(
+            f"| {LABELS.get(e, e)} | {_fmt(r['mean'])} | {_fmt(r['rms'])} | {_fmt(r['median'])} "
+            f"| {_fmt(r['p95'])} | {_fmt(r['max'])} | {_fmt(r['final_mean'])} "
+            f"| {'' if nees is None else f'{nees:.2f}'} "
+            f"| {_pct(entry.get('fraction_outside_99'), '.2f')} "
+            f"| {entry['wall_s_per_flight']:.2f} |"
+        )
+    lines.append("")
+    return lines
+
+
+def _bound_table(summary: dict) -> list[str]:
+    """Each estimator's RMS as a multiple of the filtering, smoothing (and fixed-lag) bound."""
+    lag = "fixed_lag" in summary["bound_m"]
+    lines = [
+        "| estimator | RMS / filtering bound | RMS / smoothing bound |"
+        + (" RMS / fixed-lag bound |" if lag else ""),
+        "|---|---|---|" + ("---|" if lag else ""),
+    ]
+    for e, entry in summary["estimators"].items():
+        fl = entry.get("rms_over_fixed_lag_bound")
+        lines.append(
+            f"| {LABELS.get(e, e)} | {entry['rms_over_filtering_bound']:.2f} "
+            f"| {entry['rms_over_smoothing_bound']:.2f} |"
+            + ((f" {fl:.2f} |" if fl is not None else " |") if lag else "")
+        )
+    lines.append("")
+    return lines
+
+
+def _gradient_error(
+    results: xr.Dataset, summary: dict, estimators: list[str], figs: Path, out: Path, paper: bool
+) -> list[str]:
+    """The gradient figures and each estimator's dg_z/dz error (the paper's beside it)."""
+    lines: list[str] = []
+    for p in gradient_figures(results, estimators, figs):
+        lines += [f"![{p.stem}]({p.relative_to(out)})", ""]
+    lines += [
+        "## Gradient error (estimate minus truth of dg_z/dz)",
+        "",
+        "| estimator | mean (E) | std (E) | paper mean (E) | paper std (E) |",
+        "|---|---|---|---|---|",
+    ]
+    for e, g in summary["gradient_error_E"].items():
+        pm, ps = PAPER.get(f"{e}_dgz_E", (None, None)) if paper else (None, None)
+        lines.append(
+            f"| {LABELS.get(e, e)} | {g['mean']:.2f} | {g['std']:.2f} "
+            f"| {'' if pm is None else pm} | {'' if ps is None else ps} |"
+        )
+    lines.append("")
+    return lines
+
+
+def _fit_lag(lag: dict, w: int) -> list[str]:
+    """The ellipse fit's lag regression (:func:`gravfg.analysis.diagnostics.ellipse_fit_lag`)."""
+    return [
+        "Ellipse-fit bias from the field varying within each window: regressing its error "
+        "on the rate of change of dg_z/dz along the route gives a slope of "
+        f"{lag['slope_s']:.2f} s "
+        f"(a causal window of {w} shots predicts -(w-1)/2 = {-(w - 1) / 2:.1f} s). The field "
+        f"changes by {lag['rate_std_E_per_s']:.3f} E/s (std), so the lag adds "
+        f"{abs(lag['slope_s']) * lag['rate_std_E_per_s']:.2f} E (std) to the shot-noise error "
+        f"of {lag['residual_std_E']:.2f} E.",
+        "",
+    ]

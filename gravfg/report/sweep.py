@@ -54,54 +54,15 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
                                       gridspec_kw={"height_ratios": (2, 1)})  # fmt: skip
     else:
         fig, ax = plt.subplots(figsize=(7, 4.2))
+        axn = None
     combos = [dict(zip(others, c, strict=True))
               for c in itertools.product(*(grid[k] for k in others))] or [{}]  # fmt: skip
-
-    def points(e: str, fixed: dict, field: str) -> tuple[np.ndarray, ...]:
-        """(x, value, std) of ``e``'s ``field`` over the points at ``fixed``, sorted by x."""
-        rows = [r for r in summary["points"] if e in r["estimators"]
-                and field in r["estimators"][e]
-                and all(r["point"][k] == v for k, v in fixed.items())]  # fmt: skip
-        x = np.array([xpos(r["point"][key]) for r in rows], float)
-        y = np.array([r["estimators"][e][field] for r in rows], float)
-        sd = np.array([r["estimators"][e].get("std", np.nan) for r in rows], float)
-        o = np.argsort(x)
-        return x[o], y[o], sd[o]
-
     drawn: list[tuple] = []  # curves already drawn (the INS and the bound repeat across combos)
     for ci, fixed in enumerate(combos):
         style = _STYLES[ci % len(_STYLES)]
         for e in estimators:
-            x, m, sd = points(e, fixed, "mean")
-            if not x.size:
-                continue
-            curve = (e, tuple(x), tuple(m))
-            if curve in drawn:  # the same values at every combination (it ignores the others)
-                continue
-            drawn.append(curve)
-            same = all(
-                np.array_equal(points(e, c, "mean")[1], m) for c in combos
-            )  # it does not depend on the other axes: no combination in its label
-            lab = LABELS.get(e, e) + ("" if not fixed or same else f" ({_short(fixed)})")
-            line = ax.errorbar(x, m / 1e3, sd / 1e3, marker=style[1], ls=style[0], capsize=3,
-                               color=COLORS.get(e), label=lab)  # fmt: skip
-            if with_nees:
-                xn, yn, _ = points(e, fixed, "nees_mean")
-                if xn.size:
-                    axn.plot(xn, yn, marker=style[1], ls=style[0],
-                             color=line.lines[0].get_color(), label=lab)  # fmt: skip
-        rows = [r for r in summary["points"] if "bound_m" in r
-                and all(r["point"][k] == v for k, v in fixed.items())]  # fmt: skip
-        if rows:
-            xb = np.array([xpos(r["point"][key]) for r in rows], float)
-            o = np.argsort(xb)
-            for kind, bstyle in (("filtering", "k--"), ("smoothing", "k:")):
-                yb = np.array([r["bound_m"][kind] for r in rows])[o] / 1e3
-                curve = ("bound", kind, tuple(xb[o]), tuple(yb))
-                if curve in drawn:
-                    continue
-                drawn.append(curve)
-                ax.plot(xb[o], yb, bstyle, lw=1.0, label=f"PCRB, {kind} (RMS)")
+            _draw_estimator(ax, axn, summary, key, xpos, e, fixed, combos, style, drawn)
+        _draw_bounds(ax, summary, key, xpos, fixed, drawn)
     xs_all = [v for v in grid[key] if isinstance(v, int | float)]
     if numeric and xs_all and min(xs_all) > 0 and max(xs_all) / min(xs_all) >= 50:
         ax.set_xscale("log")
@@ -127,6 +88,62 @@ def sweep_figure(summary: dict, key: str, estimators: list[str], path: Path) -> 
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _at(r: dict, fixed: dict) -> bool:
+    """Whether point ``r`` holds the other axes at ``fixed``."""
+    return all(r["point"][k] == v for k, v in fixed.items())
+
+
+def _points(
+    summary: dict, key: str, xpos, e: str, fixed: dict, field: str
+) -> tuple[np.ndarray, ...]:
+    """(x, value, std) of ``e``'s ``field`` over the points at ``fixed``, sorted by x."""
+    rows = [r for r in summary["points"] if e in r["estimators"]
+            and field in r["estimators"][e] and _at(r, fixed)]  # fmt: skip
+    x = np.array([xpos(r["point"][key]) for r in rows], float)
+    y = np.array([r["estimators"][e][field] for r in rows], float)
+    sd = np.array([r["estimators"][e].get("std", np.nan) for r in rows], float)
+    o = np.argsort(x)
+    return x[o], y[o], sd[o]
+
+
+def _draw_estimator(ax, axn, summary, key, xpos, e, fixed, combos, style, drawn) -> None:
+    """``e``'s error (and, on ``axn``, its NEES) at ``fixed``, unless already drawn."""
+    x, m, sd = _points(summary, key, xpos, e, fixed, "mean")
+    if not x.size:
+        return
+    curve = (e, tuple(x), tuple(m))
+    if curve in drawn:  # the same values at every combination (it ignores the others)
+        return
+    drawn.append(curve)
+    same = all(
+        np.array_equal(_points(summary, key, xpos, e, c, "mean")[1], m) for c in combos
+    )  # it does not depend on the other axes: no combination in its label
+    lab = LABELS.get(e, e) + ("" if not fixed or same else f" ({_short(fixed)})")
+    line = ax.errorbar(x, m / 1e3, sd / 1e3, marker=style[1], ls=style[0], capsize=3,
+                       color=COLORS.get(e), label=lab)  # fmt: skip
+    if axn is not None:
+        xn, yn, _ = _points(summary, key, xpos, e, fixed, "nees_mean")
+        if xn.size:
+            axn.plot(xn, yn, marker=style[1], ls=style[0],
+                     color=line.lines[0].get_color(), label=lab)  # fmt: skip
+
+
+def _draw_bounds(ax, summary: dict, key: str, xpos, fixed: dict, drawn: list) -> None:
+    """The filtering and smoothing bounds at ``fixed``, unless already drawn."""
+    rows = [r for r in summary["points"] if "bound_m" in r and _at(r, fixed)]
+    if not rows:
+        return
+    xb = np.array([xpos(r["point"][key]) for r in rows], float)
+    o = np.argsort(xb)
+    for kind, bstyle in (("filtering", "k--"), ("smoothing", "k:")):
+        yb = np.array([r["bound_m"][kind] for r in rows])[o] / 1e3
+        curve = ("bound", kind, tuple(xb[o]), tuple(yb))
+        if curve in drawn:
+            continue
+        drawn.append(curve)
+        ax.plot(xb[o], yb, bstyle, lw=1.0, label=f"PCRB, {kind} (RMS)")
 
 
 def below_ins(summary: dict, estimator: str) -> list[dict]:
