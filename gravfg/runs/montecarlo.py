@@ -144,38 +144,7 @@ def _prepare(
         spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
         accepted = {spec.run_key}
         if meta_path.exists():
-            old = _read_meta(meta_path)
-            if isinstance(old.get("scenario"), dict):
-                old = {**old, "scenario": _with_defaults(old["scenario"])}
-            diff = [k for k in meta if old.get(k) != meta[k]]
-            if not diff:
-                # the same run, perhaps written before the schema gained a key at its default:
-                # its flights carry the run key it had then (recorded in run.json since)
-                accepted |= {k for k in (old.get("run_key"), *old.get("accepted_run_keys", ()))
-                             if isinstance(k, str)}  # fmt: skip
-            if diff and not overwrite:
-                changes = _differences({k: old.get(k) for k in meta}, meta)
-                shown = "; ".join(changes[:8]) + ("; ..." if len(changes) > 8 else "")
-                if command == "run":
-                    remedy = "use another --out, or --overwrite to discard them"
-                else:  # sweep and sensitivity have no --overwrite: say what does work
-                    remedy = (
-                        f"use another --out, or give the settings of the earlier gravfg "
-                        f"{command} to resume it; to discard these results, delete {out} and "
-                        "run the same command again: only that directory's flights are "
-                        "recomputed"
-                    )
-                raise RunDirError(
-                    f"{out}: holds results of a different run ({', '.join(diff)} differ, held -> "
-                    f"asked: {shown}; see {meta_path}); {remedy}"
-                )
-            if diff:
-                if log:
-                    log(f"{out}: --overwrite: discarding the results of a different run")
-                for p in (out / "flights").glob("flight_*.nc*"):
-                    p.unlink()
-                for name in ("flights.nc", "summary.json", OUTPUTS_STAMP):
-                    (out / name).unlink(missing_ok=True)
+            accepted |= _held_run(meta, meta_path, out, overwrite, log, command)
         # Temporary files of a killed run (we hold the lock: nobody else is writing them).
         for p in list((out / "flights").glob(".flight_*.tmp")) + list(out.glob(".*.tmp")):
             p.unlink(missing_ok=True)
@@ -185,23 +154,86 @@ def _prepare(
         meta["accepted_run_keys"] = sorted(accepted - {spec.run_key})
         write_text_atomic(meta_path, json.dumps(meta, indent=1, default=str) + "\n")
         job = _Job(scenario, flights, list(estimators), out, spec, lock=lock)
-        for i in range(flights):
-            p = _flight_path(out, i)
-            if not p.exists():
-                job.todo.append(i)
-                continue
-            checksum, problem = check_flight(p, i, estimators, accepted)
-            if problem is None:
-                job.checksums[i] = checksum
-                continue
-            if log:
-                log(f"flight {i}: {p} is {problem}; recomputing it")
-            os.replace(p, p.with_name(p.name + ".corrupt"))
-            job.todo.append(i)
+        _check_held_flights(job, accepted, log)
         return job
     except BaseException:
         lock.close()
         raise
+
+
+def _held_run(
+    meta: dict,
+    meta_path: Path,
+    out: Path,
+    overwrite: bool,
+    log: Callable[[str], None] | None,
+    command: str,
+) -> set[str]:
+    """Compare the directory's ``run.json`` with the run asked for.
+
+    The same run: returns the earlier run keys its flights may carry. A different one is
+    refused, or with ``overwrite`` its results are discarded (returns no key).
+    """
+    old = _read_meta(meta_path)
+    if isinstance(old.get("scenario"), dict):
+        old = {**old, "scenario": _with_defaults(old["scenario"])}
+    diff = [k for k in meta if old.get(k) != meta[k]]
+    if not diff:
+        # the same run, perhaps written before the schema gained a key at its default:
+        # its flights carry the run key it had then (recorded in run.json since)
+        return {k for k in (old.get("run_key"), *old.get("accepted_run_keys", ()))
+                if isinstance(k, str)}  # fmt: skip
+    if not overwrite:
+        _refuse_different_run(meta, old, diff, meta_path, out, command)
+    if log:
+        log(f"{out}: --overwrite: discarding the results of a different run")
+    for p in (out / "flights").glob("flight_*.nc*"):
+        p.unlink()
+    for name in ("flights.nc", "summary.json", OUTPUTS_STAMP):
+        (out / name).unlink(missing_ok=True)
+    return set()
+
+
+def _refuse_different_run(
+    meta: dict, old: dict, diff: list[str], meta_path: Path, out: Path, command: str
+) -> None:
+    """Raise: ``out`` holds another run's results; name what differs and what would work."""
+    changes = _differences({k: old.get(k) for k in meta}, meta)
+    shown = "; ".join(changes[:8]) + ("; ..." if len(changes) > 8 else "")
+    if command == "run":
+        remedy = "use another --out, or --overwrite to discard them"
+    else:  # sweep and sensitivity have no --overwrite: say what does work
+        remedy = (
+            f"use another --out, or give the settings of the earlier gravfg "
+            f"{command} to resume it; to discard these results, delete {out} and "
+            "run the same command again: only that directory's flights are "
+            "recomputed"
+        )
+    raise RunDirError(
+        f"{out}: holds results of a different run ({', '.join(diff)} differ, held -> "
+        f"asked: {shown}; see {meta_path}); {remedy}"
+    )
+
+
+def _check_held_flights(job: _Job, accepted: set[str], log: Callable[[str], None] | None) -> None:
+    """Keep each good flight file's checksum; a missing or bad one goes on ``job.todo``.
+
+    A bad file (unreadable, incomplete, another run's, wrong checksum) is set aside as
+    ``.corrupt``.
+    """
+    for i in range(job.flights):
+        p = _flight_path(job.out, i)
+        if not p.exists():
+            job.todo.append(i)
+            continue
+        checksum, problem = check_flight(p, i, job.estimators, accepted)
+        if problem is None:
+            job.checksums[i] = checksum
+            continue
+        if log:
+            log(f"flight {i}: {p} is {problem}; recomputing it")
+        os.replace(p, p.with_name(p.name + ".corrupt"))
+        job.todo.append(i)
 
 
 def recorded_run_keys(meta: dict) -> set[str]:
