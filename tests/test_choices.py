@@ -3,8 +3,10 @@
 The choice keys are read from the schema (:data:`gravfg.config.SECTIONS`: fields of rule kind
 ``"choice"``, and the ``"bool"`` keys, whose values are as fixed), so a value added there is
 flown here without a new test. Each value flies a 30 s flight (20 particles, a PF prior every
-10 s) of the estimators that read its section, through the Python API; a sample of the
-values also goes through ``gravfg validate`` and ``gravfg run`` in a fresh process.
+10 s) of the estimators that read its section, through the Python API, and must change their
+per-epoch outputs from the same flight at the key's default (in the conditions, COMPANIONS
+and FILE_CONDITIONS, that its effect needs); a sample of the values also goes through
+``gravfg validate`` and ``gravfg run`` in a fresh process.
 """
 
 from __future__ import annotations
@@ -53,6 +55,14 @@ READERS = {
 #: states an altimeter error to estimate).
 _MOVING = {"gradiometer.mount": "strapdown"}
 _ALT_ERROR = {"altimeter.bias_m": 2.0, "altimeter.markov_sigma_m": 1.0}
+#: They are also the conditions a value's effect is measured in (the reference flight at the
+#: key's default has them too). A resampling scheme needs resampling that can tell schemes
+#: apart: 20 particles over 30 s do not fall below N_eff/Np = 0.5 (a threshold of 1 resamples
+#: every shot), and on the 25 m cloud the weights are so even that the systematic and the
+#: stratified sweeps both keep every particle once (a 2 km cloud). A robust kernel needs
+#: residuals beyond its threshold (a gradiometer bias of 50 E the smoother does not model).
+#: A map slope fitted over the predicted uncertainty needs an uncertainty that is a fraction
+#: of the map's correlation length (told 2 km at the start, not 25 m).
 COMPANIONS = {
     ("route", "turbulence"): {"world.attitude": "coordinated"},
     ("pf", "platform"): _MOVING,
@@ -60,7 +70,17 @@ COMPANIONS = {
     ("smoother", "platform"): _MOVING,
     ("mpf", "altimeter_error"): _ALT_ERROR,
     ("smoother", "altimeter_error"): _ALT_ERROR,
+    ("pf", "resampling"): {"pf.resample_threshold": 1.0, "pf.initial_sigma_pos_m": 2000.0},
+    ("mpf", "resampling"): {"mpf.resample_threshold": 1.0},
+    ("smoother", "robust"): {"map_error.gradiometer_bias_E": 50.0},
+    ("smoother", "online_linearisation"): {
+        "alignment.position_m": 2000.0,
+        "alignment.height_m": 1.0,
+    },
 }
+#: Conditions of one value alone that need a file, by the fixture that makes it: a world on
+#: another grid needs another grid (``truth_database``'s default is the map's own).
+FILE_CONDITIONS = {("map_error", "kind", "truth_database"): "world_grid"}
 
 
 def choice_keys() -> list[tuple[str, str, tuple]]:
@@ -96,6 +116,23 @@ def _scenario(overrides: dict, base: dict | None = None) -> config.Scenario:
 @pytest.fixture(scope="module")
 def db():
     return gravfg.default_database()
+
+
+@pytest.fixture(scope="module")
+def world_grid(tmp_path_factory) -> dict:
+    """``[map_error] truth_database``: the shipped grid with its gradient disturbance 10 %
+    stronger (a world the navigation map does not hold exactly)."""
+    import xarray as xr
+
+    from gravfg.maps.database import DEFAULT_FILE
+
+    path = tmp_path_factory.mktemp("world") / "world.nc"
+    with xr.open_dataset(DEFAULT_FILE) as ds:
+        ds = ds.load()
+    for var in ("disturbance", "disturbance_dh"):
+        ds[var] = ds[var].copy(data=ds[var].values * 1.1)
+    ds.to_netcdf(path)
+    return {"map_error.truth_database": str(path)}
 
 
 #: Simulated flights by what the simulator reads (every section but the estimators'): the
@@ -247,21 +284,104 @@ def _fly(s: config.Scenario, estimators, db):
         return gravfg.evaluate_flight(s, data, truth, list(estimators), db)
 
 
+#: The flights of each scenario and estimator set: a value's reference (the same flight at
+#: the key's default) is another value's own flight, so the comparison costs no flight.
+_FLOWN: dict = {}
+
+
+def _flown(s: config.Scenario, estimators, db):
+    key = (tuple(estimators), repr(dataclasses.asdict(s)))
+    if key not in _FLOWN:
+        _FLOWN[key] = _fly(s, estimators, db)
+    return _FLOWN[key]
+
+
+def outputs(ds, estimators) -> dict[str, np.ndarray]:
+    """Every per-epoch array of ``estimators`` in ``ds`` (errors, covariances, flags), but
+    their wall times (``*_ms``), which differ from one run of the same flight to the next."""
+    return {
+        v: ds[v].values
+        for v in ds.data_vars
+        if any(v.startswith(f"{e}_") for e in estimators) and not v.endswith("_ms")
+    }
+
+
+def effect(ds, ref, estimators) -> dict[str, float]:
+    """Per estimator, the largest relative difference of any of its per-epoch arrays from
+    ``ref``'s (by the largest magnitude in ``ref``'s array). NaN where both are NaN is equal;
+    NaN against a number, or an array only one of the two has, is an infinite difference."""
+    a, b = outputs(ds, estimators), outputs(ref, estimators)
+    out = dict.fromkeys(estimators, 0.0)
+    for var in a.keys() | b.keys():
+        e = max((e for e in estimators if var.startswith(f"{e}_")), key=len)
+        if var not in a or var not in b:
+            out[e] = math.inf
+            continue
+        x, y = np.asarray(a[var], float), np.asarray(b[var], float)
+        d = np.where(np.isnan(x) & np.isnan(y), 0.0, np.abs(x - y))
+        d = np.where(np.isnan(d), np.inf, d)
+        scale = float(np.nanmax(np.abs(y), initial=0.0)) or 1.0
+        out[e] = max(out[e], float(d.max(initial=0.0)) / scale)
+    return out
+
+
+#: Relative difference above which a value has an effect: far above rounding (1e-16), and
+#: far below the smallest effect measured on these flights (``mpf.feedback = "all"``: 2e-6).
+EFFECT_MIN = 1e-9
+
+
+def radial_effect(ds, ref, estimators) -> dict[str, float]:
+    """Per estimator with a position, the largest |difference| of its radial error, m."""
+    return {
+        e: float(np.nanmax(np.abs(ds[v].values - ref[v].values), initial=0.0))
+        for e in estimators
+        if (v := f"{e}_radial_error_m") in ds
+    }
+
+
+def test_the_same_flight_flown_again_is_identical(db):
+    """Every estimator's outputs repeat exactly for the same scenario and data: a value's
+    difference from its key's default below is the value's effect, not the estimators' noise."""
+    s = _scenario({})
+    first = _flown(s, config.ESTIMATORS, db)
+    again = _fly(s, config.ESTIMATORS, db)
+    assert effect(again, first, config.ESTIMATORS) == dict.fromkeys(config.ESTIMATORS, 0.0)
+
+
 @pytest.mark.parametrize(
     ("section", "key", "value"), CHOICES, ids=[f"{s}.{k}={v}" for s, k, v in CHOICES]
 )
-def test_every_choice_runs(db, section, key, value):
+def test_every_choice_runs_and_matters(request, db, section, key, value):
     """A 30 s flight with each value of each choice key, of the estimators that read it,
-    ends with finite errors for every estimator and epoch."""
-    fly_choice(db, section, key, value, BASE)
+    ends with finite errors for every estimator and epoch; a value other than the key's
+    default changes the per-epoch outputs of some estimator reading it, against the same
+    flight (the same companion settings and conditions) at the default."""
+    extra = {}
+    if (section, key, value) in FILE_CONDITIONS:
+        extra = request.getfixturevalue(FILE_CONDITIONS[section, key, value])
+    ds = fly_choice(db, section, key, value, BASE, extra)
+    default = _default(section, key)
+    if value == default:
+        return
+    estimators = READERS.get(section, config.ESTIMATORS)
+    ref = _flown(_scenario({**_value_overrides(section, key, default), **extra}), estimators, db)
+    diff = effect(ds, ref, estimators)
+    assert max(diff.values()) > EFFECT_MIN, (
+        f"{section}.{key} = {value!r} changes no output of {estimators} from {default!r}: "
+        f"relative differences {diff}, radial error (m) {radial_effect(ds, ref, estimators)}"
+    )
 
 
-def fly_choice(db, section: str, key: str, value, base: dict) -> None:
-    """One value's flight over ``base``: finite errors of every estimator reading it."""
-    s = _scenario(_value_overrides(section, key, value), base)
+def fly_choice(db, section: str, key: str, value, base: dict, extra: dict | None = None):
+    """One value's flight over ``base`` and ``extra``: finite errors of every estimator
+    reading it.
+
+    Returns the flight's dataset (:func:`gravfg.evaluate_flight`).
+    """
+    s = _scenario({**_value_overrides(section, key, value), **(extra or {})}, base)
     estimators = READERS.get(section, config.ESTIMATORS)
     _preflight_or_skip(s, estimators, db)
-    ds = _fly(s, estimators, db)
+    ds = _flown(s, estimators, db) if base is BASE else _fly(s, estimators, db)
     n = int(s.route.duration_s) + 1
     for name in estimators:
         if name == "ellipse_fit":  # a gradient estimate only, once its first window is full
@@ -272,6 +392,7 @@ def fly_choice(db, section: str, key: str, value, base: dict) -> None:
             if var in ds:
                 err = ds[var].values
                 assert err.size == n and np.all(np.isfinite(err)), var
+    return ds
 
 
 def _sample_rows() -> list[dict]:
