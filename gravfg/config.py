@@ -169,6 +169,17 @@ class Route:
         0, kind="int_nonneg", doc="the turbulence's realisation (one per scenario, every flight)"
     )
 
+    @property
+    def points(self) -> tuple:
+        """Start, waypoints and end as ``(lat_deg, lon_deg, height_m)``, the end at the last height.
+
+        What the path planner (:mod:`gravfg.earth.paths`) flies through.
+        """
+        pts = [(self.start_lat_deg, self.start_lon_deg, self.height_m)]
+        pts += [tuple(float(x) for x in w) for w in self.waypoints]
+        pts.append((self.end_lat_deg, self.end_lon_deg, pts[-1][2]))
+        return tuple(pts)
+
     def __hash__(self) -> int:
         # the truth is cached per route: the waypoints' list hashes as a tuple (never mutate it)
         return hash(
@@ -735,74 +746,144 @@ def _type_name(v: Any) -> str:
 
 
 def _check_value(where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
+    """``value`` of ``key`` checked against its field's rule (in the file's units), as stored."""
     meta = f.metadata
-    kind = meta["kind"]
-    doc = meta.get("doc", "")
-    pre = f"{where}: key '{key}' = {value!r}"
-    if kind in ("pos", "nonneg", "range", "prob", "lon"):
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ScenarioError(f"{pre}: expected a number ({doc}), got {_type_name(value)}")
-        try:
-            value = float(value)
-        except OverflowError:
-            raise ScenarioError(f"{pre}: expected a finite number ({doc}): too large") from None
-        if not math.isfinite(value):
-            raise ScenarioError(f"{pre}: expected a finite number ({doc})")
-        if kind == "pos" and value <= 0:
-            raise ScenarioError(f"{pre}: expected a value > 0 ({doc})")
-        if kind == "nonneg" and value < 0:
-            raise ScenarioError(f"{pre}: expected a value >= 0 ({doc})")
-        if kind == "prob" and not 0.0 <= value < 1.0:
-            raise ScenarioError(f"{pre}: expected a probability in [0, 1) ({doc})")
-        if kind == "range" and not meta["lo"] <= value <= meta["hi"]:
-            raise ScenarioError(f"{pre}: expected a value in [{meta['lo']}, {meta['hi']}] ({doc})")
-        if kind == "lon":
-            if not -180.0 <= value <= 360.0:
-                raise ScenarioError(
-                    f"{pre}: expected a longitude in [-180, 360] ({doc}), e.g. "
-                    f"{(value + 180.0) % 360.0 - 180.0:g} for the same meridian"
-                )
-            if value > 180.0:
-                value -= 360.0  # 0..360 convention -> (-180, 0]
-        return value
-    if kind in ("int_pos", "int_nonneg"):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{pre}: expected an integer ({doc}), got {_type_name(value)}")
-        if kind == "int_pos" and value <= 0:
-            raise ScenarioError(f"{pre}: expected an integer > 0 ({doc})")
-        if kind == "int_nonneg" and value < 0:
-            raise ScenarioError(f"{pre}: expected an integer >= 0 ({doc})")
-        if value > MAX_INT:
-            lo = 1 if kind == "int_pos" else 0
-            raise ScenarioError(
-                f"{pre}: expected an integer in [{lo}, 2**63 - 1 = {MAX_INT}] ({doc}): "
-                "too large for a 64-bit integer"
-            )
-        return value
-    if kind == "waypoints":
-        if isinstance(value, list) and len(value) > MAX_WAYPOINTS:  # before any repr of them
-            raise ScenarioError(
-                f"{where}: key '{key}': {len(value)} waypoints: expected at most "
-                f"{MAX_WAYPOINTS} (every command plans each fly-by turn of the whole route, "
-                "0.03-0.09 s a turn, whatever duration_s flies of it); fly a longer survey as "
-                "several scenarios"
-            )
-        return _check_waypoints(pre, value, doc)
-    if kind in ("str", "choice"):
-        if not isinstance(value, str):
-            raise ScenarioError(f"{pre}: expected a string ({doc}), got {_type_name(value)}")
-        if kind == "choice" and value not in meta["choices"]:
-            raise ScenarioError(f"{pre}: expected one of {list(meta['choices'])} ({doc})")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise ScenarioError(f"{pre}: expected true or false ({doc}), got {_type_name(value)}")
-        return value
-    if kind == "list_str":
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ScenarioError(f"{pre}: expected a list of strings ({doc})")
-        return list(value)
-    raise AssertionError(f"unknown rule kind {kind}")  # programming error, not input
+    check = _VALUE_CHECKS.get(meta["kind"])
+    if check is None:
+        raise AssertionError(f"unknown rule kind {meta['kind']}")  # programming error, not input
+    return check(where, key, value, meta)
+
+
+def _prefix(where: str, key: str, value: Any) -> str:
+    return f"{where}: key '{key}' = {value!r}"
+
+
+def _check_number(where: str, key: str, value: Any, meta: dict) -> float:
+    """A finite number (not a bool) within the kind's range; a longitude > 180 wrapped."""
+    pre, doc = _prefix(where, key, value), meta["doc"]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(f"{pre}: expected a number ({doc}), got {_type_name(value)}")
+    try:
+        value = float(value)
+    except OverflowError:
+        raise ScenarioError(f"{pre}: expected a finite number ({doc}): too large") from None
+    if not math.isfinite(value):
+        raise ScenarioError(f"{pre}: expected a finite number ({doc})")
+    return _NUMBER_RANGES[meta["kind"]](pre, value, meta)
+
+
+def _in_positive(pre: str, value: float, meta: dict) -> float:
+    if value <= 0:
+        raise ScenarioError(f"{pre}: expected a value > 0 ({meta['doc']})")
+    return value
+
+
+def _in_nonnegative(pre: str, value: float, meta: dict) -> float:
+    if value < 0:
+        raise ScenarioError(f"{pre}: expected a value >= 0 ({meta['doc']})")
+    return value
+
+
+def _in_probability(pre: str, value: float, meta: dict) -> float:
+    if not 0.0 <= value < 1.0:
+        raise ScenarioError(f"{pre}: expected a probability in [0, 1) ({meta['doc']})")
+    return value
+
+
+def _in_range(pre: str, value: float, meta: dict) -> float:
+    if not meta["lo"] <= value <= meta["hi"]:
+        raise ScenarioError(
+            f"{pre}: expected a value in [{meta['lo']}, {meta['hi']}] ({meta['doc']})"
+        )
+    return value
+
+
+def _in_longitude(pre: str, value: float, meta: dict) -> float:
+    if not -180.0 <= value <= 360.0:
+        raise ScenarioError(
+            f"{pre}: expected a longitude in [-180, 360] ({meta['doc']}), e.g. "
+            f"{(value + 180.0) % 360.0 - 180.0:g} for the same meridian"
+        )
+    if value > 180.0:
+        value -= 360.0  # 0..360 convention -> (-180, 0]
+    return value
+
+
+_NUMBER_RANGES = {
+    "pos": _in_positive,
+    "nonneg": _in_nonnegative,
+    "prob": _in_probability,
+    "range": _in_range,
+    "lon": _in_longitude,
+}
+
+
+def _check_integer(where: str, key: str, value: Any, meta: dict) -> int:
+    """An integer (not a bool) > 0 (``int_pos``) or >= 0, that fits in 64 bits."""
+    pre, doc, kind = _prefix(where, key, value), meta["doc"], meta["kind"]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(f"{pre}: expected an integer ({doc}), got {_type_name(value)}")
+    if kind == "int_pos" and value <= 0:
+        raise ScenarioError(f"{pre}: expected an integer > 0 ({doc})")
+    if kind == "int_nonneg" and value < 0:
+        raise ScenarioError(f"{pre}: expected an integer >= 0 ({doc})")
+    if value > MAX_INT:
+        lo = 1 if kind == "int_pos" else 0
+        raise ScenarioError(
+            f"{pre}: expected an integer in [{lo}, 2**63 - 1 = {MAX_INT}] ({doc}): "
+            "too large for a 64-bit integer"
+        )
+    return value
+
+
+def _check_waypoint_list(where: str, key: str, value: Any, meta: dict) -> list:
+    """At most :data:`MAX_WAYPOINTS` points, each as :func:`_check_waypoints` wants."""
+    if isinstance(value, list) and len(value) > MAX_WAYPOINTS:  # before any repr of them
+        raise ScenarioError(
+            f"{where}: key '{key}': {len(value)} waypoints: expected at most "
+            f"{MAX_WAYPOINTS} (every command plans each fly-by turn of the whole route, "
+            "0.03-0.09 s a turn, whatever duration_s flies of it); fly a longer survey as "
+            "several scenarios"
+        )
+    return _check_waypoints(_prefix(where, key, value), value, meta["doc"])
+
+
+def _check_string(where: str, key: str, value: Any, meta: dict) -> str:
+    """A string; for a ``choice``, one of its choices."""
+    pre, doc = _prefix(where, key, value), meta["doc"]
+    if not isinstance(value, str):
+        raise ScenarioError(f"{pre}: expected a string ({doc}), got {_type_name(value)}")
+    if meta["kind"] == "choice" and value not in meta["choices"]:
+        raise ScenarioError(f"{pre}: expected one of {list(meta['choices'])} ({doc})")
+    return value
+
+
+def _check_bool(where: str, key: str, value: Any, meta: dict) -> bool:
+    if not isinstance(value, bool):
+        raise ScenarioError(
+            f"{_prefix(where, key, value)}: expected true or false ({meta['doc']}), "
+            f"got {_type_name(value)}"
+        )
+    return value
+
+
+def _check_string_list(where: str, key: str, value: Any, meta: dict) -> list:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ScenarioError(
+            f"{_prefix(where, key, value)}: expected a list of strings ({meta['doc']})"
+        )
+    return list(value)
+
+
+#: The check of each rule kind (the kinds are listed after :func:`_f`).
+_VALUE_CHECKS = {
+    **dict.fromkeys(("pos", "nonneg", "range", "prob", "lon"), _check_number),
+    **dict.fromkeys(("int_pos", "int_nonneg"), _check_integer),
+    "waypoints": _check_waypoint_list,
+    **dict.fromkeys(("str", "choice"), _check_string),
+    "bool": _check_bool,
+    "list_str": _check_string_list,
+}
 
 
 #: The ranges of a waypoint's three numbers: latitude and longitude (deg), height (m).
@@ -930,6 +1011,15 @@ def _plain_file_name(name: str) -> bool:
 
 
 def _cross_checks(s: Scenario) -> None:
+    """The rules between keys, in this order (the first broken one is reported)."""
+    for check in _CROSS_CHECKS:
+        check(s)
+
+
+# --- the route ------------------------------------------------------------------------------
+
+
+def _route_end_points_distinct(s: Scenario) -> None:
     r = s.route
     if (
         not r.waypoints
@@ -940,47 +1030,11 @@ def _cross_checks(s: Scenario) -> None:
             f"{s.source}: [route] start and end points are identical "
             f"({r.start_lat_deg}, {r.start_lon_deg}): expected two distinct points"
         )
-    g = s.gradiometer
-    if g.tilt_deg > 0 and g.mount != "gimballed":
-        raise ScenarioError(
-            f"{s.source}: [gradiometer] key 'tilt_deg' = {g.tilt_deg}: a residual tilt is a "
-            f'gimbal\'s; expected 0 with mount = {g.mount!r} (or mount = "gimballed")'
-        )
-    if not s.montecarlo.estimators:
-        raise ScenarioError(
-            f"{s.source}: [montecarlo] key 'estimators' = []: expected at least one of "
-            f"{list(ESTIMATORS)}"
-        )
-    twice = sorted({e for e in s.montecarlo.estimators if s.montecarlo.estimators.count(e) > 1})
-    if twice:
-        # each estimator's results are keyed by its name: a second run would replace the
-        # first's figures in the report with another realisation's
-        raise ScenarioError(
-            f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
-            f"{', '.join(map(repr, twice))} given more than once: expected each estimator once"
-        )
-    if s.ellipse_fit.window < ELLIPSE_FIT_MIN_WINDOW:
-        raise ScenarioError(
-            f"{s.source}: [ellipse_fit] key 'window' = {s.ellipse_fit.window}: expected an "
-            f"integer >= {ELLIPSE_FIT_MIN_WINDOW} (a conic fit needs 6 shots; 20 typical)"
-        )
-    if s.pf.adaptive and s.pf.particles_max < s.pf.particles:
-        raise ScenarioError(
-            f"{s.source}: [pf] key 'particles_max' = {s.pf.particles_max}: expected at least "
-            f"'particles' = {s.pf.particles} (the adaptive PF's floor)"
-        )
-    if s.pf.particles < PF_MIN_PARTICLES:
-        raise ScenarioError(
-            f"{s.source}: [pf] key 'particles' = {s.pf.particles}: expected an integer >= "
-            f"{PF_MIN_PARTICLES} (the cloud's position covariance and the smoother's mixtures "
-            "are estimated from the particles; fewer make them singular)"
-        )
-    if s.mpf.particles < PF_MIN_PARTICLES:
-        raise ScenarioError(
-            f"{s.source}: [mpf] key 'particles' = {s.mpf.particles}: expected an integer >= "
-            f"{PF_MIN_PARTICLES} (the cloud's position covariance is estimated from the "
-            "particles; fewer make it singular)"
-        )
+
+
+def _route_flown(s: Scenario) -> None:
+    """The route's manoeuvres can be flown, it is at least 2 s long and stays off the poles."""
+    r = s.route
     flown_m, lat_max, at_m = route_max_latitude_deg(r)
     if abs(lat_max) <= MAX_ROUTE_LATITUDE_DEG:
         flown_m = _manoeuvre_checks(s, flown_m)
@@ -998,22 +1052,146 @@ def _cross_checks(s: Scenario) -> None:
             "the flown route (the NED mechanisation of the truth and the INS is singular at the "
             "pole); move an end point, or fly less of the route with 'duration_s'"
         )
+
+
+def _manoeuvre_checks(s: Scenario, flown_m: float) -> float:
+    """The route's waypoints, turns, climbs and turbulence; the flown length, m."""
+    _banked_route_attitude(s)
+    _turbulence_envelope(s)
+    if not s.route.waypoints:
+        return flown_m
+    return _waypoints_flyable(s)
+
+
+def _banked_route_attitude(s: Scenario) -> None:
+    r = s.route
+    if (r.waypoints or r.turbulence != "none") and s.world.attitude != "coordinated":
+        what = "'waypoints'" if r.waypoints else f"'turbulence' = {r.turbulence!r}"
+        raise ScenarioError(
+            f"{s.source}: [world] key 'attitude' = {s.world.attitude!r}: the [route] key "
+            f"{what} makes a route flown banked (coordinated turns, gusts about the "
+            "flight path): expected attitude = 'coordinated'"
+        )
+
+
+def _turbulence_envelope(s: Scenario) -> None:
+    """Turbulence only where the Dryden model's medium/high-altitude form holds."""
+    r = s.route
+    if r.turbulence == "none":
+        return
+    where = f"{s.source}: [route]"
+    low = min([r.height_m, *(w[2] for w in r.waypoints)])
+    if low < TURBULENCE_MIN_HEIGHT_M:
+        raise ScenarioError(
+            f"{where} key 'turbulence' = {r.turbulence!r}: the route flies at {low:g} m, "
+            f"below the {TURBULENCE_MIN_HEIGHT_M:g} m (2000 ft) of the Dryden model's "
+            "medium/high-altitude form (the low-altitude one is not implemented): expected "
+            "height_m and waypoint heights of at least that, or turbulence = 'none'"
+        )
+    if r.speed_mps < TURBULENCE_MIN_SPEED_MPS:
+        raise ScenarioError(
+            f"{where} key 'turbulence' = {r.turbulence!r}: speed_mps = {r.speed_mps:g} is "
+            f"below {TURBULENCE_MIN_SPEED_MPS:g} m/s, too slow for the Dryden model's "
+            "frozen field (gusts of ~2-3 m/s rms): expected a higher speed or turbulence = "
+            "'none'"
+        )
+
+
+def _waypoints_flyable(s: Scenario) -> float:
+    """The turns and climbs fit their legs (:func:`gravfg.earth.paths.design`); flown m."""
+    r = s.route
+    where = f"{s.source}: [route]"
+    if r.climb_rate_mps > r.speed_mps / 3.0:
+        raise ScenarioError(
+            f"{where} key 'climb_rate_mps' = {r.climb_rate_mps:g}: expected at most a third of "
+            f"speed_mps = {r.speed_mps:g} (a flight-path angle below 18 deg)"
+        )
+    from gravfg.earth import paths
+
+    try:
+        des = paths.design(
+            r.points, r.speed_mps, r.bank_limit_deg, r.roll_rate_deg_s, r.climb_rate_mps
+        )
+    except paths.PathError as exc:
+        raise ScenarioError(f"{where} key '{exc.what}': {exc}") from None
+    return min(des.length_m, r.duration_s * r.speed_mps) if r.duration_s > 0 else des.length_m
+
+
+def route_max_latitude_deg(route: Route) -> tuple[float, float, float]:
+    """The flown route's length (m), its most extreme latitude (deg) and where (m from start).
+
+    The flown part is the whole route, or its first ``duration_s * speed_mps`` metres; with
+    waypoints, along the geodesics between consecutive points (the turns cut the corners by a
+    few kilometres). :func:`gravfg.earth.paths.max_latitude_deg` computes it.
+    """
+    from gravfg.earth import paths
+
+    r = route
+    budget_m = r.duration_s * r.speed_mps if r.duration_s > 0 else math.inf
+    return paths.max_latitude_deg(r.points, budget_m)
+
+
+# --- the estimators -------------------------------------------------------------------------
+
+
+def _estimators_listed_once(s: Scenario) -> None:
+    est = s.montecarlo.estimators
+    if not est:
+        raise ScenarioError(
+            f"{s.source}: [montecarlo] key 'estimators' = []: expected at least one of "
+            f"{list(ESTIMATORS)}"
+        )
+    twice = sorted({e for e in est if est.count(e) > 1})
+    if twice:
+        # each estimator's results are keyed by its name: a second run would replace the
+        # first's figures in the report with another realisation's
+        raise ScenarioError(
+            f"{s.source}: [montecarlo] key 'estimators' = {est!r}: "
+            f"{', '.join(map(repr, twice))} given more than once: expected each estimator once"
+        )
+
+
+def _estimators_known(s: Scenario) -> None:
     bad = [e for e in s.montecarlo.estimators if e not in ESTIMATORS]
     if bad:
         raise ScenarioError(
             f"{s.source}: [montecarlo] key 'estimators' = {s.montecarlo.estimators!r}: "
             f"unknown {bad}; expected some of {list(ESTIMATORS)}"
         )
-    t_alt = 1.0 / s.altimeter.rate_hz
-    if s.altimeter.loop_time_constant_s < t_alt:
-        # the damping loop corrects the height by k_h = 2 T / tau of each reading's residual
-        # (strapdown.AltimeterLoop): at tau = T it is deadbeat, below T / 2 it diverges
+
+
+def _ellipse_fit_window(s: Scenario) -> None:
+    if s.ellipse_fit.window < ELLIPSE_FIT_MIN_WINDOW:
         raise ScenarioError(
-            f"{s.source}: [altimeter] key 'loop_time_constant_s' = "
-            f"{s.altimeter.loop_time_constant_s}: expected at least the altimeter's interval "
-            f"{t_alt:g} s (1 / rate_hz): a shorter time constant over-corrects the height at "
-            "every reading and the vertical channel diverges (the default is 20 s)"
+            f"{s.source}: [ellipse_fit] key 'window' = {s.ellipse_fit.window}: expected an "
+            f"integer >= {ELLIPSE_FIT_MIN_WINDOW} (a conic fit needs 6 shots; 20 typical)"
         )
+
+
+def _pf_particles(s: Scenario) -> None:
+    if s.pf.adaptive and s.pf.particles_max < s.pf.particles:
+        raise ScenarioError(
+            f"{s.source}: [pf] key 'particles_max' = {s.pf.particles_max}: expected at least "
+            f"'particles' = {s.pf.particles} (the adaptive PF's floor)"
+        )
+    if s.pf.particles < PF_MIN_PARTICLES:
+        raise ScenarioError(
+            f"{s.source}: [pf] key 'particles' = {s.pf.particles}: expected an integer >= "
+            f"{PF_MIN_PARTICLES} (the cloud's position covariance and the smoother's mixtures "
+            "are estimated from the particles; fewer make them singular)"
+        )
+
+
+def _mpf_particles(s: Scenario) -> None:
+    if s.mpf.particles < PF_MIN_PARTICLES:
+        raise ScenarioError(
+            f"{s.source}: [mpf] key 'particles' = {s.mpf.particles}: expected an integer >= "
+            f"{PF_MIN_PARTICLES} (the cloud's position covariance is estimated from the "
+            "particles; fewer make it singular)"
+        )
+
+
+def _smoother_intervals(s: Scenario) -> None:
     sm = s.smoother
     for key, num, den in (
         ("online_keyframe_interval_s", sm.online_keyframe_interval_s, sm.keyframe_interval_s),
@@ -1028,6 +1206,34 @@ def _cross_checks(s: Scenario) -> None:
                 "priors every prior_interval_s fall on its states; e.g. set "
                 f"online_keyframe_interval_s = {sm.keyframe_interval_s}"
             )
+
+
+# --- the sensors ----------------------------------------------------------------------------
+
+
+def _tilt_needs_gimbal(s: Scenario) -> None:
+    g = s.gradiometer
+    if g.tilt_deg > 0 and g.mount != "gimballed":
+        raise ScenarioError(
+            f"{s.source}: [gradiometer] key 'tilt_deg' = {g.tilt_deg}: a residual tilt is a "
+            f'gimbal\'s; expected 0 with mount = {g.mount!r} (or mount = "gimballed")'
+        )
+
+
+def _altimeter_loop(s: Scenario) -> None:
+    t_alt = 1.0 / s.altimeter.rate_hz
+    if s.altimeter.loop_time_constant_s < t_alt:
+        # the damping loop corrects the height by k_h = 2 T / tau of each reading's residual
+        # (strapdown.AltimeterLoop): at tau = T it is deadbeat, below T / 2 it diverges
+        raise ScenarioError(
+            f"{s.source}: [altimeter] key 'loop_time_constant_s' = "
+            f"{s.altimeter.loop_time_constant_s}: expected at least the altimeter's interval "
+            f"{t_alt:g} s (1 / rate_hz): a shorter time constant over-corrects the height at "
+            "every reading and the vertical channel diverges (the default is 20 s)"
+        )
+
+
+def _gradiometer_rate(s: Scenario) -> None:
     period = 1.0 / s.gradiometer.rate_hz
     if abs(period - round(period)) > 1e-9:
         raise ScenarioError(
@@ -1035,6 +1241,10 @@ def _cross_checks(s: Scenario) -> None:
             "shot every whole number of seconds (1, 0.5, 0.25 ... Hz): shots fall on the 1 Hz "
             "epochs"
         )
+
+
+def _sample_rates(s: Scenario) -> None:
+    """The INS rate a whole number of Hz and a multiple of the altimeter's."""
     ratio = s.ins.rate_hz / s.altimeter.rate_hz
     if abs(ratio - round(ratio)) > 1e-9 and abs(s.ins.rate_hz - round(s.ins.rate_hz)) > 1e-9:
         # a fractional INS rate is the culprit (the simulated IMU runs a whole number of
@@ -1051,114 +1261,22 @@ def _cross_checks(s: Scenario) -> None:
         )
 
 
-def _manoeuvre_checks(s: Scenario, flown_m: float) -> float:
-    """The route's waypoints, turns, climbs and turbulence; the flown length, m."""
-    r = s.route
-    where = f"{s.source}: [route]"
-    if r.waypoints or r.turbulence != "none":
-        if s.world.attitude != "coordinated":
-            what = "'waypoints'" if r.waypoints else f"'turbulence' = {r.turbulence!r}"
-            raise ScenarioError(
-                f"{s.source}: [world] key 'attitude' = {s.world.attitude!r}: the [route] key "
-                f"{what} makes a route flown banked (coordinated turns, gusts about the "
-                "flight path): expected attitude = 'coordinated'"
-            )
-    if r.turbulence != "none":
-        low = min([r.height_m, *(w[2] for w in r.waypoints)])
-        if low < TURBULENCE_MIN_HEIGHT_M:
-            raise ScenarioError(
-                f"{where} key 'turbulence' = {r.turbulence!r}: the route flies at {low:g} m, "
-                f"below the {TURBULENCE_MIN_HEIGHT_M:g} m (2000 ft) of the Dryden model's "
-                "medium/high-altitude form (the low-altitude one is not implemented): expected "
-                "height_m and waypoint heights of at least that, or turbulence = 'none'"
-            )
-        if r.speed_mps < TURBULENCE_MIN_SPEED_MPS:
-            raise ScenarioError(
-                f"{where} key 'turbulence' = {r.turbulence!r}: speed_mps = {r.speed_mps:g} is "
-                f"below {TURBULENCE_MIN_SPEED_MPS:g} m/s, too slow for the Dryden model's "
-                "frozen field (gusts of ~2-3 m/s rms): expected a higher speed or turbulence = "
-                "'none'"
-            )
-    if not r.waypoints:
-        return flown_m
-    if r.climb_rate_mps > r.speed_mps / 3.0:
-        raise ScenarioError(
-            f"{where} key 'climb_rate_mps' = {r.climb_rate_mps:g}: expected at most a third of "
-            f"speed_mps = {r.speed_mps:g} (a flight-path angle below 18 deg)"
-        )
-    from gravfg.earth import paths
-
-    pts = [(r.start_lat_deg, r.start_lon_deg, r.height_m), *(tuple(w) for w in r.waypoints)]
-    pts.append((r.end_lat_deg, r.end_lon_deg, pts[-1][2]))
-    try:
-        des = paths.design(
-            tuple(pts), r.speed_mps, r.bank_limit_deg, r.roll_rate_deg_s, r.climb_rate_mps
-        )
-    except paths.PathError as exc:
-        raise ScenarioError(f"{where} key '{exc.what}': {exc}") from None
-    return min(des.length_m, r.duration_s * r.speed_mps) if r.duration_s > 0 else des.length_m
-
-
-def route_max_latitude_deg(route: Route) -> tuple[float, float, float]:
-    """The flown geodesic's length (m), its most extreme latitude (deg) and where (m from start).
-
-    The latitude is the one of largest magnitude (signed). The flown part is the whole
-    geodesic, or its first ``duration_s * speed_mps`` metres. The geodesic is sampled every
-    10 km (pyproj.Geod), then around the extreme every 5 m. With waypoints: along the
-    geodesics between consecutive points (the turns cut the corners by a few kilometres).
-    """
-    from pyproj import Geod
-
-    geod = Geod(ellps="WGS84")
-    r = route
-    if r.waypoints:
-        return _polyline_max_latitude_deg(geod, r)
-    az, _, length = geod.inv(r.start_lon_deg, r.start_lat_deg, r.end_lon_deg, r.end_lat_deg)
-    flown = min(length, r.duration_s * r.speed_mps) if r.duration_s > 0 else length
-    if not flown > 0:
-        return float(flown), float(r.start_lat_deg), 0.0
-    lat, at = _geodesic_max_latitude(geod, r.start_lat_deg, r.start_lon_deg, az, flown)
-    return float(flown), lat, at
-
-
-def _geodesic_max_latitude(geod, lat0: float, lon0: float, az: float, flown: float):
-    """Most extreme latitude (deg) on a geodesic's first ``flown`` metres, and where (m)."""
-
-    def lat_at(d: np.ndarray) -> np.ndarray:
-        n = d.size
-        _, lat, _ = geod.fwd(np.full(n, lon0), np.full(n, lat0), np.full(n, az), d)
-        return np.asarray(lat, float)
-
-    step = 10e3
-    d = np.linspace(0.0, flown, max(2, math.ceil(flown / step) + 1))
-    k = int(np.argmax(np.abs(lat_at(d))))
-    lo, hi = d[max(k - 1, 0)], d[min(k + 1, d.size - 1)]
-    fine = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 5.0) + 1))
-    lat = lat_at(fine)
-    j = int(np.argmax(np.abs(lat)))
-    return float(lat[j]), float(fine[j])
-
-
-def _polyline_max_latitude_deg(geod, r: Route) -> tuple[float, float, float]:
-    """:func:`route_max_latitude_deg` along the geodesics between a route's points.
-
-    The turns cut the corners by at most a few kilometres, which moves no latitude extreme
-    that matters for the limit; the flown length here is along the geodesics.
-    """
-    pts = [(r.start_lat_deg, r.start_lon_deg), *((w[0], w[1]) for w in r.waypoints)]
-    pts.append((r.end_lat_deg, r.end_lon_deg))
-    budget = r.duration_s * r.speed_mps if r.duration_s > 0 else math.inf
-    total, best, best_at = 0.0, float(r.start_lat_deg), 0.0
-    for (la1, lo1), (la2, lo2) in zip(pts[:-1], pts[1:], strict=True):
-        az, _, length = geod.inv(lo1, la1, lo2, la2)
-        flown = min(length, budget - total)
-        if not flown > 0:
-            break
-        lat, at = _geodesic_max_latitude(geod, la1, lo1, az, flown)
-        if abs(lat) > abs(best):
-            best, best_at = lat, total + at
-        total += flown
-    return float(total), best, best_at
+#: The rules between keys, in the order they are checked (a scenario that breaks several is
+#: told of the first).
+_CROSS_CHECKS = (
+    _route_end_points_distinct,
+    _tilt_needs_gimbal,
+    _estimators_listed_once,
+    _ellipse_fit_window,
+    _pf_particles,
+    _mpf_particles,
+    _route_flown,
+    _estimators_known,
+    _altimeter_loop,
+    _smoother_intervals,
+    _gradiometer_rate,
+    _sample_rates,
+)
 
 
 def load(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:

@@ -8,6 +8,7 @@ then died in a traceback (or, for the pole, flew a 6,270 km error with exit 0).
 
 import contextlib
 import io
+import math
 
 import pytest
 from pyproj import Geod
@@ -257,6 +258,36 @@ def test_pole_limit_just_below_is_accepted_and_just_above_refused(tmp_path):
         argv += ["--set", s]
     code, err = _cli(*argv)
     assert code == 0, err
+
+
+@pytest.mark.parametrize("budget_km", [math.inf, 5000.0, 2000.0])
+def test_highest_latitude_is_the_geodesics_vertex_on_the_flown_part(budget_km):
+    """The check against the pole (gravfg.earth.paths.max_latitude_deg) finds Clairaut's vertex
+    of the geodesic from (50, 0) to (50, 120), cos(beta_max) = cos(beta_0) sin(az_0) (beta the
+    reduced latitude), half way along its 7545 km by symmetry, when that part is flown; a
+    shorter flight's highest latitude is where it ends."""
+    from gravfg.earth import paths
+
+    geod = Geod(ellps="WGS84")
+    az0, _, length = geod.inv(0.0, 50.0, 120.0, 50.0)
+    flown, lat, at = paths.max_latitude_deg(((50.0, 0.0), (50.0, 120.0)), budget_km * 1e3)
+    assert flown == min(length, budget_km * 1e3)
+    b = 1.0 - 1.0 / 298.257223563
+    beta0 = math.atan(b * math.tan(math.radians(50.0)))
+    beta_max = math.acos(math.cos(beta0) * math.sin(math.radians(az0)))
+    vertex = math.degrees(math.atan(math.tan(beta_max) / b))
+    if flown > length / 2:
+        assert lat == pytest.approx(vertex, abs=1e-9)
+        assert at == pytest.approx(length / 2, abs=5.0)  # the 5 m sampling
+    else:
+        _, lat_end, _ = geod.fwd(0.0, 50.0, az0, flown)
+        assert lat == pytest.approx(lat_end, abs=1e-9) and at == pytest.approx(flown)
+    # the scenario's own route gives the same numbers (the limit's check uses them)
+    over = {"route.start_lat_deg": 50.0, "route.start_lon_deg": 0.0, "route.end_lat_deg": 50.0,
+            "route.end_lon_deg": 120.0, "route.duration_s": 0.0 if math.isinf(budget_km)
+            else budget_km * 10.0}  # fmt: skip
+    route = config.load("liverpool_toulouse", over).route
+    assert config.route_max_latitude_deg(route) == (flown, lat, at)
 
 
 def test_too_short_a_route_is_refused():

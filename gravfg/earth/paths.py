@@ -54,7 +54,9 @@ speed over the ellipsoid surface, so a climb lengthens no leg.
 
 :func:`design` checks a route from its waypoints alone (planar turns, the polyline of
 geodesics between the points; no integration) and is what the scenario loader calls;
-:func:`plan` builds the path and :meth:`Plan.evaluate` gives its states at any arc length.
+:func:`plan` builds the path and :meth:`Plan.evaluate` gives its states at any arc length;
+:func:`max_latitude_deg` finds the most extreme latitude of the geodesics through the points
+(the scenario loader's check against the pole).
 """
 
 from __future__ import annotations
@@ -428,6 +430,78 @@ def design(
     return Design(
         tuple(legs), tuple(turns), tuple(climbs), float(length), float(kappa_max), float(ramp)
     )
+
+
+def max_latitude_deg(points, budget_m: float = math.inf) -> tuple[float, float, float]:
+    """The flown route's length (m), its most extreme latitude (deg) and where (m from start).
+
+    The route is the geodesic between ``points[0]`` and ``points[-1]`` or, with points
+    between, the geodesics joining consecutive points (the turns cut the corners by at most a
+    few kilometres, which moves no latitude extreme that matters for a limit; the length here
+    is along the geodesics). The latitude is the one of largest magnitude (signed). The flown
+    part is the route's first ``budget_m`` metres. Each geodesic is sampled every 10 km
+    (pyproj.Geod), then around its extreme every 5 m.
+
+    Parameters
+    ----------
+    points : sequence of (lat_deg, lon_deg, ...)
+        Start, the points flown by, end; anything after a point's longitude is ignored.
+    budget_m : float
+        Length flown, m (``math.inf``: the whole route).
+
+    Returns
+    -------
+    flown_m : float
+        Length of the flown part, m.
+    lat_deg : float
+        Its latitude of largest magnitude, deg.
+    at_m : float
+        Where it is reached, m from the start.
+    """
+    geod = _geod()
+    if len(points) > 2:
+        return _polyline_max_latitude_deg(geod, points, budget_m)
+    (lat0, lon0), (lat1, lon1) = points[0][:2], points[-1][:2]
+    az, _, length = geod.inv(lon0, lat0, lon1, lat1)
+    flown = min(length, budget_m)
+    if not flown > 0:
+        return float(flown), float(lat0), 0.0
+    lat, at = _geodesic_max_latitude(geod, lat0, lon0, az, flown)
+    return float(flown), lat, at
+
+
+def _geodesic_max_latitude(geod, lat0: float, lon0: float, az: float, flown: float):
+    """Most extreme latitude (deg) on a geodesic's first ``flown`` metres, and where (m)."""
+
+    def lat_at(d: np.ndarray) -> np.ndarray:
+        n = d.size
+        _, lat, _ = geod.fwd(np.full(n, lon0), np.full(n, lat0), np.full(n, az), d)
+        return np.asarray(lat, float)
+
+    step = 10e3
+    d = np.linspace(0.0, flown, max(2, math.ceil(flown / step) + 1))
+    k = int(np.argmax(np.abs(lat_at(d))))
+    lo, hi = d[max(k - 1, 0)], d[min(k + 1, d.size - 1)]
+    fine = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 5.0) + 1))
+    lat = lat_at(fine)
+    j = int(np.argmax(np.abs(lat)))
+    return float(lat[j]), float(fine[j])
+
+
+def _polyline_max_latitude_deg(geod, points, budget_m: float) -> tuple[float, float, float]:
+    """:func:`max_latitude_deg` along the geodesics between more than two points."""
+    pts = [(p[0], p[1]) for p in points]
+    total, best, best_at = 0.0, float(pts[0][0]), 0.0
+    for (la1, lo1), (la2, lo2) in zip(pts[:-1], pts[1:], strict=True):
+        az, _, length = geod.inv(lo1, la1, lo2, la2)
+        flown = min(length, budget_m - total)
+        if not flown > 0:
+            break
+        lat, at = _geodesic_max_latitude(geod, la1, lo1, az, flown)
+        if abs(lat) > abs(best):
+            best, best_at = lat, total + at
+        total += flown
+    return float(total), best, best_at
 
 
 # --------------------------------------------------------------------------------------------

@@ -56,11 +56,8 @@ def is_manoeuvring(route: Route) -> bool:
 
 
 def route_points(route: Route) -> tuple:
-    """Start, waypoints and end as ``(lat_deg, lon_deg, height_m)`` (the end at the last height)."""
-    pts = [(route.start_lat_deg, route.start_lon_deg, route.height_m)]
-    pts += [tuple(float(x) for x in w) for w in route.waypoints]
-    pts.append((route.end_lat_deg, route.end_lon_deg, pts[-1][2]))
-    return tuple(pts)
+    """Start, waypoints and end as ``(lat_deg, lon_deg, height_m)`` (:attr:`Route.points`)."""
+    return route.points
 
 
 def route_plan(route: Route) -> paths.Plan:
