@@ -109,16 +109,89 @@ def _f(default=dataclasses.MISSING, **rule):
 #: paper), as white noise added to every shot, or as a first-order Gauss-Markov state; the
 #: smoothers also as a second-order one (``markov2``).
 MAP_ERROR_MODELS = ("ignore", "white", "markov")
+#: The map-error models the MPF's likelihood offers (a Gauss-Markov map state would make the
+#: shot's measurement of it nonlinear: not a linear state of the Kalman part).
+MPF_MAP_ERROR_MODELS = ("ignore", "white")
+#: The map-error models the smoothers offer.
+SMOOTHER_MAP_ERROR_MODELS = (*MAP_ERROR_MODELS, "markov2")
+
+# The estimators' model keys shared by [pf], [mpf] and [smoother]: each value with its meaning,
+# written once; a section offers some of the values (its ``choices``) and picks its default.
+_MAP_ERROR_MEANINGS = {
+    "ignore": "ignore (the paper)",
+    "white": "white noise per shot",
+    "markov": "markov (a first-order Gauss-Markov state)",
+    "markov2": "markov2 (a second-order one)",
+}
+_ALTIMETER_ERROR_MEANINGS = {
+    "ignore": "ignore (white noise_m only)",
+    "states": "states (estimated with the navigation state, when declared)",
+}
+_GRAVITY_DISTURBANCE_MEANINGS = {
+    "ignore": "ignore (the paper)",
+    "process_noise": "process_noise (an accelerometer-bias walk from the map's own vector "
+    "statistics)",
+}
+_SHOT_NOISE_MEANINGS = {
+    "signal": "signal (the signal model's)",
+    "isotropic": "isotropic (the PF's sigma_S: 5.5 times less information than a shot holds)",
+}
+_PLATFORM_MEANINGS = {
+    "model": "model",
+    "ignore": "ignore (predict the ideal mount's dg_z/dz: the ablation)",
+}
+
+
+def _model_field(default: str, choices: tuple[str, ...], what: str, meanings: dict[str, str]):
+    """A ``choice`` key whose doc is ``what`` and the meaning of each of ``choices``."""
+    if default not in choices or not set(choices) <= set(meanings):
+        raise AssertionError(f"{what}: default {default!r} or choices {choices} not offered")
+    said = [meanings[c] for c in choices]
+    doc = f"{what}: " + ", ".join(said[:-1]) + ", or " + said[-1]
+    return _f(default, kind="choice", choices=choices, doc=doc)
+
+
+def _map_error_field(choices: tuple[str, ...]):
+    """The estimators' ``map_error`` key; the section's ``choices`` of the map-error models."""
+    return _model_field(
+        "ignore", choices, "the map's stated error in the shot's likelihood", _MAP_ERROR_MEANINGS
+    )
+
+
+def _altimeter_error_field(default: str):
+    """The estimators' ``altimeter_error`` key ([mpf], [smoother])."""
+    return _model_field(
+        default,
+        ("ignore", "states"),
+        "[altimeter] bias and Gauss-Markov error",
+        _ALTIMETER_ERROR_MEANINGS,
+    )
+
+
+def _gravity_disturbance_field():
+    """The estimators' ``gravity_disturbance`` key ([mpf], [smoother])."""
+    return _model_field(
+        "ignore",
+        ("ignore", "process_noise"),
+        "the felt gravity disturbance",
+        _GRAVITY_DISTURBANCE_MEANINGS,
+    )
+
+
+def _shot_noise_field():
+    """The estimators' ``shot_noise`` key ([mpf], [smoother])."""
+    return _model_field(
+        "signal", ("signal", "isotropic"), "the shot noise of the likelihood", _SHOT_NOISE_MEANINGS
+    )
 
 
 def _platform_field():
-    """The estimators' ``platform`` key (``[pf]``, ``[mpf]``, ``[smoother]``): one definition."""
-    return _f(
+    """The estimators' ``platform`` key (``[pf]``, ``[mpf]``, ``[smoother]``)."""
+    return _model_field(
         "model",
-        kind="choice",
-        choices=PLATFORM_MODELS,
-        doc="a moving gradiometer's tilt and rotation terms in the shot prediction: model, or "
-        "ignore (predict the ideal mount's dg_z/dz: the ablation)",
+        PLATFORM_MODELS,
+        "a moving gradiometer's tilt and rotation terms in the shot prediction",
+        _PLATFORM_MEANINGS,
     )
 
 
@@ -403,18 +476,8 @@ class Pf:
         choices=("position", "position_velocity", "all"),
         doc="parts of the mean correction fed back into the INS",
     )
-    map_error: str = _f(
-        "ignore",
-        kind="choice",
-        choices=MAP_ERROR_MODELS,
-        doc="the map's stated error in the likelihood: ignore (the paper), white, markov",
-    )
+    map_error: str = _map_error_field(MAP_ERROR_MODELS)
     platform: str = _platform_field()
-
-
-#: The map-error models the MPF's likelihood offers (a Gauss-Markov map state would make the
-#: shot's measurement of it nonlinear: not a linear state of the Kalman part).
-MPF_MAP_ERROR_MODELS = ("ignore", "white")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -441,39 +504,16 @@ class Mpf:
         doc="position jitter, m per shot: a random walk of the particles' north and east "
         "error, part of the model (so the cloud does not collapse)",
     )
-    map_error: str = _f(
-        "ignore",
-        kind="choice",
-        choices=MPF_MAP_ERROR_MODELS,
-        doc="the map's stated error in the likelihood: ignore (the paper), white (as the PF)",
-    )
-    shot_noise: str = _f(
-        "signal",
-        kind="choice",
-        choices=("isotropic", "signal"),
-        doc="shot noise of the likelihood: the signal model's (as the smoother's), or the "
-        "PF's isotropic sigma_S (5.5 times less information than a shot holds)",
-    )
+    map_error: str = _map_error_field(MPF_MAP_ERROR_MODELS)
+    shot_noise: str = _shot_noise_field()
     feedback: str = _f(
         "position_velocity",
         kind="choice",
         choices=("position_velocity", "all"),
         doc="parts of the mean error fed back into the INS every shot (all: attitude too)",
     )
-    altimeter_error: str = _f(
-        "states",
-        kind="choice",
-        choices=("ignore", "states"),
-        doc="[altimeter] bias and Gauss-Markov error as Kalman states (when declared), or "
-        "ignored (white noise_m only)",
-    )
-    gravity_disturbance: str = _f(
-        "ignore",
-        kind="choice",
-        choices=("ignore", "process_noise"),
-        doc="the felt gravity disturbance as an accelerometer-bias walk from the map's own "
-        "vector statistics (as the smoother's), or ignored (the paper)",
-    )
+    altimeter_error: str = _altimeter_error_field("states")
+    gravity_disturbance: str = _gravity_disturbance_field()
     platform: str = _platform_field()
 
 
@@ -488,30 +528,10 @@ class Smoother:
     prior_inflation: float = _f(
         10.0, kind="pos", doc="covariance factor on the PF mixture priors (double counting)"
     )
-    shot_noise: str = _f(
-        "signal",
-        kind="choice",
-        choices=("signal", "isotropic"),
-        doc="shot noise of the smoother's factors: the signal model's, or the PF's sigma_S",
-    )
-    altimeter_error: str = _f(
-        "ignore",
-        kind="choice",
-        choices=("ignore", "states"),
-        doc="[altimeter] bias and Gauss-Markov error as graph states, or ignored (the paper)",
-    )
-    map_error: str = _f(
-        "ignore",
-        kind="choice",
-        choices=(*MAP_ERROR_MODELS, "markov2"),
-        doc="the map's stated error: ignore (the paper), white noise per shot, markov state",
-    )
-    gravity_disturbance: str = _f(
-        "ignore",
-        kind="choice",
-        choices=("ignore", "process_noise"),
-        doc="the felt gravity disturbance: ignored (the paper) or accelerometer-bias walk",
-    )
+    shot_noise: str = _shot_noise_field()
+    altimeter_error: str = _altimeter_error_field("ignore")
+    map_error: str = _map_error_field(SMOOTHER_MAP_ERROR_MODELS)
+    gravity_disturbance: str = _gravity_disturbance_field()
     platform: str = _platform_field()
     disturbance_distance_km: float = _f(
         100.0, kind="pos", doc="process_noise: correlation distance of the disturbance, km"

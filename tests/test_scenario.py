@@ -172,3 +172,49 @@ def test_altimeter_loop_faster_than_its_readings_is_refused():
     with pytest.raises(ScenarioError, match="key 'loop_time_constant_s' = 1e-320"):
         config.load("liverpool_toulouse", {"altimeter.loop_time_constant_s": 1e-320})
     config.load("liverpool_toulouse", {"altimeter.loop_time_constant_s": 1.0})  # deadbeat: ok
+
+
+def _refusal(capsys, setting: str) -> str:
+    assert cli.main(["validate", "liverpool_toulouse", "--set", setting]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gravfg: error: ") and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "key, sections",
+    [
+        ("shot_noise", ("mpf", "smoother")),
+        ("altimeter_error", ("mpf", "smoother")),
+        ("gravity_disturbance", ("mpf", "smoother")),
+        ("platform", ("pf", "mpf", "smoother")),
+    ],
+)
+def test_an_estimator_model_key_is_explained_alike_in_every_section(capsys, key, sections):
+    """A model key the estimators share offers the same values in the same order, explained
+    in the same words, whichever section a bad value is given in."""
+    told = set()
+    for sec in sections:
+        err = _refusal(capsys, f"{sec}.{key}=bogus")
+        assert f"[{sec}]: key '{key}' = 'bogus': expected one of [" in err, err
+        told.add(err.split("expected one of ", 1)[1])
+    assert len(told) == 1, told
+
+
+def test_the_map_error_models_are_explained_alike_where_offered(capsys):
+    """``map_error``: each section offers its own models ([mpf] two, [pf] three, [smoother]
+    four), each named with the same meaning in every section that offers it."""
+    meanings: dict[str, set[str]] = {}
+    for sec, offered in (
+        ("pf", config.MAP_ERROR_MODELS),
+        ("mpf", config.MPF_MAP_ERROR_MODELS),
+        ("smoother", (*config.MAP_ERROR_MODELS, "markov2")),
+    ):
+        err = _refusal(capsys, f"{sec}.map_error=bogus")
+        assert f"expected one of {list(offered)} (" in err, err
+        explained = err.rstrip("\n").removesuffix(")").split(f"{list(offered)} (", 1)[1]
+        said = explained.split(": ", 1)[1].replace(", or ", ", ").split(", ")
+        assert [s.split(" ", 1)[0] for s in said] == list(offered), said
+        for value, text in zip(offered, said, strict=True):
+            meanings.setdefault(value, set()).add(text)
+    assert all(len(m) == 1 for m in meanings.values()), meanings
