@@ -47,6 +47,7 @@ from gravfg.runs.store import (
     check_flight,
     combine,
     flight_indices,
+    json_object_problem,
     refuse_foreign_dir,
     refuse_user_files,
     write_text_atomic,
@@ -334,17 +335,7 @@ def _read_meta(meta_path: Path) -> dict:
     the remedy; moving ``run.json`` aside is (the next run rewrites it and keeps every flight
     file of the same scenario, estimators and version).
     """
-    try:
-        old = json.loads(meta_path.read_text())
-        problem = None
-        if not isinstance(old, dict):
-            problem = f"holds a JSON {type(old).__name__}, expected an object"
-        else:
-            lacking = [k for k in ("gravfg_version", "scenario", "estimators") if k not in old]
-            if lacking:
-                problem = f"lacks the key(s) {', '.join(lacking)}"
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        problem = f"is not readable JSON ({type(exc).__name__}: {exc})"
+    old, problem = json_object_problem(meta_path, ("gravfg_version", "scenario", "estimators"))
     if problem is None:
         return old
     out = meta_path.parent

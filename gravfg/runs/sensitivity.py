@@ -509,20 +509,11 @@ def rebuild(out: str | Path, log: Callable[[str], None] | None = None) -> dict:
 
 def _read_summary(path: Path) -> dict:
     """A sensitivity directory's ``sensitivity.json``; a corrupt one is refused, with the remedy."""
-    problem = None
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        problem = f"is not readable JSON ({type(exc).__name__}: {exc})"
-    else:
-        if not isinstance(old, dict):
-            problem = f"holds a JSON {type(old).__name__}, expected an object"
-        else:
-            lacking = [k for k in ("command", "flights", "rows", "estimators") if k not in old]
-            if lacking:
-                problem = f"lacks the key(s) {', '.join(lacking)}"
-            elif not isinstance(old["rows"], list) or not isinstance(old["flights"], dict):
-                problem = "has rows that are not a list or flights that are not an object"
+    old, problem = store.json_object_problem(path, ("command", "flights", "rows", "estimators"))
+    if problem is None and (
+        not isinstance(old["rows"], list) or not isinstance(old["flights"], dict)
+    ):
+        problem = "has rows that are not a list or flights that are not an object"
     if problem is None:
         return old
     raise store.RunDirError(

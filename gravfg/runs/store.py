@@ -168,6 +168,26 @@ def refuse_user_files(out: str | Path, command: str, overwrite: bool | None = No
     )
 
 
+def json_object_problem(path: Path, keys: tuple[str, ...]) -> tuple[dict | None, str | None]:
+    """A JSON file that must hold an object with ``keys``, and what is wrong with it.
+
+    Returns
+    -------
+    (object, None) when it is readable and complete, else (None or the object, the problem as
+    a clause to follow "it": ``"lacks the key(s) flights"``), on one line.
+    """
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        return None, f"is not readable JSON ({type(exc).__name__}: {' '.join(str(exc).split())})"
+    if not isinstance(old, dict):
+        return None, f"holds a JSON {type(old).__name__}, expected an object"
+    lacking = [k for k in keys if k not in old]
+    if lacking:
+        return old, f"lacks the key(s) {', '.join(lacking)}"
+    return old, None
+
+
 def _flight_path(out: Path, i: int) -> Path:
     return out / "flights" / f"flight_{i:04d}.nc"
 

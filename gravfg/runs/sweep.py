@@ -305,26 +305,14 @@ def _empty_row(old_row: dict, missing: list[int]) -> dict:
 
 def _read_sweep(path: Path) -> dict:
     """A sweep directory's ``sweep.json``; a corrupt one is refused, with the remedy."""
-    problem = None
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        problem = f"is not readable JSON ({type(exc).__name__}: {' '.join(str(exc).split())})"
-    else:
-        if not isinstance(old, dict):
-            problem = f"holds a JSON {type(old).__name__}, expected an object"
-        else:
-            lacking = [k for k in ("flights", "grid", "points") if k not in old]
-            if lacking:
-                problem = f"lacks the key(s) {', '.join(lacking)}"
-            elif not (
-                isinstance(old["points"], list)
-                and all(isinstance(r, dict) and isinstance(r.get("point"), dict)
-                        for r in old["points"])
-                and isinstance(old["flights"], int)
-                and isinstance(old["grid"], dict)
-            ):  # fmt: skip
-                problem = "has points, flights or grid of the wrong type"
+    old, problem = store.json_object_problem(path, ("flights", "grid", "points"))
+    if problem is None and not (
+        isinstance(old["points"], list)
+        and all(isinstance(r, dict) and isinstance(r.get("point"), dict) for r in old["points"])
+        and isinstance(old["flights"], int)
+        and isinstance(old["grid"], dict)
+    ):
+        problem = "has points, flights or grid of the wrong type"
     if problem is None:
         return old
     raise store.RunDirError(
