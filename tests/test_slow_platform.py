@@ -20,6 +20,7 @@ Runtime ~6 min.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +34,18 @@ from gravfg.runs.runner import run_flight, world_truth
 pytestmark = pytest.mark.slow
 
 FLIGHTS = 3
-SRTM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "srtm3"
+# The SRTM3 tiles N43E006 and N43E007: $GRAVFG_SRTM_DIR, else the shared data beside the checkout.
+SRTM = Path(
+    os.environ.get("GRAVFG_SRTM_DIR")
+    or Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "srtm3"
+)
 
 
 @pytest.fixture(scope="module")
 def land_layer(tmp_path_factory):
     """The scenario's SRTM layer, as ``gravfg map terrain --srtm-dir`` builds it."""
     if not SRTM.is_dir():
-        pytest.skip("shared data not found")
+        pytest.skip(f"no SRTM3 tiles at {SRTM}: set GRAVFG_SRTM_DIR to the folder holding them")
     from gravfg.maps.terrain import build_terrain_layer
 
     out = tmp_path_factory.mktemp("maps") / "srtm_provence.nc"
