@@ -313,8 +313,11 @@ def test_sensitivity_with_changed_settings_says_what_works(sens_pair, sens_after
     out = tmp_path / "after"
     shutil.copytree(sens_after[0], out)
     argv = _sens_argv(sens_pair, out, "--models", "after", "--estimators", "ins", "--set", "seed=5")
+    held = {n: (out / n).read_bytes() for n in ("sensitivity.json", "report.md")}
     err = _refused(_gravfg(*argv), "different run", "gravfg sensitivity")
     assert "--overwrite" not in err and "delete" in err
+    # refused before its plan was written: the table and report are the earlier run's
+    assert {n: (out / n).read_bytes() for n in held} == held
 
 
 # --- the user's own files -------------------------------------------------------------------

@@ -162,6 +162,28 @@ def _prepare(
         raise
 
 
+def check_resumable(scenario: Scenario, estimators: list[str], out: Path, command: str) -> None:
+    """Refuse, without writing anything, a directory that ``run`` could not resume into.
+
+    The checks of :func:`_prepare` without ``--overwrite``: another command's directory, the
+    user's own files, a ``run.json`` of a different run. A caller that writes a plan of several
+    runs (a sensitivity table) checks each of them first, so a refusal leaves its plan as it was.
+    """
+    out = Path(out)
+    if not out.exists():
+        return
+    refuse_foreign_dir(out, "run")
+    refuse_user_files(out, "run", None)
+    meta_path = out / "run.json"
+    if meta_path.exists():
+        meta = {
+            "gravfg_version": __version__,
+            "scenario": replace(scenario, montecarlo=config.MonteCarlo()).to_dict(),
+            "estimators": list(estimators),
+        }
+        _held_run(meta, meta_path, out, False, None, command)
+
+
 def _held_run(
     meta: dict,
     meta_path: Path,

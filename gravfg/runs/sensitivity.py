@@ -387,6 +387,23 @@ def _write(out: Path, summary: dict) -> None:
     write_sensitivity_report(out, summary)
 
 
+def _check_rows(
+    baseline: Scenario,
+    rows: list[Row],
+    flights: dict[str, int],
+    models: list[str],
+    model: dict,
+    out: Path,
+) -> None:
+    """Refuse before writing the plan a row directory that holds other settings."""
+    for r in rows:
+        if r.same_as is not None:
+            continue
+        for m, est in flown(models, flights):
+            s = row_scenario(baseline, r, model if m == "after" else None)
+            montecarlo.check_resumable(s, [est], row_dir(out, r.name, est, m), "sensitivity")
+
+
 def run_sensitivity(
     baseline: Scenario,
     realistic: Scenario,
@@ -434,6 +451,7 @@ def run_sensitivity(
     for r in rows:  # refuse an invalid "after" row before any flight
         if r.same_as is None and "after" in models:
             row_scenario(baseline, r, model)
+    _check_rows(baseline, rows, flights, models, model, Path(out))
     store.refuse_foreign_dir(out, "sensitivity")  # a run's, a sweep's or a smoothing's
     store.refuse_user_files(out, "sensitivity")  # the user's own report.md, figures
     out.mkdir(parents=True, exist_ok=True)
