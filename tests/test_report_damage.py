@@ -232,6 +232,20 @@ def test_sweep_with_changed_settings_says_what_works(sweep_dir):
     assert "delete" in err and "gravfg sweep" in err
 
 
+def test_sweep_refuses_a_changed_point_before_computing_any(sweep_dir, capsys):
+    """A grid grown by a point in front, into a sweep whose second point holds another run:
+    every point is checked before any flight, so the new first point computes nothing."""
+    (second,) = [p for p in (sweep_dir / "points").iterdir() if p.name.endswith("2")]
+    meta = json.loads((second / "run.json").read_text())
+    meta["scenario"]["altimeter"]["bias_m"] = 7.0
+    (second / "run.json").write_text(json.dumps(meta))
+    before = sorted(p.name for p in (sweep_dir / "points").iterdir())
+    argv = [a if a != "altimeter.noise_m=1,2" else "altimeter.noise_m=0.5,1,2" for a in SWEEP]
+    proc = _in_process(capsys, *argv, "--out", str(sweep_dir))
+    _refused(proc, str(second / "run.json"), "different run")
+    assert sorted(p.name for p in (sweep_dir / "points").iterdir()) == before
+
+
 # --- sensitivity ----------------------------------------------------------------------------
 
 

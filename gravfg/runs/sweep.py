@@ -167,8 +167,10 @@ def run_sweep(
     store.refuse_user_files(out, "sweep")  # the user's own report.md, figures
     points = grid_points(grid)
     labels = grid_labels(grid)
-    for p in points:  # validate every point before computing anything
-        scenario.with_overrides(p)
+    for p, lab in zip(points, labels, strict=True):  # every point checked before any flight
+        montecarlo.check_resumable(
+            scenario.with_overrides(p), estimators, out / "points" / _label(lab), "sweep"
+        )
     rows = []
     for n, (p, lab) in enumerate(zip(points, labels, strict=True)):
         s = scenario.with_overrides(p)
