@@ -22,6 +22,7 @@ MODULES = [
     "bench_isam2_profile",
     "bench_logs",
     "bench_montecarlo",
+    "bench_cost",
 ]
 
 
