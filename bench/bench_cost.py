@@ -20,13 +20,15 @@ only. Each part's time is exclusive (a part called inside another is taken out o
   ``restart``/``estimate`` (iSAM2 update and back-substitution, net of the callbacks);
 - marginals: ``chain_marginals``/``horizontal_cov_ne`` and the marginals' elimination (batch),
   ``SlidingWindow.marginal_covariance`` (online), the window's marginalisation ``slide``;
+- values: ``Problem.initial_values``/``nav_values`` (gtsam.Values built key by key);
 - factor assembly and prediction (online): ``KeyframeAssembly.factors``/``tied``,
   ``OnlineWindow.predict``.
 
 Floors: preintegration is measured, a numba loop of the same per-sample update (rotation,
 velocity, position increments, the 9 x 9 covariance propagation and the bias Jacobians) times
-the samples; the QR solve is measured, numpy's batched QR of one block per keyframe per
-elimination; the others are estimates of their arithmetic at :data:`FLOP_RATE` (stated in the
+the samples; the batch's QR solve is measured, numpy's batched QR of one block per keyframe
+per elimination (an upper bound: it reduces every column of the block, the elimination half);
+the others are estimates of their arithmetic at :data:`FLOP_RATE` (stated in the
 table's notes). The timers add about 1 us per wrapped call (a few per keyframe or shot, one per
 callback), which is within the glue.
 """
@@ -212,6 +214,8 @@ def _instrument(tm: Timers) -> _Patches:
         tm.count["n_errors"] = self.n_errors
 
     p.set(P, "__init__", _problem)
+    for meth in ("initial_values", "nav_values"):
+        p.set(P, meth, tm.wrap(getattr(P, meth), "values (gtsam.Values built)"))
     p.set(P, "batch_linear_graph", tm.wrap(P.batch_linear_graph, "linearisation (batch)"))
     p.set(solve, "_cost", tm.wrap(solve._cost, "line search (retract + cost)"))
     p.set(solve, "_eliminate", tm.wrap(solve._eliminate, lambda lin, n, what, *a: (
@@ -408,7 +412,10 @@ def _floor(tm: Timers, e: str, part: str, fl: dict, per_sample: float, walls) ->
         return est, f"estimate: {calls} passes x {n} keyframes x {BATCH_LINEARISE_FLOP:g} flop"
     if part == "solve" and e == "batch":
         q = qr_floor(fl["n_batch"], S, calls)
-        return q, f"measured: {calls} x batched numpy QR of {fl['n_batch']} ({3 * S}x{2 * S})"
+        return q, (
+            f"measured, an upper bound: {calls} x batched numpy QR of {fl['n_batch']} "
+            f"({3 * S}x{2 * S}) blocks, all columns (the elimination needs {S})"
+        )
     if part == "marginals" and e == "batch":
         n = fl["n_batch"]
         est = n * 6 * S**3 / FLOP_RATE + qr_floor(n, S, 1)
