@@ -237,6 +237,8 @@ def _instrument(tm: Timers) -> _Patches:
 def _preintegration_kernel():  # noqa: C901 - one flat compiled kernel, as GTSAM writes it
     from numba import njit
 
+    from gravfg.earth.rotations import _rodrigues_into
+
     @njit(cache=False)
     def mm(A, B, C, n, m, q):  # pragma: no cover - compiled
         for i in range(n):
@@ -274,19 +276,7 @@ def _preintegration_kernel():  # noqa: C901 - one flat compiled kernel, as GTSAM
                 P[:] = 0.0
                 J[:] = 0.0
             t0, t1, t2 = w[k, 0] * dt, w[k, 1] * dt, w[k, 2] * dt
-            a = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-            s = 1.0 if a < 1e-12 else np.sin(a) / a
-            c = 0.5 if a < 1e-12 else (1.0 - np.cos(a)) / (a * a)
-            # Rodrigues: I + s K + c K^2
-            dR[0, 0] = 1.0 - c * (t1 * t1 + t2 * t2)
-            dR[1, 1] = 1.0 - c * (t0 * t0 + t2 * t2)
-            dR[2, 2] = 1.0 - c * (t0 * t0 + t1 * t1)
-            dR[0, 1] = -s * t2 + c * t0 * t1
-            dR[1, 0] = s * t2 + c * t0 * t1
-            dR[0, 2] = s * t1 + c * t0 * t2
-            dR[2, 0] = -s * t1 + c * t0 * t2
-            dR[1, 2] = -s * t0 + c * t1 * t2
-            dR[2, 1] = s * t0 + c * t1 * t2
+            _rodrigues_into(t0, t1, t2, dR)  # the package's own no-allocation Rodrigues
             for i in range(3):
                 acc[i] = R[i, 0] * f[k, 0] + R[i, 1] * f[k, 1] + R[i, 2] * f[k, 2]
             Fx[0, 1], Fx[0, 2], Fx[1, 2] = -acc[2], acc[1], -acc[0]
