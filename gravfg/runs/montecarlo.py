@@ -136,11 +136,7 @@ def _prepare(
         # which estimators: both given here): changing those in a scenario file must not
         # invalidate finished flights, so they are left out of the run's identity.
         scenario = replace(scenario, montecarlo=config.MonteCarlo())
-        meta = {
-            "gravfg_version": __version__,
-            "scenario": scenario.to_dict(),
-            "estimators": list(estimators),
-        }
+        meta = _run_identity(scenario, estimators)
         meta_path = out / "run.json"
         spec = FlightSpec(config.to_toml(scenario), scenario.source, tuple(estimators))
         accepted = {spec.run_key}
@@ -176,12 +172,17 @@ def check_resumable(scenario: Scenario, estimators: list[str], out: Path, comman
     refuse_user_files(out, "run", None)
     meta_path = out / "run.json"
     if meta_path.exists():
-        meta = {
-            "gravfg_version": __version__,
-            "scenario": replace(scenario, montecarlo=config.MonteCarlo()).to_dict(),
-            "estimators": list(estimators),
-        }
+        meta = _run_identity(replace(scenario, montecarlo=config.MonteCarlo()), estimators)
         _held_run(meta, meta_path, out, False, None, command)
+
+
+def _run_identity(scenario: Scenario, estimators: list[str]) -> dict:
+    """What ``run.json`` compares to tell the same run from another (``[montecarlo]`` reset)."""
+    return {
+        "gravfg_version": __version__,
+        "scenario": scenario.to_dict(),
+        "estimators": list(estimators),
+    }
 
 
 def _held_run(
