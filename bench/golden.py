@@ -42,13 +42,36 @@ def arrays(duration_s: float = 400.0, flight: int = 1) -> dict[str, np.ndarray]:
     return out
 
 
-def compare(a: dict, b: dict) -> list[str]:
-    """Names of the arrays that are missing on one side or differ (NaN equal to NaN)."""
+def compare(a: dict, b: dict, rtol: float = 0.0) -> list[str]:
+    """Names of the arrays that are missing on one side or differ (NaN equal to NaN).
+
+    With ``rtol > 0`` an array differs when some element differs by more than ``rtol`` times
+    the array's largest magnitude (a change of rounding, not of the computation, passes).
+    """
     bad = sorted(set(a) ^ set(b))
     for k in sorted(set(a) & set(b)):
-        if not np.array_equal(a[k], b[k], equal_nan=True):
-            bad.append(k)
+        x, y = a[k], b[k]
+        if np.array_equal(x, y, equal_nan=True):
+            continue
+        if rtol > 0 and x.shape == y.shape and x.dtype.kind == y.dtype.kind == "f":
+            if np.array_equal(np.isnan(x), np.isnan(y)):
+                ok = ~np.isnan(x)
+                scale = float(np.max(np.abs(x[ok]), initial=0.0))
+                if np.all(np.abs(x[ok] - y[ok]) <= rtol * scale):
+                    continue
+        bad.append(k)
     return bad
+
+
+def largest_differences(a: dict, b: dict, names: list[str]) -> dict[str, float]:
+    """The largest element difference of each named array over its largest magnitude."""
+    out = {}
+    for k in names:
+        if k in a and k in b and a[k].shape == b[k].shape and a[k].dtype.kind == "f":
+            ok = ~(np.isnan(a[k]) | np.isnan(b[k]))
+            scale = float(np.max(np.abs(a[k][ok]), initial=0.0)) or 1.0
+            out[k] = float(np.max(np.abs(a[k][ok] - b[k][ok]), initial=0.0)) / scale
+    return out
 
 
 def main(argv: list[str]) -> int:
@@ -56,13 +79,27 @@ def main(argv: list[str]) -> int:
         np.savez(argv[1], **arrays())
         print(f"wrote {argv[1]}")
         return 0
-    if len(argv) == 3 and argv[0] == "compare":
+    if len(argv) in (3, 5) and argv[0] == "compare":
+        rtol = 0.0
+        if len(argv) == 5:
+            if argv[3] != "--rtol":
+                return _usage()
+            rtol = float(argv[4])
         a, b = dict(np.load(argv[1])), dict(np.load(argv[2]))
-        bad = compare(a, b)
+        bad = compare(a, b, rtol)
         real = [k for k in bad if not k.endswith(TIMINGS)]
         print(f"{len(a)} arrays; differ: {bad or 'none'}")
+        for k, d in largest_differences(a, b, real).items():
+            print(f"  {k}: largest difference {d:.3g} of its largest magnitude")
         return 1 if real else 0
-    print("usage: python -m bench.golden write FILE.npz | compare A.npz B.npz", file=sys.stderr)
+    return _usage()
+
+
+def _usage() -> int:
+    print(
+        "usage: python -m bench.golden write FILE.npz | compare A.npz B.npz [--rtol R]",
+        file=sys.stderr,
+    )
     return 2
 
 
