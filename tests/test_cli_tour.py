@@ -154,6 +154,24 @@ def test_an_estimator_given_twice_is_refused(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_an_estimator_named_twice_on_the_command_line_is_refused(tmp_path):
+    """``--estimators pf,ins,pf`` had been quietly reduced to one PF: refused as in a scenario."""
+    res = gravfg("run", "--estimators", "pf,ins,pf", "--flights", "1", "--out", "r", cwd=tmp_path)
+    refused(res, "--estimators 'pf,ins,pf'", "['pf'] named more than once")
+    refused(gravfg("run", "--estimators", ",", "--out", "r", cwd=tmp_path), "no estimator named")
+    assert not (tmp_path / "r").exists()
+
+
+def test_more_workers_than_cores_is_said_not_refused(tmp_path):
+    """More processes than cores makes no run faster: one note, and the run goes on."""
+    n = (os.cpu_count() or 1) + 1
+    res = ok(gravfg("run", *SHORT, *PF, "--flights", "1", "--workers", n, "--out", "r",
+                    cwd=tmp_path))  # fmt: skip
+    notes = [ln for ln in res.stderr.splitlines() if ln.startswith("note:")]
+    assert len(notes) == 1 and f"--workers {n} is more than" in notes[0], res.stderr
+    assert (tmp_path / "r" / "summary.json").exists()
+
+
 def test_thousands_of_waypoints_are_refused_at_once(tmp_path):
     """200,000 waypoints (laps of a triangle) made a 2 s flight plan every turn of the route
     for hours; the count is bounded (config.MAX_WAYPOINTS) and refused before planning."""

@@ -39,9 +39,19 @@ def _estimators(text: str | None, default: list[str]) -> list[str]:
     else:
         names = [e.strip() for e in text.split(",") if e.strip()]
         bad = [e for e in names if e not in ESTIMATORS]
-        if not names or bad:
+        if not names:
+            raise CliError(
+                f"--estimators {text!r}: no estimator named; expected a comma list of "
+                f"{list(ESTIMATORS)}"
+            )
+        if bad:
             raise CliError(
                 f"--estimators {text!r}: unknown {bad}; expected a comma list of {list(ESTIMATORS)}"
+            )
+        twice = sorted({e for e in names if names.count(e) > 1})
+        if twice:
+            raise CliError(
+                f"--estimators {text!r}: {twice} named more than once; name each estimator once"
             )
         names = [e for e in ESTIMATORS if e in names]
     missing = [e for e in names if e not in registry.available_estimators()]
@@ -74,6 +84,14 @@ def _executor(args: argparse.Namespace) -> Iterator:
     kind = args.executor or ("dask" if args.scheduler else "process")
     if args.workers is not None and args.workers <= 0:
         raise CliError(f"--workers {args.workers}: expected a positive integer")
+    cores = os.cpu_count() or 1
+    if args.workers is not None and args.workers > cores and not args.scheduler:
+        # allowed (a user may want it), but no run gets faster: say so once
+        print(
+            f"note: --workers {args.workers} is more than this machine's {cores} cores; the "
+            "flights share the cores, each runs slower and the run is no faster",
+            file=sys.stderr,
+        )
     try:
         ex = make_executor(kind, args.workers, args.scheduler)
         if kind == "dask":
