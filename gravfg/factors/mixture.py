@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from numba import njit
 
 from gravfg import earth
 from gravfg.factors.altimeter import _check_finite, _check_key
@@ -250,7 +251,7 @@ class GaussianMixture2D:
         r0, proj = _plane(org)
         ne = (r - r0) @ proj.T
         n_eff = 1.0 / float(w @ w)
-        n_distinct = np.unique(np.round(ne[w > 0], 6), axis=0).shape[0]
+        n_distinct = _n_distinct(ne[w > 0])
         best = None
         for k in range(1, int(k_max) + 1):
             if k > 1 and n_distinct < 6 * k:
@@ -323,6 +324,13 @@ def _fit_k(ne, w, k, rng, n_init, min_weight, floor, max_iter) -> tuple:
     return fit
 
 
+def _n_distinct(ne: np.ndarray) -> int:
+    """Number of distinct rows of ``ne`` (m, 2) rounded to the micrometre."""
+    r = np.round(ne, 6) + 0.0  # + 0.0: -0.0 is 0.0, as for numpy.unique
+    r = r[np.lexsort((r[:, 1], r[:, 0]))]
+    return 1 + int(np.count_nonzero((r[1:, 0] != r[:-1, 0]) | (r[1:, 1] != r[:-1, 1])))
+
+
 def _check_inflation(inflation) -> float:
     v = _check_finite("inflation", inflation)
     if v <= 0.0:
@@ -331,76 +339,199 @@ def _check_inflation(inflation) -> float:
 
 
 def _kmeanspp(x: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """Weighted k-means++ seeds followed by a few weighted Lloyd iterations; means (k, 2)."""
-    n = x.shape[0]
-    centres = [x[rng.choice(n, p=w)]]
-    d2 = ((x - centres[0]) ** 2).sum(axis=1)
-    for _ in range(1, k):
-        p = w * d2
-        tot = p.sum()
-        centres.append(x[rng.choice(n, p=p / tot)] if tot > 0 else x[rng.choice(n, p=w)])
-        d2 = np.minimum(d2, ((x - centres[-1]) ** 2).sum(axis=1))
-    c = np.array(centres)
-    for _ in range(10):
-        lab = np.argmin(((x[:, None, :] - c[None]) ** 2).sum(axis=2), axis=1)
-        for j in range(k):
-            m = lab == j
-            sw = w[m].sum()
-            if sw > 0:
-                c[j] = w[m] @ x[m] / sw
+    """Weighted k-means++ seeds followed by a few weighted Lloyd iterations; means (k, 2).
+
+    Each seed is drawn as ``rng.choice(n, p=...)`` would draw it: one uniform per seed, the
+    index found in the normalised cumulative weights (:func:`_choose`).
+    """
+    u = rng.random(k)
+    c = np.empty((k, 2))
+    _kmeanspp_kernel(np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]), w, u, c)
     return c
+
+
+@njit(cache=True)
+def _choose(p, u):  # pragma: no cover - compiled
+    """The index ``numpy.random.Generator.choice(p.size, p=p)`` returns for its uniform ``u``."""
+    n = p.size
+    cdf = np.empty(n)
+    acc = 0.0
+    for i in range(n):
+        acc += p[i]
+        cdf[i] = acc
+    last = cdf[n - 1]
+    for i in range(n):  # searchsorted(cdf / cdf[-1], u, side="right")
+        if cdf[i] / last > u:
+            return i
+    return n - 1
+
+
+@njit(cache=True)
+def _kmeanspp_kernel(xs, ys, w, u, c):  # pragma: no cover - compiled
+    """Seeds ``c`` (k, 2) from the uniforms ``u`` (k,), then 10 Lloyd iterations, in place."""
+    n, k = xs.shape[0], c.shape[0]
+    i0 = _choose(w, u[0])
+    c[0, 0], c[0, 1] = xs[i0], ys[i0]
+    d2 = np.empty(n)
+    for i in range(n):
+        dx, dy = xs[i] - c[0, 0], ys[i] - c[0, 1]
+        d2[i] = dx * dx + dy * dy
+    p = np.empty(n)
+    for j in range(1, k):
+        tot = 0.0
+        for i in range(n):
+            p[i] = w[i] * d2[i]
+            tot += p[i]
+        if tot > 0:
+            for i in range(n):
+                p[i] /= tot
+            ij = _choose(p, u[j])
+        else:
+            ij = _choose(w, u[j])
+        c[j, 0], c[j, 1] = xs[ij], ys[ij]
+        for i in range(n):
+            dx, dy = xs[i] - c[j, 0], ys[i] - c[j, 1]
+            d2[i] = min(d2[i], dx * dx + dy * dy)
+    _lloyd_kernel(xs, ys, w, c, 10)
+
+
+@njit(cache=True)
+def _lloyd_kernel(xs, ys, w, c, n_iter):  # pragma: no cover - compiled
+    """``n_iter`` weighted Lloyd iterations on the centres ``c`` (k, 2), in place.
+
+    A centre that holds no weight stays where it is; a point equidistant from two centres
+    goes to the first (as ``numpy.argmin``).
+    """
+    n, k = xs.shape[0], c.shape[0]
+    lab = np.empty(n, np.int64)
+    sw = np.empty(k)
+    sx = np.empty(k)
+    sy = np.empty(k)
+    for _ in range(n_iter):
+        for i in range(n):
+            dx, dy = xs[i] - c[0, 0], ys[i] - c[0, 1]
+            best, best_d = 0, dx * dx + dy * dy
+            for j in range(1, k):
+                dx, dy = xs[i] - c[j, 0], ys[i] - c[j, 1]
+                d = dx * dx + dy * dy
+                if d < best_d:
+                    best, best_d = j, d
+            lab[i] = best
+        sw[:] = 0.0
+        sx[:] = 0.0
+        sy[:] = 0.0
+        for i in range(n):
+            j = lab[i]
+            sw[j] += w[i]
+            sx[j] += w[i] * xs[i]
+            sy[j] += w[i] * ys[i]
+        for j in range(k):
+            if sw[j] > 0.0:
+                c[j, 0] = sx[j] / sw[j]
+                c[j, 1] = sy[j] / sw[j]
 
 
 def _em(x, w, means, floor, max_iter, covs=None, wts=None, tol=1e-7):
     """Weighted EM for a 2-D Gaussian mixture; returns (weights, means, covs, mean loglik).
 
-    Written with explicit 2 x 2 algebra per component (k is small): about 10x faster than the
-    einsum form for a few hundred particles.
+    The iterations run in :func:`_em_kernel`; a component whose weight reaches 0 is dropped
+    from the result.
     """
     k = means.shape[0]
     xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
-    mu = means.copy()
+    mu = np.array(means, dtype=np.float64)
     if covs is None:
         mx, my = w @ xs, w @ ys
         sxx = w @ (xs - mx) ** 2 / max(k * k, 1) + floor
         syy = w @ (ys - my) ** 2 / max(k * k, 1) + floor
         cov = np.repeat(np.array([[[sxx, 0.0], [0.0, syy]]]), k, axis=0)
     else:
-        cov = covs.copy()
+        cov = np.array(covs, dtype=np.float64)
     pi = np.full(k, 1.0 / k) if wts is None else wts / wts.sum()
-    logp = np.empty((k, x.shape[0]))
+    ll, _ = _em_kernel(xs, ys, w, mu, cov, pi, float(floor), int(max_iter), float(tol))
+    live = pi > 0
+    return pi[live], mu[live], cov[live], ll
+
+
+@njit(cache=True)
+def _em_kernel(xs, ys, w, mu, cov, pi, floor, max_iter, tol):  # pragma: no cover - compiled
+    """Weighted EM iterations on ``mu`` (k, 2), ``cov`` (k, 2, 2), ``pi`` (k,) in place.
+
+    Each iteration is an E step (per particle the log of ``pi_j N(x; mu_j, cov_j)`` by the
+    2 x 2 closed forms, log-sum-exp over the components) and an M step (weighted moments,
+    covariances about the new means, ``floor`` added to their diagonals); a component that
+    lost all its mass keeps its parameters. Stops when the weighted mean log density moves by
+    at most ``tol`` relative (absolute below 1), or after ``max_iter`` iterations. Returns the
+    mean log density of the last E step and the number of iterations.
+
+    The moments are summed about the component's mean of the E step, then moved to the new
+    mean: the means move little between iterations, so this loses nothing to cancellation and
+    needs no second pass over the particles.
+    """
+    k, n = mu.shape[0], xs.shape[0]
+    e = np.empty((k, n))  # log densities, then responsibilities
     prev = -np.inf
     ll = -np.inf
-    for _ in range(max_iter):
-        for j in range(k):  # E step: log of pi_j N(x_i; mu_j, cov_j)
+    it = 0
+    while it < max_iter:
+        it += 1
+        for j in range(k):
             a, b, c = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 1]
             det = a * c - b * b
-            dx = xs - mu[j, 0]
-            dy = ys - mu[j, 1]
-            q = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
-            logp[j] = math.log(max(pi[j], 1e-300)) - _LOG_2PI - 0.5 * math.log(det) - 0.5 * q
-        top = logp.max(axis=0)
-        lse = top + np.log(np.exp(logp - top).sum(axis=0))
-        ll = float(w @ lse)
-        resp = np.exp(logp - lse) * w  # (k, n), sums to 1 overall
-        nk = resp.sum(axis=1)
-        pi = nk / nk.sum()
-        for j in range(k):  # M step (a component that lost all mass keeps its parameters)
-            if nk[j] <= 1e-12:
+            qa, qb, qc = c / det, -2.0 * b / det, a / det
+            const = math.log(max(pi[j], 1e-300)) - _LOG_2PI - 0.5 * math.log(det)
+            mx, my = mu[j, 0], mu[j, 1]
+            ej = e[j]
+            for i in range(n):
+                dx = xs[i] - mx
+                dy = ys[i] - my
+                ej[i] = const - 0.5 * (qa * dx * dx + qb * dx * dy + qc * dy * dy)
+        ll = 0.0
+        for i in range(n):
+            top = e[0, i]
+            for j in range(1, k):
+                top = max(top, e[j, i])
+            s = 0.0
+            for j in range(k):
+                # exp(0) is 1 exactly: the leading component needs no exponential
+                v = 1.0 if e[j, i] == top else math.exp(e[j, i] - top)
+                e[j, i] = v
+                s += v
+            ll += w[i] * (top + math.log(s))
+            wi = w[i] / s
+            for j in range(k):
+                e[j, i] *= wi
+        tot = 0.0
+        for j in range(k):
+            mx, my = mu[j, 0], mu[j, 1]
+            ej = e[j]
+            nk = s1x = s1y = sxx = sxy = syy = 0.0
+            for i in range(n):
+                r = ej[i]
+                dx = xs[i] - mx
+                dy = ys[i] - my
+                nk += r
+                s1x += r * dx
+                s1y += r * dy
+                sxx += r * dx * dx
+                sxy += r * dx * dy
+                syy += r * dy * dy
+            pi[j] = nk
+            tot += nk
+            if nk <= 1e-12:
                 continue
-            r = resp[j]
-            mx = r @ xs / nk[j]
-            my = r @ ys / nk[j]
-            dx = xs - mx
-            dy = ys - my
-            mu[j] = mx, my
-            sxy = r @ (dx * dy) / nk[j]
-            cov[j] = [[r @ (dx * dx) / nk[j] + floor, sxy], [sxy, r @ (dy * dy) / nk[j] + floor]]
+            mx, my = s1x / nk, s1y / nk
+            mu[j, 0] += mx
+            mu[j, 1] += my
+            cov[j, 0, 0] = sxx / nk - mx * mx + floor
+            cov[j, 0, 1] = cov[j, 1, 0] = sxy / nk - mx * my
+            cov[j, 1, 1] = syy / nk - my * my + floor
+        for j in range(k):
+            pi[j] /= tot
         if abs(ll - prev) <= tol * max(1.0, abs(ll)):
             break
         prev = ll
-    live = pi > 0
-    return pi[live], mu[live], cov[live], ll
+    return ll, it
 
 
 def max_mixture_factor(
