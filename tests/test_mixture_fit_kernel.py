@@ -85,10 +85,8 @@ def test_compiled_em_matches_numpy_em(modes):
         got = mx._em(x, w, seeds, 1.0, 100)
         assert_same_fit(got, want)
         # the same stopping decision: the iteration counts agree
-        xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
-        mu = seeds.copy()
-        cov = np.repeat(np.diag(w @ (x - w @ x) ** 2 / k**2 + 1.0)[None], k, axis=0)
-        _, n_iter = mx._em_kernel(xs, ys, w, mu, cov, np.full(k, 1.0 / k), 1.0, 100, 1e-7)
+        mu, cov, pi = seeds.copy(), np.empty((k, 2, 2)), np.full(k, 1.0 / k)
+        _, n_iter = mx._em_kernel(x, w, mu, cov, pi, 1.0, 100, 1e-7, True)
         assert n_iter == want[4]
 
 
@@ -139,13 +137,15 @@ def test_seeds_draw_from_the_generator_as_choice():
     assert a.bit_generator.state == b.bit_generator.state
 
 
-def test_distinct_count_as_numpy_unique():
+def test_distinct_count_as_numpy_unique_up_to_its_cap():
     rng = np.random.default_rng(8)
     ne = np.repeat(rng.normal(size=(7, 2)) * 100, 30, axis=0)
     ne = np.vstack([ne, [[0.0, 1.0], [-0.0, 1.0], [-1e-9, 1.0], [1.0, 2.0]]])
     rng.shuffle(ne)
     want = np.unique(np.round(ne, 6), axis=0).shape[0]
-    assert mx._n_distinct(ne) == want == 9
+    assert want == 9
+    for cap in (1, 6, 8, 9, 10, 18):
+        assert mx._n_distinct(ne, cap) == min(want, cap)
 
 
 def test_bic_chooses_two_components_for_two_modes_and_one_for_a_gaussian():

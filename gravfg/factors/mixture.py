@@ -251,7 +251,7 @@ class GaussianMixture2D:
         r0, proj = _plane(org)
         ne = (r - r0) @ proj.T
         n_eff = 1.0 / float(w @ w)
-        n_distinct = _n_distinct(ne[w > 0])
+        n_distinct = _n_distinct(ne[w > 0], 6 * int(k_max))  # enough for the test below
         best = None
         for k in range(1, int(k_max) + 1):
             if k > 1 and n_distinct < 6 * k:
@@ -324,11 +324,28 @@ def _fit_k(ne, w, k, rng, n_init, min_weight, floor, max_iter) -> tuple:
     return fit
 
 
-def _n_distinct(ne: np.ndarray) -> int:
-    """Number of distinct rows of ``ne`` (m, 2) rounded to the micrometre."""
-    r = np.round(ne, 6) + 0.0  # + 0.0: -0.0 is 0.0, as for numpy.unique
-    r = r[np.lexsort((r[:, 1], r[:, 0]))]
-    return 1 + int(np.count_nonzero((r[1:, 0] != r[:-1, 0]) | (r[1:, 1] != r[:-1, 1])))
+def _n_distinct(ne: np.ndarray, cap: int) -> int:
+    """Number of distinct rows of ``ne`` (m, 2) rounded to the micrometre, at most ``cap``."""
+    return int(_n_distinct_kernel(np.round(ne, 6), cap))
+
+
+@njit(cache=True)
+def _n_distinct_kernel(r, cap):  # pragma: no cover - compiled
+    """Distinct rows of ``r`` (m, 2) counted up to ``cap`` (as ``==``: -0.0 is 0.0)."""
+    seen = np.empty((cap, 2))
+    m = 0
+    for i in range(r.shape[0]):
+        new = True
+        for j in range(m):
+            if r[i, 0] == seen[j, 0] and r[i, 1] == seen[j, 1]:
+                new = False
+                break
+        if new:
+            if m == cap:
+                return cap
+            seen[m, 0], seen[m, 1] = r[i, 0], r[i, 1]
+            m += 1
+    return m
 
 
 def _check_inflation(inflation) -> float:
@@ -346,7 +363,7 @@ def _kmeanspp(x: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator) ->
     """
     u = rng.random(k)
     c = np.empty((k, 2))
-    _kmeanspp_kernel(np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]), w, u, c)
+    _kmeanspp_kernel(x, w, u, c)
     return c
 
 
@@ -367,9 +384,10 @@ def _choose(p, u):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _kmeanspp_kernel(xs, ys, w, u, c):  # pragma: no cover - compiled
+def _kmeanspp_kernel(x, w, u, c):  # pragma: no cover - compiled
     """Seeds ``c`` (k, 2) from the uniforms ``u`` (k,), then 10 Lloyd iterations, in place."""
-    n, k = xs.shape[0], c.shape[0]
+    n, k = x.shape[0], c.shape[0]
+    xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
     i0 = _choose(w, u[0])
     c[0, 0], c[0, 1] = xs[i0], ys[i0]
     d2 = np.empty(n)
@@ -434,28 +452,43 @@ def _lloyd_kernel(xs, ys, w, c, n_iter):  # pragma: no cover - compiled
 def _em(x, w, means, floor, max_iter, covs=None, wts=None, tol=1e-7):
     """Weighted EM for a 2-D Gaussian mixture; returns (weights, means, covs, mean loglik).
 
-    The iterations run in :func:`_em_kernel`; a component whose weight reaches 0 is dropped
-    from the result.
+    The iterations run in :func:`_em_kernel`; without ``covs`` every component starts with
+    the cloud's per-axis variance over ``k^2`` (plus ``floor``), without ``wts`` with equal
+    weights. A component whose weight reaches 0 is dropped from the result.
     """
     k = means.shape[0]
-    xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
     mu = np.array(means, dtype=np.float64)
-    if covs is None:
-        mx, my = w @ xs, w @ ys
-        sxx = w @ (xs - mx) ** 2 / max(k * k, 1) + floor
-        syy = w @ (ys - my) ** 2 / max(k * k, 1) + floor
-        cov = np.repeat(np.array([[[sxx, 0.0], [0.0, syy]]]), k, axis=0)
-    else:
-        cov = np.array(covs, dtype=np.float64)
+    cov = np.empty((k, 2, 2)) if covs is None else np.array(covs, dtype=np.float64)
     pi = np.full(k, 1.0 / k) if wts is None else wts / wts.sum()
-    ll, _ = _em_kernel(xs, ys, w, mu, cov, pi, float(floor), int(max_iter), float(tol))
+    ll, _ = _em_kernel(x, w, mu, cov, pi, float(floor), int(max_iter), float(tol), covs is None)
     live = pi > 0
     return pi[live], mu[live], cov[live], ll
 
 
 @njit(cache=True)
-def _em_kernel(xs, ys, w, mu, cov, pi, floor, max_iter, tol):  # pragma: no cover - compiled
+def _initial_covs(xs, ys, w, cov, floor):  # pragma: no cover - compiled
+    """Every component's covariance: the weighted variance per axis over ``k^2``, + ``floor``."""
+    k, n = cov.shape[0], xs.shape[0]
+    cx = cy = 0.0
+    for i in range(n):
+        cx += w[i] * xs[i]
+        cy += w[i] * ys[i]
+    vx = vy = 0.0
+    for i in range(n):
+        vx += w[i] * (xs[i] - cx) ** 2
+        vy += w[i] * (ys[i] - cy) ** 2
+    for j in range(k):
+        cov[j, 0, 0] = vx / max(k * k, 1) + floor
+        cov[j, 1, 1] = vy / max(k * k, 1) + floor
+        cov[j, 0, 1] = cov[j, 1, 0] = 0.0
+
+
+@njit(cache=True)
+def _em_kernel(x, w, mu, cov, pi, floor, max_iter, tol, init_cov):  # pragma: no cover
     """Weighted EM iterations on ``mu`` (k, 2), ``cov`` (k, 2, 2), ``pi`` (k,) in place.
+
+    With ``init_cov`` the covariances start diagonal, the cloud's weighted variance per axis
+    over ``k^2`` plus ``floor``.
 
     Each iteration is an E step (per particle the log of ``pi_j N(x; mu_j, cov_j)`` by the
     2 x 2 closed forms, log-sum-exp over the components) and an M step (weighted moments,
@@ -468,7 +501,10 @@ def _em_kernel(xs, ys, w, mu, cov, pi, floor, max_iter, tol):  # pragma: no cove
     mean: the means move little between iterations, so this loses nothing to cancellation and
     needs no second pass over the particles.
     """
-    k, n = mu.shape[0], xs.shape[0]
+    k, n = mu.shape[0], x.shape[0]
+    xs, ys = np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1])
+    if init_cov:
+        _initial_covs(xs, ys, w, cov, floor)
     e = np.empty((k, n))  # log densities, then responsibilities
     prev = -np.inf
     ll = -np.inf
