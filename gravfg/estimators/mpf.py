@@ -139,7 +139,7 @@ from gravfg.earth import rotations
 from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.pf import _subtract_row, dead_reckoned_route, route_map_error
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
@@ -221,12 +221,31 @@ class MarginalizedPF:
         self.ml = mean0[k:] + (self.xn - mean0[:k]) @ G.T
         self.P = _sym(P0[k:, k:] - G @ Pln.T)
         self.logw = np.zeros(self.n)
+        self._blocks = None  # (F, Q, its blocks): F is re-discretised once a minute, not a step
+
+    @property
+    def logw(self) -> np.ndarray:
+        """Log-weights (unnormalised, max 0), shape (n,)."""
+        return self._logw
+
+    @logw.setter
+    def logw(self, value: np.ndarray) -> None:
+        self._logw = value
+        self._w = None
 
     @property
     def weights(self) -> np.ndarray:
-        """Normalised weights, shape (n,)."""
-        w = np.exp(self.logw - self.logw.max())
-        return w / w.sum()
+        """Normalised weights, shape (n,) (a copy: the caller may change it)."""
+        return self._weights().copy()
+
+    def _weights(self) -> np.ndarray:
+        # asked for three to four times a shot (N_eff, the feedback's mean, the covariance):
+        # computed once per change of the log-weights
+        if self._w is None:
+            w = np.exp(self._logw - self._logw.max())
+            w /= w.sum()
+            self._w = w
+        return self._w
 
     def predict(self, F: np.ndarray, Q: np.ndarray, noise: np.ndarray | None = None) -> None:
         """Time update with the motion "measurement" of the linear part (in place).
@@ -236,13 +255,17 @@ class MarginalizedPF:
         ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
         """
         k = self.k
-        F = np.ascontiguousarray(F, dtype=float)
-        Fnn, Fnl, Fln, Fll = (np.ascontiguousarray(b) for b in (F[:k, :k], F[:k, k:], F[k:, :k],
-                                                                F[k:, k:]))  # fmt: skip
+        if self._blocks is None or self._blocks[0] is not F or self._blocks[1] is not Q:
+            Fc = np.ascontiguousarray(F, dtype=float)
+            Fb = tuple(np.ascontiguousarray(b) for b in (Fc[:k, :k], Fc[:k, k:], Fc[k:, :k],
+                                                         Fc[k:, k:]))  # fmt: skip
+            self._blocks = (F, Q, Fb, (Q[:k, :k], Q[k:, :k], Q[k:, k:]))
+        Fnn, Fnl, Fln, Fll = self._blocks[2]
+        Qnn, Qln, Qll = self._blocks[3]
         PF = self.P @ Fnl.T
-        Snn = _sym(Fnl @ PF + Q[:k, :k])
-        Sln = Fll @ PF + Q[k:, :k]
-        Sll = Fll @ self.P @ Fll.T + Q[k:, k:]
+        Snn = _sym(Fnl @ PF + Qnn)
+        Sln = Fll @ PF + Qln
+        Sll = Fll @ self.P @ Fll.T + Qll
         L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
         K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
         if noise is None:
@@ -261,10 +284,12 @@ class MarginalizedPF:
         z = np.atleast_1d(np.asarray(z, float))
         S = _sym(C @ self.P @ C.T + R)
         K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
-        _update_particles(self.ml, self.logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
+        logw = self._logw
+        _update_particles(self.ml, logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
         A = np.eye(self.P.shape[0]) - K @ C
         self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
-        self.logw -= self.logw.max()
+        logw -= logw.max()
+        self.logw = logw
 
     def reweight(self, ll: np.ndarray) -> bool:
         """Multiply the weights by ``exp(ll)``; False (weights kept) if every particle is -inf."""
@@ -276,7 +301,7 @@ class MarginalizedPF:
 
     def effective_size(self) -> tuple[np.ndarray, float]:
         """The normalised weights and ``N_eff``."""
-        w = self.weights
+        w = self._weights()
         return w, 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
 
     def resample_size(self, w: np.ndarray) -> int:
@@ -315,13 +340,13 @@ class MarginalizedPF:
 
     def shift(self, dn: np.ndarray, dl: np.ndarray) -> None:
         """Re-centre: subtract ``dn`` from every particle and ``dl`` from every linear mean."""
-        self.xn -= dn
-        self.ml -= dl
+        _subtract_row(self.xn, np.asarray(dn, float))
+        _subtract_row(self.ml, np.asarray(dl, float))
 
     def mean(self) -> np.ndarray:
         """Posterior mean of the full state, shape (d,)."""
-        w = self.weights
-        return np.r_[_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)]
+        w = self._weights()
+        return np.concatenate((_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)))
 
     def covariance(self) -> np.ndarray:
         """Posterior covariance of the full state: the weighted spread plus ``P``."""
@@ -334,7 +359,7 @@ class MarginalizedPF:
 
     def position_covariance(self) -> np.ndarray:
         """Weighted covariance of the particles (the nonlinear part), shape (k, k)."""
-        return _weighted_covariance(self.weights, self.xn)
+        return _weighted_covariance(self._weights(), self.xn)
 
 
 # Per-particle kernels (numba, one thread). The same algebra as numpy's matrix products over
@@ -622,7 +647,7 @@ def feed_back(filt: MarginalizedPF, x: np.ndarray, fed: slice) -> None:
     dl = np.zeros(mean.size - k)
     dl[fed] = mean[k:][fed]
     shift = dl.copy()
-    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.r_[dn, 0.0]
+    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.array([dn[0], dn[1], 0.0])
     apply_feedback(x, dn, dl)
     filt.shift(dn, shift)
 
