@@ -136,6 +136,101 @@ def test_shared_riccati_equals_a_kalman_filter_per_particle():
         assert np.allclose(x[2:], f.ml[i], rtol=1e-6, atol=1e-6 * np.sqrt(np.diag(f.P)).max())
 
 
+def _error_model_inputs(n_extra=2, seed=5):
+    """An INS error model of the paper's route (body biases, two altimeter states), a P."""
+    rng = np.random.default_rng(seed)
+    s = config.load("liverpool_toulouse")
+    C_nb = mpf.rotations._rodrigues(rng.normal(0.0, 1.0, 3))
+    F15, Q15 = ins_error_model(
+        1.0, math.radians(53.0), s.ins.accel_noise_density, s.ins.gyro_noise_density,
+        v_n=np.array([-97.0, 20.0, 0.5]), C_nb=C_nb,
+    )  # fmt: skip
+    d = 15 + n_extra
+    F, Q = np.eye(d), np.zeros((d, d))
+    F[:15, :15], Q[:15, :15] = F15, Q15
+    Q[0, 0] += 25.0
+    Q[1, 1] += 25.0
+    if n_extra:
+        F[-1, -1], Q[-1, -1] = 0.99, 0.02
+    A = rng.standard_normal((d - 2, d - 2)) * np.r_[1.0, [0.1] * 3, [1e-3] * 3, [1e-4] * (d - 9)]
+    P = A @ A.T + 1e-12 * np.eye(d - 2)
+    return rng, F, Q, P
+
+
+def test_compiled_riccati_equals_the_numpy_algebra():
+    """The shared covariance's compiled time and measurement updates equal the numpy form
+    they replace (matrix products, LAPACK's Cholesky and solve) to rounding on fixed inputs:
+    1e-12 of each array's largest entry."""
+    _, F, Q, P = _error_model_inputs()
+    k = mpf.N_NONLINEAR
+    Fnl, Fll = np.ascontiguousarray(F[:k, k:]), np.ascontiguousarray(F[k:, k:])
+    ok, Snn, L, K, Pn = mpf._riccati_predict(P, Fnl, Fll, Q[:k, :k], Q[k:, :k], Q[k:, k:])
+    PF = P @ Fnl.T
+    Snn0 = mpf._sym(Fnl @ PF + Q[:k, :k])
+    K0 = np.linalg.solve(Snn0, (Fll @ PF + Q[k:, :k]).T).T
+    P0 = mpf._sym(Fll @ P @ Fll.T + Q[k:, k:] - K0 @ Snn0 @ K0.T)
+    assert ok
+    for got, want in ((Snn, Snn0), (L, np.linalg.cholesky(Snn0)), (K, K0), (Pn, P0)):
+        assert np.allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    C = np.zeros((1, P.shape[0]))
+    C[0, 0], C[0, -2:] = -1.0, 1.0
+    R = np.array([[0.25]])
+    ok, K, Sinv, Pu = mpf._riccati_update(P, C, R)
+    S0 = mpf._sym(C @ P @ C.T + R)
+    K0 = np.linalg.solve(S0, C @ P).T
+    A0 = np.eye(P.shape[0]) - K0 @ C
+    P0 = mpf._sym(A0 @ P @ A0.T + K0 @ R @ K0.T)
+    assert ok
+    for got, want in ((K, K0), (Sinv, np.linalg.inv(S0)), (Pu, P0)):
+        assert np.allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    assert np.array_equal(Pn, Pn.T) and np.array_equal(Pu, Pu.T)
+
+
+def test_sparse_prediction_equals_the_dense_kernel_bit_for_bit():
+    """The particles' prediction by the model's non-zero entries, particles innermost, takes
+    each particle's terms in the same order as the dense kernel: the same bits."""
+    rng, F, Q, P = _error_model_inputs()
+    k, n = mpf.N_NONLINEAR, 37
+    xn, ml = rng.normal(0.0, 100.0, (n, k)), rng.standard_normal((n, F.shape[0] - k))
+    _, _, L, K, _ = mpf._riccati_predict(P, F[:k, k:].copy(), F[k:, k:].copy(), Q[:k, :k],
+                                         Q[k:, :k], Q[k:, k:])  # fmt: skip
+    noise = rng.standard_normal((n, k))
+    x1, m1, x2, m2 = xn.copy(), ml.copy(), xn.copy(), ml.copy()
+    blocks = [np.ascontiguousarray(b) for b in (F[:k, :k], F[:k, k:], F[k:, :k], F[k:, k:])]
+    mpf._predict_particles(x1, m1, *blocks, L, K, noise)
+    mpf._predict_particles_sparse(x2, m2, *mpf._sparse_rows(F), L, K, noise,
+                                  np.empty((2, F.shape[0], n)))  # fmt: skip
+    assert np.array_equal(x1, x2) and np.array_equal(m1, m2)
+    assert mpf._sparse_rows(F)[1].size < 0.6 * F.size  # the zeros are skipped
+
+
+def test_weights_follow_every_change_of_the_log_weights():
+    """The normalised weights, computed once per change, follow a new ``logw``, an in-place
+    change of it, a reweighting, the altimeter's update and a resampling; the caller gets a
+    copy it may change."""
+    rng = np.random.default_rng(2)
+    f = mpf.MarginalizedPF(50, rng, np.zeros(4), np.eye(4), 2, threshold=0.0)
+
+    def fresh():
+        w = np.exp(f.logw - f.logw.max())
+        return w / w.sum()
+
+    f.logw = np.log(rng.dirichlet(np.ones(50)))
+    assert np.array_equal(f.weights, fresh())
+    f.logw[:10] -= 3.0
+    f.logw = f.logw
+    assert np.array_equal(f.weights, fresh())
+    f.reweight(rng.normal(0.0, 1.0, 50))
+    assert np.array_equal(f.weights, fresh())
+    f.update_linear(np.array([[1.0, 0.0]]), np.array([[1.0]]), np.array([0.3]))
+    assert np.array_equal(f.weights, fresh())
+    w = f.weights
+    w[:] = 0.0
+    assert np.array_equal(f.weights, fresh()) and np.isclose(f.weights.sum(), 1.0)
+    f.select(np.arange(50)[::-1])
+    assert np.array_equal(f.weights, np.full(50, 1 / 50))
+
+
 def test_predict_keeps_candidates_under_recentring():
     """Re-centring (the feedback) moves particles and means by one vector: their spread and P
     are unchanged, as is the covariance of the full state."""

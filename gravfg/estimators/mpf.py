@@ -222,6 +222,7 @@ class MarginalizedPF:
         self.P = _sym(P0[k:, k:] - G @ Pln.T)
         self.logw = np.zeros(self.n)
         self._blocks = None  # (F, Q, its blocks): F is re-discretised once a minute, not a step
+        self._buf = None  # the states and their predicted means, (2, d, n), reused
 
     @property
     def logw(self) -> np.ndarray:
@@ -259,19 +260,21 @@ class MarginalizedPF:
             Fc = np.ascontiguousarray(F, dtype=float)
             Fb = tuple(np.ascontiguousarray(b) for b in (Fc[:k, :k], Fc[:k, k:], Fc[k:, :k],
                                                          Fc[k:, k:]))  # fmt: skip
-            self._blocks = (F, Q, Fb, (Q[:k, :k], Q[k:, :k], Q[k:, k:]))
+            self._blocks = (F, Q, Fb, (Q[:k, :k], Q[k:, :k], Q[k:, k:]), _sparse_rows(Fc))
         Fnn, Fnl, Fln, Fll = self._blocks[2]
         Qnn, Qln, Qll = self._blocks[3]
-        PF = self.P @ Fnl.T
-        Snn = _sym(Fnl @ PF + Qnn)
-        Sln = Fll @ PF + Qln
-        Sll = Fll @ self.P @ Fll.T + Qll
-        L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
-        K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
+        ok, Snn, L, K, P = _riccati_predict(self.P, Fnl, Fll, Qnn, Qln, Qll)
+        if not ok:  # refused by LAPACK too, with the message; else its factor at the margin
+            L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
+            PF = self.P @ Fnl.T
+            K = np.linalg.solve(Snn, (Fll @ PF + Qln).T).T
+            P = _sym(Fll @ self.P @ Fll.T + Qll - K @ Snn @ K.T)
         if noise is None:
             noise = self.rng.standard_normal((self.n, k))
-        _predict_particles(self.xn, self.ml, Fnn, Fnl, Fln, Fll, L, K, noise)
-        self.P = _sym(Sll - K @ Snn @ K.T)
+        if self._buf is None or self._buf.shape != (2, F.shape[0], self.n):
+            self._buf = np.empty((2, F.shape[0], self.n))
+        _predict_particles_sparse(self.xn, self.ml, *self._blocks[4], L, K, noise, self._buf)
+        self.P = P
 
     def update_linear(self, C: np.ndarray, R: np.ndarray, z: np.ndarray) -> None:
         """Kalman update with ``z = C x_l + v``, ``v ~ N(0, R)``; reweights by the innovation.
@@ -279,15 +282,19 @@ class MarginalizedPF:
         The gain and the covariance are shared (Joseph form); each particle's weight is
         multiplied by ``N(z; C m_i, C P C^T + R)`` (its innovation's likelihood).
         """
-        C = np.atleast_2d(np.asarray(C, float))
-        R = np.atleast_2d(np.asarray(R, float))
+        C = np.ascontiguousarray(np.atleast_2d(np.asarray(C, float)))
+        R = np.ascontiguousarray(np.atleast_2d(np.asarray(R, float)))
         z = np.atleast_1d(np.asarray(z, float))
-        S = _sym(C @ self.P @ C.T + R)
-        K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
+        ok, K, Sinv, P = _riccati_update(self.P, C, R)
+        if not ok:  # an innovation covariance that is not positive definite: LAPACK's solve
+            S = _sym(C @ self.P @ C.T + R)
+            K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
+            Sinv = np.linalg.inv(S)
+            A = np.eye(self.P.shape[0]) - K @ C
+            P = _sym(A @ self.P @ A.T + K @ R @ K.T)
         logw = self._logw
-        _update_particles(self.ml, logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
-        A = np.eye(self.P.shape[0]) - K @ C
-        self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
+        _update_particles(self.ml, logw, C, K, z, Sinv)
+        self.P = P
         logw -= logw.max()
         self.logw = logw
 
@@ -368,9 +375,66 @@ class MarginalizedPF:
 # loops take a few hundred microseconds.
 
 
+def _sparse_rows(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``F``'s non-zero entries row by row (CSR: row pointers, columns, values).
+
+    Half of the error model's entries are exact zeros (the biases' rows, the psi rows'
+    position and velocity columns) and adding ``0 x`` leaves a sum unchanged.
+    """
+    rows, cols = np.nonzero(F)
+    indptr = np.searchsorted(rows, np.arange(F.shape[0] + 1)).astype(np.int64)
+    return indptr, cols.astype(np.int64), np.ascontiguousarray(F[rows, cols])
+
+
+@njit(cache=True)
+def _predict_particles_sparse(xn, ml, indptr, indices, values, L, K, noise, M):
+    """:func:`_predict_particles` with ``F`` by its non-zero entries, particles innermost.
+
+    Each particle's sums take the same terms in the same order (less the zero ones), so the
+    result is the same to the bit (but the sign of a zero); running over the particles in
+    the inner loop makes the sums independent chains instead of one latency-bound chain.
+    ``M`` (2, d, n) scratch.
+    """
+    n, k = xn.shape
+    d = M.shape[1]
+    X = M[0]  # the states, transposed: each row contiguous over the particles
+    for i in range(n):
+        for b in range(k):
+            X[b, i] = xn[i, b]
+        for b in range(d - k):
+            X[k + b, i] = ml[i, b]
+    Y = M[1]
+    for a in range(d):
+        y = Y[a]
+        for i in range(n):
+            y[i] = 0.0
+        for p in range(indptr[a], indptr[a + 1]):
+            f = values[p]
+            x = X[indices[p]]
+            for i in range(n):
+                y[i] += f * x[i]
+    e = np.empty(k)
+    for i in range(n):
+        for a in range(k):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += L[a, b] * noise[i, b]
+            e[a] = acc
+        for a in range(k):
+            xn[i, a] = Y[a, i] + e[a]
+        for a in range(d - k):
+            acc = Y[k + a, i]
+            for b in range(k):
+                acc += K[a, b] * e[b]
+            ml[i, a] = acc
+
+
 @njit(cache=True)
 def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
-    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``."""
+    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``.
+
+    The dense reference of :func:`_predict_particles_sparse`.
+    """
     n, k = xn.shape
     nl = ml.shape[1]
     mun = np.empty(k)
@@ -427,6 +491,127 @@ def _update_particles(ml, logw, C, K, z, Sinv):
             for b in range(nz):
                 acc += K[a, b] * innov[b]
             ml[i, a] += acc
+
+
+@njit(cache=True)
+def _cholesky_kernel(A):
+    """Lower Cholesky factor of the small symmetric ``A``; ok False if not positive definite."""
+    k = A.shape[0]
+    L = np.zeros((k, k))
+    for j in range(k):
+        s = A[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:  # NaN too
+            return False, L
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            t = A[i, j]
+            for m in range(j):
+                t -= L[i, m] * L[j, m]
+            L[i, j] = t / d
+    return True, L
+
+
+@njit(cache=True)
+def _cholesky_solve_rows(L, B):
+    """``B S^-1`` for ``S = L L^T`` symmetric: each row of ``B`` solved, shape of ``B``."""
+    n, k = B.shape
+    X = np.empty((n, k))
+    y = np.empty(k)
+    for r in range(n):
+        for a in range(k):
+            t = B[r, a]
+            for m in range(a):
+                t -= L[a, m] * y[m]
+            y[a] = t / L[a, a]
+        for a in range(k - 1, -1, -1):
+            t = y[a]
+            for m in range(a + 1, k):
+                t -= L[m, a] * X[r, m]
+            X[r, a] = t / L[a, a]
+    return X
+
+
+@njit(cache=True)
+def _symmetrised(A):
+    """``(A + A^T) / 2`` into a new array, as :func:`_sym`."""
+    n = A.shape[0]
+    out = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            out[a, b] = 0.5 * (A[a, b] + A[b, a])
+    return out
+
+
+@njit(cache=True)
+def _mm(A, B):
+    """``A @ B`` by loops (no BLAS: see the kernels' note)."""
+    n, m = A.shape
+    p = B.shape[1]
+    out = np.empty((n, p))
+    for a in range(n):
+        for b in range(p):
+            acc = 0.0
+            for c in range(m):
+                acc += A[a, c] * B[c, b]
+            out[a, b] = acc
+    return out
+
+
+@njit(cache=True)
+def _mm_t(A, B):
+    """``A @ B^T`` by loops."""
+    n, m = A.shape
+    p = B.shape[0]
+    out = np.empty((n, p))
+    for a in range(n):
+        for b in range(p):
+            acc = 0.0
+            for c in range(m):
+                acc += A[a, c] * B[b, c]
+            out[a, b] = acc
+    return out
+
+
+@njit(cache=True)
+def _riccati_predict(P, Fnl, Fll, Qnn, Qln, Qll):
+    """The shared covariance's time update and motion conditioning (module docstring).
+
+    ``S_nn = F_nl P F_nl^T + Q_nn``, ``S_ln = F_ll P F_nl^T + Q_ln``, ``S_ll = F_ll P F_ll^T +
+    Q_ll``, ``L = chol(S_nn)``, ``K = S_ln S_nn^-1``, ``P <- S_ll - K S_nn K^T``; symmetrised
+    as :func:`_sym`. Returns ``(ok, S_nn, L, K, P)``, ok False when ``S_nn`` is not positive
+    definite (``K`` and ``P`` then meaningless). Compiled: numpy's per-call overhead on the
+    dozen small products and factorisations was ten times their arithmetic.
+    """
+    PF = _mm_t(P, Fnl)
+    Snn = _symmetrised(_mm(Fnl, PF) + Qnn)
+    ok, L = _cholesky_kernel(Snn)
+    if not ok:
+        return False, Snn, L, PF, P
+    K = _cholesky_solve_rows(L, _mm(Fll, PF) + Qln)
+    Sll = _mm_t(_mm(Fll, P), Fll) + Qll
+    return True, Snn, L, K, _symmetrised(Sll - _mm_t(_mm(K, Snn), K))
+
+
+@njit(cache=True)
+def _riccati_update(P, C, R):
+    """The shared covariance's measurement update (Joseph form) for ``z = C x_l + v``.
+
+    ``S = C P C^T + R``, ``K = P C^T S^-1``, ``P <- A P A^T + K R K^T`` with ``A = I - K C``,
+    symmetrised as :func:`_sym`. Returns ``(ok, K, S^-1, P)``, ok False when ``S`` is not
+    positive definite (the caller then takes LAPACK's general solve).
+    """
+    CP = _mm(C, P)
+    S = _symmetrised(_mm_t(CP, C) + R)
+    ok, L = _cholesky_kernel(S)
+    if not ok:
+        return False, CP.T.copy(), S, P
+    K = _cholesky_solve_rows(L, CP.T.copy())  # (P C^T) S^-1: P and S symmetric
+    Sinv = _cholesky_solve_rows(L, np.eye(S.shape[0]))
+    A = np.eye(P.shape[0]) - _mm(K, C)
+    return True, K, Sinv, _symmetrised(_mm_t(_mm(A, P), A) + _mm_t(_mm(K, R), K))
 
 
 @njit(cache=True)
