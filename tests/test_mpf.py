@@ -204,6 +204,34 @@ def test_sparse_prediction_equals_the_dense_kernel_bit_for_bit():
     assert mpf._sparse_rows(F)[1].size < 0.6 * F.size  # the zeros are skipped
 
 
+def test_signal_likelihood_kernel_equals_the_numpy_form():
+    """The "signal" shot noise's one-pass log-likelihood equals the numpy form it replaces
+    (the signal model's variance, its floor, the white map term, the Gaussian) to 1e-12
+    relative on fixed inputs, -inf where that is not finite."""
+    from gravfg.estimators import likelihood as lk
+    from gravfg.instrument import signal_normal_variance
+
+    rng = np.random.default_rng(4)
+    n = 400
+    d = rng.normal(0.0, 2e-3, n)
+    u = rng.uniform(-math.pi, math.pi, n)
+    dphi = rng.normal(0.576, 0.3, n)
+    extra = rng.uniform(0.0, 1e-6, n)
+    d[:3], u[3] = np.nan, np.inf
+    N, pn, s2 = 1e6, 1e-3, 1e-6 + 1e-6
+    floor = (lk.SIGNAL_FLOOR * math.sqrt(s2)) ** 2
+    for add in (np.zeros(0), extra):
+        var = np.maximum(signal_normal_variance(u, dphi, N, pn), floor)
+        var = var + add if add.size else var
+        want = -0.5 * d**2 / var - 0.5 * np.log(var / s2)
+        want = np.where(np.isfinite(want), want, -np.inf)
+        got = lk._signal_loglik(d, u, dphi, N, pn, floor, s2, add)
+        assert np.array_equal(np.isfinite(got), np.isfinite(want))
+        assert np.all(got[~np.isfinite(want)] == -np.inf)
+        ok = np.isfinite(want)
+        assert np.allclose(got[ok], want[ok], rtol=1e-12, atol=0)
+
+
 def test_weights_follow_every_change_of_the_log_weights():
     """The normalised weights, computed once per change, follow a new ``logw``, an in-place
     change of it, a reweighting, the altimeter's update and a resampling; the caller gets a

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from gravfg import earth, platform
 from gravfg.config import MAP_ERROR_MODELS, Gradiometer
@@ -29,6 +30,38 @@ SIGNAL_FLOOR = 0.05
 #: Below this departure from isotropy (any element) a moving axis's ``Mw`` sees less than
 #: 1e-12 of the disturbance tensor (~1e-20 s^-2 against tens of E): it is not evaluated.
 ISOTROPIC_TOL = 1e-12
+
+
+_NO_EXTRA = np.zeros(0)
+
+
+@njit(cache=True)
+def _signal_loglik(d, u, dphi, n_atoms, phase_noise, floor_var, s2, extra):
+    """``shot_noise = "signal"``'s log-likelihood in one pass, -inf where not finite.
+
+    :func:`gravfg.instrument.signal_normal_variance` at ``(u, dphi)`` floored at
+    ``floor_var``, plus ``extra`` (per candidate; empty: none), then ``-d^2 / (2 var) -
+    log(var / s2) / 2``: the numpy form's operations in its order, without its dozen
+    temporaries (the sines and cosines may differ from numpy's in the last bit).
+    """
+    n = d.shape[0]
+    out = np.empty(n)
+    pn2 = phase_noise**2
+    for i in range(n):
+        c0 = math.cos(u[i])
+        c1 = math.cos(u[i] - dphi[i])
+        a0 = math.sin(u[i])
+        a1 = math.sin(u[i] - dphi[i])
+        v = (c1 * c1 * (a0 * a0) / n_atoms + c0 * c0 * (a1 * a1 / n_atoms + pn2 * (c1 * c1))) / (
+            c0 * c0 + c1 * c1
+        )
+        if v < floor_var:  # NaN stays NaN, as np.maximum
+            v = floor_var
+        if extra.shape[0]:
+            v = v + extra[i]
+        ll = -0.5 * (d[i] * d[i]) / v - 0.5 * math.log(v / s2)
+        out[i] = ll if math.isfinite(ll) else -np.inf
+    return out
 
 
 def candidate_positions(ne: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -179,13 +212,15 @@ class ShotLikelihood:
             ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
         elif self.shot_noise == "signal":
             g = self.gradiometer
-            var = np.maximum(
-                signal_normal_variance(ed.phi, dphi, g.atom_number, g.phase_noise_rad),
-                (SIGNAL_FLOOR * self.sigma_s) ** 2,
-            )
+            extra = _NO_EXTRA
             if self.map_error == "white":
-                var = var + (self.white_variance(ed.d_signed_d_dphi, x) - self.sigma_s**2)
-            ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
+                extra = self.white_variance(ed.d_signed_d_dphi, x) - self.sigma_s**2
+            return _signal_loglik(
+                np.ascontiguousarray(d, float), np.ascontiguousarray(ed.phi, float),
+                np.ascontiguousarray(dphi, float), float(g.atom_number),
+                float(g.phase_noise_rad), (SIGNAL_FLOOR * self.sigma_s) ** 2,
+                self.sigma_s**2, np.ascontiguousarray(extra, float),
+            )  # fmt: skip
         elif self.map_error == "white":
             var = self.white_variance(ed.d_signed_d_dphi, x)
             ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
