@@ -76,7 +76,29 @@ def candidate_positions(ne: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.n
     """
     lat, lon, h = x[0], x[1], x[2]
     r_n, r_e = earth.radii_kernel(lat)
-    return lat + ne[:, 0] / (r_n + h), lon + ne[:, 1] / ((r_e + h) * math.cos(lat))
+    return _moved(np.asarray(ne, float), float(lat), float(lon), r_n + h, (r_e + h) * math.cos(lat))
+
+
+@njit(cache=True)
+def _moved(ne, lat, lon, m_per_rad_n, m_per_rad_e):
+    """``lat + ne[:, 0] / m_per_rad_n``, ``lon + ne[:, 1] / m_per_rad_e`` in one pass."""
+    n = ne.shape[0]
+    out_lat, out_lon = np.empty(n), np.empty(n)
+    for i in range(n):
+        out_lat[i] = lat + ne[i, 0] / m_per_rad_n
+        out_lon[i] = lon + ne[i, 1] / m_per_rad_e
+    return out_lat, out_lon
+
+
+@njit(cache=True)
+def _isotropic_loglik(d, sigma):
+    """``-(d / sigma)^2 / 2``, -inf where that is not finite: the numpy form's operations."""
+    out = np.empty(d.shape[0])
+    for i in range(d.shape[0]):
+        q = d[i] / sigma
+        ll = -0.5 * (q * q)
+        out[i] = ll if math.isfinite(ll) else -np.inf
+    return out
 
 
 @dataclass
@@ -225,5 +247,6 @@ class ShotLikelihood:
             var = self.white_variance(ed.d_signed_d_dphi, x)
             ll = -0.5 * d**2 / var - 0.5 * np.log(var / self.sigma_s**2)
         else:
-            ll = -0.5 * (d / self.sigma_s) ** 2
+            flat = np.ascontiguousarray(d, float).reshape(-1)
+            return _isotropic_loglik(flat, self.sigma_s).reshape(np.shape(d))
         return np.where(np.isfinite(ll), ll, -np.inf)

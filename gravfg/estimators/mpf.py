@@ -300,10 +300,10 @@ class MarginalizedPF:
 
     def reweight(self, ll: np.ndarray) -> bool:
         """Multiply the weights by ``exp(ll)``; False (weights kept) if every particle is -inf."""
-        new = self.logw + ll
-        if not np.isfinite(new.max()):
+        new = np.empty(self.n)
+        if not _add_shifted(self._logw, np.asarray(ll, float), new):
             return False
-        self.logw = new - new.max()
+        self.logw = new
         return True
 
     def effective_size(self) -> tuple[np.ndarray, float]:
@@ -612,6 +612,25 @@ def _riccati_update(P, C, R):
     Sinv = _cholesky_solve_rows(L, np.eye(S.shape[0]))
     A = np.eye(P.shape[0]) - _mm(K, C)
     return True, K, Sinv, _symmetrised(_mm_t(_mm(A, P), A) + _mm_t(_mm(K, R), K))
+
+
+@njit(cache=True)
+def _add_shifted(logw, ll, out):
+    """``out = (logw + ll) - max(logw + ll)``; False, ``out`` unset, if that max is not finite."""
+    n = logw.shape[0]
+    m = -np.inf
+    for i in range(n):
+        v = logw[i] + ll[i]
+        out[i] = v
+        if v > m or v != v:  # NaN wins, as numpy's max
+            m = v
+            if v != v:
+                break
+    if not np.isfinite(m):
+        return False
+    for i in range(n):
+        out[i] -= m
+    return True
 
 
 @njit(cache=True)

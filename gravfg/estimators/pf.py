@@ -124,7 +124,10 @@ def euler_to_rotvec_matrix(C_nb: np.ndarray) -> np.ndarray:
     ndarray, shape (3, 3)
         Columns: NED axes of the heading, pitch and roll corrections.
     """
-    yaw, pitch, _ = rotations.euler_from_C_nb(C_nb)
+    # the yaw and pitch of rotations.euler_from_C_nb, the same ufuncs, without its roll and
+    # stacking (a third of a correction's time)
+    yaw = np.arctan2(C_nb[1, 0], C_nb[0, 0])
+    pitch = -np.arcsin(np.clip(C_nb[2, 0], -1.0, 1.0))
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
 
