@@ -219,3 +219,31 @@ def test_filters_refuse_a_shot_at_negative_time(paper, db, name):
     run = {"pf": pf.run_pf, "mpf": mpf.run_mpf}[name]
     with pytest.raises(ValueError, match=r"shot 0 at t = -.*non-negative multiples"):
         run(s, data, db, np.random.default_rng(0))
+
+
+def test_compiled_likelihood_parts_are_the_numpy_forms_bit_for_bit():
+    """The candidates' positions, the isotropic log-likelihood (-inf where not finite) and
+    the correction's heading/pitch matrix are the numpy forms they replace, to the bit, on
+    fixed inputs: the PF's path, chaotic under rounding, is unchanged."""
+    from gravfg.earth import geodesy, rotations
+    from gravfg.estimators import likelihood as lk
+
+    rng = np.random.default_rng(8)
+    ne = rng.normal(0.0, 3e3, (301, 8))
+    x = np.zeros(15)
+    x[0:3] = math.radians(51.3), math.radians(-2.1), 3000.0
+    r_n, r_e = geodesy.radii_kernel(x[0])
+    lat, lon = lk.candidate_positions(ne, x)
+    assert np.array_equal(lat, x[0] + ne[:, 0] / (r_n + x[2]))
+    assert np.array_equal(lon, x[1] + ne[:, 1] / ((r_e + x[2]) * math.cos(x[0])))
+    d = rng.normal(0.0, 3e-3, 301)
+    d[:2] = np.nan, np.inf
+    want = -0.5 * (d / 1.4e-3) ** 2
+    want = np.where(np.isfinite(want), want, -np.inf)
+    assert np.array_equal(lk._isotropic_loglik(d, 1.4e-3), want)
+    for _ in range(200):
+        C = rotations._rodrigues(rng.normal(0.0, 2.0, 3))
+        yaw, pitch, _ = rotations.euler_from_C_nb(C)
+        cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+        old = np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
+        assert np.array_equal(pf.euler_to_rotvec_matrix(C), old)
