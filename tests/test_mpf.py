@@ -259,6 +259,35 @@ def test_weights_follow_every_change_of_the_log_weights():
     assert np.array_equal(f.weights, np.full(50, 1 / 50))
 
 
+def test_a_model_changed_in_place_is_taken_afresh():
+    """The prediction keeps the model's blocks between steps: an ``F``, ``Q`` or ``C``
+    changed in place by the caller is still taken as given, as by a fresh filter."""
+    _, F, Q, _ = _error_model_inputs()
+    d = F.shape[0]
+    C = np.zeros((1, d - 2))
+    C[0, 0] = -1.0
+    runs = []
+    for reuse in (True, False):
+        f = mpf.MarginalizedPF(30, np.random.default_rng(6), np.zeros(d), np.eye(d), 2)
+        F1, Q1, C1 = F.copy(), Q.copy(), C.copy()
+        f.predict(F1, Q1)
+        f.update_linear(C1, np.array([[1.0]]), np.array([0.5]))
+        if reuse:
+            F1[0, 3] += 0.5
+            Q1[1, 1] *= 2.0
+            C1[0, 1] = 1.0
+        else:
+            F1, Q1, C1 = F1.copy(), Q1.copy(), C1.copy()
+            F1[0, 3] += 0.5
+            Q1[1, 1] *= 2.0
+            C1[0, 1] = 1.0
+        f.predict(F1, Q1)
+        f.update_linear(C1, np.array([[1.0]]), np.array([0.5]))
+        runs.append((f.xn.copy(), f.ml.copy(), f.P.copy(), f.logw.copy()))
+    for a, b in zip(*runs, strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_predict_keeps_candidates_under_recentring():
     """Re-centring (the feedback) moves particles and means by one vector: their spread and P
     are unchanged, as is the covariance of the full state."""

@@ -223,6 +223,7 @@ class MarginalizedPF:
         self.logw = np.zeros(self.n)
         self._blocks = None  # (F, Q, its blocks): F is re-discretised once a minute, not a step
         self._buf = None  # the states and their predicted means, (2, d, n), reused
+        self._c_rows = None  # (C, its non-zero entries) of the last linear measurement
 
     @property
     def logw(self) -> np.ndarray:
@@ -256,11 +257,14 @@ class MarginalizedPF:
         ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
         """
         k = self.k
-        if self._blocks is None or self._blocks[0] is not F or self._blocks[1] is not Q:
-            Fc = np.ascontiguousarray(F, dtype=float)
+        b = self._blocks
+        # by value, not identity: a caller may change its F in place between steps
+        if b is None or not (np.array_equal(b[0], F) and np.array_equal(b[1], Q)):
+            Fc = np.array(F, dtype=float)
+            Qc = np.array(Q, dtype=float)
             Fb = tuple(np.ascontiguousarray(b) for b in (Fc[:k, :k], Fc[:k, k:], Fc[k:, :k],
                                                          Fc[k:, k:]))  # fmt: skip
-            self._blocks = (F, Q, Fb, (Q[:k, :k], Q[k:, :k], Q[k:, k:]), _sparse_rows(Fc))
+            self._blocks = (Fc, Qc, Fb, (Qc[:k, :k], Qc[k:, :k], Qc[k:, k:]), _sparse_rows(Fc))
         Fnn, Fnl, Fln, Fll = self._blocks[2]
         Qnn, Qln, Qll = self._blocks[3]
         ok, Snn, L, K, P = _riccati_predict(self.P, Fnl, Fll, Qnn, Qln, Qll)
@@ -271,8 +275,9 @@ class MarginalizedPF:
             P = _sym(Fll @ self.P @ Fll.T + Qll - K @ Snn @ K.T)
         if noise is None:
             noise = self.rng.standard_normal((self.n, k))
-        if self._buf is None or self._buf.shape != (2, F.shape[0], self.n):
-            self._buf = np.empty((2, F.shape[0], self.n))
+        d = self._blocks[0].shape[0]
+        if self._buf is None or self._buf.shape != (2, d, self.n):
+            self._buf = np.empty((2, d, self.n))
         _predict_particles_sparse(self.xn, self.ml, *self._blocks[4], L, K, noise, self._buf)
         self.P = P
 
@@ -293,7 +298,9 @@ class MarginalizedPF:
             A = np.eye(self.P.shape[0]) - K @ C
             P = _sym(A @ self.P @ A.T + K @ R @ K.T)
         logw = self._logw
-        _update_particles(self.ml, logw, C, K, z, Sinv)
+        if self._c_rows is None or not np.array_equal(self._c_rows[0], C):  # the model's one C
+            self._c_rows = (C.copy(), _sparse_rows(C))
+        _update_particles_sparse(self.ml, logw, *self._c_rows[1], K, z, Sinv)
         self.P = P
         logw -= logw.max()
         self.logw = logw
@@ -470,8 +477,39 @@ def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
 
 
 @njit(cache=True)
+def _update_particles_sparse(ml, logw, indptr, indices, values, K, z, Sinv):
+    """:func:`_update_particles` with ``C`` by its non-zero entries (:func:`_sparse_rows`).
+
+    The altimeter reads two or three of the linear states: the innovation's sum takes their
+    terms alone, in the same order (the same bits but the sign of a zero).
+    """
+    n, nl = ml.shape
+    nz = z.shape[0]
+    innov = np.empty(nz)
+    for i in range(n):
+        for a in range(nz):
+            acc = z[a]
+            for p in range(indptr[a], indptr[a + 1]):
+                acc -= values[p] * ml[i, indices[p]]
+            innov[a] = acc
+        q = 0.0
+        for a in range(nz):
+            for b in range(nz):
+                q += innov[a] * Sinv[a, b] * innov[b]
+        logw[i] -= 0.5 * q
+        for a in range(nl):
+            acc = 0.0
+            for b in range(nz):
+                acc += K[a, b] * innov[b]
+            ml[i, a] += acc
+
+
+@njit(cache=True)
 def _update_particles(ml, logw, C, K, z, Sinv):
-    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``."""
+    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``.
+
+    The dense reference of :func:`_update_particles_sparse`.
+    """
     n, nl = ml.shape
     nz = z.shape[0]
     innov = np.empty(nz)
