@@ -259,9 +259,9 @@ class MarginalizedPF:
         k = self.k
         b = self._blocks
         # by value, not identity: a caller may change its F in place between steps
-        if b is None or not (np.array_equal(b[0], F) and np.array_equal(b[1], Q)):
-            Fc = np.array(F, dtype=float)
-            Qc = np.array(Q, dtype=float)
+        F, Q = np.asarray(F, float), np.asarray(Q, float)
+        if b is None or not (_equal(b[0], F) and _equal(b[1], Q)):
+            Fc, Qc = np.array(F), np.array(Q)
             Fb = tuple(np.ascontiguousarray(b) for b in (Fc[:k, :k], Fc[:k, k:], Fc[k:, :k],
                                                          Fc[k:, k:]))  # fmt: skip
             self._blocks = (Fc, Qc, Fb, (Qc[:k, :k], Qc[k:, :k], Qc[k:, k:]), _sparse_rows(Fc))
@@ -298,7 +298,7 @@ class MarginalizedPF:
             A = np.eye(self.P.shape[0]) - K @ C
             P = _sym(A @ self.P @ A.T + K @ R @ K.T)
         logw = self._logw
-        if self._c_rows is None or not np.array_equal(self._c_rows[0], C):  # the model's one C
+        if self._c_rows is None or not _equal(self._c_rows[0], C):  # the model's one C
             self._c_rows = (C.copy(), _sparse_rows(C))
         _update_particles_sparse(self.ml, logw, *self._c_rows[1], K, z, Sinv)
         self.P = P
@@ -380,6 +380,18 @@ class MarginalizedPF:
 # the particles, but without BLAS: on a shared 2-core machine OpenBLAS's threads contend with
 # other processes and a (20,000 x 13) product or a dot of the weights took 10 ms, where these
 # loops take a few hundred microseconds.
+
+
+@njit(cache=True)
+def _equal(a, b):
+    """Whether the 2-D ``a`` and ``b`` have the same shape and elements (NaN unequal)."""
+    if a.shape != b.shape:
+        return False
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
+    return True
 
 
 def _sparse_rows(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
