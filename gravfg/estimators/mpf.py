@@ -139,7 +139,7 @@ from gravfg.earth import rotations
 from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.pf import _subtract_row, dead_reckoned_route, route_map_error
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData
@@ -221,12 +221,33 @@ class MarginalizedPF:
         self.ml = mean0[k:] + (self.xn - mean0[:k]) @ G.T
         self.P = _sym(P0[k:, k:] - G @ Pln.T)
         self.logw = np.zeros(self.n)
+        self._blocks = None  # (F, Q, its blocks): F is re-discretised once a minute, not a step
+        self._buf = None  # the states and their predicted means, (2, d, n), reused
+        self._c_rows = None  # (C, its non-zero entries) of the last linear measurement
+
+    @property
+    def logw(self) -> np.ndarray:
+        """Log-weights (unnormalised, max 0), shape (n,)."""
+        return self._logw
+
+    @logw.setter
+    def logw(self, value: np.ndarray) -> None:
+        self._logw = value
+        self._w = None
 
     @property
     def weights(self) -> np.ndarray:
-        """Normalised weights, shape (n,)."""
-        w = np.exp(self.logw - self.logw.max())
-        return w / w.sum()
+        """Normalised weights, shape (n,) (a copy: the caller may change it)."""
+        return self._weights().copy()
+
+    def _weights(self) -> np.ndarray:
+        # asked for three to four times a shot (N_eff, the feedback's mean, the covariance):
+        # computed once per change of the log-weights
+        if self._w is None:
+            w = np.exp(self._logw - self._logw.max())
+            w /= w.sum()
+            self._w = w
+        return self._w
 
     def predict(self, F: np.ndarray, Q: np.ndarray, noise: np.ndarray | None = None) -> None:
         """Time update with the motion "measurement" of the linear part (in place).
@@ -236,19 +257,29 @@ class MarginalizedPF:
         ``noise`` (n, n_nonlinear) standard normal draws; None draws them from ``rng``.
         """
         k = self.k
-        F = np.ascontiguousarray(F, dtype=float)
-        Fnn, Fnl, Fln, Fll = (np.ascontiguousarray(b) for b in (F[:k, :k], F[:k, k:], F[k:, :k],
-                                                                F[k:, k:]))  # fmt: skip
-        PF = self.P @ Fnl.T
-        Snn = _sym(Fnl @ PF + Q[:k, :k])
-        Sln = Fll @ PF + Q[k:, :k]
-        Sll = Fll @ self.P @ Fll.T + Q[k:, k:]
-        L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
-        K = np.linalg.solve(Snn, Sln.T).T  # S_ln S_nn^-1
+        b = self._blocks
+        # by value, not identity: a caller may change its F in place between steps
+        F, Q = np.asarray(F, float), np.asarray(Q, float)
+        if b is None or not (_equal(b[0], F) and _equal(b[1], Q)):
+            Fc, Qc = np.array(F), np.array(Q)
+            Fb = tuple(np.ascontiguousarray(b) for b in (Fc[:k, :k], Fc[:k, k:], Fc[k:, :k],
+                                                         Fc[k:, k:]))  # fmt: skip
+            self._blocks = (Fc, Qc, Fb, (Qc[:k, :k], Qc[k:, :k], Qc[k:, k:]), _sparse_rows(Fc))
+        Fnn, Fnl, Fln, Fll = self._blocks[2]
+        Qnn, Qln, Qll = self._blocks[3]
+        ok, Snn, L, K, P = _riccati_predict(self.P, Fnl, Fll, Qnn, Qln, Qll)
+        if not ok:  # refused by LAPACK too, with the message; else its factor at the margin
+            L = _cholesky(Snn, "the predicted covariance of the nonlinear part (S_nn)")
+            PF = self.P @ Fnl.T
+            K = np.linalg.solve(Snn, (Fll @ PF + Qln).T).T
+            P = _sym(Fll @ self.P @ Fll.T + Qll - K @ Snn @ K.T)
         if noise is None:
             noise = self.rng.standard_normal((self.n, k))
-        _predict_particles(self.xn, self.ml, Fnn, Fnl, Fln, Fll, L, K, noise)
-        self.P = _sym(Sll - K @ Snn @ K.T)
+        d = self._blocks[0].shape[0]
+        if self._buf is None or self._buf.shape != (2, d, self.n):
+            self._buf = np.empty((2, d, self.n))
+        _predict_particles_sparse(self.xn, self.ml, *self._blocks[4], L, K, noise, self._buf)
+        self.P = P
 
     def update_linear(self, C: np.ndarray, R: np.ndarray, z: np.ndarray) -> None:
         """Kalman update with ``z = C x_l + v``, ``v ~ N(0, R)``; reweights by the innovation.
@@ -256,27 +287,35 @@ class MarginalizedPF:
         The gain and the covariance are shared (Joseph form); each particle's weight is
         multiplied by ``N(z; C m_i, C P C^T + R)`` (its innovation's likelihood).
         """
-        C = np.atleast_2d(np.asarray(C, float))
-        R = np.atleast_2d(np.asarray(R, float))
+        C = np.ascontiguousarray(np.atleast_2d(np.asarray(C, float)))
+        R = np.ascontiguousarray(np.atleast_2d(np.asarray(R, float)))
         z = np.atleast_1d(np.asarray(z, float))
-        S = _sym(C @ self.P @ C.T + R)
-        K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
-        _update_particles(self.ml, self.logw, np.ascontiguousarray(C), K, z, np.linalg.inv(S))
-        A = np.eye(self.P.shape[0]) - K @ C
-        self.P = _sym(A @ self.P @ A.T + K @ R @ K.T)
-        self.logw -= self.logw.max()
+        ok, K, Sinv, P = _riccati_update(self.P, C, R)
+        if not ok:  # an innovation covariance that is not positive definite: LAPACK's solve
+            S = _sym(C @ self.P @ C.T + R)
+            K = np.ascontiguousarray(np.linalg.solve(S, C @ self.P).T)
+            Sinv = np.linalg.inv(S)
+            A = np.eye(self.P.shape[0]) - K @ C
+            P = _sym(A @ self.P @ A.T + K @ R @ K.T)
+        logw = self._logw
+        if self._c_rows is None or not _equal(self._c_rows[0], C):  # the model's one C
+            self._c_rows = (C.copy(), _sparse_rows(C))
+        _update_particles_sparse(self.ml, logw, *self._c_rows[1], K, z, Sinv)
+        self.P = P
+        logw -= logw.max()
+        self.logw = logw
 
     def reweight(self, ll: np.ndarray) -> bool:
         """Multiply the weights by ``exp(ll)``; False (weights kept) if every particle is -inf."""
-        new = self.logw + ll
-        if not np.isfinite(new.max()):
+        new = np.empty(self.n)
+        if not _add_shifted(self._logw, np.asarray(ll, float), new):
             return False
-        self.logw = new - new.max()
+        self.logw = new
         return True
 
     def effective_size(self) -> tuple[np.ndarray, float]:
         """The normalised weights and ``N_eff``."""
-        w = self.weights
+        w = self._weights()
         return w, 1.0 / float(np.sum(w * w))  # N_eff without BLAS (see the kernels)
 
     def resample_size(self, w: np.ndarray) -> int:
@@ -315,13 +354,13 @@ class MarginalizedPF:
 
     def shift(self, dn: np.ndarray, dl: np.ndarray) -> None:
         """Re-centre: subtract ``dn`` from every particle and ``dl`` from every linear mean."""
-        self.xn -= dn
-        self.ml -= dl
+        _subtract_row(self.xn, np.asarray(dn, float))
+        _subtract_row(self.ml, np.asarray(dl, float))
 
     def mean(self) -> np.ndarray:
         """Posterior mean of the full state, shape (d,)."""
-        w = self.weights
-        return np.r_[_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)]
+        w = self._weights()
+        return np.concatenate((_weighted_mean(w, self.xn), _weighted_mean(w, self.ml)))
 
     def covariance(self) -> np.ndarray:
         """Posterior covariance of the full state: the weighted spread plus ``P``."""
@@ -334,7 +373,7 @@ class MarginalizedPF:
 
     def position_covariance(self) -> np.ndarray:
         """Weighted covariance of the particles (the nonlinear part), shape (k, k)."""
-        return _weighted_covariance(self.weights, self.xn)
+        return _weighted_covariance(self._weights(), self.xn)
 
 
 # Per-particle kernels (numba, one thread). The same algebra as numpy's matrix products over
@@ -344,8 +383,77 @@ class MarginalizedPF:
 
 
 @njit(cache=True)
+def _equal(a, b):
+    """Whether the 2-D ``a`` and ``b`` have the same shape and elements (NaN unequal)."""
+    if a.shape != b.shape:
+        return False
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
+    return True
+
+
+def _sparse_rows(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``F``'s non-zero entries row by row (CSR: row pointers, columns, values).
+
+    Half of the error model's entries are exact zeros (the biases' rows, the psi rows'
+    position and velocity columns) and adding ``0 x`` leaves a sum unchanged.
+    """
+    rows, cols = np.nonzero(F)
+    indptr = np.searchsorted(rows, np.arange(F.shape[0] + 1)).astype(np.int64)
+    return indptr, cols.astype(np.int64), np.ascontiguousarray(F[rows, cols])
+
+
+@njit(cache=True)
+def _predict_particles_sparse(xn, ml, indptr, indices, values, L, K, noise, M):
+    """:func:`_predict_particles` with ``F`` by its non-zero entries, particles innermost.
+
+    Each particle's sums take the same terms in the same order (less the zero ones), so the
+    result is the same to the bit (but the sign of a zero); running over the particles in
+    the inner loop makes the sums independent chains instead of one latency-bound chain.
+    ``M`` (2, d, n) scratch.
+    """
+    n, k = xn.shape
+    d = M.shape[1]
+    X = M[0]  # the states, transposed: each row contiguous over the particles
+    for i in range(n):
+        for b in range(k):
+            X[b, i] = xn[i, b]
+        for b in range(d - k):
+            X[k + b, i] = ml[i, b]
+    Y = M[1]
+    for a in range(d):
+        y = Y[a]
+        for i in range(n):
+            y[i] = 0.0
+        for p in range(indptr[a], indptr[a + 1]):
+            f = values[p]
+            x = X[indices[p]]
+            for i in range(n):
+                y[i] += f * x[i]
+    e = np.empty(k)
+    for i in range(n):
+        for a in range(k):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += L[a, b] * noise[i, b]
+            e[a] = acc
+        for a in range(k):
+            xn[i, a] = Y[a, i] + e[a]
+        for a in range(d - k):
+            acc = Y[k + a, i]
+            for b in range(k):
+                acc += K[a, b] * e[b]
+            ml[i, a] = acc
+
+
+@njit(cache=True)
 def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
-    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``."""
+    """In place: ``x_n <- F_n [x_n; m] + L noise``, ``m <- F_l [x_n; m] + K L noise``.
+
+    The dense reference of :func:`_predict_particles_sparse`.
+    """
     n, k = xn.shape
     nl = ml.shape[1]
     mun = np.empty(k)
@@ -381,8 +489,39 @@ def _predict_particles(xn, ml, Fnn, Fnl, Fln, Fll, L, K, noise):
 
 
 @njit(cache=True)
+def _update_particles_sparse(ml, logw, indptr, indices, values, K, z, Sinv):
+    """:func:`_update_particles` with ``C`` by its non-zero entries (:func:`_sparse_rows`).
+
+    The altimeter reads two or three of the linear states: the innovation's sum takes their
+    terms alone, in the same order (the same bits but the sign of a zero).
+    """
+    n, nl = ml.shape
+    nz = z.shape[0]
+    innov = np.empty(nz)
+    for i in range(n):
+        for a in range(nz):
+            acc = z[a]
+            for p in range(indptr[a], indptr[a + 1]):
+                acc -= values[p] * ml[i, indices[p]]
+            innov[a] = acc
+        q = 0.0
+        for a in range(nz):
+            for b in range(nz):
+                q += innov[a] * Sinv[a, b] * innov[b]
+        logw[i] -= 0.5 * q
+        for a in range(nl):
+            acc = 0.0
+            for b in range(nz):
+                acc += K[a, b] * innov[b]
+            ml[i, a] += acc
+
+
+@njit(cache=True)
 def _update_particles(ml, logw, C, K, z, Sinv):
-    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``."""
+    """In place: ``m <- m + K (z - C m)``, ``logw -= innov^T S^-1 innov / 2``.
+
+    The dense reference of :func:`_update_particles_sparse`.
+    """
     n, nl = ml.shape
     nz = z.shape[0]
     innov = np.empty(nz)
@@ -402,6 +541,146 @@ def _update_particles(ml, logw, C, K, z, Sinv):
             for b in range(nz):
                 acc += K[a, b] * innov[b]
             ml[i, a] += acc
+
+
+@njit(cache=True)
+def _cholesky_kernel(A):
+    """Lower Cholesky factor of the small symmetric ``A``; ok False if not positive definite."""
+    k = A.shape[0]
+    L = np.zeros((k, k))
+    for j in range(k):
+        s = A[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:  # NaN too
+            return False, L
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            t = A[i, j]
+            for m in range(j):
+                t -= L[i, m] * L[j, m]
+            L[i, j] = t / d
+    return True, L
+
+
+@njit(cache=True)
+def _cholesky_solve_rows(L, B):
+    """``B S^-1`` for ``S = L L^T`` symmetric: each row of ``B`` solved, shape of ``B``."""
+    n, k = B.shape
+    X = np.empty((n, k))
+    y = np.empty(k)
+    for r in range(n):
+        for a in range(k):
+            t = B[r, a]
+            for m in range(a):
+                t -= L[a, m] * y[m]
+            y[a] = t / L[a, a]
+        for a in range(k - 1, -1, -1):
+            t = y[a]
+            for m in range(a + 1, k):
+                t -= L[m, a] * X[r, m]
+            X[r, a] = t / L[a, a]
+    return X
+
+
+@njit(cache=True)
+def _symmetrised(A):
+    """``(A + A^T) / 2`` into a new array, as :func:`_sym`."""
+    n = A.shape[0]
+    out = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            out[a, b] = 0.5 * (A[a, b] + A[b, a])
+    return out
+
+
+@njit(cache=True)
+def _mm(A, B):
+    """``A @ B`` by loops (no BLAS: see the kernels' note)."""
+    n, m = A.shape
+    p = B.shape[1]
+    out = np.empty((n, p))
+    for a in range(n):
+        for b in range(p):
+            acc = 0.0
+            for c in range(m):
+                acc += A[a, c] * B[c, b]
+            out[a, b] = acc
+    return out
+
+
+@njit(cache=True)
+def _mm_t(A, B):
+    """``A @ B^T`` by loops."""
+    n, m = A.shape
+    p = B.shape[0]
+    out = np.empty((n, p))
+    for a in range(n):
+        for b in range(p):
+            acc = 0.0
+            for c in range(m):
+                acc += A[a, c] * B[b, c]
+            out[a, b] = acc
+    return out
+
+
+@njit(cache=True)
+def _riccati_predict(P, Fnl, Fll, Qnn, Qln, Qll):
+    """The shared covariance's time update and motion conditioning (module docstring).
+
+    ``S_nn = F_nl P F_nl^T + Q_nn``, ``S_ln = F_ll P F_nl^T + Q_ln``, ``S_ll = F_ll P F_ll^T +
+    Q_ll``, ``L = chol(S_nn)``, ``K = S_ln S_nn^-1``, ``P <- S_ll - K S_nn K^T``; symmetrised
+    as :func:`_sym`. Returns ``(ok, S_nn, L, K, P)``, ok False when ``S_nn`` is not positive
+    definite (``K`` and ``P`` then meaningless). Compiled: numpy's per-call overhead on the
+    dozen small products and factorisations was ten times their arithmetic.
+    """
+    PF = _mm_t(P, Fnl)
+    Snn = _symmetrised(_mm(Fnl, PF) + Qnn)
+    ok, L = _cholesky_kernel(Snn)
+    if not ok:
+        return False, Snn, L, PF, P
+    K = _cholesky_solve_rows(L, _mm(Fll, PF) + Qln)
+    Sll = _mm_t(_mm(Fll, P), Fll) + Qll
+    return True, Snn, L, K, _symmetrised(Sll - _mm_t(_mm(K, Snn), K))
+
+
+@njit(cache=True)
+def _riccati_update(P, C, R):
+    """The shared covariance's measurement update (Joseph form) for ``z = C x_l + v``.
+
+    ``S = C P C^T + R``, ``K = P C^T S^-1``, ``P <- A P A^T + K R K^T`` with ``A = I - K C``,
+    symmetrised as :func:`_sym`. Returns ``(ok, K, S^-1, P)``, ok False when ``S`` is not
+    positive definite (the caller then takes LAPACK's general solve).
+    """
+    CP = _mm(C, P)
+    S = _symmetrised(_mm_t(CP, C) + R)
+    ok, L = _cholesky_kernel(S)
+    if not ok:
+        return False, CP.T.copy(), S, P
+    K = _cholesky_solve_rows(L, CP.T.copy())  # (P C^T) S^-1: P and S symmetric
+    Sinv = _cholesky_solve_rows(L, np.eye(S.shape[0]))
+    A = np.eye(P.shape[0]) - _mm(K, C)
+    return True, K, Sinv, _symmetrised(_mm_t(_mm(A, P), A) + _mm_t(_mm(K, R), K))
+
+
+@njit(cache=True)
+def _add_shifted(logw, ll, out):
+    """``out = (logw + ll) - max(logw + ll)``; False, ``out`` unset, if that max is not finite."""
+    n = logw.shape[0]
+    m = -np.inf
+    for i in range(n):
+        v = logw[i] + ll[i]
+        out[i] = v
+        if v > m or v != v:  # NaN wins, as numpy's max
+            m = v
+            if v != v:
+                break
+    if not np.isfinite(m):
+        return False
+    for i in range(n):
+        out[i] -= m
+    return True
 
 
 @njit(cache=True)
@@ -622,7 +901,7 @@ def feed_back(filt: MarginalizedPF, x: np.ndarray, fed: slice) -> None:
     dl = np.zeros(mean.size - k)
     dl[fed] = mean[k:][fed]
     shift = dl.copy()
-    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.r_[dn, 0.0]
+    shift[LIN_ATT] -= level_rotation(float(x[0]), float(x[2])) @ np.array([dn[0], dn[1], 0.0])
     apply_feedback(x, dn, dl)
     filt.shift(dn, shift)
 
