@@ -2,10 +2,20 @@
 
 One runner for every estimator (after MagNav.jl's ``eval_filt``): :func:`run_estimators` gives
 each the flight's sensor data, the map and its own random stream, and times it.
+
+Streams: each estimator gets a fresh copy of its own stream of
+:func:`gravfg.streams.flight_streams` (``"pf"``, ``"mpf"``; the smoothers, and the estimators
+that draw nothing, ``"smoother"``), so what one estimator draws never reaches another. The
+smoothers also get the stream of their prior filter (``smoother.prior_source``) as
+``filter_rng``: their priors are that filter's run, the same as the flight's PF (MPF) estimator,
+which is run once per flight (:mod:`gravfg.estimators.smoother.priors`). No estimator's output
+depends on which others run or in what order; only the wall time moves to whichever of them
+runs the filter first.
 """
 
 from __future__ import annotations
 
+import copy
 import inspect
 import time
 from collections.abc import Callable
@@ -47,6 +57,10 @@ def available_estimators() -> list[str]:
     """Estimators this installation can run, in the canonical order."""
     reg = _registry()
     return [e for e in ESTIMATORS if e in reg]
+
+
+#: The smoothers: they take their priors from the flight's ``smoother.prior_source`` filter.
+SMOOTHERS = frozenset({"isam2", "batch"})
 
 
 #: Estimators that read the gradiometer: their shots are simulated on, and matched against, the
@@ -117,19 +131,29 @@ def _run(scenario, data, estimators, database, seed, flight_index, progress):
     # 7.7 s with one.
     reg = _registry()
     rngs = flight_streams(scenario.seed if seed is None else seed, flight_index)
+    # one filter run per flight for the PF (MPF) estimator and the smoothers' priors
+    source = scenario.smoother.prior_source if SMOOTHERS & set(estimators) else None
     out: dict[str, tuple[Estimate, float]] = {}
     for name in estimators:
+        fn = reg[name]
         kw = {}
+        if name == source:
+            from gravfg.estimators.smoother.priors import filter_estimate
+
+            fn = filter_estimate
+        if name in SMOOTHERS:
+            kw["filter_rng"] = copy.deepcopy(rngs[source])
         if progress is not None:
             progress(name, 0.0)
-            if _accepts_progress(reg[name]):
+            if _accepts_progress(fn):
                 # an estimator of several passes (the smoothers: their PF, the IMU chain,
                 # the solve) names the pass: the stage is then "name:phase"
                 kw["progress"] = lambda t_s, phase=None, name=name: progress(
                     name if phase is None else f"{name}:{phase}", float(t_s)
                 )
+        rng = copy.deepcopy(rngs.get(name, rngs["smoother"]))
         t0 = time.perf_counter()
-        est = reg[name](scenario, data, database, rngs.get(name, rngs["smoother"]), **kw)
+        est = fn(scenario, data, database, rng, **kw)
         out[name] = (est, time.perf_counter() - t0)
     return out
 

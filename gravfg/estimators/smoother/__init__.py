@@ -161,11 +161,11 @@ def _fallback(pf: PfPriors, database, why: str, extra_keys=()) -> Estimate:
                     extra=extra)  # fmt: skip
 
 
-def _pf_priors(scenario, data, database, rng, inflation, progress=None):
+def _pf_priors(scenario, data, database, rng, inflation, progress=None, filter_rng=None):
     """Checked inputs, then the PF's mixture priors (inflation: scenario default if None)."""
     _check_inputs(scenario, data, database)
     return pf_priors(scenario, data, database, rng, inflation=inflation,
-                     progress=_phase(progress, "PF"))  # fmt: skip
+                     progress=_phase(progress, "PF"), filter_rng=filter_rng)  # fmt: skip
 
 
 def _phase(progress, phase: str):
@@ -183,6 +183,7 @@ def run_batch(
     *,
     inflation: float | None = None,
     progress: Callable[..., None] | None = None,
+    filter_rng: np.random.Generator | None = None,
 ) -> Estimate:
     """Offline batch smoother over the whole flight, initialised from the PF.
 
@@ -193,7 +194,8 @@ def run_batch(
         With gradiometer shots.
     database : GravityDatabase
     rng : numpy.random.Generator
-        Copied (not advanced) for the internal PF and the mixture fits.
+        The smoother's stream, copied (not advanced): the mixture fits', and the prior
+        filter's when ``filter_rng`` is not given.
     inflation : float, optional
         Covariance inflation of the PF mixture priors (:mod:`gravfg.estimators.smoother.priors`);
         default ``scenario.smoother.prior_inflation``.
@@ -201,6 +203,10 @@ def run_batch(
         ``progress(t_s, phase)`` of its passes: ``"PF"`` (the PF's simulated time, when it
         runs), ``"chain"`` (the flight time preintegrated), ``"solve"`` (the flight's duration
         times the fraction of the Gauss-Newton iterations done, at most).
+    filter_rng : numpy.random.Generator, optional
+        The prior filter's stream, copied (not advanced): the registry gives the flight's
+        ``"pf"`` (``"mpf"``) stream, so the priors are the flight's PF (MPF) estimator's run
+        (:mod:`gravfg.estimators.smoother.priors`). Default: derived from ``rng``.
 
     Returns
     -------
@@ -208,7 +214,7 @@ def run_batch(
         1 Hz ``lla``, ``cov_ne`` (m^2), ``dgz_dz`` (database at the estimate), ``extra``:
         ``fallback`` (1 where the PF solution was substituted).
     """
-    pf = _pf_priors(scenario, data, database, rng, inflation, progress)
+    pf = _pf_priors(scenario, data, database, rng, inflation, progress, filter_rng)
     try:
         prob = Problem(scenario, data, database, pf, progress=_phase(progress, "chain"))
         res = solve_batch(prob, prob.initial_values(pf.x_key), progress=_phase(progress, "solve"))
@@ -255,12 +261,13 @@ def run_isam2(
     *,
     inflation: float | None = None,
     progress: Callable[[float], None] | None = None,
+    filter_rng: np.random.Generator | None = None,
 ) -> Estimate:
     """Online fixed-lag iSAM2 smoother (filtered and lag-smoothed trajectories).
 
     Parameters
     ----------
-    scenario, data, database, rng, inflation
+    scenario, data, database, rng, inflation, filter_rng
         As for :func:`run_batch`.
     progress : callable, optional
         ``progress(t_s, phase)`` of its passes: ``"PF"`` and ``"chain"`` as for
@@ -277,7 +284,7 @@ def run_isam2(
         window's marginalisation after the estimate was out) and ``fallback`` (1 where an
         update failed and its measurements were dropped).
     """
-    pf = _pf_priors(scenario, data, database, rng, inflation, progress)
+    pf = _pf_priors(scenario, data, database, rng, inflation, progress, filter_rng)
     try:
         # the online smoother's own prior scheme, through the one validated setting
         online = scenario.with_overrides({"smoother.priors": scenario.smoother.online_priors})

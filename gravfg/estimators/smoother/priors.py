@@ -33,11 +33,26 @@ Double counting (docs/modelling.md: PF priors in the smoother)
     onto the PF's errors; see the report of the session that added this module).
 
 Random numbers
-    The estimator's ``rng`` is *copied*, never advanced, and the copy is split with
-    ``Generator.spawn`` into the PF's stream and the mixture fitting's stream, so the ``isam2``
-    and ``batch`` estimators of one flight see the same PF realisation whatever their order.
-    (This PF is an independent realisation of the standalone ``pf`` estimator's, which uses
-    the flight's ``pf`` stream; likewise the MPF of the standalone ``mpf``'s.)
+    Every estimator of a flight keeps its own stream (:func:`gravfg.streams.flight_streams`):
+    the registry hands each one a fresh copy of its stream, and no estimator advances another's,
+    so no estimator's output depends on which others run or in what order.
+
+    The priors' filter is the flight's filter of that name: in the paper's system one PF per
+    flight supplies the graph's priors. It runs on that filter's own estimator stream
+    (``"pf"``, or ``"mpf"`` under ``smoother.prior_source = "mpf"``; the registry hands it to
+    the smoothers as ``filter_rng``), copied, never advanced. Its run is cached
+    (:func:`filter_run`, keyed by the stream's state and the keyframe and prior intervals):
+    when the flight's PF (MPF) estimator runs it fills the cache with its clouds and the
+    smoothers reuse them; a smoother run without it runs the same filter itself, on the same
+    stream, with the same result; a flight's second smoother reuses the first one's run. The
+    filter's estimate does not depend on whether clouds are collected.
+
+    The mixture fits keep the smoother's own stream (``"smoother"``): its ``rng`` is copied,
+    never advanced, and split with ``Generator.spawn`` (:func:`split_rng`); the second child
+    fits the mixtures, so the ``isam2`` and ``batch`` estimators of one flight see the same
+    mixtures whatever their order. A direct caller that gives no ``filter_rng`` gets the
+    filter on the first child of that split: the smoother's stream alone then sets its
+    whole output.
 """
 
 from __future__ import annotations
@@ -84,17 +99,30 @@ class PfPriors:
     inflation: float
 
 
+def _check_rng(name: str, rng) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"{name} = {rng!r}: expected a numpy.random.Generator")
+
+
+def _rng_key(rng: np.random.Generator) -> tuple:
+    """What a generator's draws depend on: its state and, for ``spawn``, its seed sequence."""
+    ss = getattr(rng.bit_generator, "seed_seq", None)
+    spawned = None
+    if ss is not None:
+        spawned = (repr(ss.entropy), tuple(ss.spawn_key), ss.n_children_spawned)
+    return repr(rng.bit_generator.state), spawned
+
+
 def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
     """Two independent generators derived from a *copy* of ``rng`` (``rng`` is not advanced)."""
-    if not isinstance(rng, np.random.Generator):
-        raise TypeError(f"rng = {rng!r}: expected a numpy.random.Generator")
+    _check_rng("rng", rng)
     a, b = copy.deepcopy(rng).spawn(2)
     return a, b
 
 
-#: The last PF run and what it was run on (strong references: no id can be reused while
-#: cached). The online and batch smoothers of one flight run the same PF (the same copied
-#: generator), which a cold start's 20,000 particles make the largest part of their cost.
+#: The last filter run and what it was run on (strong references: no id can be reused while
+#: cached). The flight's PF (MPF) estimator and both smoothers share it: one filter run per
+#: flight, which a cold start's 20,000 particles make the largest part of the smoothers' cost.
 _LAST_RUN: list = []
 
 
@@ -110,23 +138,72 @@ _LAST_PRIORS: list = []
 PRIOR_SOURCES = {"pf": run_pf_with_clouds, "mpf": run_mpf_with_clouds}
 
 
-def _pf_run(scenario, data, database, rng, kf: float, K: float, progress=None):
-    """The filter's estimate and clouds for the smoother, once per flight and prior setup.
+def filter_run(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    *,
+    keyframe_interval_s: float | None = None,
+    prior_interval_s: float | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> tuple[Estimate, list]:
+    """The prior-source filter's estimate and clouds, run once per flight and prior setup.
 
-    The filter is ``smoother.prior_source``'s. Returns the estimate, the clouds (the state every
-    ``kf``, the particles every ``K``) and the mixture fits' generator, each call a fresh copy
-    of the same derived stream.
+    The filter is ``smoother.prior_source``'s, on ``rng``: the same filter as the flight's
+    estimator of that name on the same stream (module docstring). The result is cached: a
+    second call on the same scenario, data, database, stream state and intervals returns it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    data : SensorData
+    database : GravityDatabase
+    rng : numpy.random.Generator
+        The filter's stream (copied, not advanced).
+    keyframe_interval_s, prior_interval_s : float, optional
+        The clouds' spacing: the corrected INS state every keyframe, the particles every
+        prior interval (default ``scenario.smoother``'s).
+    progress : callable, optional
+        ``progress(t_s)``: the simulated time the filter has reached (when it runs).
+
+    Returns
+    -------
+    estimate : Estimate
+        The filter's own estimate (shared with the cache: do not modify it).
+    clouds : list of Cloud
     """
-    source = scenario.smoother.prior_source
-    key = (source, repr(rng.bit_generator.state), float(kf), float(K))
-    pf_rng, mix_rng = split_rng(rng)
+    _check_rng("rng", rng)
+    cfg = scenario.smoother
+    kf = float(keyframe_interval_s or cfg.keyframe_interval_s)
+    K = float(prior_interval_s or cfg.prior_interval_s)
+    source = cfg.prior_source
+    key = (source, _rng_key(rng), kf, K)
     for sc, d, db, k, run in _LAST_RUN:
         if sc is scenario and d is data and db is database and k == key:
-            return (*run, mix_rng)
-    run = PRIOR_SOURCES[source](scenario, data, database, pf_rng, every_s=kf, full_every_s=K,
-                                progress=progress)  # fmt: skip
+            return run
+    run = PRIOR_SOURCES[source](scenario, data, database, copy.deepcopy(rng), every_s=kf,
+                                full_every_s=K, progress=progress)  # fmt: skip
     _LAST_RUN[:] = [(scenario, data, database, key, run)]
-    return (*run, mix_rng)
+    return run
+
+
+def filter_estimate(
+    scenario: Scenario,
+    data: SensorData,
+    database,
+    rng: np.random.Generator,
+    progress: Callable[[float], None] | None = None,
+) -> Estimate:
+    """The flight's PF (MPF) estimator when the flight's smoothers take their priors from it.
+
+    The estimate of :func:`gravfg.estimators.pf.run_pf` (:func:`gravfg.estimators.mpf.run_mpf`
+    under ``smoother.prior_source = "mpf"``) on ``rng``, bit for bit; the filter's run with
+    the smoothers' clouds is left in the cache of :func:`filter_run` for them (or taken from
+    it when a smoother ran first). A copy: the caller may modify it.
+    """
+    est, _ = filter_run(scenario, data, database, rng, progress=progress)
+    return copy.deepcopy(est)
 
 
 def pf_priors(
@@ -140,6 +217,7 @@ def pf_priors(
     inflation: float | None = None,
     n_keyframes: int | None = None,
     progress: Callable[[float], None] | None = None,
+    filter_rng: np.random.Generator | None = None,
 ) -> PfPriors:
     """Run the PF (or the MPF) and build the mixture priors and keyframe initial states.
 
@@ -151,7 +229,8 @@ def pf_priors(
     data : SensorData
     database : GravityDatabase
     rng : numpy.random.Generator
-        The estimator's generator (copied, not advanced; see the module docstring).
+        The smoother's generator: the mixture fits' stream (copied, not advanced; see the
+        module docstring).
     keyframe_interval_s, prior_interval_s : float, optional
         Override ``scenario.smoother``'s values.
     inflation : float, optional
@@ -162,6 +241,10 @@ def pf_priors(
     progress : callable, optional
         ``progress(t_s)``: the simulated time the filter has reached (when it runs: a flight's
         second smoother reuses the first one's run).
+    filter_rng : numpy.random.Generator, optional
+        The filter's stream (copied, not advanced): the flight's ``"pf"`` (``"mpf"``) stream,
+        so the priors come from the flight's PF (MPF) estimator's run. Default: the first
+        child of :func:`split_rng` of ``rng``.
 
     Returns
     -------
@@ -187,12 +270,17 @@ def pf_priors(
             f"smoother.keyframe_interval_s = {kf}: expected a positive multiple of the shot "
             f"interval {shot_dt} s"
         )
-    key = (cfg.prior_source, repr(rng.bit_generator.state), kf, K, float(inflation),
+    default_filter_rng, mix_rng = split_rng(rng)
+    if filter_rng is None:
+        filter_rng = default_filter_rng
+    _check_rng("filter_rng", filter_rng)
+    key = (cfg.prior_source, _rng_key(rng), _rng_key(filter_rng), kf, K, float(inflation),
            n_keyframes, cfg.mixture_components)  # fmt: skip
     for sc, d, db, k, out in _LAST_PRIORS:
         if sc is scenario and d is data and db is database and k == key:
             return out
-    est, clouds, mix_rng = _pf_run(scenario, data, database, rng, kf, K, progress)
+    est, clouds = filter_run(scenario, data, database, filter_rng, keyframe_interval_s=kf,
+                             prior_interval_s=K, progress=progress)  # fmt: skip
     n_max = data.f_ib_b.shape[0] // int(round(kf / data.dt)) + 1
     n = n_max if n_keyframes is None else min(int(n_keyframes), n_max)
     t_key = np.arange(n) * kf
