@@ -68,7 +68,8 @@ def run(quick: bool = False, full: bool = False) -> list[dict]:
     s = config.load("liverpool_toulouse", {"route.duration_s": duration})
     db = default_database()
     _, data = runner.simulate_flight(s, 0, db)
-    pf = pf_priors(s, data, db, flight_streams(s.seed, 0)["smoother"])
+    rngs = flight_streams(s.seed, 0)
+    pf = pf_priors(s, data, db, rngs["smoother"], filter_rng=rngs["pf"])  # as run_isam2's
     kf = s.smoother.online_keyframe_interval_s  # the online smoother's keyframes (run_isam2's)
     pf = every(pf, int(round(kf / s.smoother.keyframe_interval_s)))
     t0 = time.perf_counter()

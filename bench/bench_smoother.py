@@ -54,7 +54,8 @@ def run(quick: bool = False) -> list[dict]:
         from threadpoolctl import threadpool_limits
 
         with threadpool_limits(limits=1, user_api="blas"):  # as run_estimators
-            pf_priors(s, data, db, rngs["smoother"])  # shared by both smoothers
+            # the flight's PF run and mixture fits, shared by both smoothers
+            pf_priors(s, data, db, rngs["smoother"], filter_rng=rngs["pf"])
         est = run_estimators(s, data, ["pf", "isam2", "batch"], db, flight_index=f)
         ds = compare(truth, est, true_field(s, db, truth, f), f)
         print(f"flight {f}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)

@@ -19,8 +19,9 @@ from gravfg import config
 from gravfg.analysis import metrics
 from gravfg.analysis.bound import route_bound
 from gravfg.earth import horizontal_error_ne
+from gravfg.estimators.pf import run_pf
 from gravfg.estimators.registry import run_estimators
-from gravfg.estimators.smoother import pf_priors, run_batch, solve
+from gravfg.estimators.smoother import run_batch, solve
 from gravfg.runs.runner import simulate_flight
 from gravfg.sim.trajectory import generate
 from gravfg.streams import flight_streams
@@ -266,8 +267,8 @@ def short_flight(scen, db):
 
 
 def _smoother_pf(s, data, db):
-    """The PF solution the smoothers fall back to (their own PF run on the smoother stream)."""
-    return pf_priors(s, data, db, flight_streams(s.seed, 0)["smoother"]).estimate
+    """The PF solution the smoothers fall back to: the flight's PF estimator's, on its stream."""
+    return run_pf(s, data, db, flight_streams(s.seed, 0)["pf"])
 
 
 class _FlakySmoother(solve.SlidingWindow):
