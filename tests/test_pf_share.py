@@ -74,6 +74,11 @@ def test_no_estimator_depends_on_which_others_run_or_their_order(flight):
     _assert_same(both["batch"], batch)
 
 
+def _fail(*a, **kw):
+    """A batch solve that fails: the smoother then returns its PF's solution."""
+    raise smoother.SmootherError("solver failed on purpose")
+
+
 def test_the_smoothers_priors_are_the_flights_pf_run(flight, monkeypatch):
     """In a flight of the PF and both smoothers the filter runs once, and its estimate is the
     PF estimator's: a smoother whose solver fails falls back to exactly the PF's solution."""
@@ -85,11 +90,8 @@ def test_the_smoothers_priors_are_the_flights_pf_run(flight, monkeypatch):
         calls.append(kw)
         return run(*a, **kw)
 
-    def fail(*a, **kw):
-        raise smoother.SmootherError("solver failed on purpose")
-
     monkeypatch.setitem(priors.PRIOR_SOURCES, "pf", counted)
-    monkeypatch.setattr(smoother, "solve_batch", fail)
+    monkeypatch.setattr(smoother, "solve_batch", _fail)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out = _run(flight, ["pf", "isam2", "batch"])
@@ -110,8 +112,7 @@ def test_mpf_priors_are_the_flights_mpf_run(flight, monkeypatch):
     s, data, db = flight
     s = s.with_overrides({"smoother.prior_source": "mpf"})
     plain = run_mpf(s, data, db, flight_streams(s.seed, 0)["mpf"])
-    monkeypatch.setattr(smoother, "solve_batch", lambda *a, **kw: (_ for _ in ()).throw(
-        smoother.SmootherError("solver failed on purpose")))  # fmt: skip
+    monkeypatch.setattr(smoother, "solve_batch", _fail)
     _fresh()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
