@@ -37,7 +37,7 @@ MEMORY_FRACTION = 0.8
 BASE_BYTES = 2.2 * 2**30
 #: Per IMU sample of the flight: truth, ideal and measured IMU, the INS states (~40 doubles).
 PER_IMU_SAMPLE = 40 * 8
-#: Per particle (PF and the smoothers' own PF): a block of 256 shots of 8-state process noise
+#: Per particle (the PF, whose run also gives the smoothers' priors): a block of 256 shots of 8-state process noise
 #: drawn at once, plus ~40 working doubles.
 PER_PARTICLE = (256 * 8 + 40) * 8
 #: Per MPF particle: its 2 position and 13 linear-mean doubles and their working copies in
@@ -98,7 +98,7 @@ def estimate_memory(scenario: Scenario, estimators: list[str], duration_s: float
 
     A fixed part (the interpreter, numba, GTSAM, the embedded map: a peak RSS of 2.2 GiB
     measured for 500 particles over 120 s), the IMU-rate arrays of the flight, and for the PF
-    and the smoothers (which run their own PF for their priors, or the MPF under
+    and the smoothers (whose priors are the flight's PF run, or the MPF's under
     ``smoother.prior_source = "mpf"``) the particles: a 256-shot block of process noise (8
     states, 16 KiB) per particle, and for the smoothers one cloud per prior interval. An upper
     bound: 80,000 particles over 480 s peaked at 2.63 GiB (estimate 3.4 GiB);
