@@ -521,7 +521,13 @@ class Mpf:
 class Smoother:
     """GTSAM factor-graph smoother."""
 
-    keyframe_interval_s: float = _f(1.0, kind="pos", doc="spacing of graph states, s")
+    keyframe_interval_s: float = _f(
+        5.0,
+        kind="pos",
+        doc="spacing of the batch smoother's states, s (the online smoother's by default, so "
+        "both share one preintegration; the measurements between are tied to the states by "
+        "the preintegrated motion; 1 s keyframes move the batch's RMS by under 1 %)",
+    )
     prior_interval_s: float = _f(60.0, kind="pos", doc="K: PF mixture prior every K s")
     mixture_components: int = _f(3, kind="int_pos", doc="Gaussian components per PF prior")
     lag_s: float = _f(60.0, kind="pos", doc="fixed-lag window of the online smoother, s")
@@ -1225,6 +1231,7 @@ def _smoother_intervals(s: Scenario) -> None:
                 "(default 5), on keyframes of the batch's (keyframe_interval_s), and its PF "
                 "priors every prior_interval_s fall on its states; e.g. set "
                 f"online_keyframe_interval_s = {sm.keyframe_interval_s}"
+                + (" or keyframe_interval_s = 1.0" if key == "online_keyframe_interval_s" else "")
             )
 
 

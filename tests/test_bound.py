@@ -246,7 +246,8 @@ def test_bound_equals_smoother_marginals_on_a_short_flight(paper):
     from gravfg.maps import default_database
     from gravfg.runs import runner
 
-    s = paper.with_overrides({"route.duration_s": 1200.0})
+    # 1 s keyframes: the marginals are compared with the 1 Hz bound epoch by epoch
+    s = paper.with_overrides({"route.duration_s": 1200.0, "smoother.keyframe_interval_s": 1.0})
     db = default_database()
     truth, data = runner.simulate_flight(s, 0, db)
     no_shots = dataclasses.replace(

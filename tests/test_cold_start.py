@@ -259,8 +259,9 @@ def two_modes():
     from gravfg.strapdown import pack
 
     s = config.load("liverpool_toulouse").with_overrides(
-        {"route.duration_s": 600.0, "alignment.position_m": 10_000.0, "alignment.height_m": 1.0}
-    )
+        {"route.duration_s": 600.0, "alignment.position_m": 10_000.0, "alignment.height_m": 1.0,
+         "smoother.keyframe_interval_s": 1.0}  # keyframes counted in seconds below
+    )  # fmt: skip
     db = default_database()
     truth = trajectory.generate(s.route, s.ins)
     data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)

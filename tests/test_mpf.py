@@ -545,7 +545,7 @@ def test_smoother_priors_from_the_mpf(short_flight):
     from gravfg.runs import runner
 
     s, _, _, db = short_flight
-    s = s.with_overrides({"route.duration_s": 240.0})
+    s = s.with_overrides({"route.duration_s": 240.0, "smoother.keyframe_interval_s": 1.0})
     _, data = runner.simulate_flight(s, 0, db)
     rng = np.random.default_rng(7)
     state = repr(rng.bit_generator.state)

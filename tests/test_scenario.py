@@ -155,7 +155,10 @@ def test_cli_validate(capsys, tmp_path):
     "over, key",
     [
         ({"smoother.online_keyframe_interval_s": 2.5}, "online_keyframe_interval_s"),
-        ({"smoother.online_keyframe_interval_s": 7.0}, "prior_interval_s"),
+        (
+            {"smoother.keyframe_interval_s": 1.0, "smoother.online_keyframe_interval_s": 7.0},
+            "prior_interval_s",
+        ),
     ],
 )
 def test_online_keyframes_must_fit_the_keyframes_and_the_priors(over, key):

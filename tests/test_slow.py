@@ -237,7 +237,8 @@ def test_sparse_keyframes_keep_the_batch_solution(scen, db, flight):
     """
     s = scen.with_overrides({"route.duration_s": SPARSE_S})
     truth, data = simulate_flight(s, flight, db)
-    ref = run_estimators(s, data, ["batch"], db, flight_index=flight)["batch"][0]
+    s1 = s.with_overrides({"smoother.keyframe_interval_s": 1.0})  # the reference: every shot
+    ref = run_estimators(s1, data, ["batch"], db, flight_index=flight)["batch"][0]
     r_ref, n_ref = _rms(ref, truth), float(_nees(ref, truth).mean())
     for kf in (2.0, 5.0, 10.0):
         # (the online smoother's keyframes must be batch keyframes: 10 s suits all three)
@@ -249,6 +250,8 @@ def test_sparse_keyframes_keep_the_batch_solution(scen, db, flight):
         assert not [w for w in caught if "falling back" in str(w.message)], kf
         np.testing.assert_array_equal(est.t, ref.t)  # still every 1 Hz epoch
         assert not est.extra["fallback"].any(), kf
+        print(f"flight {flight} kf {kf:g} s: RMS {_rms(est, truth):.1f} m (1 s: {r_ref:.1f} m), "
+              f"NEES {float(_nees(est, truth).mean()):.3f} (1 s: {n_ref:.3f})")  # fmt: skip
         assert _rms(est, truth) == pytest.approx(r_ref, rel=0.05), kf
         assert float(_nees(est, truth).mean()) == pytest.approx(n_ref, rel=0.10), kf
 

@@ -63,6 +63,9 @@ def test_the_batch_smoother_is_consistent_in_the_realistic_world(flights):
     epoch on a flight without faults beyond the monitor's false-alarm level (measured: NEES
     1.77, 0 % outside, 0 % flagged)."""
     n = _pooled(flights, "batch", "nees")
+    flag = np.nanmean(_pooled(flights, "batch", "integrity_flag"))
+    print(f"batch NEES {np.nanmean(n):.2f}, {100 * np.nanmean(n > 9.21):.1f} % outside, "
+          f"{100 * flag:.1f} % flagged")  # fmt: skip
     assert np.isfinite(n).mean() > 0.99  # a covariance at every epoch
     assert 1.0 <= np.nanmean(n) <= 4.0
     assert np.nanmean(n > 9.21) <= 0.03
@@ -78,6 +81,7 @@ def test_the_batch_smoother_does_no_harm_and_nears_its_bound(flights, realistic)
     db = default_database()
     truth = generate(realistic.route, realistic.ins)
     bound = route_bound(realistic, truth, db)
+    print(f"batch RMS {batch:.0f} m, INS {ins:.0f} m, bound {bound['smoother_rms_m']:.0f} m")
     assert bound["smoother_rms_m"] > 300.0  # the world's bound, not the paper's (142 m)
     assert batch <= 1.3 * bound["smoother_rms_m"]
 
@@ -102,4 +106,5 @@ def test_the_papers_models_are_confidently_wrong_there(realistic):
     s = realistic.with_overrides(PAPER_MODELS)
     db = default_database()
     ds = [run_flight(s, f, ["batch"], db) for f in range(2)]
+    print(f"paper's models: batch NEES {np.nanmean(_pooled(ds, 'batch', 'nees')):.1f}")
     assert np.nanmean(_pooled(ds, "batch", "nees")) > 10.0

@@ -135,3 +135,32 @@ def test_bad_keyframe_interval_raises(flight):
     s, _, data = flight
     with pytest.raises(ImuModelError, match="keyframe_interval_s"):
         ImuChain(data, _noise(s, data), 0.015)
+
+
+def test_default_batch_keyframes_are_the_online_ones():
+    """Every shipped scenario's batch runs on the online smoother's keyframes (one shared
+    preintegration); 1 s keyframes stay a setting."""
+    names = sorted(p.stem for p in config.SCENARIO_DIR.glob("*.toml"))
+    assert "liverpool_toulouse_realistic" in names and "cold_start" in names
+    for name in names:
+        sm = config.load(name).smoother
+        assert sm.keyframe_interval_s == sm.online_keyframe_interval_s == 5.0, name
+    one = config.load("liverpool_toulouse", {"smoother.keyframe_interval_s": 1.0})
+    assert one.smoother.keyframe_interval_s == 1.0
+
+
+def test_online_keyframes_off_the_batch_ones_are_refused_with_the_way_out():
+    """``--set smoother.online_keyframe_interval_s=1`` (valid while the batch's keyframes were
+    1 s) is refused naming both settings that would work; with 1 s batch keyframes it runs."""
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-m", "gravfg.cli", "validate", "liverpool_toulouse", "--set",
+            "smoother.online_keyframe_interval_s=1"]  # fmt: skip
+    bad = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2
+    assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert "key 'online_keyframe_interval_s' = 1.0" in bad.stderr
+    assert "online_keyframe_interval_s = 5.0 or keyframe_interval_s = 1.0" in bad.stderr
+    one = {"smoother.online_keyframe_interval_s": 1.0, "smoother.keyframe_interval_s": 1.0}
+    assert config.load("liverpool_toulouse", one).smoother.online_keyframe_interval_s == 1.0

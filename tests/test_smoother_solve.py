@@ -25,7 +25,10 @@ from gravfg.sim import sensors, trajectory
 
 @pytest.fixture(scope="module")
 def short():
-    s = config.load("liverpool_toulouse").with_overrides({"route.duration_s": 120.0})
+    # 1 s keyframes: the tests below count keyframes in seconds
+    s = config.load("liverpool_toulouse").with_overrides(
+        {"route.duration_s": 120.0, "smoother.keyframe_interval_s": 1.0}
+    )
     db = default_database()
     truth = trajectory.generate(s.route, s.ins)
     data = sensors.simulate(s, truth, 0, database=db, gradiometer=True)
