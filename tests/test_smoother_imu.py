@@ -137,6 +137,57 @@ def test_bad_keyframe_interval_raises(flight):
         ImuChain(data, _noise(s, data), 0.015)
 
 
+# ------------------------------------------------------- one preintegration for both smoothers
+SHARED_S = 200.0  # a short flight: the claim is exact equality, not accuracy
+
+
+@pytest.fixture(scope="module")
+def shared_flight():
+    from gravfg.maps import default_database
+    from gravfg.runs.runner import simulate_flight
+
+    s = config.load("liverpool_toulouse", {"route.duration_s": SHARED_S})
+    db = default_database()
+    _, data = simulate_flight(s, 0, db)
+    return s, db, data
+
+
+def _run_counting(s, db, data, estimators, monkeypatch):
+    """``run_estimators`` outputs of ``estimators`` and how many chains were preintegrated."""
+    from gravfg.estimators import registry
+    from gravfg.estimators.smoother import imu_model
+
+    calls = []
+    real = imu_model.mid_step_to_start  # called once per chain preintegrated
+
+    def counting(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(imu_model, "mid_step_to_start", counting)
+    out = registry.run_estimators(s, data, estimators, db, flight_index=0)
+    return {k: v[0] for k, v in out.items()}, len(calls)
+
+
+def _forget_last_runs():
+    """A flight run alone: no PF run, priors or chain cached from another."""
+    from gravfg.estimators.smoother import imu_model, priors
+
+    for cache in (priors._LAST_RUN, priors._LAST_PRIORS, getattr(imu_model, "_LAST_CHAIN", [])):
+        cache.clear()
+
+
+def _assert_same_estimate(a, b, name):
+    assert np.array_equal(a.t, b.t), name
+    assert np.array_equal(a.lla, b.lla), name
+    assert np.array_equal(a.cov_ne, b.cov_ne, equal_nan=True), name
+    timings = ("update_ms", "marginalise_ms")  # wall times, not the computation
+    assert sorted(a.extra) == sorted(b.extra), name
+    for k in a.extra:
+        if k not in timings:
+            assert np.array_equal(a.extra[k], b.extra[k], equal_nan=True), (name, k)
+
+
 def test_default_batch_keyframes_are_the_online_ones():
     """Every shipped scenario's batch runs on the online smoother's keyframes (one shared
     preintegration); 1 s keyframes stay a setting."""
@@ -147,6 +198,28 @@ def test_default_batch_keyframes_are_the_online_ones():
         assert sm.keyframe_interval_s == sm.online_keyframe_interval_s == 5.0, name
     one = config.load("liverpool_toulouse", {"smoother.keyframe_interval_s": 1.0})
     assert one.smoother.keyframe_interval_s == 1.0
+
+
+@pytest.mark.parametrize("first,second", [("batch", "isam2"), ("isam2", "batch")])
+def test_second_smoother_shares_the_chain_and_is_bit_for_bit_alone(
+    shared_flight, monkeypatch, first, second
+):
+    """The flight's second smoother reuses the first one's preintegrated intervals, whose
+    gravity the first left at its own solution, and its output is the same as run alone
+    (each smoother sets every interval's gravity before reading it)."""
+    from gravfg.estimators.smoother import imu_model
+
+    s, db, data = shared_flight
+    _forget_last_runs()
+    alone, n_alone = _run_counting(s, db, data, [second], monkeypatch)
+    assert n_alone == 1
+    _forget_last_runs()
+    both, n_both = _run_counting(s, db, data, [first, second], monkeypatch)
+    assert n_both == 1, "the second smoother preintegrated its own chain"
+    # the first smoother left its gravity in the shared intervals
+    assert np.any(imu_model._LAST_CHAIN[0][2][0].n_gravity != 0.0)
+    _assert_same_estimate(alone[second], both[second], second)
+    _forget_last_runs()
 
 
 def test_online_keyframes_off_the_batch_ones_are_refused_with_the_way_out():

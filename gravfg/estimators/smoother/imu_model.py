@@ -16,6 +16,19 @@ Re-anchoring
     shared pointer to it), so :meth:`ImuChain.anchor` moves every interval's gravity to a new
     trajectory estimate in place, without re-integrating the 100 Hz samples (GTSAM pitfall:
     "params are shared by pointer", used here on purpose).
+Sharing
+    A flight's two smoothers on the same keyframes share one preintegration (the last chain
+    built, :data:`_LAST_CHAIN`): the samples are integrated once, and each smoother's gravity
+    is its own because each sets every interval's gravity before reading it. The batch
+    dead-reckons its start with :meth:`ImuChain.predict` (which sets each interval before
+    predicting through it) and its solver anchors every interval before each cost and each
+    linearisation; the online smoother sets interval ``k - 1`` when it predicts keyframe ``k``,
+    before the interval's factor enters its window, and re-anchors the window's intervals
+    before rebuilding it. Nothing else reads the params (the factors' noise models hold the
+    preintegrated covariance, which gravity does not enter), so either smoother's output is
+    the same run alone or after the other (tests/test_smoother_imu.py). One solve at a time:
+    a process runs its estimators one after another (the executors' workers are
+    single-threaded), and a solve leaves nothing another one reads.
 States
     At keyframe ``k`` (time ``k * keyframe_interval_s``): ``X(k)`` :class:`gtsam.Pose3` with
     ``R = C_eb`` and ``t = r_e`` (ECEF position, m), ``V(k)`` ECEF velocity relative to the
@@ -217,6 +230,17 @@ def mid_step_to_start(f_b: np.ndarray, omega_b: np.ndarray, dt: float) -> np.nda
     )
 
 
+#: The last chain preintegrated and what from: the sensor data (a strong reference, so no id
+#: can be reused while cached), the samples per keyframe and the white-noise densities the
+#: covariances integrate. The batch and the online smoother of a flight share keyframes
+#: (``smoother.keyframe_interval_s = online_keyframe_interval_s``), so the second reuses the
+#: first one's intervals (one ``integrateMeasurement`` call per IMU sample, about 3 s of a
+#: paper flight). Shared intervals are safe because every reader of an interval's gravity
+#: sets it first (module docstring, Sharing); a shorter chain of the same data takes the first
+#: intervals.
+_LAST_CHAIN: list = []
+
+
 class ImuChain:
     """Preintegrated IMU between consecutive keyframes, one params object per interval.
 
@@ -266,26 +290,36 @@ class ImuChain:
                 f"n_keyframes = {n_keyframes}: expected 2..{n_max} for {data.f_ib_b.shape[0]} "
                 f"IMU samples at {self.steps} samples per keyframe"
             )
+        self.noise = noise
+        self.t = np.arange(n) * self.interval
+        key = (self.steps, noise.accel_density, noise.gyro_density, noise.integration_sigma)
+        for d, k, params, pims in _LAST_CHAIN:
+            if d is data and k == key and len(pims) >= n - 1:
+                self.params, self.pims = params[: n - 1], pims[: n - 1]
+                if progress is not None:
+                    progress(float((n - 1) * self.interval))
+                return
         m = (n - 1) * self.steps
         w = np.asarray(data.omega_ib_b[:m], float)
         f = mid_step_to_start(np.asarray(data.f_ib_b[:m], float), w, self.dt)
         if not (np.isfinite(f).all() and np.isfinite(w).all()):
             raise ImuModelError("SensorData: non-finite IMU samples in f_ib_b or omega_ib_b")
-        self.noise = noise
-        self.t = np.arange(n) * self.interval
         self.params: list[gtsam.PreintegrationParams] = []
         self.pims: list[gtsam.PreintegratedImuMeasurements] = []
         g0 = np.zeros(3)
         for k in range(n - 1):
             p = make_params(g0, noise)
             pim = gtsam.PreintegratedImuMeasurements(p)
+            # One call per sample (~3 us): the wrapper has no batched integrateMeasurements, and
+            # a PIM rebuilt from text (deserialize) carries its own copy of the params, whose
+            # gravity re-anchoring could then no longer move.
             for i in range(k * self.steps, (k + 1) * self.steps):
                 pim.integrateMeasurement(f[i], w[i], self.dt)
             self.params.append(p)
             self.pims.append(pim)
             if progress is not None and k % 100 == 0:
                 progress(float(k * self.interval))
-        self._anchor = None
+        _LAST_CHAIN[:] = [(data, key, self.params, self.pims)]
 
     @property
     def n(self) -> int:
