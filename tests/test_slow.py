@@ -87,7 +87,8 @@ def test_full_route_batch_within_1p2_of_smoothing_bound(full_flights):
     """README: on the full route the batch smoother's RMS equals the smoothing PCRB (1.00 over
     20 flights; the goal: within 1.5 x; this tier: 1.2 x over 5 flights).
 
-    Measured (flights 0-4): per-flight RMS / bound 1.10, 0.80, 0.87, 0.66, 1.42; pooled 1.008.
+    Measured (flights 0-4, 1 s keyframes): per-flight RMS / bound 1.10, 0.80, 0.87, 0.66, 1.42;
+    pooled 1.008; with the default 5 s keyframes pooled 1.006 (191.1 m).
     Per-flight ratios scatter with sd ~0.3 (the error is correlated over tens of minutes, a
     3-h flight holds only a few independent samples), so the pooled 5-flight ratio of an
     efficient smoother has sd ~0.14: 1.2 is ~1.4 sd above 1.0, and the lower limit 0.75
@@ -125,7 +126,7 @@ def test_batch_nees_band_over_five_flights(full_flights):
     (over-confidence is what double counting of shots would cause).
 
     Measured: mean 1.68 (flights 0.90-2.73), 95.9 % of epochs in the band, 100 % below its
-    upper limit.
+    upper limit (1 s keyframes); 5 s keyframes: mean 1.68, 96.0 % in the band.
     """
     fl = full_flights["flights"]
     nees = np.array([f["nees"] for f in fl])
@@ -154,7 +155,9 @@ def test_prior_inflation_controls_double_counting(scen, db, full_flights):
     information, so NEES(10) / NEES(100) is at most ~1.1. The solution itself moves little.
 
     Measured on flight 0 (full route): NEES 4.179 / 2.414 / 2.254 and RMS 219.9 / 209.5 /
-    209.2 m at inflation 1 / 10 / 100; ratios NEES(1)/NEES(100) 1.85, NEES(10)/NEES(100) 1.07.
+    209.2 m at inflation 1 / 10 / 100; ratios NEES(1)/NEES(100) 1.85, NEES(10)/NEES(100) 1.07
+    (1 s keyframes); with 5 s keyframes NEES 4.186 / 2.439 / 2.283, RMS 220.1 / 211.0 /
+    211.1 m, ratios 1.83 and 1.07.
     (The README's "x10: 1.6" is the 3-flight mean, 1.59; on flight 0 alone it is 2.41.)
     """
     truth = full_flights["truth"]
@@ -229,11 +232,12 @@ def test_sparse_keyframes_keep_the_batch_solution(scen, db, flight):
     ~0.7 m at 10 s, against errors of ~100 m), so the information, and with it the solution,
     is the same as with 1 s keyframes; the batch still reports every 1 Hz epoch.
 
-    Measured, 3600 s, flights 0 / 1, kf = 1, 2, 5, 10 s: RMS 110.9, 110.9, 110.7, 111.9 m /
-    473.0, 473.0, 473.2, 474.0 m (<= 0.9 % apart); NEES 1.142-1.159 / 3.127-3.184 (<= 1.8 %);
-    batch wall 6.1 -> 2.9 s / 4.8 -> 2.9 s. Tolerances 5 % (RMS) and 10 % (NEES): ~5 x the
-    measured change, still far below the 2 x that losing the between-keyframe shots would
-    cost.
+    Measured, 3600 s, flights 0 / 1, kf = 1, 2, 5, 10 s: RMS 110.2, 110.2, 110.0, 111.3 m /
+    474.3, 474.3, 474.5, 475.3 m (<= 1.0 % apart); NEES 1.129-1.147 / 3.163-3.222 (<= 1.9 %);
+    batch wall 6.1 -> 2.9 s / 4.8 -> 2.9 s (an earlier measurement). The default is 5 s (the
+    online smoother's keyframes); the reference here stays 1 s, a keyframe at every shot.
+    Tolerances 5 % (RMS) and 10 % (NEES): ~5 x the measured change, still far below the 2 x
+    that losing the between-keyframe shots would cost.
     """
     s = scen.with_overrides({"route.duration_s": SPARSE_S})
     truth, data = simulate_flight(s, flight, db)
