@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from numba import njit
 
 from gravfg import instrument, platform
 from gravfg.factors.altimeter import (
@@ -51,6 +52,7 @@ from gravfg.factors.altimeter import (
     _error_keys,
 )
 from gravfg.factors.geodesy import _basis, _check_r, _geodetic, geodetic_scalar, local_basis_scalar
+from gravfg.instrument import _ellipse_distance_kernel
 
 
 @dataclass(frozen=True)
@@ -357,18 +359,55 @@ def _shot_terms(lat, lon, h, s0, s1, model: ShotModel, database, strict: bool, d
     :func:`gradiometer_residuals` and of :func:`gravfg.factors.keyframe_factor`.
     """
     mv = database.evaluate(lat, lon, h, gradient=gradient, strict=strict)
-    dgz = np.asarray(mv.dgz_dz, dtype=np.float64)
-    ok = np.isfinite(dgz)
-    if dgz_offset is not None:
-        dgz = dgz + dgz_offset
-    dphi = model.k_phase * np.where(ok, dgz, 0.5 * math.pi / model.k_phase)
-    ed = instrument.ellipse_distance(s0, s1, dphi, model.bias0, model.bias1)
-    c = np.where(ok, np.asarray(ed.d_signed_d_dphi) * model.k_phase, 0.0)
-    res = np.where(ok, np.asarray(ed.signed), 0.0)
+    dgz = np.ascontiguousarray(mv.dgz_dz, dtype=np.float64).reshape(-1)
+    n = dgz.size
+    off = _NO_OFFSET if dgz_offset is None else np.ascontiguousarray(dgz_offset, np.float64)
+    if gradient:
+        dn = np.ascontiguousarray(mv.d_north, dtype=np.float64).reshape(-1)
+        de = np.ascontiguousarray(mv.d_east, dtype=np.float64).reshape(-1)
+    else:
+        dn = de = dgz
+    # (one compiled pass for every shot: the numpy form's dozen array operations and the
+    # ellipse solver's argument checks cost more than the solve itself for a keyframe's shots)
+    res, cn, ce, c = _shot_terms_kernel(
+        dgz, dn, de, np.broadcast_to(np.asarray(s0, np.float64), (n,)).copy(),
+        np.broadcast_to(np.asarray(s1, np.float64), (n,)).copy(), off,
+        model.k_phase, model.bias0, model.bias1, bool(gradient),
+    )  # fmt: skip
     if not gradient:
         return res, None, None, c
-    cn = np.where(ok, c * np.asarray(mv.d_north, dtype=np.float64), 0.0)
-    ce = np.where(ok, c * np.asarray(mv.d_east, dtype=np.float64), 0.0)
+    return res, cn, ce, c
+
+
+_NO_OFFSET = np.zeros(0)
+
+
+@njit(cache=True)
+def _shot_terms_kernel(dgz, dn, de, s0, s1, off, k_phase, b0, b1, gradient):  # pragma: no cover
+    """:func:`_shot_terms` after the map: ``res, cn, ce, c`` (0 where ``dgz`` is NaN).
+
+    ``off``: the map-error offsets (empty: none). Each element as the numpy form computes it.
+    """
+    n = dgz.size
+    ok = np.empty(n, dtype=np.bool_)
+    dphi = np.empty(n)
+    fill = 0.5 * math.pi / k_phase
+    for i in range(n):
+        ok[i] = np.isfinite(dgz[i])
+        g = dgz[i] + off[i] if off.size else dgz[i]
+        dphi[i] = k_phase * (g if ok[i] else fill)
+    _, signed, _, der = _ellipse_distance_kernel(s0, s1, dphi, np.array([b0]), np.array([b1]), n)
+    res = np.zeros(n)
+    c = np.zeros(n)
+    cn = np.zeros(n)
+    ce = np.zeros(n)
+    for i in range(n):
+        if ok[i]:
+            c[i] = der[i] * k_phase
+            res[i] = signed[i]
+            if gradient:
+                cn[i] = c[i] * dn[i]
+                ce[i] = c[i] * de[i]
     return res, cn, ce, c
 
 

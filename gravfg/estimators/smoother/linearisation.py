@@ -35,9 +35,11 @@ the PF's solution and is consistent without it (docs/results.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from gravfg.earth.geodesy import radii_kernel
 
@@ -57,6 +59,10 @@ class SmoothedValues:
     d_east: np.ndarray | None
 
 
+_GRID_Z = np.stack([a.ravel() for a in np.meshgrid(_NODES, _NODES, indexing="ij")])  # (2, 25)
+_GRID_W = np.outer(_WEIGHTS, _WEIGHTS).ravel()
+
+
 def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The product rule for ``cov_ne``.
 
@@ -70,10 +76,7 @@ def _offsets(cov_ne: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     if w.min() < -1e-9 * max(1.0, w.max()):
         raise ValueError(f"cov_ne = {cov_ne!r}: not positive semi-definite")
     L = V * np.sqrt(np.maximum(w, 0.0))
-    a, b = np.meshgrid(_NODES, _NODES, indexing="ij")
-    z = np.stack([a.ravel(), b.ravel()])  # (2, 25)
-    wt = np.outer(_WEIGHTS, _WEIGHTS).ravel()
-    return (L @ z).T, wt, z.T, L
+    return np.ascontiguousarray((L @ _GRID_Z).T), _GRID_W, _GRID_Z.T, L
 
 
 class SmoothedMap:
@@ -98,30 +101,23 @@ class SmoothedMap:
         self._sig = np.linalg.norm(self._axes, axis=0)  # sigma along each principal axis, m
         self.cov_ne = np.asarray(cov_ne, float)
 
-    def _fit(self, mv) -> tuple[float, np.ndarray, float]:
-        """Mean, slope (N, E; s^-2/m) and residual variance of the fit on the nodes."""
-        w = self.weights
-        g = np.asarray(mv.dgz_dz, float)
-        mean = float(w @ g)
-        var = float(w @ (g - mean) ** 2)
-        beta = (w * (g - mean)) @ self._z  # Cov[g, z] along each principal axis, s^-2
-        mean_grad = np.array([w @ mv.d_north, w @ mv.d_east])
-        slope = np.zeros(2)
-        explained = 0.0
-        for j in range(2):
-            sig = self._sig[j]
-            unit = self._axes[:, j] / sig if sig > 0.0 else np.eye(2)[j]
-            along = beta[j] / sig if sig > _NARROW_M else float(unit @ mean_grad)
-            slope += along * unit
-            explained += beta[j] ** 2 if sig > _NARROW_M else (sig * along) ** 2
-        return mean, slope, max(var - explained, 0.0)
+    def _points(self, lat: float, lon: float, h: float) -> tuple:
+        """The rule's nodes around one point: geodetic arrays (25,)."""
+        return _points_kernel(np.array([lat], float), np.array([lon], float),
+                              np.array([h], float), self.offsets)  # fmt: skip
 
-    def _points(self, lat: float, lon: float, h: float):
-        r_n, r_e = radii_kernel(lat)
-        dn, de = self.offsets[:, 0], self.offsets[:, 1]
-        la = lat + dn / (r_n + h)
-        lo = lon + de / ((r_e + h) * np.cos(lat))
-        return la, lo, np.full(la.size, h)
+    def _fits(self, lat, lon, h, strict: bool) -> tuple:
+        """Mean, slope (N, E; s^-2/m) and residual variance of the fit at each point (1-D).
+
+        One map query for every point's nodes, the fits in one compiled pass (NaN mean and
+        slope, variance 0 where a node is outside coverage).
+        """
+        la, lo, hh = _points_kernel(lat, lon, h, self.offsets)
+        mv = self.database.evaluate(la, lo, hh, gradient=True, strict=strict)
+        return _fit_kernel(np.ascontiguousarray(mv.dgz_dz, float).reshape(-1),
+                           np.ascontiguousarray(mv.d_north, float).reshape(-1),
+                           np.ascontiguousarray(mv.d_east, float).reshape(-1), self.weights,
+                           self._z, self._axes, self._sig, _NARROW_M)  # fmt: skip
 
     def evaluate(self, lat, lon, h, gradient: bool = True, strict: bool = False) -> SmoothedValues:
         """Smoothed ``dgz_dz`` (s^-2) and slope (s^-2/m) at points (NaN outside coverage).
@@ -130,26 +126,9 @@ class SmoothedMap:
         have that shape.
         """
         la, lo, hh = np.broadcast_arrays(*(np.asarray(x, float) for x in (lat, lon, h)))
-        if la.ndim == 0:
-            mv = self.database.evaluate(*self._points(float(la), float(lo), float(hh)),
-                                        gradient=True, strict=strict)  # fmt: skip
-            g, slope, _ = self._fit(mv)
-            if not gradient:
-                return SmoothedValues(np.asarray(g), None, None)
-            return SmoothedValues(np.asarray(g), np.asarray(slope[0]), np.asarray(slope[1]))
         shape = la.shape
-        pts = [self._points(float(a), float(b), float(c))
-               for a, b, c in zip(la.ravel(), lo.ravel(), hh.ravel(), strict=True)]  # fmt: skip
-        q = len(self.weights)
-        mv = self.database.evaluate(*(np.concatenate([p[i] for p in pts]) for i in range(3)),
-                                    gradient=True, strict=strict)  # fmt: skip
-        g = np.empty(len(pts))
-        dn = np.empty(len(pts))
-        de = np.empty(len(pts))
-        for i in range(len(pts)):
-            sl = slice(i * q, (i + 1) * q)
-            g[i], slope, _ = self._fit(_Slice(mv, sl))
-            dn[i], de[i] = slope
+        g, dn, de, _ = self._fits(*(np.ascontiguousarray(x).reshape(-1) for x in (la, lo, hh)),
+                                  strict)  # fmt: skip
         g = g.reshape(shape)
         if not gradient:
             return SmoothedValues(g, None, None)
@@ -160,19 +139,72 @@ class SmoothedMap:
 
         0 outside coverage.
         """
-        mv = self.database.evaluate(*self._points(float(lat), float(lon), float(h)),
-                                    gradient=True, strict=False)  # fmt: skip
-        if not np.all(np.isfinite(np.asarray(mv.dgz_dz, float))):
-            return 0.0
-        return self._fit(mv)[2]
+        return float(self.residual_variances([lat], [lon], [h])[0])
+
+    def residual_variances(self, lat, lon, h) -> np.ndarray:
+        """:meth:`residual_variance` at many points (1-D arrays of one length), s^-4."""
+        pts = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1) for x in (lat, lon, h))
+        return self._fits(*pts, False)[3]
 
 
-class _Slice:
-    """The nodes of one point among a batch's map values (what :meth:`SmoothedMap._fit` reads)."""
+@njit(cache=True)
+def _points_kernel(lat, lon, h, offsets):  # pragma: no cover - compiled
+    """The rule's nodes around each point: geodetic arrays of ``points x nodes``."""
+    n, q = lat.size, offsets.shape[0]
+    la = np.empty(n * q)
+    lo = np.empty(n * q)
+    hh = np.empty(n * q)
+    for i in range(n):
+        r_n, r_e = radii_kernel(lat[i])
+        cl = math.cos(lat[i])
+        for j in range(q):
+            la[i * q + j] = lat[i] + offsets[j, 0] / (r_n + h[i])
+            lo[i * q + j] = lon[i] + offsets[j, 1] / ((r_e + h[i]) * cl)
+            hh[i * q + j] = h[i]
+    return la, lo, hh
 
-    __slots__ = ("dgz_dz", "d_north", "d_east")
 
-    def __init__(self, mv, sl: slice) -> None:
-        self.dgz_dz = np.asarray(mv.dgz_dz)[sl]
-        self.d_north = np.asarray(mv.d_north)[sl]
-        self.d_east = np.asarray(mv.d_east)[sl]
+@njit(cache=True)
+def _fit_kernel(g, dn, de, w, z, axes, sig, narrow):  # pragma: no cover - compiled
+    """The fit of each point's ``q = w.size`` nodes (see the module notes).
+
+    Returns the mean, the slope's north and east parts and ``Omega`` (0 where a node is
+    outside coverage, where the others are NaN). The sums are ``np.dot`` s, BLAS's as in the
+    per-point numpy form, so the values are that form's to the bit.
+    """
+    q = w.size
+    n = g.size // q
+    mean = np.empty(n)
+    s_n = np.empty(n)
+    s_e = np.empty(n)
+    omega = np.empty(n)
+    for i in range(n):
+        gi = g[i * q : (i + 1) * q]
+        m = np.dot(w, gi)
+        d = gi - m
+        var = np.dot(w, d * d)
+        beta = np.dot(w * d, z)  # Cov[g, z] along each principal axis, s^-2
+        gn = np.dot(w, dn[i * q : (i + 1) * q])
+        ge = np.dot(w, de[i * q : (i + 1) * q])
+        sl_n = 0.0
+        sl_e = 0.0
+        explained = 0.0
+        for k in range(2):
+            s = sig[k]
+            if s > 0.0:
+                u0, u1 = axes[0, k] / s, axes[1, k] / s
+            else:
+                u0, u1 = (1.0, 0.0) if k == 0 else (0.0, 1.0)
+            if s > narrow:
+                along = beta[k] / s
+                explained += beta[k] ** 2
+            else:
+                along = u0 * gn + u1 * ge
+                explained += (s * along) ** 2
+            sl_n += along * u0
+            sl_e += along * u1
+        mean[i] = m
+        s_n[i] = sl_n
+        s_e[i] = sl_e
+        omega[i] = max(var - explained, 0.0) if np.all(np.isfinite(gi)) else 0.0
+    return mean, s_n, s_e, omega

@@ -895,7 +895,7 @@ class KeyframeAssembly:
             return problem.database, np.zeros(rows.size)
         smap = SmoothedMap(problem.database, pred)
         lla = earth.ecef_to_lla(p_e)
-        omega = np.array([smap.residual_variance(*x) for x in lla.tolist()])
+        omega = smap.residual_variances(lla[:, 0], lla[:, 1], lla[:, 2])
         if c is None:
             _, _, c = gradiometer_residuals(p_e, problem.s0[rows], problem.s1[rows],
                                             problem.model, problem.database,
