@@ -370,9 +370,8 @@ def _shot_terms(lat, lon, h, s0, s1, model: ShotModel, database, strict: bool, d
     # (one compiled pass for every shot: the numpy form's dozen array operations and the
     # ellipse solver's argument checks cost more than the solve itself for a keyframe's shots)
     res, cn, ce, c = _shot_terms_kernel(
-        dgz, dn, de, np.broadcast_to(np.asarray(s0, np.float64), (n,)).copy(),
-        np.broadcast_to(np.asarray(s1, np.float64), (n,)).copy(), off,
-        model.k_phase, model.bias0, model.bias1, bool(gradient),
+        dgz, dn, de, _signals(s0, n), _signals(s1, n), off, model.k_phase, model.bias0,
+        model.bias1, bool(gradient),
     )  # fmt: skip
     if not gradient:
         return res, None, None, c
@@ -380,6 +379,12 @@ def _shot_terms(lat, lon, h, s0, s1, model: ShotModel, database, strict: bool, d
 
 
 _NO_OFFSET = np.zeros(0)
+
+
+def _signals(s, n: int) -> np.ndarray:
+    if type(s) is np.ndarray and s.shape == (n,) and s.dtype == np.float64:
+        return s  # (the keyframe factor's arrays, as they are)
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(s, np.float64), (n,)))
 
 
 @njit(cache=True)

@@ -253,14 +253,15 @@ def keyframe_factor(
     if error_key is not None:
         rows = _error_rows(m.alt_row, m.map_row)
         keys.append(_check_key(error_key))
-    return gtsam.CustomFactor(noise_model, keys, _Rows(m, g, rows).error)
+    return gtsam.CustomFactor(noise_model, keys, _Rows(m, g, rows, keys).error)
 
 
 class _Rows:
     """The error callback of one keyframe factor: every row placed and evaluated at once."""
 
-    def __init__(self, m: KeyframeMeasurements, g: np.ndarray, rows: dict) -> None:
+    def __init__(self, m: KeyframeMeasurements, g: np.ndarray, rows: dict, keys: list) -> None:
         self.m = m
+        self.keys = tuple(keys)  # (the factor's own: asking it costs a conversion per call)
         self.ma, self.ms = m.n_alt, m.n_shots
         self.moving = m.moving
         self.reads = bool(rows)
@@ -273,13 +274,12 @@ class _Rows:
         self.drift = self.tau[:, None] ** 2 * (0.5 * g)[None, :]
 
     def error(self, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-        ks = this.keys()
+        ks = self.keys
         ma, ms = self.ma, self.ms
         pose = values.atPose3(ks[0])
         rot = pose.rotation().matrix()
         v = values.atVector(ks[1]) if self.moving else _ZERO3
-        lla = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)  # numba
-        lat, lon, hgt = lla[:, 0], lla[:, 1], lla[:, 2]
+        lat, lon, hgt = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)
         e = values.atVector(ks[-1]) if self.reads else None
         res = np.empty(ma + ms)
         res[:ma] = hgt[:ma] - self.m.alt_h
@@ -333,9 +333,12 @@ _EMPTY = np.zeros(0)
 
 @njit(cache=True)
 def _place(t, rot, v, tau, off, drift):  # pragma: no cover - compiled
-    """Geodetic coordinates (m, 3) of the rows at ``t + v tau + rot off + drift``."""
+    """Geodetic coordinates (3, m) of the rows at ``t + v tau + rot off + drift``.
+
+    (Latitudes, longitudes and heights each contiguous: the map reads them as they are.)
+    """
     m = tau.size
-    out = np.empty((m, 3))
+    out = np.empty((3, m))
     for i in range(m):
         x = t[0] + v[0] * tau[i] + drift[i, 0]
         y = t[1] + v[1] * tau[i] + drift[i, 1]
@@ -344,7 +347,7 @@ def _place(t, rot, v, tau, off, drift):  # pragma: no cover - compiled
             x += rot[0, j] * off[i, j]
             y += rot[1, j] * off[i, j]
             z += rot[2, j] * off[i, j]
-        out[i, 0], out[i, 1], out[i, 2] = ecef_to_lla_kernel(x, y, z)
+        out[0, i], out[1, i], out[2, i] = ecef_to_lla_kernel(x, y, z)
     return out
 
 

@@ -125,10 +125,14 @@ class SmoothedMap:
         ``lat``, ``lon`` (rad) and ``h`` (m) are scalars or arrays of one shape; the values
         have that shape.
         """
-        la, lo, hh = np.broadcast_arrays(*(np.asarray(x, float) for x in (lat, lon, h)))
-        shape = la.shape
-        g, dn, de, _ = self._fits(*(np.ascontiguousarray(x).reshape(-1) for x in (la, lo, hh)),
-                                  strict)  # fmt: skip
+        if _flat(lat, lon, h):
+            shape = lat.shape  # (the keyframe factor's call, as it comes)
+            g, dn, de, _ = self._fits(lat, lon, h, strict)
+        else:
+            la, lo, hh = np.broadcast_arrays(*(np.asarray(x, float) for x in (lat, lon, h)))
+            shape = la.shape
+            g, dn, de, _ = self._fits(*(np.ascontiguousarray(x).reshape(-1)
+                                        for x in (la, lo, hh)), strict)  # fmt: skip
         g = g.reshape(shape)
         if not gradient:
             return SmoothedValues(g, None, None)
@@ -145,6 +149,13 @@ class SmoothedMap:
         """:meth:`residual_variance` at many points (1-D arrays of one length), s^-4."""
         pts = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1) for x in (lat, lon, h))
         return self._fits(*pts, False)[3]
+
+
+def _flat(*xs) -> bool:
+    """Whether the points are 1-D float arrays of one length, contiguous (nothing to convert)."""
+    n = xs[0].shape if type(xs[0]) is np.ndarray else None
+    return all(type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64
+               and x.flags.c_contiguous and x.shape == n for x in xs)  # fmt: skip
 
 
 @njit(cache=True)
