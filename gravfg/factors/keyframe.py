@@ -149,6 +149,7 @@ class KeyframeMeasurements:
     axes: Any = None
     #: the rows' sigmas, altimeter first (set when made)
     sigmas: np.ndarray = field(init=False, repr=False)
+    _moving: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         put = partial(object.__setattr__, self)
@@ -181,6 +182,7 @@ class KeyframeMeasurements:
         for name, value in arrays.items():
             put(name, value)
         put("strict", bool(self.strict))
+        put("_moving", bool(np.any(ta > 0.0) or np.any(ts > 0.0)))
         if self.moving and self.gravity_e is not None:
             g = np.asarray(self.gravity_e, dtype=np.float64)
             if g.shape != (3,) or not np.all(np.isfinite(g)):
@@ -202,7 +204,7 @@ class KeyframeMeasurements:
     @property
     def moving(self) -> bool:
         """Whether a measurement lies after the keyframe (the factor then reads a velocity)."""
-        return bool(np.any(self.alt_tau > 0.0) or np.any(self.shot_tau > 0.0))
+        return self._moving
 
 
 def keyframe_factor(

@@ -73,10 +73,10 @@ from gravfg.estimators.smoother.imu_model import (
 from gravfg.estimators.smoother.linearisation import SmoothedMap
 from gravfg.factors import (
     KeyframeMeasurements,
-    gradiometer_residuals,
     keyframe_factor,
     max_mixture_factor,
 )
+from gravfg.factors.gradiometer import _shot_terms
 from gravfg.maps.accuracy import equivalent_white_factor
 
 MAX_ITERATIONS = 15  #: Gauss-Newton iterations at most
@@ -857,6 +857,7 @@ class KeyframeAssembly:
         # keyframe 0's predicted covariance is its prior's: the horizontal sigmas it is told (a
         # cold start's 10 km; a local slope there moved the first estimate by 7 km)
         self.cov0 = np.diag(np.asarray(problem.x0_sigma["position"], float)[:2] ** 2)
+        self._smap = None  # the last smoothed map, by its covariance's bytes
         t = problem.shots.t
         self.shot_dt = float(np.median(np.diff(t))) if t.size > 1 else problem.kf
 
@@ -893,13 +894,12 @@ class KeyframeAssembly:
         problem = self.problem
         if not self.statistical or not np.all(np.isfinite(pred)) or rows.size == 0:
             return problem.database, np.zeros(rows.size)
-        smap = SmoothedMap(problem.database, pred)
-        lla = earth.ecef_to_lla(p_e)
-        omega = smap.residual_variances(lla[:, 0], lla[:, 1], lla[:, 2])
-        if c is None:
-            _, _, c = gradiometer_residuals(p_e, problem.s0[rows], problem.s1[rows],
-                                            problem.model, problem.database,
-                                            with_offset_jacobian=True)  # fmt: skip
+        smap = self._smoothed_map(pred)
+        lat, lon, h = np.ascontiguousarray(earth.ecef_to_lla(p_e).T)
+        omega = smap.residual_variances(lat, lon, h)
+        if c is None:  # (gradiometer_residuals' at these points, without its checks)
+            c = _shot_terms(lat, lon, h, problem.s0[rows], problem.s1[rows], problem.model,
+                            problem.database, False, None, gradient=False)[3]  # fmt: skip
         # the fit's error is nearly the same for the shots of one correlation distance: as
         # white noise it carries the correlated error's information only inflated by the
         # shots that share it (the equivalent-white factor of the PF's map error; inf at a
@@ -907,6 +907,13 @@ class KeyframeAssembly:
         n_c = equivalent_white_factor(speed * self.shot_dt, LINEARISATION_DISTANCE_M)
         var = np.where(omega > 0.0, c**2 * omega * n_c, 0.0)
         return smap, var
+
+    def _smoothed_map(self, pred: np.ndarray) -> SmoothedMap:
+        """The map smoothed over ``pred``: one for both of a keyframe's factors."""
+        key = np.asarray(pred, float).tobytes()
+        if self._smap is None or self._smap[0] != key:
+            self._smap = (key, SmoothedMap(self.problem.database, pred))
+        return self._smap[1]
 
     def tied(self, k: int, alt_rows, shot_rows, base, pred, speed: float) -> list:
         """Keyframe k's factors for these measurement rows, placed from its state ``base``.
