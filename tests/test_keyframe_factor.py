@@ -189,3 +189,68 @@ def test_the_measurements_must_be_a_bundle():
     """The keyword arguments of the factor are the bundle's: anything else is named."""
     with pytest.raises(ValueError, match="measurements = .*: expected a KeyframeMeasurements"):
         keyframe_factor(X(0), dict(alt_h=[1.0], alt_sigma=1.0))
+
+
+def test_jacobians_through_the_smoothed_map_match_central_differences(rng):
+    """Shots read through the statistically linearised map (the realistic world's online
+    smoother): of a quadratic field the smoothed map is quadratic too and its fitted slope is
+    its exact gradient (the 5 x 5 rule is exact there), so the compiled nodes, fits and rows
+    must give Jacobians that match central differences (1 m steps, curvature ~3e-14 s^-2/m^2:
+    relative errors ~1e-4 of the slope at most, the bound 1e-3)."""
+    from test_linearisation import H0, LAT0, LON0, SIGMA, _Quadratic
+
+    from gravfg.estimators.smoother.linearisation import SmoothedMap
+
+    smap = SmoothedMap(_Quadratic(), SIGMA)
+    r0 = earth.lla_to_ecef(np.array([[LAT0, LON0, H0]]))[0]
+    for _ in range(5):
+        pose = gtsam.Pose3(gtsam.Rot3.RzRyRx(*rng.normal(0.0, 1.0, 3)),
+                           r0 + rng.normal(0.0, 2000.0, 3))  # fmt: skip
+        vel = rng.normal(0.0, 100.0, 3)
+        case = _case(rng, pose, vel)
+        lla = geodetic(pose.translation()[None])
+        dgz = float(smap.evaluate(lla[0, 0], lla[0, 1], lla[0, 2]).dgz_dz)
+        s = np.array([shot_near_ellipse(rng, dgz) for _ in range(4)])
+        case.update(s0=s[:, 0], s1=s[:, 1], database=smap)
+        f = keyframe_factor(X(0), KeyframeMeasurements(**case), velocity_key=V(0))
+        vals = _values(pose, vel)
+        A = f.linearize(vals).jacobian()[0] * f.noiseModel().sigmas()[:, None]
+        num = np.empty((f.dim(), 9))
+        for i in range(9):
+            d = np.zeros(9)
+            d[i] = 1e-3 if i < 3 else (1.0 if i < 6 else 0.5)
+            plus = _values(pose.retract(d[:6]), vel + d[6:])
+            minus = _values(pose.retract(-d[:6]), vel - d[6:])
+            num[:, i] = (f.unwhitenedError(plus) - f.unwhitenedError(minus)) / (2 * d[i])
+        scale = np.abs(num).max(axis=1, keepdims=True)
+        np.testing.assert_allclose(A, num, rtol=1e-3, atol=1e-6 * float(scale.min()))
+        assert np.any(A[2:] != 0.0)  # the shots' rows do read the smoothed map
+
+
+def test_shot_rows_are_the_numpy_forms_to_the_bit(rng):
+    """The compiled shot rows (residual, map slopes, d res / d dgz_dz; 0 outside coverage,
+    the map-error offset added) are those of the ellipse solver and the map as numpy combines
+    them, to the bit: the batch smoother's gradiometer_residuals serves both smoothers."""
+    from gravfg import instrument
+
+    lla = np.vstack([geodetic(p.translation()[None]) for p in random_poses(rng, 12)])
+    lla[3, :2] = 0.1  # outside the map
+    dgz = np.asarray(MAP.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], strict=False).dgz_dz)
+    s = np.array([shot_near_ellipse(rng, float(d)) if np.isfinite(d) else (0.3, 0.4)
+                  for d in dgz])  # fmt: skip
+    off = rng.normal(0.0, 1e-9, 12)
+    r = earth.lla_to_ecef(lla)
+    res, jac, c = gradiometer_residuals(r, s[:, 0], s[:, 1], MODEL, MAP, dgz_offset=off,
+                                        with_offset_jacobian=True)  # fmt: skip
+    mv = MAP.evaluate(*geodetic(r).T, strict=False)
+    ok = np.isfinite(mv.dgz_dz)
+    k = MODEL.k_phase
+    dphi = k * np.where(ok, mv.dgz_dz + off, 0.5 * np.pi / k)
+    ed = instrument.ellipse_distance(s[:, 0], s[:, 1], dphi, MODEL.bias0, MODEL.bias1)
+    c_ref = np.where(ok, ed.d_signed_d_dphi * k, 0.0)
+    np.testing.assert_array_equal(res, np.where(ok, ed.signed, 0.0))
+    np.testing.assert_array_equal(c, c_ref)
+    n_e, e_e, _ = (earth.C_en(*geodetic(r)[:, :2].T)[..., :, j] for j in range(3))
+    cn, ce = np.where(ok, c_ref * mv.d_north, 0.0), np.where(ok, c_ref * mv.d_east, 0.0)
+    np.testing.assert_array_equal(jac, cn[:, None] * n_e + ce[:, None] * e_e)
+    assert res[3] == 0.0 and c[3] == 0.0 and np.all(jac[3] == 0.0)

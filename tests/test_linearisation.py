@@ -131,3 +131,45 @@ def test_points_in_one_call_are_each_points_own_evaluation():
         for f in ("dgz_dz", "d_north", "d_east"):
             assert getattr(many, f)[i] == float(getattr(one, f))
     assert m.evaluate(lat, lon, h, gradient=False).d_north is None
+
+
+def _reference_fit(m, db, lat, lon, h):
+    """The fit of one point as the per-point numpy form computes it (the module's notes)."""
+    r_n, r_e = radii_kernel(lat)
+    la = lat + m.offsets[:, 0] / (r_n + h)
+    lo = lon + m.offsets[:, 1] / ((r_e + h) * np.cos(lat))
+    mv = db.evaluate(la, lo, np.full(la.size, h), gradient=True, strict=False)
+    w, g = m.weights, np.asarray(mv.dgz_dz, float)
+    mean = float(w @ g)
+    var = float(w @ (g - mean) ** 2)
+    beta = (w * (g - mean)) @ m._z
+    mean_grad = np.array([w @ mv.d_north, w @ mv.d_east])
+    slope, explained = np.zeros(2), 0.0
+    for j in range(2):
+        sig = m._sig[j]
+        unit = m._axes[:, j] / sig if sig > 0.0 else np.eye(2)[j]
+        along = beta[j] / sig if sig > 1.0 else float(unit @ mean_grad)
+        slope += along * unit
+        explained += beta[j] ** 2 if sig > 1.0 else (sig * along) ** 2
+    omega = max(var - explained, 0.0) if np.all(np.isfinite(g)) else 0.0
+    return mean, slope, omega
+
+
+@pytest.mark.parametrize("cov", [SIGMA, np.diag([0.25, 4.0e6]), np.diag([1.0e8, 1.0e8])],
+                         ids=["correlated", "one narrow axis", "cold start"])  # fmt: skip
+def test_a_keyframes_shots_fitted_at_once_are_the_per_point_fits_to_the_bit(cov):
+    """The compiled pass over every shot's nodes (one map query, one fit per shot) gives each
+    point's numpy fit exactly: the same nodes, BLAS's sums, NaN outside coverage (Omega 0)."""
+    db = default_database()
+    m = SmoothedMap(db, cov)
+    lat = np.radians([47.0, 48.5, 50.2, 53.3, 10.0])  # (the last outside every layer)
+    lon = np.radians([1.0, -0.5, 2.0, -2.9, 60.0])
+    h = np.array([3000.0, 2950.0, 3100.0, 3000.0, 3000.0])
+    many = m.evaluate(lat, lon, h)
+    omegas = m.residual_variances(lat, lon, h)
+    for i in range(lat.size):
+        mean, slope, omega = _reference_fit(m, db, lat[i], lon[i], h[i])
+        got = [many.dgz_dz[i], many.d_north[i], many.d_east[i], omegas[i]]
+        np.testing.assert_array_equal(got, [mean, slope[0], slope[1], omega])
+        assert m.residual_variance(lat[i], lon[i], h[i]) == omega
+    assert np.isnan(many.dgz_dz[-1]) and omegas[-1] == 0.0
