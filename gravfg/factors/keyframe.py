@@ -54,9 +54,9 @@ from gravfg.factors.gradiometer import (
 def _rows(name: str, tau, offset_b, m: int) -> tuple[np.ndarray, np.ndarray]:
     t = np.zeros(m) if tau is None else np.asarray(tau, dtype=np.float64).reshape(-1)
     o = np.zeros((m, 3)) if offset_b is None else np.asarray(offset_b, dtype=np.float64)
-    if t.shape != (m,) or not np.all(np.isfinite(t)) or np.any(t < 0.0):
+    if t.shape != (m,) or not np.isfinite(t).all() or (t < 0.0).any():
         raise ValueError(f"{name} tau: expected {m} finite times >= 0 after the keyframe, s")
-    if o.shape != (m, 3) or not np.all(np.isfinite(o)):
+    if o.shape != (m, 3) or not np.isfinite(o).all():
         raise ValueError(f"{name} offset_b: expected a finite array of shape ({m}, 3), m")
     return t, o
 
@@ -67,7 +67,7 @@ def _vector(value) -> np.ndarray:
 
 def _sigmas(name: str, value, m: int) -> np.ndarray:
     s = np.broadcast_to(np.asarray(value if value is not None else np.nan, dtype=np.float64), (m,))
-    if not (np.all(np.isfinite(s)) and np.all(s > 0.0)):
+    if not (np.isfinite(s).all() and (s > 0.0).all()):
         raise ValueError(f"{name} = {value!r}: expected standard deviations > 0 for {m} rows")
     return s
 
@@ -79,7 +79,7 @@ def _error_rows(alt_row, map_row) -> dict[str, np.ndarray]:
         if r is None:
             continue
         rr = np.atleast_1d(np.asarray(r, dtype=np.float64))
-        if rr.ndim != 1 or not np.all(np.isfinite(rr)) or (d and rr.size != d):
+        if rr.ndim != 1 or not np.isfinite(rr).all() or (d and rr.size != d):
             raise ValueError(f"{name} = {r!r}: expected a finite vector of the states")
         d = rr.size
         rows[name] = rr
@@ -154,14 +154,14 @@ class KeyframeMeasurements:
     def __post_init__(self) -> None:
         put = partial(object.__setattr__, self)
         h = _vector(self.alt_h)
-        if not np.all(np.isfinite(h)):
+        if not np.isfinite(h).all():
             raise ValueError(
                 "alt_h: expected finite altimeter readings (leave missing ones out), m"
             )
         ta, oa = _rows("altimeter", self.alt_tau, self.alt_offset_b, h.size)
         a0, a1 = _vector(self.s0), _vector(self.s1)
         ms = a0.size
-        if a1.shape != (ms,) or not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1))):
+        if a1.shape != (ms,) or not (np.isfinite(a0).all() and np.isfinite(a1).all()):
             raise ValueError(
                 f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)"
             )
@@ -182,10 +182,10 @@ class KeyframeMeasurements:
         for name, value in arrays.items():
             put(name, value)
         put("strict", bool(self.strict))
-        put("_moving", bool(np.any(ta > 0.0) or np.any(ts > 0.0)))
+        put("_moving", bool((ta > 0.0).any() or (ts > 0.0).any()))
         if self.moving and self.gravity_e is not None:
             g = np.asarray(self.gravity_e, dtype=np.float64)
-            if g.shape != (3,) or not np.all(np.isfinite(g)):
+            if g.shape != (3,) or not np.isfinite(g).all():
                 raise ValueError(
                     f"gravity_e = {self.gravity_e!r}: expected a finite ECEF vector, m/s^2"
                 )

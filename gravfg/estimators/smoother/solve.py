@@ -697,6 +697,9 @@ class OnlineOutputs:
         self.e_f = np.full((n, n_errors), np.nan)
         self.restarted = np.zeros(n, bool)
         self.acquired = np.zeros(n, bool)
+        # keyframe -> its smoothed pose marginal: turned to north/east all at once at the end
+        # (the filtered one is read by the next keyframe, the smoothed ones by nothing before)
+        self._smoothed_pose_cov: dict[int, np.ndarray] = {}
 
     def record(self, k: int, est: gtsam.Values, window: SlidingWindow, smoothed: bool) -> None:
         """Keyframe k's estimate in ``est`` and its marginal in ``window``: filtered or smoothed."""
@@ -709,11 +712,15 @@ class OnlineOutputs:
         R[k] = p.rotation().matrix()
         v[k] = est.atVector(V(k))
         c = window.marginal_covariance(X(k))
-        cov[k] = horizontal_cov_ne(c[None], r[k][None], R[k][None])[0]
+        if smoothed:
+            self._smoothed_pose_cov[k] = c
+        else:
+            cov[k] = horizontal_cov_ne(c[None], r[k][None], R[k][None])[0]
 
     def record_pf(self, k: int, pf: tuple, e_est: np.ndarray) -> None:
         """Keyframe k's outputs are the PF's (``_pf_outputs``): it is acquiring."""
         self.acquired[k] = True
+        self._smoothed_pose_cov.pop(k, None)
         self.r_f[k], self.R_f[k], self.v_f[k], self.cov_f[k], _ = pf
         self.r_s[k], self.R_s[k], self.cov_s[k], self.v_s[k] = (
             self.r_f[k], self.R_f[k], self.cov_f[k], self.v_f[k]
@@ -722,6 +729,11 @@ class OnlineOutputs:
 
     def result(self) -> OnlineResult:
         """The outputs as an :class:`OnlineResult`."""
+        if self._smoothed_pose_cov:
+            ks = np.fromiter(self._smoothed_pose_cov, np.int64)
+            c = np.stack(list(self._smoothed_pose_cov.values()))
+            self.cov_s[ks] = horizontal_cov_ne(c, self.r_s[ks], self.R_s[ks])
+            self._smoothed_pose_cov.clear()
         return OnlineResult(
             r_filtered=self.r_f, r_smoothed=self.r_s, R_filtered=self.R_f, R_smoothed=self.R_s,
             cov_filtered=self.cov_f, cov_smoothed=self.cov_s, update_s=self.upd,
