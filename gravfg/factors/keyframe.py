@@ -14,8 +14,9 @@ batch smoother's (:mod:`gravfg.estimators.smoother.graph`). Coriolis over ``tau`
 
 Its error is the column of the altimeter residuals ``h(p) - h_meas`` (m) followed by the
 shots' signed distances to their predicted ellipses (:mod:`gravfg.factors.gradiometer`),
-evaluated together in numpy (the models of :func:`gravfg.factors.altimeter_residuals` and
-:func:`gravfg.factors.gradiometer_residuals`, one geodetic conversion for all rows): one Python
+evaluated together (the models of :func:`gravfg.factors.altimeter_residuals` and
+:func:`gravfg.factors.gradiometer_residuals`; the placement and geodetic conversion, the shots'
+rows and the Jacobians each one compiled pass over all rows, the map one query): one Python
 callback per keyframe instead of one per measurement. Rows are whitened by their own sigmas
 (a diagonal noise model).
 
