@@ -14,8 +14,9 @@ batch smoother's (:mod:`gravfg.estimators.smoother.graph`). Coriolis over ``tau`
 
 Its error is the column of the altimeter residuals ``h(p) - h_meas`` (m) followed by the
 shots' signed distances to their predicted ellipses (:mod:`gravfg.factors.gradiometer`),
-evaluated together in numpy (the models of :func:`gravfg.factors.altimeter_residuals` and
-:func:`gravfg.factors.gradiometer_residuals`, one geodetic conversion for all rows): one Python
+evaluated together (the models of :func:`gravfg.factors.altimeter_residuals` and
+:func:`gravfg.factors.gradiometer_residuals`; the placement and geodetic conversion, the shots'
+rows and the Jacobians each one compiled pass over all rows, the map one query): one Python
 callback per keyframe instead of one per measurement. Rows are whitened by their own sigmas
 (a diagonal noise model).
 
@@ -54,9 +55,9 @@ from gravfg.factors.gradiometer import (
 def _rows(name: str, tau, offset_b, m: int) -> tuple[np.ndarray, np.ndarray]:
     t = np.zeros(m) if tau is None else np.asarray(tau, dtype=np.float64).reshape(-1)
     o = np.zeros((m, 3)) if offset_b is None else np.asarray(offset_b, dtype=np.float64)
-    if t.shape != (m,) or not np.all(np.isfinite(t)) or np.any(t < 0.0):
+    if t.shape != (m,) or not np.isfinite(t).all() or (t < 0.0).any():
         raise ValueError(f"{name} tau: expected {m} finite times >= 0 after the keyframe, s")
-    if o.shape != (m, 3) or not np.all(np.isfinite(o)):
+    if o.shape != (m, 3) or not np.isfinite(o).all():
         raise ValueError(f"{name} offset_b: expected a finite array of shape ({m}, 3), m")
     return t, o
 
@@ -67,7 +68,7 @@ def _vector(value) -> np.ndarray:
 
 def _sigmas(name: str, value, m: int) -> np.ndarray:
     s = np.broadcast_to(np.asarray(value if value is not None else np.nan, dtype=np.float64), (m,))
-    if not (np.all(np.isfinite(s)) and np.all(s > 0.0)):
+    if not (np.isfinite(s).all() and (s > 0.0).all()):
         raise ValueError(f"{name} = {value!r}: expected standard deviations > 0 for {m} rows")
     return s
 
@@ -79,7 +80,7 @@ def _error_rows(alt_row, map_row) -> dict[str, np.ndarray]:
         if r is None:
             continue
         rr = np.atleast_1d(np.asarray(r, dtype=np.float64))
-        if rr.ndim != 1 or not np.all(np.isfinite(rr)) or (d and rr.size != d):
+        if rr.ndim != 1 or not np.isfinite(rr).all() or (d and rr.size != d):
             raise ValueError(f"{name} = {r!r}: expected a finite vector of the states")
         d = rr.size
         rows[name] = rr
@@ -149,18 +150,19 @@ class KeyframeMeasurements:
     axes: Any = None
     #: the rows' sigmas, altimeter first (set when made)
     sigmas: np.ndarray = field(init=False, repr=False)
+    _moving: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         put = partial(object.__setattr__, self)
         h = _vector(self.alt_h)
-        if not np.all(np.isfinite(h)):
+        if not np.isfinite(h).all():
             raise ValueError(
                 "alt_h: expected finite altimeter readings (leave missing ones out), m"
             )
         ta, oa = _rows("altimeter", self.alt_tau, self.alt_offset_b, h.size)
         a0, a1 = _vector(self.s0), _vector(self.s1)
         ms = a0.size
-        if a1.shape != (ms,) or not (np.all(np.isfinite(a0)) and np.all(np.isfinite(a1))):
+        if a1.shape != (ms,) or not (np.isfinite(a0).all() and np.isfinite(a1).all()):
             raise ValueError(
                 f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)"
             )
@@ -181,9 +183,10 @@ class KeyframeMeasurements:
         for name, value in arrays.items():
             put(name, value)
         put("strict", bool(self.strict))
+        put("_moving", bool((ta > 0.0).any() or (ts > 0.0).any()))
         if self.moving and self.gravity_e is not None:
             g = np.asarray(self.gravity_e, dtype=np.float64)
-            if g.shape != (3,) or not np.all(np.isfinite(g)):
+            if g.shape != (3,) or not np.isfinite(g).all():
                 raise ValueError(
                     f"gravity_e = {self.gravity_e!r}: expected a finite ECEF vector, m/s^2"
                 )
@@ -202,7 +205,7 @@ class KeyframeMeasurements:
     @property
     def moving(self) -> bool:
         """Whether a measurement lies after the keyframe (the factor then reads a velocity)."""
-        return bool(np.any(self.alt_tau > 0.0) or np.any(self.shot_tau > 0.0))
+        return self._moving
 
 
 def keyframe_factor(
@@ -253,14 +256,15 @@ def keyframe_factor(
     if error_key is not None:
         rows = _error_rows(m.alt_row, m.map_row)
         keys.append(_check_key(error_key))
-    return gtsam.CustomFactor(noise_model, keys, _Rows(m, g, rows).error)
+    return gtsam.CustomFactor(noise_model, keys, _Rows(m, g, rows, keys).error)
 
 
 class _Rows:
     """The error callback of one keyframe factor: every row placed and evaluated at once."""
 
-    def __init__(self, m: KeyframeMeasurements, g: np.ndarray, rows: dict) -> None:
+    def __init__(self, m: KeyframeMeasurements, g: np.ndarray, rows: dict, keys: list) -> None:
         self.m = m
+        self.keys = tuple(keys)  # (the factor's own: asking it costs a conversion per call)
         self.ma, self.ms = m.n_alt, m.n_shots
         self.moving = m.moving
         self.reads = bool(rows)
@@ -273,13 +277,12 @@ class _Rows:
         self.drift = self.tau[:, None] ** 2 * (0.5 * g)[None, :]
 
     def error(self, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-        ks = this.keys()
+        ks = self.keys
         ma, ms = self.ma, self.ms
         pose = values.atPose3(ks[0])
         rot = pose.rotation().matrix()
         v = values.atVector(ks[1]) if self.moving else _ZERO3
-        lla = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)  # numba
-        lat, lon, hgt = lla[:, 0], lla[:, 1], lla[:, 2]
+        lat, lon, hgt = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)
         e = values.atVector(ks[-1]) if self.reads else None
         res = np.empty(ma + ms)
         res[:ma] = hgt[:ma] - self.m.alt_h
@@ -333,9 +336,12 @@ _EMPTY = np.zeros(0)
 
 @njit(cache=True)
 def _place(t, rot, v, tau, off, drift):  # pragma: no cover - compiled
-    """Geodetic coordinates (m, 3) of the rows at ``t + v tau + rot off + drift``."""
+    """Geodetic coordinates (3, m) of the rows at ``t + v tau + rot off + drift``.
+
+    (Latitudes, longitudes and heights each contiguous: the map reads them as they are.)
+    """
     m = tau.size
-    out = np.empty((m, 3))
+    out = np.empty((3, m))
     for i in range(m):
         x = t[0] + v[0] * tau[i] + drift[i, 0]
         y = t[1] + v[1] * tau[i] + drift[i, 1]
@@ -344,7 +350,7 @@ def _place(t, rot, v, tau, off, drift):  # pragma: no cover - compiled
             x += rot[0, j] * off[i, j]
             y += rot[1, j] * off[i, j]
             z += rot[2, j] * off[i, j]
-        out[i, 0], out[i, 1], out[i, 2] = ecef_to_lla_kernel(x, y, z)
+        out[0, i], out[1, i], out[2, i] = ecef_to_lla_kernel(x, y, z)
     return out
 
 
