@@ -163,13 +163,16 @@ def test_an_estimator_named_twice_on_the_command_line_is_refused(tmp_path):
 
 
 def test_more_workers_than_cores_is_said_not_refused(tmp_path):
-    """More processes than cores makes no run faster: one note, and the run goes on."""
+    """More processes than cores makes no run faster: one note (none with --quiet), and the
+    run goes on."""
     n = (os.cpu_count() or 1) + 1
-    res = ok(gravfg("run", *SHORT, *PF, "--flights", "1", "--workers", n, "--out", "r",
-                    cwd=tmp_path))  # fmt: skip
-    notes = [ln for ln in res.stderr.splitlines() if ln.startswith("note:")]
+    argv = ["run", *SHORT, *PF[:-1], "--flights", "1", "--workers", n]
+    res = ok(gravfg(*argv, "--out", "r", cwd=tmp_path))
+    notes = [ln for ln in res.stderr.splitlines() if "note:" in ln]
     assert len(notes) == 1 and f"--workers {n} is more than" in notes[0], res.stderr
     assert (tmp_path / "r" / "summary.json").exists()
+    res = ok(gravfg(*argv, "--quiet", "--out", "q", cwd=tmp_path))
+    assert "note:" not in res.stderr, res.stderr
 
 
 def test_thousands_of_waypoints_are_refused_at_once(tmp_path):

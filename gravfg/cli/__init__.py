@@ -85,7 +85,8 @@ def _executor(args: argparse.Namespace) -> Iterator:
     if args.workers is not None and args.workers <= 0:
         raise CliError(f"--workers {args.workers}: expected a positive integer")
     cores = os.cpu_count() or 1
-    if args.workers is not None and args.workers > cores and not args.scheduler:
+    quiet = getattr(args, "quiet", False)
+    if args.workers is not None and args.workers > cores and not args.scheduler and not quiet:
         # allowed (a user may want it), but no run gets faster: say so once
         print(
             f"note: --workers {args.workers} is more than this machine's {cores} cores; the "
