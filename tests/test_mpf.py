@@ -204,6 +204,23 @@ def test_sparse_prediction_equals_the_dense_kernel_bit_for_bit():
     assert mpf._sparse_rows(F)[1].size < 0.6 * F.size  # the zeros are skipped
 
 
+def test_sparse_altimeter_update_equals_the_dense_kernel_bit_for_bit():
+    """The particles' measurement update by ``C``'s non-zero entries takes each particle's terms
+    in the dense kernel's order: the same means and log-weights to the bit."""
+    rng = np.random.default_rng(11)
+    n, nl, nz = 41, 13, 1
+    C = np.zeros((nz, nl))
+    C[0, [2, 7]] = rng.standard_normal(2)  # a height reading sees few linear states
+    K = rng.standard_normal((nl, nz))
+    z, Sinv = rng.standard_normal(nz), np.array([[2.5]])
+    ml, logw = rng.standard_normal((n, nl)), rng.standard_normal(n)
+    m1, w1, m2, w2 = ml.copy(), logw.copy(), ml.copy(), logw.copy()
+    mpf._update_particles(m1, w1, C, K, z, Sinv)
+    mpf._update_particles_sparse(m2, w2, *mpf._sparse_rows(C), K, z, Sinv)
+    assert np.array_equal(m1, m2) and np.array_equal(w1, w2)
+    assert not np.array_equal(m1, ml)  # the update did something
+
+
 def test_signal_likelihood_kernel_equals_the_numpy_form():
     """The "signal" shot noise's one-pass log-likelihood equals the numpy form it replaces
     (the signal model's variance, its floor, the white map term, the Gaussian) to 1e-12
