@@ -1,5 +1,6 @@
 """Strapdown INS: error-free reproduction, stationary tolerance table, Schuler oscillation."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -149,3 +150,31 @@ def test_imu_noise_chunking_invariant(paper):
     b2 = e.measure(f[300:], w[300:], r)
     assert np.array_equal(a[0], np.vstack([b1[0], b2[0]]))
     assert np.array_equal(a[1], np.vstack([b1[1], b2[1]]))
+
+
+def _blas_fuses() -> bool:
+    """Whether numpy's matmul rounds each product-sum once (FMA), as OpenBLAS does on FMA CPUs."""
+    a = np.array([[1.0, 1.0 + 2.0**-30, 0.0]])
+    m = np.array([[-(1.0 + 2.0**-29), 1.0 + 2.0**-30, 0.0]] * 3)
+    return bool((a @ m.T)[0, 0] != 0.0)
+
+
+def test_imu_measure_is_the_numpy_form(paper, paper_truth):
+    """The compiled corruption gives the numpy form's samples (to the bit where BLAS fuses)."""
+    f, w = paper_truth.f_ib_b[:20000], paper_truth.omega_ib_b[:20000]
+    big = np.random.default_rng(2).normal(0.0, 50.0, (5000, 3))
+    no_accel_noise = dataclasses.replace(ImuErrors.draw(paper.ins, np.random.default_rng(4)),
+                                         accel_noise_sd=0.0)  # fmt: skip
+    for e in (ImuErrors.draw(paper.ins, np.random.default_rng(1)), ImuErrors.none(),
+              no_accel_noise):  # fmt: skip
+        for ff, ww in ((f, w), (big, -big), (f[::7], w[::7])):
+            a = e.measure(ff, ww, np.random.default_rng(9))
+            b = e.measure_reference(ff, ww, np.random.default_rng(9))
+            for x, y in zip(a, b, strict=True):
+                if _blas_fuses():
+                    assert np.array_equal(x, y)
+                else:
+                    np.testing.assert_allclose(x, y, rtol=4e-16, atol=0.0)
+    with pytest.raises(ValueError, match=r"f_true \(10, 3\) and w_true \(9, 3\)"):
+        ImuErrors.none().measure(np.zeros((10, 3)), np.zeros((9, 3)), np.random.default_rng(0))
+

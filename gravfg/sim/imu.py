@@ -25,6 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from gravfg.config import Ins
 
@@ -115,6 +119,27 @@ class ImuErrors:
         -------
         f_meas, w_meas : ndarray, shape (n, 3)
         """
+        f_true = _samples("f_true", f_true)
+        w_true = _samples("w_true", w_true)
+        if f_true.shape != w_true.shape:
+            raise ValueError(
+                f"ImuErrors.measure: f_true {f_true.shape} and w_true {w_true.shape}: expected "
+                "the same shape (n, 3)"
+            )
+        n = f_true.shape[0]
+        noisy = self.accel_noise_sd > 0 or self.gyro_noise_sd > 0
+        # one draw for both sensors, as a block of the flight's stream (block-invariant)
+        noise = rng.standard_normal((n, 6)) if noisy else np.empty((0, 6))
+        f = np.empty((n, 3))
+        w = np.empty((n, 3))
+        _corrupt(f_true, self.accel_M, self.accel_bias, self.accel_noise_sd, noise, 0, noisy, f)
+        _corrupt(w_true, self.gyro_M, self.gyro_bias, self.gyro_noise_sd, noise, 3, noisy, w)
+        return f, w
+
+    def measure_reference(
+        self, f_true: np.ndarray, w_true: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`measure` in numpy: the form the compiled one reproduces (for the tests)."""
         n = f_true.shape[0]
         f = f_true + f_true @ self.accel_M.T + self.accel_bias
         w = w_true + w_true @ self.gyro_M.T + self.gyro_bias
@@ -123,3 +148,44 @@ class ImuErrors:
             f += self.accel_noise_sd * noise[:, :3]
             w += self.gyro_noise_sd * noise[:, 3:]
         return f, w
+
+
+def _samples(name: str, a) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"ImuErrors.measure: {name} has shape {a.shape}: expected (n, 3)")
+    return a
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (LLVM's fma; exact in software where the CPU has none)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64"
+        )
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@njit(cache=True)
+def _corrupt(true, M, bias, sd, noise, col, noisy, out):  # pragma: no cover - compiled
+    """``out = true + true @ M.T + bias (+ sd * noise[:, col:col + 3])`` in one pass.
+
+    The product is summed as OpenBLAS's FMA kernels sum numpy's ``true @ M.T`` (fused
+    multiply-adds in column order), then the sums are rounded in the numpy form's order, so
+    the samples are those of :meth:`ImuErrors.measure_reference` to the bit on such machines,
+    without the BLAS call (whose threads crowd a shared machine) and its temporaries.
+    """
+    for i in range(true.shape[0]):
+        a0, a1, a2 = true[i, 0], true[i, 1], true[i, 2]
+        for j in range(3):
+            p = _fma(a2, M[j, 2], _fma(a1, M[j, 1], a0 * M[j, 0]))
+            v = (true[i, j] + p) + bias[j]
+            if noisy:
+                v = v + sd * noise[i, col + j]
+            out[i, j] = v
