@@ -174,3 +174,31 @@ def test_missing_layer_says_the_exact_command_that_builds_it(tmp_path, monkeypat
     grid = s.with_overrides({"map.database": "egm2008_d1000", "map.layers": []})
     with pytest.raises(MapError, match=r"gravfg map build --region S N W E --height H --out"):
         GravityDatabase.from_config(grid.map)
+
+
+def test_a_cloud_at_one_height_is_served_as_any_other_points():
+    # The particle filter's call (1-D float64 lat/lon, one scalar height) takes a short path;
+    # it must give the general path's numbers to the bit, off-map points and errors included.
+    db = default_database()
+    rng = np.random.default_rng(3)
+    lat = np.radians(50.0) + rng.normal(0.0, 2e-3, 300)
+    lon = np.radians(-1.0) + rng.normal(0.0, 2e-3, 300)
+    lat[[7, 11]] = [math.radians(58.0), np.nan]  # off the grid, not a number
+    for h in (3000.0, np.float64(3123.4)):
+        for gradient in (True, False):
+            fast = db.evaluate(lat, lon, h, gradient=gradient, strict=False)
+            slow = db.evaluate(list(lat), list(lon), np.full(lat.size, h), gradient, False)
+            for name in ("dgz_dz", "disturbance", "d_north", "d_east", "layer"):
+                a, b = getattr(fast, name), getattr(slow, name)
+                assert (a is None) == (b is None) == (not gradient and name.startswith("d_"))
+                if a is not None:
+                    assert a.shape == (300,) and np.array_equal(a, b, equal_nan=True), name
+    assert list(fast.layer[[7, 11]]) == [-1, -1]
+    with pytest.raises(OutsideCoverageError, match=r"2 point\(s\) outside every layer, first"):
+        db.evaluate(lat, lon, 3000.0)
+    with pytest.raises(OutsideCoverageError, match="outside its height band"):
+        db.evaluate(lat[:5], lon[:5], 4500.0)
+    scaled = GravityDatabase(db.layers, 2.0).evaluate(lat, lon, 3000.0, strict=False)
+    ref = GravityDatabase(db.layers, 2.0).evaluate(lat[:, None], lon[:, None], 3000.0, strict=False)
+    assert np.array_equal(scaled.dgz_dz, ref.dgz_dz[:, 0], equal_nan=True)
+    assert np.array_equal(scaled.d_north, ref.d_north[:, 0], equal_nan=True)

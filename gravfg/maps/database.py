@@ -168,22 +168,38 @@ class GravityDatabase:
         -------
         MapValues
         """
-        la, lo, hh, shape = _flatten(lat, lon, h)
-        n = la.size
-        out = np.full((4, n), np.nan)
-        which = np.full(n, -1, dtype=np.int64)
+        gradient = bool(gradient)
+        if (
+            type(lat) is np.ndarray
+            and type(lon) is np.ndarray
+            and lat.ndim == 1
+            and lat.shape == lon.shape
+            and lat.dtype == np.float64
+            and lon.dtype == np.float64
+            and lat.flags.c_contiguous
+            and lon.flags.c_contiguous
+            and type(h) in _SCALARS
+        ):  # a cloud at one height (the particle filter's call): the buffers in one call
+            la, lo, shape = lat, lon, lat.shape
+            hh, out, which = _cloud_buffers(lat.shape[0], float(h))
+        else:
+            la, lo, hh, shape = _flatten(lat, lon, h)
+            out, which = _outputs(la.size)
         for i, (geom, fields, normal, rows, land, land_only) in enumerate(self._packed):
             layer_kernel(la, lo, hh, geom, fields, normal, rows, land, land_only, i, gradient,
                          out, which)  # fmt: skip
-        bad = which < 0
-        if bad.any():
+        if _unserved(which):
             if strict:
                 raise self._coverage_error(la, lo, hh, which)
-            which[bad] = -1
+            which[which < 0] = -1
         if self.disturbance_scale != 1.0:
             k = self.disturbance_scale
             out[0] += (k - 1.0) * out[1]
             out[1:] *= k
+        if len(shape) == 1:  # the rows are already of the input's shape
+            return MapValues(
+                out[0], out[1], out[2] if gradient else None, out[3] if gradient else None, which
+            )
         return MapValues(
             dgz_dz=out[0].reshape(shape),
             disturbance=out[1].reshape(shape),
@@ -418,6 +434,31 @@ def _project_parts(parts, M):  # pragma: no cover - compiled
                   + m_ne * 0.5 * (parts[3, i] + parts[4, i]) + m_nd * parts[5, i]
                   + m_ed * parts[6, i])  # fmt: skip
     return out
+
+
+_SCALARS = (float, np.float64)
+
+
+@njit(cache=True)
+def _outputs(n):  # pragma: no cover - compiled
+    """The layer kernels' output for n points (NaN: not served) and ``which`` (-1: none yet)."""
+    return np.full((4, n), np.nan), np.full(n, -1, dtype=np.int64)
+
+
+@njit(cache=True)
+def _cloud_buffers(n, h):  # pragma: no cover - compiled
+    """:func:`_outputs` and the heights of n points all at ``h``, in one call."""
+    out, which = _outputs(n)
+    return np.full(n, h), out, which
+
+
+@njit(cache=True)
+def _unserved(which):  # pragma: no cover - compiled
+    """Whether some point is not served (``which < 0``)."""
+    for k in range(which.shape[0]):
+        if which[k] < 0:
+            return True
+    return False
 
 
 def _flatten(lat, lon, h):
