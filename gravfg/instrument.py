@@ -419,6 +419,16 @@ def _ellipse_distance_kernel(s0, s1, dphi, b0, b1, n):
 
 
 _SCALARS = (float, int, np.float64)
+
+
+@njit(cache=True, error_model="numpy")
+def _ellipse_distance_cloud(s0, s1, dphi, bias0, bias1):  # pragma: no cover - compiled
+    """:func:`_ellipse_distance_kernel` for one shot (scalars) against a 1-D ``dphi``."""
+    a0, a1, b0, b1 = np.empty(1), np.empty(1), np.empty(1), np.empty(1)
+    a0[0], a1[0], b0[0], b1[0] = s0, s1, bias0, bias1
+    return _ellipse_distance_kernel(a0, a1, dphi, b0, b1, dphi.shape[0])
+
+
 _ARG_NAMES = ("s0", "s1", "dphi", "bias0", "bias1")
 
 
@@ -474,17 +484,13 @@ def ellipse_distance(s0, s1, dphi, bias0=0.0, bias1=0.0) -> EllipseDistance:
         and dphi.ndim == 1
         and dphi.flags.c_contiguous
         and dphi.shape[0] > 0
-        and all(type(v) in _SCALARS for v in (s0, s1, bias0, bias1))
+        and type(s0) in _SCALARS
+        and type(s1) in _SCALARS
+        and type(bias0) in _SCALARS
+        and type(bias1) in _SCALARS
     ):  # the particle filter's call: one shot against many particles, ~1 us of overhead
         return EllipseDistance(
-            *_ellipse_distance_kernel(
-                np.array([s0], dtype=np.float64),
-                np.array([s1], dtype=np.float64),
-                dphi,
-                np.array([bias0], dtype=np.float64),
-                np.array([bias1], dtype=np.float64),
-                dphi.shape[0],
-            )
+            *_ellipse_distance_cloud(float(s0), float(s1), dphi, float(bias0), float(bias1))
         )
     arrs = [
         _flat_float(name, v)

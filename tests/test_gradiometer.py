@@ -485,3 +485,17 @@ def test_fit_bad_input_and_too_few_shots():
         t, g, NOISE_FREE, np.random.default_rng(14), laser_phase=np.ones(30)
     )
     assert np.isnan(ellipse_fit.fit_gradient(same, NOISE_FREE, 20)).all()
+
+
+def test_one_shot_against_a_cloud_is_the_general_path_to_the_bit():
+    # The particle filter's call (scalar signals and biases, a 1-D dphi) takes a short path.
+    rng = np.random.default_rng(11)
+    dphi = np.concatenate([rng.normal(0.6, 0.3, 200), [0.0, np.pi, np.pi / 2, np.nan]])
+    for s0, s1, b0, b1 in ((0.31, -0.22, 0.0, 0.0), (np.float64(0.9), 1, 0.01, np.float64(-0.02)),
+                           (math.nan, 0.1, 0.0, 0.0), (0, 0, 0, 0)):  # fmt: skip
+        fast = instrument.ellipse_distance(s0, s1, dphi, b0, b1)
+        slow = instrument.ellipse_distance(*(np.array([v], float) for v in (s0, s1)), dphi,
+                                           np.array(b0, float), np.array([b1], float))  # fmt: skip
+        for f in dataclasses.fields(fast):
+            a, b = getattr(fast, f.name), getattr(slow, f.name)
+            assert a.shape == dphi.shape and np.array_equal(a, b, equal_nan=True), f.name
