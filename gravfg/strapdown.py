@@ -171,23 +171,46 @@ def propagate(
     -------
     ndarray, shape (n // out_every, 15)
         Recorded states (empty when ``out_every`` is 0).
+
+    Raises
+    ------
+    ValueError
+        If ``x`` is not a float array of shape (15,) (it is updated in place), the samples
+        are not two arrays of one shape (n, 3), or ``steps_per_alt`` is not positive.
     """
-    n = f_ib_b.shape[0]
-    rows = n // out_every if out_every > 0 else 0
-    out = np.empty((rows, STATE_SIZE))
+    f = np.ascontiguousarray(f_ib_b, dtype=np.float64)
+    w = np.ascontiguousarray(omega_ib_b, dtype=np.float64)
+    # the compiled loop reads and writes unchecked: a wrong shape would touch foreign memory
+    if not isinstance(x, np.ndarray) or x.shape != _STATE_SHAPE or x.dtype != np.float64:
+        raise ValueError(
+            f"propagate: x = {_describe(x)}: expected a float64 array of shape (15,), the "
+            "packed state, updated in place"
+        )
+    if f.ndim != 2 or f.shape[1] != 3 or w.shape != f.shape:
+        raise ValueError(
+            f"propagate: f_ib_b {f.shape} and omega_ib_b {w.shape}: expected two arrays of "
+            "one shape (n, 3)"
+        )
+    spa = int(steps_per_alt)
+    if spa < 1:
+        raise ValueError(f"propagate: steps_per_alt = {steps_per_alt!r}: expected >= 1")
+    every = int(out_every)
+    out = np.empty((f.shape[0] // every if every > 0 else 0, STATE_SIZE))
     _propagate(
-        x,
-        np.ascontiguousarray(f_ib_b, dtype=float),
-        np.ascontiguousarray(omega_ib_b, dtype=float),
-        float(dt),
-        np.ascontiguousarray(altitude, dtype=float),
-        int(steps_per_alt),
-        loop.k_h,
-        loop.k_v,
-        int(out_every),
-        out,
-    )
+        x, f, w, float(dt), np.ascontiguousarray(altitude, dtype=np.float64), spa, loop.k_h,
+        loop.k_v, every, out,
+    )  # fmt: skip
     return out
+
+
+_STATE_SHAPE = (STATE_SIZE,)
+
+
+def _describe(x) -> str:
+    """A short description of a wrong state argument: its type, shape and dtype."""
+    if isinstance(x, np.ndarray):
+        return f"array of shape {x.shape} and dtype {x.dtype}"
+    return f"{type(x).__name__}"
 
 
 def unpack(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

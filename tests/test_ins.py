@@ -178,3 +178,18 @@ def test_imu_measure_is_the_numpy_form(paper, paper_truth):
     with pytest.raises(ValueError, match=r"f_true \(10, 3\) and w_true \(9, 3\)"):
         ImuErrors.none().measure(np.zeros((10, 3)), np.zeros((9, 3)), np.random.default_rng(0))
 
+
+def test_propagate_refuses_a_state_or_samples_it_would_overrun():
+    x0, f, w, dt = stationary(0.8, 100.0, 2)
+    alt = np.full(2, 100.0)
+    with pytest.raises(ValueError, match=r"x = array of shape \(14,\).*expected a float64"):
+        strapdown.propagate(x0[:14].copy(), f, w, dt, alt, 100, LOOP)
+    with pytest.raises(ValueError, match=r"x = list"):
+        strapdown.propagate(list(x0), f, w, dt, alt, 100, LOOP)
+    with pytest.raises(ValueError, match=r"f_ib_b \(200, 3\) and omega_ib_b \(150, 3\)"):
+        strapdown.propagate(x0.copy(), f, w[:150], dt, alt, 100, LOOP)
+    with pytest.raises(ValueError, match=r"steps_per_alt = 0"):
+        strapdown.propagate(x0.copy(), f, w, dt, alt, 0, LOOP)
+    x = x0.copy()
+    strapdown.propagate(x, f, w, dt, alt, 100, LOOP)  # a good call still integrates in place
+    assert x[0] == pytest.approx(0.8, abs=1e-9) and np.isfinite(x).all()
