@@ -118,6 +118,11 @@ class ImuErrors:
         Returns
         -------
         f_meas, w_meas : ndarray, shape (n, 3)
+
+        Raises
+        ------
+        ValueError
+            If the samples are not two arrays of one shape (n, 3).
         """
         f_true = _samples("f_true", f_true)
         w_true = _samples("w_true", w_true)
@@ -132,8 +137,13 @@ class ImuErrors:
         noise = rng.standard_normal((n, 6)) if noisy else np.empty((0, 6))
         f = np.empty((n, 3))
         w = np.empty((n, 3))
-        _corrupt(f_true, self.accel_M, self.accel_bias, self.accel_noise_sd, noise, 0, noisy, f)
-        _corrupt(w_true, self.gyro_M, self.gyro_bias, self.gyro_noise_sd, noise, 3, noisy, w)
+        for true, M, bias, sd, col, out in (
+            (f_true, self.accel_M, self.accel_bias, self.accel_noise_sd, 0, f),
+            (w_true, self.gyro_M, self.gyro_bias, self.gyro_noise_sd, 3, w),
+        ):
+            M = np.asarray(M, dtype=np.float64).reshape(3, 3)
+            bias = np.asarray(bias, dtype=np.float64).reshape(3)
+            _corrupt(true, M, bias, float(sd), noise, col, noisy, out)
         return f, w
 
     def measure_reference(
