@@ -268,7 +268,7 @@ def _quadrant_closest(e0, e1, y0, y1):
 
 @njit(cache=True, error_model="numpy")
 def _ellipse_distance_kernel(s0, s1, dphi, b0, b1, n):
-    """Distance, signed distance, u* and d(signed)/d(dphi) for n broadcast elements.
+    """Distance, signed distance, u* and d(signed)/d(dphi) for n broadcast elements, (4, n).
 
     Each input is 1-D of length n or 1 (broadcast). Pass 1 does the trigonometry; pass 2 runs
     two branch-free Halley steps of the root function for every element (SIMD-vectorised by
@@ -369,11 +369,12 @@ def _ellipse_distance_kernel(s0, s1, dphi, b0, b1, n):
             cp[i] = c1
             cq[i] = c0
         inside[i] = ins
-    # --- pass 4: outputs ---
-    dist = np.empty(n)
-    sgn = np.empty(n)
-    phi = np.empty(n)
-    der = np.empty(n)
+    # --- pass 4: outputs, the rows of one array (one to hand back to Python, not four) ---
+    res = np.empty((4, n))
+    dist = res[0]
+    sgn = res[1]
+    phi = res[2]
+    der = res[3]
     for i in range(n):
         ca = SQRT2 * ch[i]
         cb = SQRT2 * sh[i]
@@ -415,7 +416,7 @@ def _ellipse_distance_kernel(s0, s1, dphi, b0, b1, n):
             sgn[i] = np.nan
             phi[i] = np.nan
             der[i] = np.nan
-    return dist, sgn, phi, der
+    return res
 
 
 _SCALARS = (float, int, np.float64)
@@ -489,9 +490,8 @@ def ellipse_distance(s0, s1, dphi, bias0=0.0, bias1=0.0) -> EllipseDistance:
         and type(bias0) in _SCALARS
         and type(bias1) in _SCALARS
     ):  # the particle filter's call: one shot against many particles, ~1 us of overhead
-        return EllipseDistance(
-            *_ellipse_distance_cloud(float(s0), float(s1), dphi, float(bias0), float(bias1))
-        )
+        r = _ellipse_distance_cloud(float(s0), float(s1), dphi, float(bias0), float(bias1))
+        return EllipseDistance(r[0], r[1], r[2], r[3])
     arrs = [
         _flat_float(name, v)
         for name, v in (("s0", s0), ("s1", s1), ("dphi", dphi), ("bias0", bias0), ("bias1", bias1))
@@ -515,7 +515,5 @@ def ellipse_distance(s0, s1, dphi, bias0=0.0, bias1=0.0) -> EllipseDistance:
     if n == 0:
         e = np.empty(shape)
         return EllipseDistance(e, e.copy(), e.copy(), e.copy())
-    d, sd, u, der = _ellipse_distance_kernel(flat[0], flat[1], flat[2], flat[3], flat[4], n)
-    return EllipseDistance(
-        d.reshape(shape), sd.reshape(shape), u.reshape(shape), der.reshape(shape)
-    )
+    r = _ellipse_distance_kernel(flat[0], flat[1], flat[2], flat[3], flat[4], n)
+    return EllipseDistance(*(r[k].reshape(shape) for k in range(4)))

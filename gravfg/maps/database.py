@@ -181,7 +181,8 @@ class GravityDatabase:
             and type(h) in _SCALARS
         ):  # a cloud at one height (the particle filter's call): the buffers in one call
             la, lo, shape = lat, lon, lat.shape
-            hh, out, which = _cloud_buffers(lat.shape[0], float(h))
+            buf, which = _cloud_buffers(lat.shape[0], float(h))
+            hh, out = buf[0], buf[1:]
         else:
             la, lo, hh, shape = _flatten(lat, lon, h)
             out, which = _outputs(la.size)
@@ -447,9 +448,15 @@ def _outputs(n):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _cloud_buffers(n, h):  # pragma: no cover - compiled
-    """:func:`_outputs` and the heights of n points all at ``h``, in one call."""
-    out, which = _outputs(n)
-    return np.full(n, h), out, which
+    """The heights of n points all at ``h`` (row 0) over :func:`_outputs`'s (rows 1-4).
+
+    One float array rather than two: each array handed back to Python costs about a
+    microsecond.
+    """
+    buf = np.empty((5, n))
+    buf[0] = h
+    buf[1:] = np.nan
+    return buf, np.full(n, -1, dtype=np.int64)
 
 
 @njit(cache=True)
