@@ -175,7 +175,7 @@ def propagate(
     Raises
     ------
     ValueError
-        If ``x`` is not a float array of shape (15,) (it is updated in place), the samples
+        If ``x`` is not a float64 array of shape (15,) (it is updated in place), the samples
         are not two arrays of one shape (n, 3), or ``steps_per_alt`` is not positive.
     """
     f = np.ascontiguousarray(f_ib_b, dtype=np.float64)
