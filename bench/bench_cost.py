@@ -127,14 +127,12 @@ class _Patches:
         self.saved.clear()
 
 
-def _instrument(tm: Timers) -> _Patches:
-    import gtsam
+def _tag_estimators(tm: Timers, p: _Patches) -> None:
+    """Which estimator is running: the registry's runners, and the prior source's estimator
+    the registry runs through ``priors.filter_estimate``, set around each call."""
+    from gravfg.estimators import registry
+    from gravfg.estimators.smoother import priors
 
-    from gravfg.estimators import driver, modes, mpf, pf, registry
-    from gravfg.estimators.smoother import graph, imu_model, priors, solve
-    from gravfg.factors import mixture
-
-    p = _Patches()
     # which estimator is running: the registry's runners, set around each call
     reg = registry._registry
 
@@ -154,21 +152,49 @@ def _instrument(tm: Timers) -> _Patches:
         return out
 
     p.set(registry, "_registry", _reg)
+    filter_estimate = priors.filter_estimate
+
+    def _filter_estimate(scenario, *a, **kw):
+        # the registry calls this, not its own runner, for the prior source's estimator
+        tm.estimator = scenario.smoother.prior_source
+        tm.enter("glue")
+        try:
+            return filter_estimate(scenario, *a, **kw)
+        finally:
+            tm.leave()
+
+    p.set(priors, "filter_estimate", _filter_estimate)
+
+
+def _instrument(tm: Timers) -> _Patches:
+    import gtsam
+
+    from gravfg.estimators import driver, modes, mpf, pf
+    from gravfg.estimators.smoother import graph, imu_model, priors, solve
+    from gravfg.factors import mixture
+
+    p = _Patches()
+    _tag_estimators(tm, p)
 
     chain_init = imu_model.ImuChain.__init__
 
     def _chain(self, data, *a, **kw):
+        before = list(imu_model._LAST_CHAIN)
         tm.enter("preintegration")
         try:
             chain_init(self, data, *a, **kw)
         finally:
             tm.leave()
-        tm.count[f"{tm.estimator}:samples"] += (self.n - 1) * self.steps
+        reused = bool(before) and imu_model._LAST_CHAIN[0] is before[0]
+        if not reused:  # the flight's other smoother's chain: no samples integrated here
+            tm.count[f"{tm.estimator}:samples"] += (self.n - 1) * self.steps
 
     p.set(imu_model.ImuChain, "__init__", _chain)
+    # the filter run is the PF (MPF) estimator's own work, its steps timed as its parts; run by
+    # a smoother (no PF estimator before it in the flight) it is one part of the smoother's
     sources = dict(priors.PRIOR_SOURCES)
-    p.set(priors, "PRIOR_SOURCES", {k: tm.wrap(v, PF_RUN)
-                                    for k, v in sources.items()})  # fmt: skip
+    which = lambda *a, **kw: PF_RUN if tm.estimator in ("isam2", "batch") else "glue"  # noqa: E731
+    p.set(priors, "PRIOR_SOURCES", {k: tm.wrap(v, which) for k, v in sources.items()})
     fp = mixture.GaussianMixture2D.__dict__["from_particles"].__func__
 
     def _fit(cls, lla, weights, *a, **kw):
@@ -348,7 +374,7 @@ def qr_floor(n: int, S: int, passes: int) -> float:
 def _flight(name: str, overrides: dict, tm: Timers, floors: dict) -> dict:
     from gravfg import config
     from gravfg.estimators import registry
-    from gravfg.estimators.smoother import priors
+    from gravfg.estimators.smoother import imu_model, priors
     from gravfg.maps import default_database
     from gravfg.runs.runner import simulate_flight
 
@@ -361,6 +387,7 @@ def _flight(name: str, overrides: dict, tm: Timers, floors: dict) -> dict:
     _, data = simulate_flight(s, 0, db)
     priors._LAST_RUN.clear()
     priors._LAST_PRIORS.clear()
+    imu_model._LAST_CHAIN.clear()
     order = [e for e in s.montecarlo.estimators if e in ESTIMATORS]
     order += [e for e in ESTIMATORS if e not in order]
     patches = _instrument(tm)
@@ -370,8 +397,10 @@ def _flight(name: str, overrides: dict, tm: Timers, floors: dict) -> dict:
         patches.undo()
     walls = {k: v[1] for k, v in out.items()}
     ne = int(tm.count.get("n_errors", 0))
-    n_batch = int(data.f_ib_b.shape[0] * data.dt) + 1
-    floors.update(S=15 + int(ne), n_batch=n_batch, n_online=n_batch // 5,
+    duration = data.f_ib_b.shape[0] * data.dt
+    n_batch = int(duration / s.smoother.keyframe_interval_s) + 1
+    n_online = int(duration / s.smoother.online_keyframe_interval_s) + 1
+    floors.update(S=15 + int(ne), n_batch=n_batch, n_online=n_online,
                   n_shots=len(data.shots.t), samples=data.f_ib_b.shape[0])  # fmt: skip
     for e in order:
         tm.sec[(e, "glue")] = max(
@@ -388,7 +417,7 @@ def _floor(tm: Timers, e: str, part: str, fl: dict, per_sample: float, walls) ->
         n = tm.count[f"{e}:samples"]
         return n * per_sample, f"measured: {n:.0f} samples x {per_sample * 1e9:.0f} ns (numba)"
     if part == PF_RUN:
-        return 0.0, "0: the filter the pf/mpf row already ran (another stream), reusable"
+        return 0.0, "0: the pf/mpf estimator's run, reused when that estimator runs first"
     if part == "mixture fits":
         nk = tm.count[f"{e}:fit_k"]
         est = nk * EM_ITERATIONS * EM_FLOP / FLOP_RATE
