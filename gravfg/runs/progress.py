@@ -12,17 +12,18 @@ from collections.abc import Callable
 from gravfg.runs.executors import Task
 
 #: Wall time of each stage per simulated hour, s: medians of the README's first command's
-#: flights (2 workers side by side on 2 cores, the paper's full flight; the MPF's from
-#: its update benchmark), the weights of a run's first flights' bars until one of its own
-#: flights has finished and measured them.
-STAGE_COST_S_PER_H = {"sensors": 0.5, "ins": 0.2, "ellipse_fit": 0.05, "pf": 2.0, "mpf": 4.0,
-                      "isam2": 11.5, "batch": 7.5}  # fmt: skip
+#: flights (2 workers side by side on 2 cores, the paper's full flight, 3.16 h; the MPF's from
+#: the per-flight cost benchmark), the weights of a run's first flights' bars until one of its
+#: own flights has finished and measured them.
+STAGE_COST_S_PER_H = {"sensors": 0.5, "ins": 0.15, "ellipse_fit": 0.05, "pf": 1.2, "mpf": 2.0,
+                      "isam2": 4.4, "batch": 1.4}  # fmt: skip
 #: The passes of the estimators that report them (``stage:phase``), in their order, with each
-#: one's share of its stage's first-flight weight (the same flights' profile: iSAM2 runs the
-#: PF for both smoothers, the batch then reuses it).
+#: one's share of its stage's first-flight weight (the same flights' profile: the PF estimator
+#: runs the filter the smoothers' priors come from, iSAM2 fits its clouds and builds the IMU
+#: chain, the batch then reuses both).
 PHASES = {"isam2": ("PF", "chain", "solve"), "batch": ("PF", "chain", "solve")}
-PHASE_SHARE = {"isam2": {"PF": 0.2, "chain": 0.15, "solve": 0.65},
-               "batch": {"PF": 0.0, "chain": 0.25, "solve": 0.75}}  # fmt: skip
+PHASE_SHARE = {"isam2": {"PF": 0.05, "chain": 0.2, "solve": 0.75},
+               "batch": {"PF": 0.0, "chain": 0.0, "solve": 1.0}}  # fmt: skip
 
 
 class FlightBars:
