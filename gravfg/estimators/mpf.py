@@ -612,17 +612,8 @@ def _mm(A, B):
 
 @njit(cache=True)
 def _mm_t(A, B):
-    """``A @ B^T`` by loops."""
-    n, m = A.shape
-    p = B.shape[0]
-    out = np.empty((n, p))
-    for a in range(n):
-        for b in range(p):
-            acc = 0.0
-            for c in range(m):
-                acc += A[a, c] * B[b, c]
-            out[a, b] = acc
-    return out
+    """``A @ B^T`` by loops: :func:`_mm` on the transposed view (the same sums, in order)."""
+    return _mm(A, B.T)
 
 
 @njit(cache=True)
