@@ -37,8 +37,8 @@ MEMORY_FRACTION = 0.8
 BASE_BYTES = 2.2 * 2**30
 #: Per IMU sample of the flight: truth, ideal and measured IMU, the INS states (~40 doubles).
 PER_IMU_SAMPLE = 40 * 8
-#: Per particle (the PF, whose run also gives the smoothers' priors): a block of 256 shots of 8-state process noise
-#: drawn at once, plus ~40 working doubles.
+#: Per particle (the PF, whose run also gives the smoothers' priors): a block of 256 shots of
+#: 8-state process noise drawn at once, plus ~40 working doubles.
 PER_PARTICLE = (256 * 8 + 40) * 8
 #: Per MPF particle: its 2 position and 13 linear-mean doubles and their working copies in
 #: one update (~32 arrays of 15 doubles).
