@@ -175,6 +175,27 @@ def test_more_workers_than_cores_is_said_not_refused(tmp_path):
     assert "note:" not in res.stderr, res.stderr
 
 
+def test_the_papers_two_sweeps_keep_their_own_directories(tmp_path):
+    """The README's Figure 5 sweep ran into Figure 4's default directory and replaced its
+    sweep.json, report and figures: the default directory names the swept keys, and a sweep
+    over other keys into a directory that holds one is refused, the directory untouched."""
+    common = ["sweep", *SHORT, *PF, "--flights", "1"]
+    ok(gravfg(*common, "--set", "gradiometer.phase_noise_rad=0,0.005", cwd=tmp_path))
+    ok(gravfg(*common, "--set", "gradiometer.failure_probability=0,0.1", cwd=tmp_path))
+    runs = tmp_path / "runs"
+    for d, key in (("liverpool_toulouse_sweep_phase_noise_rad", "gradiometer.phase_noise_rad"),
+                   ("liverpool_toulouse_sweep_failure_probability",
+                    "gradiometer.failure_probability")):  # fmt: skip
+        assert key in json.loads((runs / d / "sweep.json").read_text())["grid"]
+    first = runs / "liverpool_toulouse_sweep_phase_noise_rad"
+    before = files(first)
+    res = gravfg(*common, "--set", "gradiometer.failure_probability=0,0.1", "--out", first,
+                 cwd=tmp_path)  # fmt: skip
+    refused(res, "holds a sweep over", "gradiometer.phase_noise_rad", "its own --out",
+            "runs/liverpool_toulouse_sweep_failure_probability")  # fmt: skip
+    assert files(first) == before
+
+
 def test_thousands_of_waypoints_are_refused_at_once(tmp_path):
     """200,000 waypoints (laps of a triangle) made a 2 s flight plan every turn of the route
     for hours; the count is bounded (config.MAX_WAYPOINTS) and refused before planning."""

@@ -213,7 +213,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run a grid of overrides as one resumable job and write the sweep report."""
     from gravfg.runs.preflight import preflight
-    from gravfg.runs.sweep import grid_points, parse_sweep, run_sweep
+    from gravfg.runs.sweep import default_dir_name, grid_points, parse_sweep, run_sweep
 
     fixed: dict = {}
     for item in args.fix or []:
@@ -230,7 +230,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     flights = _flights(args.flights, s.montecarlo.flights)
     for point in grid_points(grid):  # every point, before the first flight of any
         preflight(s.with_overrides(point), est)
-    out = _out_dir(Path(args.out or Path("runs") / f"{s.name}_sweep"))
+    out = _out_dir(Path(args.out or Path("runs") / default_dir_name(s.name, grid)))
 
     def log(msg: str) -> None:
         if not args.quiet:
@@ -449,7 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument("--flights", type=int, help="flights per point (default: the scenario's)")
     w.add_argument("--estimators", help=f"comma list of {','.join(ESTIMATORS)}")
-    w.add_argument("--out", help="output directory (default runs/<scenario name>_sweep)")
+    w.add_argument(
+        "--out", help="output directory (default runs/<scenario name>_sweep_<swept keys>)"
+    )
     w.add_argument("--workers", type=int, help="processes (default: all cores)")
     w.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
     _executor_args(w)

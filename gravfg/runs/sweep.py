@@ -165,6 +165,7 @@ def run_sweep(
     out = Path(out)
     store.refuse_foreign_dir(out, "sweep")  # a run's or a smoothing's directory
     store.refuse_user_files(out, "sweep")  # the user's own report.md, figures
+    _refuse_other_sweep(out, grid, scenario.name)
     points = grid_points(grid)
     labels = grid_labels(grid)
     for p, lab in zip(points, labels, strict=True):  # every point checked before any flight
@@ -193,9 +194,39 @@ def run_sweep(
             ),
         )
     summary = {"scenario": scenario.name, "flights": flights, "grid": grid, "points": rows}
-    (out / "sweep.json").write_text(json.dumps(summary, indent=1) + "\n")
+    store.write_text_atomic(out / "sweep.json", json.dumps(summary, indent=1) + "\n")
     write_sweep_report(out, summary, estimators)
     return summary
+
+
+def _refuse_other_sweep(out: Path, grid: dict[str, list], name: str) -> None:
+    """Refuse a directory holding a sweep over other keys.
+
+    Its ``sweep.json``, report and figures would be replaced by this one's. The same keys with
+    other values are the same sweep extended (its points are reused), and go on.
+    """
+    path = out / "sweep.json"
+    if not path.is_file():
+        return
+    held = list(_read_sweep(path)["grid"])
+    if held != list(grid):
+        raise store.RunDirError(
+            f"{out}: holds a sweep over {', '.join(held)}, whose sweep.json, report.md and "
+            f"figures this sweep over {', '.join(grid)} would replace: give it its own --out "
+            f"DIR (the default, runs/{default_dir_name(name, grid)}, names the swept keys)"
+        )
+
+
+def default_dir_name(scenario_name: str, grid: dict[str, list]) -> str:
+    """The default directory of a sweep: ``<scenario>_sweep_<key>[_<key>...]``.
+
+    The last parts of the keys swept over more than one value (of every key when none is), so
+    that sweeps over different keys of one scenario (the paper's Figures 4 and 5) keep their
+    own directories.
+    """
+    swept = [key for key, values in grid.items() if len(values) > 1] or list(grid)
+    keys = [part.rsplit(".", 1)[-1] for key in swept for part in key.split("+")]
+    return f"{scenario_name}_sweep_" + "_".join(keys)
 
 
 def _row(
