@@ -250,6 +250,13 @@ def run_shots(
         rec.epoch(j + 1, x, flight, n_eff)
         clouds.take(j + 1, k1, x, flight)
         k0 = k1
+    return finish(rec, clouds, data, database, t_shot)
+
+
+def finish(
+    rec: _Record, clouds: _Clouds, data: SensorData, database, t_shot: np.ndarray
+) -> tuple[Estimate, list[Cloud]]:
+    """The estimate and the clouds of a finished loop (run_shots's and the compiled loop's)."""
     lla = rec.out[:, 0:3]
     t = np.concatenate([[0.0], t_shot])
     dgz = database.evaluate(lla[:, 0], lla[:, 1], lla[:, 2], gradient=False, strict=False).dgz_dz

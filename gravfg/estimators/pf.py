@@ -527,6 +527,7 @@ def run_pf_with_clouds(
     *,
     map_model: GradientErrorModel | None = None,
     full_every_s: float | None = None,
+    compiled: bool = True,
 ) -> tuple[Estimate, list[Cloud]]:
     """Run the PF and also return its cloud every ``every_s`` seconds of flight.
 
@@ -546,6 +547,10 @@ def run_pf_with_clouds(
         Keep the particles only at multiples of this (a multiple of ``every_s``), the INS
         state alone at the other clouds (default: the particles at every cloud). A 20,000
         particle cloud is 640 kB; the smoother needs it once a minute, the state every second.
+    compiled : bool
+        Run the loop over shots in one compiled kernel (:mod:`gravfg.estimators.pf_loop`)
+        when it serves the configuration (default); False: always the reference loop,
+        :func:`gravfg.estimators.driver.run_shots`. The two draw the same random stream.
 
     Returns
     -------
@@ -570,8 +575,14 @@ def run_pf_with_clouds(
         interval_s=1.0 / scenario.altimeter.rate_hz,
         time_constant_s=scenario.altimeter.loop_time_constant_s,
     )
-    return run_shots(
-        PfFlight(pf, data, loop, k_shot.size), data, database, k_shot,
+    flight = PfFlight(pf, data, loop, k_shot.size)
+    from gravfg.estimators import pf_loop  # it builds on this module's kernels
+
+    run = run_shots
+    if compiled and pf_loop.reference_reason(flight, database) is None:
+        run = pf_loop.run_compiled
+    return run(
+        flight, data, database, k_shot,
         every_s=every_s, full_every_s=full_every_s, progress=progress,
         modes_s=cfg.mode_diagnostics_s, modes_rng=diag_rng,
         k_mix=scenario.smoother.mixture_components,
