@@ -15,8 +15,9 @@ ideal gradiometer axis (no :class:`gravfg.platform.ShotAxes`), a fixed particle 
 
 The random stream is today's: the process noise is the same blocks drawn at the same shots,
 and the resampling uniforms are the same ``rng.random()`` draws in the same order (a
-segment draws one uniform per shot ahead, uses as many as it resamples, and the generator is
-then put back and advanced by exactly that many). The kernel calls the reference's own kernels
+block draws one uniform per shot ahead, its segments use as many as they resample, and the
+generator is then put back and advanced by exactly that many; the cloud's covariances are
+computed once a block). The kernel calls the reference's own kernels
 (strapdown, prediction, map lookup, ellipse distance, reweighting) and numba's ``np.dot``
 (the BLAS ``ddot``/``gemv``/``gemm`` numpy calls) for ``N_eff``, the weighted mean and the
 3 x 3 products; the cloud's covariance is computed afterwards by numpy, per segment, exactly as
@@ -186,7 +187,7 @@ def _run_segment(ja, jb, k0, x, p, logw, w, imu, alt, ints, shots, noise, j_bloc
     ``imu``: (f_ib_b, omega_ib_b, dt); ``ints``: (k_shot, failed, steps_per_alt, loop k_h,
     loop k_v); ``shots``: (s0, s1); ``noise[j - j_block]`` the process noise of shot j.
     Records the state, ``N_eff`` and resampling at epoch ``j + 1`` and each shot's
-    ``logw`` and north/east corrections (row ``j - ja``) for the covariance.
+    ``logw`` and north/east corrections (row ``j - j_block``) for the covariance.
     """
     f, om, dt = imu
     k_shot, failed, spa, k_h, k_v = ints
@@ -219,8 +220,8 @@ def _run_segment(ja, jb, k0, x, p, logw, w, imu, alt, ints, shots, noise, j_bloc
         out_x[j + 1] = x
         out_neff[j + 1] = n_eff
         out_res[j + 1] = 1.0 if resampled else 0.0
-        rec_logw[j - ja] = logw
-        rec_ne[j - ja] = p[:, 0:2]
+        rec_logw[j - j_block] = logw
+        rec_ne[j - j_block] = p[:, 0:2]
         k0 = k1
     return r
 
@@ -251,12 +252,30 @@ def _constants(flight, database) -> tuple:
 
 
 def _stops(m: int, k_shot: np.ndarray, clouds) -> np.ndarray:
-    """Shots after which Python acts (a cloud or a mode fit); True at index j."""
+    """Shots after which Python acts (a full cloud or a mode fit); True at index j.
+
+    A cloud of the INS state alone is built afterwards from the recorded epoch
+    (:func:`_light_clouds`): it needs no stop.
+    """
     after = np.zeros(m, dtype=bool)
-    for every in (clouds.every_k, clouds.diag_k):
-        if every:
-            after |= k_shot % every == 0
+    if clouds.every_k:
+        after |= (k_shot % clouds.every_k == 0) & (k_shot % clouds.full_k == 0)
+    if clouds.diag is not None and clouds.diag_k:
+        after |= k_shot % clouds.diag_k == 0
     return after
+
+
+def _light_clouds(clouds, rec, k_shot: np.ndarray, ja: int, jb: int) -> None:
+    """The INS-state clouds of shots ``ja`` to ``jb - 1`` that are not stops, in order."""
+    if not clouds.every_k:
+        return
+    k = k_shot[ja:jb]
+    for i in np.flatnonzero(k % clouds.every_k == 0):
+        j = ja + int(i)
+        if k[i] % clouds.full_k and not (clouds.diag is not None and k[i] % clouds.diag_k == 0):
+            t = int(k[i]) * clouds.dt
+            clouds.clouds.append(driver.Cloud(t=t, lla=None, weights=None,
+                                              x_ins=rec.out[j + 1].copy()))  # fmt: skip
 
 
 def run_compiled(
@@ -293,37 +312,48 @@ def run_compiled(
     sv = (np.ascontiguousarray(shots.s0, np.float64), np.ascontiguousarray(shots.s1, np.float64))
     alt = np.ascontiguousarray(data.alt_h, np.float64)
     after = _stops(m, k_shot, clouds)
+    stops = np.flatnonzero(after)
     rec_logw = np.empty((block, n))
     rec_ne = np.empty((block, n, 2))
     w = np.full(n, 1.0 / n)
     rng = filt.rng
     noise_buf = np.empty((min(block, m), n, flight.n_state))
-    j, k0, noise = 0, 0, noise_buf
+    j, k0, noise, s_next = 0, 0, noise_buf, 0
     while j < m:
-        if j % block == 0:  # the reference's block, drawn into one reused buffer
-            noise = rng.standard_normal(out=noise_buf[: min(block, m - j)])
+        j_block = j // block * block
+        if j == j_block:  # the reference's block, drawn into one reused buffer
+            nb = min(block, m - j)
+            noise = rng.standard_normal(out=noise_buf[:nb])
+            # the block's resampling uniforms, drawn ahead: the stream is put back after the
+            # block and advanced by as many as were used (the reference draws nothing else)
+            state = rng.bit_generator.state
+            u = rng.random(nb)
+            used = 0
         if progress is not None and j % driver.PROGRESS_EVERY == 0:
             progress(float(t_shot[j]))
-        jb = min(m, (j // block + 1) * block)
+        jb = min(m, j_block + block)
         if progress is not None:
             jb = min(jb, (j // driver.PROGRESS_EVERY + 1) * driver.PROGRESS_EVERY)
-        hit = np.flatnonzero(after[j:jb])
-        if hit.size:
-            jb = j + int(hit[0]) + 1
-        state = rng.bit_generator.state
-        u = rng.random(jb - j)
-        used = _run_segment(
-            j, jb, k0, x, filt.p, filt.logw, w, imu, alt, ints, sv, noise, j // block * block,
-            u, filt.model.sig, layers, prm, white, float(filt.threshold), float(filt.gain),
-            filt.mask, rec.out, rec.n_eff, rec.resampled, rec_logw, rec_ne,
+        while s_next < stops.size and stops[s_next] < j:
+            s_next += 1
+        if s_next < stops.size and stops[s_next] < jb:
+            jb = int(stops[s_next]) + 1
+        used += _run_segment(
+            j, jb, k0, x, filt.p, filt.logw, w, imu, alt, ints, sv, noise, j_block,
+            u[used:], filt.model.sig, layers, prm, white, float(filt.threshold),
+            float(filt.gain), filt.mask, rec.out, rec.n_eff, rec.resampled, rec_logw, rec_ne,
         )  # fmt: skip
-        rng.bit_generator.state = state
-        if used:
-            rng.random(used)
-        rec.cov[j + 1 : jb + 1] = _covariances(rec_logw[: jb - j], rec_ne[: jb - j])
         filt._w = w
         k0 = int(k_shot[jb - 1])
+        _light_clouds(clouds, rec, k_shot, j, jb)
         if after[jb - 1]:
             clouds.take(jb, k0, x, flight)
+        if jb == m or jb == j_block + block:  # the block is done
+            rng.bit_generator.state = state
+            if used:
+                rng.random(used)
+            rec.cov[j_block + 1 : jb + 1] = _covariances(
+                rec_logw[: jb - j_block], rec_ne[: jb - j_block]
+            )
         j = jb
     return driver.finish(rec, clouds, data, database, t_shot)
