@@ -176,6 +176,23 @@ def test_outside_coverage_gives_zero_rows(rng):
         (dict(s0=[0.1], s1=[0.2], shot_sigma=1e-3, database=MAP), "model"),
         (dict(alt_h=[1.0], alt_sigma=1.0), "reads no state"),
         (dict(alt_h=[1.0], alt_sigma=1.0, shot_offset_b=[[0, 0, 0]]), "shot offset_b"),
+        # each value the compiled checks must refuse: inf, NaN, a negative time, a zero or
+        # infinite sigma, in a scalar and in an array
+        (dict(alt_h=[np.inf], alt_sigma=1.0), "alt_h"),
+        (dict(alt_h=[1.0], alt_sigma=1.0, alt_tau=[np.nan]), "altimeter tau"),
+        (dict(alt_h=[1.0], alt_sigma=1.0, alt_tau=[-1e-300]), "altimeter tau"),
+        (dict(alt_h=[1.0], alt_sigma=1.0, alt_offset_b=[[0.0, np.inf, 0.0]]), "altimeter off"),
+        (dict(alt_h=[1.0, 2.0], alt_sigma=[1.0, np.inf]), "alt_sigma"),
+        (dict(alt_h=[1.0, 2.0], alt_sigma=[1.0, -0.0]), "alt_sigma"),
+        (dict(alt_h=[1.0], alt_sigma=np.nan), "alt_sigma"),
+        (dict(alt_h=[1.0], alt_sigma=-1.0), "alt_sigma"),
+        (dict(alt_h=[1.0], alt_sigma=np.inf), "alt_sigma"),
+        (dict(s0=[0.1], s1=[np.nan], shot_sigma=1e-3, model=MODEL, database=MAP), "s0, s1"),
+        (dict(s0=[0.1], s1=[0.2], shot_sigma=[0.0], model=MODEL, database=MAP), "shot_sigma"),
+        (
+            dict(alt_h=[1.0], alt_sigma=1.0, alt_tau=[1.0], gravity_e=[0.0, np.nan, 0.0]),
+            "gravity_e",
+        ),
     ],
 )
 def test_bad_input_is_refused_with_its_name(kwargs, match):
@@ -254,3 +271,47 @@ def test_shot_rows_are_the_numpy_forms_to_the_bit(rng):
     cn, ce = np.where(ok, c_ref * mv.d_north, 0.0), np.where(ok, c_ref * mv.d_east, 0.0)
     np.testing.assert_array_equal(jac, cn[:, None] * n_e + ce[:, None] * e_e)
     assert res[3] == 0.0 and c[3] == 0.0 and np.all(jac[3] == 0.0)
+
+
+def _outputs(f, values):
+    """The factor's whitened Jacobian and right-hand side, and its unwhitened error."""
+    a, b = f.linearize(values).jacobian()
+    return a, b, f.unwhitenedError(values)
+
+
+def test_a_repeated_point_gives_the_fresh_factors_outputs_and_any_change_recomputes(rng):
+    """The factor keeps its last call's outputs for a call at the same values (iSAM2 often
+    linearises twice in a row at one point): every call, repeated or after a change of any
+    one of its variables, must give bit for bit what a new factor gives at that point. Each
+    change is large enough to move the outputs (1 mm/s over 4 s, 1e-6 rad over a 20 m lever,
+    1 mm of altimeter error, 1e-3 m of position), so an output kept across it fails."""
+    pose = random_poses(rng, 1)[0]
+    vel = rng.normal(0.0, 100.0, 3)
+    e = np.array([rng.normal(0.0, 5.0), rng.normal(0.0, 2e-9)])
+    case = _case(rng, pose, vel)
+    rows = dict(alt_row=np.array([1.0, 0.0]), map_row=np.array([0.0, 1.0]))
+    meas = KeyframeMeasurements(**case, **rows)
+    keys = dict(velocity_key=V(0), error_key=E(0))
+    f = keyframe_factor(X(0), meas, **keys)
+    base = _values(pose, vel, e)
+    moved = {
+        "velocity": _values(pose, vel + 1e-3, e),
+        "rotation": _values(pose.retract(np.r_[1e-6, 0, 0, 0, 0, 0]), vel, e),
+        "position": _values(pose.retract(np.r_[0, 0, 0, 1e-3, 0, 0]), vel, e),
+        "error state": _values(pose, vel, e + np.array([1e-3, 0.0])),
+    }
+    ref = _outputs(keyframe_factor(X(0), meas, **keys), base)
+    for name, values in moved.items():
+        for got, want in zip(_outputs(f, base), ref, strict=True):
+            np.testing.assert_array_equal(got, want)  # a call at the same point
+        for got, want in zip(_outputs(f, base), ref, strict=True):
+            np.testing.assert_array_equal(got, want)  # and again
+        fresh = _outputs(keyframe_factor(X(0), meas, **keys), values)
+        assert not np.array_equal(fresh[2], ref[2]), name  # the change moves the error
+        for got, want in zip(_outputs(f, values), fresh, strict=True):
+            np.testing.assert_array_equal(got, want, err_msg=name)
+    # an error without Jacobians, then the Jacobians at the same point
+    f = keyframe_factor(X(0), meas, **keys)
+    np.testing.assert_array_equal(f.unwhitenedError(base), ref[2])
+    for got, want in zip(_outputs(f, base), ref, strict=True):
+        np.testing.assert_array_equal(got, want)

@@ -202,3 +202,36 @@ def test_a_cloud_at_one_height_is_served_as_any_other_points():
     ref = GravityDatabase(db.layers, 2.0).evaluate(lat[:, None], lon[:, None], 3000.0, strict=False)
     assert np.array_equal(scaled.dgz_dz, ref.dgz_dz[:, 0], equal_nan=True)
     assert np.array_equal(scaled.d_north, ref.d_north[:, 0], equal_nan=True)
+
+
+def test_rows_of_points_are_served_as_any_other_points():
+    # The keyframe factor's call (three contiguous 1-D float64 vectors) takes a short path;
+    # it must give the general path's numbers to the bit (lists, strided views), off-map
+    # points, heights outside the band and the scale included, and leave its inputs alone.
+    db = default_database()
+    rng = np.random.default_rng(4)
+    n = 40
+    lat = np.radians(50.0) + rng.normal(0.0, 2e-3, n)
+    lon = np.radians(-1.0) + rng.normal(0.0, 2e-3, n)
+    h = rng.uniform(2800.0, 3200.0, n)
+    lat[[3, 5]] = [math.radians(58.0), np.nan]
+    h[9] = 4500.0
+    kept = lat.copy(), lon.copy(), h.copy()
+    for database in (db, GravityDatabase(db.layers, 2.0)):
+        for gradient in (True, False):
+            fast = database.evaluate(lat, lon, h, gradient=gradient, strict=False)
+            slow = database.evaluate(list(lat), list(lon), list(h), gradient, False)
+            cols = np.stack([lat, lon, h], axis=1)  # (its columns: strided vectors)
+            assert not cols[:, 0].flags.c_contiguous
+            strided = database.evaluate(cols[:, 0], cols[:, 1], cols[:, 2], gradient, False)
+            for name in ("dgz_dz", "disturbance", "d_north", "d_east", "layer"):
+                a, b, c = (getattr(x, name) for x in (fast, slow, strided))
+                assert (a is None) == (b is None) == (not gradient and name.startswith("d_"))
+                if a is not None:
+                    assert a.shape == (n,) and np.array_equal(a, b, equal_nan=True), name
+                    assert np.array_equal(a, c, equal_nan=True), name
+    assert list(fast.layer[[3, 5, 9]]) == [-1, -1, -1]
+    for x, y in zip((lat, lon, h), kept, strict=True):
+        assert np.array_equal(x, y, equal_nan=True)
+    with pytest.raises(OutsideCoverageError, match=r"3 point\(s\) outside every layer, first"):
+        db.evaluate(lat, lon, h)

@@ -55,9 +55,9 @@ from gravfg.factors.gradiometer import (
 def _rows(name: str, tau, offset_b, m: int) -> tuple[np.ndarray, np.ndarray]:
     t = np.zeros(m) if tau is None else np.asarray(tau, dtype=np.float64).reshape(-1)
     o = np.zeros((m, 3)) if offset_b is None else np.asarray(offset_b, dtype=np.float64)
-    if t.shape != (m,) or not np.isfinite(t).all() or (t < 0.0).any():
+    if t.shape != (m,) or not _all_finite(t, 0.0):
         raise ValueError(f"{name} tau: expected {m} finite times >= 0 after the keyframe, s")
-    if o.shape != (m, 3) or not np.isfinite(o).all():
+    if o.shape != (m, 3) or not _all_finite(o.reshape(-1)):
         raise ValueError(f"{name} offset_b: expected a finite array of shape ({m}, 3), m")
     return t, o
 
@@ -66,9 +66,15 @@ def _vector(value) -> np.ndarray:
     return np.zeros(0) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
 
 
+#: The smallest float above 0: ``x >= _TINY`` is ``x > 0``.
+_TINY = math.ulp(0.0)
+
+
 def _sigmas(name: str, value, m: int) -> np.ndarray:
+    if type(value) is float and math.isfinite(value) and value > 0.0:
+        return np.full(m, value)  # (one sigma for every row)
     s = np.broadcast_to(np.asarray(value if value is not None else np.nan, dtype=np.float64), (m,))
-    if not (np.isfinite(s).all() and (s > 0.0).all()):
+    if not _all_finite(np.ascontiguousarray(s), _TINY):
         raise ValueError(f"{name} = {value!r}: expected standard deviations > 0 for {m} rows")
     return s
 
@@ -155,14 +161,14 @@ class KeyframeMeasurements:
     def __post_init__(self) -> None:
         put = partial(object.__setattr__, self)
         h = _vector(self.alt_h)
-        if not np.isfinite(h).all():
+        if not _all_finite(h):
             raise ValueError(
                 "alt_h: expected finite altimeter readings (leave missing ones out), m"
             )
         ta, oa = _rows("altimeter", self.alt_tau, self.alt_offset_b, h.size)
         a0, a1 = _vector(self.s0), _vector(self.s1)
         ms = a0.size
-        if a1.shape != (ms,) or not (np.isfinite(a0).all() and np.isfinite(a1).all()):
+        if a1.shape != (ms,) or not (_all_finite(a0) and _all_finite(a1)):
             raise ValueError(
                 f"s0, s1: expected two finite arrays of {ms} signals (skip failed shots)"
             )
@@ -183,10 +189,10 @@ class KeyframeMeasurements:
         for name, value in arrays.items():
             put(name, value)
         put("strict", bool(self.strict))
-        put("_moving", bool((ta > 0.0).any() or (ts > 0.0).any()))
+        put("_moving", bool(_any_positive(ta) or _any_positive(ts)))
         if self.moving and self.gravity_e is not None:
             g = np.asarray(self.gravity_e, dtype=np.float64)
-            if g.shape != (3,) or not np.isfinite(g).all():
+            if g.shape != (3,) or not _all_finite(g):
                 raise ValueError(
                     f"gravity_e = {self.gravity_e!r}: expected a finite ECEF vector, m/s^2"
                 )
@@ -275,15 +281,27 @@ class _Rows:
         self.off = np.ascontiguousarray(np.concatenate([m.alt_offset_b, m.shot_offset_b]))
         # the measurements' positions relative to the keyframe, less the attitude-dependent part
         self.drift = self.tau[:, None] ** 2 * (0.5 * g)[None, :]
+        #: the last call's (point, error, Jacobians or None): its values' bytes and outputs
+        self._last: tuple | None = None
 
     def error(self, this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
         ks = self.keys
         ma, ms = self.ma, self.ms
         pose = values.atPose3(ks[0])
         rot = pose.rotation().matrix()
+        t = pose.translation()
         v = values.atVector(ks[1]) if self.moving else _ZERO3
-        lat, lon, hgt = _place(pose.translation(), rot, v, self.tau, self.off, self.drift)
         e = values.atVector(ks[-1]) if self.reads else None
+        # iSAM2 often linearises a factor twice in a row at the same values: the last call's
+        # outputs are then its outputs (the same function of the same bits)
+        point = t.tobytes() + rot.tobytes() + v.tobytes() + (b"" if e is None else e.tobytes())
+        last = self._last
+        if last is not None and last[0] == point and (H is None or last[2] is not None):
+            if H is not None:
+                for i, h in enumerate(last[2]):
+                    H[i] = h
+            return last[1]
+        lat, lon, hgt = _place(t, rot, v, self.tau, self.off, self.drift)
         res = np.empty(ma + ms)
         res[:ma] = hgt[:ma] - self.m.alt_h
         if self.ra is not None:
@@ -293,8 +311,12 @@ class _Rows:
         if ms:
             res[ma:], cn, ce, c, jrot = self._shots(lat[ma:], lon[ma:], hgt[ma:], rot, v, e,
                                                     H is not None)  # fmt: skip
+        jac = None
         if H is not None:
-            self._jacobians(H, lat, lon, cn, ce, c, rot, jrot)
+            jac = self._jacobians(lat, lon, cn, ce, c, rot, jrot)
+            for i, h in enumerate(jac):
+                H[i] = h
+        self._last = (point, res, jac)
         return res
 
     def _shots(self, lat, lon, hgt, rot, v, e, jacobians: bool) -> tuple:
@@ -311,27 +333,49 @@ class _Rows:
         )  # fmt: skip
         return res, cn, ce, c, jrot
 
-    def _jacobians(self, H, lat, lon, cn, ce, c, rot, jrot) -> None:
+    def _jacobians(self, lat, lon, cn, ce, c, rot, jrot) -> tuple:
+        """The Jacobians with respect to the factor's keys, in their order."""
         ma, ms = self.ma, self.ms
         jac, jp = _jacobians(lat, lon, ma, cn, ce, rot, self.off)
         if jrot is not None:
             jp[ma:, :3] += jrot
-        H[0] = jp
-        i = 1
+        out = [jp]
         if self.moving:
-            H[1] = jac * self.tau[:, None]
-            i = 2
+            out.append(jac * self.tau[:, None])
         if self.reads:
             jerr = np.zeros((ma + ms, self.d_err))
             if self.ra is not None:
                 jerr[:ma] = self.ra
             if self.rm is not None:
                 jerr[ma:] = c[:, None] * self.rm[None, :]
-            H[i] = jerr
+            out.append(jerr)
+        return tuple(out)
 
 
 _ZERO3 = np.zeros(3)
 _EMPTY = np.zeros(0)
+
+
+@njit(cache=True)
+def _all_finite(a, low=-math.inf):  # pragma: no cover - compiled
+    """Whether every element of the float vector ``a`` is finite and at least ``low``.
+
+    (One compiled pass: numpy's ``isfinite(a).all()`` costs a few microseconds on the few
+    rows of a keyframe, and a keyframe's bundle checks a dozen arrays.)
+    """
+    for x in a:
+        if not (math.isfinite(x) and x >= low):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _any_positive(a):  # pragma: no cover - compiled
+    """Whether some element of the float vector ``a`` is > 0."""
+    for x in a:
+        if x > 0.0:
+            return True
+    return False
 
 
 @njit(cache=True)

@@ -183,6 +183,9 @@ class GravityDatabase:
             la, lo, shape = lat, lon, lat.shape
             buf, which = _cloud_buffers(lat.shape[0], float(h))
             hh, out = buf[0], buf[1:]
+        elif _rows_of_points(lat, lon, h):  # (a keyframe factor's rows: used as they are)
+            la, lo, hh, shape = lat, lon, h, lat.shape
+            out, which = _outputs(la.size)
         else:
             la, lo, hh, shape = _flatten(lat, lon, h)
             out, which = _outputs(la.size)
@@ -438,6 +441,24 @@ def _project_parts(parts, M):  # pragma: no cover - compiled
 
 
 _SCALARS = (float, np.float64)
+
+
+def _rows_of_points(lat, lon, h) -> bool:
+    """Whether lat, lon and h are already what the layer kernels read.
+
+    That is one contiguous float64 vector each, all of one length.
+    """
+    return (
+        type(lat) is np.ndarray
+        and type(lon) is np.ndarray
+        and type(h) is np.ndarray
+        and lat.ndim == 1
+        and lat.shape == lon.shape == h.shape
+        and lat.dtype == lon.dtype == h.dtype == np.float64
+        and lat.flags.c_contiguous
+        and lon.flags.c_contiguous
+        and h.flags.c_contiguous
+    )
 
 
 @njit(cache=True)

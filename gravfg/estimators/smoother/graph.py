@@ -619,17 +619,18 @@ def tie_gravity(r: np.ndarray) -> np.ndarray:
     )
 
 
-def tied_positions(r, R, v, tau, offset_b) -> np.ndarray:
+def tied_positions(r, R, v, tau, offset_b, g=None) -> np.ndarray:
     """ECEF positions ``r + v tau + R offset_b + g tau^2 / 2`` of measurements after keyframes.
 
     ``r`` (m, 3) or (3,), ``R`` C_eb (m, 3, 3) or (3, 3), ``v`` the ECEF velocity; ``tau``
-    (m,) s, ``offset_b`` (m, 3) (module docstring).
+    (m,) s, ``offset_b`` (m, 3) (module docstring); ``g``: ``tie_gravity(r)`` when the caller
+    has it.
     """
     r = np.asarray(r, float)
     t = np.asarray(tau, float)[:, None]
     R, off = np.asarray(R, float), np.asarray(offset_b, float)
     off_e = off @ R.T if R.ndim == 2 else np.einsum("mij,mj->mi", R, off)
-    return r + v * t + off_e + 0.5 * tie_gravity(r) * t**2
+    return r + v * t + off_e + 0.5 * (tie_gravity(r) if g is None else g) * t**2
 
 
 def whole_seconds(t_end: float) -> np.ndarray:

@@ -645,9 +645,13 @@ class SlidingWindow:
         self.marginalisations += 1
 
 
+#: The index bits of a ``gtsam.Symbol`` key (its character is the top byte).
+_SYMBOL_INDEX = (1 << 56) - 1
+
+
 def _oldest(f) -> int:
     """The oldest keyframe a factor touches (its keys' Symbol indices)."""
-    return min(gtsam.Symbol(key).index() for key in f.keys())
+    return min(key & _SYMBOL_INDEX for key in f.keys())
 
 
 def _reanchor(chain, est: gtsam.Values, first: int, last: int) -> None:
@@ -935,9 +939,10 @@ class KeyframeAssembly:
         """
         if alt_rows.size + shot_rows.size == 0:
             return []
-        smap, shot_rows, sig = self._shots(shot_rows, base, pred, speed)
+        g = tie_gravity(base.position())
+        smap, shot_rows, sig = self._shots(shot_rows, base, g, pred, speed)
         problem, m_alt = self.problem, self.problem.alt
-        common = dict(gravity_e=tie_gravity(base.position()), alt_row=self.alt_row,
+        common = dict(gravity_e=g, alt_row=self.alt_row,
                       map_row=self.map_row, model=problem.model, database=smap)  # fmt: skip
         alt = dict(alt_h=problem.alt_h[alt_rows], alt_tau=m_alt.tau[alt_rows],
                    alt_offset_b=m_alt.offset_b[alt_rows], alt_sigma=problem.alt_sigma)  # fmt: skip
@@ -957,12 +962,15 @@ class KeyframeAssembly:
             out.append(keyframe_factor(X(k), meas, **keys))
         return out
 
-    def _shots(self, shot_rows, base, pred, speed: float) -> tuple:
-        """The map the shots read, the shots kept (finite variance) and their sigmas."""
+    def _shots(self, shot_rows, base, g, pred, speed: float) -> tuple:
+        """The map the shots read, the shots kept (finite variance) and their sigmas.
+
+        ``g``: the tie's gravity at ``base`` (:func:`tie_gravity`).
+        """
         problem, m_shot = self.problem, self.problem.shots
         rot, vel = base.attitude().matrix(), base.velocity()
         p = tied_positions(base.position(), rot, vel, m_shot.tau[shot_rows],
-                           m_shot.offset_b[shot_rows])  # fmt: skip
+                           m_shot.offset_b[shot_rows], g)  # fmt: skip
         axis = None  # a moving axis's own model of the shots, as predicted from ``base``
         if problem.axes is not None and shot_rows.size:
             m_rows = shot_rows.size
