@@ -684,9 +684,13 @@ class OnlineOutputs:
         Keyframes.
     n_errors : int
         Dimension of the error states.
+    read_filtered : bool
+        Whether the next keyframe reads the filtered north/east covariance (the statistical
+        linearisation's predicted uncertainty, the acquisition policy's test): if not, the
+        filtered marginals too are turned to north/east all at once at the end.
     """
 
-    def __init__(self, n: int, n_errors: int) -> None:
+    def __init__(self, n: int, n_errors: int, read_filtered: bool = True) -> None:
         self.r_f = np.full((n, 3), np.nan)
         self.R_f = np.full((n, 3, 3), np.nan)
         self.v_f = np.full((n, 3), np.nan)
@@ -704,6 +708,8 @@ class OnlineOutputs:
         # keyframe -> its smoothed pose marginal: turned to north/east all at once at the end
         # (the filtered one is read by the next keyframe, the smoothed ones by nothing before)
         self._smoothed_pose_cov: dict[int, np.ndarray] = {}
+        self.read_filtered = bool(read_filtered)
+        self._filtered_pose_cov: dict[int, np.ndarray] = {}  # (when nothing reads them)
 
     def record(self, k: int, est: gtsam.Values, window: SlidingWindow, smoothed: bool) -> None:
         """Keyframe k's estimate in ``est`` and its marginal in ``window``: filtered or smoothed."""
@@ -718,6 +724,8 @@ class OnlineOutputs:
         c = window.marginal_covariance(X(k))
         if smoothed:
             self._smoothed_pose_cov[k] = c
+        elif not self.read_filtered:
+            self._filtered_pose_cov[k] = c
         else:
             cov[k] = horizontal_cov_ne(c[None], r[k][None], R[k][None])[0]
 
@@ -733,11 +741,14 @@ class OnlineOutputs:
 
     def result(self) -> OnlineResult:
         """The outputs as an :class:`OnlineResult`."""
-        if self._smoothed_pose_cov:
-            ks = np.fromiter(self._smoothed_pose_cov, np.int64)
-            c = np.stack(list(self._smoothed_pose_cov.values()))
-            self.cov_s[ks] = horizontal_cov_ne(c, self.r_s[ks], self.R_s[ks])
-            self._smoothed_pose_cov.clear()
+        for pose_cov, r, R, cov in (
+            (self._smoothed_pose_cov, self.r_s, self.R_s, self.cov_s),
+            (self._filtered_pose_cov, self.r_f, self.R_f, self.cov_f),
+        ):
+            if pose_cov:
+                ks = np.fromiter(pose_cov, np.int64)
+                cov[ks] = horizontal_cov_ne(np.stack(list(pose_cov.values())), r[ks], R[ks])
+                pose_cov.clear()
         return OnlineResult(
             r_filtered=self.r_f, r_smoothed=self.r_s, R_filtered=self.R_f, R_smoothed=self.R_s,
             cov_filtered=self.cov_f, cov_smoothed=self.cov_s, update_s=self.upd,
@@ -1094,7 +1105,8 @@ class OnlineSmoother:
         self.policy = AcquisitionPolicy(problem, self.assembly.prior_at)
         slack = max(1, int(math.ceil(WINDOW_SLACK * self.lag_steps)))
         self.track = OnlineWindow(problem, slack)
-        self.out = OnlineOutputs(problem.n, problem.errors.dim)
+        read = self.assembly.statistical or self.policy.enabled  # (what reads cov_f[k - 1])
+        self.out = OnlineOutputs(problem.n, problem.errors.dim, read_filtered=read)
 
     def run(self, progress: Callable[[float], None] | None = None) -> OnlineResult:
         """Every keyframe in turn; ``progress`` as for :func:`solve_online`.
