@@ -271,3 +271,50 @@ def test_a_second_online_window_is_a_second_hypothesis(short):
         estimates.append(w.absorb(0).atPose3(gtsam.symbol("x", 0)).translation())
     np.testing.assert_array_equal(estimates[0], estimates[1])
     assert windows[0].window.isam is not windows[1].window.isam
+
+
+def test_filtered_marginals_turned_at_the_end_are_those_turned_at_once(rng):
+    """With nothing reading them during the flight, the filtered north/east covariances are
+    turned from the pose marginals all at once at the end: bit for bit what turning each when
+    recorded gives (``horizontal_cov_ne`` of one keyframe), re-recorded keyframes included,
+    and the estimates themselves are recorded at once either way."""
+    from gtsam.symbol_shorthand import V, X
+
+    from gravfg.estimators.smoother.graph import horizontal_cov_ne
+
+    n = 6
+    poses, covs = [], []
+    for _ in range(n + 1):
+        lla = np.array([[np.radians(rng.uniform(40, 55)), np.radians(rng.uniform(-5, 5)), 3e3]])
+        rot = gtsam.Rot3.Expmap(rng.normal(0.0, 1.0, 3))
+        poses.append(gtsam.Pose3(rot, earth.lla_to_ecef(lla)[0]))
+        a = rng.normal(0.0, 30.0, (6, 6))
+        covs.append(a @ a.T)
+
+    class Window:  # the marginal of each keyframe, as a window gives it
+        def __init__(self) -> None:
+            self.cov = None
+
+        def marginal_covariance(self, key):
+            return self.cov
+
+    outs = [solve.OnlineOutputs(n, 0, read_filtered=r) for r in (True, False)]
+    window = Window()
+    # (keyframe, pose): keyframe 2 recorded again with another pose, whose record counts
+    for k, j in [*((k, k) for k in range(n)), (2, n)]:
+        est = gtsam.Values()
+        est.insert(X(k), poses[j])
+        est.insert(V(k), rng.normal(0.0, 100.0, 3))
+        window.cov = covs[j]
+        for out in outs:
+            out.record(k, est, window, smoothed=False)
+        if j == k:
+            # read at once: the one-keyframe conversion of what was just recorded
+            want = horizontal_cov_ne(covs[k][None], outs[0].r_f[k][None], outs[0].R_f[k][None])
+            np.testing.assert_array_equal(outs[0].cov_f[k], want[0])
+        assert np.isnan(outs[1].cov_f[k]).all()  # not turned yet
+    a, b = (out.result() for out in outs)
+    for name in ("cov_filtered", "r_filtered", "R_filtered", "v_filtered"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    want = horizontal_cov_ne(covs[n][None], a.r_filtered[2][None], a.R_filtered[2][None])[0]
+    np.testing.assert_array_equal(b.cov_filtered[2], want)
