@@ -645,9 +645,13 @@ class SlidingWindow:
         self.marginalisations += 1
 
 
+#: The index bits of a ``gtsam.Symbol`` key (its character is the top byte).
+_SYMBOL_INDEX = (1 << 56) - 1
+
+
 def _oldest(f) -> int:
     """The oldest keyframe a factor touches (its keys' Symbol indices)."""
-    return min(gtsam.Symbol(key).index() for key in f.keys())
+    return min(key & _SYMBOL_INDEX for key in f.keys())
 
 
 def _reanchor(chain, est: gtsam.Values, first: int, last: int) -> None:
@@ -680,9 +684,13 @@ class OnlineOutputs:
         Keyframes.
     n_errors : int
         Dimension of the error states.
+    read_filtered : bool
+        Whether the next keyframe reads the filtered north/east covariance (the statistical
+        linearisation's predicted uncertainty, the acquisition policy's test): if not, the
+        filtered marginals too are turned to north/east all at once at the end.
     """
 
-    def __init__(self, n: int, n_errors: int) -> None:
+    def __init__(self, n: int, n_errors: int, read_filtered: bool = True) -> None:
         self.r_f = np.full((n, 3), np.nan)
         self.R_f = np.full((n, 3, 3), np.nan)
         self.v_f = np.full((n, 3), np.nan)
@@ -700,6 +708,8 @@ class OnlineOutputs:
         # keyframe -> its smoothed pose marginal: turned to north/east all at once at the end
         # (the filtered one is read by the next keyframe, the smoothed ones by nothing before)
         self._smoothed_pose_cov: dict[int, np.ndarray] = {}
+        self.read_filtered = bool(read_filtered)
+        self._filtered_pose_cov: dict[int, np.ndarray] = {}  # (when nothing reads them)
 
     def record(self, k: int, est: gtsam.Values, window: SlidingWindow, smoothed: bool) -> None:
         """Keyframe k's estimate in ``est`` and its marginal in ``window``: filtered or smoothed."""
@@ -714,6 +724,8 @@ class OnlineOutputs:
         c = window.marginal_covariance(X(k))
         if smoothed:
             self._smoothed_pose_cov[k] = c
+        elif not self.read_filtered:
+            self._filtered_pose_cov[k] = c
         else:
             cov[k] = horizontal_cov_ne(c[None], r[k][None], R[k][None])[0]
 
@@ -729,11 +741,14 @@ class OnlineOutputs:
 
     def result(self) -> OnlineResult:
         """The outputs as an :class:`OnlineResult`."""
-        if self._smoothed_pose_cov:
-            ks = np.fromiter(self._smoothed_pose_cov, np.int64)
-            c = np.stack(list(self._smoothed_pose_cov.values()))
-            self.cov_s[ks] = horizontal_cov_ne(c, self.r_s[ks], self.R_s[ks])
-            self._smoothed_pose_cov.clear()
+        for pose_cov, r, R, cov in (
+            (self._smoothed_pose_cov, self.r_s, self.R_s, self.cov_s),
+            (self._filtered_pose_cov, self.r_f, self.R_f, self.cov_f),
+        ):
+            if pose_cov:
+                ks = np.fromiter(pose_cov, np.int64)
+                cov[ks] = horizontal_cov_ne(np.stack(list(pose_cov.values())), r[ks], R[ks])
+                pose_cov.clear()
         return OnlineResult(
             r_filtered=self.r_f, r_smoothed=self.r_s, R_filtered=self.R_f, R_smoothed=self.R_s,
             cov_filtered=self.cov_f, cov_smoothed=self.cov_s, update_s=self.upd,
@@ -935,9 +950,10 @@ class KeyframeAssembly:
         """
         if alt_rows.size + shot_rows.size == 0:
             return []
-        smap, shot_rows, sig = self._shots(shot_rows, base, pred, speed)
+        g = tie_gravity(base.position())
+        smap, shot_rows, sig = self._shots(shot_rows, base, g, pred, speed)
         problem, m_alt = self.problem, self.problem.alt
-        common = dict(gravity_e=tie_gravity(base.position()), alt_row=self.alt_row,
+        common = dict(gravity_e=g, alt_row=self.alt_row,
                       map_row=self.map_row, model=problem.model, database=smap)  # fmt: skip
         alt = dict(alt_h=problem.alt_h[alt_rows], alt_tau=m_alt.tau[alt_rows],
                    alt_offset_b=m_alt.offset_b[alt_rows], alt_sigma=problem.alt_sigma)  # fmt: skip
@@ -957,12 +973,15 @@ class KeyframeAssembly:
             out.append(keyframe_factor(X(k), meas, **keys))
         return out
 
-    def _shots(self, shot_rows, base, pred, speed: float) -> tuple:
-        """The map the shots read, the shots kept (finite variance) and their sigmas."""
+    def _shots(self, shot_rows, base, g, pred, speed: float) -> tuple:
+        """The map the shots read, the shots kept (finite variance) and their sigmas.
+
+        ``g``: the tie's gravity at ``base`` (:func:`tie_gravity`).
+        """
         problem, m_shot = self.problem, self.problem.shots
         rot, vel = base.attitude().matrix(), base.velocity()
         p = tied_positions(base.position(), rot, vel, m_shot.tau[shot_rows],
-                           m_shot.offset_b[shot_rows])  # fmt: skip
+                           m_shot.offset_b[shot_rows], g)  # fmt: skip
         axis = None  # a moving axis's own model of the shots, as predicted from ``base``
         if problem.axes is not None and shot_rows.size:
             m_rows = shot_rows.size
@@ -1086,7 +1105,8 @@ class OnlineSmoother:
         self.policy = AcquisitionPolicy(problem, self.assembly.prior_at)
         slack = max(1, int(math.ceil(WINDOW_SLACK * self.lag_steps)))
         self.track = OnlineWindow(problem, slack)
-        self.out = OnlineOutputs(problem.n, problem.errors.dim)
+        read = self.assembly.statistical or self.policy.enabled  # (what reads cov_f[k - 1])
+        self.out = OnlineOutputs(problem.n, problem.errors.dim, read_filtered=read)
 
     def run(self, progress: Callable[[float], None] | None = None) -> OnlineResult:
         """Every keyframe in turn; ``progress`` as for :func:`solve_online`.
