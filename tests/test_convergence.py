@@ -108,6 +108,48 @@ def test_wrong_mode_fraction_by_hand():
     assert metrics.WRONG_MODE_AFTER_S == 600.0
 
 
+def test_the_bound_relative_radius_by_hand():
+    """max(3 sigma, 1 km) at each epoch, the bound interpolated linearly; 1 km outside it."""
+    tb = np.array([0.0, 100.0, 200.0])
+    sb = np.array([100.0, 1_000.0, 200.0])  # 3 sigma: 300 m, 3 km, 600 m
+    t = np.array([-10.0, 0.0, 50.0, 100.0, 150.0, 200.0, 210.0])
+    r = metrics.bound_threshold(t, tb, sb)
+    np.testing.assert_array_equal(r, [1_000.0, 1_000.0, 1_650.0, 3_000.0, 1_800.0, 1_000.0,
+                                      1_000.0])  # fmt: skip
+    assert metrics.CONVERGED_K == 3.0
+    np.testing.assert_array_equal(metrics.bound_threshold(t, tb, sb, k=1.0, floor_m=50.0),
+                                  [50.0, 100.0, 550.0, 1_000.0, 600.0, 200.0, 50.0])  # fmt: skip
+    # a bound with a NaN epoch: the floor there and on the interpolation beside it
+    sn = sb.copy()
+    sn[2] = np.nan
+    assert metrics.bound_threshold(np.array([150.0]), tb, sn)[0] == 1_000.0
+    with pytest.raises(ValueError, match="t_bound"):
+        metrics.bound_threshold(t, tb, sb[:2])
+    with pytest.raises(ValueError, match="k"):
+        metrics.bound_threshold(t, tb, sb, k=0.0)
+    with pytest.raises(ValueError, match="floor_m"):
+        metrics.bound_threshold(t, tb, sb, floor_m=np.inf)
+
+
+def test_convergence_against_a_radius_per_epoch():
+    """A flight 2 km off for good has converged against a 3 km radius (a wide bound), not
+    against 1 km; a radius that narrows under a steady error ends convergence when it does."""
+    e = np.full(T.size, 2_000.0)
+    assert metrics.converged(T, e) == (False, None)
+    assert metrics.converged(T, e, np.full(T.size, 3_000.0)) == (True, 0.0)
+    narrowing = np.where(T < 900, 3_000.0, 1_500.0)  # the map's information arrives at 900 s
+    assert metrics.converged(T, e, narrowing) == (False, None)
+    falling = np.where(T < 600, 8_000.0, 900.0)  # converged at 600 s against 1 km
+    assert metrics.converged(T, falling, narrowing) == (True, 600.0)
+    assert metrics.converged(T, falling, np.where(T < 600, 9_000.0, 1_000.0)) == (True, 0.0)
+    c = metrics.convergence(T, np.stack([e, falling]), np.full(T.size, 3_000.0))
+    assert c["converged_fraction"] == 1.0 and c["time_to_converge_s"] == 300.0
+    with pytest.raises(ValueError, match="threshold"):
+        metrics.converged(T, e, np.full(T.size - 1, 3_000.0))
+    with pytest.raises(ValueError, match="threshold"):
+        metrics.convergence(T, np.stack([e]), np.where(T < 5, np.nan, 3_000.0))
+
+
 def test_the_metrics_check_their_arguments():
     err = np.ones((2, 5))
     t = np.arange(5.0)
@@ -247,6 +289,31 @@ def test_the_wrong_mode_threshold_is_3_sigma_of_the_bound_of_its_kind(scenario):
         convergence_statistics(results, "pf", {"filter_rms_m": 1.0})
 
 
+def test_convergence_is_judged_against_the_filtering_bound_and_at_1_km(scenario):
+    """With a 1.5 km filtering bound (radius 4.5 km) the never-converging 5 km flight still
+    has not converged, the one diverging to 4 km at 1500 s now has (from 0 s: 2 km < 4.5 km),
+    and the PF converges on half the flights; the 1 km figures are those without a bound.
+    The radius is the filtering bound's for every output, the batch's and the INS's too."""
+    results = _results()
+    bound = _bound(T, 1_500.0, 500.0, 2_000.0)
+    est = ["ins", "pf", "isam2", "batch"]
+    s = summarise(results, scenario, est, bound=bound)["estimators"]
+    plain = summarise(results, scenario, est)["estimators"]
+    for e in ("pf", "isam2", "isam2_filtered"):
+        assert s[e]["convergence_threshold"] == "max(3 sigma of the filtering bound, 1 km)"
+        assert s[e]["converged_fraction"] == 0.5
+        # flight 0 converges at 300 s - (10 km - 4.5 km) / 30 m/s: the first epoch below 4.5 km
+        assert s[e]["time_to_converge_s"] == pytest.approx(np.median([184.0, 0.0]))
+        assert s[e]["converged_1km_fraction"] == plain[e]["converged_fraction"] == 0.25
+        assert s[e]["time_to_converge_1km_s"] == plain[e]["time_to_converge_s"] == 300.0
+        assert s[e]["time_to_converge_1km_p90_s"] == plain[e]["time_to_converge_p90_s"]
+    assert s["batch"]["converged_fraction"] == 1.0 and s["batch"]["time_to_converge_s"] == 200.0
+    assert s["ins"]["converged_fraction"] == 0.0  # 10 km: outside 4.5 km too
+    for e, v in plain.items():
+        assert v["convergence_threshold"] == "1 km (no bound)", e
+        assert v["converged_1km_fraction"] == v["converged_fraction"], e
+
+
 def test_short_flights_have_no_wrong_mode_fraction(scenario):
     results = _results().isel(time=slice(0, 600))
     s = summarise(results, scenario, ["pf"])["estimators"]["pf"]
@@ -261,6 +328,10 @@ NEW_KEYS = (
     "converged_fraction",
     "time_to_converge_s",
     "time_to_converge_p90_s",
+    "converged_1km_fraction",
+    "time_to_converge_1km_s",
+    "time_to_converge_1km_p90_s",
+    "convergence_threshold",
     "wrong_mode_fraction",
     "wrong_mode_threshold",
 )
@@ -287,11 +358,19 @@ def test_the_report_shows_convergence_after_a_cold_start(scenario, tmp_path):
     lines = text.splitlines()
     assert any(x.startswith("| estimator | converged | time to converge") for x in lines)
     pf = next(x for x in lines if x.startswith("| particle filter (paper) | 25 %"))
-    assert "| 300 | 300 |" in pf and "| 3 km (no bound) |" in pf
+    assert "| 300 | 300 | 25 % | 300 | 300 |" in pf and "| 3 km (no bound) |" in pf
     frac = summary["estimators"]["pf"]["wrong_mode_fraction"]
     assert f"| {100 * frac:.1f} % |" in pf
     ins = next(x for x in lines if x.startswith("| unaided INS | 0 %"))
     assert "| - | - |" in ins  # never converged: no times
+    assert "Convergence radius here: 1 km (no bound)." in text
+    # with a bound: the radius it gives, in the text and drawn in the figure
+    bound = _bound(T, 1_500.0, 500.0, 2_000.0)
+    sb = summarise(results, scenario, est, bound=bound)
+    text = write_report(tmp_path / "b", results, sb, scenario, est, bound=bound).read_text()
+    assert "Convergence radius here: max(3 sigma of the filtering bound, 1 km)." in text
+    pf = next(x for x in text.splitlines() if x.startswith("| particle filter (paper) | 50 %"))
+    assert "| 25 % | 300 | 300 |" in pf
     # without any mode count: one panel
     plain = results.drop_vars("isam2_n_modes")
     write_report(tmp_path / "plain", plain, summary, scenario, est)

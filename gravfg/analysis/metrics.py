@@ -253,6 +253,8 @@ def windowed_rms(
 #: Convergence radius of a cold start: a flight has converged when its radial error
 #: falls below this and stays below it to the end, m.
 CONVERGED_M = 1000.0
+#: Bound sigmas of the bound-relative convergence radius (:func:`bound_threshold`).
+CONVERGED_K = 3.0
 #: The wrong-mode fraction counts the epochs from this long after the first epoch on, s: the
 #: time a cold start is given to settle into a mode.
 WRONG_MODE_AFTER_S = 600.0
@@ -279,8 +281,66 @@ def _check_threshold(threshold: float, name: str = "threshold") -> float:
     return value
 
 
+def _check_thresholds(threshold, epochs: int) -> float | np.ndarray:
+    """One distance, or one per epoch (shape (epochs,)), each positive and finite, m."""
+    if np.ndim(threshold) == 0:
+        return _check_threshold(threshold)
+    th = np.asarray(threshold, dtype=float)
+    if th.shape != (epochs,):
+        raise ValueError(
+            f"threshold: expected one distance or one per epoch, shape ({epochs},); got {th.shape}"
+        )
+    if not (np.all(np.isfinite(th)) and np.all(th > 0.0)):
+        raise ValueError("threshold: expected positive finite distances, m, at every epoch")
+    return th
+
+
+def bound_threshold(
+    t: np.ndarray,
+    t_bound: np.ndarray,
+    sigma_bound_m: np.ndarray,
+    k: float = CONVERGED_K,
+    floor_m: float = CONVERGED_M,
+) -> np.ndarray:
+    """The bound-relative convergence radius at each epoch: ``max(k sigma(t), floor_m)``.
+
+    ``sigma`` is the bound's radial RMS (the square root of the trace of its horizontal
+    covariance, :func:`gravfg.analysis.bound.route_bound`'s ``*_sigma_m``), interpolated onto
+    ``t``; outside the bound's epochs (or where it is not finite) the radius is ``floor_m``.
+    So a flight is asked to be within ``k`` bound sigmas where the map leaves the bound wide,
+    and within ``floor_m`` where the bound is tighter than ``floor_m / k``.
+
+    Parameters
+    ----------
+    t : ndarray, shape (epochs,)
+        Epoch times, s.
+    t_bound, sigma_bound_m : ndarray, shape (n,)
+        The bound's epochs (s, increasing) and its radial sigma there, m.
+    k : float
+        Bound sigmas (> 0).
+    floor_m : float
+        The smallest radius, m (> 0).
+
+    Returns
+    -------
+    ndarray, shape (epochs,)
+        The radius at each epoch, m.
+    """
+    tb = np.asarray(t_bound, dtype=float)
+    sb = np.asarray(sigma_bound_m, dtype=float)
+    if tb.ndim != 1 or sb.shape != tb.shape:
+        raise ValueError(
+            f"t_bound {tb.shape}, sigma_bound_m {sb.shape}: expected two arrays of one length"
+        )
+    k = _check_threshold(k, "k")
+    floor_m = _check_threshold(floor_m, "floor_m")
+    sigma = np.interp(np.asarray(t, dtype=float), tb, sb, left=np.nan, right=np.nan)
+    radius = k * sigma
+    return np.where(np.isfinite(radius) & (radius > floor_m), radius, floor_m)
+
+
 def converged(
-    t: np.ndarray, err: np.ndarray, threshold: float = CONVERGED_M
+    t: np.ndarray, err: np.ndarray, threshold: float | np.ndarray = CONVERGED_M
 ) -> tuple[bool, float | None]:
     """Whether one flight converged, and when: its error falls below ``threshold`` for good.
 
@@ -296,8 +356,9 @@ def converged(
         Epoch times, s, finite and strictly increasing.
     err : ndarray, shape (epochs,)
         Radial error, m (NaN: no estimate at that epoch).
-    threshold : float
-        Convergence radius, m (> 0).
+    threshold : float or ndarray, shape (epochs,)
+        Convergence radius, m (> 0): one for the flight, or one per epoch
+        (:func:`bound_threshold`).
 
     Returns
     -------
@@ -316,18 +377,18 @@ def converged(
     if e.ndim != 1:
         raise ValueError(f"err: expected shape (epochs,), got {e.shape}")
     tt = _check_times(t, e.size)
-    threshold = _check_threshold(threshold)
+    th = np.broadcast_to(_check_thresholds(threshold, e.size), e.shape)
     finite = np.flatnonzero(np.isfinite(e))
-    if finite.size == 0 or not e[finite[-1]] < threshold:
+    if finite.size == 0 or not e[finite[-1]] < th[finite[-1]]:
         return False, None
-    above = finite[e[finite] >= threshold]
+    above = finite[e[finite] >= th[finite]]
     # the first finite epoch after the last one outside (the first finite epoch if none is)
     k = finite[0] if above.size == 0 else finite[finite > above[-1]][0]
     return True, float(tt[k])
 
 
 def convergence(
-    t: np.ndarray, err: np.ndarray, threshold: float = CONVERGED_M
+    t: np.ndarray, err: np.ndarray, threshold: float | np.ndarray = CONVERGED_M
 ) -> dict[str, float | None]:
     """Convergence over a fleet: the fraction of flights that converged and how long it took.
 
@@ -341,8 +402,8 @@ def convergence(
         Epoch times, s, finite and strictly increasing.
     err : ndarray, shape (flights, epochs)
         Radial error, m (NaN epochs are ignored; a flight with none finite did not converge).
-    threshold : float
-        Convergence radius, m (> 0).
+    threshold : float or ndarray, shape (epochs,)
+        Convergence radius, m (> 0), one or one per epoch (the same for every flight).
 
     Returns
     -------
@@ -361,7 +422,7 @@ def convergence(
     if e.ndim != 2:
         raise ValueError(f"err: expected shape (flights, epochs), got {e.shape}")
     tt = _check_times(t, e.shape[1])
-    _check_threshold(threshold)
+    threshold = _check_thresholds(threshold, e.shape[1])
     none: dict[str, float | None] = {
         "converged_fraction": None,
         "time_to_converge_s": None,

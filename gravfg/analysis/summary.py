@@ -65,8 +65,11 @@ def summarise(
         output but the INS's, when the INS is in ``results``, has ``do_no_harm`` and
         ``do_no_harm_ok`` (:func:`do_no_harm`). Every position output has the convergence
         figures of a cold start (:func:`convergence_statistics`):
-        ``converged_fraction``, ``time_to_converge_s``, ``time_to_converge_p90_s`` and, but
-        the INS's, ``wrong_mode_fraction`` with its ``wrong_mode_threshold``.
+        ``converged_fraction``, ``time_to_converge_s``, ``time_to_converge_p90_s`` (against
+        the bound-relative radius, ``convergence_threshold``), the same at 1 km
+        (``converged_1km_fraction``, ``time_to_converge_1km_s``,
+        ``time_to_converge_1km_p90_s``) and, but the INS's, ``wrong_mode_fraction`` with its
+        ``wrong_mode_threshold``.
     """
     held = [int(i) for i in results["flight"].values]
     asked = range(requested) if requested is not None else held
@@ -201,12 +204,19 @@ def convergence_statistics(results: xr.Dataset, name: str, bound: dict | None = 
     """A position output's convergence from a cold start, over its flights.
 
     ``converged_fraction``, ``time_to_converge_s`` and ``time_to_converge_p90_s``
-    (:func:`gravfg.analysis.metrics.convergence` at
-    :data:`~gravfg.analysis.metrics.CONVERGED_M`, 1 km; times since the first epoch, None when
-    no flight converged), and, for every output but the unaided INS's (which has no mode to
-    choose), ``wrong_mode_fraction``: the fraction of the epochs from
-    :data:`~gravfg.analysis.metrics.WRONG_MODE_AFTER_S` (600 s) on, pooled over the flights,
-    whose radial error exceeds 3 radial sigmas of the bound at that epoch and, where
+    (:func:`gravfg.analysis.metrics.convergence`; times since the first epoch, None when no
+    flight converged) judged against what the map allows: a flight has converged at t when its
+    error stays below ``max(3 sigma_filter(t'), 1 km)`` at every later epoch t'
+    (:func:`gravfg.analysis.metrics.bound_threshold`, ``sigma_filter`` the filtering bound's
+    radial sigma, for every output: the bound of a causal estimator, what any estimator could
+    do at that epoch from the data so far); without a bound the radius is 1 km.
+    ``convergence_threshold`` says which (``"max(3 sigma of the filtering bound, 1 km)"`` or
+    ``"1 km (no bound)"``). The same figures at a fixed 1 km
+    (:data:`~gravfg.analysis.metrics.CONVERGED_M`) are ``converged_1km_fraction``,
+    ``time_to_converge_1km_s`` and ``time_to_converge_1km_p90_s``. For every output but the
+    unaided INS's (which has no mode to choose), ``wrong_mode_fraction``: the fraction of the
+    epochs from :data:`~gravfg.analysis.metrics.WRONG_MODE_AFTER_S` (600 s) on, pooled over the
+    flights, whose radial error exceeds 3 radial sigmas of the bound at that epoch and, where
     ``results`` has ``<name>_in_true_mode`` and it is known (not NaN), whose leading mode is
     not the true one (:func:`gravfg.analysis.metrics.wrong_mode_fraction`). The bound's
     radial sigma is ``route_bound``'s per-epoch ``*_sigma_m`` (the square root of the trace of
@@ -245,7 +255,20 @@ def convergence_statistics(results: xr.Dataset, name: str, bound: dict | None = 
         return {}
     err = np.asarray(results[key].transpose("flight", "time").values, dtype=float)
     t = np.asarray(results["time"].values, dtype=float)
-    out: dict = dict(metrics.convergence(t, err, metrics.CONVERGED_M))
+    fixed = metrics.convergence(t, err, metrics.CONVERGED_M)
+    if bound is not None and "t" in bound and "filter_sigma_m" in bound:
+        radius = metrics.bound_threshold(t, bound["t"], bound["filter_sigma_m"])
+        out: dict = dict(metrics.convergence(t, err, radius))
+        out["convergence_threshold"] = (
+            f"max({metrics.CONVERGED_K:g} sigma of the filtering bound, "
+            f"{metrics.CONVERGED_M / 1e3:g} km)"
+        )
+    else:
+        out = dict(fixed)
+        out["convergence_threshold"] = f"{metrics.CONVERGED_M / 1e3:g} km (no bound)"
+    out["converged_1km_fraction"] = fixed["converged_fraction"]
+    out["time_to_converge_1km_s"] = fixed["time_to_converge_s"]
+    out["time_to_converge_1km_p90_s"] = fixed["time_to_converge_p90_s"]
     if name == "ins":
         return out
     if bound is not None:

@@ -267,20 +267,24 @@ def do_no_harm_figure(summary: dict, path: Path) -> Path | None:
     return path
 
 
-def convergence_figure(results: xr.Dataset, summary: dict, path: Path) -> Path | None:
+def convergence_figure(
+    results: xr.Dataset, summary: dict, path: Path, bound: dict | None = None
+) -> Path | None:
     """Convergence from a cold start: radial error against time, and the mode count below.
 
     Upper panel: for each estimator entry of ``summary`` with a ``converged_fraction`` (and its
     ``<name>_radial_error_m`` in ``results``), the median radial error over the flights with a
-    band from the 10th to the 90th percentile, on a log scale, and the 1 km convergence radius
-    (:data:`gravfg.analysis.metrics.CONVERGED_M`). Lower panel, sharing the time axis, only
+    band from the 10th to the 90th percentile, on a log scale, the 1 km radius
+    (:data:`gravfg.analysis.metrics.CONVERGED_M`) and, with ``bound``
+    (:func:`gravfg.analysis.bound.route_bound`), the bound-relative convergence radius
+    (:func:`gravfg.analysis.metrics.bound_threshold`). Lower panel, sharing the time axis, only
     when some of them have ``<name>_n_modes`` in ``results`` (the number of mixture
     components of the estimator's cloud or prior at each epoch, NaN where unknown): its mean
     over the flights. None when no estimator has the convergence figures.
     """
     import warnings
 
-    from gravfg.analysis.metrics import CONVERGED_M
+    from gravfg.analysis.metrics import CONVERGED_K, CONVERGED_M, bound_threshold
 
     est = [
         e
@@ -309,6 +313,11 @@ def convergence_figure(results: xr.Dataset, summary: dict, path: Path) -> Path |
                 lo, hi = np.nanpercentile(err, [10, 90], axis=0)
                 ax.fill_between(t_min, lo, hi, color=c, alpha=0.15, lw=0)
         ax.axhline(CONVERGED_M, color="k", ls="--", lw=0.9, label=f"{CONVERGED_M / 1e3:g} km")
+        if bound is not None and "filter_sigma_m" in bound:
+            radius = bound_threshold(results["time"].values, bound["t"], bound["filter_sigma_m"])
+            ax.plot(t_min, radius, color="k", ls=":", lw=1.1,
+                    label=f"max({CONVERGED_K:g} sigma filtering bound, "
+                          f"{CONVERGED_M / 1e3:g} km)")  # fmt: skip
         if modes:
             for e in modes:
                 m = results[f"{e}_n_modes"].transpose("flight", "time").values

@@ -147,18 +147,22 @@ def convergence_shown(summary: dict) -> bool:
 
     Shown when some estimator entry has the convergence figures (summaries written before them
     have none: no section) and some aided estimator (any but the unaided INS, which cannot
-    converge and is only the baseline) either did not converge on every flight
-    (``converged_fraction < 1``) or needed time to on at least a tenth of the flights that did
-    (``time_to_converge_p90_s > 0``: its error was at least 1 km after the first epoch, as after
-    a cold start). A run whose aided estimators stay within 1 km from the first epoch to the end
-    of every flight, the paper's, has nothing to show here.
+    converge and is only the baseline) either did not converge on every flight or needed time
+    to on at least a tenth of the flights that did (a p90 time to converge above 0 s: its error
+    was outside the radius after the first epoch, as after a cold start), by the bound-relative
+    rule or at 1 km. A run whose aided estimators stay within 1 km from the first epoch to the
+    end of every flight, the paper's, has nothing to show here.
     """
     for e, v in summary["estimators"].items():
         if e == "ins" or "converged_fraction" not in v:
             continue
-        frac, p90 = v.get("converged_fraction"), v.get("time_to_converge_p90_s")
-        if (frac is not None and frac < 1.0) or (p90 is not None and p90 > 0.0):
-            return True
+        for frac_key, p90_key in (
+            ("converged_fraction", "time_to_converge_p90_s"),
+            ("converged_1km_fraction", "time_to_converge_1km_p90_s"),
+        ):
+            frac, p90 = v.get(frac_key), v.get(p90_key)
+            if (frac is not None and frac < 1.0) or (p90 is not None and p90 > 0.0):
+                return True
     return False
 
 
@@ -175,32 +179,41 @@ def _convergence(summary: dict, figure: Path | None, out: Path) -> list[str]:
     thresholds = sorted(
         {v["wrong_mode_threshold"] for v in est.values() if v.get("wrong_mode_threshold")}
     )
+    radii = sorted(
+        {v["convergence_threshold"] for v in est.values() if "convergence_threshold" in v}
+    )
     lines = [
         "## Convergence",
         "",
-        "A flight has converged when its radial error falls below 1 km and stays below it to "
-        "the end of the flight (over its epochs with an estimate); the time to converge is that "
-        "of the first epoch from which it stays below, since departure, over the flights that "
-        "converged. The wrong-mode fraction counts the epochs from 600 s on, over every flight, "
-        "whose error exceeds the threshold (3 radial sigmas of the bound of the estimator's kind: "
-        "filtering, fixed-lag or smoothing; 3 km without a bound) and whose leading mode, where "
-        "the estimator reports it, is not the true one "
+        "A flight has converged at t when its radial error stays below the convergence radius "
+        "at every later epoch with an estimate: the larger of 3 radial sigmas of the filtering "
+        "bound at that epoch and 1 km (what any estimator could do there from the data so far; "
+        "1 km without a bound), and, in the second set of columns, a fixed 1 km. The time to "
+        "converge is that of the first epoch from which it stays below, since departure, over "
+        "the flights that converged. The wrong-mode fraction counts the epochs from 600 s on, "
+        "over every flight, whose error exceeds the threshold (3 radial sigmas of the bound of "
+        "the estimator's kind: filtering, fixed-lag or smoothing; 3 km without a bound) and "
+        "whose leading mode, where the estimator reports it, is not the true one "
         "(`gravfg.analysis.summary.convergence_statistics`)."
-        + (f" Thresholds here: {'; '.join(thresholds)}." if thresholds else ""),
+        + (f" Convergence radius here: {'; '.join(radii)}." if radii else "")
+        + (f" Wrong-mode thresholds here: {'; '.join(thresholds)}." if thresholds else ""),
         "",
     ]
     if figure is not None:
         lines += [f"![convergence: radial error and modes vs time]({figure.relative_to(out)})", ""]
     lines += [
-        "| estimator | converged | time to converge, median (s) | p90 (s) | wrong mode "
-        "| wrong-mode threshold |",
-        "|---|---|---|---|---|---|",
+        "| estimator | converged | time to converge, median (s) | p90 (s) "
+        "| converged (1 km) | median (s) | p90 (s) | wrong mode | wrong-mode threshold |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for e, v in est.items():
         lines.append(
             f"| {LABELS.get(e, e)} | {_pct(v['converged_fraction'], '.0f') or 'n/a'} "
             f"| {_seconds(v.get('time_to_converge_s'))} "
             f"| {_seconds(v.get('time_to_converge_p90_s'))} "
+            f"| {_pct(v.get('converged_1km_fraction'), '.0f') or 'n/a'} "
+            f"| {_seconds(v.get('time_to_converge_1km_s'))} "
+            f"| {_seconds(v.get('time_to_converge_1km_p90_s'))} "
             f"| {_pct(v.get('wrong_mode_fraction'), '.1f')} "
             f"| {v.get('wrong_mode_threshold', '')} |"
         )
@@ -270,7 +283,7 @@ def write_report(
         dnh = do_no_harm_figure(summary, figs / "do_no_harm.png")
         lines += _do_no_harm(summary, dnh, out)
     if convergence_shown(summary):
-        conv = convergence_figure(results, summary, figs / "convergence.png")
+        conv = convergence_figure(results, summary, figs / "convergence.png", bound)
         lines += _convergence(summary, conv, out)
     if summary.get("gradient_error_E"):
         lines += _gradient_error(results, summary, estimators, figs, out, paper)
