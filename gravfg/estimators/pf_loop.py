@@ -13,7 +13,7 @@ systematic resampling, ``pf.map_error`` ``"ignore"`` or ``"white"``, any ``pf.fe
 ideal gradiometer axis (no :class:`gravfg.platform.ShotAxes`), a fixed particle count, and a
 :class:`gravfg.maps.database.GravityDatabase`.
 
-The random stream is today's: the process noise is the same blocks drawn at the same shots,
+The random stream is the reference's: the process noise is the same blocks drawn at the same shots,
 and the resampling uniforms are the same ``rng.random()`` draws in the same order (a
 block draws one uniform per shot ahead, its segments use as many as they resample, and the
 generator is then put back and advanced by exactly that many; the cloud's covariances are
