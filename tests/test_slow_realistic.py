@@ -6,7 +6,8 @@ map, coordinated flight), the estimators with the scenario's models, against the
 with the paper's models (README: 20 full flights). The online smoother is checked for what
 its sliding window fixed (a valid marginal covariance at every epoch with the error states
 in the window, and consistency on these flights), not for its long-flight accuracy, which
-misses the issue's targets (README). Runtime ~4 min.
+misses its targets (README). Three full flights of a second seed check the MPF with and
+without the felt gravity disturbance modelled. Runtime ~5 min.
 """
 
 from __future__ import annotations
@@ -108,3 +109,43 @@ def test_the_papers_models_are_confidently_wrong_there(realistic):
     ds = [run_flight(s, f, ["batch"], db) for f in range(2)]
     print(f"paper's models: batch NEES {np.nanmean(_pooled(ds, 'batch', 'nees')):.1f}")
     assert np.nanmean(_pooled(ds, "batch", "nees")) > 10.0
+
+
+MPF_SEED = 2  # not the README's seed
+
+
+@pytest.fixture(scope="module")
+def mpf_flights():
+    """Three full flights of the realistic scenario on a second seed: the INS and the MPF as
+    shipped (the felt gravity disturbance as an accelerometer-bias walk) and without that walk."""
+    full = config.load("liverpool_toulouse_realistic", {"seed": MPF_SEED})
+    bare = full.with_overrides({"mpf.gravity_disturbance": "ignore"})
+    db = default_database()
+    return [
+        (run_flight(full, f, ["ins", "mpf"], db), run_flight(bare, f, ["mpf"], db))
+        for f in range(3)
+    ]
+
+
+def test_the_realistic_mpf_is_consistent_with_the_felt_disturbance_modelled(mpf_flights):
+    """The MPF holds one Kalman filter over velocity and attitude per particle; the gravity
+    disturbance the world's accelerometers feel (about 20 mGal, correlated over 100 km) is an
+    acceleration that filter does not expect, unless it is modelled as the smoothers model it.
+    Modelled: mean NEES in [0.7, 2.8], at most 3 % outside its own 99 % ellipse and an RMS
+    below 0.7 x the unaided INS's; without the walk it is confidently wrong (NEES above 4).
+    Measured on these three flights: 1640 m, NEES 1.03, 0.0 % outside; without the walk 3493 m,
+    NEES 9.84; INS 4083 m. The NEES band is wider below than the filters' [1.0, 2.8] over 20
+    flights: three flights scatter the mean (20 full flights of this seed: NEES 1.30; of the
+    README's: 1.50; without the walk 9.5 and 10.6, docs/results.md)."""
+    with_walk = [a for a, _ in mpf_flights]
+    without = [b for _, b in mpf_flights]
+    n_with = _pooled(with_walk, "mpf", "nees")
+    n_without = _pooled(without, "mpf", "nees")
+    ins, mpf, bare = _rms(with_walk, "ins"), _rms(with_walk, "mpf"), _rms(without, "mpf")
+    print(f"MPF RMS {mpf:.0f} m NEES {np.nanmean(n_with):.2f} "
+          f"({100 * np.nanmean(n_with > 9.21):.1f} % outside); without the walk {bare:.0f} m "
+          f"NEES {np.nanmean(n_without):.2f}; INS {ins:.0f} m")  # fmt: skip
+    assert 0.7 <= np.nanmean(n_with) <= 2.8
+    assert np.nanmean(n_with > 9.21) <= 0.03
+    assert mpf <= 0.7 * ins
+    assert np.nanmean(n_without) > 4.0

@@ -71,6 +71,7 @@ MODEL: tuple[str, ...] = (
     "pf.map_error",
     "mpf.map_error",
     "mpf.shot_noise",
+    "mpf.gravity_disturbance",
     "smoother.altimeter_error",
     "smoother.map_error",
     "smoother.gravity_disturbance",
