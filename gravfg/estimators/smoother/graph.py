@@ -305,7 +305,7 @@ class Problem:
         g.add(gtsam.PriorFactorNavState(N(0), st0, w0))
         self.imu_sqrt_info = np.empty((self.n - 1, 9, 9))
         for k in range(self.n - 1):
-            f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.chain.pims[k])
+            f = self.chain.navstate_factor(k)
             g.add(f)
             self.imu_sqrt_info[k] = f.noiseModel().R()
             g.add(self.chain.bias_factor(k))

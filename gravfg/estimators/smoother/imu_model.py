@@ -64,10 +64,16 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, N, V, X
 
 from gravfg import earth
 from gravfg.config import Ins
+from gravfg.estimators.smoother.preintegration import (
+    handed_over_pim,
+    preintegrate,
+    residual_covariance,
+    synthetic_path,
+)
 from gravfg.ins_errors import level_rotation
 from gravfg.types import SensorData
 
@@ -75,6 +81,8 @@ OMEGA_IE_E = np.array([0.0, 0.0, earth.OMEGA_E])  #: Earth rate in ECEF, rad/s
 ACCEL_BIAS_RW = 1.0e-7  #: accelerometer bias random walk, m/s^2/sqrt(s)
 GYRO_BIAS_RW = 1.0e-10  #: gyro bias random walk, rad/s/sqrt(s)
 INTEGRATION_SIGMA = 1.0e-5  #: preintegration position-integration noise, m/s/sqrt(s)
+_IDENTITY = gtsam.NavState()
+_ZERO_BIAS = gtsam.imuBias.ConstantBias()
 
 
 class ImuModelError(ValueError):
@@ -234,10 +242,9 @@ def mid_step_to_start(f_b: np.ndarray, omega_b: np.ndarray, dt: float) -> np.nda
 #: can be reused while cached), the samples per keyframe and the white-noise densities the
 #: covariances integrate. The batch and the online smoother of a flight share keyframes
 #: (``smoother.keyframe_interval_s = online_keyframe_interval_s``), so the second reuses the
-#: first one's intervals (one ``integrateMeasurement`` call per IMU sample, about 3 s of a
-#: paper flight). Shared intervals are safe because every reader of an interval's gravity
-#: sets it first (module docstring, Sharing); a shorter chain of the same data takes the first
-#: intervals.
+#: first one's intervals, PIMs and noise models. Shared intervals are safe because every
+#: reader of an interval's gravity sets it first (module docstring, Sharing); a shorter chain
+#: of the same data takes the first intervals.
 _LAST_CHAIN: list = []
 
 
@@ -263,7 +270,13 @@ class ImuChain:
     params : list of gtsam.PreintegrationParams
         One per interval (n - 1).
     pims : list of gtsam.PreintegratedImuMeasurements
-        One per interval (n - 1).
+        One per interval (n - 1), handed over from the compiled preintegration
+        (:mod:`~gravfg.estimators.smoother.preintegration`): the exact ``preintegrated()``,
+        the synthetic path's bias Jacobians and covariance.
+    noise_models : list of gtsam.noiseModel.Gaussian
+        One per interval (n - 1): the noise GTSAM gives a factor of the sample-by-sample
+        PIM (:func:`~gravfg.estimators.smoother.preintegration.residual_covariance`), which
+        :meth:`factor` and :meth:`navstate_factor` carry.
     """
 
     def __init__(
@@ -293,9 +306,10 @@ class ImuChain:
         self.noise = noise
         self.t = np.arange(n) * self.interval
         key = (self.steps, noise.accel_density, noise.gyro_density, noise.integration_sigma)
-        for d, k, params, pims in _LAST_CHAIN:
+        for d, k, params, pims, models in _LAST_CHAIN:
             if d is data and k == key and len(pims) >= n - 1:
                 self.params, self.pims = params[: n - 1], pims[: n - 1]
+                self.noise_models = models[: n - 1]
                 if progress is not None:
                     progress(float((n - 1) * self.interval))
                 return
@@ -304,22 +318,41 @@ class ImuChain:
         f = mid_step_to_start(np.asarray(data.f_ib_b[:m], float), w, self.dt)
         if not (np.isfinite(f).all() and np.isfinite(w).all()):
             raise ImuModelError("SensorData: non-finite IMU samples in f_ib_b or omega_ib_b")
+        g0 = np.zeros(3)
+        p0 = make_params(g0, noise)
+        # every interval in one compiled call, GTSAM's own model (preintegration module doc)
+        pre = preintegrate(
+            f,
+            w,
+            self.dt,
+            self.steps,
+            p0.getAccelerometerCovariance(),
+            p0.getGyroscopeCovariance(),
+            p0.getIntegrationCovariance(),
+        )
+        acc, omega, dts = synthetic_path(pre, self.interval)
         self.params: list[gtsam.PreintegrationParams] = []
         self.pims: list[gtsam.PreintegratedImuMeasurements] = []
-        g0 = np.zeros(3)
+        attitude = np.empty((n - 1, 3, 3))
         for k in range(n - 1):
-            p = make_params(g0, noise)
-            pim = gtsam.PreintegratedImuMeasurements(p)
-            # One call per sample (~3 us): the wrapper has no batched integrateMeasurements, and
-            # a PIM rebuilt from text (deserialize) carries its own copy of the params, whose
-            # gravity re-anchoring could then no longer move.
-            for i in range(k * self.steps, (k + 1) * self.steps):
-                pim.integrateMeasurement(f[i], w[i], self.dt)
+            # each interval's own params, which the PIM (and every factor built from it)
+            # points to: a PIM rebuilt from text (deserialize) would carry its own copy,
+            # whose gravity re-anchoring could then no longer move
+            p = p0 if k == 0 else make_params(g0, noise)
             self.params.append(p)
+            pim = handed_over_pim(p, acc[k], omega[k], dts)
             self.pims.append(pim)
+            attitude[k] = pim.predict(_IDENTITY, _ZERO_BIAS).attitude().matrix()
             if progress is not None and k % 100 == 0:
                 progress(float(k * self.interval))
-        _LAST_CHAIN[:] = [(data, key, self.params, self.pims)]
+        # the factors' noise: GTSAM's residual covariance of the exact preintegration
+        cov = residual_covariance(
+            pre.cov, pre.preintegrated[:, :3], attitude, p0.getOmegaCoriolis()
+        )
+        self.noise_models: list[gtsam.noiseModel.Gaussian] = [
+            gtsam.noiseModel.Gaussian.Covariance(c) for c in cov
+        ]
+        _LAST_CHAIN[:] = [(data, key, self.params, self.pims, self.noise_models)]
 
     @property
     def n(self) -> int:
@@ -347,8 +380,19 @@ class ImuChain:
             self.params[kk].n_gravity = g[j]
 
     def factor(self, k: int) -> gtsam.ImuFactor:
-        """The preintegration factor between keyframes ``k`` and ``k + 1``."""
-        return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), self.pims[k])
+        """The preintegration factor between keyframes ``k`` and ``k + 1``.
+
+        Its noise model is the one GTSAM builds from the interval's exact preintegrated
+        covariance (the PIM's own is its synthetic path's,
+        :mod:`~gravfg.estimators.smoother.preintegration`).
+        """
+        f = gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), self.pims[k])
+        return f.cloneWithNewNoiseModel(self.noise_models[k])
+
+    def navstate_factor(self, k: int) -> gtsam.ImuFactor2:
+        """:meth:`factor` over NavState keys ``N(k)``, ``N(k + 1)`` (``ImuFactor2``)."""
+        f = gtsam.ImuFactor2(N(k), N(k + 1), B(k), self.pims[k])
+        return f.cloneWithNewNoiseModel(self.noise_models[k])
 
     def bias_factor(self, k: int) -> gtsam.BetweenFactorConstantBias:
         """Bias random-walk factor between keyframes ``k`` and ``k + 1``."""
