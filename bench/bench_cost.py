@@ -8,7 +8,9 @@ reuses it from the cache) with timers wrapped around named functions, for the me
 only. Each part's time is exclusive (a part called inside another is taken out of it), and
 "glue" is the estimator's wall time less its parts:
 
-- preintegration: ``ImuChain.__init__`` (one ``integrateMeasurement`` call per IMU sample);
+- preintegration: ``ImuChain.__init__`` (the compiled ``preintegration.preintegrate`` of every
+  IMU sample, then per keyframe its synthetic path's ``integrateMeasurement`` calls and the
+  noise model);
 - PF run inside the smoothers: ``priors.PRIOR_SOURCES[...]`` (the filter with its clouds);
 - mixture fits: ``GaussianMixture2D.from_particles`` and ``modes.cloud_modes``;
 - the PFs' own steps: ``advance`` (INS and particle prediction), ``weigh`` (likelihood),
