@@ -14,7 +14,9 @@ only. Each part's time is exclusive (a part called inside another is taken out o
 - PF run inside the smoothers: ``priors.PRIOR_SOURCES[...]`` (the filter with its clouds);
 - mixture fits: ``GaussianMixture2D.from_particles`` and ``modes.cloud_modes``;
 - the PFs' own steps: ``advance`` (INS and particle prediction), ``weigh`` (likelihood),
-  ``resample_step``, ``correct``;
+  ``resample_step``, ``correct``; the PF's compiled loop (:mod:`gravfg.estimators.pf_loop`)
+  as one part, its kernel ``_run_segment`` (all four steps), and its ``_covariances``; its
+  process noise (numpy's normal draws between segments) is in the glue;
 - linearisation: the custom factors' Python callbacks (every ``gtsam.CustomFactor``'s error
   function, wrapped where it is built), the batch's ``Problem.batch_linear_graph``, the
   batch's line-search cost (``solve._cost``, with the retraction around it);
@@ -61,6 +63,8 @@ BATCH_LINEARISE_FLOP = 2e4
 
 ESTIMATORS = ["ins", "pf", "mpf", "isam2", "batch"]
 PF_RUN = "PF run (smoothers' priors)"
+#: The PF's compiled loop over shots (prediction, likelihood, resampling, correction).
+COMPILED_LOOP = "compiled shot loop (predict, weigh, resample, correct)"
 #: Estimated arithmetic per particle and shot, flop: the likelihood (the map's bicubic
 #: gradient at the candidate position, the signed distance, a log-Gaussian), the prediction
 #: (a few states and their noise), the correction (weighted mean, re-centring), resampling.
@@ -171,7 +175,7 @@ def _tag_estimators(tm: Timers, p: _Patches) -> None:
 def _instrument(tm: Timers) -> _Patches:
     import gtsam
 
-    from gravfg.estimators import driver, modes, mpf, pf
+    from gravfg.estimators import driver, modes, mpf, pf, pf_loop
     from gravfg.estimators.smoother import graph, imu_model, priors, solve
     from gravfg.factors import mixture
 
@@ -220,6 +224,16 @@ def _instrument(tm: Timers) -> _Patches:
         p.set(flight, "weigh", _weigh)
         p.set(flight, "correct", tm.wrap(flight.correct, "correction"))
     p.set(driver, "resample_step", tm.wrap(driver.resample_step, "resampling"))
+    # the PF's compiled loop (pf_loop): its kernel does all four steps; the process noise is
+    # drawn by numpy between its segments (in the glue)
+    segment = tm.wrap(pf_loop._run_segment, COMPILED_LOOP)
+
+    def _segment(ja, jb, k0, x, p_, *a, _s=segment):
+        tm.count[f"{tm.estimator}:particle_shots"] += (jb - ja) * p_.shape[0]
+        return _s(ja, jb, k0, x, p_, *a)
+
+    p.set(pf_loop, "_run_segment", _segment)
+    p.set(pf_loop, "_covariances", tm.wrap(pf_loop._covariances, "cloud covariances"))
 
     custom = gtsam.CustomFactor
 
@@ -448,6 +462,15 @@ def _floor(tm: Timers, e: str, part: str, fl: dict, per_sample: float, walls) ->
     if part in ("solve", "marginals", "marginalisation (window slide)"):
         est = calls * 3 * (2 * S) ** 3 / FLOP_RATE
         return est, f"estimate: {calls} calls x one (2S)^3 QR block, S = {S}"
+    if part == COMPILED_LOOP:
+        ns = tm.count[f"{e}:particle_shots"]
+        flop = sum(PARTICLE_FLOP.values())
+        est = (ns * flop + fl["samples"] * STRAPDOWN_FLOP) / FLOP_RATE
+        return est, (f"estimate: {ns:.3g} particle-shots x {flop} flop "
+                     f"+ samples x {STRAPDOWN_FLOP} flop")  # fmt: skip
+    if part == "cloud covariances":
+        ns = tm.count[f"{e}:particle_shots"]
+        return ns * 8 / FLOP_RATE, f"estimate: {ns:.3g} particle-shots x 8 flop"
     if part in PARTICLE_FLOP:
         ns = tm.count[f"{e}:particle_shots"]
         est = ns * PARTICLE_FLOP[part] / FLOP_RATE
