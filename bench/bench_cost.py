@@ -463,11 +463,15 @@ def _floor(tm: Timers, e: str, part: str, fl: dict, per_sample: float, walls) ->
         est = calls * 3 * (2 * S) ** 3 / FLOP_RATE
         return est, f"estimate: {calls} calls x one (2S)^3 QR block, S = {S}"
     if part == COMPILED_LOOP:
+        # compiled already: the kernel is its own floor (the flop estimate, at FLOP_RATE, is
+        # above what it measures)
         ns = tm.count[f"{e}:particle_shots"]
         flop = sum(PARTICLE_FLOP.values())
         est = (ns * flop + fl["samples"] * STRAPDOWN_FLOP) / FLOP_RATE
-        return est, (f"estimate: {ns:.3g} particle-shots x {flop} flop "
-                     f"+ samples x {STRAPDOWN_FLOP} flop")  # fmt: skip
+        t = tm.sec[(e, part)]
+        return t, (f"measured: the compiled kernel, {t / ns * 1e9:.0f} ns a particle-shot "
+                   f"({ns:.3g}; at {flop} flop each and {FLOP_RATE / 1e9:g} Gflop/s: "
+                   f"{est:.2f} s)")  # fmt: skip
     if part == "cloud covariances":
         ns = tm.count[f"{e}:particle_shots"]
         return ns * 8 / FLOP_RATE, f"estimate: {ns:.3g} particle-shots x 8 flop"
