@@ -88,21 +88,20 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from gravfg import earth, platform, strapdown
 from gravfg.config import Pf, Scenario
 from gravfg.earth import rotations
-from gravfg.estimators import modes
+from gravfg.estimators import modes, pf_loop
 from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood, candidate_positions
+from gravfg.estimators.pf_kernels import N_STATE, _predict, _reweight, _subtract_row
 from gravfg.estimators.resampling import effective_sample_size, kld_count
 from gravfg.maps.accuracy import GradientErrorModel, stated_error
 from gravfg.types import Estimate, SensorData
 from gravfg.units import EOTVOS
 
-N_STATE = 8
 POS, VEL, ATT = slice(0, 2), slice(2, 5), slice(5, 8)
 #: Column of the map-offset state (s^-2) under ``pf.map_error = "markov"`` (then 9 columns).
 MAP = 8
@@ -130,62 +129,6 @@ def euler_to_rotvec_matrix(C_nb: np.ndarray) -> np.ndarray:
     pitch = -np.arcsin(np.clip(C_nb[2, 0], -1.0, 1.0))
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     return np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
-
-
-@njit(cache=True)
-def _predict(p, C_nb, dt, noise, sig):
-    """Kinematic propagation of corrections (in place) plus scaled process noise.
-
-    The position correction integrates the velocity correction rotated to NED; velocity and
-    attitude corrections are random walks.
-    """
-    for i in range(p.shape[0]):
-        vb0, vb1, vb2 = p[i, 2], p[i, 3], p[i, 4]
-        p[i, 0] += (C_nb[0, 0] * vb0 + C_nb[0, 1] * vb1 + C_nb[0, 2] * vb2) * dt
-        p[i, 1] += (C_nb[1, 0] * vb0 + C_nb[1, 1] * vb1 + C_nb[1, 2] * vb2) * dt
-        for k in range(8):
-            p[i, k] += sig[k] * noise[i, k]
-
-
-@njit(cache=True)
-def _reweight(logw, ll, w):
-    """Multiply the weights by ``exp(ll)``: ``logw`` normalised in place, ``w`` the weights.
-
-    ``logw + ll`` is shifted so that its maximum is 0, ``w = exp(.) / sum``, and ``logw``
-    becomes ``log w`` (``logw - log sum``: a weight that underflows to 0 keeps its finite
-    log). One pass of exponentials instead of numpy's six temporaries (the 2 ms
-    update target at 20,000 particles). Returns False, changing nothing, when no ``logw + ll`` is
-    finite (every particle off the map).
-    """
-    n = logw.shape[0]
-    m = -np.inf
-    for i in range(n):
-        v = logw[i] + ll[i]
-        if v > m:
-            m = v
-    if not np.isfinite(m):
-        return False
-    s = 0.0
-    for i in range(n):
-        v = logw[i] + ll[i] - m
-        logw[i] = v
-        e = math.exp(v)
-        w[i] = e
-        s += e
-    inv = 1.0 / s
-    log_s = math.log(s)
-    for i in range(n):
-        w[i] *= inv
-        logw[i] -= log_s
-    return True
-
-
-@njit(cache=True)
-def _subtract_row(p, dx):
-    """``p -= dx`` for every row (numpy's broadcast over 8 columns is 4 x slower)."""
-    for i in range(p.shape[0]):
-        for k in range(p.shape[1]):
-            p[i, k] -= dx[k]
 
 
 def dead_reckoned_route(scenario: Scenario, data: SensorData) -> np.ndarray:
@@ -576,8 +519,6 @@ def run_pf_with_clouds(
         time_constant_s=scenario.altimeter.loop_time_constant_s,
     )
     flight = PfFlight(pf, data, loop, k_shot.size)
-    from gravfg.estimators import pf_loop  # it builds on this module's kernels
-
     run = run_shots
     if compiled and pf_loop.reference_reason(flight, database) is None:
         run = pf_loop.run_compiled

@@ -40,7 +40,7 @@ from numba import literal_unroll, njit
 from gravfg.earth import radii_kernel, rotations
 from gravfg.estimators import driver
 from gravfg.estimators.likelihood import _isotropic_loglik
-from gravfg.estimators.pf import N_STATE, _predict, _reweight, _subtract_row
+from gravfg.estimators.pf_kernels import N_STATE, _predict, _reweight, _subtract_row
 from gravfg.instrument import _ellipse_distance_cloud
 from gravfg.maps.database import GravityDatabase
 from gravfg.maps.kernels import layer_kernel
@@ -58,14 +58,14 @@ def reference_reason(flight, database) -> str | None:
     """
     filt = flight.filt
     model = filt.model
-    shot = getattr(model, "shot", None)
+    shot = model.shot
     if filt.kld is not None:
         return "pf.adaptive: the KLD rule changes the particle count"
     if filt.scheme != "systematic":
         return f"pf.resampling = {filt.scheme!r}"
-    if getattr(model, "map_error", None) not in ("ignore", "white"):
-        return f"pf.map_error = {getattr(model, 'map_error', None)!r}"
-    if shot is None or shot.axes is not None:
+    if model.map_error not in ("ignore", "white"):
+        return f"pf.map_error = {model.map_error!r}"
+    if shot.axes is not None:
         return "a moving gradiometer axis (pf.platform)"
     if shot.shot_noise != "isotropic":
         return f"shot_noise = {shot.shot_noise!r}"
