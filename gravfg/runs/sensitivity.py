@@ -69,6 +69,7 @@ SOURCES: dict[str, tuple[str, ...]] = {
 #: ``[mpf]`` or ``[smoother]`` difference (particles, lag, ...) is still refused.
 MODEL: tuple[str, ...] = (
     "pf.map_error",
+    "pf.sigma_vel_mps",
     "mpf.map_error",
     "mpf.shot_noise",
     "mpf.gravity_disturbance",
