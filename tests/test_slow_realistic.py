@@ -32,6 +32,7 @@ PAPER_MODELS = {
     "smoother.online_priors": "inflated",
     "smoother.online_linearisation": "local",
     "pf.map_error": "ignore",
+    "pf.sigma_vel_mps": 0.05,
 }
 
 
@@ -95,6 +96,8 @@ def test_the_online_smoother_has_valid_consistent_marginals_there(flights, name)
     epochs outside the 99 % ellipse on these short flights (correlated epochs: the band is
     wide), and RMS at most 1.15 x the INS's (on 1800 s the map adds little to an aligned INS)."""
     n = _pooled(flights, name, "nees")
+    print(f"{name} NEES {np.nanmean(n):.2f}, {100 * np.nanmean(n > 9.21):.1f} % outside, "
+          f"RMS {_rms(flights, name):.0f} m (INS {_rms(flights, 'ins'):.0f} m)")  # fmt: skip
     assert np.isfinite(n).mean() > 0.99
     assert 1.0 <= np.nanmean(n) <= 4.0
     assert np.nanmean(n > 9.21) <= 0.05
