@@ -167,6 +167,20 @@ class _Clouds:
         self.modes_rng, self.k_mix = modes_rng, k_mix
         self.clouds: list[Cloud] = []
 
+    def reads_particles(self, k_shot: np.ndarray) -> np.ndarray:
+        """Whether :meth:`take` after each shot (IMU sample ``k_shot``) reads the particles.
+
+        True where it takes a full cloud or fits the modes; elsewhere it reads only the INS
+        state it is given, so a compiled loop may hand it a recorded epoch afterwards.
+        """
+        k = np.asarray(k_shot)
+        reads = np.zeros(k.shape, dtype=bool)
+        if self.every_k:
+            reads |= (k % self.every_k == 0) & (k % self.full_k == 0)
+        if self.diag is not None:
+            reads |= k % self.diag_k == 0
+        return reads
+
     def take(self, i: int, k1: int, x: np.ndarray, flight: ShotFilter) -> None:
         want_cloud = self.every_k and k1 % self.every_k == 0
         want_diag = self.diag is not None and k1 % self.diag_k == 0

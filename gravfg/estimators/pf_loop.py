@@ -5,7 +5,9 @@ every shot (advance, weigh, resample, correct, record: some 20 Python and numpy 
 :func:`run_compiled` runs the same steps in one numba kernel over a *segment* of shots and
 returns to Python only where Python must act: a new block of pre-drawn process noise
 (:attr:`gravfg.estimators.pf.PfFlight.BLOCK` shots), ``progress`` (every
-:data:`gravfg.estimators.driver.PROGRESS_EVERY` shots), a cloud for the smoother or a mode fit.
+:data:`gravfg.estimators.driver.PROGRESS_EVERY` shots), a cloud of particles for the smoother
+or a mode fit (``_Clouds.reads_particles``; a cloud of the INS state alone is taken afterwards
+from the recorded epoch).
 
 It serves the configurations of the shipped scenarios (:func:`reference_reason` says why any
 other runs on the reference path, :func:`run_shots`, which stays the definition):
@@ -42,6 +44,7 @@ from gravfg.estimators import driver
 from gravfg.estimators.likelihood import _isotropic_loglik
 from gravfg.estimators.pf_kernels import N_STATE, _predict, _reweight, _subtract_row
 from gravfg.instrument import _ellipse_distance_cloud
+from gravfg.maps.accuracy import equivalent_white_factor
 from gravfg.maps.database import GravityDatabase
 from gravfg.maps.kernels import layer_kernel
 from gravfg.strapdown import _propagate
@@ -116,10 +119,7 @@ def _loglik(p, x, s0, s1, layers, prm, white, buf, which):
     ed = _ellipse_distance_cloud(s0, s1, dphi, prm[2], prm[3])
     if not white:
         return _isotropic_loglik(ed[0], prm[4])
-    step = math.hypot(x[3], x[4]) * prm[6]
-    phi = math.exp(-step / prm[7])
-    n_c = (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
-    var_map = n_c * prm[8]
+    var_map = equivalent_white_factor(math.hypot(x[3], x[4]) * prm[6], prm[7]) * prm[8]
     out = np.empty(n)
     for i in range(n):
         g = ed[3, i]
@@ -251,33 +251,6 @@ def _constants(flight, database) -> tuple:
     return layers, prm, white
 
 
-def _stops(m: int, k_shot: np.ndarray, clouds) -> np.ndarray:
-    """Shots after which Python acts (a full cloud or a mode fit); True at index j.
-
-    A cloud of the INS state alone is built afterwards from the recorded epoch
-    (:func:`_light_clouds`): it needs no stop.
-    """
-    after = np.zeros(m, dtype=bool)
-    if clouds.every_k:
-        after |= (k_shot % clouds.every_k == 0) & (k_shot % clouds.full_k == 0)
-    if clouds.diag is not None and clouds.diag_k:
-        after |= k_shot % clouds.diag_k == 0
-    return after
-
-
-def _light_clouds(clouds, rec, k_shot: np.ndarray, ja: int, jb: int) -> None:
-    """The INS-state clouds of shots ``ja`` to ``jb - 1`` that are not stops, in order."""
-    if not clouds.every_k:
-        return
-    k = k_shot[ja:jb]
-    for i in np.flatnonzero(k % clouds.every_k == 0):
-        j = ja + int(i)
-        if k[i] % clouds.full_k and not (clouds.diag is not None and k[i] % clouds.diag_k == 0):
-            t = int(k[i]) * clouds.dt
-            clouds.clouds.append(driver.Cloud(t=t, lla=None, weights=None,
-                                              x_ins=rec.out[j + 1].copy()))  # fmt: skip
-
-
 def run_compiled(
     flight,
     data,
@@ -311,7 +284,7 @@ def run_compiled(
             int(data.steps_per_alt), flight.loop.k_h, flight.loop.k_v)  # fmt: skip
     sv = (np.ascontiguousarray(shots.s0, np.float64), np.ascontiguousarray(shots.s1, np.float64))
     alt = np.ascontiguousarray(data.alt_h, np.float64)
-    after = _stops(m, k_shot, clouds)
+    after = clouds.reads_particles(k_shot)  # where Python must stop the kernel
     stops = np.flatnonzero(after)
     rec_logw = np.empty((block, n))
     rec_ne = np.empty((block, n, 2))
@@ -345,7 +318,9 @@ def run_compiled(
         )  # fmt: skip
         filt._w = w
         k0 = int(k_shot[jb - 1])
-        _light_clouds(clouds, rec, k_shot, j, jb)
+        # the segment's clouds: of the recorded INS state, and of the particles at its end
+        for i in range(j, jb - 1 if after[jb - 1] else jb):
+            clouds.take(i + 1, int(k_shot[i]), rec.out[i + 1], flight)
         if after[jb - 1]:
             clouds.take(jb, k0, x, flight)
         if jb == m or jb == j_block + block:  # the block is done

@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from gravfg import earth
 from gravfg.config import MapError as MapErrorConfig
@@ -673,12 +674,14 @@ def stated_error(map_cfg, database, lla: np.ndarray) -> GradientErrorModel:
     return stated_gradient_error(database, lla, commission_rms_mGal=map_cfg.commission_rms_mGal)
 
 
+@njit(cache=True)
 def equivalent_white_factor(step_m: float, markov_distance_m: float) -> float:
     """Equivalent-white variance factor ``(1 + phi) / (1 - phi)``, ``phi = exp(-step / D)``.
 
     White samples ``step_m`` apart at this factor times a first-order Gauss-Markov error's
     variance (distance constant ``D``) carry its information
-    (:meth:`GradientErrorModel.white_inflation`); inf for ``step_m <= 0``.
+    (:meth:`GradientErrorModel.white_inflation`); inf for ``step_m <= 0``. Compiled, so that
+    the PF's compiled loop (:mod:`gravfg.estimators.pf_loop`) calls the same function.
     """
     phi = math.exp(-float(step_m) / float(markov_distance_m))
     return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
