@@ -593,6 +593,12 @@ class Smoother:
         doc="online smoother: the PF's output while it acquires; restart from it on leaving "
         "acquisition or when its prior rejects the estimate",
     )
+    online_hypotheses: int = _f(
+        3,
+        kind="int_pos",
+        doc="online smoother: most tracks its bank of windows holds at once (1: one window); "
+        "each weighed by its own evidence, spawned from the PF's modes",
+    )
     integrity_window_s: float = _f(60.0, kind="pos", doc="integrity monitor: residual window, s")
     integrity_alpha: float = _f(
         1.0e-3, kind="range", lo=1e-9, hi=0.5, doc="integrity monitor: false-alarm probability"

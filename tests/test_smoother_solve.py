@@ -318,3 +318,55 @@ def test_filtered_marginals_turned_at_the_end_are_those_turned_at_once(rng):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     want = horizontal_cov_ne(covs[n][None], a.r_filtered[2][None], a.R_filtered[2][None])[0]
     np.testing.assert_array_equal(b.cov_filtered[2], want)
+
+
+def _two_mode(mix, offset_east_m: float, weight: float):
+    """The mixture with a second mode ``offset_east_m`` east of its heaviest, of ``weight``."""
+    from gravfg.factors import GaussianMixture2D
+
+    i = int(np.argmax(mix.weights))
+    mu = np.array([mix.means_ne[i], mix.means_ne[i] + [0.0, offset_east_m]])
+    return GaussianMixture2D(np.array([1.0 - weight, weight]), mu,
+                             np.array([mix.covs[i]] * 2), mix.origin_lla)  # fmt: skip
+
+
+def test_the_bank_spawns_a_hypothesis_weighs_it_by_its_evidence_and_drops_it(short):
+    """A PF prior given a second mode 60 km east of the first spawns a second window; the
+    bank's output is the moment-matched mixture of its hypotheses; the false one, whose
+    shots read the map 60 km away, loses its weight and is dropped; with one hypothesis
+    allowed nothing is spawned, and the bank ends on the single window's estimate.
+
+    (60 km: in the paper's world a 3 or 20 km offset changes dg_z/dz by about 1 E, and its
+    shots' 1e-3 rad phase noise cannot tell that apart in the 60 s this flight has left.)"""
+    from gravfg.estimators.smoother import hypotheses as hyp
+
+    s, db, _, data, pri = short
+    runs = {}
+    for h in (1, 3):
+        sh = s.with_overrides({"smoother.online_hypotheses": h})
+        prob = Problem(sh, data, db, pri)
+        assert prob.prior_k.size >= 1
+        j = 0  # the first PF prior after keyframe 0
+        while prob.prior_k[j] == 0:
+            j += 1
+        k_spawn = int(prob.prior_k[j])
+        prob.mixtures[j] = _two_mode(prob.mixtures[j], 60000.0, 0.45)
+        sm = solve.OnlineSmoother(prob)
+        res = sm.run()
+        runs[h] = (sm, res, k_spawn)
+    sm1, res1, _ = runs[1]
+    sm3, res3, k = runs[3]
+    assert sm1.spawned == 0 and res1.hypotheses is None
+    assert sm3.spawned == 1
+    hy = res3.hypotheses
+    assert hy["count"][k] == 2
+    # the output at the spawn is the mixture of the two (to 1 mm and 1 mm^2)
+    r, cov = hyp.mixture_moments(hy["weight"][k, :2], hy["r"][k, :2], hy["cov_ne"][k, :2])
+    np.testing.assert_allclose(res3.r_filtered[k], r, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(res3.cov_filtered[k], cov, rtol=0, atol=1e-3)
+    # the false mode is dropped within the flight, and the estimate ends the single window's
+    # (to 1 m: the false hypothesis's weight was never zero)
+    assert hy["count"][-1] == 1
+    gone = int(np.flatnonzero(hy["count"][k:] == 1)[0])
+    assert 0 < gone * sm3.problem.kf < 30.0, f"the false hypothesis lived {gone} keyframes"
+    np.testing.assert_allclose(res3.r_filtered[-1], res1.r_filtered[-1], rtol=0, atol=1.0)

@@ -249,6 +249,36 @@ def _modes(scenario: Scenario, pf: PfPriors, kf: float, t: np.ndarray, lla: np.n
     return log.extras()
 
 
+def _hypotheses(res, k: np.ndarray, at_keyframe: np.ndarray) -> dict:
+    """The bank's filtered hypotheses at the keyframes' epochs (NaN between), heaviest first.
+
+    ``hypotheses`` (how many the bank holds), and for each slot h: ``hyp{h}_weight``,
+    ``hyp{h}_north_m``/``hyp{h}_east_m`` (its mean's offset from the filtered estimate) and
+    ``hyp{h}_cov_nn/ne/ee`` (m^2).
+    """
+    h = res.hypotheses
+    kk = k[at_keyframe]
+    r_f = res.r_filtered[kk]
+    lla = earth.ecef_to_lla(r_f)
+    c_en = earth.C_en(lla[:, 0], lla[:, 1])  # (m, 3, 3): NED -> ECEF
+
+    def at_epochs(v: np.ndarray) -> np.ndarray:
+        out = np.full(k.size, np.nan)
+        out[at_keyframe] = v
+        return out
+
+    extra = {"hypotheses": at_epochs(h["count"][kk])}
+    for slot in range(h["weight"].shape[1]):
+        d = np.einsum("mji,mj->mi", c_en, h["r"][kk, slot] - r_f)  # ECEF -> NED
+        c = h["cov_ne"][kk, slot]
+        extra[f"hyp{slot}_weight"] = at_epochs(h["weight"][kk, slot])
+        extra[f"hyp{slot}_north_m"] = at_epochs(d[:, 0])
+        extra[f"hyp{slot}_east_m"] = at_epochs(d[:, 1])
+        for name, (a, b) in (("nn", (0, 0)), ("ne", (0, 1)), ("ee", (1, 1))):
+            extra[f"hyp{slot}_cov_{name}"] = at_epochs(c[:, a, b])
+    return extra
+
+
 _FILTERED = ("filtered_lat", "filtered_lon", "filtered_cov_nn", "filtered_cov_ne",
              "filtered_cov_ee")  # fmt: skip
 
@@ -282,7 +312,9 @@ def run_isam2(
         ``filtered_cov_ee`` m^2), ``update_ms`` (wall time of the update that added each
         keyframe, at the keyframes' epochs; NaN between), ``marginalise_ms`` (of it, the
         window's marginalisation after the estimate was out) and ``fallback`` (1 where an
-        update failed and its measurements were dropped).
+        update failed and its measurements were dropped); with a bank of hypotheses
+        (``smoother.online_hypotheses > 1``) ``hypotheses`` and each slot's ``hyp{h}_*``
+        (:func:`_hypotheses`).
     """
     pf = _pf_priors(scenario, data, database, rng, inflation, progress, filter_rng)
     try:
@@ -326,6 +358,8 @@ def run_isam2(
     if scenario.smoother.online_restart:
         extra["restarted"] = res.restarted[k].astype(float)
         extra["acquiring"] = res.acquiring[k].astype(float)
+    if res.hypotheses is not None:
+        extra.update(_hypotheses(res, k, m.tau == 0.0))
     # the causal monitor: each keyframe's residuals at its own filtered estimate
     extra.update(_integrity(prob, t, k, res.r_filtered, res.R_filtered, res.e_filtered,
                             res.v_filtered))  # fmt: skip

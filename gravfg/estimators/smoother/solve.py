@@ -56,6 +56,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, E, N, V, X
 
 from gravfg import earth
+from gravfg.estimators.smoother import hypotheses as hyp
 from gravfg.estimators.smoother.graph import (
     Problem,
     SmootherError,
@@ -72,6 +73,7 @@ from gravfg.estimators.smoother.imu_model import (
 )
 from gravfg.estimators.smoother.linearisation import SmoothedMap
 from gravfg.factors import (
+    GaussianMixture2D,
     KeyframeMeasurements,
     keyframe_factor,
     max_mixture_factor,
@@ -349,6 +351,10 @@ class OnlineResult:
         Of ``update_s``, the window's marginalisation after the keyframe's estimate was out
         (0 where the window did not slide): ``update_s - marginalise_s`` is the latency from
         the keyframe's data to its estimate.
+    hypotheses : dict, optional
+        With a bank (``smoother.online_hypotheses > 1``), each keyframe's filtered
+        hypotheses, heaviest first (NaN in unused slots): ``count`` (n,), ``weight`` (n, h),
+        ``r`` (n, h, 3) ECEF m, ``cov_ne`` (n, h, 2, 2) m^2.
     """
 
     r_filtered: np.ndarray
@@ -365,6 +371,7 @@ class OnlineResult:
     v_filtered: np.ndarray | None = None
     v_smoothed: np.ndarray | None = None
     marginalise_s: np.ndarray | None = None
+    hypotheses: dict | None = None
 
 
 #: Relinearisation of the online window: every ``RELINEARIZE_SKIP`` updates, the
@@ -564,15 +571,8 @@ class SlidingWindow:
         values = gtsam.Values()
         window_keys = {key for keys in self.keys.values() for key in keys}
         for key in est.keys():
-            if key not in window_keys:
-                continue
-            sym = chr(gtsam.Symbol(key).chr())
-            if sym == "x":
-                values.insert(key, est.atPose3(key))
-            elif sym == "b":
-                values.insert(key, est.atConstantBias(key))
-            else:
-                values.insert(key, est.atVector(key))
+            if key in window_keys:
+                _insert_from(values, est, key)
         self.isam = gtsam.ISAM2(self.params)
         if keep.size():
             self.isam.update(keep, values)
@@ -690,7 +690,9 @@ class OnlineOutputs:
         filtered marginals too are turned to north/east all at once at the end.
     """
 
-    def __init__(self, n: int, n_errors: int, read_filtered: bool = True) -> None:
+    def __init__(
+        self, n: int, n_errors: int, read_filtered: bool = True, hypotheses: int = 1
+    ) -> None:
         self.r_f = np.full((n, 3), np.nan)
         self.R_f = np.full((n, 3, 3), np.nan)
         self.v_f = np.full((n, 3), np.nan)
@@ -710,6 +712,42 @@ class OnlineOutputs:
         self._smoothed_pose_cov: dict[int, np.ndarray] = {}
         self.read_filtered = bool(read_filtered)
         self._filtered_pose_cov: dict[int, np.ndarray] = {}  # (when nothing reads them)
+        self.hyp = None
+        if hypotheses > 1:
+            h = int(hypotheses)
+            self.hyp = {"count": np.zeros(n), "weight": np.full((n, h), np.nan),
+                        "r": np.full((n, h, 3), np.nan),
+                        "cov_ne": np.full((n, h, 2, 2), np.nan)}  # fmt: skip
+
+    def record_bank(self, k: int, items: list, smoothed: bool) -> None:
+        """Keyframe k's estimate as the moment-matched mixture of weighted hypotheses.
+
+        ``items``: ``(weight, r, C_eb, v, cov_ne)`` of each (the heaviest's C_eb is kept).
+        """
+        w = np.array([it[0] for it in items], float)
+        w = w / w.sum()
+        rs = np.array([it[1] for it in items])
+        covs = np.array([it[4] for it in items])
+        r, cov = hyp.mixture_moments(w, rs, covs)
+        v = w @ np.array([it[3] for it in items])
+        R = items[int(np.argmax(w))][2]
+        if smoothed:
+            self._smoothed_pose_cov.pop(k, None)
+            self.r_s[k], self.R_s[k], self.v_s[k], self.cov_s[k] = r, R, v, cov
+        else:
+            self.r_f[k], self.R_f[k], self.v_f[k], self.cov_f[k] = r, R, v, cov
+            self._filtered_pose_cov.pop(k, None)
+
+    def record_hypotheses(self, k: int, w: np.ndarray, rs: list, covs: list) -> None:
+        """Keyframe k's filtered hypotheses (their weights, positions and covariances)."""
+        if self.hyp is None:
+            return
+        order = np.argsort(-np.asarray(w, float), kind="stable")[: self.hyp["weight"].shape[1]]
+        self.hyp["count"][k] = len(w)
+        for slot, i in enumerate(order):
+            self.hyp["weight"][k, slot] = w[i]
+            self.hyp["r"][k, slot] = rs[i]
+            self.hyp["cov_ne"][k, slot] = covs[i]
 
     def record(self, k: int, est: gtsam.Values, window: SlidingWindow, smoothed: bool) -> None:
         """Keyframe k's estimate in ``est`` and its marginal in ``window``: filtered or smoothed."""
@@ -754,7 +792,7 @@ class OnlineOutputs:
             cov_filtered=self.cov_f, cov_smoothed=self.cov_s, update_s=self.upd,
             failed=self.failed, e_filtered=self.e_f, restarted=self.restarted,
             acquiring=self.acquired, v_filtered=self.v_f, v_smoothed=self.v_s,
-            marginalise_s=self.marg,
+            marginalise_s=self.marg, hypotheses=self.hyp,
         )  # fmt: skip
 
 
@@ -779,6 +817,14 @@ class OnlineWindow:
         self.bias = gtsam.imuBias.ConstantBias()  #: the last keyframe's bias estimate
         self.e = np.zeros(problem.errors.dim)  #: the last keyframe's error states
         self.est: gtsam.Values | None = None  #: the window's last estimate
+        #: the last keyframe's filtered north/east covariance, m^2 (NaN until one is recorded)
+        self.cov_ne = np.full((2, 2), np.nan)
+        #: the last keyframe's filtered ECEF position, m, and C_eb (NaN until recorded)
+        self.r = np.full(3, np.nan)
+        self.R = np.full((3, 3), np.nan)
+        #: interval -> the gravity this window's IMU factor there was given: the chain's
+        #: params are shared, and each hypothesis flies its own positions
+        self.gravity: dict[int, np.ndarray] = {}
 
     def predict(self, k: int) -> tuple[gtsam.Values, list]:
         """Keyframe k's predicted variables and the motion factors that tie it to k - 1.
@@ -798,7 +844,8 @@ class OnlineWindow:
             return vals, motion
         chain, state = problem.chain, self.state
         mid = state.position() + 0.5 * problem.kf * state.velocity()
-        chain.params[k - 1].n_gravity = _gravitation(mid)
+        g = self.gravity[k - 1] = _gravitation(mid)
+        chain.params[k - 1].n_gravity = g
         pred = chain.pims[k - 1].predict(state, self.bias)
         motion = [chain.factor(k - 1), chain.bias_factor(k - 1), *problem.error_factors(k)]
         vals.insert(X(k), pred.pose())
@@ -852,7 +899,21 @@ class OnlineWindow:
     def slide(self, c: int, est: gtsam.Values) -> None:
         """Marginalise the keyframes before c, the IMU's gravity re-anchored at ``est``."""
         chain = self.problem.chain
-        self.window.slide(c, est, lambda a, b, est=est: _reanchor(chain, est, a, b))
+
+        def before(a: int, b: int) -> None:
+            _reanchor(chain, est, a, b)
+            for j in range(a, b):
+                self.gravity[j] = chain.params[j].n_gravity
+
+        self.window.slide(c, est, before)
+        for j in [j for j in self.gravity if j < self.window.start]:
+            del self.gravity[j]
+
+    def use_gravity(self) -> None:
+        """Give the shared IMU intervals of this window the gravity this window set there."""
+        params = self.problem.chain.params
+        for j, g in self.gravity.items():
+            params[j].n_gravity = g
 
 
 class KeyframeAssembly:
@@ -898,17 +959,22 @@ class KeyframeAssembly:
         before it (:meth:`shot_map`); ``prior``: whether to add the PF's prior at k (a
         restart's priors are that prior).
         """
-        problem = self.problem
         here = gtsam.NavState(vals.atPose3(X(k)), vals.atVector(V(k)))
         out = self.tied(k, self.alt_at.get(k, _NONE), self.shot_at.get(k, _NONE), here, pred,
                         speed)  # fmt: skip
         if prev is not None:
             out += self.tied(k - 1, self.alt_after.get(k - 1, _NONE),
                              self.shot_after.get(k - 1, _NONE), prev, pred, speed)  # fmt: skip
-        if k in self.prior_at and prior:
-            mix = problem.mixtures[self.prior_at[k]]
-            out.append(max_mixture_factor(X(k), mix, problem.inflation))
+        if prior:
+            out += self.prior_factors(k)
         return out
+
+    def prior_factors(self, k: int) -> list:
+        """The PF's max-mixture prior at keyframe k, if it offers one there."""
+        if k not in self.prior_at:
+            return []
+        mix = self.problem.mixtures[self.prior_at[k]]
+        return [max_mixture_factor(X(k), mix, self.problem.inflation)]
 
     def shot_map(self, pred: np.ndarray, rows: np.ndarray, p_e: np.ndarray, speed: float,
                  c=None) -> tuple:  # fmt: skip
@@ -1052,16 +1118,21 @@ class AcquisitionPolicy:
         m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
         return bool(m2.min() > RESTART_CHI2)
 
-    def restart_factors(self, k: int, vals: gtsam.Values) -> list:
+    def restart_factors(self, k: int, vals: gtsam.Values, component: int | None = None) -> list:
         """Keyframe k's priors from the PF's state: the window starts again there.
 
-        Position: the cloud's mean and covariance (its prior's moment-matched Gaussian), at the
-        PF's height; velocity and attitude: the PF's corrected INS state, with the sigmas told
-        at the start; biases at the window's estimate. ``vals`` takes the PF's pose and
-        velocity.
+        Position: the cloud's mean and covariance (its prior's moment-matched Gaussian, or its
+        mixture's ``component``: a new hypothesis), at the PF's height; velocity and attitude:
+        the PF's corrected INS state, with the sigmas told at the start; biases at the
+        window's estimate. ``vals`` takes the PF's pose and velocity.
         """
         problem = self.problem
-        mix = problem.mixtures[self.prior_at[k]].moment_matched()
+        mix = problem.mixtures[self.prior_at[k]]
+        if component is None:
+            mix = mix.moment_matched()
+        else:
+            c = slice(component, component + 1)
+            mix = GaussianMixture2D(np.ones(1), mix.means_ne[c], mix.covs[c], mix.origin_lla)
         x_pf = np.array(problem.priors.x_key[k], float)
         lla = earth.ecef_to_lla(mix.to_ecef(mix.means_ne, h=float(x_pf[2])))[0]
         x_pf[0:2] = lla[0:2]
@@ -1083,12 +1154,21 @@ class AcquisitionPolicy:
         return out
 
 
+#: When a new hypothesis is spawned, the existing ones keep at least this share of the weight
+#: (the PF's cloud may hold all its mass elsewhere, and the PF is no more right than the
+#: window: their evidence then decides).
+SPAWN_KEEP_WEIGHT = 0.05
+
+
 class OnlineSmoother:
     """The online fixed-lag smoother (see the module docstring), one update per keyframe.
 
-    Its parts: the window and the state it carries (:class:`OnlineWindow`), the assembly of
-    each keyframe's measurement factors (:class:`KeyframeAssembly`), the acquisition policy
-    (:class:`AcquisitionPolicy`) and the outputs (:class:`OnlineOutputs`).
+    Its parts: the bank of windows, each one hypothesis of the track (:class:`OnlineWindow`;
+    one window until the PF's cloud holds a mode outside every hypothesis:
+    :mod:`~gravfg.estimators.smoother.hypotheses`), the assembly of each keyframe's
+    measurement factors (:class:`KeyframeAssembly`), the acquisition policy
+    (:class:`AcquisitionPolicy`) and the outputs (:class:`OnlineOutputs`). With one
+    hypothesis the outputs are its own; with several, their weighted mixture's moments.
 
     Parameters
     ----------
@@ -1103,10 +1183,20 @@ class OnlineSmoother:
         self.lag_steps = int(math.ceil(lag / problem.kf))
         self.assembly = KeyframeAssembly(problem)
         self.policy = AcquisitionPolicy(problem, self.assembly.prior_at)
-        slack = max(1, int(math.ceil(WINDOW_SLACK * self.lag_steps)))
-        self.track = OnlineWindow(problem, slack)
-        read = self.assembly.statistical or self.policy.enabled  # (what reads cov_f[k - 1])
-        self.out = OnlineOutputs(problem.n, problem.errors.dim, read_filtered=read)
+        self.slack = max(1, int(math.ceil(WINDOW_SLACK * self.lag_steps)))
+        self.max_tracks = int(problem.scenario.smoother.online_hypotheses)
+        self.tracks = [OnlineWindow(problem, self.slack)]
+        self.log_w = np.zeros(1)  #: the hypotheses' log weights, normalised
+        self.spawned = 0  #: hypotheses spawned over the flight
+        # (what reads cov_f[k - 1]: the statistical map, the policy's test, the bank)
+        read = self.assembly.statistical or self.policy.enabled or self.max_tracks > 1
+        self.out = OnlineOutputs(problem.n, problem.errors.dim, read_filtered=read,
+                                 hypotheses=self.max_tracks)  # fmt: skip
+
+    @property
+    def track(self) -> OnlineWindow:
+        """The heaviest hypothesis."""
+        return self.tracks[int(np.argmax(self.log_w))]
 
     def run(self, progress: Callable[[float], None] | None = None) -> OnlineResult:
         """Every keyframe in turn; ``progress`` as for :func:`solve_online`.
@@ -1121,6 +1211,7 @@ class OnlineSmoother:
             leave, begin = self.policy.step(k)
             if begin:  # the window's last keyframes: their smoothed values now
                 self._record_smoothed(self._last_of_window(k))
+                self._keep([int(np.argmax(self.log_w))])
             if self.policy.active:
                 self._follow_pf(k)
             else:
@@ -1133,58 +1224,264 @@ class OnlineSmoother:
             progress((n - 1) * kf)
         return self.out.result()
 
+    def _keep(self, idx: list[int]) -> None:
+        """Keep only the hypotheses ``idx`` (their weights renormalised)."""
+        self.tracks = [self.tracks[i] for i in idx]
+        self.log_w = hyp.normalise(self.log_w[idx])
+
     def _last_of_window(self, k: int) -> range:
-        """The window's keyframes before k within the lag: not smoothed yet."""
-        return range(max(self.track.window.start, k - self.lag_steps + 1), k)
+        """The windows' keyframes before k within the lag: not smoothed yet."""
+        start = min(t.window.start for t in self.tracks)
+        return range(max(start, k - self.lag_steps + 1), k)
 
     def _record_smoothed(self, ks: range) -> None:
-        est = self.track.est = self.track.window.estimate()
+        for t in self.tracks:
+            t.est = t.window.estimate()
         for j in ks:
-            self.out.record(j, est, self.track.window, smoothed=True)
+            self._record_smoothed_at(j)
+
+    def _record_smoothed_at(self, j: int) -> None:
+        """Keyframe j's lag-smoothed estimate: the hypotheses that hold it, by their weights.
+
+        Where none holds it any more (every one that did was dropped), the filtered one.
+        """
+        out = self.out
+        if len(self.tracks) == 1 and self.tracks[0].window.start <= j:
+            t = self.tracks[0]
+            out.record(j, t.est, t.window, smoothed=True)
+            return
+        items = []
+        for lw, t in zip(self.log_w, self.tracks, strict=True):
+            if not t.window.start <= j <= t.window.last:
+                continue
+            p = t.est.atPose3(X(j))
+            r, R = p.translation(), p.rotation().matrix()
+            c = t.window.marginal_covariance(X(j))
+            cov = horizontal_cov_ne(c[None], r[None], R[None])[0]
+            items.append((math.exp(lw), r, R, t.est.atVector(V(j)), cov))
+        if items:
+            out.record_bank(j, items, smoothed=True)
+        else:
+            out._smoothed_pose_cov.pop(j, None)
+            out.r_s[j], out.R_s[j], out.v_s[j], out.cov_s[j] = (
+                out.r_f[j], out.R_f[j], out.v_f[j], out.cov_f[j]
+            )  # fmt: skip
 
     def _follow_pf(self, k: int) -> None:
         """The PF acquires: its outputs, and its state for the next prediction."""
         pf = self.policy.pf_take(k)
-        self.out.record_pf(k, pf, self.track.e)
-        self.track.state = navstate_from_packed(pf[4])
+        track = self.track
+        self.out.record_pf(k, pf, track.e)
+        track.state = navstate_from_packed(pf[4])
+        track.cov_ne = np.array(self.out.cov_f[k])
 
     def _update(self, k: int, leave: bool) -> None:
         """Keyframe k's update; its filtered estimate, and the smoothed one of k - lag."""
-        track, out = self.track, self.out
-        vals, motion = track.predict(k)
+        out = self.out
+        many = self.max_tracks > 1
+        if many:
+            for t in self.tracks:  # (each prediction anchors its own interval's gravity)
+                t.use_gravity()
+        preds = [t.predict(k) for t in self.tracks]
         t0 = time.perf_counter()
-        cov_prev = out.cov_f[k - 1] if k > 0 else None
-        if leave or self.policy.rejects(k, vals.atPose3(X(k)).translation(), cov_prev):
-            # the PF has acquired (the window starts from its state), or its prior rejects
-            # the estimate: a wrong mode the window cannot leave
-            if not leave:
-                self._record_smoothed(self._last_of_window(k))
-            track.window.restart(k)
-            out.restarted[k] = True
-            motion = self.policy.restart_factors(k, vals)
-        # the window's estimate of keyframe k - 1, when it holds it: the measurements since then
-        # are tied to it
-        tie = k > 0 and not out.restarted[k] and track.window.last == k - 1
-        prev = track.state if tie else None
-        # the predicted covariance of keyframe k and of the measurements before it: the last
-        # filtered one (keyframe 0: its prior's)
-        pred = self.assembly.cov0 if k == 0 else out.cov_f[k - 1]
-
-        def measurements() -> list:
-            speed = float(np.linalg.norm(vals.atVector(V(k))))
-            return self.assembly.factors(k, vals, prev, speed, pred, not out.restarted[k])
-
-        out.failed[k] = track.update(k, motion, vals, measurements)
-        est = track.absorb(k)
+        preds, restart = self._screen(k, preds, leave)
+        new = set()
+        if many and not restart and k > 0 and k in self.assembly.prior_at:
+            new = self._spawn(k, preds)
+        log_ev, failed = self._update_tracks(k, preds, restart, new)
         out.upd[k] = time.perf_counter() - t0
-        if self.problem.errors.dim:
-            out.e_f[k] = track.e
-        out.record(k, est, track.window, smoothed=False)
+        if len(self.tracks) == 1:
+            self._record_one(k, failed[0])
+        else:
+            self._record_bank(k, log_ev, failed)
         old = k - self.lag_steps + 1
-        if old >= track.window.start:  # (a restart recorded the keyframes before it)
+        if old >= min(t.window.start for t in self.tracks):
+            # (a restart recorded the keyframes before it)
             # the oldest keyframe of a lag_s window: its smoothed value
-            out.record(old, est, track.window, smoothed=True)
+            self._record_smoothed_at(old)
             t0 = time.perf_counter()
-            track.slide(old, est)
+            for t in self.tracks:
+                if old >= t.window.start:
+                    if many:
+                        t.use_gravity()
+                    t.slide(old, t.est)
             out.marg[k] = time.perf_counter() - t0
             out.upd[k] += out.marg[k]
+
+    def _screen(self, k: int, preds: list, leave: bool) -> tuple[list, bool]:
+        """The acquisition policy's verdict on the predictions: (those kept, restart).
+
+        Hypotheses the PF's prior rejects are dropped; when it rejects all, or the PF has
+        just acquired, the heaviest restarts from the PF's state.
+        """
+        restart = leave
+        if not leave and self.policy.enabled:
+            rej = [self.policy.rejects(k, v.atPose3(X(k)).translation(), t.cov_ne)
+                   for t, (v, _) in zip(self.tracks, preds, strict=True)]  # fmt: skip
+            if all(rej):
+                restart = True
+            elif any(rej):  # those the PF rejects are dropped; the others go on
+                keep = [i for i, r in enumerate(rej) if not r]
+                preds = [preds[i] for i in keep]
+                self._keep(keep)
+        if not restart:
+            return preds, False
+        # the PF has acquired (the window starts from its state), or its prior rejects
+        # every hypothesis: a wrong mode the windows cannot leave
+        if not leave:
+            self._record_smoothed(self._last_of_window(k))
+        i = int(np.argmax(self.log_w))
+        self._keep([i])
+        self.tracks[0].window.restart(k)
+        self.out.restarted[k] = True
+        vals = preds[i][0]
+        return [(vals, self.policy.restart_factors(k, vals))], True
+
+    def _update_tracks(self, k: int, preds: list, restart: bool, new: set) -> tuple:
+        """Each hypothesis's update at keyframe k: (log evidence of each, whether it failed)."""
+        assembly = self.assembly
+        # the evidence weighs hypotheses that all saw the same data: not where one is new
+        weigh = len(self.tracks) > 1 and not new
+        log_ev = np.zeros(len(self.tracks))
+        failed = []
+        for i, t in enumerate(self.tracks):
+            if self.max_tracks > 1:
+                t.use_gravity()
+            vals, motion = preds[i]
+            fresh = restart or i in new
+            # the window's estimate of keyframe k - 1, when it holds it: the measurements
+            # since then are tied to it
+            tie = k > 0 and not fresh and t.window.last == k - 1
+            prev = t.state if tie else None
+            # the predicted covariance of keyframe k and of the measurements before it: the
+            # last filtered one (keyframe 0: its prior's)
+            pred = assembly.cov0 if k == 0 else t.cov_ne
+            speed = float(np.linalg.norm(vals.atVector(V(k))))
+            if weigh and tie:
+                meas = assembly.factors(k, vals, prev, speed, pred, False)
+                log_ev[i] = self._evidence(t, k, motion, meas, vals)
+                fs = meas + assembly.prior_factors(k)
+                failed.append(t.update(k, motion, vals, lambda fs=fs: fs))
+            else:
+                args = (k, vals, prev, speed, pred, not fresh)
+                failed.append(t.update(k, motion, vals, lambda a=args: assembly.factors(*a)))
+            t.absorb(k)
+        return log_ev, failed
+
+    def _record_one(self, k: int, failed: bool) -> None:
+        out, t = self.out, self.tracks[0]
+        out.failed[k] = failed
+        if self.problem.errors.dim:
+            out.e_f[k] = t.e
+        out.record(k, t.est, t.window, smoothed=False)
+        t.cov_ne = np.array(out.cov_f[k])
+        t.r, t.R = np.array(out.r_f[k]), np.array(out.R_f[k])
+        out.record_hypotheses(k, np.ones(1), [t.r], [t.cov_ne])
+
+    def _record_bank(self, k: int, log_ev: np.ndarray, failed: list) -> None:
+        """Weigh, prune and merge the hypotheses; record their mixture at keyframe k."""
+        out = self.out
+        for t in self.tracks:
+            p = t.est.atPose3(X(k))
+            t.r, t.R = p.translation(), p.rotation().matrix()
+            c = t.window.marginal_covariance(X(k))
+            t.cov_ne = horizontal_cov_ne(c[None], t.r[None], t.R[None])[0]
+        ev = np.where(np.isnan(log_ev), 0.0, log_ev)
+        lw = hyp.normalise(self.log_w + ev)
+        fail = np.array(failed, bool)
+        # a hypothesis whose estimate has no covariance is no hypothesis
+        ok = np.array([np.all(np.isfinite(t.cov_ne)) for t in self.tracks])
+        lw = np.where(ok, lw, -np.inf)
+        if not np.isfinite(lw).any():
+            lw = np.zeros(lw.size)
+        self.log_w = hyp.normalise(lw)
+        w = np.exp(self.log_w)
+        keep = [i for i in range(w.size) if w[i] >= hyp.PRUNE_WEIGHT] or [int(np.argmax(w))]
+        ne = self._ne([self.tracks[i].r for i in keep])
+        covs = np.array([self.tracks[i].cov_ne for i in keep])
+        for a, b in hyp.merge_pairs(w[keep], ne, covs):
+            w[keep[a]] += w[keep[b]]
+            w[keep[b]] = 0.0
+        keep = [i for i in keep if w[i] > 0.0]
+        self.log_w = np.log(w)
+        fail_heaviest = bool(fail[int(np.argmax(w))])
+        self._keep(keep)
+        items = [(math.exp(lw_), t.r, t.R, t.est.atVector(V(k)), t.cov_ne)
+                 for lw_, t in zip(self.log_w, self.tracks, strict=True)]  # fmt: skip
+        if len(items) == 1:
+            self._record_one(k, fail_heaviest)
+            return
+        out.record_bank(k, items, smoothed=False)
+        out.failed[k] = fail_heaviest
+        if self.problem.errors.dim:
+            out.e_f[k] = self.track.e
+        out.record_hypotheses(k, np.exp(self.log_w), [t.r for t in self.tracks],
+                              [t.cov_ne for t in self.tracks])  # fmt: skip
+
+    @staticmethod
+    def _ne(rs: list) -> np.ndarray:
+        """North/east of ECEF points in the plane at the first, m."""
+        r = np.asarray(rs, float)
+        lla = earth.ecef_to_lla(r[:1])[0]
+        return ((r - r[0]) @ earth.C_en(lla[0], lla[1]))[:, :2]
+
+    def _spawn(self, k: int, preds: list) -> set[int]:
+        """New hypotheses from the PF's modes that no hypothesis covers (their indices)."""
+        problem = self.problem
+        room = self.max_tracks - len(self.tracks)
+        covs = np.array([t.cov_ne for t in self.tracks])
+        if room <= 0 or not np.all(np.isfinite(covs)):
+            return set()
+        mix = problem.mixtures[self.assembly.prior_at[k]]
+        means = mix.to_ne(np.array([v.atPose3(X(k)).translation() for v, _ in preds]))
+        comps = hyp.uncovered(mix, means, covs, is_multimodal(mix))[:room]
+        if not comps:
+            return set()
+        parent = self.track
+        vals_p = preds[int(np.argmax(self.log_w))][0]
+        w_new = np.asarray(mix.weights, float)[comps]
+        share = max(1.0 - float(w_new.sum()), SPAWN_KEEP_WEIGHT)
+        log_w = list(self.log_w + math.log(share))
+        out = set()
+        for c, wc in zip(comps, w_new, strict=True):
+            t = OnlineWindow(problem, self.slack)
+            t.window.restart(k)
+            t.bias, t.e, t.state = parent.bias, np.array(parent.e), parent.state
+            t.gravity = dict(parent.gravity)
+            t.cov_ne = np.array(mix.covs[c])
+            vals = gtsam.Values(vals_p)
+            motion = self.policy.restart_factors(k, vals, component=c)
+            out.add(len(self.tracks))
+            self.tracks.append(t)
+            preds.append((vals, motion))
+            log_w.append(math.log(wc))
+        self.log_w = hyp.normalise(np.array(log_w))
+        self.spawned += len(comps)
+        return out
+
+    def _evidence(self, t: OnlineWindow, k: int, motion: list, meas: list, vals) -> float:
+        """Hypothesis t's log-likelihood of keyframe k's measurements (NaN if unavailable)."""
+        keys = [X(k - 1), V(k - 1), B(k - 1)] + ([E(k - 1)] if self.problem.errors.dim else [])
+        try:
+            jm = t.window.isam.jointMarginalCovariance(keys)
+        except RuntimeError:
+            return math.nan
+        cov = np.block([[jm.at(a, b) for b in keys] for a in keys])
+        v = gtsam.Values(vals)
+        for key in keys:
+            _insert_from(v, t.est, key)
+        try:
+            return hyp.log_evidence(keys, cov, motion, meas, v)
+        except (RuntimeError, np.linalg.LinAlgError):
+            return math.nan
+
+
+def _insert_from(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
+    """Copy one variable (Pose3 ``x``, bias ``b``, else a vector) from ``src`` to ``dst``."""
+    sym = chr(gtsam.Symbol(key).chr())
+    if sym == "x":
+        dst.insert(key, src.atPose3(key))
+    elif sym == "b":
+        dst.insert(key, src.atConstantBias(key))
+    else:
+        dst.insert(key, src.atVector(key))
