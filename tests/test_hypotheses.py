@@ -82,8 +82,8 @@ def test_evidence_is_the_kalman_filters_innovation_likelihood():
         fs = [_linear_factor(P(k), *m) for m in meas]
         vals = gtsam.Values()
         if k == 0:
-            motion = [gtsam.PriorFactorVector(P(0), np.zeros(2),
-                                              gtsam.noiseModel.Gaussian.Covariance(P0))]  # fmt: skip
+            p0 = gtsam.noiseModel.Gaussian.Covariance(P0)
+            motion = [gtsam.PriorFactorVector(P(0), np.zeros(2), p0)]
             vals.insert(P(0), np.array([0.3, -0.2]))  # (any point: the model is linear)
             ev = hyp.log_evidence([], np.zeros((0, 0)), motion, fs, vals)
         else:
@@ -155,8 +155,8 @@ def _bank_weights(zs) -> list[float]:
             shot = [_shot(P(k), z, k)]
             vals = gtsam.Values()
             if k == 0:
-                motion = [gtsam.PriorFactorVector(P(0), np.array([sign * X0]),
-                                                  gtsam.noiseModel.Isotropic.Sigma(1, SIG0))]  # fmt: skip
+                p0 = gtsam.noiseModel.Isotropic.Sigma(1, SIG0)
+                motion = [gtsam.PriorFactorVector(P(0), np.array([sign * X0]), p0)]
                 vals.insert(P(0), np.array([sign * X0]))
                 ev[i] = hyp.log_evidence([], np.zeros((0, 0)), motion, shot, vals)
             else:
@@ -212,9 +212,9 @@ def test_merge_keeps_the_heavier_of_two_that_overlap():
 
 
 def _mix(weights, means, sig):
-    k = len(weights)
-    return GaussianMixture2D(np.array(weights), np.array(means, float),
-                             np.array([np.eye(2) * sig**2] * k), np.array([0.8, 0.0, 3000.0]))  # fmt: skip
+    covs = np.array([np.eye(2) * sig**2] * len(weights))
+    return GaussianMixture2D(np.array(weights), np.array(means, float), covs,
+                             np.array([0.8, 0.0, 3000.0]))  # fmt: skip
 
 
 def test_a_mode_outside_every_hypothesis_is_uncovered():

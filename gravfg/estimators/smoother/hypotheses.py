@@ -131,8 +131,7 @@ def log_evidence(
 
 
 def _neg_log_constant(model) -> float:
-    """A noise model's Gaussian normaliser; a robust one's is its base Gaussian's (its
-    linearisation is already the Gaussian at the reweighted sigmas)."""
+    """A noise model's Gaussian normaliser (a robust one's: its base Gaussian's)."""
     if isinstance(model, gtsam.noiseModel.Robust):
         model = model.noise()
     return float(model.negLogConstant())
