@@ -18,6 +18,7 @@ import math
 import gtsam
 import numpy as np
 import pytest
+from test_sliding_window import _params  # (iSAM2 with every delta updated)
 
 from gravfg import earth
 from gravfg.estimators.smoother import hypotheses as hyp
@@ -29,15 +30,6 @@ H = np.array([[1.0, 0.5]])
 SIG_Z, SIG_D = 0.7, 2.0
 P0 = np.diag([9.0, 4.0])
 Q = np.array([[0.5, 0.1], [0.1, 0.3]])
-
-
-def _params() -> gtsam.ISAM2Params:
-    p = gtsam.ISAM2Params()
-    p.setFactorization("QR")
-    gn = gtsam.ISAM2GaussNewtonParams()
-    gn.setWildfireThreshold(0.0)
-    p.setOptimizationParams(gn)
-    return p
 
 
 def _linear_factor(key: int, Hm: np.ndarray, z: np.ndarray, sig: float) -> gtsam.CustomFactor:
