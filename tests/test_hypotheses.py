@@ -231,7 +231,8 @@ def test_mixture_moments_are_the_mean_and_covariance_of_the_sum():
     covs = np.array([np.diag([100.0, 200.0]), np.diag([300.0, 400.0])])
     mean, cov = hyp.mixture_moments(np.array([1.0, 3.0]), r, covs)
     np.testing.assert_allclose(mean, 0.25 * r[0] + 0.75 * r[1], rtol=0, atol=1e-6)
-    # north spread: 0.25 * 0.75 * 1000^2; east none (to 0.01 m^2: the plane is the mean's,
-    # tilted from the first point's by 1 km / 6400 km)
+    # north spread: 0.25 * 0.75 * 1000^2; east none (to 0.5 m^2, 3 ppm of the spread: the
+    # offsets are measured along the ellipsoid at the mean's height, the points placed 1 km
+    # along the first point's tangent plane)
     expect = 0.25 * covs[0] + 0.75 * covs[1] + np.diag([0.1875e6, 0.0])
-    np.testing.assert_allclose(cov, expect, rtol=0, atol=1e-2)
+    np.testing.assert_allclose(cov, expect, rtol=0, atol=0.5)

@@ -258,9 +258,7 @@ def _hypotheses(res, k: np.ndarray, at_keyframe: np.ndarray) -> dict:
     """
     h = res.hypotheses
     kk = k[at_keyframe]
-    r_f = res.r_filtered[kk]
-    lla = earth.ecef_to_lla(r_f)
-    c_en = earth.C_en(lla[:, 0], lla[:, 1])  # (m, 3, 3): NED -> ECEF
+    lla_f = earth.ecef_to_lla(res.r_filtered[kk])
 
     def at_epochs(v: np.ndarray) -> np.ndarray:
         out = np.full(k.size, np.nan)
@@ -269,7 +267,7 @@ def _hypotheses(res, k: np.ndarray, at_keyframe: np.ndarray) -> dict:
 
     extra = {"hypotheses": at_epochs(h["count"][kk])}
     for slot in range(h["weight"].shape[1]):
-        d = np.einsum("mji,mj->mi", c_en, h["r"][kk, slot] - r_f)  # ECEF -> NED
+        d = earth.horizontal_error_ne(earth.ecef_to_lla(h["r"][kk, slot]), lla_f)
         c = h["cov_ne"][kk, slot]
         extra[f"hyp{slot}_weight"] = at_epochs(h["weight"][kk, slot])
         extra[f"hyp{slot}_north_m"] = at_epochs(d[:, 0])

@@ -229,9 +229,6 @@ def mixture_moments(
     w = w / w.sum()
     r = np.asarray(r, float)
     mean = w @ r
-    lla = earth.ecef_to_lla(mean[None])[0]
-    c_ne = earth.C_en(lla[0], lla[1]).T  # ECEF -> NED
-    d = (r - mean) @ c_ne.T
-    d = d[:, :2]
+    d = earth.horizontal_error_ne(earth.ecef_to_lla(r), earth.ecef_to_lla(mean[None]))
     cov = np.einsum("h,hij->ij", w, np.asarray(cov_ne, float)) + np.einsum("h,hi,hj->ij", w, d, d)
     return mean, cov

@@ -1188,6 +1188,7 @@ class OnlineSmoother:
         self.tracks = [OnlineWindow(problem, self.slack)]
         self.log_w = np.zeros(1)  #: the hypotheses' log weights, normalised
         self.spawned = 0  #: hypotheses spawned over the flight
+        self._smoothed_to = 0  #: the first keyframe without its lag-smoothed output yet
         # (what reads cov_f[k - 1]: the statistical map, the policy's test, the bank)
         read = self.assembly.statistical or self.policy.enabled or self.max_tracks > 1
         self.out = OnlineOutputs(problem.n, problem.errors.dim, read_filtered=read,
@@ -1210,7 +1211,7 @@ class OnlineSmoother:
         for k in range(n):
             leave, begin = self.policy.step(k)
             if begin:  # the window's last keyframes: their smoothed values now
-                self._record_smoothed(self._last_of_window(k))
+                self._record_smoothed(k)
                 self._keep([int(np.argmax(self.log_w))])
             if self.policy.active:
                 self._follow_pf(k)
@@ -1219,7 +1220,7 @@ class OnlineSmoother:
             if progress is not None and k % 10 == 0:
                 progress(k * kf)
         if not self.policy.active:  # (acquisition recorded the window's keyframes when it began)
-            self._record_smoothed(self._last_of_window(n))
+            self._record_smoothed(n)
         if progress is not None:
             progress((n - 1) * kf)
         return self.out.result()
@@ -1229,16 +1230,13 @@ class OnlineSmoother:
         self.tracks = [self.tracks[i] for i in idx]
         self.log_w = hyp.normalise(self.log_w[idx])
 
-    def _last_of_window(self, k: int) -> range:
-        """The windows' keyframes before k within the lag: not smoothed yet."""
-        start = min(t.window.start for t in self.tracks)
-        return range(max(start, k - self.lag_steps + 1), k)
-
-    def _record_smoothed(self, ks: range) -> None:
+    def _record_smoothed(self, k: int) -> None:
+        """The lag-smoothed outputs of every keyframe before k that has none yet."""
         for t in self.tracks:
             t.est = t.window.estimate()
-        for j in ks:
+        for j in range(self._smoothed_to, k):
             self._record_smoothed_at(j)
+        self._smoothed_to = max(self._smoothed_to, k)
 
     def _record_smoothed_at(self, j: int) -> None:
         """Keyframe j's lag-smoothed estimate: the hypotheses that hold it, by their weights.
@@ -1271,7 +1269,8 @@ class OnlineSmoother:
         """The PF acquires: its outputs, and its state for the next prediction."""
         pf = self.policy.pf_take(k)
         track = self.track
-        self.out.record_pf(k, pf, track.e)
+        self.out.record_pf(k, pf, track.e)  # (the smoothed output too)
+        self._smoothed_to = k + 1
         track.state = navstate_from_packed(pf[4])
         track.cov_ne = np.array(self.out.cov_f[k])
 
@@ -1295,10 +1294,12 @@ class OnlineSmoother:
         else:
             self._record_bank(k, log_ev, failed)
         old = k - self.lag_steps + 1
-        if old >= min(t.window.start for t in self.tracks):
-            # (a restart recorded the keyframes before it)
-            # the oldest keyframe of a lag_s window: its smoothed value
-            self._record_smoothed_at(old)
+        if old >= self._smoothed_to:  # (a restart recorded the keyframes before it)
+            # the oldest keyframe of a lag_s window: its smoothed value (and those of keyframes
+            # whose every hypothesis was dropped before they reached the lag)
+            for j in range(self._smoothed_to, old + 1):
+                self._record_smoothed_at(j)
+            self._smoothed_to = old + 1
             t0 = time.perf_counter()
             for t in self.tracks:
                 if old >= t.window.start:
@@ -1329,7 +1330,7 @@ class OnlineSmoother:
         # the PF has acquired (the window starts from its state), or its prior rejects
         # every hypothesis: a wrong mode the windows cannot leave
         if not leave:
-            self._record_smoothed(self._last_of_window(k))
+            self._record_smoothed(k)
         i = int(np.argmax(self.log_w))
         self._keep([i])
         self.tracks[0].window.restart(k)
@@ -1387,25 +1388,21 @@ class OnlineSmoother:
             c = t.window.marginal_covariance(X(k))
             t.cov_ne = horizontal_cov_ne(c[None], t.r[None], t.R[None])[0]
         ev = np.where(np.isnan(log_ev), 0.0, log_ev)
-        lw = hyp.normalise(self.log_w + ev)
-        fail = np.array(failed, bool)
         # a hypothesis whose estimate has no covariance is no hypothesis
         ok = np.array([np.all(np.isfinite(t.cov_ne)) for t in self.tracks])
-        lw = np.where(ok, lw, -np.inf)
-        if not np.isfinite(lw).any():
-            lw = np.zeros(lw.size)
-        self.log_w = hyp.normalise(lw)
-        w = np.exp(self.log_w)
+        lw = np.where(ok, self.log_w + ev, -np.inf)
+        w = np.exp(hyp.normalise(lw if np.isfinite(lw).any() else np.zeros(lw.size)))
         keep = [i for i in range(w.size) if w[i] >= hyp.PRUNE_WEIGHT] or [int(np.argmax(w))]
-        ne = self._ne([self.tracks[i].r for i in keep])
+        r_keep = np.array([self.tracks[i].r for i in keep])
+        ne = earth.horizontal_error_ne(earth.ecef_to_lla(r_keep), earth.ecef_to_lla(r_keep[:1]))
         covs = np.array([self.tracks[i].cov_ne for i in keep])
         for a, b in hyp.merge_pairs(w[keep], ne, covs):
             w[keep[a]] += w[keep[b]]
             w[keep[b]] = 0.0
         keep = [i for i in keep if w[i] > 0.0]
-        self.log_w = np.log(w)
-        fail_heaviest = bool(fail[int(np.argmax(w))])
-        self._keep(keep)
+        fail_heaviest = bool(failed[int(np.argmax(w))])
+        self.tracks = [self.tracks[i] for i in keep]
+        self.log_w = hyp.normalise(np.log(w[keep]))
         items = [(math.exp(lw_), t.r, t.R, t.est.atVector(V(k)), t.cov_ne)
                  for lw_, t in zip(self.log_w, self.tracks, strict=True)]  # fmt: skip
         if len(items) == 1:
@@ -1417,13 +1414,6 @@ class OnlineSmoother:
             out.e_f[k] = self.track.e
         out.record_hypotheses(k, np.exp(self.log_w), [t.r for t in self.tracks],
                               [t.cov_ne for t in self.tracks])  # fmt: skip
-
-    @staticmethod
-    def _ne(rs: list) -> np.ndarray:
-        """North/east of ECEF points in the plane at the first, m."""
-        r = np.asarray(rs, float)
-        lla = earth.ecef_to_lla(r[:1])[0]
-        return ((r - r[0]) @ earth.C_en(lla[0], lla[1]))[:, :2]
 
     def _spawn(self, k: int, preds: list) -> set[int]:
         """New hypotheses from the PF's modes that no hypothesis covers (their indices)."""
@@ -1437,19 +1427,16 @@ class OnlineSmoother:
         comps = hyp.uncovered(mix, means, covs, is_multimodal(mix))[:room]
         if not comps:
             return set()
-        parent = self.track
         vals_p = preds[int(np.argmax(self.log_w))][0]
         w_new = np.asarray(mix.weights, float)[comps]
         share = max(1.0 - float(w_new.sum()), SPAWN_KEEP_WEIGHT)
         log_w = list(self.log_w + math.log(share))
         out = set()
         for c, wc in zip(comps, w_new, strict=True):
-            t = OnlineWindow(problem, self.slack)
+            t = OnlineWindow(problem, self.slack)  # (its state comes with its first update)
             t.window.restart(k)
-            t.bias, t.e, t.state = parent.bias, np.array(parent.e), parent.state
-            t.gravity = dict(parent.gravity)
             t.cov_ne = np.array(mix.covs[c])
-            vals = gtsam.Values(vals_p)
+            vals = gtsam.Values(vals_p)  # (the heaviest's prediction: its biases, error states)
             motion = self.policy.restart_factors(k, vals, component=c)
             out.add(len(self.tracks))
             self.tracks.append(t)
