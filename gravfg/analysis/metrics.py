@@ -339,6 +339,21 @@ def bound_threshold(
     return np.where(np.isfinite(radius) & (radius > floor_m), radius, floor_m)
 
 
+def convergence_radius(t: np.ndarray, bound: dict | None) -> tuple[float | np.ndarray, str]:
+    """The radius a run's convergence is judged by at epochs ``t``, and its name.
+
+    With a per-epoch bound (``t`` and ``filter_sigma_m`` of
+    :func:`gravfg.analysis.bound.route_bound`): :func:`bound_threshold` at each epoch;
+    without: :data:`CONVERGED_M`.
+    """
+    if bound is not None and "t" in bound and "filter_sigma_m" in bound:
+        radius = bound_threshold(t, bound["t"], bound["filter_sigma_m"])
+        return radius, (
+            f"max({CONVERGED_K:g} sigma of the filtering bound, {CONVERGED_M / 1e3:g} km)"
+        )
+    return CONVERGED_M, f"{CONVERGED_M / 1e3:g} km (no bound)"
+
+
 def converged(
     t: np.ndarray, err: np.ndarray, threshold: float | np.ndarray = CONVERGED_M
 ) -> tuple[bool, float | None]:

@@ -256,16 +256,9 @@ def convergence_statistics(results: xr.Dataset, name: str, bound: dict | None = 
     err = np.asarray(results[key].transpose("flight", "time").values, dtype=float)
     t = np.asarray(results["time"].values, dtype=float)
     fixed = metrics.convergence(t, err, metrics.CONVERGED_M)
-    if bound is not None and "t" in bound and "filter_sigma_m" in bound:
-        radius = metrics.bound_threshold(t, bound["t"], bound["filter_sigma_m"])
-        out: dict = dict(metrics.convergence(t, err, radius))
-        out["convergence_threshold"] = (
-            f"max({metrics.CONVERGED_K:g} sigma of the filtering bound, "
-            f"{metrics.CONVERGED_M / 1e3:g} km)"
-        )
-    else:
-        out = dict(fixed)
-        out["convergence_threshold"] = f"{metrics.CONVERGED_M / 1e3:g} km (no bound)"
+    radius, label = metrics.convergence_radius(t, bound)
+    out: dict = dict(fixed if np.ndim(radius) == 0 else metrics.convergence(t, err, radius))
+    out["convergence_threshold"] = label
     out["converged_1km_fraction"] = fixed["converged_fraction"]
     out["time_to_converge_1km_s"] = fixed["time_to_converge_s"]
     out["time_to_converge_1km_p90_s"] = fixed["time_to_converge_p90_s"]

@@ -284,7 +284,7 @@ def convergence_figure(
     """
     import warnings
 
-    from gravfg.analysis.metrics import CONVERGED_K, CONVERGED_M, bound_threshold
+    from gravfg.analysis.metrics import CONVERGED_M, convergence_radius
 
     est = [
         e
@@ -313,11 +313,9 @@ def convergence_figure(
                 lo, hi = np.nanpercentile(err, [10, 90], axis=0)
                 ax.fill_between(t_min, lo, hi, color=c, alpha=0.15, lw=0)
         ax.axhline(CONVERGED_M, color="k", ls="--", lw=0.9, label=f"{CONVERGED_M / 1e3:g} km")
-        if bound is not None and "filter_sigma_m" in bound:
-            radius = bound_threshold(results["time"].values, bound["t"], bound["filter_sigma_m"])
-            ax.plot(t_min, radius, color="k", ls=":", lw=1.1,
-                    label=f"max({CONVERGED_K:g} sigma filtering bound, "
-                          f"{CONVERGED_M / 1e3:g} km)")  # fmt: skip
+        radius, label = convergence_radius(results["time"].values, bound)
+        if np.ndim(radius):  # (the bound-relative radius: the fixed one is drawn above)
+            ax.plot(t_min, radius, color="k", ls=":", lw=1.1, label=label)
         if modes:
             for e in modes:
                 m = results[f"{e}_n_modes"].transpose("flight", "time").values
