@@ -167,3 +167,14 @@ def test_a_moving_axis_and_a_foreign_map_take_the_reference_path(flight, db):
     assert "axis" in pf_loop.reference_reason(f, db)
     f.filt.model.shot.axes = None
     assert "PlaneMap" in pf_loop.reference_reason(f, PlaneMap(0.9, -0.05))
+
+
+def test_compiled_loop_refuses_a_stream_drawn_from_within_a_block(flight, db):
+    """The loop draws a block's resampling uniforms ahead and puts the stream back after the
+    block: a draw from the filter's stream in between (here a progress hook) would be undone
+    silently, so the loop stops with an error instead."""
+    s, data = flight
+    rng = np.random.default_rng(11)
+    with pytest.raises(RuntimeError, match="drawn from within a block"):
+        pf.run_pf_with_clouds(s, data, db, rng, progress=lambda t: rng.random(),
+                              compiled=True, map_model=MAP_MODEL)  # fmt: skip

@@ -139,7 +139,8 @@ from gravfg.earth import rotations
 from gravfg.estimators.driver import Cloud, resample_step, run_shots, shot_steps
 from gravfg.estimators.ins import initial_sigmas
 from gravfg.estimators.likelihood import ShotLikelihood
-from gravfg.estimators.pf import _subtract_row, dead_reckoned_route, route_map_error
+from gravfg.estimators.pf import dead_reckoned_route, route_map_error
+from gravfg.estimators.pf_kernels import _subtract_row
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
 from gravfg.maps.accuracy import GradientErrorModel
 from gravfg.types import Estimate, SensorData

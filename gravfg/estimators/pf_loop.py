@@ -42,7 +42,7 @@ from numba import literal_unroll, njit
 from gravfg.earth import radii_kernel, rotations
 from gravfg.estimators import driver
 from gravfg.estimators.likelihood import _isotropic_loglik
-from gravfg.estimators.pf_kernels import N_STATE, _predict, _reweight, _subtract_row
+from gravfg.estimators.pf_kernels import _predict, _reweight, _subtract_row
 from gravfg.instrument import _ellipse_distance_cloud
 from gravfg.maps.accuracy import equivalent_white_factor
 from gravfg.maps.database import GravityDatabase
@@ -70,12 +70,10 @@ def reference_reason(flight, database) -> str | None:
         return f"pf.map_error = {model.map_error!r}"
     if shot.axes is not None:
         return "a moving gradiometer axis (pf.platform)"
-    if shot.shot_noise != "isotropic":
-        return f"shot_noise = {shot.shot_noise!r}"
     if type(database) is not GravityDatabase:
         return f"a map of type {type(database).__name__}"
-    if filt.p.shape[1] != N_STATE:
-        return "a state of more than 8 columns"
+    if flight.epoch_extras():  # (the loop records none)
+        return f"per-epoch diagnostics {sorted(flight.epoch_extras())}"
     return None
 
 
@@ -301,6 +299,7 @@ def run_compiled(
             # block and advanced by as many as were used (the reference draws nothing else)
             state = rng.bit_generator.state
             u = rng.random(nb)
+            drawn = rng.bit_generator.state
             used = 0
         if progress is not None and j % driver.PROGRESS_EVERY == 0:
             progress(float(t_shot[j]))
@@ -324,6 +323,8 @@ def run_compiled(
         if after[jb - 1]:
             clouds.take(jb, k0, x, flight)
         if jb == m or jb == j_block + block:  # the block is done
+            if rng.bit_generator.state != drawn:  # (nothing else may draw from it meanwhile)
+                raise RuntimeError("pf loop: the filter's stream was drawn from within a block")
             rng.bit_generator.state = state
             if used:
                 rng.random(used)
