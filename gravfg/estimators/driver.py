@@ -173,18 +173,19 @@ class _Clouds:
         True where it takes a full cloud or fits the modes; elsewhere it reads only the INS
         state it is given, so a compiled loop may hand it a recorded epoch afterwards.
         """
-        k = np.asarray(k_shot)
-        reads = np.zeros(k.shape, dtype=bool)
-        if self.every_k:
-            reads |= (k % self.every_k == 0) & (k % self.full_k == 0)
-        if self.diag is not None:
-            reads |= k % self.diag_k == 0
-        return reads
+        _, full, diag = self.wants(np.asarray(k_shot))
+        return full | diag
+
+    def wants(self, k):
+        """After the shot at IMU sample(s) ``k``: (a cloud, a full cloud, a mode fit)."""
+        none = np.zeros(np.shape(k), dtype=bool)
+        cloud = (k % self.every_k == 0) if self.every_k else none
+        full = cloud & (k % self.full_k == 0) if self.every_k else none
+        diag = (k % self.diag_k == 0) if self.diag is not None else none
+        return cloud, full, diag
 
     def take(self, i: int, k1: int, x: np.ndarray, flight: ShotFilter) -> None:
-        want_cloud = self.every_k and k1 % self.every_k == 0
-        want_diag = self.diag is not None and k1 % self.diag_k == 0
-        full = want_cloud and k1 % self.full_k == 0
+        want_cloud, full, want_diag = self.wants(k1)
         if full or want_diag:
             lla = flight.candidates(x)
         if want_cloud:
