@@ -169,21 +169,12 @@ class GravityDatabase:
         MapValues
         """
         gradient = bool(gradient)
-        if (
-            type(lat) is np.ndarray
-            and type(lon) is np.ndarray
-            and lat.ndim == 1
-            and lat.shape == lon.shape
-            and lat.dtype == np.float64
-            and lon.dtype == np.float64
-            and lat.flags.c_contiguous
-            and lon.flags.c_contiguous
-            and type(h) in _SCALARS
-        ):  # a cloud at one height (the particle filter's call): the buffers in one call
+        if type(h) in _SCALARS and flat_rows(lat, lon):
+            # a cloud at one height (the particle filter's call): the buffers in one call
             la, lo, shape = lat, lon, lat.shape
             buf, which = _cloud_buffers(lat.shape[0], float(h))
             hh, out = buf[0], buf[1:]
-        elif _rows_of_points(lat, lon, h):  # (a keyframe factor's rows: used as they are)
+        elif flat_rows(lat, lon, h):  # (a keyframe factor's rows: used as they are)
             la, lo, hh, shape = lat, lon, h, lat.shape
             out, which = _outputs(la.size)
         else:
@@ -443,22 +434,14 @@ def _project_parts(parts, M):  # pragma: no cover - compiled
 _SCALARS = (float, np.float64)
 
 
-def _rows_of_points(lat, lon, h) -> bool:
-    """Whether lat, lon and h are already what the layer kernels read.
+def flat_rows(*xs) -> bool:
+    """Whether the arrays are already what the layer kernels read, nothing to convert.
 
     That is one contiguous float64 vector each, all of one length.
     """
-    return (
-        type(lat) is np.ndarray
-        and type(lon) is np.ndarray
-        and type(h) is np.ndarray
-        and lat.ndim == 1
-        and lat.shape == lon.shape == h.shape
-        and lat.dtype == lon.dtype == h.dtype == np.float64
-        and lat.flags.c_contiguous
-        and lon.flags.c_contiguous
-        and h.flags.c_contiguous
-    )
+    n = xs[0].shape if type(xs[0]) is np.ndarray else None
+    return all(type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64
+               and x.flags.c_contiguous and x.shape == n for x in xs)  # fmt: skip
 
 
 @njit(cache=True)

@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from gravfg.earth.geodesy import radii_kernel
+from gravfg.maps.database import flat_rows
 
 #: 5-point Gauss-Hermite nodes and weights for N(0, 1) (probabilists').
 _NODES, _WEIGHTS = np.polynomial.hermite_e.hermegauss(5)
@@ -125,7 +126,7 @@ class SmoothedMap:
         ``lat``, ``lon`` (rad) and ``h`` (m) are scalars or arrays of one shape; the values
         have that shape.
         """
-        if _flat(lat, lon, h):
+        if flat_rows(lat, lon, h):
             shape = lat.shape  # (the keyframe factor's call, as it comes)
             g, dn, de, _ = self._fits(lat, lon, h, strict)
         else:
@@ -149,13 +150,6 @@ class SmoothedMap:
         """:meth:`residual_variance` at many points (1-D arrays of one length), s^-4."""
         pts = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1) for x in (lat, lon, h))
         return self._fits(*pts, False)[3]
-
-
-def _flat(*xs) -> bool:
-    """Whether the points are 1-D float arrays of one length, contiguous (nothing to convert)."""
-    n = xs[0].shape if type(xs[0]) is np.ndarray else None
-    return all(type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64
-               and x.flags.c_contiguous and x.shape == n for x in xs)  # fmt: skip
 
 
 @njit(cache=True)
