@@ -332,20 +332,32 @@ def preintegrate(
     return out
 
 
+@njit(cache=True)
+def _exp_and_jr_kernel(v, R, Jr):  # pragma: no cover - compiled
+    for m in range(v.shape[0]):
+        th0, th1, th2 = v[m, 0], v[m, 1], v[m, 2]
+        x = th0 * th0 + th1 * th1 + th2 * th2
+        ca, cb, cc, _, _, _ = _coefficients(x)
+        W = np.array([[0.0, -th2, th1], [th2, 0.0, -th0], [-th1, th0, 0.0]])
+        for i in range(3):
+            for j in range(3):
+                ww = v[m, i] * v[m, j] - (x if i == j else 0.0)  # ([v]x)^2
+                one = 1.0 if i == j else 0.0
+                R[m, i, j] = one + ca * W[i, j] + cb * ww
+                Jr[m, i, j] = one - cb * W[i, j] + cc * ww
+
+
 def _exp_and_jr(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """exp([v]x) and its right Jacobian ``Jr`` of rotation vectors (..., 3)."""
-    x = np.sum(v * v, axis=-1)[..., None, None]
-    small = x < _TAYLOR_THETA2
-    xs = np.where(small, 1.0, x)
-    t = np.sqrt(xs)
-    a = np.where(small, 1.0 - x / 6.0 * (1.0 - x / 20.0), np.sin(t) / t)
-    b = np.where(small, 0.5 - x / 24.0 * (1.0 - x / 30.0), 2.0 * np.sin(0.5 * t) ** 2 / xs)
-    c = np.where(small, 1.0 / 6.0 - x / 120.0 * (1.0 - x / 42.0), (1.0 - a) / xs)
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    KK = K @ K
-    return np.eye(3) + a * K + b * KK, np.eye(3) - b * K + c * KK
+    """exp([v]x) and its right Jacobian ``Jr`` of rotation vectors (..., 3).
+
+    The update's own coefficients (:func:`_coefficients`), as :func:`_step` builds them.
+    """
+    v = np.asarray(v, float)
+    flat = np.ascontiguousarray(v.reshape(-1, 3))
+    R = np.empty((flat.shape[0], 3, 3))
+    Jr = np.empty((flat.shape[0], 3, 3))
+    _exp_and_jr_kernel(flat, R, Jr)
+    return R.reshape(v.shape[:-1] + (3, 3)), Jr.reshape(v.shape[:-1] + (3, 3))
 
 
 def synthetic_path(
