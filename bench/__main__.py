@@ -20,6 +20,7 @@ MODULES = [
     "bench_smoother",
     "bench_error_states",
     "bench_isam2_profile",
+    "bench_bank",
     "bench_logs",
     "bench_montecarlo",
     "bench_cost",
