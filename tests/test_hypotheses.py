@@ -9,6 +9,11 @@
   exact: they agree to 0.02 in weight (the windows' linearisation error at the 0.1-0.3 sigmas
   the shots leave, where ``h''`` is 2).
 - The weights, merging, spawning test and mixture moments on hand-made cases.
+- A new hypothesis's seed: the dense prior's joint marginal (GTSAM's own ``Marginals``) is the
+  covariance it was given, to rounding; the seeded covariance has the component's north/east
+  marginal, the parent's marginal of every other state and the parent's regression of them
+  on the position (the conditional ``p(o | h)``), and is the parent's own where the component
+  is the parent's marginal.
 """
 
 from __future__ import annotations
@@ -236,3 +241,60 @@ def test_mixture_moments_are_the_mean_and_covariance_of_the_sum():
     # along the first point's tangent plane)
     expect = 0.25 * covs[0] + 0.75 * covs[1] + np.diag([0.1875e6, 0.0])
     np.testing.assert_allclose(cov, expect, rtol=0, atol=0.5)
+
+
+def _pose_values(n_e: int = 2):
+    from gtsam.symbol_shorthand import B, E, V, X
+
+    v = gtsam.Values()
+    lla = np.array([math.radians(44.2), math.radians(1.0), 3000.0])
+    r = earth.lla_to_ecef(lla[None])[0]
+    v.insert(X(3), gtsam.Pose3(gtsam.Rot3.Ypr(0.3, 0.02, -0.01), r))
+    v.insert(V(3), np.array([-70.0, -1.4, 72.1]))
+    v.insert(B(3), gtsam.imuBias.ConstantBias(np.full(3, 3e-4), np.full(3, 5e-8)))
+    v.insert(E(3), np.arange(1.0, n_e + 1.0))
+    return [X(3), V(3), B(3), E(3)], v, lla
+
+
+def test_dense_prior_holds_the_covariance_it_is_given():
+    """Its joint marginal from ``gtsam.Marginals`` is the covariance, to 1e-12 relative."""
+    keys, v, _ = _pose_values()
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(17, 17))
+    cov = A @ A.T + 17.0 * np.eye(17)
+    g = gtsam.NonlinearFactorGraph()
+    f = hyp.dense_prior(keys, v, cov)
+    g.add(f)
+    jm = gtsam.Marginals(g, v).jointMarginalCovariance(gtsam.KeyVector(keys))
+    got = np.block([[jm.at(a, b) for b in keys] for a in keys])
+    np.testing.assert_allclose(got, cov, rtol=0, atol=1e-12 * np.abs(cov).max())
+    assert f.error(v) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_seeded_covariance_replaces_the_position_and_keeps_the_regression():
+    keys, v, lla = _pose_values()
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(17, 17)) * np.r_[np.full(3, 1e-4), np.full(3, 300.0), np.ones(11)]
+    cov = A @ A.T + np.diag(np.r_[np.full(3, 1e-8), np.full(3, 1e2), np.full(11, 0.1)])
+    R = v.atPose3(keys[0]).rotation().matrix()
+    C_ne = earth.C_en(lla[0], lla[1]).T
+    T = np.eye(17)
+    T[3:6, 3:6] = C_ne @ R
+    P = T @ cov @ T.T
+    h = [3, 4]
+    o = [i for i in range(17) if i not in h]
+    # the parent's own marginal: the parent's covariance
+    same = hyp.seeded_covariance(cov, R, C_ne, P[np.ix_(h, h)])
+    np.testing.assert_allclose(same, cov, rtol=0, atol=1e-9 * np.abs(cov).max())
+    comp = np.array([[4.0e6, 1.0e5], [1.0e5, 1.5e4]])
+    Q = T @ hyp.seeded_covariance(cov, R, C_ne, comp) @ T.T
+    np.testing.assert_allclose(Q[np.ix_(h, h)], comp, rtol=1e-9)
+
+    # the other states given the position: the parent's conditional (gain and covariance)
+    def conditional(M):
+        L = np.linalg.solve(M[np.ix_(h, h)], M[np.ix_(o, h)].T).T
+        return L, M[np.ix_(o, o)] - L @ M[np.ix_(h, o)]
+
+    for a, b in zip(conditional(P), conditional(Q), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-7, atol=1e-9 * np.abs(a).max())
+    assert np.linalg.eigvalsh(Q).min() > 0.0

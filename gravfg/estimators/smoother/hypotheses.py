@@ -13,8 +13,11 @@ Kaess, ICRA 2019) holds them in one Bayes tree, which GTSAM's Python API does no
   information the shots already carry: they enter each window's update, not the weights.
 - **Spawn:** at a PF prior, a component of the cloud's mixture (weight at least
   :data:`SPAWN_WEIGHT`) that lies outside every hypothesis's ellipse (:func:`uncovered`)
-  becomes a new hypothesis, seeded with the component's mean and full covariance and the
-  component's weight.
+  becomes a new hypothesis with the component's weight. It is seeded from the heaviest
+  hypothesis's joint state and covariance of the last keyframe with only the horizontal
+  position replaced by the component's mean and covariance (:func:`seeded_covariance`,
+  :func:`dense_prior`): the new window differs from its parent only where the cloud says it
+  should, so their evidence compares tracks, not how much each is told of its velocity.
 - **Prune and merge:** below :data:`PRUNE_WEIGHT` a hypothesis is dropped; two whose means lie
   within :data:`MERGE_CHI2` (squared Mahalanobis, their covariances summed) are one track:
   the lighter is dropped and its weight goes to the heavier.
@@ -162,6 +165,86 @@ def _min_and_logdet(aug: np.ndarray, n: int) -> tuple[float, float]:
         return math.inf, math.inf
     y = np.linalg.solve(L, g)
     return float(bb - y @ y), float(2.0 * np.sum(np.log(np.diag(L))))
+
+
+def seeded_covariance(
+    cov: np.ndarray, R: np.ndarray, C_ne: np.ndarray, cov_ne: np.ndarray
+) -> np.ndarray:
+    """A joint covariance whose horizontal position is ``cov_ne``, the rest as in ``cov``.
+
+    ``cov``: a joint covariance whose first block is a Pose3's tangent [rotation,
+    translation in the body frame] (then any other variables); ``R`` the pose's ``C_eb``,
+    ``C_ne`` the ECEF-to-NED rotation at it. The translation is taken to NED and the
+    north/east marginal replaced by ``cov_ne`` (m^2), the other states keeping their
+    regression on it (``p(h) p(o | h)``, with ``p(o | h)`` the one ``cov`` implies):
+    ``P_oh = L cov_ne``, ``P_oo = D - L P_ho + L cov_ne L^T``, ``L = P_oh P_hh^-1``. The
+    result is taken back to the body frame. It equals ``cov`` when ``cov_ne`` is its own
+    north/east marginal, and is positive definite whenever ``cov`` and ``cov_ne`` are.
+
+    Zeroing the correlations instead (the horizontal position independent of the rest) is
+    not a seed that the parent's own data support: measured on the symmetric map's flight,
+    a clone of a window seeded so lost 80 % of its along-track sigma in six keyframes and
+    its evidence fell behind its parent's, where one seeded by regression tracks it.
+    """
+    cov = np.asarray(cov, float)
+    T = np.eye(cov.shape[0])
+    T[3:6, 3:6] = C_ne @ R  # body-frame translation -> NED
+    P = T @ cov @ T.T
+    h = np.array([3, 4])
+    o = np.setdiff1d(np.arange(P.shape[0]), h)
+    A, B, D = P[np.ix_(h, h)], P[np.ix_(o, h)], P[np.ix_(o, o)]
+    A_new = np.asarray(cov_ne, float)
+    L = np.linalg.solve(A, B.T).T
+    Q = np.empty_like(P)
+    Q[np.ix_(h, h)] = A_new
+    Q[np.ix_(o, h)] = L @ A_new
+    Q[np.ix_(h, o)] = (L @ A_new).T
+    Q[np.ix_(o, o)] = D - L @ B.T + L @ A_new @ L.T
+    Q = T.T @ Q @ T  # (T is orthogonal)
+    return 0.5 * (Q + Q.T)
+
+
+def dense_prior(keys: Sequence[int], values: gtsam.Values, cov: np.ndarray):
+    """A Gaussian prior on several variables jointly: mean ``values``, covariance ``cov``.
+
+    ``cov`` is in the variables' tangent spaces in the order of ``keys``. Its information
+    is summed from pairwise Hessian blocks into one dense factor (GTSAM's Python API builds
+    Hessian and Jacobian factors of at most three keys), converted to a Jacobian factor and
+    held at ``values`` by a ``LinearContainerFactor``, which relinearises it as iSAM2 moves
+    the variables (as :class:`~gravfg.estimators.smoother.solve.SlidingWindow`'s marginals).
+    """
+    dims = [key_dim(values, k) for k in keys]
+    info = np.linalg.inv(np.asarray(cov, float))
+    info = 0.5 * (info + info.T)
+    o = np.concatenate([[0], np.cumsum(dims)])
+    blk = [[info[o[i] : o[i + 1], o[j] : o[j + 1]] for j in range(len(keys))]
+           for i in range(len(keys))]  # fmt: skip
+    g = gtsam.GaussianFactorGraph()
+    if len(keys) == 1:
+        g.push_back(gtsam.HessianFactor(keys[0], blk[0][0], np.zeros(dims[0]), 0.0))
+    for i in range(len(keys)):
+        for j in range(i + 1, len(keys)):
+            # each diagonal block once, with its first pair
+            gi = blk[i][i] if j == i + 1 and i == 0 else np.zeros((dims[i], dims[i]))
+            gj = blk[j][j] if i == 0 else np.zeros((dims[j], dims[j]))
+            g.push_back(gtsam.HessianFactor(keys[i], keys[j], gi, blk[i][j], np.zeros(dims[i]),
+                                            gj, np.zeros(dims[j]), 0.0))  # fmt: skip
+    jf = gtsam.JacobianFactor(gtsam.HessianFactor(g))
+    lin = gtsam.Values()
+    for k in keys:
+        insert_from(lin, values, k)
+    return gtsam.LinearContainerFactor(jf, lin)
+
+
+def insert_from(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
+    """Copy one variable (Pose3 ``x``, bias ``b``, else a vector) from ``src`` to ``dst``."""
+    c = chr(gtsam.Symbol(key).chr())
+    if c == "x":
+        dst.insert(key, src.atPose3(key))
+    elif c == "b":
+        dst.insert(key, src.atConstantBias(key))
+    else:
+        dst.insert(key, src.atVector(key))
 
 
 def normalise(log_w: np.ndarray) -> np.ndarray:
