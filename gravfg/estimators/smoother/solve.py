@@ -572,7 +572,7 @@ class SlidingWindow:
         window_keys = {key for keys in self.keys.values() for key in keys}
         for key in est.keys():
             if key in window_keys:
-                _insert_from(values, est, key)
+                hyp.insert_from(values, est, key)
         self.isam = gtsam.ISAM2(self.params)
         if keep.size():
             self.isam.update(keep, values)
@@ -825,6 +825,8 @@ class OnlineWindow:
         #: interval -> the gravity this window's IMU factor there was given: the chain's
         #: params are shared, and each hypothesis flies its own positions
         self.gravity: dict[int, np.ndarray] = {}
+        #: the keyframe at which the window was spawned (:data:`SETTLE_S`)
+        self.born = -(10**9)
 
     def predict(self, k: int) -> tuple[gtsam.Values, list]:
         """Keyframe k's predicted variables and the motion factors that tie it to k - 1.
@@ -1158,6 +1160,15 @@ class AcquisitionPolicy:
 #: (the PF's cloud may hold all its mass elsewhere, and the PF is no more right than the
 #: window: their evidence then decides).
 SPAWN_KEEP_WEIGHT = 0.05
+#: A new hypothesis settles for this long before the bank's weights follow the evidence again
+#: (they hold the weights set at the spawn meanwhile): its seed is the PF's mode, whose mean
+#: is the cloud's (tens of metres from the mode's own centre) and whose covariance the
+#: cloud's spread, so the first keyframes' evidence weighs how far the seed was from the
+#: track, not the track. 20 s: one ellipse-fit window of shots. Measured on the symmetric
+#: map's flights (``tests/test_slow_symmetric.py``): the first keyframe after a seed cost the
+#: new window 5.9 nats against its mirror-image parent; after 20 s the differences are of
+#: either sign, up to 4 nats a keyframe (the velocity it copied fits its parent's side).
+SETTLE_S = 20.0
 
 
 class OnlineSmoother:
@@ -1341,15 +1352,17 @@ class OnlineSmoother:
     def _update_tracks(self, k: int, preds: list, restart: bool, new: set) -> tuple:
         """Each hypothesis's update at keyframe k: (log evidence of each, whether it failed)."""
         assembly = self.assembly
-        # the evidence weighs hypotheses that all saw the same data: not where one is new
-        weigh = len(self.tracks) > 1 and not new
+        # the evidence weighs hypotheses that all saw the same data, and have settled
+        settled = all(k - t.born >= SETTLE_S / self.problem.kf for t in self.tracks)
+        weigh = len(self.tracks) > 1 and settled and not new
         log_ev = np.zeros(len(self.tracks))
         failed = []
         for i, t in enumerate(self.tracks):
             if self.max_tracks > 1:
                 t.use_gravity()
             vals, motion = preds[i]
-            fresh = restart or i in new
+            # (a new hypothesis seeded at k - 1 holds it: its measurements are tied there)
+            fresh = restart or (i in new and t.window.last != k - 1)
             # the window's estimate of keyframe k - 1, when it holds it: the measurements
             # since then are tied to it
             tie = k > 0 and not fresh and t.window.last == k - 1
@@ -1416,7 +1429,12 @@ class OnlineSmoother:
                               [t.cov_ne for t in self.tracks])  # fmt: skip
 
     def _spawn(self, k: int, preds: list) -> set[int]:
-        """New hypotheses from the PF's modes that no hypothesis covers (their indices)."""
+        """New hypotheses from the PF's modes that no hypothesis covers (their indices).
+
+        Each is seeded from the heaviest hypothesis at keyframe k - 1, its horizontal
+        position moved to the mode's (:meth:`_seed`); where the heaviest's joint marginal
+        is not available, from the PF's state with the sigmas told at the start.
+        """
         problem = self.problem
         room = self.max_tracks - len(self.tracks)
         covs = np.array([t.cov_ne for t in self.tracks])
@@ -1427,17 +1445,29 @@ class OnlineSmoother:
         comps = hyp.uncovered(mix, means, covs, is_multimodal(mix))[:room]
         if not comps:
             return set()
-        vals_p = preds[int(np.argmax(self.log_w))][0]
+        i_p = int(np.argmax(self.log_w))
+        parent = self.tracks[i_p]
+        vals_p, motion_p = preds[i_p]
+        joint = self._joint(parent, k - 1) if parent.window.last == k - 1 else None
         w_new = np.asarray(mix.weights, float)[comps]
         share = max(1.0 - float(w_new.sum()), SPAWN_KEEP_WEIGHT)
         log_w = list(self.log_w + math.log(share))
         out = set()
         for c, wc in zip(comps, w_new, strict=True):
-            t = OnlineWindow(problem, self.slack)  # (its state comes with its first update)
-            t.window.restart(k)
+            t = OnlineWindow(problem, self.slack)
+            t.born = k
             t.cov_ne = np.array(mix.covs[c])
-            vals = gtsam.Values(vals_p)  # (the heaviest's prediction: its biases, error states)
-            motion = self.policy.restart_factors(k, vals, component=c)
+            if joint is not None:
+                shift = self._shift(vals_p, mix, c, k)
+                self._seed(t, parent, k - 1, joint, shift)
+                vals = gtsam.Values(vals_p)
+                p = vals.atPose3(X(k))
+                vals.update(X(k), gtsam.Pose3(p.rotation(), p.translation() + shift))
+                motion = list(motion_p)
+            else:  # (its state comes with its first update)
+                t.window.restart(k)
+                vals = gtsam.Values(vals_p)  # (the heaviest's prediction: biases, error states)
+                motion = self.policy.restart_factors(k, vals, component=c)
             out.add(len(self.tracks))
             self.tracks.append(t)
             preds.append((vals, motion))
@@ -1446,29 +1476,57 @@ class OnlineSmoother:
         self.spawned += len(comps)
         return out
 
-    def _evidence(self, t: OnlineWindow, k: int, motion: list, meas: list, vals) -> float:
-        """Hypothesis t's log-likelihood of keyframe k's measurements (NaN if unavailable)."""
-        keys = [X(k - 1), V(k - 1), B(k - 1)] + ([E(k - 1)] if self.problem.errors.dim else [])
+    def _shift(self, vals_p: gtsam.Values, mix, c: int, k: int) -> np.ndarray:
+        """ECEF offset from a prediction's horizontal position to mixture component c's."""
+        r = vals_p.atPose3(X(k)).translation()
+        d = mix.means_ne[c] - mix.to_ne(r[None])[0]
+        lla = earth.ecef_to_lla(r[None])[0]
+        return earth.C_en(lla[0], lla[1]) @ np.array([d[0], d[1], 0.0])
+
+    def _seed(self, t: OnlineWindow, parent: OnlineWindow, j: int, joint: tuple,
+              shift: np.ndarray) -> None:  # fmt: skip
+        """Start window t at keyframe j from ``parent``'s joint state and covariance there.
+
+        Its position moved by ``shift`` (ECEF, m) and its north/east covariance ``t.cov_ne``;
+        velocity, attitude, biases and error states, and their covariances, the parent's.
+        """
+        keys, cov = joint
+        est = parent.est
+        pose = est.atPose3(X(j))
+        r = pose.translation() + shift
+        lla = earth.ecef_to_lla(r[None])[0]
+        C_ne = earth.C_en(lla[0], lla[1]).T
+        seed_cov = hyp.seeded_covariance(cov, pose.rotation().matrix(), C_ne, t.cov_ne)
+        v0 = gtsam.Values()
+        for key in keys:
+            hyp.insert_from(v0, est, key)
+        v0.update(X(j), gtsam.Pose3(pose.rotation(), r))
+        t.window.restart(j)
+        t.window.add(j, [hyp.dense_prior(keys, v0, seed_cov)], v0)
+        t.est = t.window.estimate()
+        t.state = gtsam.NavState(t.est.atPose3(X(j)), t.est.atVector(V(j)))
+        t.bias, t.e = parent.bias, np.array(parent.e)
+        t.gravity = {i: g for i, g in parent.gravity.items() if i >= j}
+
+    def _joint(self, t: OnlineWindow, j: int) -> tuple | None:
+        """Window t's joint marginal of keyframe j's variables: (keys, covariance), or None."""
+        keys = [X(j), V(j), B(j)] + ([E(j)] if self.problem.errors.dim else [])
         try:
             jm = t.window.isam.jointMarginalCovariance(keys)
         except RuntimeError:
+            return None
+        return keys, np.block([[jm.at(a, b) for b in keys] for a in keys])
+
+    def _evidence(self, t: OnlineWindow, k: int, motion: list, meas: list, vals) -> float:
+        """Hypothesis t's log-likelihood of keyframe k's measurements (NaN if unavailable)."""
+        joint = self._joint(t, k - 1)
+        if joint is None:
             return math.nan
-        cov = np.block([[jm.at(a, b) for b in keys] for a in keys])
+        keys, cov = joint
         v = gtsam.Values(vals)
         for key in keys:
-            _insert_from(v, t.est, key)
+            hyp.insert_from(v, t.est, key)
         try:
             return hyp.log_evidence(keys, cov, motion, meas, v)
         except (RuntimeError, np.linalg.LinAlgError):
             return math.nan
-
-
-def _insert_from(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
-    """Copy one variable (Pose3 ``x``, bias ``b``, else a vector) from ``src`` to ``dst``."""
-    sym = chr(gtsam.Symbol(key).chr())
-    if sym == "x":
-        dst.insert(key, src.atPose3(key))
-    elif sym == "b":
-        dst.insert(key, src.atConstantBias(key))
-    else:
-        dst.insert(key, src.atVector(key))
