@@ -594,7 +594,7 @@ class Smoother:
         "acquisition or when its prior rejects the estimate",
     )
     online_hypotheses: int = _f(
-        1,
+        3,
         kind="int_pos",
         doc="online smoother: most tracks its bank of windows holds at once (1: one window); "
         "each weighed by its own evidence, spawned from the PF's modes",
