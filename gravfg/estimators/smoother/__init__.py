@@ -39,7 +39,13 @@ from gravfg.estimators import modes
 from gravfg.estimators.integrity import integrity_test, offset_test
 from gravfg.estimators.smoother.graph import Problem, SmootherError, _tie, whole_seconds
 from gravfg.estimators.smoother.priors import PfPriors, every, pf_priors
-from gravfg.estimators.smoother.solve import BatchResult, OnlineResult, solve_batch, solve_online
+from gravfg.estimators.smoother.solve import (
+    BatchResult,
+    OnlineResult,
+    enter_rejecting_priors,
+    solve_batch,
+    solve_online,
+)
 from gravfg.types import Estimate, SensorData
 
 __all__ = [
@@ -217,7 +223,9 @@ def run_batch(
     pf = _pf_priors(scenario, data, database, rng, inflation, progress, filter_rng)
     try:
         prob = Problem(scenario, data, database, pf, progress=_phase(progress, "chain"))
-        res = solve_batch(prob, prob.initial_values(pf.x_key), progress=_phase(progress, "solve"))
+        init = prob.initial_values(pf.x_key)
+        res = solve_batch(prob, init, progress=_phase(progress, "solve"))
+        res = enter_rejecting_priors(prob, init, res)
     except SmootherError as exc:
         return _fallback(pf, database, f"batch: {exc}")
     t, m = _epochs(prob, data)

@@ -214,6 +214,23 @@ class Problem:
         factors, self.values0 = initial_priors(data.x0, self.noise, self.x0_sigma)
         self.initial_factors = factors
 
+    def enter_priors(self, idx) -> None:
+        """Enter the PF's priors ``idx`` (indices into ``priors.mixtures``) into the graph.
+
+        Those that ``smoother.priors`` left out (:func:`_prior_wanted`), in the form of the
+        others (``smoother.prior_form``); the priors stay in keyframe order.
+        """
+        pri = self.priors
+        at = {int(k): m for k, m in zip(self.prior_k, self.mixtures, strict=True)}
+        for i in idx:
+            m = pri.mixtures[i]
+            if self.scenario.smoother.prior_form == "gaussian":
+                m = m.moment_matched()
+            at.setdefault(int(pri.prior_index[i]), m)
+        keys = sorted(at)
+        self.prior_k = np.array(keys, dtype=np.int64)
+        self.mixtures = [at[k] for k in keys]
+
     def _axes(self, scenario: Scenario, data: SensorData):
         """The shots' axis moments (:mod:`gravfg.platform`), or None for the ideal ``dg_z/dz``.
 
@@ -387,7 +404,13 @@ class Problem:
         return out
 
     def nav_values(self, values: gtsam.Values) -> gtsam.Values:
-        """Pose3/velocity/bias (and error-state) values to NavState/bias (error) values."""
+        """Pose3/velocity/bias (and error-state) values to NavState/bias (error) values.
+
+        NavState values (a :class:`~gravfg.estimators.smoother.solve.BatchResult`'s) are
+        returned as they are.
+        """
+        if values.exists(N(0)):
+            return values
         out = gtsam.Values()
         d = self.n_errors
         for k in range(self.n):

@@ -320,6 +320,77 @@ def solve_batch(
     )
 
 
+#: Rounds of :func:`enter_rejecting_priors` at most (each enters the priors that reject the
+#: last solution and solves again).
+SUPPORT_ROUNDS = 3
+
+
+def rejecting_priors(problem: Problem, res: BatchResult) -> list[int]:
+    """The PF's priors left out of the graph whose cloud rejects the batch solution.
+
+    Indices into ``problem.priors.mixtures`` of the priors that ``smoother.priors`` left out
+    (``"multimodal"``: the unimodal clouds) at whose keyframe every component lies beyond
+    :data:`RESTART_CHI2` (chi-square 2 dof at 1e-5, the online restart's test) of the
+    solution: squared Mahalanobis distance with the component's covariance (not inflated)
+    and the solution's north/east marginal summed.
+    """
+    pri = problem.priors
+    if pri is None:
+        return []
+    have = set(problem.prior_k.tolist())
+    out = []
+    for i, (k, mix) in enumerate(zip(pri.prior_index, pri.mixtures, strict=True)):
+        if k >= problem.n or k in have or not np.all(np.isfinite(res.cov_ne[k])):
+            continue
+        d = mix.means_ne - mix.to_ne(res.r[k][None])[0]
+        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(mix.covs + res.cov_ne[k][None]), d)
+        if m2.min() > RESTART_CHI2:
+            out.append(i)
+    return out
+
+
+def enter_rejecting_priors(
+    problem: Problem, values: gtsam.Values, res: BatchResult, *, rounds: int = SUPPORT_ROUNDS
+) -> BatchResult:
+    """The batch solution checked against the PF's clouds the graph left out.
+
+    ``smoother.priors = "multimodal"`` enters a PF prior only where the cloud is ambiguous,
+    on the premise that a unimodal cloud holds only what the graph's own shots hold. A
+    solution that such a cloud rejects (:func:`rejecting_priors`) falsifies the premise
+    there: the graph's shots are ambiguous where the PF's, over its cloud, were not, and the
+    solution sits in a mode the PF has left (on a cold start, one the early multi-modal
+    priors still offered, 10-17 km from the track the later clouds hold, at a cost within 3
+    of the track's). Those priors enter the graph (inflated as the others: mode selectors),
+    and the problem is solved again from ``values`` (the PF's trajectory) and from the
+    rejected solution; the lower cost wins, and the check is repeated on it, ``rounds``
+    times at most. A solution no left-out cloud rejects is returned as it is (under
+    ``"inflated"`` and ``"none"`` every prior is in, or none is wanted: nothing is checked).
+
+    Raises
+    ------
+    SmootherError
+        Both solves of a round failed.
+    """
+    if problem.scenario.smoother.priors != "multimodal":
+        return res
+    for _ in range(rounds):
+        idx = rejecting_priors(problem, res)
+        if not idx:
+            break
+        problem.enter_priors(idx)
+        found, why = [], []
+        for start in (values, res.values):
+            try:
+                found.append(solve_batch(problem, start))
+            except SmootherError as exc:
+                why.append(str(exc))
+        if not found:
+            raise SmootherError(f"after entering {len(idx)} rejecting PF priors: {why[0]}")
+        res = min(found, key=lambda r: r.cost[-1])
+        problem.chain.anchor(res.r)
+    return res
+
+
 # ---------------------------------------------------------------------- online
 @dataclass
 class OnlineResult:
