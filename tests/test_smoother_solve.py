@@ -8,7 +8,7 @@ import pytest
 from gtsam.symbol_shorthand import N
 
 from gravfg import config, earth, streams
-from gravfg.earth.geodesy import horizontal_error_ne
+from gravfg.earth.geodesy import A, horizontal_error_ne
 from gravfg.estimators.smoother import (
     Problem,
     SmootherError,
@@ -370,3 +370,41 @@ def test_the_bank_spawns_a_hypothesis_weighs_it_by_its_evidence_and_drops_it(sho
     gone = int(np.flatnonzero(hy["count"][k:] == 1)[0])
     assert 0 < gone * sm3.problem.kf < 30.0, f"the false hypothesis lived {gone} keyframes"
     np.testing.assert_allclose(res3.r_filtered[-1], res1.r_filtered[-1], rtol=0, atol=1.0)
+
+
+def test_the_batch_leaves_a_false_mode_that_the_pf_clouds_left_out_reject(short):
+    """The cold start's failure, small: a prior whose cloud holds two modes 6 km apart
+    (equal weights) enters under ``smoother.priors = "multimodal"``, the PF's trajectory sits
+    on the false one until 90 s, and the start's prior is 10 km wide. The shots cannot tell
+    the modes apart in 120 s (the false one costs less), so the batch settles there, 5.6 km
+    off; the PF's unimodal cloud at 120 s, left out of the graph, rejects it. The check
+    enters that cloud and solves again: the solution is on the track. Under the paper's
+    ``"inflated"`` (every prior in) it returns the solution as it is."""
+    import dataclasses
+
+    s, db, truth, data, pri = short
+    sm = s.with_overrides({"smoother.priors": "multimodal"})
+    sig = dict(data.x0_sigma or s.alignment.sigmas)
+    sig["position"] = np.array([1.0e4, 1.0e4, 3.0])
+    data = dataclasses.replace(data, x0_sigma=sig)
+    two = dataclasses.replace(pri, mixtures=[_two_mode(pri.mixtures[0], 6000.0, 0.5)]
+                              + list(pri.mixtures[1:]))  # fmt: skip
+    x = two.x_key.copy()
+    x[:90, 1] += 6000.0 / (A * np.cos(x[0, 0]))
+    errs = {}
+    for check in (False, True):
+        prob = Problem(sm, data, db, two)
+        assert prob.prior_k.tolist() == [60]  # the two-mode cloud only
+        init = prob.initial_values(x)
+        res = solve_batch(prob, init)
+        if check:
+            assert [two.prior_index[i] for i in solve.rejecting_priors(prob, res)] == [120]
+            res = solve.enter_rejecting_priors(prob, init, res)
+            assert prob.prior_k.tolist() == [60, 120] and not solve.rejecting_priors(prob, res)
+        err = horizontal_error_ne(earth.ecef_to_lla(res.r), truth.lla)
+        errs[check] = float(np.sqrt(np.mean(np.sum(err**2, -1))))
+    assert errs[False] > 5000.0 and errs[True] < 500.0, errs
+    prob = Problem(s.with_overrides({"smoother.priors": "inflated"}), data, db, two)
+    init = prob.initial_values(x)
+    res = solve_batch(prob, init)
+    assert solve.enter_rejecting_priors(prob, init, res) is res

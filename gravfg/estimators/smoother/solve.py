@@ -325,6 +325,15 @@ def solve_batch(
 SUPPORT_ROUNDS = 3
 
 
+def _rejection(mix, r: np.ndarray, cov_ne: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distance of ECEF ``r`` from each component of ``mix``.
+
+    The component's covariance (not inflated) and ``cov_ne`` summed.
+    """
+    d = mix.means_ne - mix.to_ne(r[None])[0]
+    return np.einsum("ki,kij,kj->k", d, np.linalg.inv(mix.covs + cov_ne[None]), d)
+
+
 def rejecting_priors(problem: Problem, res: BatchResult) -> list[int]:
     """The PF's priors left out of the graph whose cloud rejects the batch solution.
 
@@ -342,10 +351,35 @@ def rejecting_priors(problem: Problem, res: BatchResult) -> list[int]:
     for i, (k, mix) in enumerate(zip(pri.prior_index, pri.mixtures, strict=True)):
         if k >= problem.n or k in have or not np.all(np.isfinite(res.cov_ne[k])):
             continue
-        d = mix.means_ne - mix.to_ne(res.r[k][None])[0]
-        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(mix.covs + res.cov_ne[k][None]), d)
-        if m2.min() > RESTART_CHI2:
+        if _rejection(mix, res.r[k], res.cov_ne[k]).min() > RESTART_CHI2:
             out.append(i)
+    return out
+
+
+def moved_onto(problem: Problem, res: BatchResult, i: int) -> gtsam.Values:
+    """The solution turned about the Earth's centre onto PF prior ``i``'s cloud.
+
+    The rotation that takes the solution's position at the prior's keyframe to the mean of
+    the cloud's component nearest it (:func:`_rejection`), applied to every keyframe's
+    position, velocity and attitude; biases and error states as they are. The trajectory's
+    shape (what the IMU and the altimeter hold) is kept, its place is the PF's.
+    """
+    pri = problem.priors
+    k, mix = int(pri.prior_index[i]), pri.mixtures[i]
+    j = int(np.argmin(_rejection(mix, res.r[k], res.cov_ne[k])))
+    a = res.r[k] / np.linalg.norm(res.r[k])
+    b = mix.to_ecef(mix.means_ne[j][None])[0]
+    b = b / np.linalg.norm(b)
+    w, c = np.cross(a, b), float(a @ b)
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    Q = np.eye(3) + W + W @ W / (1.0 + c)  # Rodrigues, a to b (|angle| < pi)
+    out = gtsam.Values()
+    for m in range(problem.n):
+        pose = gtsam.Pose3(gtsam.Rot3(Q @ res.R[m]), Q @ res.r[m])
+        out.insert(N(m), gtsam.NavState(pose, Q @ res.v[m]))
+        out.insert(B(m), res.values.atConstantBias(B(m)))
+        if problem.n_errors:
+            out.insert(E(m), res.values.atVector(E(m)))
     return out
 
 
@@ -357,19 +391,20 @@ def enter_rejecting_priors(
     ``smoother.priors = "multimodal"`` enters a PF prior only where the cloud is ambiguous,
     on the premise that a unimodal cloud holds only what the graph's own shots hold. A
     solution that such a cloud rejects (:func:`rejecting_priors`) falsifies the premise
-    there: the graph's shots are ambiguous where the PF's, over its cloud, were not, and the
-    solution sits in a mode the PF has left (on a cold start, one the early multi-modal
-    priors still offered, 10-17 km from the track the later clouds hold, at a cost within 3
-    of the track's). Those priors enter the graph (inflated as the others: mode selectors),
-    and the problem is solved again from ``values`` (the PF's trajectory) and from the
-    rejected solution; the lower cost wins, and the check is repeated on it, ``rounds``
+    there: the graph's shots are ambiguous where the PF's cloud was not, and the solution
+    sits in a mode the PF has left (on a cold start, one that the early multi-modal priors
+    still offered, its cost within a few units of the track's: docs/modelling.md). Those
+    priors enter the graph (inflated as the others: mode selectors, weak anchors) and the
+    problem is solved again from three starts: ``values`` (the PF's trajectory), the
+    rejected solution, and that solution moved onto the cloud that rejects it most
+    (:func:`moved_onto`). The lowest cost wins, and the check is repeated on it, ``rounds``
     times at most. A solution no left-out cloud rejects is returned as it is (under
     ``"inflated"`` and ``"none"`` every prior is in, or none is wanted: nothing is checked).
 
     Raises
     ------
     SmootherError
-        Both solves of a round failed.
+        Every solve of a round failed.
     """
     if problem.scenario.smoother.priors != "multimodal":
         return res
@@ -377,9 +412,14 @@ def enter_rejecting_priors(
         idx = rejecting_priors(problem, res)
         if not idx:
             break
+        pri = problem.priors
+        far = [_rejection(pri.mixtures[i], res.r[k], res.cov_ne[k]).min()
+               for i, k in ((i, pri.prior_index[i]) for i in idx)]  # fmt: skip
+        worst = idx[int(np.argmax(far))]
+        starts = (values, res.values, moved_onto(problem, res, worst))
         problem.enter_priors(idx)
         found, why = [], []
-        for start in (values, res.values):
+        for start in starts:
             try:
                 found.append(solve_batch(problem, start))
             except SmootherError as exc:
