@@ -450,3 +450,20 @@ def test_local_level_prior_coupling_matches_the_frame_rotation():
     d = 1.0 / np.sqrt(np.diag(c["navstate"]))  # compare correlations: the scales span 1e17
     got_corr = d[:, None] * np.linalg.inv(W.T @ W) * d
     np.testing.assert_allclose(got_corr, d[:, None] * c["navstate"] * d, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_the_batch_leaves_the_false_mode_of_seed_2_flight_7():
+    """The flight that found it (docs/modelling.md, PF priors in the smoother): the batch
+    settled 10-17 km off for the whole hour, 16.5 km RMS, NEES 391, ending 15.2 km off;
+    with the PF's rejecting clouds entered, 2.7 km, NEES 5.7, ending 5.0 km off (the PF
+    4.8 km)."""
+    from gravfg.maps import default_database
+    from gravfg.runs.runner import run_flight
+
+    s = config.load("cold_start", {"seed": 2})
+    ds = run_flight(s, 7, ["batch"], default_database())
+    r = ds["batch_radial_error_m"].values
+    assert np.sqrt(np.mean(r**2)) < 4000.0
+    assert np.nanmean(ds["batch_nees"].values) < 10.0
+    assert r[-1] < 7000.0

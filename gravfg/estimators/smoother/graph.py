@@ -575,7 +575,9 @@ def _prior_wanted(scheme: str, mixture) -> bool:
     ``inflated``: every prior (the paper's design, covariances inflated). ``multimodal``: only
     where the cloud is multi-modal, where the graph alone could settle in the wrong mode; a
     unimodal cloud's information is that of shots the graph already holds (plus the PF's own
-    process noise), so adding it would count those shots twice. ``none``: no priors.
+    process noise), so adding it would count those shots twice; the batch enters a left-out
+    prior whose cloud rejects its solution (``solve.enter_rejecting_priors``). ``none``: no
+    priors.
     """
     if scheme == "none":
         return False
