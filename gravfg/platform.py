@@ -691,6 +691,28 @@ class ShotAxes:
         a, w, var_t = _cloud_terms(float(x[0]), float(x[2]), M_n, s2, Mw)
         return a + rot, Mw, w, rot_var + var_t * self.moments.tilt_white
 
+    def shot_variance(self, j: int, x: np.ndarray) -> float:
+        """Shot ``j``'s own variance of ``Gamma_eff`` (s^-4), without the shared part.
+
+        :meth:`candidates`' variance less its equivalent-white inflations: the rotation term's
+        marginal variance (:attr:`AxisMoments.rotation_var_shot`: the gyros' white noise and
+        the static errors' own spread, not the covariance shared with the neighbours) plus the
+        tilt's variance at one shot (before its correlation's inflation). It is the spread of
+        one shot's prediction error, which the likelihood marginalises; the rest is the
+        information bookkeeping of errors shared between shots.
+        """
+        m = self.moments
+        var = 0.0
+        if self.mount == "strapdown":
+            own = m.rotation_var if m.rotation_var_shot is None else m.rotation_var_shot
+            var = float(own[j])
+        s2 = 0.5 * m.tilt_rms**2
+        if s2 > 0.0:
+            M_n, _, _ = self.at(j, x)
+            _, _, var_t = _cloud_terms(float(x[0]), float(x[2]), M_n, s2, np.empty((3, 3)))
+            var += var_t
+        return var
+
     def variance(self, G_full: np.ndarray, j: int, rotation_var: float) -> np.ndarray:
         """Variance of the predicted ``Gamma_eff`` (s^-4) per candidate tensor ``G_full``."""
         m = self.moments

@@ -325,3 +325,33 @@ def test_bound_of_a_moving_axis(paper):
     a = position_information(g, dphi, paper.gradiometer)
     b = position_information(g, dphi + 6 * math.pi, paper.gradiometer, extra_var=np.zeros(2))
     np.testing.assert_allclose(b, a, rtol=2e-3)
+
+
+def test_shot_variance_is_the_shots_own_part(paper):
+    """The likelihood marginalises one shot's own prediction error: the strapdown's marginal
+    rotation variance (not the equivalent white of the static errors it shares), the gimbal's
+    one-shot tilt variance (not its correlation's inflation); the rest stays the candidates'."""
+    from gravfg.types import SensorData, Shots
+
+    rng = np.random.default_rng(4)
+    x = np.concatenate([[math.radians(45.0), 0.0, 3000.0], [70.0, 70.0, 0.0], np.eye(3).ravel()])
+    shots = Shots(t=np.arange(2.0, 30.0), s0=np.zeros(28), s1=np.zeros(28),
+                  failed=np.zeros(28, bool))  # fmt: skip
+    data = SensorData(
+        dt=DT, f_ib_b=np.zeros((3200, 3)), omega_ib_b=_turn_rates(3200, rng), t_alt=np.zeros(0),
+        alt_h=np.zeros(0), x0=x, shots=shots, x0_sigma=paper.alignment.sigmas,
+    )  # fmt: skip
+    for mount, tilt in (("strapdown", 0.0), ("gimballed", 3.3), ("gimballed", 0.0)):
+        sc = config.load("gravfg/scenarios/liverpool_toulouse.toml",
+                         {"gradiometer.mount": mount, "gradiometer.tilt_deg": tilt})  # fmt: skip
+        axes = platform.ShotAxes(sc, data)
+        for j in (0, 13, 27):
+            own = axes.shot_variance(j, x)
+            total = axes.candidates(j, x)[3]
+            assert 0.0 <= own <= total * (1 + 1e-12)
+            if mount == "strapdown":
+                assert own == axes.moments.rotation_var_shot[j] > 0.0
+            elif tilt > 0.0:
+                assert own * axes.moments.tilt_white == pytest.approx(total, rel=1e-12)
+            else:
+                assert own == total == 0.0
