@@ -247,3 +247,66 @@ def test_compiled_likelihood_parts_are_the_numpy_forms_bit_for_bit():
         cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
         old = np.array([[0.0, -sy, cy * cp], [0.0, cy, sy * cp], [1.0, 0.0, -sp]])
         assert np.array_equal(pf.euler_to_rotvec_matrix(C), old)
+
+
+def _marginal_by_quadrature(s0, s1, dphi, sig_s, sig_phi, var_lin=0.0):
+    """``log int exp(-d^2 / 2 v - log(v / sig_s^2) / 2) N(e; sig_phi) de`` on a dense grid."""
+    e = np.linspace(-8.0 * sig_phi, 8.0 * sig_phi, 40001)
+    pe = np.exp(-0.5 * (e / sig_phi) ** 2)
+    pe /= pe.sum()
+    out = []
+    for p in dphi:
+        ed = ellipse_distance(s0, s1, p + e)
+        v = sig_s**2 + ed.d_signed_d_dphi**2 * var_lin
+        f = np.exp(-0.5 * ed.distance**2 / v - 0.5 * np.log(v / sig_s**2))
+        out.append(math.log(np.sum(f * pe)))
+    return np.array(out)
+
+
+def test_moving_axis_likelihood_marginalises_the_prediction_error():
+    """A strapdown shot in a gust: its prediction's error (850 E, 0.16 rad) is marginalised.
+
+    The pair and phase of the shot on which flight 2 of manoeuvres (strapdown) lost its cloud:
+    150 mrad below the true phase the distance has a maximum in dphi (13 sigma_S), so the
+    linearised variance there is sigma_S^2 alone and the candidate is killed (-90 nats) although
+    the pair lies on an ellipse a fraction of the error away. The marginal likelihood agrees
+    with a dense quadrature to 0.01 nats over +-2 sigma of candidates (and with the shared
+    errors' linearised excess), and its best candidate is within the error of the truth; with
+    the error small it is the linearised form.
+    """
+    from gravfg.estimators.likelihood import marginal_loglik
+
+    s0, s1, true = -0.98637, 0.62858, 1296.7493
+    sig_s, sig_phi = 1e-3, 0.16
+    cand = true + np.linspace(-2.0, 2.0, 41) * sig_phi
+    got = marginal_loglik(s0, s1, cand, 0.0, 0.0, sig_s, sig_phi)
+    np.testing.assert_allclose(got, _marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi),
+                               atol=0.01)  # fmt: skip
+    scan = true - np.linspace(0.0, 0.3, 3001)
+    at_max = scan[np.argmax(ellipse_distance(s0, s1, scan).distance)]  # ~150 mrad below
+    ed = ellipse_distance(s0, s1, np.array([at_max]))
+    var = sig_s**2 + (ed.d_signed_d_dphi * sig_phi) ** 2
+    linearised = float(-0.5 * ed.distance[0] ** 2 / var[0] - 0.5 * math.log(var[0] / sig_s**2))
+    marginal = float(marginal_loglik(s0, s1, np.array([at_max]), 0.0, 0.0, sig_s, sig_phi)[0])
+    assert linearised < -50.0 < -5.0 < marginal
+    assert abs(cand[np.argmax(got)] - true) < sig_phi
+    # with the shared errors' excess linearised inside the convolution
+    got = marginal_loglik(s0, s1, cand, 0.0, 0.0, sig_s, sig_phi, var_lin=0.05**2)
+    np.testing.assert_allclose(got, _marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi,
+                                                            0.05**2), atol=0.01)  # fmt: skip
+    # a small error: the linearised form (to the interpolation's few millinats)
+    rng = np.random.default_rng(3)
+    u, dt = 1.1, 0.9
+    a0 = math.sin(u) + sig_s * rng.standard_normal()
+    a1 = math.sin(u - dt) + sig_s * rng.standard_normal()
+    small = 2e-4
+    cand = dt + rng.normal(0.0, 3.0 * sig_s, 50)
+    ed = ellipse_distance(a0, a1, cand)
+    var = sig_s**2 + (ed.d_signed_d_dphi * small) ** 2
+    lin = -0.5 * ed.distance**2 / var - 0.5 * np.log(var / sig_s**2)
+    np.testing.assert_allclose(marginal_loglik(a0, a1, cand, 0.0, 0.0, sig_s, small), lin,
+                               atol=0.01)  # fmt: skip
+    # off the map (NaN prediction): -inf, the rest unchanged
+    cand[3] = np.nan
+    out = marginal_loglik(a0, a1, cand, 0.0, 0.0, sig_s, small)
+    assert out[3] == -np.inf and np.all(np.isfinite(np.delete(out, 3)))

@@ -27,6 +27,12 @@ from gravfg.maps.accuracy import GradientErrorModel
 SHOT_NOISE_MODELS = ("isotropic", "signal")
 #: Floor of the signal model's sigma, as a fraction of ``sigma_S`` (the smoother's factor's).
 SIGNAL_FLOOR = 0.05
+#: Grid step of :func:`marginal_loglik` in the phase difference, as a fraction of the smaller
+#: of ``sigma_S`` and the prediction's phase sigma: the distance's Gaussian in the phase (width
+#: ``sigma_S / |d d/d dphi|`` >= ``sigma_S``) and the prediction's both get two nodes per sigma.
+MARGINAL_STEP = 0.5
+#: Half-width of :func:`marginal_loglik`'s Gaussian kernel, in the prediction's phase sigmas.
+MARGINAL_REACH = 6.0
 #: Below this departure from isotropy (any element) a moving axis's ``Mw`` sees less than
 #: 1e-12 of the disturbance tensor (~1e-20 s^-2 against tens of E): it is not evaluated.
 ISOTROPIC_TOL = 1e-12
@@ -61,6 +67,92 @@ def _signal_loglik(d, u, dphi, n_atoms, phase_noise, floor_var, s2, extra):
             v = v + extra[i]
         ll = -0.5 * (d[i] * d[i]) / v - 0.5 * math.log(v / s2)
         out[i] = ll if math.isfinite(ll) else -np.inf
+    return out
+
+
+@njit(cache=True)
+def _convolve_log(f, kernel, n_out):
+    """``log(sum_m f[i + m] kernel[m])`` for ``i < n_out`` (-inf where it is 0): direct, exact."""
+    nk = kernel.shape[0]
+    out = np.empty(n_out)
+    for i in range(n_out):
+        acc = 0.0
+        for m in range(nk):
+            acc += f[i + m] * kernel[m]
+        out[i] = math.log(acc) if acc > 0.0 else -np.inf
+    return out
+
+
+def marginal_loglik(
+    s0, s1, dphi, bias0, bias1, sigma_s: float, sigma_phi: float, var_lin: float = 0.0
+) -> np.ndarray:
+    """The shot's log-likelihood with the predicted phase's error marginalised, not linearised.
+
+    A moving axis's predicted phase difference ``dphi`` carries an error of sigma
+    ``sigma_phi`` (rad: the gyros' noise, the tilt at one shot; hundreds of E, tenths of a radian,
+    in gusts), against the shot's ``sigma_S`` of 5 E. The linearised variance
+    ``sigma_S^2 + (d d/d dphi sigma_phi)^2`` at the prediction fails at such a spread: where
+    the measured pair is farthest from the ellipses (``d`` at a maximum in ``dphi``) the slope
+    vanishes, and a candidate whose prediction falls there is told ``d`` is known to
+    ``sigma_S`` although a fraction of ``sigma_phi`` away the pair lies on the ellipse (and
+    its normaliser favours it by up to ``log(sigma_phi / sigma_S)``). Here the likelihood is
+    the convolution
+
+        L(dphi) = int exp(-d(dphi + e)^2 / (2 v)) sqrt(sigma_S^2 / v) N(e; 0, sigma_phi^2) de
+
+    with ``v = sigma_S^2 + (d d/d dphi)^2 var_lin`` (``var_lin``: errors whose variance is
+    bookkeeping rather than one shot's spread, the equivalent white of errors shared between
+    shots, kept linearised in the distance's variance). It is evaluated once per shot on a
+    grid in ``dphi`` (step ``MARGINAL_STEP min(sigma_S, sigma_phi)``, the kernel to
+    ``MARGINAL_REACH sigma_phi``) over the candidates' span and its log interpolated at each.
+    Where ``d`` is linear in ``dphi`` over the kernel it is the linearised form, ``-d^2 / (2
+    var) - log(var / sigma_S^2) / 2`` (the same normalisation).
+
+    Parameters
+    ----------
+    s0, s1, bias0, bias1 : float
+        The shot's normalised signals and the ellipse's centre.
+    dphi : ndarray, shape (n,)
+        Each candidate's predicted phase difference, rad (NaN: off the map).
+    sigma_s, sigma_phi : float
+        The shot's noise (normalised units) and the prediction's own phase sigma (rad).
+    var_lin : float
+        Phase variance (rad^2) added to the distance's through its slope, linearised.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        -inf where ``dphi`` is not finite or the likelihood underflows.
+    """
+    dphi = np.asarray(dphi, float)
+    out = np.full(dphi.shape, -np.inf)
+    ok = np.isfinite(dphi)
+    if not ok.any() or not np.isfinite(s0) or not np.isfinite(s1):
+        return out
+    if not sigma_phi > 0.0:
+        ed = ellipse_distance(s0, s1, np.ascontiguousarray(dphi[ok]), bias0, bias1)
+        v = sigma_s**2 + ed.d_signed_d_dphi**2 * var_lin
+        out[ok] = -0.5 * ed.distance**2 / v - 0.5 * np.log(v / sigma_s**2)
+        return out
+    h = MARGINAL_STEP * min(sigma_s, sigma_phi)
+    reach = int(math.ceil(MARGINAL_REACH * sigma_phi / h))
+    lo, hi = float(dphi[ok].min()), float(dphi[ok].max())
+    n_out = int(math.ceil((hi - lo) / h)) + 2
+    grid = lo + h * (np.arange(n_out + 2 * reach) - reach)
+    ed = ellipse_distance(s0, s1, grid, bias0, bias1)
+    v = sigma_s**2 + ed.d_signed_d_dphi**2 * var_lin
+    q = 0.5 * ed.distance**2 / v + 0.5 * np.log(v / sigma_s**2)
+    q0 = float(q.min())
+    kernel = np.exp(-0.5 * (h * np.arange(-reach, reach + 1) / sigma_phi) ** 2)
+    kernel /= kernel.sum()
+    log_l = _convolve_log(np.exp(-(q - q0)), kernel, n_out)  # at lo + h * (0 .. n_out - 1)
+    x = (dphi[ok] - lo) / h
+    i = np.minimum(np.floor(x).astype(np.int64), n_out - 2)
+    f = x - i
+    # log L is smooth (near a parabola) on the scale of the nodes: interpolated linearly
+    with np.errstate(invalid="ignore"):
+        ll = (1.0 - f) * log_l[i] + f * log_l[i + 1] - q0
+    out[ok] = np.where(np.isfinite(ll), ll, -np.inf)
     return out
 
 
@@ -124,8 +216,12 @@ class ShotLikelihood:
     axes : gravfg.platform.ShotAxes, optional
         A moving gradiometer's axis, shot by shot (:func:`gravfg.platform.estimator_axes`):
         the candidates' ellipses are then those of ``Gamma_eff`` (the tensor projected on the
-        axis plus the rotation term) with its variance (gyro errors, tilt) added to the
-        distance's. None: the ideal ``dg_z/dz``.
+        axis plus the rotation term) with its variance (gyro errors, tilt). Under
+        ``"isotropic"`` the shot's own part of it (:meth:`gravfg.platform.ShotAxes.
+        shot_variance`, hundreds of E in gusts) is marginalised (:func:`marginal_loglik`),
+        the equivalent-white excess of the errors shared between shots (and the map's under
+        ``"white"``) added to the distance's variance, linearised; under ``"signal"`` all of
+        it is added, linearised. None: the ideal ``dg_z/dz``.
     """
 
     gradiometer: Gradiometer
@@ -161,9 +257,15 @@ class ShotLikelihood:
         ``sigma_S^2 + N_c (d_signed_d_dphi k_phase sigma_map)^2``, ``N_c`` the map model's
         equivalent-white inflation over the nominal shot interval at the INS ground speed.
         """
+        return self.sigma_s**2 + d_signed_d_dphi**2 * self.white_phase_variance(x)
+
+    def white_phase_variance(self, x: np.ndarray) -> float:
+        """The map's stated error in the phase under ``"white"``, rad^2.
+
+        ``N_c (k_phase sigma_map)^2``: :meth:`white_variance`'s, before the distance's slope.
+        """
         n_c = self.map_model.white_inflation(math.hypot(x[3], x[4]) * self.shot_interval_s)
-        var_map = n_c * (self.k_phase * self.map_model.sigma) ** 2
-        return self.sigma_s**2 + d_signed_d_dphi**2 * var_map
+        return n_c * (self.k_phase * self.map_model.sigma) ** 2
 
     def loglik(
         self,
@@ -203,7 +305,7 @@ class ShotLikelihood:
         dgz = self.database.evaluate(lat, lon, x[2], gradient=False, strict=False).dgz_dz
         if offset is not None:
             dgz = dgz + offset
-        var_axis = None
+        var_axis = var_g = None
         if self.axes is not None and j is not None:
             a, Mw, w, var_g = self.axes.candidates(j, x)
             dgz = a + w * dgz
@@ -215,6 +317,18 @@ class ShotLikelihood:
                     self._tensor_db = platform.tensor_source(self.database)
                 dgz = dgz + self._tensor_db.disturbance_projection(lat, lon, x[2], Mw, False)
         dphi = self.k_phase * dgz
+        if var_g is not None and self.shot_noise == "isotropic":
+            # a moving axis: the shot's own prediction error (tenths of a radian in gusts)
+            # marginalised; the shared errors' equivalent-white excess kept linearised
+            var_own = self.axes.shot_variance(j, x)
+            if var_own > 0.0:
+                var_lin = self.k_phase**2 * max(var_g - var_own, 0.0)
+                if self.map_error == "white":
+                    var_lin += self.white_phase_variance(x)
+                return marginal_loglik(
+                    s0, s1, dphi, self.bias[0], self.bias[1], self.sigma_s,
+                    self.k_phase * math.sqrt(var_own), var_lin,
+                )  # fmt: skip
         ed = ellipse_distance(s0, s1, dphi, self.bias[0], self.bias[1])
         d = ed.distance
         if self.axes is not None and j is not None:
