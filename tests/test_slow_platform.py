@@ -6,10 +6,13 @@ builds it (skipped without the SRTM3 tiles beside the checkout), the batch smoot
 with the platform's terms modelled against the same flights ignoring them (the ablation):
 
 - strapdown, modelled: batch RMS within 1.5 x its smoothing PCRB and below the unaided INS,
-  mean NEES in [0.5, 4]; ignored: the batch diverges (RMS above 2 x the modelled one). The PF
-  is not held to the bound: with the strapdown's shots worth little in the gusts (140 E of
-  gyro noise per deg/s of rate across the axis) its fixed process noise leaves it worse than
-  the INS (README, six flights: 2574 m, NEES 10). On the EGM2008 grid alone (no land layer)
+  mean NEES in [0.5, 4], and the PF below the INS; ignored: the batch diverges (RMS above 2 x
+  the modelled one). The PF is not held to the bound: with the strapdown's shots worth little
+  in the gusts (140 E of gyro noise per deg/s of rate across the axis) its fixed process
+  noise leaves its cloud wider than its error (mean NEES about 0.6 on six flights). Its
+  likelihood marginalises each shot's prediction error (hundreds of E in the gusts); linearised,
+  one shot of flight 2 sent the cloud 5 km off and the batch, seeded from it, followed (PF
+  4539 m, batch 4063 m, INS 1896 m). On the EGM2008 grid alone (no land layer)
   the batch is not below the INS either (2057 m against 1239 m, one flight diverging to the
   PF's solution): the land layer's short wavelengths are what the shots measure;
 - gimballed with 5 deg of residual tilt: modelled, consistent and within 1.5 x its bound;
@@ -75,22 +78,16 @@ def strapdown(land_layer):
     return {p: _runs(land_layer, over, p) for p in ("model", "ignore")}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the batch inherits the PF's strapdown failure: on flight 2 the flight's PF run, which "
-    "gives the batch its priors and initial trajectory, diverges (4539 m against the INS's "
-    "1896 m) and the batch follows it to 4063 m (588 and 833 m on flights 0 and 1); the same "
-    "with 1 s keyframes (4060 m). The PF's process noise in gusts is the open defect",
-)
 def test_strapdown_modelled_nears_its_bound_and_beats_the_ins(strapdown):
-    """Six flights in the README: batch RMS 1001 m, bound 969 m, INS 1291 m, NEES 2.2."""
+    """Three flights: batch RMS 569 m, bound 969 m, INS 1239 m, NEES 1.4; the PF 838 m."""
     s, db, flights = strapdown["model"]
     bound = route_bound(s, world_truth(s, db), db)
-    batch, ins = _rms(flights, "batch"), _rms(flights, "ins")
-    print(f"strapdown: batch {batch:.0f} m, INS {ins:.0f} m, bound {bound['smoother_rms_m']:.0f}"
-          f" m, NEES {_nees(flights, 'batch'):.2f}")  # fmt: skip
+    batch, ins, pf = _rms(flights, "batch"), _rms(flights, "ins"), _rms(flights, "pf")
+    print(f"strapdown: batch {batch:.0f} m, PF {pf:.0f} m, INS {ins:.0f} m, bound "
+          f"{bound['smoother_rms_m']:.0f} m, NEES {_nees(flights, 'batch'):.2f}")  # fmt: skip
     assert batch <= 1.5 * bound["smoother_rms_m"]
     assert batch < ins
+    assert pf < ins
     assert 0.5 <= _nees(flights, "batch") <= 4.0
 
 
