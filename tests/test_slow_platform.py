@@ -8,12 +8,12 @@ with the platform's terms modelled against the same flights ignoring them (the a
 - strapdown, modelled: batch RMS within 1.5 x its smoothing PCRB and below the unaided INS,
   mean NEES in [0.5, 4], and the PF below the INS; ignored: the batch diverges (RMS above 2 x
   the modelled one). The PF is not held to the bound: with the strapdown's shots worth little
-  in the gusts (140 E of gyro noise per deg/s of rate across the axis) its fixed process
-  noise leaves its cloud wider than its error (mean NEES about 0.6 on six flights). Its
-  likelihood marginalises each shot's prediction error (hundreds of E in the gusts); linearised,
-  one shot of flight 2 sent the cloud 5 km off and the batch, seeded from it, followed (PF
-  4539 m, batch 4063 m, INS 1896 m). On the EGM2008 grid alone (no land layer)
-  the batch is not below the INS either (2057 m against 1239 m, one flight diverging to the
+  in the gusts (140 E of gyro noise per deg/s of rate across the axis) it stays above the
+  bound (six flights: 1092 m, bound 969 m, INS 1291 m, NEES 1.07). Its likelihood
+  marginalises each shot's prediction error (hundreds of E in the gusts); linearised, one shot
+  of flight 2 sent the cloud 5 km off and the batch, seeded from it, followed (PF 4539 m,
+  batch 4063 m, INS 1896 m). On the EGM2008 grid alone (no land layer) the batch is not below
+  the INS either (2057 m against 1239 m, one flight diverging to the
   PF's solution): the land layer's short wavelengths are what the shots measure;
 - gimballed with 5 deg of residual tilt: modelled, consistent and within 1.5 x its bound;
   ignored, beyond 2 x the modelled error and confidently wrong.
@@ -79,7 +79,7 @@ def strapdown(land_layer):
 
 
 def test_strapdown_modelled_nears_its_bound_and_beats_the_ins(strapdown):
-    """Three flights: batch RMS 569 m, bound 969 m, INS 1239 m, NEES 1.4; the PF 838 m."""
+    """Three flights: batch RMS 569 m, bound 969 m, INS 1239 m, NEES 1.4; the PF 920 m."""
     s, db, flights = strapdown["model"]
     bound = route_bound(s, world_truth(s, db), db)
     batch, ins, pf = _rms(flights, "batch"), _rms(flights, "ins"), _rms(flights, "pf")
