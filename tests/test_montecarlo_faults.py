@@ -200,3 +200,16 @@ def test_cli_executor_options(tmp_path, capsys):
     if importlib.util.find_spec("distributed"):
         assert make_executor("dask", 2, "tcp://x:1").scheduler == "tcp://x:1"
     assert not list(tmp_path.iterdir())  # nothing was started or written
+
+
+def test_a_flight_the_map_stops_is_named_in_one_error(paper, tmp_path):
+    """A flight whose route leaves the map (past the checks ``gravfg run`` makes first, which
+    this call skips) stops the run with a :class:`FlightError` naming the flight and the
+    point, not a worker's traceback; the CLI prints it as one line."""
+    from gravfg.runs.executors import FlightError
+
+    s = paper.with_overrides({"route.start_lat_deg": 54.40, "route.start_lon_deg": -2.0,
+                              "route.end_lat_deg": 55.5, "route.end_lon_deg": -2.0,
+                              "route.duration_s": 300.0})  # fmt: skip
+    with pytest.raises(FlightError, match=r"flight \d stopped: gravity database: .* outside"):
+        montecarlo.run(s, 2, ["ins", "pf"], tmp_path / "r", workers=2, progress=False)

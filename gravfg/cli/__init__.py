@@ -79,7 +79,7 @@ def _executor(args: argparse.Namespace) -> Iterator:
     workers) is a one-line error (the finished flights are on disk, and the same command
     resumes), not a traceback.
     """
-    from gravfg.runs.executors import ClusterError, make_executor
+    from gravfg.runs.executors import ClusterError, FlightError, make_executor
 
     kind = args.executor or ("dask" if args.scheduler else "process")
     if args.workers is not None and args.workers <= 0:
@@ -110,7 +110,7 @@ def _executor(args: argparse.Namespace) -> Iterator:
     with ex:
         try:
             yield ex
-        except ClusterError as exc:
+        except (ClusterError, FlightError) as exc:
             raise CliError(str(exc)) from None
 
 

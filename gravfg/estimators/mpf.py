@@ -825,7 +825,10 @@ def disturbance_bias_walk(scenario: Scenario, data: SensorData, database) -> np.
     map, not the world's realisation. Returns NED, m/s^2/sqrt(s), shape (3,).
     """
     lla = dead_reckoned_route(scenario, data)
-    dg = np.asarray(database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2]), float)
+    # the points the map serves (a dead-reckoned height may leave its band by a few metres)
+    dg = np.asarray(
+        database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False), float
+    )
     dg = dg[np.all(np.isfinite(dg), axis=1)]
     if dg.size == 0:
         raise ValueError("mpf.gravity_disturbance = 'process_noise': the map serves no vector here")

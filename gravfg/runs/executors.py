@@ -24,6 +24,7 @@ scenario and loads its database once, not once per flight.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -38,6 +39,7 @@ from pathlib import Path
 import xarray as xr
 
 from gravfg.estimators.registry import needs_map
+from gravfg.maps.errors import MapError
 from gravfg.runs.store import write_flight
 
 EXECUTORS = ("process", "dask")
@@ -302,7 +304,8 @@ class ProcessExecutor:
             done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
             self._drain(ids, on_progress)
             for f in done:
-                walls, checksum = f.result()
+                with _flight_errors(futs[f], len(pending) + len(done)):
+                    walls, checksum = f.result()
                 yield Done(futs[f], walls, checksum=checksum)
 
     def abort(self) -> None:
@@ -446,8 +449,9 @@ class DaskExecutor:
         for f in ac:
             t = futs.pop(f)
             try:
-                ds, walls = f.result()
-            except KeyboardInterrupt:
+                with _flight_errors(t, len(futs) + 1):
+                    ds, walls = f.result()
+            except (KeyboardInterrupt, FlightError):
                 raise
             except Exception as exc:
                 left = f"{len(futs) + 1} of {len(tasks)} flights not computed"
@@ -499,8 +503,26 @@ class ClusterError(RuntimeError):
     """
 
 
+class FlightError(RuntimeError):
+    """A flight stopped on what its inputs cannot give: the map does not serve a point it needs.
+
+    The message names the flight and the point; the flights finished until then are on disk.
+    """
+
+
 _SAVED = "every finished flight is saved"
 _RESUME = "run the same command again to compute only the rest"
+
+
+@contextlib.contextmanager
+def _flight_errors(task: Task, left: int) -> Iterator[None]:
+    """Turn a map's refusal inside flight ``task`` into a :class:`FlightError` naming it."""
+    try:
+        yield
+    except MapError as exc:
+        raise FlightError(
+            f"flight {task.index} stopped: {exc}; {_SAVED} ({left} not computed)"
+        ) from None
 
 
 def _open_client(address, timeout: float):

@@ -264,7 +264,11 @@ def disturbance_bias_walk(
     ``sqrt(2 sigma^2 / tau)`` per body axis, m/s^2/sqrt(s) (see the module docstring).
     """
     lla = np.asarray(route_lla, float)
-    dg = np.asarray(database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2]), float)
+    # the points the map serves: an estimated route may leave the served height band by a few
+    # metres (a climb's gusts with the altimeter's bias), and the walk is only the field's RMS
+    dg = np.asarray(
+        database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False), float
+    )
     dg = dg[np.all(np.isfinite(dg), axis=1)]
     if dg.size == 0:
         raise ValueError("gravity_disturbance = 'process_noise': the map serves no vector here")
