@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,11 @@ import pytest
 
 from gravfg.maps import GridFileError, MapError
 
-SRTM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "srtm3"
+# The SRTM3 tiles N43E006 and N43E007: $GRAVFG_SRTM_DIR, else the shared data beside the checkout.
+SRTM = Path(
+    os.environ.get("GRAVFG_SRTM_DIR")
+    or Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "srtm3"
+)
 
 
 def test_slab_fft_matches_direct_prisms():
