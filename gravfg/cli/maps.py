@@ -90,14 +90,45 @@ def register(subparsers) -> argparse.ArgumentParser:
     b.set_defaults(func=_build)
 
     t = _numbers_as_values(
-        sub.add_parser("terrain", help="build the SRTM land layer (topographic forward model)")
+        sub.add_parser(
+            "terrain",
+            help="build the SRTM land layer (topographic forward model) from tiles on disk "
+            "(--srtm-dir) or fetched (--download), for a route's corridor (--route) or given tiles",
+        )
     )
-    t.add_argument("--srtm-dir", required=True, help="directory with SRTM3 .hgt tiles")
-    t.add_argument("--out", default=None, help="output file (default: <map dir>/srtm_provence.nc)")
-    t.add_argument("--height", type=float, default=3000.0, help="flight height, m")
+    t.add_argument("--srtm-dir", default=None,
+                   help="directory with SRTM .hgt/.hgt.gz tiles (SRTM3, or SRTM1: decimated); "
+                   "without --route or --tiles every tile in it is used")  # fmt: skip
+    t.add_argument("--route", default=None, metavar="SCENARIO",
+                   help="build for this scenario's route: the tiles of its corridor (printed), "
+                   "its height, and the layer name its [map] layers expect")  # fmt: skip
+    t.add_argument("--tiles", nargs="+", default=None, metavar="TILE",
+                   help="build over these tiles (N43E006 N43E007: a rectangle)")  # fmt: skip
+    t.add_argument("--list-tiles", action="store_true",
+                   help="print the tiles (and the corridor's width) and stop")  # fmt: skip
+    t.add_argument("--download", action="store_true",
+                   help="fetch the tiles missing from the cache over HTTP(S) (default service: "
+                   "the public AWS Terrain Tiles 'skadi' layout of gzipped SRTM .hgt)")  # fmt: skip
+    t.add_argument("--tile-url", default=None, metavar="TEMPLATE",
+                   help="URL of a tile, {band} its latitude band (N43), {tile} its name "
+                   "(N43E006); default https://s3.amazonaws.com/elevation-tiles-prod/skadi/"
+                   "{band}/{tile}.hgt.gz")  # fmt: skip
+    t.add_argument("--cache", default=None, metavar="DIR",
+                   help="where fetched tiles are kept (default: <map dir>/srtm)")  # fmt: skip
+    t.add_argument("--retries", type=int, default=None,
+                   help="retries of a tile after a transient failure (default 3; backoff 1, 2, "
+                   "4 s)")  # fmt: skip
+    t.add_argument("--fetch-only", action="store_true",
+                   help="with --download: fetch the tiles into the cache and stop (build later "
+                   "offline, from the cache or with --srtm-dir)")  # fmt: skip
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--out", default=None, help="output file (default: <map dir>/<name>.nc)")
+    t.add_argument("--height", type=float, default=None,
+                   help="flight height, m (default: the route's, else 3000)")  # fmt: skip
     t.add_argument("--step-arcsec", type=float, default=15.0, help="layer grid step (default 15)")
     t.add_argument("--density", type=float, default=2670.0, help="kg/m^3 (default 2670)")
-    t.add_argument("--name", default="srtm_provence", help="layer name")
+    t.add_argument("--name", default=None,
+                   help="layer name (default: the route's [map] layer)")  # fmt: skip
     t.add_argument(
         "--overwrite",
         action="store_true",
@@ -150,23 +181,133 @@ def _build(args) -> int:
     return _run(go, args)
 
 
+def _route_corridor(scenario_name: str, margin_deg: float):
+    """A scenario's route, its flown polyline's corridor and tiles (printed by the command)."""
+    import numpy as np
+
+    from gravfg import config
+    from gravfg.maps.tiles import corridor_half_width_m, corridor_tiles
+    from gravfg.sim.trajectory import flown_seconds, route_states
+
+    sc = config.load(scenario_name)
+    seconds = flown_seconds(sc.route)
+    t = np.unique(np.append(np.arange(0.0, seconds, 5.0), float(seconds)))
+    lla, _, _ = route_states(sc.route, t)
+    height = float(np.min(lla[:, 2]))  # the lowest point has the longest reach (barely)
+    half, reach, margin = corridor_half_width_m(height, margin_deg)
+    keys = corridor_tiles(np.degrees(lla[:, 0]), np.degrees(lla[:, 1]), half)
+    return sc, keys, half, reach, margin, height
+
+
+def _layer_name(sc) -> str:
+    """The land layer the scenario loads by bare name, else ``srtm_<scenario>``."""
+    for entry in sc.map.layers:
+        if "/" not in entry and not entry.endswith(".nc"):
+            return entry
+    return f"srtm_{sc.name}"
+
+
+def _names(keys) -> str:
+    from gravfg.maps.terrain import tile_name
+
+    return " ".join(tile_name(*k) for k in keys)
+
+
+def _terrain_tiles(a, margin_deg: float):
+    """The checked arguments' tiles (None: every tile of --srtm-dir) and scenario, printed."""
+    from gravfg.maps.terrain import parse_tile_name
+    from gravfg.maps.tiles import REACH_TOLERANCE_E, rectangle
+
+    if (a.srtm_dir is None) == (not a.download) and not a.list_tiles:
+        raise MapError(
+            "expected exactly one source of tiles: --srtm-dir DIR (tiles on disk) or "
+            "--download (fetched into the cache)"
+        )
+    if a.route and a.tiles:
+        raise MapError("give --route or --tiles, not both")
+    if (a.download or a.list_tiles) and not (a.route or a.tiles):
+        raise MapError("--download and --list-tiles need --route SCENARIO or --tiles TILE ...")
+    if not a.download and (a.tile_url or a.cache or a.retries is not None or a.fetch_only):
+        raise MapError("--tile-url, --cache, --retries and --fetch-only need --download")
+    if a.route:
+        sc, corridor, half, reach, margin, height = _route_corridor(a.route, margin_deg)
+        keys = rectangle(corridor)
+        print(
+            f"route {sc.name}: corridor half-width {half / 1e3:.1f} km (terrain reach "
+            f"{reach / 1e3:.1f} km at {height:.0f} m for {REACH_TOLERANCE_E} E rms left out, "
+            f"+ layer margin {margin_deg} deg = {margin / 1e3:.1f} km)"
+        )
+        print(f"corridor tiles ({len(corridor)}): {_names(corridor)}")
+        extra = sorted(set(keys) - set(corridor))
+        if extra:
+            print(f"the layer's rectangle adds {len(extra)}: {_names(extra)}")
+        return sc, keys
+    if a.tiles:
+        try:
+            keys = rectangle(sorted({parse_tile_name(n) for n in a.tiles}))
+        except MapError as exc:
+            raise MapError(f"argument '--tiles': {exc}") from None
+        if len(keys) != len(set(a.tiles)):
+            raise MapError(
+                f"argument '--tiles' = {' '.join(a.tiles)}: expected a full rectangle of "
+                f"tiles ({_names(keys)})"
+            )
+        print(f"tiles ({len(keys)}): {_names(keys)}")
+        return None, keys
+    return None, None
+
+
 def _terrain(args) -> int:
     def go(a):
-        try:  # before any tile is read: the forward model needs it
-            import harmonica  # noqa: F401
-        except ImportError:
-            raise MapError(
-                "the terrain layer's forward model needs harmonica, which is not installed: "
-                'pip install "gravfg[terrain]" (or, in a source checkout, '
-                'pip install -e ".[terrain]")'
-            ) from None
         from gravfg.maps.database import map_dir
         from gravfg.maps.terrain import build_terrain_layer
+        from gravfg.maps.tiles import DEFAULT_TILE_URL, RETRIES, fetch_tiles, local_tiles
 
-        out = Path(a.out) if a.out else map_dir() / f"{a.name}.nc"
-        _refuse_existing(out, a.overwrite)
-        build_terrain_layer(a.srtm_dir, out, height=a.height, step_arcsec=a.step_arcsec,
-                            density=a.density, name=a.name, log=print)  # fmt: skip
+        margin_deg = 0.05
+        sc, keys = _terrain_tiles(a, margin_deg)
+        if a.list_tiles:
+            return 0
+        if not a.fetch_only:
+            try:  # before any tile is read: the forward model needs it
+                import harmonica  # noqa: F401
+            except ImportError:
+                raise MapError(
+                    "the terrain layer's forward model needs harmonica, which is not installed: "
+                    'pip install "gravfg[terrain]" (or, in a source checkout, '
+                    'pip install -e ".[terrain]")'
+                ) from None
+        height = a.height if a.height is not None else (sc.route.height_m if sc else 3000.0)
+        name = a.name or (_layer_name(sc) if sc else "srtm_provence")
+        out = Path(a.out) if a.out else map_dir() / f"{name}.nc"
+        if not a.fetch_only:
+            _refuse_existing(out, a.overwrite)
+        which = f"--route {a.route}" if a.route else f"--tiles {' '.join(a.tiles or [])}"
+        tiles = None
+        if a.download:
+            tiles = fetch_tiles(
+                keys,
+                Path(a.cache) if a.cache else map_dir() / "srtm",
+                a.tile_url or DEFAULT_TILE_URL,
+                RETRIES if a.retries is None else a.retries,
+                progress=not a.no_progress,
+                log=lambda s: print(s, flush=True),
+            )
+            if a.fetch_only:
+                return 0
+            source = f"{which} --download"
+        elif keys is not None:
+            hint = f"fetch them with: gravfg map terrain {which} --download"
+            tiles = local_tiles(keys, a.srtm_dir, hint)
+            source = f"{which} --srtm-dir {a.srtm_dir}"
+        else:
+            source = f"--srtm-dir {a.srtm_dir}"
+        command = (
+            f"gravfg map terrain {source} --height {height} --step-arcsec {a.step_arcsec} "
+            f"--density {a.density} --name {name}"
+        )
+        build_terrain_layer(a.srtm_dir if tiles is None else None, out, height=height,
+                            step_arcsec=a.step_arcsec, density=a.density, name=name, log=print,
+                            tiles=tiles, command=command, margin_deg=margin_deg)  # fmt: skip
         print(f"wrote {out}")
         return 0
 
