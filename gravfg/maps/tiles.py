@@ -335,7 +335,8 @@ def fetch_tiles(
                 _write_atomic(
                     cache / f"{name}.sea", f"HTTP 404 from {url}: no SRTM tile (sea)\n".encode()
                 )
-                bar.write(f"{name}: no tile at {url} (HTTP 404): taken as sea (heights 0)")
+                with bar.external_write_mode():
+                    say(f"{name}: no tile at {url} (HTTP 404): taken as sea (heights 0)")
                 expect(None, len(todo) - k - 1)
                 out[key] = None
             else:
