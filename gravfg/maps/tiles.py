@@ -356,8 +356,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 def _fetch(url: str, name: str, cache: Path, retries: int, timeout_s: float, bar, expect):
     """One tile into ``cache/NAME.hgt`` (checked), or None for HTTP 404 (sea)."""
-    part = cache / f".{name}.download"
-    part.unlink(missing_ok=True)  # a leftover of another run: its origin is unknown
+    part = cache / f".{name}.{os.getpid()}.download"  # this process's own, removed at the end
     try:
         if not _download(url, name, part, retries, timeout_s, bar, expect):
             return None
