@@ -118,6 +118,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--retries", type=int, default=None,
                    help="retries of a tile after a transient failure (default 3; backoff 1, 2, "
                    "4 s)")  # fmt: skip
+    t.add_argument("--pieces", type=float, default=None, metavar="KM",
+                   help="with --route: build the corridor as layers NAME_01, NAME_02, ... each "
+                   "serving at most KM of the route: memory bounded by KM")  # fmt: skip
+    t.add_argument("--serve-km", type=float, default=30.0,
+                   help="with --pieces: the half-width each piece serves either side of the "
+                   "route, km (default 30)")  # fmt: skip
     t.add_argument("--fetch-only", action="store_true",
                    help="with --download: fetch the tiles into the cache and stop (build later "
                    "offline, from the cache or with --srtm-dir)")  # fmt: skip
@@ -195,8 +201,9 @@ def _route_corridor(scenario_name: str, margin_deg: float):
     lla, _, _ = route_states(sc.route, t)
     height = float(np.min(lla[:, 2]))  # the lowest point has the longest reach (barely)
     half, reach, margin = corridor_half_width_m(height, margin_deg)
-    keys = corridor_tiles(np.degrees(lla[:, 0]), np.degrees(lla[:, 1]), half)
-    return sc, keys, half, reach, margin, height
+    lat, lon = np.degrees(lla[:, 0]), np.degrees(lla[:, 1])
+    keys = corridor_tiles(lat, lon, half)
+    return sc, keys, half, reach, margin, height, (lat, lon)
 
 
 def _layer_name(sc) -> str:
@@ -225,12 +232,17 @@ def _terrain_tiles(a, margin_deg: float):
         )
     if a.route and a.tiles:
         raise MapError("give --route or --tiles, not both")
+    if a.pieces is not None and not a.route:
+        raise MapError("--pieces needs --route SCENARIO")
     if (a.download or a.list_tiles) and not (a.route or a.tiles):
         raise MapError("--download and --list-tiles need --route SCENARIO or --tiles TILE ...")
     if not a.download and (a.tile_url or a.cache or a.retries is not None or a.fetch_only):
         raise MapError("--tile-url, --cache, --retries and --fetch-only need --download")
     if a.route:
-        sc, corridor, half, reach, margin, height = _route_corridor(a.route, margin_deg)
+        sc, corridor, half, reach, margin, height, line = _route_corridor(a.route, margin_deg)
+        if a.pieces is not None:
+            pieces = _plan_pieces(a, sc, line, reach, height)
+            return sc, sorted({t for p in pieces for t in p.tiles}), (pieces, reach)
         keys = rectangle(corridor)
         print(
             f"route {sc.name}: corridor half-width {half / 1e3:.1f} km (terrain reach "
@@ -241,7 +253,7 @@ def _terrain_tiles(a, margin_deg: float):
         extra = sorted(set(keys) - set(corridor))
         if extra:
             print(f"the layer's rectangle adds {len(extra)}: {_names(extra)}")
-        return sc, keys
+        return sc, keys, None
     if a.tiles:
         try:
             keys = rectangle(sorted({parse_tile_name(n) for n in a.tiles}))
@@ -253,8 +265,58 @@ def _terrain_tiles(a, margin_deg: float):
                 f"tiles ({_names(keys)})"
             )
         print(f"tiles ({len(keys)}): {_names(keys)}")
-        return None, keys
-    return None, None
+        return None, keys, None
+    return None, None, None
+
+
+def _plan_pieces(a, sc, line, reach: float, height: float):
+    """The pieces of ``--pieces KM`` (printed), each with its tiles."""
+    from gravfg.maps.tiles import corridor_pieces
+
+    if a.pieces <= 0 or a.serve_km < 0:
+        raise MapError(
+            f"argument '--pieces' = {a.pieces}, '--serve-km' = {a.serve_km}: expected a positive "
+            "length and a non-negative half-width, km"
+        )
+    if a.out:
+        raise MapError(
+            "--out with --pieces: the pieces go to the map directory as NAME_01.nc, ...; "
+            "choose them with --name (and $GRAVFG_MAP_DIR)"
+        )
+    pieces = corridor_pieces(line[0], line[1], a.serve_km * 1e3, reach, a.pieces * 1e3)
+    keys = sorted({t for p in pieces for t in p.tiles})
+    print(
+        f"route {sc.name}: {len(pieces)} pieces of at most {a.pieces:g} km, each serving "
+        f"{a.serve_km:g} km either side and modelling the terrain {reach / 1e3:.1f} km beyond "
+        f"(the reach at {height:.0f} m); {len(keys)} tiles: {_names(keys)}"
+    )
+    for k, p in enumerate(pieces, 1):
+        s_, n_, w_, e_ = p.serve
+        print(f"  piece {k:02d}: serves {s_:.3f}..{n_:.3f} N, {w_:.3f}..{e_:.3f} E; "
+              f"{len(p.tiles)} tiles {_names(p.tiles)}")  # fmt: skip
+    return pieces
+
+
+def _build_pieces(a, pieces, tiles, name: str, height: float, reach: float, source: str) -> None:
+    """Each piece's layer in turn (one in memory at a time), then the scenario's layer list."""
+    from gravfg.maps.database import map_dir
+    from gravfg.maps.terrain import build_terrain_layer
+
+    outs = [map_dir() / f"{name}_{k:02d}.nc" for k in range(1, len(pieces) + 1)]
+    for out in outs:  # before the first piece is built
+        _refuse_existing(out, a.overwrite)
+    for k, (p, out) in enumerate(zip(pieces, outs, strict=True), 1):
+        print(f"piece {k:02d} of {len(pieces)}")
+        command = (
+            f"gravfg map terrain {source} --pieces {a.pieces:g} --serve-km {a.serve_km:g} "
+            f"--height {height} --step-arcsec {a.step_arcsec} --density {a.density} --name {name}"
+        )
+        build_terrain_layer(None, out, height=height, step_arcsec=a.step_arcsec,
+                            density=a.density, name=f"{name}_{k:02d}", log=print,
+                            tiles={t: tiles[t] for t in p.tiles}, command=command,
+                            region=p.region, margin_m=reach, latitude_frame=True)  # fmt: skip
+        print(f"wrote {out}")
+    print("the scenario's [map] layers: [" + ", ".join(f'"{o.stem}"' for o in outs) + "]")
 
 
 def _terrain(args) -> int:
@@ -264,7 +326,7 @@ def _terrain(args) -> int:
         from gravfg.maps.tiles import DEFAULT_TILE_URL, RETRIES, fetch_tiles, local_tiles
 
         margin_deg = 0.05
-        sc, keys = _terrain_tiles(a, margin_deg)
+        sc, keys, pieces = _terrain_tiles(a, margin_deg)
         if a.list_tiles:
             return 0
         if not a.fetch_only:
@@ -279,7 +341,7 @@ def _terrain(args) -> int:
         height = a.height if a.height is not None else (sc.route.height_m if sc else 3000.0)
         name = a.name or (_layer_name(sc) if sc else "srtm_provence")
         out = Path(a.out) if a.out else map_dir() / f"{name}.nc"
-        if not a.fetch_only:
+        if not a.fetch_only and pieces is None:
             _refuse_existing(out, a.overwrite)
         which = f"--route {a.route}" if a.route else f"--tiles {' '.join(a.tiles or [])}"
         tiles = None
@@ -301,6 +363,9 @@ def _terrain(args) -> int:
             source = f"{which} --srtm-dir {a.srtm_dir}"
         else:
             source = f"--srtm-dir {a.srtm_dir}"
+        if pieces is not None:
+            _build_pieces(a, pieces[0], tiles, name, height, pieces[1], source)
+            return 0
         command = (
             f"gravfg map terrain {source} --height {height} --step-arcsec {a.step_arcsec} "
             f"--density {a.density} --name {name}"

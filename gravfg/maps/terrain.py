@@ -283,6 +283,9 @@ def build_terrain_layer(
     log: Callable[[str], None] | None = None,
     tiles: dict | None = None,
     command: str | None = None,
+    region: tuple[float, float, float, float] | None = None,
+    margin_m: float | None = None,
+    latitude_frame: bool = False,
 ) -> GridLayer:
     """Build the SRTM land layer: EGM2008 + residual-terrain ``dgz_dz`` disturbance at ``height``.
 
@@ -308,6 +311,19 @@ def build_terrain_layer(
         rectangle, None for a sea tile (:func:`mosaic`).
     command : str, optional
         The command line recorded in the layer's attributes (default: the ``--srtm-dir`` one).
+    region : (S, N, W, E), optional
+        Model only this part of the tiles, degrees (widened to whole cells of the layer's step,
+        counted from the tiles' corner, so that layers built over different regions share their
+        nodes when the step divides 1 deg): a piece of a long corridor.
+    margin_m : float, optional
+        The interior margin in metres instead of ``margin_deg`` (each axis its own count of
+        cells; east at the most poleward row): the terrain model's reach, for a piece.
+    latitude_frame : bool
+        Cell sizes at each row's own latitude (the model run in the flat frames of the
+        southern and northern rows and interpolated linearly in latitude between them, the
+        reference surface's east width per row), rather than at the centre latitude for every
+        row (<1 % off at the edges of a 1 deg tile). Two layers built over overlapping regions
+        then agree in the overlap whatever their centres; each piece of a corridor uses it.
 
     Returns
     -------
@@ -326,6 +342,10 @@ def build_terrain_layer(
     h3, lat3, lon3, n_void = mosaic(srtm_dir, tiles)
     say(f"terrain: {h3.shape[0]}x{h3.shape[1]} SRTM3 samples, {n_void} voids filled")
     h3 = fill_voids(h3)
+    if region is not None:
+        h3, lat3, lon3 = _crop(h3, lat3, lon3, region, k)
+        say(f"terrain: region {lat3[0]:.4f}..{lat3[-1]:.4f} N, {lon3[0]:.4f}..{lon3[-1]:.4f} E, "
+            f"{h3.shape[0]}x{h3.shape[1]} samples")  # fmt: skip
     if height < np.max(h3) + 500.0:
         raise MapError(
             f"argument 'height' = {height} m: expected at least 500 m above the highest terrain "
@@ -341,16 +361,29 @@ def build_terrain_layer(
     r_n, r_e = (float(v) for v in earth.radii(phi0))
     dy = math.radians(step) * r_n
     dx = math.radians(step) * r_e * math.cos(phi0)
-    h_ref = gaussian_filter(h, sigma=(ref_sigma_m / dy, ref_sigma_m / dx), mode="nearest")
+    if latitude_frame:
+        h_ref = _reference_by_row(h, lat_c, step, ref_sigma_m)
+    else:
+        h_ref = gaussian_filter(h, sigma=(ref_sigma_m / dy, ref_sigma_m / dx), mode="nearest")
     say(f"terrain: {ny}x{nx} prisms of {dx:.0f} m x {dy:.0f} m, residual "
         f"{np.min(h - h_ref):.0f}..{np.max(h - h_ref):.0f} m")  # fmt: skip
     dz = 25.0
     hr = TERRAIN_HEIGHT_RANGE_M
+    heights = [height, height + dz, height - dz, height + hr, height - hr]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        g0, gp, gm, g_hi, g_lo = residual_gzz(
-            h, h_ref, dx, dy, [height, height + dz, height - dz, height + hr, height - hr], density
-        )
+        if latitude_frame and ny > 1:
+            # the model in the flat frames of the first and last rows, each row interpolated
+            # linearly in latitude between them: cell sizes right at every row to second order
+            frames = []
+            for phi in (math.radians(lat_c[0]), math.radians(lat_c[-1])):
+                rn, re_ = (float(v) for v in earth.radii(phi))
+                frames.append(residual_gzz(h, h_ref, math.radians(step) * re_ * math.cos(phi),
+                                           math.radians(step) * rn, heights, density))  # fmt: skip
+            w = ((lat_c - lat_c[0]) / (lat_c[-1] - lat_c[0]))[:, None]
+            g0, gp, gm, g_hi, g_lo = ((1 - w) * a + w * b for a, b in zip(*frames, strict=True))
+        else:
+            g0, gp, gm, g_hi, g_lo = residual_gzz(h, h_ref, dx, dy, heights, density)
     rtm_dh = (gp - gm) / (2 * dz)
     # what the first-order Taylor step loses at the edges of the served band
     taylor_err = max(
@@ -358,8 +391,19 @@ def build_terrain_layer(
     )
     t_rtm = time.perf_counter() - t0
     # interior only (edge effects)
-    m = int(math.ceil(margin_deg / step))
-    sl = (slice(m, ny - m), slice(m, nx - m))
+    if margin_m is None:
+        m = mx = int(math.ceil(margin_deg / step))
+    else:
+        phi_far = math.radians(max(abs(lat_c[0]), abs(lat_c[-1])))
+        rn, re_ = (float(v) for v in earth.radii(phi_far))
+        m = int(math.ceil(margin_m / (math.radians(step) * min(rn, re_))))
+        mx = int(math.ceil(margin_m / (math.radians(step) * re_ * math.cos(phi_far))))
+    if ny <= 2 * m or nx <= 2 * mx:
+        raise MapError(
+            f"terrain: {ny}x{nx} cells leave nothing inside the margin ({m} and {mx} cells): "
+            "expected a larger region or a smaller margin"
+        )
+    sl = (slice(m, ny - m), slice(mx, nx - mx))
     lat_i, lon_i = lat_c[sl[0]], lon_c[sl[1]]
     say(f"terrain: residual-terrain model done in {t_rtm:.1f} s; synthesising EGM2008 on "
         f"{lat_i.size}x{lon_i.size} nodes")  # fmt: skip
@@ -383,7 +427,8 @@ def build_terrain_layer(
         "density_kg_m3": float(density),
         "step_arcsec": float(step_arcsec),
         "reference_surface": f"Gaussian low-pass, sigma {ref_sigma_m:.0f} m",
-        "margin_deg": float(margin_deg),
+        "margin_deg": float(margin_deg) if margin_m is None else float(m * step),
+        "latitude_frame": int(bool(latitude_frame)),
         "command": command
         or f"gravfg map terrain --srtm-dir {srtm_dir} --height {height} "
         f"--step-arcsec {step_arcsec} --density {density} --name {name}",
@@ -412,6 +457,37 @@ def build_terrain_layer(
     if out is not None:
         write_layer(layer, out)
     return layer
+
+
+def _crop(h3, lat3, lon3, region, k):
+    """The samples of ``region`` (S, N, W, E deg), widened to whole cells of k samples."""
+    s, n, w, e = (float(v) for v in region)
+    if not (s < n and w < e):
+        raise MapError(f"argument 'region' = {region}: expected S < N and W < E, degrees")
+    i0 = max(int(math.floor((s - lat3[0]) * 1200.0 / k)) * k, 0)
+    j0 = max(int(math.floor((w - lon3[0]) * 1200.0 / k)) * k, 0)
+    i1 = min(int(math.ceil((n - lat3[0]) * 1200.0 / k)) * k, h3.shape[0] - 1)
+    j1 = min(int(math.ceil((e - lon3[0]) * 1200.0 / k)) * k, h3.shape[1] - 1)
+    if i1 - i0 < 2 * k or j1 - j0 < 2 * k:
+        raise MapError(
+            f"argument 'region' = {region}: outside the tiles ({lat3[0]}..{lat3[-1]} N, "
+            f"{lon3[0]}..{lon3[-1]} E) or under two cells"
+        )
+    return h3[i0 : i1 + 1, j0 : j1 + 1], lat3[i0 : i1 + 1], lon3[j0 : j1 + 1]
+
+
+def _reference_by_row(h: np.ndarray, lat_c: np.ndarray, step: float, sigma_m: float) -> np.ndarray:
+    """The Gaussian reference surface with each row's own east cell size (north pass first)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    rn, _ = earth.radii(np.radians(lat_c))
+    out = gaussian_filter1d(h, sigma_m / (math.radians(step) * float(np.mean(rn))), axis=0,
+                            mode="nearest")  # fmt: skip
+    for i, phi in enumerate(np.radians(lat_c)):
+        _, re_ = (float(v) for v in earth.radii(phi))
+        out[i] = gaussian_filter1d(out[i], sigma_m / (math.radians(step) * re_ * math.cos(phi)),
+                                   mode="nearest")  # fmt: skip
+    return out
 
 
 def _egm_on_nodes(lat_deg, lon_deg, height, coef_path):

@@ -48,6 +48,7 @@ reached is an error, never sea.
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import http.client
 import math
@@ -453,3 +454,78 @@ def _range_start(resp) -> int:
         return int(cr.split()[1].split("-")[0])
     except (IndexError, ValueError):
         return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Piece:
+    """One piece of a long corridor's land layer.
+
+    Attributes
+    ----------
+    serve : (S, N, W, E)
+        Degrees: the box the piece's layer serves (its part of the route, widened by the
+        served half-width).
+    region : (S, N, W, E)
+        Degrees: the terrain modelled, ``serve`` widened by the terrain's reach on every side,
+        so that every served point has its terrain out to the reach.
+    tiles : list of (int, int)
+        The rectangle of 1 deg tiles holding ``region``.
+    """
+
+    serve: tuple[float, float, float, float]
+    region: tuple[float, float, float, float]
+    tiles: list
+
+
+def corridor_pieces(
+    lat_deg: np.ndarray,
+    lon_deg: np.ndarray,
+    serve_m: float,
+    reach: float,
+    piece_m: float = 150e3,
+) -> list[Piece]:
+    """A route's corridor cut into pieces of at most ``piece_m`` of route each.
+
+    Each piece serves its stretch of the route widened by ``serve_m`` and models the terrain
+    ``reach`` further on every side, so its size, and the memory of its build, are bounded by
+    ``piece_m + 2 (serve_m + reach)`` in each direction whatever the route's length.
+    Consecutive pieces share the point where the route is cut, so their served boxes overlap by
+    at least ``serve_m`` around it; in the overlap both model the same terrain out to the
+    reach, and agree to the terrain left out beyond it (:data:`REACH_TOLERANCE_E` rms).
+    """
+    if piece_m <= 0 or serve_m < 0 or reach < 0:
+        raise MapError(
+            f"corridor pieces: piece {piece_m} m, served half-width {serve_m} m, reach {reach} m: "
+            "expected a positive piece length and non-negative widths"
+        )
+    lat = np.atleast_1d(np.asarray(lat_deg, float))
+    lon = np.atleast_1d(np.asarray(lon_deg, float))
+    r_n, r_e = earth.radii(np.radians(lat))
+    step = np.hypot(np.diff(np.radians(lat)) * r_n[1:],
+                    np.diff(np.radians(lon)) * r_e[1:] * np.cos(np.radians(lat[1:])))  # fmt: skip
+    s = np.concatenate([[0.0], np.cumsum(step)])
+    n_pieces = max(int(math.ceil(s[-1] / piece_m)), 1)
+    cuts = np.linspace(0.0, s[-1], n_pieces + 1)
+    pieces = []
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        sel = (s >= a) & (s <= b)
+        la = np.concatenate([np.interp([a, b], s, lat), lat[sel]])
+        lo = np.concatenate([np.interp([a, b], s, lon), lon[sel]])
+        serve = _widen((la.min(), la.max(), lo.min(), lo.max()), serve_m)
+        region = _widen(serve, reach)
+        tiles = rectangle(
+            [(i, j) for i in range(int(math.floor(region[0])), int(math.ceil(region[1])))
+             for j in range(int(math.floor(region[2])), int(math.ceil(region[3])))]
+        )  # fmt: skip
+        pieces.append(Piece(serve, region, tiles))
+    return pieces
+
+
+def _widen(box: tuple, d_m: float) -> tuple[float, float, float, float]:
+    """A (S, N, W, E) box widened by ``d_m`` metres on every side (east at its poleward edge)."""
+    s, n, w, e = box
+    far = math.radians(min(max(abs(s), abs(n)) + math.degrees(d_m / 6.3e6), 89.0))
+    r_n, r_e = (float(v) for v in earth.radii(far))
+    dlat = math.degrees(d_m / min(r_n, r_e))
+    dlon = math.degrees(d_m / (r_e * math.cos(far)))
+    return (max(s - dlat, -90.0), min(n + dlat, 90.0), w - dlon, e + dlon)
