@@ -21,6 +21,9 @@ at >= 900 m clearance. The height derivative is a central difference of the same
 Edges: residual terrain beyond the tiles is unknown (taken as zero); the layer is restricted
 to the interior, ``margin_deg`` (0.05 deg, ~5 km) inside the tiles: the residual terrain has no
 mean at the 9 km scale and its kernel decays as 1/distance^3 beyond the 1-3 km clearance.
+A piece of a long corridor (:func:`gravfg.maps.tiles.corridor_pieces`) models a region of
+the tiles and serves only its interior at the terrain's reach (``margin_m``), with the cell sizes
+taken at each row's latitude (``latitude_frame``): overlapping pieces then agree to 0.01 E.
 SRTM heights are orthometric (EGM96); the ~50 m geoid height is neglected
 (~0.05 E at 3000 m). Sea cells (SRTM 0) keep h = 0. Voids (-32768) are filled by iterative
 neighbour averaging (Laplace) and their number reported.
