@@ -234,9 +234,11 @@ def test_cached_tiles_are_not_fetched_again(server, tmp_path):
     _, r = _fetch(server, tmp_path, "N43E006", "N43E007")
     assert r.returncode == 0 and len(server.requests) == 2  # nothing asked
     assert "2 of 2 in the cache" in r.stdout
-    (cache / "N43E007.hgt").unlink()  # as if the first run stopped after one tile
+    (cache / "N43E007.hgt").unlink()  # as if the first run was killed during its second tile
+    (cache / ".N43E007.999999999.download").write_bytes(b"partial")
     _, r = _fetch(server, tmp_path, "N43E006", "N43E007")
     assert r.returncode == 0 and server.count("N43E007") == 2 and server.count("N43E006") == 1
+    assert sorted(p.name for p in cache.iterdir()) == ["N43E006.hgt", "N43E007.hgt"]
 
 
 def test_srtm1_tile_fetched_is_decimated(server, tmp_path):

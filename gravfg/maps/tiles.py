@@ -357,6 +357,9 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 def _fetch(url: str, name: str, cache: Path, retries: int, timeout_s: float, bar, expect):
     """One tile into ``cache/NAME.hgt`` (checked), or None for HTTP 404 (sea)."""
+    for stale in cache.glob(f".{name}.*.download"):  # left by a process that was killed
+        if not _alive(stale.name.split(".")[2]):
+            stale.unlink(missing_ok=True)
     part = cache / f".{name}.{os.getpid()}.download"  # this process's own, removed at the end
     try:
         if not _download(url, name, part, retries, timeout_s, bar, expect):
@@ -367,6 +370,17 @@ def _fetch(url: str, name: str, cache: Path, retries: int, timeout_s: float, bar
         return hgt
     finally:
         part.unlink(missing_ok=True)
+
+
+def _alive(pid: str) -> bool:
+    """Whether the process ``pid`` (a download's owner) still runs."""
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError, OverflowError):
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _download(url: str, name: str, part: Path, retries: int, timeout_s: float, bar, expect):
