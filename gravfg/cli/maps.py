@@ -252,7 +252,8 @@ def _terrain_tiles(a, margin_deg: float):
         print(f"corridor tiles ({len(corridor)}): {_names(corridor)}")
         extra = sorted(set(keys) - set(corridor))
         if extra:
-            print(f"the layer's rectangle adds {len(extra)}: {_names(extra)}")
+            print(f"the layer's rectangle adds {len(extra)}: {_names(extra)} (one grid; "
+                  "--pieces KM builds a long route in pieces of its own corridor)")  # fmt: skip
         return sc, keys, None
     if a.tiles:
         try:
