@@ -121,3 +121,58 @@ def test_two_overlapping_pieces_agree_in_the_overlap(tmp_path):
     assert np.max(np.abs(ddh)) < 1e-4  # E/m: the height derivative too
     # each piece serves only its region shrunk by the reach
     assert np.degrees(a.lat[0]) - 43.0 == pytest.approx(math.degrees(reach / 6.37e6), abs=0.02)
+
+
+def _piece(k: int, n: int | None, lat0: float):
+    from gravfg.maps.layer import GridLayer
+
+    lat = np.radians(np.linspace(lat0, lat0 + 0.5, 6))
+    lon = np.radians(np.linspace(0.0, 0.5, 6))
+    g = np.full((6, 6), (k + 1.0) * 1e-9)
+    attrs = {} if n is None else {"piece": k, "pieces": n}
+    return GridLayer(name=f"srtm_x_{k:02d}", lat=lat, lon=lon, height=3000.0, height_range=50.0,
+                     disturbance=g, disturbance_dh=0 * g, attrs=attrs)  # fmt: skip
+
+
+def test_a_set_of_pieces_is_read_whole_in_order_or_refused(tmp_path, monkeypatch):
+    """``[map] layers = ["NAME_*"]``: the pieces NAME_01, NAME_02, ... in the map directory,
+    in order; none, a gap or a piece of another build's count is refused with the command
+    that builds the set."""
+    from gravfg import config
+    from gravfg.maps import GravityDatabase
+    from gravfg.maps.gridio import write_layer
+
+    monkeypatch.setenv("GRAVFG_MAP_DIR", str(tmp_path))
+    s = config.load("liverpool_toulouse_land")
+    assert list(s.map.layers) == ["srtm_liverpool_toulouse_land_*"]
+    with pytest.raises(MapError, match=r"gravfg map terrain --route liverpool_toulouse_land "
+                       r"--pieces 150 --download"):  # fmt: skip
+        GravityDatabase.from_config(s.map)
+    m = s.map.__class__(**{**s.map.__dict__, "layers": ["srtm_x_*"]})
+    for k in (1, 2):
+        write_layer(_piece(k, 2, 43.0 + k), tmp_path / f"srtm_x_{k:02d}.nc")
+    db = GravityDatabase.from_config(m)
+    assert db.layer_names[:2] == ["srtm_x_01", "srtm_x_02"]
+    assert db.layer_names[2] == "egm2008"
+    write_layer(_piece(4, None, 47.0), tmp_path / "srtm_x_04.nc")
+    with pytest.raises(MapError, match=r"pieces \[1, 2, 4\].*without a gap.*--overwrite"):
+        GravityDatabase.from_config(m)
+    (tmp_path / "srtm_x_04.nc").unlink()
+    write_layer(_piece(3, 4, 46.0), tmp_path / "srtm_x_03.nc")  # another build's
+    with pytest.raises(MapError, match=r"srtm_x_0[13].nc is one of [24] pieces, 3 found"):
+        GravityDatabase.from_config(m)
+
+
+def test_the_land_scenario_is_refused_with_its_build_command(tmp_path):
+    """A fresh clone: ``gravfg validate liverpool_toulouse_land`` in a new process, one line
+    (exit 2, no traceback) giving the command that builds its pieces."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "GRAVFG_MAP_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "gravfg.cli", "validate", "liverpool_toulouse_land"],
+                       capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "gravfg map terrain --route liverpool_toulouse_land --pieces 150 --download" in r.stderr

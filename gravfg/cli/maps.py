@@ -208,7 +208,11 @@ def _route_corridor(scenario_name: str, margin_deg: float):
 
 def _layer_name(sc) -> str:
     """The land layer the scenario loads by bare name, else ``srtm_<scenario>``."""
+    from gravfg.maps.database import PIECES_SUFFIX
+
     for entry in sc.map.layers:
+        if entry.endswith(PIECES_SUFFIX):  # a set of pieces: their common name
+            return entry[: -len(PIECES_SUFFIX)]
         if "/" not in entry and not entry.endswith(".nc"):
             return entry
     return f"srtm_{sc.name}"
@@ -315,9 +319,10 @@ def _build_pieces(a, pieces, tiles, name: str, height: float, reach: float, sour
         build_terrain_layer(None, out, height=height, step_arcsec=a.step_arcsec,
                             density=a.density, name=f"{name}_{k:02d}", log=print,
                             tiles={t: tiles[t] for t in p.tiles}, command=command,
-                            region=p.region, margin_m=reach, latitude_frame=True)  # fmt: skip
+                            region=p.region, margin_m=reach, latitude_frame=True,
+                            piece=(k, len(pieces)))  # fmt: skip
         print(f"wrote {out}")
-    print("the scenario's [map] layers: [" + ", ".join(f'"{o.stem}"' for o in outs) + "]")
+    print(f'the scenario\'s [map] layers: ["{name}_*"] (every piece, in order)')
 
 
 def _terrain(args) -> int:

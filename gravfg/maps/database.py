@@ -113,10 +113,14 @@ class GravityDatabase:
         paths and bare names are resolved by :func:`resolve_layer_path`.
         """
         # a regional layer without an explicit 'serve' attribute serves land only
-        out = [
-            read_layer(resolve_layer_path(p, base_dir, "layers"), default_serve="land")
-            for p in layers
-        ]
+        out = []
+        for p in layers:
+            if str(p).endswith(PIECES_SUFFIX):
+                out += read_pieces(str(p)[: -len(PIECES_SUFFIX)])
+            else:
+                out.append(
+                    read_layer(resolve_layer_path(p, base_dir, "layers"), default_serve="land")
+                )
         if str(database) == "default":
             out.append(_default_layer())
         else:
@@ -510,6 +514,56 @@ def resolve_layer_path(path: str | Path, base_dir: str | Path | None, key: str) 
     raise MapError(
         f"[map] key '{key}' = {str(path)!r}: no such grid file (looked in "
         f"{[str(c) for c in candidates]}). {build_hint(p, key)}"
+    )
+
+
+#: A ``[map] layers`` entry ``NAME_*``: every piece ``NAME_01``, ``NAME_02``, ... of a corridor
+#: built with ``gravfg map terrain --route SCENARIO --pieces KM`` (in the map directory).
+PIECES_SUFFIX = "_*"
+#: The piece length the refusal's build command gives, km (memory bounded by it).
+PIECES_KM = 150
+
+
+def read_pieces(name: str) -> list[GridLayer]:
+    """The pieces ``NAME_01.nc``, ``NAME_02.nc``, ... of a corridor, in order, all or none.
+
+    Raises
+    ------
+    MapError
+        None exists (the message gives the command that builds them), their numbers are not
+        01..n, or a piece's own ``pieces`` attribute says the set holds another number (a
+        build stopped part way, or pieces of two builds).
+    """
+    d = map_dir()
+    found = sorted(d.glob(f"{name}_[0-9][0-9].nc"))
+    key = f"[map] key 'layers' = ['{name}{PIECES_SUFFIX}']"
+    if not found:
+        raise MapError(f"{key}: no pieces {name}_01.nc, ... in {d}. {_pieces_hint(name)}")
+    numbers = [int(p.stem[-2:]) for p in found]
+    if numbers != list(range(1, len(found) + 1)):
+        raise MapError(
+            f"{key}: pieces {numbers} in {d}: expected 01 to {len(found):02d} without a gap. "
+            f"{_pieces_hint(name, overwrite=True)}"
+        )
+    layers = [read_layer(p, default_serve="land") for p in found]
+    for p, layer in zip(found, layers, strict=True):
+        n = layer.attrs.get("pieces")
+        if n is not None and int(n) != len(found):
+            raise MapError(
+                f"{key}: {p.name} is one of {int(n)} pieces, {len(found)} found in {d}. "
+                f"{_pieces_hint(name, overwrite=True)}"
+            )
+    return layers
+
+
+def _pieces_hint(name: str, overwrite: bool = False) -> str:
+    scenario = name[len("srtm_") :] if name.startswith("srtm_") else "SCENARIO"
+    again = " --overwrite" if overwrite else ""
+    return (
+        "Build the land layer once with: gravfg map terrain "
+        f"--route {scenario} --pieces {PIECES_KM} --download{again} (tiles fetched from the "
+        "public AWS Terrain Tiles; without a connection --srtm-dir DIR, DIR holding the "
+        "tiles that --list-tiles names; $GRAVFG_MAP_DIR moves the map directory)"
     )
 
 

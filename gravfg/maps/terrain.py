@@ -289,6 +289,7 @@ def build_terrain_layer(
     region: tuple[float, float, float, float] | None = None,
     margin_m: float | None = None,
     latitude_frame: bool = False,
+    piece: tuple[int, int] | None = None,
 ) -> GridLayer:
     """Build the SRTM land layer: EGM2008 + residual-terrain ``dgz_dz`` disturbance at ``height``.
 
@@ -327,6 +328,9 @@ def build_terrain_layer(
         reference surface's east width per row), rather than at the centre latitude for every
         row (<1 % off at the edges of a 1 deg tile). Two layers built over overlapping regions
         then agree in the overlap whatever their centres; each piece of a corridor uses it.
+    piece : (int, int), optional
+        ``(k, n)``: the layer is piece k of a corridor of n (``--pieces``), recorded as the
+        attributes ``piece`` and ``pieces`` so that a scenario reads the whole set or none.
 
     Returns
     -------
@@ -442,6 +446,8 @@ def build_terrain_layer(
         "rtm_rms_E": float(np.sqrt(np.mean(g0[sl] ** 2)) / EOTVOS),
         "taylor_max_error_E": float(taylor_err / EOTVOS),
     }
+    if piece is not None:  # k of n: a set of layers is read whole or refused
+        attrs["piece"], attrs["pieces"] = int(piece[0]), int(piece[1])
     layer = GridLayer(
         name=name,
         lat=np.radians(lat_i),
