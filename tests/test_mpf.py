@@ -787,3 +787,62 @@ def test_cold_start_flights_are_consistent():
         print(k, round(nees, 2), {e: round(v) for e, v in rms.items()})
         assert nees < 3.0, (k, nees)
         assert rms["mpf"] < 0.6 * rms["ins"], (k, rms)
+
+
+def test_signal_likelihood_marginalises_a_moving_axis_prediction_error():
+    """The MPF's signal shot noise with a strapdown shot's prediction error (0.16 rad).
+
+    The shot on which the PF lost its cloud on manoeuvres (strapdown), under the signal model's
+    noise (down to 0.28 / N normal to the ellipse, below ``sigma_S^2``): the marginal likelihood
+    agrees with a dense quadrature of the same integrand to 0.01 nats over +-2 sigma of
+    candidates (with the shared errors' excess linearised inside), its best candidate is
+    within the error of the truth, and with the error small it is the linearised signal form.
+    """
+    from gravfg.estimators.likelihood import SIGNAL_FLOOR, marginal_loglik
+    from gravfg.instrument import ellipse_distance, signal_normal_variance
+
+    s0, s1, true = -0.98637, 0.62858, 1296.7493
+    n_atoms, sig_s, sig_phi = 1e6, 1e-3, 0.16
+    signal = (n_atoms, 0.0, (SIGNAL_FLOOR * sig_s) ** 2)
+
+    def var(ed, at, var_lin):
+        noise = np.maximum(signal_normal_variance(ed.phi, at, n_atoms, 0.0), signal[2])
+        return noise + ed.d_signed_d_dphi**2 * var_lin
+
+    def quadrature(cand, var_lin=0.0):
+        e = np.linspace(-8.0 * sig_phi, 8.0 * sig_phi, 40001)
+        pe = np.exp(-0.5 * (e / sig_phi) ** 2)
+        pe /= pe.sum()
+        out = []
+        for p in cand:
+            ed = ellipse_distance(s0, s1, p + e)
+            v = var(ed, p + e, var_lin)
+            f = np.exp(-0.5 * ed.distance**2 / v) * np.sqrt(sig_s**2 / v)
+            out.append(math.log(np.sum(f * pe)))
+        return np.array(out)
+
+    cand = true + np.linspace(-2.0, 2.0, 41) * sig_phi
+    for var_lin in (0.0, 0.05**2):
+        got = marginal_loglik(s0, s1, cand, 0.0, 0.0, sig_s, sig_phi, var_lin, signal)
+        np.testing.assert_allclose(got, quadrature(cand, var_lin), atol=0.01)
+        assert got[20] > got.max() - 0.05  # the truth on the likelihood's plateau
+    # where the distance has a maximum in dphi the linearised signal form kills the candidate
+    scan = true - np.linspace(0.0, 0.3, 3001)
+    at_max = scan[np.argmax(ellipse_distance(s0, s1, scan).distance)]
+    ed = ellipse_distance(s0, s1, np.array([at_max]))
+    v = var(ed, np.array([at_max]), sig_phi**2)
+    linearised = float(-0.5 * ed.distance[0] ** 2 / v[0] - 0.5 * math.log(v[0] / sig_s**2))
+    marginal = marginal_loglik(s0, s1, np.array([at_max]), 0.0, 0.0, sig_s, sig_phi, 0.0, signal)
+    assert linearised < -50.0 < -5.0 < float(marginal[0])
+    # a small error: the linearised signal form
+    rng = np.random.default_rng(3)
+    u, dt = 1.1, 0.9
+    a0 = math.sin(u) + sig_s * rng.standard_normal()
+    a1 = math.sin(u - dt) + sig_s * rng.standard_normal()
+    small = 2e-4
+    cand = dt + rng.normal(0.0, 3.0 * sig_s, 50)
+    ed = ellipse_distance(a0, a1, cand)
+    v = var(ed, cand, 0.0) + (ed.d_signed_d_dphi * small) ** 2
+    lin = -0.5 * ed.distance**2 / v - 0.5 * np.log(v / sig_s**2)
+    got = marginal_loglik(a0, a1, cand, 0.0, 0.0, sig_s, small, signal=signal)
+    np.testing.assert_allclose(got, lin, atol=0.01)

@@ -84,7 +84,15 @@ def _convolve_log(f, kernel, n_out):
 
 
 def marginal_loglik(
-    s0, s1, dphi, bias0, bias1, sigma_s: float, sigma_phi: float, var_lin: float = 0.0
+    s0,
+    s1,
+    dphi,
+    bias0,
+    bias1,
+    sigma_s: float,
+    sigma_phi: float,
+    var_lin: float = 0.0,
+    signal: tuple[float, float, float] | None = None,
 ) -> np.ndarray:
     """The shot's log-likelihood with the predicted phase's error marginalised, not linearised.
 
@@ -102,11 +110,15 @@ def marginal_loglik(
 
     with ``v = sigma_S^2 + (d d/d dphi)^2 var_lin`` (``var_lin``: errors whose variance is
     bookkeeping rather than one shot's spread, the equivalent white of errors shared between
-    shots, kept linearised in the distance's variance). It is evaluated once per shot on a
-    grid in ``dphi`` (step ``MARGINAL_STEP min(sigma_S, sigma_phi)``, the kernel to
-    ``MARGINAL_REACH sigma_phi``) over the candidates' span and its log interpolated at each.
-    Where ``d`` is linear in ``dphi`` over the kernel it is the linearised form, ``-d^2 / (2
-    var) - log(var / sigma_S^2) / 2`` (the same normalisation).
+    shots, kept linearised in the distance's variance). With ``signal`` the shot's noise
+    ``sigma_S^2`` in ``v`` is the signal model's instead, at each node's nearest point
+    (:func:`gravfg.instrument.signal_normal_variance`, floored), the normaliser still against
+    ``sigma_S^2``. It is evaluated once per shot on a grid in ``dphi`` (step ``MARGINAL_STEP
+    min(sigma_n, sigma_phi)``, ``sigma_n`` the smallest noise sigma on the grid, ``sigma_S``
+    under the isotropic noise; the kernel to ``MARGINAL_REACH sigma_phi``) over the
+    candidates' span and its log interpolated at each. Where ``d`` is linear in ``dphi`` over
+    the kernel it is the linearised form, ``-d^2 / (2 var) - log(var / sigma_S^2) / 2`` (the
+    same normalisation).
 
     Parameters
     ----------
@@ -118,6 +130,9 @@ def marginal_loglik(
         The shot's noise (normalised units) and the prediction's own phase sigma (rad).
     var_lin : float
         Phase variance (rad^2) added to the distance's through its slope, linearised.
+    signal : (float, float, float), optional
+        ``(atom_number, phase_noise, floor_var)``: the signal model's shot noise
+        (``shot_noise = "signal"``); None: the isotropic ``sigma_S^2``.
 
     Returns
     -------
@@ -129,18 +144,38 @@ def marginal_loglik(
     ok = np.isfinite(dphi)
     if not ok.any() or not np.isfinite(s0) or not np.isfinite(s1):
         return out
+
+    def noise(ed, at):
+        """The shot's own noise variance at the ellipses ``at`` (nearest points ``ed.phi``)."""
+        if signal is None:
+            return sigma_s**2
+        n_atoms, phase_noise, floor_var = signal
+        return np.maximum(signal_normal_variance(ed.phi, at, n_atoms, phase_noise), floor_var)
+
     if not sigma_phi > 0.0:
-        ed = ellipse_distance(s0, s1, np.ascontiguousarray(dphi[ok]), bias0, bias1)
-        v = sigma_s**2 + ed.d_signed_d_dphi**2 * var_lin
+        at = np.ascontiguousarray(dphi[ok])
+        ed = ellipse_distance(s0, s1, at, bias0, bias1)
+        v = noise(ed, at) + ed.d_signed_d_dphi**2 * var_lin
         out[ok] = -0.5 * ed.distance**2 / v - 0.5 * np.log(v / sigma_s**2)
         return out
-    h = MARGINAL_STEP * min(sigma_s, sigma_phi)
-    reach = int(math.ceil(MARGINAL_REACH * sigma_phi / h))
     lo, hi = float(dphi[ok].min()), float(dphi[ok].max())
-    n_out = int(math.ceil((hi - lo) / h)) + 2
-    grid = lo + h * (np.arange(n_out + 2 * reach) - reach)
-    ed = ellipse_distance(s0, s1, grid, bias0, bias1)
-    v = sigma_s**2 + ed.d_signed_d_dphi**2 * var_lin
+
+    def grid_at(h):
+        reach = int(math.ceil(MARGINAL_REACH * sigma_phi / h))
+        n_out = int(math.ceil((hi - lo) / h)) + 2
+        grid = lo + h * (np.arange(n_out + 2 * reach) - reach)
+        return reach, n_out, grid, ellipse_distance(s0, s1, grid, bias0, bias1)
+
+    h = MARGINAL_STEP * min(sigma_s, sigma_phi)
+    reach, n_out, grid, ed = grid_at(h)
+    var_n = noise(ed, grid)
+    if signal is not None:  # the signal model's noise may be below sigma_S: a finer grid
+        h_n = MARGINAL_STEP * min(math.sqrt(float(np.min(var_n))), sigma_phi)
+        if h_n < h:
+            h = h_n
+            reach, n_out, grid, ed = grid_at(h)
+            var_n = noise(ed, grid)
+    v = var_n + ed.d_signed_d_dphi**2 * var_lin
     q = 0.5 * ed.distance**2 / v + 0.5 * np.log(v / sigma_s**2)
     q0 = float(q.min())
     kernel = np.exp(-0.5 * (h * np.arange(-reach, reach + 1) / sigma_phi) ** 2)
@@ -216,12 +251,12 @@ class ShotLikelihood:
     axes : gravfg.platform.ShotAxes, optional
         A moving gradiometer's axis, shot by shot (:func:`gravfg.platform.estimator_axes`):
         the candidates' ellipses are then those of ``Gamma_eff`` (the tensor projected on the
-        axis plus the rotation term) with its variance (gyro errors, tilt). Under
-        ``"isotropic"`` the shot's own part of it (:meth:`gravfg.platform.ShotAxes.
-        shot_variance`, hundreds of E in gusts) is marginalised (:func:`marginal_loglik`),
-        the equivalent-white excess of the errors shared between shots (and the map's under
-        ``"white"``) added to the distance's variance, linearised; under ``"signal"`` all of
-        it is added, linearised. None: the ideal ``dg_z/dz``.
+        axis plus the rotation term) with its variance (gyro errors, tilt). The shot's own
+        part of it (:meth:`gravfg.platform.ShotAxes.shot_variance`, hundreds of E in gusts)
+        is marginalised (:func:`marginal_loglik`, with either shot noise), the
+        equivalent-white excess of the errors shared between shots (and the map's under
+        ``"white"``) added to the distance's variance, linearised. None: the ideal
+        ``dg_z/dz``.
     """
 
     gradiometer: Gradiometer
@@ -266,6 +301,13 @@ class ShotLikelihood:
         """
         n_c = self.map_model.white_inflation(math.hypot(x[3], x[4]) * self.shot_interval_s)
         return n_c * (self.k_phase * self.map_model.sigma) ** 2
+
+    def _signal_noise(self) -> tuple[float, float, float] | None:
+        """:func:`marginal_loglik`'s ``signal`` under ``"signal"``; None under ``"isotropic"``."""
+        if self.shot_noise != "signal":
+            return None
+        g = self.gradiometer
+        return float(g.atom_number), float(g.phase_noise_rad), (SIGNAL_FLOOR * self.sigma_s) ** 2
 
     def loglik(
         self,
@@ -317,7 +359,7 @@ class ShotLikelihood:
                     self._tensor_db = platform.tensor_source(self.database)
                 dgz = dgz + self._tensor_db.disturbance_projection(lat, lon, x[2], Mw, False)
         dphi = self.k_phase * dgz
-        if var_g is not None and self.shot_noise == "isotropic":
+        if var_g is not None:
             # a moving axis: the shot's own prediction error (tenths of a radian in gusts)
             # marginalised; the shared errors' equivalent-white excess kept linearised
             var_own = self.axes.shot_variance(j, x)
@@ -327,7 +369,7 @@ class ShotLikelihood:
                     var_lin += self.white_phase_variance(x)
                 return marginal_loglik(
                     s0, s1, dphi, self.bias[0], self.bias[1], self.sigma_s,
-                    self.k_phase * math.sqrt(var_own), var_lin,
+                    self.k_phase * math.sqrt(var_own), var_lin, self._signal_noise(),
                 )  # fmt: skip
         ed = ellipse_distance(s0, s1, dphi, self.bias[0], self.bias[1])
         d = ed.distance
