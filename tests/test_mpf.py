@@ -810,16 +810,10 @@ def test_signal_likelihood_marginalises_a_moving_axis_prediction_error():
         return noise + ed.d_signed_d_dphi**2 * var_lin
 
     def quadrature(cand, var_lin=0.0):
-        e = np.linspace(-8.0 * sig_phi, 8.0 * sig_phi, 40001)
-        pe = np.exp(-0.5 * (e / sig_phi) ** 2)
-        pe /= pe.sum()
-        out = []
-        for p in cand:
-            ed = ellipse_distance(s0, s1, p + e)
-            v = var(ed, p + e, var_lin)
-            f = np.exp(-0.5 * ed.distance**2 / v) * np.sqrt(sig_s**2 / v)
-            out.append(math.log(np.sum(f * pe)))
-        return np.array(out)
+        from test_pf import marginal_by_quadrature
+
+        noise = lambda ed, at: var(ed, at, 0.0)  # noqa: E731 - the signal's shot noise
+        return marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi, var_lin, noise=noise)
 
     cand = true + np.linspace(-2.0, 2.0, 41) * sig_phi
     for var_lin in (0.0, 0.05**2):
@@ -835,12 +829,9 @@ def test_signal_likelihood_marginalises_a_moving_axis_prediction_error():
     marginal = marginal_loglik(s0, s1, np.array([at_max]), 0.0, 0.0, sig_s, sig_phi, 0.0, signal)
     assert linearised < -50.0 < -5.0 < float(marginal[0])
     # a small error: the linearised signal form
-    rng = np.random.default_rng(3)
-    u, dt = 1.1, 0.9
-    a0 = math.sin(u) + sig_s * rng.standard_normal()
-    a1 = math.sin(u - dt) + sig_s * rng.standard_normal()
-    small = 2e-4
-    cand = dt + rng.normal(0.0, 3.0 * sig_s, 50)
+    from test_pf import small_error_shot
+
+    a0, a1, cand, small = small_error_shot(sig_s)
     ed = ellipse_distance(a0, a1, cand)
     v = var(ed, cand, 0.0) + (ed.d_signed_d_dphi * small) ** 2
     lin = -0.5 * ed.distance**2 / v - 0.5 * np.log(v / sig_s**2)

@@ -249,15 +249,29 @@ def test_compiled_likelihood_parts_are_the_numpy_forms_bit_for_bit():
         assert np.array_equal(pf.euler_to_rotvec_matrix(C), old)
 
 
-def _marginal_by_quadrature(s0, s1, dphi, sig_s, sig_phi, var_lin=0.0):
-    """``log int exp(-d^2 / 2 v - log(v / sig_s^2) / 2) N(e; sig_phi) de`` on a dense grid."""
+def small_error_shot(sig_s: float) -> tuple:
+    """A shot pair, 50 candidates and a 0.2 mrad prediction error: where marginalising it is
+    the linearised form (shared with the MPF's test)."""
+    rng = np.random.default_rng(3)
+    u, dt = 1.1, 0.9
+    a0 = math.sin(u) + sig_s * rng.standard_normal()
+    a1 = math.sin(u - dt) + sig_s * rng.standard_normal()
+    return a0, a1, dt + rng.normal(0.0, 3.0 * sig_s, 50), 2e-4
+
+
+def marginal_by_quadrature(s0, s1, dphi, sig_s, sig_phi, var_lin=0.0, noise=None):
+    """``log int exp(-d^2 / 2 v - log(v / sig_s^2) / 2) N(e; sig_phi) de`` on a dense grid.
+
+    ``v`` the shot noise (``noise(ed, dphi)``, default ``sig_s^2``) plus the linearised
+    ``var_lin`` (shared with the MPF's test, whose noise is the signal's).
+    """
     e = np.linspace(-8.0 * sig_phi, 8.0 * sig_phi, 40001)
     pe = np.exp(-0.5 * (e / sig_phi) ** 2)
     pe /= pe.sum()
     out = []
     for p in dphi:
         ed = ellipse_distance(s0, s1, p + e)
-        v = sig_s**2 + ed.d_signed_d_dphi**2 * var_lin
+        v = (sig_s**2 if noise is None else noise(ed, p + e)) + ed.d_signed_d_dphi**2 * var_lin
         f = np.exp(-0.5 * ed.distance**2 / v - 0.5 * np.log(v / sig_s**2))
         out.append(math.log(np.sum(f * pe)))
     return np.array(out)
@@ -280,7 +294,7 @@ def test_moving_axis_likelihood_marginalises_the_prediction_error():
     sig_s, sig_phi = 1e-3, 0.16
     cand = true + np.linspace(-2.0, 2.0, 41) * sig_phi
     got = marginal_loglik(s0, s1, cand, 0.0, 0.0, sig_s, sig_phi)
-    np.testing.assert_allclose(got, _marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi),
+    np.testing.assert_allclose(got, marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi),
                                atol=0.01)  # fmt: skip
     scan = true - np.linspace(0.0, 0.3, 3001)
     at_max = scan[np.argmax(ellipse_distance(s0, s1, scan).distance)]  # ~150 mrad below
@@ -292,15 +306,10 @@ def test_moving_axis_likelihood_marginalises_the_prediction_error():
     assert abs(cand[np.argmax(got)] - true) < sig_phi
     # with the shared errors' excess linearised inside the convolution
     got = marginal_loglik(s0, s1, cand, 0.0, 0.0, sig_s, sig_phi, var_lin=0.05**2)
-    np.testing.assert_allclose(got, _marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi,
+    np.testing.assert_allclose(got, marginal_by_quadrature(s0, s1, cand, sig_s, sig_phi,
                                                             0.05**2), atol=0.01)  # fmt: skip
     # a small error: the linearised form (to the interpolation's few millinats)
-    rng = np.random.default_rng(3)
-    u, dt = 1.1, 0.9
-    a0 = math.sin(u) + sig_s * rng.standard_normal()
-    a1 = math.sin(u - dt) + sig_s * rng.standard_normal()
-    small = 2e-4
-    cand = dt + rng.normal(0.0, 3.0 * sig_s, 50)
+    a0, a1, cand, small = small_error_shot(sig_s)
     ed = ellipse_distance(a0, a1, cand)
     var = sig_s**2 + (ed.d_signed_d_dphi * small) ** 2
     lin = -0.5 * ed.distance**2 / var - 0.5 * np.log(var / sig_s**2)
