@@ -14,7 +14,9 @@ west, exactly as well as the true one; the sphere lies under the true track only
   window and with the bank of three. One window goes to the side its entry error puts it on and
   stays there past the sphere (the mirror on about half the flights); the bank holds a
   hypothesis on the true side wherever the PF's cloud gives it mass, the mirror wherever one
-  window went there, and ends on the true track on every flight.
+  window went there, and ends on the true track on every flight;
+- ``test_on_a_second_seed_the_bank_still_ends_on_the_true_track`` (slow tier): the same with
+  ``--seed 2``.
 
 The acquisition policy (``smoother.online_restart``) is off in both runs: it is the mechanism
 that hides a wrong side behind the PF's output, and here the windows are under test.
@@ -107,7 +109,7 @@ def test_line_mass_field_is_its_own_height_derivative():
     assert g_e == pytest.approx(g_w, rel=1e-9)
 
 
-def _run(out: Path, layer: Path, hypotheses: int) -> xr.Dataset:
+def _run(out: Path, layer: Path, hypotheses: int, seed: int | None = None) -> xr.Dataset:
     lon = AXIS_LON_DEG + _offset_lon_deg()
     sets = {
         "route.start_lat_deg": START_LAT_DEG, "route.start_lon_deg": lon,
@@ -121,6 +123,8 @@ def _run(out: Path, layer: Path, hypotheses: int) -> xr.Dataset:
             "--quiet"]  # fmt: skip
     for key, value in sets.items():
         argv += ["--set", f"{key}={value}"]
+    if seed is not None:
+        argv += ["--seed", str(seed)]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr
     assert "Traceback" not in done.stderr
@@ -128,11 +132,15 @@ def _run(out: Path, layer: Path, hypotheses: int) -> xr.Dataset:
     return xr.open_dataset(out / "flights.nc")
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def _both(tmp_path_factory, seed: int | None) -> dict:
     root = tmp_path_factory.mktemp("symmetric")
     layer = write_layer(symmetric_layer(), root / "symmetric.nc")
-    return {h: _run(root / f"bank{h}", layer, h) for h in (1, 3)}
+    return {h: _run(root / f"bank{h}", layer, h, seed) for h in (1, 3)}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return _both(tmp_path_factory, None)
 
 
 def _east(ds: xr.Dataset, name: str, f: int, t: float) -> float:
@@ -163,24 +171,54 @@ def test_single_window_picks_a_side_the_bank_holds_both(runs):
     (the PF's own cross-track sigma after the sphere is 120-160 m).
     """
     single, bank = runs[1], runs[3]
-    mirror = -2.0 * OFFSET_M
-    end = DURATION_S - 10.0
-    ends = [_east(single, "isam2_filtered", f, end) for f in range(FLIGHTS)]
-    wrong = [f for f in range(FLIGHTS) if abs(ends[f] - mirror) < 1e3]
-    for f in range(FLIGHTS):  # one window is on a side, and stays there past the sphere
-        e_before = _east(single, "isam2_filtered", f, BEFORE_S)
-        e_end = _east(single, "isam2_filtered", f, end)
-        side = min((0.0, mirror), key=lambda m: abs(e_before - m))
-        assert abs(e_before - side) < 1e3, (f, e_before)
-        assert abs(e_end - side) < 1e3, (f, e_before, e_end)
-    assert 2 <= len(wrong) <= 6, wrong  # about half of eight
+    wrong = _one_window_picks_a_side(single)
     for f in range(FLIGHTS):
         hyps = _hypotheses_east(bank, f, BEFORE_S)
         true_side = [w for w, e in hyps if abs(e) < 1e3]
         assert true_side and max(true_side) >= 0.1, (f, hyps)
         if f in wrong:  # where one window went to the mirror, the bank held it too
-            assert any(abs(e - mirror) < 1e3 for _, e in hyps), (f, hyps)
-        assert abs(_east(bank, "isam2_filtered", f, end)) < 300.0, f
-        assert abs(_east(bank, "isam2", f, end - 60.0)) < 300.0, f  # lag-smoothed
-        assert abs(_east(bank, "pf", f, end)) < 300.0, f  # the PF resolves it too
+            assert any(abs(e - MIRROR_M) < 1e3 for _, e in hyps), (f, hyps)
+    _the_bank_ends_on_the_true_track(bank)
+
+
+MIRROR_M = -2.0 * OFFSET_M
+END_S = DURATION_S - 10.0
+
+
+def _one_window_picks_a_side(single: xr.Dataset) -> list[int]:
+    """One window is on a side at 900 s and stays there past the sphere; the mirror's flights."""
+    ends = [_east(single, "isam2_filtered", f, END_S) for f in range(FLIGHTS)]
+    wrong = [f for f in range(FLIGHTS) if abs(ends[f] - MIRROR_M) < 1e3]
+    for f in range(FLIGHTS):
+        e_before = _east(single, "isam2_filtered", f, BEFORE_S)
+        side = min((0.0, MIRROR_M), key=lambda m: abs(e_before - m))
+        assert abs(e_before - side) < 1e3, (f, e_before)
+        assert abs(ends[f] - side) < 1e3, (f, e_before, ends[f])
+    assert 2 <= len(wrong) <= 6, wrong  # about half of eight
+    return wrong
+
+
+def _the_bank_ends_on_the_true_track(bank: xr.Dataset) -> None:
+    for f in range(FLIGHTS):
+        assert abs(_east(bank, "isam2_filtered", f, END_S)) < 300.0, f
+        assert abs(_east(bank, "isam2", f, END_S - 60.0)) < 300.0, f  # lag-smoothed
+        assert abs(_east(bank, "pf", f, END_S)) < 300.0, f  # the PF resolves it too
     assert np.nanmax(bank["isam2_hypotheses"].values) >= 2
+
+
+@pytest.mark.slow
+def test_on_a_second_seed_the_bank_still_ends_on_the_true_track(tmp_path_factory):
+    """``--seed 2``: one window on the mirror on flights 1, 4 and 7; the bank within 134 m of
+    the true track at the end on all eight (lag-smoothed 158 m). Before the sphere it holds
+    both sides on seven: on flight 4 the true side's windows, spawned at each PF prior, fell
+    below 1e-3 within 40 s each time (the weights' wandering, docs/modelling.md), so at least
+    six of eight is what is held here."""
+    runs = _both(tmp_path_factory, 2)
+    single, bank = runs[1], runs[3]
+    _one_window_picks_a_side(single)
+    both = 0
+    for f in range(FLIGHTS):
+        hyps = _hypotheses_east(bank, f, BEFORE_S)
+        both += any(abs(e) < 1e3 for _, e in hyps) and any(abs(e - MIRROR_M) < 1e3 for _, e in hyps)
+    assert both >= 6, both
+    _the_bank_ends_on_the_true_track(bank)
