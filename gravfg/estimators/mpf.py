@@ -142,7 +142,7 @@ from gravfg.estimators.likelihood import ShotLikelihood
 from gravfg.estimators.pf import dead_reckoned_route, route_map_error
 from gravfg.estimators.pf_kernels import _subtract_row
 from gravfg.ins_errors import STATES, ins_error_model, level_rotation
-from gravfg.maps.accuracy import GradientErrorModel
+from gravfg.maps.accuracy import GradientErrorModel, disturbance_walk
 from gravfg.types import Estimate, SensorData
 
 #: Size of the nonlinear part (north and east position correction, m).
@@ -821,22 +821,13 @@ def disturbance_bias_walk(scenario: Scenario, data: SensorData, database) -> np.
     As the smoother's ``gravity_disturbance = "process_noise"``: ``sqrt(2 sigma^2 / tau)`` per
     axis, ``sigma`` the RMS of the map's own disturbance vector along the dead-reckoned route
     (:func:`gravfg.estimators.pf.dead_reckoned_route`; horizontal components pooled), ``tau =
-    smoother.disturbance_distance_km / v`` at the initial ground speed. A statistic of the
-    map, not the world's realisation. Returns NED, m/s^2/sqrt(s), shape (3,).
+    smoother.disturbance_distance_km / v`` at the initial ground speed
+    (:func:`gravfg.maps.accuracy.disturbance_walk`). Returns NED, m/s^2/sqrt(s), shape (3,).
     """
-    lla = dead_reckoned_route(scenario, data)
-    # the points the map serves (a dead-reckoned height may leave its band by a few metres)
-    dg = np.asarray(
-        database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False), float
-    )
-    dg = dg[np.all(np.isfinite(dg), axis=1)]
-    if dg.size == 0:
-        raise ValueError("mpf.gravity_disturbance = 'process_noise': the map serves no vector here")
-    rms = np.sqrt(np.mean(dg**2, axis=0))
-    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
     speed = max(math.hypot(data.x0[3], data.x0[4]), 1.0)
-    tau = scenario.smoother.disturbance_distance_km * 1e3 / speed
-    return np.sqrt(2.0 * np.array([horiz, horiz, rms[2]]) ** 2 / tau)
+    return disturbance_walk(database, dead_reckoned_route(scenario, data), speed,
+                            scenario.smoother.disturbance_distance_km * 1e3,
+                            "mpf.gravity_disturbance")  # fmt: skip
 
 
 def initial_covariance(scenario: Scenario, data: SensorData) -> np.ndarray:

@@ -685,3 +685,27 @@ def equivalent_white_factor(step_m: float, markov_distance_m: float) -> float:
     """
     phi = math.exp(-float(step_m) / float(markov_distance_m))
     return (1.0 + phi) / (1.0 - phi) if phi < 1.0 else math.inf
+
+
+def disturbance_walk(database, lla: np.ndarray, speed_mps: float, distance_m: float,
+                     key: str) -> np.ndarray:  # fmt: skip
+    """Accelerometer-bias random walk standing for the gravity disturbance the IMU feels.
+
+    ``sqrt(2 sigma^2 / tau)`` per NED axis, m/s^2/sqrt(s): ``sigma`` the RMS of the map's own
+    disturbance vector at the points ``lla`` (rad, rad, m) that the map serves (an estimated
+    route may leave its height band by a few metres), the horizontal components pooled;
+    ``tau = distance_m / speed_mps``, the time to fly the disturbance's correlation distance.
+    A statistic of the map, not the world's realisation; the smoothers' and the MPF's.
+    ``key`` names the setting in the error where the map serves no vector along the route.
+    """
+    lla = np.asarray(lla, float)
+    dg = np.asarray(
+        database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False), float
+    )
+    dg = dg[np.all(np.isfinite(dg), axis=1)]
+    if dg.size == 0:
+        raise ValueError(f"{key} = 'process_noise': the map serves no vector here")
+    rms = np.sqrt(np.mean(dg**2, axis=0))
+    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
+    tau = distance_m / speed_mps
+    return np.sqrt(2.0 * np.array([horiz, horiz, rms[2]]) ** 2 / tau)

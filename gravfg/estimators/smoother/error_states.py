@@ -55,7 +55,7 @@ import gtsam
 import numpy as np
 
 from gravfg.config import Scenario
-from gravfg.maps.accuracy import GradientErrorModel, stated_error
+from gravfg.maps.accuracy import GradientErrorModel, disturbance_walk, stated_error
 from gravfg.units import EOTVOS
 
 #: Wander of the random-constant altimeter bias, m per sqrt(s) (keeps the chain invertible).
@@ -261,19 +261,9 @@ def disturbance_bias_walk(
 ) -> np.ndarray:
     """Accelerometer-bias random walk standing for the unmodelled gravity disturbance.
 
-    ``sqrt(2 sigma^2 / tau)`` per body axis, m/s^2/sqrt(s) (see the module docstring).
+    ``sqrt(2 sigma^2 / tau)`` per body axis, m/s^2/sqrt(s) (see the module docstring):
+    :func:`gravfg.maps.accuracy.disturbance_walk` along ``route_lla`` at the initial speed.
     """
-    lla = np.asarray(route_lla, float)
-    # the points the map serves: an estimated route may leave the served height band by a few
-    # metres (a climb's gusts with the altimeter's bias), and the walk is only the field's RMS
-    dg = np.asarray(
-        database.gravity_disturbance(lla[:, 0], lla[:, 1], lla[:, 2], strict=False), float
-    )
-    dg = dg[np.all(np.isfinite(dg), axis=1)]
-    if dg.size == 0:
-        raise ValueError("gravity_disturbance = 'process_noise': the map serves no vector here")
-    rms = np.sqrt(np.mean(dg**2, axis=0))
-    horiz = math.sqrt(0.5 * (rms[0] ** 2 + rms[1] ** 2))
-    sig = np.array([horiz, horiz, rms[2]])
-    tau = scenario.smoother.disturbance_distance_km * 1e3 / _speed(x0)
-    return np.sqrt(2.0 * sig**2 / tau)
+    return disturbance_walk(database, route_lla, _speed(x0),
+                            scenario.smoother.disturbance_distance_km * 1e3,
+                            "gravity_disturbance")  # fmt: skip

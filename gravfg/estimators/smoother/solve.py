@@ -334,10 +334,11 @@ def _rejection(mix, r: np.ndarray, cov_ne: np.ndarray) -> np.ndarray:
     return np.einsum("ki,kij,kj->k", d, np.linalg.inv(mix.covs + cov_ne[None]), d)
 
 
-def rejecting_priors(problem: Problem, res: BatchResult) -> list[int]:
+def rejecting_priors(problem: Problem, res: BatchResult) -> dict[int, float]:
     """The PF's priors left out of the graph whose cloud rejects the batch solution.
 
-    Indices into ``problem.priors.mixtures`` of the priors that ``smoother.priors`` left out
+    Indices into ``problem.priors.mixtures`` (with the squared distance of their nearest
+    component) of the priors that ``smoother.priors`` left out
     (``"multimodal"``: the unimodal clouds) at whose keyframe every component lies beyond
     :data:`RESTART_CHI2` (chi-square 2 dof at 1e-5, the online restart's test) of the
     solution: squared Mahalanobis distance with the component's covariance (not inflated)
@@ -345,14 +346,15 @@ def rejecting_priors(problem: Problem, res: BatchResult) -> list[int]:
     """
     pri = problem.priors
     if pri is None:
-        return []
+        return {}
     have = set(problem.prior_k.tolist())
-    out = []
+    out = {}
     for i, (k, mix) in enumerate(zip(pri.prior_index, pri.mixtures, strict=True)):
         if k >= problem.n or k in have or not np.all(np.isfinite(res.cov_ne[k])):
             continue
-        if _rejection(mix, res.r[k], res.cov_ne[k]).min() > RESTART_CHI2:
-            out.append(i)
+        m2 = float(_rejection(mix, res.r[k], res.cov_ne[k]).min())
+        if m2 > RESTART_CHI2:
+            out[i] = m2
     return out
 
 
@@ -409,13 +411,11 @@ def enter_rejecting_priors(
     if problem.scenario.smoother.priors != "multimodal":
         return res
     for _ in range(rounds):
-        idx = rejecting_priors(problem, res)
-        if not idx:
+        far = rejecting_priors(problem, res)
+        if not far:
             break
-        pri = problem.priors
-        far = [_rejection(pri.mixtures[i], res.r[k], res.cov_ne[k]).min()
-               for i, k in ((i, pri.prior_index[i]) for i in idx)]  # fmt: skip
-        worst = idx[int(np.argmax(far))]
+        idx = list(far)
+        worst = max(far, key=far.get)
         starts = (values, res.values, moved_onto(problem, res, worst))
         problem.enter_priors(idx)
         found, why = [], []
@@ -1226,10 +1226,7 @@ class AcquisitionPolicy:
         if not np.all(np.isfinite(cov_prev)):
             return False
         mix = self.problem.mixtures[self.prior_at[k]]
-        d = mix.means_ne - mix.to_ne(p_e[None])[0]
-        s_ = mix.covs + cov_prev[None]
-        m2 = np.einsum("ki,kij,kj->k", d, np.linalg.inv(s_), d)
-        return bool(m2.min() > RESTART_CHI2)
+        return bool(_rejection(mix, p_e, cov_prev).min() > RESTART_CHI2)
 
     def restart_factors(self, k: int, vals: gtsam.Values, component: int | None = None) -> list:
         """Keyframe k's priors from the PF's state: the window starts again there.
